@@ -1,0 +1,374 @@
+"""Readers for sequences in the KITTI odometry layout (torch-free).
+
+A data root follows KITTI's ``dataset/`` folder::
+
+    ROOT/sequences/NN/image_0|image_1|image_2|image_3/NNNNNN.png
+    ROOT/sequences/NN/calib.txt          labelled lines ``P0: ...`` .. ``P3: ...`` (any subset)
+    ROOT/sequences/NN/times.txt          one timestamp per frame (absent: 10 Hz, with a warning)
+    ROOT/poses/NN.txt                    ground truth T_w_c, 12 numbers a line (or
+    ROOT/sequences/NN/poses.txt)         the same, kept beside the sequence)
+    ROOT/sequences/NN/instances_C/NNNNNN.png   optional uint16 instance ids, + classes.json
+    ROOT/sequences/NN/depth_C/NNNNNN.png       optional uint16 depth, metres * 256, 0 = none
+    ROOT/sequences/NN/objects.txt        optional ground-truth object poses (synthetic data)
+
+Frames are read lazily, one at a time, so a 4,500-frame sequence never sits in memory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vo.paths import resolve_data_root
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+DEFAULT_RATE_HZ = 10.0
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+class SequenceError(ValueError):
+    """A sequence on disk is missing or does not have the expected layout."""
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(W, H) from a PNG header, or None when the file is not a PNG."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", head[16:24])
+    return int(width), int(height)
+
+
+def _check_png_complete(path: Path) -> None:
+    """Raise SequenceError if a PNG file is truncated (no IEND chunk at its end)."""
+    size = path.stat().st_size
+    if size < 45:
+        raise SequenceError(f"{path}: file too small to be a PNG image ({size} bytes)")
+    with open(path, "rb") as f:
+        f.seek(-12, os.SEEK_END)
+        tail = f.read(12)
+    if tail[4:8] != b"IEND":
+        raise SequenceError(f"{path}: truncated or corrupt PNG (no IEND chunk at the end)")
+
+
+def read_image_file(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Read one image file with a clear error when it is unreadable or truncated."""
+    path = Path(path)
+    if not path.is_file():
+        raise SequenceError(f"{path}: image file not found")
+    if path.suffix.lower() == ".png":
+        _check_png_complete(path)
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise SequenceError(f"{path}: unreadable image (corrupt file or unknown format)")
+    return image
+
+
+def parse_calib(path: Path) -> dict[str, np.ndarray]:
+    """Parse a KITTI ``calib.txt``: ``LABEL: numbers`` lines -> {label: array}.
+
+    Projection matrices (``P0``..``P3``) come back as 3x4 arrays, ``Tr`` as 3x4, anything
+    else as a flat array.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SequenceError(f"{path}: calibration file not found (expected lines 'P0: ...')")
+    out: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line:
+            continue
+        if ":" not in line:
+            raise SequenceError(f"{path}:{lineno}: expected 'LABEL: numbers', got {line[:60]!r}")
+        label, values = line.split(":", 1)
+        try:
+            numbers = np.array([float(v) for v in values.split()], dtype=np.float64)
+        except ValueError:
+            raise SequenceError(f"{path}:{lineno}: non-numeric value in {label!r}") from None
+        if label.startswith("P") or label == "Tr":
+            if numbers.size != 12:
+                raise SequenceError(
+                    f"{path}:{lineno}: {label} must have 12 numbers (3x4), got {numbers.size}"
+                )
+            numbers = numbers.reshape(3, 4)
+        out[label.strip()] = numbers
+    if not any(k.startswith("P") for k in out):
+        raise SequenceError(f"{path}: no projection matrix (P0..P3) found")
+    return out
+
+
+def read_kitti_poses(path: Path) -> np.ndarray:
+    """Read a KITTI pose file (12 numbers a line, row-major 3x4 ``T_w_c``) -> (N, 4, 4)."""
+    path = Path(path)
+    try:
+        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise SequenceError(f"{path}: malformed pose file ({exc})") from None
+    if data.size == 0:
+        raise SequenceError(f"{path}: empty pose file")
+    if data.shape[1] != 12:
+        raise SequenceError(f"{path}: expected 12 numbers per line, got {data.shape[1]}")
+    poses = np.tile(np.eye(4), (data.shape[0], 1, 1))
+    poses[:, :3, :4] = data.reshape(-1, 3, 4)
+    return poses
+
+
+def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
+    """Write (N, 4, 4) poses as a KITTI pose file, atomically."""
+    path = Path(path)
+    poses = np.asarray(poses, dtype=np.float64)
+    lines = [" ".join(f"{v:.9e}" for v in p[:3, :4].reshape(-1)) for p in poses]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file so that readers never see it half-written."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def available_sequences(data_root: str | os.PathLike | None = None) -> list[str]:
+    """Names of the sequences under ``ROOT/sequences`` (folders holding an image folder)."""
+    root = resolve_data_root(data_root) / "sequences"
+    if not root.is_dir():
+        return []
+    return sorted(
+        p.name
+        for p in root.iterdir()
+        if p.is_dir() and any((p / f"image_{c}").is_dir() for c in range(4))
+    )
+
+
+@dataclass
+class ObjectPose:
+    """One ground-truth object pose: ``T_w_o`` of object ``id`` at ``frame``."""
+
+    frame: int
+    id: int
+    cls: str
+    T_w_o: np.ndarray
+
+
+class Sequence:
+    """One sequence in the KITTI odometry layout, read lazily.
+
+    Attributes: ``name``, ``path``, ``camera`` (0..3), ``image_dir``, ``frame_names`` (file stems),
+    ``native_size`` (W, H), ``K_native`` (3x3, pixels of the images on disk), ``times`` (N,),
+    ``poses`` ((N, 4, 4) ``T_w_c`` or None), ``has_masks``, ``class_map`` ({id: class}).
+    """
+
+    def __init__(self, path: Path, camera: int | None = None, pose_file: Path | None = None):
+        self.path = Path(path)
+        self.name = self.path.name
+        if not self.path.is_dir():
+            raise SequenceError(f"{self.path}: sequence folder not found")
+        if camera is None:
+            camera = next((c for c in (2, 0, 3, 1) if (self.path / f"image_{c}").is_dir()), None)
+            if camera is None:
+                raise SequenceError(
+                    f"{self.path}: no image folder (expected image_0, image_1, image_2 or image_3)"
+                )
+        self.camera = int(camera)
+        self.image_dir = self.path / f"image_{self.camera}"
+        if not self.image_dir.is_dir():
+            raise SequenceError(f"{self.image_dir}: image folder not found")
+        files = sorted(p for p in self.image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise SequenceError(f"{self.image_dir}: no images (*.png, *.jpg)")
+        self.image_files = files
+        self.frame_names = [p.stem for p in files]
+        self.native_size = self._check_sizes(files)
+
+        calib = parse_calib(self.path / "calib.txt")
+        key = f"P{self.camera}"
+        if key not in calib:
+            raise SequenceError(
+                f"{self.path / 'calib.txt'}: camera {self.camera} needs {key}, "
+                f"found only {sorted(k for k in calib if k.startswith('P'))}"
+            )
+        self.P = calib[key]
+        self.K_native = self.P[:, :3].copy()
+
+        self.times = self._read_times()
+        self.pose_file = pose_file or self._find_pose_file()
+        self.poses = None
+        if self.pose_file is not None:
+            poses = read_kitti_poses(self.pose_file)
+            if len(poses) != len(self):
+                raise SequenceError(
+                    f"{self.pose_file}: {len(poses)} poses but {len(self)} frames in "
+                    f"{self.image_dir}"
+                )
+            self.poses = poses
+
+        self.mask_dir = self.path / f"instances_{self.camera}"
+        self.has_masks = self.mask_dir.is_dir()
+        self.class_map: dict[int, str] = {}
+        if self.has_masks:
+            cls_file = self.mask_dir / "classes.json"
+            if cls_file.is_file():
+                try:
+                    raw = json.loads(cls_file.read_text())
+                    self.class_map = {int(k): str(v) for k, v in raw.items()}
+                except (ValueError, AttributeError) as exc:
+                    raise SequenceError(
+                        f"{cls_file}: expected a JSON object mapping instance ids to class "
+                        f"names ({exc})"
+                    ) from None
+        self.depth_dir = self.path / f"depth_{self.camera}"
+
+    # --- layout checks -------------------------------------------------------------------
+    def _check_sizes(self, files: list[Path]) -> tuple[int, int]:
+        first = None
+        for p in files:
+            size = _png_size(p) if p.suffix.lower() == ".png" else None
+            if size is None:
+                if p.suffix.lower() == ".png":
+                    raise SequenceError(f"{p}: not a PNG file (bad header)")
+                img = read_image_file(p)
+                size = (img.shape[1], img.shape[0])
+            if first is None:
+                first = size
+            elif size != first:
+                raise SequenceError(
+                    f"{p}: image size {size[0]}x{size[1]} differs from the sequence's "
+                    f"{first[0]}x{first[1]} ({files[0].name}); all frames must share one size"
+                )
+        assert first is not None
+        return first
+
+    def _read_times(self) -> np.ndarray:
+        f = self.path / "times.txt"
+        if not f.is_file():
+            warnings.warn(
+                f"{f} not found: assuming {DEFAULT_RATE_HZ:g} Hz timestamps", stacklevel=3
+            )
+            return np.arange(len(self), dtype=np.float64) / DEFAULT_RATE_HZ
+        try:
+            times = np.loadtxt(f, dtype=np.float64, ndmin=1)
+        except ValueError as exc:
+            raise SequenceError(f"{f}: malformed timestamps ({exc})") from None
+        if times.ndim != 1 or len(times) != len(self):
+            raise SequenceError(f"{f}: {times.size} timestamps but {len(self)} frames")
+        return times
+
+    def _find_pose_file(self) -> Path | None:
+        for candidate in (self.path.parent.parent / "poses" / f"{self.name}.txt",
+                          self.path / "poses.txt"):
+            if candidate.is_file():
+                return candidate
+        return None
+
+    # --- frames --------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.image_files)
+
+    def _index(self, i: int) -> int:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for sequence {self.name} ({len(self)} frames)")
+        return i % len(self)
+
+    def read_image(self, i: int) -> np.ndarray:
+        """Frame i as uint8 (H, W, 3) RGB at the native size; gray is repeated to 3 channels."""
+        p = self.image_files[self._index(i)]
+        img = read_image_file(p, cv2.IMREAD_UNCHANGED)
+        if img.dtype != np.uint8:
+            if img.dtype == np.uint16:
+                img = (img / 257.0).round().astype(np.uint8)
+            else:
+                raise SequenceError(f"{p}: unsupported image type {img.dtype}")
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        else:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if (img.shape[1], img.shape[0]) != self.native_size:
+            raise SequenceError(f"{p}: size {img.shape[1]}x{img.shape[0]} differs from "
+                                f"{self.native_size[0]}x{self.native_size[1]}")
+        return img
+
+    def read_mask(self, i: int) -> np.ndarray | None:
+        """Instance ids of frame i, uint16 (H, W) (0 = background), or None without masks."""
+        if not self.has_masks:
+            return None
+        p = self.mask_dir / f"{self.frame_names[self._index(i)]}.png"
+        if not p.is_file():
+            raise SequenceError(f"{p}: instance mask missing (the sequence has {self.mask_dir})")
+        mask = read_image_file(p, cv2.IMREAD_UNCHANGED)
+        if mask.ndim != 2:
+            raise SequenceError(f"{p}: instance mask must be a single-channel 16-bit PNG")
+        if (mask.shape[1], mask.shape[0]) != self.native_size:
+            raise SequenceError(f"{p}: mask size {mask.shape[1]}x{mask.shape[0]} differs from "
+                                f"the images' {self.native_size[0]}x{self.native_size[1]}")
+        return mask.astype(np.uint16)
+
+    @property
+    def has_depth(self) -> bool:
+        return self.depth_dir.is_dir()
+
+    def read_depth(self, i: int) -> np.ndarray | None:
+        """Ground-truth depth of frame i in metres, float32 (H, W), 0 = none; None if absent."""
+        if not self.has_depth:
+            return None
+        p = self.depth_dir / f"{self.frame_names[self._index(i)]}.png"
+        raw = read_image_file(p, cv2.IMREAD_UNCHANGED)
+        if raw.dtype != np.uint16 or raw.ndim != 2:
+            raise SequenceError(f"{p}: depth must be a 16-bit single-channel PNG (KITTI convention)")
+        return raw.astype(np.float32) / 256.0
+
+    def objects(self) -> list[ObjectPose] | None:
+        """Ground-truth object poses from ``objects.txt`` (synthetic sequences), or None."""
+        p = self.path / "objects.txt"
+        if not p.is_file():
+            return None
+        return read_objects(p)
+
+
+def read_objects(path: Path) -> list[ObjectPose]:
+    """Parse ``objects.txt``: ``frame id class`` then the 12 numbers of ``T_w_o`` a line."""
+    out = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) != 15:
+            raise SequenceError(f"{path}:{lineno}: expected 'frame id class' + 12 numbers, "
+                                f"got {len(parts)} fields")
+        try:
+            T = np.eye(4)
+            T[:3, :4] = np.array([float(v) for v in parts[3:]]).reshape(3, 4)
+            out.append(ObjectPose(int(parts[0]), int(parts[1]), parts[2], T))
+        except ValueError:
+            raise SequenceError(f"{path}:{lineno}: non-numeric field") from None
+    return out
+
+
+def open_sequence(name: str, data_root: str | os.PathLike | None = None,
+                  camera: int | None = None) -> Sequence:
+    """Open sequence ``name`` under ``data_root`` (default: :func:`vo.paths.default_data_root`).
+
+    Raises SequenceError naming the path and listing the sequences that do exist.
+    """
+    root = resolve_data_root(data_root)
+    path = root / "sequences" / str(name)
+    if not path.is_dir():
+        avail = available_sequences(root)
+        listing = ", ".join(avail) if avail else "none"
+        raise SequenceError(
+            f"sequence {name!r} not found at {path} (available under {root}: {listing})"
+        )
+    return Sequence(path, camera=camera)

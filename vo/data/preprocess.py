@@ -1,0 +1,117 @@
+"""Bring frames, masks and intrinsics to the network size (torch-free).
+
+Pixel coordinates follow the pixel-centre convention (pixel ``u`` covers ``[u-0.5, u+0.5]``),
+so resizing by ``s`` maps ``u`` to ``(u + 0.5) * s - 0.5``. Intrinsics are adjusted with
+exactly that map, which keeps warping consistent at every size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of an image resized by (sx, sy) (pixel-centre convention)."""
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def crop_intrinsics(K: np.ndarray, x0: float, y0: float) -> np.ndarray:
+    """Intrinsics of the crop whose top-left pixel is (x0, y0) of the original."""
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[0, 2] -= x0
+    out[1, 2] -= y0
+    return out
+
+
+def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
+    """Intrinsics after a horizontal flip of an image ``width`` pixels wide.
+
+    The original struct2depth used ``cx' = W - cx``; with pixel centres at integers the
+    mirror of column ``u`` is ``W - 1 - u``, so we use ``cx' = W - 1 - cx``.
+    """
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[0, 2] = width - 1 - out[0, 2]
+    return out
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'416x128' -> (416, 128), with a clear error."""
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size must look like WIDTHxHEIGHT (e.g. 416x128), got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise ValueError(f"size must be positive, got {text!r}")
+    return w, h
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """Optional crop (box ``x0, y0, x1, y1`` in native pixels) followed by a resize to ``size``.
+
+    ``kind='resize'`` (the default, as Zhou et al. and struct2depth did for KITTI) squeezes
+    the whole frame to the network size.
+    """
+
+    size: tuple[int, int]
+    native_size: tuple[int, int]
+    box: tuple[int, int, int, int] | None = None
+
+    @property
+    def kind(self) -> str:
+        return "crop" if self.box else "resize"
+
+    def _crop(self, a: np.ndarray) -> np.ndarray:
+        if self.box is None:
+            return a
+        x0, y0, x1, y1 = self.box
+        return a[y0:y1, x0:x1]
+
+    def _scale(self) -> tuple[float, float]:
+        w, h = self.size
+        if self.box is None:
+            nw, nh = self.native_size
+        else:
+            nw, nh = self.box[2] - self.box[0], self.box[3] - self.box[1]
+        return w / nw, h / nh
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        """uint8 (H, W, 3) native -> uint8 (h, w, 3) at ``size`` (area interpolation)."""
+        img = self._crop(img)
+        if (img.shape[1], img.shape[0]) == self.size:
+            return np.ascontiguousarray(img)
+        interp = cv2.INTER_AREA if img.shape[1] >= self.size[0] else cv2.INTER_LINEAR
+        return cv2.resize(img, self.size, interpolation=interp)
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        """Instance ids -> network size with nearest-neighbour sampling (ids are labels)."""
+        mask = self._crop(mask)
+        if (mask.shape[1], mask.shape[0]) == self.size:
+            return np.ascontiguousarray(mask)
+        return cv2.resize(mask, self.size, interpolation=cv2.INTER_NEAREST)
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        """Ground-truth depth -> network size, nearest (keeps zeros = no depth exact)."""
+        return self.mask(depth)
+
+    def K(self, K_native: np.ndarray) -> np.ndarray:
+        K = np.asarray(K_native, dtype=np.float64)
+        if self.box is not None:
+            K = crop_intrinsics(K, self.box[0], self.box[1])
+        return scale_intrinsics(K, *self._scale())
+
+    def to_dict(self) -> dict:
+        d: dict = {"kind": self.kind}
+        if self.box is not None:
+            d["box"] = list(self.box)
+        return d
