@@ -1,0 +1,466 @@
+"""Checkpoints that load without unpickling: one safetensors file each.
+
+Format (version 1). A checkpoint is a **single** ``.safetensors`` file, so a
+write is one atomic ``os.replace`` and there is no sidecar that could disagree
+with the tensors. Everything that is not a tensor lives in the safetensors
+header's string metadata as JSON:
+
+========================  ==================================================
+metadata key              contents
+========================  ==================================================
+``format``                ``"struct2depth-vo-checkpoint"``
+``version``               ``"1"``
+``kind``                  ``"training"`` (resumable) or ``"model"`` (weights only)
+``config``                JSON: the full resolved configuration; the model's
+                          part is ``config["model"]`` (``ModelConfig.to_dict()``)
+``step``                  completed optimiser steps (decimal string)
+``dtype``                 dtype the float weights were stored in
+``optimizer``             JSON: ``param_groups`` and non-tensor per-parameter
+                          state (training checkpoints only)
+``rng``                   JSON: python ``random`` and numpy generator states
+``info``                  JSON: torch version, world size, time written, ...
+========================  ==================================================
+
+Tensor names: ``model/<state-dict key>`` (weights and buffers),
+``optim/<param index>/<state key>`` (Adam moments and step counters) and
+``rng/torch_cpu``, ``rng/cuda/<device>`` (uint8 generator states).
+
+Writes go to a temporary file in the same directory, are ``fsync``-ed and
+renamed over the target, then the directory is ``fsync``-ed: a reader sees
+the old file or the new one, never half of one, whatever moment the writer
+is killed at.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "struct2depth-vo-checkpoint"
+VERSION = 1
+MODEL_ONLY_LIMIT_BYTES = 30 * 1024 * 1024
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable, or does not fit the model."""
+
+
+# --------------------------------------------------------------------- file I/O
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file + fsync + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _fsync_dir(directory: Path) -> None:
+    # The rename is only durable once the directory entry is on disk too.
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _serialise(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+    from safetensors.torch import save
+
+    # Clone so that tied or viewed tensors never share storage (safetensors refuses that).
+    flat = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
+    return save(flat, metadata=metadata)
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a checkpoint file without unpickling anything.
+
+    Returns:
+        ``(tensors, meta)``: every tensor on the CPU, and the metadata with the
+        JSON entries (``config``, ``optimizer``, ``rng``, ``info``) decoded and
+        ``step`` / ``version`` as ints.
+
+    Raises:
+        CheckpointError: naming the file, when it is absent, truncated, not a
+            safetensors file, or not a checkpoint of this format.
+    """
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path}: no such file")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            raw_meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 - not a dict
+    except CheckpointError:
+        raise
+    except Exception as exc:  # safetensors raises its own error type for corrupt headers
+        raise CheckpointError(
+            f"checkpoint {path}: not a readable safetensors file ({exc})"
+        ) from exc
+    if raw_meta.get("format") != FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path}: metadata 'format' is {raw_meta.get('format')!r}, "
+            f"expected {FORMAT!r} (a file written by vo.checkpoint)"
+        )
+    meta: dict[str, Any] = dict(raw_meta)
+    try:
+        meta["version"] = int(raw_meta.get("version", "0"))
+        meta["step"] = int(raw_meta.get("step", "0"))
+        for key in ("config", "optimizer", "rng", "info"):
+            if key in raw_meta:
+                meta[key] = json.loads(raw_meta[key])
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {path}: corrupt metadata ({exc})") from exc
+    if meta["version"] > VERSION:
+        raise CheckpointError(
+            f"checkpoint {path}: format version {meta['version']} is newer than this "
+            f"toolkit reads ({VERSION})"
+        )
+    if "config" not in meta:
+        raise CheckpointError(f"checkpoint {path}: metadata has no 'config'")
+    return tensors, meta
+
+
+# --------------------------------------------------------------- state capture
+
+
+def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
+def capture_rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """RNG states of torch (CPU and every CUDA device), numpy and python ``random``.
+
+    Returns ``(tensors, json_state)`` ready for the checkpoint.
+    """
+    tensors = {"rng/torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, state in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng/cuda/{i}"] = state
+    version, internal, gauss = random.getstate()
+    np_state = np.random.get_state(legacy=True)
+    js = {
+        "python": {"version": version, "state": list(internal), "gauss_next": gauss},
+        "numpy": {
+            "kind": np_state[0],
+            "keys": np_state[1].tolist(),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+    }
+    return tensors, js
+
+
+def restore_rng_state(tensors: dict[str, torch.Tensor], js: dict[str, Any] | None) -> None:
+    """Inverse of :func:`capture_rng_state` (missing parts are left alone)."""
+    if "rng/torch_cpu" in tensors:
+        torch.set_rng_state(tensors["rng/torch_cpu"].to(torch.uint8))
+    cuda_states = sorted(k for k in tensors if k.startswith("rng/cuda/"))
+    if cuda_states and torch.cuda.is_available():
+        n = min(len(cuda_states), torch.cuda.device_count())
+        for i in range(n):
+            torch.cuda.set_rng_state(tensors[f"rng/cuda/{i}"].to(torch.uint8), device=i)
+    if not js:
+        return
+    if "python" in js:
+        p = js["python"]
+        random.setstate((p["version"], tuple(p["state"]), p["gauss_next"]))
+    if "numpy" in js:
+        n = js["numpy"]
+        np.random.set_state(
+            (n["kind"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"],
+             n["cached_gaussian"])
+        )
+
+
+def _optimizer_to_flat(
+    optimizer: torch.optim.Optimizer,
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, state in sd["state"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"optim/{pid}/{key}"] = value
+            else:
+                scalars.setdefault(str(pid), {})[key] = value
+    groups = []
+    for group in sd["param_groups"]:
+        g = {}
+        for key, value in group.items():
+            g[key] = list(value) if isinstance(value, tuple) else value
+        groups.append(g)
+    return tensors, {"param_groups": groups, "scalars": scalars}
+
+
+def _optimizer_from_flat(
+    tensors: dict[str, torch.Tensor], js: dict[str, Any], device: torch.device
+) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        if not name.startswith("optim/"):
+            continue
+        _, pid, key = name.split("/", 2)
+        # Adam keeps its 'step' counters on the CPU unless capturable/fused.
+        state.setdefault(int(pid), {})[key] = value if key == "step" else value.to(device)
+    for pid, extra in js.get("scalars", {}).items():
+        state.setdefault(int(pid), {}).update(extra)
+    groups = []
+    for group in js["param_groups"]:
+        g = dict(group)
+        if "betas" in g and isinstance(g["betas"], list):
+            g["betas"] = tuple(g["betas"])
+        groups.append(g)
+    return {"state": state, "param_groups": groups}
+
+
+# ------------------------------------------------------------ training state
+
+
+def save_training_checkpoint(
+    path: str | os.PathLike,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    config: dict[str, Any],
+    info: dict[str, Any] | None = None,
+) -> int:
+    """Write a resumable checkpoint (weights, Adam state, step, RNG, config).
+
+    Args:
+        path: target ``.safetensors`` file; written atomically.
+        model: the model (a DDP wrapper is unwrapped).
+        optimizer: its optimiser.
+        step: number of completed training steps.
+        config: the full resolved configuration (JSON-serialisable).
+        info: extra JSON facts (world size, ...).
+
+    Returns:
+        Size of the file in bytes.
+    """
+    model = _unwrap(model)
+    tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
+    opt_tensors, opt_js = _optimizer_to_flat(optimizer)
+    tensors.update(opt_tensors)
+    rng_tensors, rng_js = capture_rng_state()
+    tensors.update(rng_tensors)
+    full_info = {"torch": torch.__version__, "written_unix": time.time(), **(info or {})}
+    metadata = {
+        "format": FORMAT,
+        "version": str(VERSION),
+        "kind": "training",
+        "step": str(int(step)),
+        "dtype": "float32",
+        "config": json.dumps(config, sort_keys=True),
+        "optimizer": json.dumps(opt_js),
+        "rng": json.dumps(rng_js),
+        "info": json.dumps(full_info, sort_keys=True),
+    }
+    data = _serialise(tensors, metadata)
+    atomic_write_bytes(path, data)
+    return len(data)
+
+
+def model_state_from(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The ``model/`` tensors of a checkpoint as a state dict."""
+    return {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
+
+
+def check_state_dict(
+    path: str | os.PathLike, model: torch.nn.Module, state: dict[str, torch.Tensor]
+) -> None:
+    """Raise :class:`CheckpointError` listing missing/unexpected keys and shape mismatches."""
+    expected = _unwrap(model).state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in set(expected) & set(state)
+        if tuple(state[k].shape) != tuple(expected[k].shape)
+    )
+    if not (missing or unexpected or shapes):
+        return
+
+    def _few(items: list[str]) -> str:
+        head = ", ".join(items[:8])
+        return head + (f", ... ({len(items)} in all)" if len(items) > 8 else "")
+
+    parts = []
+    if missing:
+        parts.append(f"missing keys: {_few(missing)}")
+    if unexpected:
+        parts.append(f"unexpected keys: {_few(unexpected)}")
+    if shapes:
+        parts.append(f"shape mismatches: {_few(shapes)}")
+    raise CheckpointError(
+        f"checkpoint {path}: weights do not fit the architecture its config describes "
+        f"({'; '.join(parts)})"
+    )
+
+
+def load_training_state(
+    path: str | os.PathLike,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    device: torch.device | str = "cpu",
+    restore_rng: bool = True,
+) -> dict[str, Any]:
+    """Restore model, optimiser and RNG states from a training checkpoint in place.
+
+    Returns:
+        The decoded metadata (``step``, ``config``, ``info``, ...).
+    """
+    device = torch.device(device)
+    tensors, meta = read_checkpoint(path)
+    if meta.get("kind") != "training":
+        raise CheckpointError(
+            f"checkpoint {path}: kind is {meta.get('kind')!r}, a weights-only file cannot "
+            "resume training (it has no optimiser state)"
+        )
+    state = model_state_from(tensors)
+    check_state_dict(path, model, state)
+    _unwrap(model).load_state_dict(state, strict=True)
+    if optimizer is not None:
+        try:
+            optimizer.load_state_dict(
+                _optimizer_from_flat(tensors, meta.get("optimizer", {}), device)
+            )
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"checkpoint {path}: optimiser state does not fit ({exc})") from exc
+    if restore_rng:
+        restore_rng_state(tensors, meta.get("rng"))
+    return meta
+
+
+# --------------------------------------------------------------- model only
+
+
+def save_model_only(
+    model: torch.nn.Module,
+    cfg: dict[str, Any],
+    path: str | os.PathLike,
+    dtype: torch.dtype = torch.float16,
+    info: dict[str, Any] | None = None,
+    limit_bytes: int | None = MODEL_ONLY_LIMIT_BYTES,
+) -> int:
+    """Write the weights of ``model`` and its config, for shipping and for ``vo-run``.
+
+    Floating-point tensors are stored as ``dtype`` (float16 by default: the
+    ResNet-18 depth net alone has ~14M parameters, 56 MB in float32, 28 MB in
+    float16); integer buffers (batch-norm counters) keep their type.
+    :func:`load_model` casts back to float32.
+
+    Args:
+        model: a ``Struct2Depth`` (DDP wrapper unwrapped).
+        cfg: full config dict with the model's part under ``"model"``.
+        path: target ``.safetensors`` file; written atomically.
+        dtype: ``torch.float16`` or ``torch.float32``.
+        limit_bytes: refuse to write a file larger than this (default 30 MB).
+
+    Returns:
+        Size of the file in bytes.
+    """
+    if dtype not in (torch.float16, torch.float32):
+        raise ValueError(f"save_model_only: dtype must be float16 or float32, got {dtype}")
+    if "model" not in cfg:
+        raise ValueError("save_model_only: cfg must hold the model config under 'model'")
+    model = _unwrap(model)
+    tensors = {}
+    for k, v in model.state_dict().items():
+        tensors[f"model/{k}"] = v.to(dtype) if v.is_floating_point() else v
+    n_params = sum(p.numel() for p in model.parameters())
+    metadata = {
+        "format": FORMAT,
+        "version": str(VERSION),
+        "kind": "model",
+        "step": str(int((info or {}).get("step", 0))),
+        "dtype": str(dtype).replace("torch.", ""),
+        "config": json.dumps(cfg, sort_keys=True),
+        "info": json.dumps(
+            {"torch": torch.__version__, "parameters": n_params, **(info or {})}, sort_keys=True
+        ),
+    }
+    data = _serialise(tensors, metadata)
+    if limit_bytes is not None and len(data) > limit_bytes:
+        raise ValueError(
+            f"save_model_only: {path} would be {len(data) / 1e6:.1f} MB, over the "
+            f"{limit_bytes / 1e6:.1f} MB limit (store as float16?)"
+        )
+    atomic_write_bytes(path, data)
+    return len(data)
+
+
+def load_model(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[torch.nn.Module, dict[str, Any], dict[str, Any]]:
+    """Build a ``Struct2Depth`` from a checkpoint (training or weights-only), in eval mode.
+
+    Args:
+        path: a ``.safetensors`` file written by this module.
+        device: where the model goes.
+
+    Returns:
+        ``(model, cfg, info)``: the model in ``eval()`` mode with float32
+        weights, the full config dict stored in the file, and facts about the
+        file (``step``, ``kind``, ``dtype``, ``path``, plus the stored ``info``).
+
+    Raises:
+        CheckpointError: naming the file and the mismatch (unknown model
+            config keys, missing/unexpected keys, shape mismatches).
+    """
+    from vo.config import ModelConfig
+    from vo.model import Struct2Depth
+
+    tensors, meta = read_checkpoint(path)
+    cfg = meta["config"]
+    model_cfg = cfg.get("model") if isinstance(cfg, dict) else None
+    if not isinstance(model_cfg, dict):
+        raise CheckpointError(f"checkpoint {path}: config has no 'model' section")
+    try:
+        mc = ModelConfig.from_dict(model_cfg)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path}: model config does not fit ModelConfig ({exc})") from exc
+    model = Struct2Depth(mc)
+    state = model_state_from(tensors)
+    check_state_dict(path, model, state)
+    expected = model.state_dict()
+    state = {k: v.to(expected[k].dtype) for k, v in state.items()}
+    model.load_state_dict(state, strict=True)
+    model.to(device).eval()
+    info = dict(meta.get("info", {}))
+    info.update(
+        {"path": str(Path(path)), "step": meta["step"], "kind": meta.get("kind"),
+         "dtype": meta.get("dtype")}
+    )
+    return model, cfg, info
