@@ -653,6 +653,11 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
     finally:
         bar.close()
         writers.close()
+    if info.distributed:
+        # Batch-norm running statistics are updated locally by each rank's last forward;
+        # rank 0's (the ones checkpointed) become everyone's.
+        for buf in model.buffers():
+            torch.distributed.broadcast(buf, src=0)
     vdist.barrier(info)
     return {"step": step, "skipped": skipped_total, "out": str(out), "terms": last_terms,
             "rank": info.rank, "world_size": info.world_size}
