@@ -30,19 +30,22 @@ def as_pose_stack(poses: np.ndarray, what: str = "poses") -> np.ndarray:
     return arr
 
 
-def check_rigid(poses: np.ndarray, what: str = "poses", tol: float = RIGID_TOL) -> None:
+def check_rigid(poses: np.ndarray, what: str = "poses", tol: float = RIGID_TOL,
+                lines: np.ndarray | None = None) -> None:
     """Raise :class:`EvalInputError` unless every pose is a finite rigid transform.
 
     Args:
         poses: ``(N, 4, 4)``.
         what: name used in the message (usually the file).
         tol: allowed ``max |R^T R - I|`` and ``|det R - 1|``.
+        lines: file line number of each pose for the message (default ``i + 1``).
     """
     arr = np.asarray(poses)
+    lines = np.arange(1, arr.shape[0] + 1) if lines is None else np.asarray(lines)
     bad = ~np.isfinite(arr).all(axis=(1, 2))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise EvalInputError(f"{what}: pose {i} (line {i + 1}) contains NaN or inf")
+        raise EvalInputError(f"{what}: pose {i} (line {lines[i]}) contains NaN or inf")
     rot = arr[:, :3, :3]
     ortho = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
     det = np.linalg.det(rot)
@@ -50,7 +53,7 @@ def check_rigid(poses: np.ndarray, what: str = "poses", tol: float = RIGID_TOL) 
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise EvalInputError(
-            f"{what}: pose {i} (line {i + 1}) is not a rigid transform: "
+            f"{what}: pose {i} (line {lines[i]}) is not a rigid transform: "
             f"max|R^T R - I| = {ortho[i]:.3g}, det R = {det[i]:.6g} (tolerance {tol:g})"
         )
     if np.abs(arr[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0) > 1e-9:

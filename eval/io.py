@@ -60,10 +60,10 @@ def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
 # pose files
 # ---------------------------------------------------------------------------
 
-def _load_table(path: Path) -> np.ndarray:
+def _load_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise EvalFileNotFoundError(f"{path}: pose file not found")
-    rows = []
+    rows, line_numbers = [], []
     width = None
     with open(path, encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, start=1):
@@ -86,9 +86,10 @@ def _load_table(path: Path) -> np.ndarray:
                     f"{path}:{lineno}: expected {width} numbers like the first line, got {len(values)}"
                 )
             rows.append(values)
+            line_numbers.append(lineno)
     if not rows:
         raise EvalInputError(f"{path}: empty pose file")
-    return np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64), np.asarray(line_numbers)
 
 
 def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
@@ -110,10 +111,10 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
         (line i is frame i); ``poses`` is ``(N, 4, 4)`` float64 in the same order.
     """
     path = Path(path)
-    table = _load_table(path)
+    table, lines = _load_table(path)
     if not np.isfinite(table).all():
-        line = int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0]) + 1
-        raise EvalInputError(f"{path}: NaN or inf on data line {line}")
+        line = lines[int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])]
+        raise EvalInputError(f"{path}:{line}: NaN or inf")
     frames = None
     if table.shape[1] == 13:
         raw = table[:, 0]
@@ -123,6 +124,7 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
         order = np.argsort(frames, kind="stable")
         frames = frames[order]
         table = table[order]
+        lines = lines[order]
         dup = np.flatnonzero(np.diff(frames) == 0)
         if dup.size:
             raise EvalInputError(f"{path}: frame index {frames[dup[0]]} appears more than once")
@@ -131,7 +133,7 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
     poses[:, :3, :] = table.reshape(-1, 3, 4)
     poses[:, 3, 3] = 1.0
     if rigid_tol is not None:
-        check_rigid(poses, what=str(path), tol=rigid_tol)
+        check_rigid(poses, what=str(path), tol=rigid_tol, lines=lines)
     return frames, poses
 
 

@@ -1,0 +1,251 @@
+"""``vo-eval``: score trajectories, snippets, depth and object motions.
+
+Subcommands: ``ate5``, ``traj``, ``snippets``, ``depth``, ``table``,
+``objects``. ``--json`` prints one JSON object whose keys name the metrics
+(units in docs/eval.md). Bad input exits with status 2 and a message naming
+the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from eval.align import ALIASES, METHODS
+
+_ALIGN_CHOICES = list(METHODS) + sorted(k for k in ALIASES if k != "None")
+
+
+def _add_gt_options(p: argparse.ArgumentParser, gt_help: str) -> None:
+    p.add_argument("--gt", help=gt_help)
+    p.add_argument("--data-root", help="KITTI-layout root searched for poses/SEQ.txt")
+    p.add_argument("--gt-dir", help="KITTI odometry ground truth folder (poses/NN.txt); default "
+                   "$VO_KITTI_GT or ../shared/data/kitti-odometry-gt")
+    p.add_argument("--rigid-tol", type=float, default=1e-4,
+                   help="tolerance of the rotation check max|R^T R - I|, |det R - 1| (default 1e-4)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vo-eval",
+        description="Evaluate visual odometry and depth: 5-frame ATE (Zhou et al. 2017), full-trajectory "
+                    "ATE/RPE/KITTI segment errors (as kitti-odom-eval), depth metrics (Eigen protocol), "
+                    "object motions. See docs/eval.md.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("ate5", help="snippet ATE (mean ± std over all L-frame snippets)")
+    _add_gt_options(p, "ground-truth KITTI pose file (default: the run's gt_poses or GT_DIR/poses/SEQ.txt)")
+    p.add_argument("--pred", required=True, help="run directory, KITTI pose file (12/13 columns) or snippet folder")
+    p.add_argument("--length", type=int, default=5, help="snippet length L (default 5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("traj", help="full-trajectory ATE, RPE and KITTI segment errors")
+    _add_gt_options(p, "ground-truth KITTI pose file")
+    p.add_argument("--pred", required=True, help="run directory or KITTI pose file (12/13 columns)")
+    p.add_argument("--align", default="sim3", choices=_ALIGN_CHOICES,
+                   help="alignment before scoring (default sim3; 6dof/7dof/scale_7dof = kitti-odom-eval names)")
+    p.add_argument("--length", type=int, default=5, help="snippet length of the ATE-5 keys (default 5)")
+    p.add_argument("--plot", metavar="DIR", help="write a top-view PNG into DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("snippets", help="write L-frame snippets in the TUM/SfMLearner format")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--gt", help="KITTI pose file to cut into snippets")
+    src.add_argument("--pred", help="run directory or pose file to cut into snippets")
+    p.add_argument("--times", help="times.txt (default: sequences/NN/times.txt beside poses/NN.txt, "
+                   "the run's times.txt, else 10 Hz)")
+    p.add_argument("--length", type=int, required=True, help="snippet length L")
+    p.add_argument("--out", required=True, help="output folder (files %%06d.txt)")
+
+    p = sub.add_parser("depth", help="depth metrics (abs_rel, sq_rel, rmse, rmse_log, a1-a3)")
+    p.add_argument("--gt", required=True, help="folder of 16-bit KITTI PNGs or .npy, or an .npz (vo-prep eigen-gt)")
+    p.add_argument("--pred", required=True, help="run directory (depth/NNNNNN.npy), folder of .npy/.png, or .npz")
+    p.add_argument("--cap", type=float, default=80.0, help="maximum depth in metres (default 80; 50 also common)")
+    p.add_argument("--min-depth", type=float, default=1e-3, help="minimum depth in metres (default 1e-3)")
+    p.add_argument("--crop", default="garg", choices=["garg", "eigen", "none"], help="evaluation crop (default garg)")
+    p.add_argument("--scaling", default="median", choices=["median", "none"],
+                   help="per-image median scaling (default) or none (metric predictions)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("table", help="ATE table of runs: rows = methods, columns = sequences")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run directories or KITTI pose files named NN.txt")
+    p.add_argument("--data-root", help="KITTI-layout root searched for poses/SEQ.txt")
+    p.add_argument("--gt-dir", help="KITTI odometry ground truth (default $VO_KITTI_GT or "
+                   "../shared/data/kitti-odometry-gt)")
+    p.add_argument("--align", default="sim3", choices=_ALIGN_CHOICES, help="alignment of the full-trajectory metrics")
+    p.add_argument("--length", type=int, default=5, help="snippet length (default 5)")
+    p.add_argument("--baselines", action="store_true", help="add 'Zero motion' and 'Mean odometry' rows")
+    p.add_argument("--train-seqs", default=",".join(f"{i:02d}" for i in range(9)),
+                   help="sequences of the mean-odometry snippet (default 00-08)")
+    p.add_argument("--csv", metavar="FILE", help="also write the table as CSV")
+    p.add_argument("--json", metavar="FILE", help="also write the table as JSON")
+    p.add_argument("--latex", metavar="FILE", help="also write the table as LaTeX")
+    p.add_argument("--plot", metavar="DIR", help="write top-view PNGs per run and sequence")
+
+    p = sub.add_parser("objects", help="object-motion errors of a run against synthetic ground truth")
+    p.add_argument("run", metavar="RUN_DIR", help="run directory with objects.jsonl")
+    p.add_argument("--gt-objects", required=True, help="objects.txt: 'frame id class' + 12 numbers of T_w_o")
+    p.add_argument("--gt", help="ground-truth camera poses (default: the run's gt_poses)")
+    p.add_argument("--data-root", help="KITTI-layout root searched for poses/SEQ.txt")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _gt_dir(arg: str | None) -> Path:
+    from eval.summary import default_gt_dir
+
+    return Path(arg) if arg else default_gt_dir()
+
+
+def _print(obj: dict, as_json: bool, lines: list[str]) -> None:
+    from eval.summary import jsonable
+
+    if as_json:
+        print(json.dumps(jsonable(obj), indent=2))
+    else:
+        print("\n".join(lines))
+
+
+def _cmd_ate5(a) -> None:
+    from eval.summary import ate5_keys, ate5_of, jsonable, load_prediction
+
+    pred = load_prediction(a.pred, gt_path=a.gt, data_root=a.data_root, gt_dir=_gt_dir(a.gt_dir),
+                           rigid_tol=a.rigid_tol)
+    res = ate5_keys(ate5_of(pred, a.length))
+    res.update(sequence=pred["sequence"], pred=pred["path"], gt=pred["gt_path"])
+    _print(jsonable(res), a.json, [
+        f"{a.length}-frame ATE: {res['ate5_mean']:.4f} ± {res['ate5_std']:.4f} m over {res['ate5_count']} snippets",
+        f"  prediction {res['pred']}", f"  ground truth {res['gt']}"])
+
+
+def _cmd_traj(a) -> None:
+    from eval.plot import plot_top_view
+    from eval.summary import evaluate_prediction, load_prediction
+
+    pred = load_prediction(a.pred, gt_path=a.gt, data_root=a.data_root, gt_dir=_gt_dir(a.gt_dir),
+                           rigid_tol=a.rigid_tol)
+    if pred["kind"] == "snippets":
+        raise ValueError(f"{a.pred}: a snippet folder has no full trajectory; use 'vo-eval ate5'")
+    res = evaluate_prediction(pred, align=a.align, length=a.length, keep_arrays=bool(a.plot))
+    if a.plot:
+        name = f"{pred['name']}_{pred['sequence'] or 'traj'}.png"
+        res["plot"] = str(plot_top_view(res["_aligned"], Path(a.plot) / name, title=f"{pred['name']}"))
+
+    def f(k, d=4):
+        v = res.get(k)
+        return "n/a" if v is None or v != v else f"{v:.{d}f}"
+
+    _print(res, a.json, [
+        f"frames {res['first_frame']}..{res['last_frame']} ({res['frame_count']} poses), align {res['align']}"
+        f" (scale {res['align_scale']:.6g})",
+        f"ATE (m):                  {f('ate')}",
+        f"RPE trans (m):            {f('rpe_trans')}",
+        f"RPE rot (deg):            {f('rpe_rot')}",
+        f"t_err (%):                {f('t_err')}  over {res['segment_count']} segments",
+        f"r_err (deg/100 m):        {f('r_err')}",
+        f"{res['ate5_length']}-frame ATE (m):        {f('ate5_mean')} ± {f('ate5_std')} ({res['ate5_count']} snippets)",
+    ] + ([f"plot: {res['plot']}"] if a.plot else []))
+
+
+def _cmd_snippets(a) -> None:
+    import numpy as np
+
+    from eval.ate5 import write_snippets
+    from eval.io import is_run_dir, read_poses, read_run, read_times, sibling_times
+
+    frames = None
+    times = None
+    if a.gt:
+        frames, poses = read_poses(a.gt)
+        source = Path(a.gt)
+    elif is_run_dir(a.pred):
+        run = read_run(a.pred)
+        frames, poses, times = run["frames"], run["poses"], run["times"]
+        source = Path(a.pred)
+    else:
+        frames, poses = read_poses(a.pred)
+        source = Path(a.pred)
+    idx = frames if frames is not None else np.arange(poses.shape[0])
+    if a.times:
+        all_times = read_times(a.times, expected=int(idx[-1]) + 1)
+        times = all_times[idx]
+    elif times is None:
+        found = sibling_times(source) if source.is_file() else None
+        if found is not None:
+            times = read_times(found, expected=int(idx[-1]) + 1)[idx]
+        else:
+            print(f"vo-eval: note: no times.txt for {source}; timestamps assume 10 Hz", file=sys.stderr)
+            times = idx * 0.1
+    written = write_snippets(poses, times, a.length, a.out, frames=frames)
+    print(f"wrote {len(written)} {a.length}-frame snippets to {a.out}")
+
+
+def _cmd_depth(a) -> None:
+    from eval.depth import METRICS, evaluate_depth
+
+    res = evaluate_depth(a.gt, a.pred, cap=a.cap, crop=None if a.crop == "none" else a.crop,
+                         scaling=a.scaling, min_depth=a.min_depth)
+    head = " | ".join(f"{k:>8}" for k in METRICS)
+    vals = " | ".join(f"{res[k]:8.4f}" for k in METRICS)
+    _print(res, a.json, [f"{res['count']} images (skipped {res['skipped']}), cap {res['cap']:g} m, "
+                         f"crop {res['crop']}, scaling {res['scaling']}"
+                         + (f" (ratio median {res['scale_median']:.4g}, std {res['scale_std']:.4g})"
+                            if res["scaling"] == "median" else ""),
+                         head, vals])
+
+
+def _cmd_table(a) -> None:
+    from eval.table import build_table, to_markdown, write_outputs, write_plots
+
+    table = build_table(a.runs, align=a.align, length=a.length, data_root=a.data_root, gt_dir=_gt_dir(a.gt_dir),
+                        baselines=a.baselines, train_sequences=tuple(s.strip() for s in a.train_seqs.split(",")),
+                        keep_arrays=bool(a.plot))
+    sys.stdout.write(to_markdown(table))
+    write_outputs(table, a.csv, a.json, a.latex)
+    if a.plot:
+        for path in write_plots(table, a.plot):
+            print(f"plot: {path}", file=sys.stderr)
+
+
+def _cmd_objects(a) -> None:
+    from eval.objects import evaluate_objects
+
+    res = evaluate_objects(a.run, a.gt_objects, gt_path=a.gt, data_root=a.data_root)
+
+    def f(k, d=4):
+        v = res.get(k)
+        return "n/a" if v is None else f"{v:.{d}f}"
+
+    lines = [f"{res['obj_count']} object motions matched ({res['obj_unmatched']} without ground truth), "
+             f"ego scale {res['ego_scale']:.6g}",
+             "                      predicted   static (M = I)",
+             f"translation (m)       {f('obj_trans_err'):>9}   {f('static_trans_err'):>9}",
+             f"rotation (deg)        {f('obj_rot_err'):>9}   {f('static_rot_err'):>9}",
+             f"centroid motion (m)   {f('obj_centroid_err'):>9}   {f('static_centroid_err'):>9}"]
+    if "track_count" in res:
+        lines.append(f"tracks ({res['track_count']}) RMSE (m)   {f('track_err'):>9}   {f('static_track_err'):>9}")
+    _print(res, a.json, lines)
+
+
+_COMMANDS = {"ate5": _cmd_ate5, "traj": _cmd_traj, "snippets": _cmd_snippets, "depth": _cmd_depth,
+             "table": _cmd_table, "objects": _cmd_objects}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vo-eval`` (and ``python -m eval``); returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "length", 5) is not None and getattr(args, "length", 5) < 2:
+        parser.error("--length must be at least 2")
+    try:
+        _COMMANDS[args.command](args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"vo-eval: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""Scoring of per-object motions (``objects.jsonl``) against synthetic ground truth.
+
+Ground truth (``objects.txt``, DESIGN.md): one line per object per frame,
+``frame id class`` and the 12 numbers of ``T_w_o`` (row-major 3x4). With the
+ground-truth camera poses ``T_w_k`` the true motion of object ``id`` from
+frame k to k+1, in camera-k coordinates (docs/run-directory.md), is
+
+    M_k = inv(T_w_k) @ T_w_o(k+1) @ inv(T_w_o(k)) @ T_w_k .
+
+The predicted ``M_k = [R(r) | t]`` is in network units; its translation is
+multiplied by the scale fitted on the ego trajectory (``--align scale`` of the
+run's positions), the same per-sequence factor as the ego metrics. Instances
+are matched by id. Reported: translation error ``||s t - t_gt||`` (m), rotation
+error (deg), the error of the 3D motion of the object's centroid, each also
+for the "static objects" baseline (M = identity), and, when
+``object_tracks.json`` is present, the error of the world-frame tracks.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from eval.errors import EvalFileNotFoundError, EvalInputError
+from eval.geometry import check_rigid, inverse, rotation_angle, se3_from_rt
+from eval.io import PathLike, read_run, select_frames
+from eval.trajectory import align_to_gt
+
+
+def read_gt_objects(path: PathLike) -> dict[tuple[int, int], tuple[str, np.ndarray]]:
+    """Parse ``objects.txt``: ``{(frame, id): (class, T_w_o (4, 4))}``."""
+    path = Path(path)
+    if not path.is_file():
+        raise EvalFileNotFoundError(f"{path}: ground-truth objects file not found")
+    out: dict[tuple[int, int], tuple[str, np.ndarray]] = {}
+    line_of: list[int] = []
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            parts = line.split()
+            if not parts or parts[0].startswith("#"):
+                continue
+            if len(parts) != 15:
+                raise EvalInputError(f"{path}:{lineno}: expected 'frame id class' + 12 numbers, got {len(parts)} fields")
+            try:
+                frame, oid = int(parts[0]), int(parts[1])
+                numbers = np.array([float(v) for v in parts[3:]])
+            except ValueError as exc:
+                raise EvalInputError(f"{path}:{lineno}: {exc}") from None
+            pose = np.eye(4)
+            pose[:3, :] = numbers.reshape(3, 4)
+            line_of.append(lineno)
+            if (frame, oid) in out:
+                raise EvalInputError(f"{path}:{lineno}: object {oid} appears twice in frame {frame}")
+            out[(frame, oid)] = (parts[2], pose)
+    if not out:
+        raise EvalInputError(f"{path}: no objects")
+    check_rigid(np.stack([v[1] for v in out.values()]), what=str(path), lines=np.asarray(line_of))
+    return out
+
+
+def read_pred_objects(path: PathLike) -> list[dict]:
+    """Parse ``objects.jsonl`` (one JSON object per line; keys frame, id, class, t, r, ...)."""
+    path = Path(path)
+    if not path.is_file():
+        raise EvalFileNotFoundError(f"{path}: not found (runs without instance masks have no object motions)")
+    records = []
+    with open(path, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                rec["frame"], rec["id"] = int(rec["frame"]), int(rec["id"])
+                t = np.asarray(rec["t"], dtype=np.float64)
+                r = np.asarray(rec["r"], dtype=np.float64)
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise EvalInputError(f"{path}:{lineno}: expected a JSON object with frame, id, t, r ({exc})") from None
+            if t.shape != (3,) or r.shape != (3,) or not (np.isfinite(t).all() and np.isfinite(r).all()):
+                raise EvalInputError(f"{path}:{lineno}: t and r must be 3 finite numbers")
+            rec["t"], rec["r"] = t, r
+            records.append(rec)
+    return records
+
+
+def _stats(values: list[float]) -> dict:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return {"mean": None, "rmse": None, "median": None}
+    return {"mean": float(arr.mean()), "rmse": float(np.sqrt(np.mean(arr ** 2))), "median": float(np.median(arr))}
+
+
+def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike | None = None,
+                     data_root: PathLike | None = None) -> dict:
+    """Compare a run's object motions (and tracks) with synthetic ground truth.
+
+    Returns keys ``obj_count``, ``obj_trans_err`` (m, mean), ``obj_rot_err``
+    (deg, mean), ``obj_centroid_err`` (m, mean; needs ``centroid_cam``),
+    ``static_trans_err``, ``static_rot_err``, ``static_centroid_err`` (the
+    M = identity baseline on the same pairs), ``obj_unmatched`` (predicted
+    pairs without ground truth), ``ego_scale``, ``per_class``, ``stats`` (mean,
+    rmse, median of each error) and, with ``object_tracks.json``,
+    ``track_count``, ``track_err`` (m, RMSE of displacement from the track's
+    first frame), ``track_final_err`` (m, mean at the last frame) and
+    ``static_track_err``.
+    """
+    run_dir = Path(run_dir)
+    run = read_run(run_dir, gt_path=gt_path, data_root=data_root)
+    if run["gt_poses"] is None:
+        raise EvalInputError(f"{run_dir}: no ground-truth camera poses (give --gt POSES)")
+    scale = align_to_gt(run["gt_frames_all"], run["gt_poses_all"], run["frames"], run["poses"],
+                        "scale", str(run_dir / "poses.txt")).scale
+    gt_obj = read_gt_objects(gt_objects)
+    records = read_pred_objects(run_dir / "objects.jsonl")
+    gt_frames, gt_cams = run["gt_frames_all"], run["gt_poses_all"]
+    errs = {k: [] for k in ("t", "r", "c", "st", "sr", "sc")}
+    per_class: dict[str, dict[str, list[float]]] = {}
+    unmatched = 0
+    for rec in records:
+        k, oid = rec["frame"], rec["id"]
+        a, b = gt_obj.get((k, oid)), gt_obj.get((k + 1, oid))
+        if a is None or b is None or not np.isin([k], gt_frames).all():
+            unmatched += 1
+            continue
+        cam = select_frames(gt_frames, gt_cams, np.array([k]), str(gt_path or run["gt_path"]))[0]
+        m_gt = inverse(cam[None])[0] @ b[1] @ inverse(a[1][None])[0] @ cam
+        m_pred = se3_from_rt(rec["r"], rec["t"] * scale)[0]
+        t_err = float(np.linalg.norm(m_pred[:3, 3] - m_gt[:3, 3]))
+        r_err = float(np.degrees(rotation_angle(m_gt[:3, :3].T @ m_pred[:3, :3])))
+        errs["t"].append(t_err)
+        errs["r"].append(r_err)
+        errs["st"].append(float(np.linalg.norm(m_gt[:3, 3])))
+        errs["sr"].append(float(np.degrees(rotation_angle(m_gt))))
+        cls = per_class.setdefault(rec.get("class") or a[0], {"t": [], "r": []})
+        cls["t"].append(t_err)
+        cls["r"].append(r_err)
+        if rec.get("centroid_cam") is not None:
+            c = np.asarray(rec["centroid_cam"], dtype=np.float64) * scale
+            disp_pred = m_pred[:3, :3] @ c + m_pred[:3, 3] - c
+            disp_gt = m_gt[:3, :3] @ c + m_gt[:3, 3] - c
+            errs["c"].append(float(np.linalg.norm(disp_pred - disp_gt)))
+            errs["sc"].append(float(np.linalg.norm(disp_gt)))
+    if not errs["t"]:
+        raise EvalInputError(
+            f"{run_dir / 'objects.jsonl'}: none of {len(records)} predicted object motions has ground truth "
+            f"in {gt_objects} (instances are matched by id and frame)"
+        )
+    stats = {name: _stats(errs[key]) for name, key in (
+        ("obj_trans_err", "t"), ("obj_rot_err", "r"), ("obj_centroid_err", "c"),
+        ("static_trans_err", "st"), ("static_rot_err", "sr"), ("static_centroid_err", "sc"))}
+    out = {"obj_count": len(errs["t"]), "obj_unmatched": unmatched, "ego_scale": scale}
+    out.update({name: s["mean"] for name, s in stats.items()})
+    out["per_class"] = {c: {"count": len(v["t"]), "obj_trans_err": float(np.mean(v["t"])),
+                            "obj_rot_err": float(np.mean(v["r"]))} for c, v in sorted(per_class.items())}
+    tracks_path = run_dir / "object_tracks.json"
+    if tracks_path.is_file():
+        out.update(_track_errors(tracks_path, run, gt_obj, scale))
+    out["stats"] = stats
+    return out
+
+
+def _track_errors(path: Path, run: dict, gt_obj: dict, scale: float) -> dict:
+    """Track displacements from each track's first frame, predicted (scaled, re-based
+    world of poses.txt) vs ground truth (re-based on the run's first frame).
+
+    Displacements, not absolute positions: a track starts at the centroid of the
+    visible mask, which is not the object's origin in ``objects.txt``.
+    """
+    try:
+        tracks = json.loads(path.read_text(encoding="utf-8"))["tracks"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise EvalInputError(f"{path}: expected {{'tracks': [...]}} ({exc})") from None
+    base_pred = inverse(run["poses"][:1])[0]
+    base_gt = inverse(run["gt_poses"][:1])[0]
+    sq, final, static_sq, used = [], [], [], 0
+    for tr in tracks:
+        try:
+            oid = int(tr["id"])
+            frames = [int(f) for f in tr["frames"]]
+            pos = np.asarray(tr["positions"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise EvalInputError(f"{path}: track without id/frames/positions ({exc})") from None
+        if pos.shape != (len(frames), 3):
+            raise EvalInputError(f"{path}: track {oid}: {len(frames)} frames but positions of shape {pos.shape}")
+        keep = [i for i, f in enumerate(frames) if (f, oid) in gt_obj]
+        if len(keep) < 2:
+            continue
+        used += 1
+        pred_w = (base_pred[:3, :3] @ pos[keep].T).T + base_pred[:3, 3]
+        gt_w = np.stack([(base_gt @ gt_obj[(frames[i], oid)][1])[:3, 3] for i in keep])
+        d_pred = scale * (pred_w - pred_w[0])
+        d_gt = gt_w - gt_w[0]
+        e = np.linalg.norm(d_pred - d_gt, axis=1)
+        sq.extend((e[1:] ** 2).tolist())
+        static_sq.extend((np.linalg.norm(d_gt[1:], axis=1) ** 2).tolist())
+        final.append(float(e[-1]))
+    if not used:
+        return {"track_count": 0, "track_err": None, "track_final_err": None, "static_track_err": None}
+    return {"track_count": used, "track_err": float(np.sqrt(np.mean(sq))),
+            "track_final_err": float(np.mean(final)), "static_track_err": float(np.sqrt(np.mean(static_sq)))}
