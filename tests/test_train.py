@@ -140,18 +140,18 @@ def test_config_precedence_defaults_file_flags(tmp_path):
     write_sequence(tmp_path, "00")
     cfg_file = tmp_path / "c.json"
     cfg_file.write_text(json.dumps({"train": {"lr": 1e-3, "batch": 3},
-                                    "model": {"w_smooth": 0.5}, "run": {"steps": 7}}))
+                                    "model": {"smooth_weight": 0.5}, "run": {"steps": 7}}))
     cfg, _ = resolved(["--data-root", str(tmp_path), "--sequences", "00", "--config",
                        str(cfg_file), "--batch", "5", "--out", str(tmp_path / "o")])
     assert cfg["train"]["lr"] == 1e-3           # file over default
     assert cfg["train"]["batch"] == 5           # flag over file
-    assert cfg["model"]["w_smooth"] == 0.5
+    assert cfg["model"]["smooth_weight"] == 0.5
     assert cfg["run"]["steps"] == 7
     assert cfg["train"]["seed"] == 8964 and cfg["train"]["betas"] == [0.9, 0.999]
     assert cfg["data"]["size"] == [416, 128]
     cfg2, _ = resolved(["--data-root", str(tmp_path), "--sequences", "00", "--config",
                         str(cfg_file), "--w-smooth", "0.1", "--set", "train.lr=0.01"])
-    assert cfg2["model"]["w_smooth"] == 0.1 and cfg2["train"]["lr"] == 0.01
+    assert cfg2["model"]["smooth_weight"] == 0.1 and cfg2["train"]["lr"] == 0.01
     from vo.train import ConfigError
 
     bad = tmp_path / "bad.json"
@@ -219,7 +219,7 @@ def test_resume_refuses_a_different_config(tmp_path):
     with pytest.raises(ConfigError) as err:
         resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "2", "--resume", "--lr", "1e-3",
                            "--w-smooth", "0.3"))
-    assert "train.lr" in str(err.value) and "model.w_smooth" in str(err.value)
+    assert "train.lr" in str(err.value) and "model.smooth_weight" in str(err.value)
     # run-control keys may change; a bare --resume takes the saved config
     cfg2, _ = resolved(["--out", str(tmp_path / "o"), "--resume", "--steps", "2"])
     assert cfg2["data"]["size"] == [64, 32] and cfg2["run"]["steps"] == 2
@@ -386,3 +386,12 @@ def test_trained_checkpoint_loads_for_vo_run(tmp_path):
         d16 = m16.predict_depth(x)
     d16 = d16[0] if isinstance(d16, (list, tuple)) else d16
     torch.testing.assert_close(d16, d, rtol=2e-2, atol=1e-3)
+
+
+def test_shipped_configs_resolve(tmp_path):
+    write_sequence(tmp_path, "00", n=5)
+    files = sorted((REPO / "configs").glob("*.json"))
+    assert files
+    for f in files:
+        cfg, _ = resolved(["--config", str(f), "--data-root", str(tmp_path), "--sequences", "00"])
+        assert cfg["train"]["seed"] == 8964, f

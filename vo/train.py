@@ -58,10 +58,10 @@ RUN_CONTROL_SECTION = "run"
 
 # Loss-weight flags and the ModelConfig field each sets.
 LOSS_FLAGS: dict[str, str] = {
-    "w_l1": "w_l1",
-    "w_ssim": "w_ssim",
-    "w_smooth": "w_smooth",
-    "w_size": "w_size",
+    "w_l1": "l1_weight",
+    "w_ssim": "ssim_weight",
+    "w_smooth": "smooth_weight",
+    "w_size": "size_weight",
     "size_prior": "size_prior",
 }
 
@@ -191,7 +191,7 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
         key, raw = item.split("=", 1)
         parts = key.strip().split(".")
         if len(parts) != 2:
-            raise ConfigError(f"--set {item!r}: the key must be SECTION.KEY, e.g. model.w_smooth")
+            raise ConfigError(f"--set {item!r}: the key must be SECTION.KEY, e.g. model.smooth_weight")
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
@@ -699,9 +699,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--w-ssim", type=float, help="photometric SSIM weight (default 0.15)")
     g.add_argument("--w-smooth", type=float, help="disparity smoothness weight (default 0.04)")
     g.add_argument("--w-size", type=float, help="object size constraint weight (default 0.0005)")
-    g.add_argument("--size-prior", help="height prior: per-class (paper) or global (original code)")
+    g.add_argument("--size-prior", choices=("per_class", "global"),
+                   help="object height prior: per_class (paper, default) or global (original code)")
     g.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="set any config key, VALUE as JSON (repeatable), e.g. model.w_smooth=0.02")
+                   help="set any config key, VALUE as JSON (repeatable), e.g. model.smooth_weight=0.02")
     g = p.add_argument_group("run control")
     g.add_argument("--out", help="run directory for checkpoints and logs (default runs/train)")
     g.add_argument("--resume", action="store_true", help="continue the run in --out")
