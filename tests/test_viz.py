@@ -1,0 +1,304 @@
+"""viz: recordings of a fabricated run directory, read back with rerun's RrdReader."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+o3d = pytest.importorskip("open3d")
+from rerun.chunk import RrdReader
+
+from viz import cli
+from viz.geometry import (
+    Sim3,
+    fallback_align,
+    gt_object_motion,
+    object_motion_vector,
+    sim3_between,
+)
+from viz.pointcloud import preprocess
+from viz.recording import align_run, write_recording
+from viz.runreader import RunDirError, RunDirNotFoundError, read_run
+from viz.synthetic import CAMERA_HEIGHT, FAR_Z, WALL_X, make_run_dir
+
+N_FRAMES = 5
+FIRST = 2
+NET_SCALE = 4.0
+REPO = Path(__file__).resolve().parents[1]
+
+
+def read_rrd(path: Path) -> dict[str, dict]:
+    """entity -> {"static": {component: rows}, "frames": [frame per temporal row],
+    "components": set, "archetypes": set, "batches": [record batches]}."""
+    out: dict[str, dict] = {}
+    for ch in RrdReader(path).stream():
+        rb = ch.to_record_batch()
+        e = out.setdefault(ch.entity_path, {"static": 0, "frames": [], "components": set(),
+                                            "archetypes": set(), "batches": []})
+        for f in rb.schema:
+            md = f.metadata or {}
+            if md.get(b"rerun:kind") == b"data":
+                e["components"].add(md[b"rerun:component"].decode())
+                if b"rerun:archetype" in md:
+                    e["archetypes"].add(md[b"rerun:archetype"].decode())
+        if ch.is_static:
+            e["static"] += ch.num_rows
+        else:
+            e["frames"] += rb.column("frame").to_pylist()
+        e["batches"].append(rb)
+    return out
+
+
+def rows_at(entity: dict, component: str, frame: int | None = None) -> list:
+    """Values of a component at one frame (or the static row when frame is None)."""
+    vals = []
+    for rb in entity["batches"]:
+        if component not in rb.schema.names:
+            continue
+        col = rb.column(component).to_pylist()
+        if frame is None:
+            if "frame" not in rb.schema.names:
+                vals += col
+        elif "frame" in rb.schema.names:
+            vals += [v for v, f in zip(col, rb.column("frame").to_pylist()) if f == frame]
+    return vals
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    return make_run_dir(tmp_path_factory.mktemp("viz"), n_frames=N_FRAMES, first_frame=FIRST,
+                        net_scale=NET_SCALE)
+
+
+@pytest.fixture(scope="module")
+def recording(run_dir: Path) -> tuple[Path, Path, dict]:
+    ply = run_dir.parent / "map.ply"
+    out = write_recording(run_dir, voxel=0.0, ply=ply)
+    return out, ply, read_rrd(out)
+
+
+FRAMES = list(range(FIRST, FIRST + N_FRAMES))
+
+
+def test_default_output_and_verify(recording, run_dir):
+    out, _, _ = recording
+    assert out == run_dir / "recording.rrd" and out.stat().st_size > 0
+    assert not list(run_dir.glob(".recording.rrd.tmp-*"))
+    rerun_cli = shutil.which("rerun")
+    if rerun_cli is None:
+        pytest.skip("the `rerun` CLI from rerun-sdk is not on PATH")
+    res = subprocess.run([rerun_cli, "rrd", "verify", str(out)], check=False,
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_entities_archetypes_and_rows_per_frame(recording):
+    _, _, ents = recording
+    per_frame = {
+        "world/camera": "rerun.archetypes.Transform3D",
+        "world/camera/image": "rerun.archetypes.EncodedImage",
+        "world/camera/depth": "rerun.archetypes.DepthImage",
+        "world/camera/segmentation": "rerun.archetypes.SegmentationImage",
+        "world/points": "rerun.archetypes.Points3D",
+        "errors/translation": "rerun.archetypes.Scalars",
+        "errors/rotation_deg": "rerun.archetypes.Scalars",
+    }
+    for path, arch in per_frame.items():
+        e = ents["/" + path]
+        assert arch in e["archetypes"], (path, e["archetypes"])
+        assert sorted(e["frames"]) == FRAMES, (path, e["frames"])  # one row per frame
+    # object motion exists for the pairs (k, k+1) inside the run: all frames but the last
+    for path in ("world/objects/pred", "world/objects/gt"):
+        e = ents["/" + path]
+        assert "rerun.archetypes.Arrows3D" in e["archetypes"]
+        assert sorted(e["frames"]) == FRAMES[:-1], path
+    static = {
+        "world": "rerun.archetypes.ViewCoordinates",
+        "world/map": "rerun.archetypes.Points3D",
+        "world/trajectory/pred": "rerun.archetypes.LineStrips3D",
+        "world/trajectory/gt": "rerun.archetypes.LineStrips3D",
+        "world/objects/tracks": "rerun.archetypes.LineStrips3D",
+        "world/objects/gt_tracks": "rerun.archetypes.LineStrips3D",
+        "run": "rerun.archetypes.TextDocument",
+    }
+    for path, arch in static.items():
+        e = ents["/" + path]
+        assert arch in e["archetypes"] and e["static"] >= 1 and not e["frames"], path
+    cam = ents["/world/camera"]
+    assert {"Pinhole:image_from_camera", "Pinhole:resolution", "Transform3D:translation",
+            "Transform3D:mat3x3"} <= cam["components"]
+    assert "rerun.archetypes.AnnotationContext" in ents["/world/camera/segmentation"]["archetypes"]
+    # time timeline from times.txt (0.1 s a frame)
+    tcol = [rb.column("time").to_pylist() for rb in cam["batches"] if "time" in rb.schema.names]
+    secs = sorted(t.total_seconds() if hasattr(t, "total_seconds") else t / 1e9
+                  for t in tcol[0])
+    np.testing.assert_allclose(secs, [0.1 * f for f in FRAMES], atol=1e-6)
+
+
+def test_annotation_labels_class_and_id(recording):
+    _, _, ents = recording
+    ctx = rows_at(ents["/world/camera/segmentation"], "AnnotationContext:context")[0][0]
+    labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in ctx}
+    assert labels[3] == "car 3" and labels[0] == "background"
+    arrow_labels = rows_at(ents["/world/objects/pred"], "Arrows3D:labels", FRAMES[0])[0]
+    assert arrow_labels == ["car 3"]
+
+
+def test_depth_and_clouds_scaled_onto_ground_truth(recording):
+    """Points of every frame lie on the scene's planes in metres (scale 4 recovered)."""
+    _, _, ents = recording
+    gt = np.loadtxt(Path(read_run(recording[0].parent).gt_pose_file)).reshape(-1, 3, 4)
+    G0_inv = np.linalg.inv(np.vstack([gt[FIRST], [0, 0, 0, 1]]))
+    for f in FRAMES:
+        pts = np.asarray(rows_at(ents["/world/points"], "Points3D:positions", f)[0])
+        assert len(pts) == 32 * 16  # voxel 0: every pixel, all depths valid and < max_depth
+        cam_z = (G0_inv @ np.append(gt[f][:, 3], 1.0))[2]
+        # the street's planes are defined in the run's world (GT re-based to frame FIRST)
+        d = np.min(np.stack([np.abs(pts[:, 1] - CAMERA_HEIGHT), np.abs(np.abs(pts[:, 0]) - WALL_X),
+                             np.abs(pts[:, 2] - (cam_z + FAR_Z))]), axis=0)
+        assert np.max(d) < 0.1, (f, np.max(d))
+    depth = rows_at(ents["/world/camera/depth"], "DepthImage:buffer", FRAMES[0])[0][0]
+    fmt = rows_at(ents["/world/camera/depth"], "DepthImage:format", FRAMES[0])[0][0]
+    assert fmt["width"] == 32 and fmt["height"] == 16
+    d = np.frombuffer(bytes(depth), dtype=np.float16).reshape(16, 32)
+    assert FAR_Z * 0.9 < d.max() <= FAR_Z * 1.01 and d.min() > 0  # metres, not network units
+
+
+def test_object_arrows_match_ground_truth(recording):
+    _, _, ents = recording
+    for f in FRAMES[:-1]:
+        po = np.asarray(rows_at(ents["/world/objects/pred"], "Arrows3D:origins", f)[0])
+        pv = np.asarray(rows_at(ents["/world/objects/pred"], "Arrows3D:vectors", f)[0])
+        go = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:origins", f)[0])
+        gv = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:vectors", f)[0])
+        np.testing.assert_allclose(pv, gv, atol=1e-4)
+        np.testing.assert_allclose(po, go, atol=1e-4)
+        assert np.linalg.norm(gv) == pytest.approx(0.5, abs=1e-4)  # the car's 0.5 m/frame
+    tr = np.asarray(rows_at(ents["/world/objects/tracks"], "LineStrips3D:strips")[0][0])
+    gtr = np.asarray(rows_at(ents["/world/objects/gt_tracks"], "LineStrips3D:strips")[0][0])
+    np.testing.assert_allclose(tr, gtr, atol=1e-4)
+
+
+def test_alignment_and_errors(run_dir, recording):
+    al = align_run(read_run(run_dir))
+    assert al.sim3.s == pytest.approx(NET_SCALE, rel=1e-6)
+    _, _, ents = recording
+    errs = [rows_at(ents["/errors/translation"], "Scalars:scalars", f)[0][0] for f in FRAMES]
+    assert max(errs) < 1e-5
+
+
+def test_ply_written_and_matches_map(recording):
+    _, ply, ents = recording
+    pcd = o3d.io.read_point_cloud(str(ply))
+    pts = np.asarray(rows_at(ents["/world/map"], "Points3D:positions")[0])
+    assert len(pcd.points) == len(pts) > 100 and pcd.has_colors()
+    np.testing.assert_allclose(np.asarray(pcd.points), pts, atol=1e-4)
+
+
+def test_every_and_voxel(run_dir, tmp_path):
+    out = write_recording(run_dir, out=tmp_path / "r.rrd", every=2, voxel=1.0)
+    ents = read_rrd(out)
+    assert sorted(ents["/world/camera"]["frames"]) == FRAMES
+    assert sorted(ents["/world/points"]["frames"]) == FRAMES[::2]
+    assert sorted(ents["/world/camera/image"]["frames"]) == FRAMES[::2]
+    assert "/world/map" not in ents  # no --ply: no map
+    n_vox = len(rows_at(ents["/world/points"], "Points3D:positions", FRAMES[0])[0])
+    assert 0 < n_vox < 32 * 16  # a 1 m voxel grid merges near-ground pixels
+
+
+def test_moved_images_found_through_data_root(run_dir, tmp_path):
+    moved = tmp_path / "moved"
+    shutil.copytree(run_dir.parent / "data", moved)
+    run2 = tmp_path / "run"
+    shutil.copytree(run_dir, run2)
+    m = json.loads((run2 / "run.json").read_text())
+    m["image_dir"] = str(tmp_path / "gone" / "image_2")
+    m["gt_poses"] = str(tmp_path / "gone" / "09.txt")
+    (run2 / "run.json").write_text(json.dumps(m))
+    no_root = read_rrd(write_recording(run2, out=tmp_path / "a.rrd"))
+    assert "/world/camera/image" not in no_root and "/world/trajectory/gt" not in no_root
+    assert sorted(no_root["/world/points"]["frames"]) == FRAMES  # coloured by depth
+    with_root = read_rrd(write_recording(run2, out=tmp_path / "b.rrd", data_root=moved))
+    assert sorted(with_root["/world/camera/image"]["frames"]) == FRAMES
+    assert "/world/trajectory/gt" in with_root
+
+
+def test_bad_run_directories_name_the_file(run_dir, tmp_path):
+    with pytest.raises(RunDirNotFoundError, match="nowhere"):
+        read_run(tmp_path / "nowhere")
+    bad = tmp_path / "bad"
+    shutil.copytree(run_dir, bad)
+    (bad / "run.json").write_text("{not json")
+    with pytest.raises(RunDirError, match=r"run\.json.*not valid JSON"):
+        read_run(bad)
+    shutil.copy(run_dir / "run.json", bad / "run.json")
+    (bad / "poses.txt").write_text("1 2 3\n")
+    with pytest.raises(RunDirError, match=r"poses\.txt:1: expected 12 numbers"):
+        read_run(bad)
+    shutil.copy(run_dir / "poses.txt", bad / "poses.txt")
+    np.save(bad / "depth" / f"{FIRST:06d}.npy", np.zeros((3, 3), np.float16))
+    with pytest.raises(RunDirError, match=rf"{FIRST:06d}\.npy: depth shape \(3, 3\)"):
+        write_recording(bad, out=tmp_path / "x.rrd")
+    assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob(".x.rrd.tmp-*"))
+    (bad / "depth" / f"{FIRST:06d}.npy").unlink()
+    with pytest.raises(RunDirNotFoundError, match=rf"{FIRST:06d}\.npy: missing"):
+        write_recording(bad, out=tmp_path / "x.rrd")
+    (bad / "run.json").unlink()
+    assert cli.main([str(bad), "--out", str(tmp_path / "y.rrd"), "-q"]) == 2
+
+
+def test_cli_writes_recording(run_dir, tmp_path, capsys):
+    out = tmp_path / "cli.rrd"
+    assert cli.main([str(run_dir), "--out", str(out), "--every", "3", "--voxel", "0.5"]) == 0
+    assert sorted(read_rrd(out)["/world/points"]["frames"]) == FRAMES[::3]
+    assert "wrote" in capsys.readouterr().err
+
+
+def test_module_help_and_no_torch_or_vo_import():
+    code = ("import sys, viz.recording, viz.cli; "
+            "bad = [m for m in sys.modules if m == 'torch' or m == 'vo' or m.startswith('vo.')]; "
+            "assert not bad, bad")
+    res = subprocess.run([sys.executable, "-c", code], check=False, cwd=REPO, capture_output=True, text=True,
+                         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0, res.stderr
+    res = subprocess.run([sys.executable, "-m", "viz", "--help"], check=False, cwd=REPO, capture_output=True,
+                         text=True, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0 and "--serve" in res.stdout and "RUN_DIR" in res.stdout
+
+
+def test_geometry_helpers():
+    rng = np.random.default_rng(1)
+    from scipy.spatial.transform import Rotation
+    pred = np.tile(np.eye(4), (6, 1, 1))
+    pred[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.2, (6, 3))).as_matrix()
+    pred[:, :3, 3] = rng.normal(0, 1, (6, 3))
+    true = Sim3(2.5, Rotation.from_rotvec([0.1, -0.3, 0.2]).as_matrix(), np.array([1.0, 2, 3]))
+    got = sim3_between(pred, true.poses(pred))
+    assert got.s == pytest.approx(2.5) and np.allclose(got.R, true.R) and np.allclose(got.t, true.t)
+    # scale alignment: s = sum(pred*gt)/sum(pred^2)
+    gt = pred.copy()
+    gt[:, :3, 3] *= 3.0
+    np.testing.assert_allclose(fallback_align(gt, pred, "scale"), gt, atol=1e-12)
+    np.testing.assert_allclose(fallback_align(true.poses(pred), pred, "7dof"), true.poses(pred),
+                               atol=1e-9)
+    # GT object motion M_k of the object's origin is the world displacement, seen from camera k
+    T_w_k, T_w_o0, T_w_o1 = pred[0], pred[1], pred[2]
+    M_k = gt_object_motion(T_w_k, T_w_o0, T_w_o1)
+    c = (np.linalg.inv(T_w_k) @ T_w_o0[:, 3])[:3]
+    np.testing.assert_allclose(T_w_k[:3, :3] @ object_motion_vector(M_k, c),
+                               T_w_o1[:3, 3] - T_w_o0[:3, 3], atol=1e-12)
+
+
+def test_preprocess_crop_then_resize():
+    img = np.arange(40 * 20, dtype=np.uint16).reshape(20, 40)
+    out = preprocess(img, {"kind": "crop", "box": [10, 0, 30, 20]}, (10, 10), nearest=True)
+    assert out.shape == (10, 10) and out.min() >= 10 and (out % 40).max() < 30
+    with pytest.raises(ValueError, match="unknown preprocess"):
+        preprocess(img, {"kind": "warp"}, (10, 10))

@@ -1,0 +1,72 @@
+"""``vo-viz``: replay a run directory as a Rerun recording (.rrd), optionally in a viewer."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from .geometry import ALIGN_METHODS
+from .recording import (
+    DEFAULT_ALIGN,
+    DEFAULT_EVERY,
+    DEFAULT_JPEG_QUALITY,
+    DEFAULT_MAX_DEPTH,
+    DEFAULT_VOXEL,
+    write_recording,
+)
+from .runreader import RunDirError, RunDirNotFoundError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vo-viz",
+        description="Write a Rerun recording of a vo-run run directory: camera poses, images, "
+                    "depth, instance masks, back-projected point clouds, trajectories (with "
+                    "ground truth aligned as vo-eval aligns it), trajectory error, per-object "
+                    "3D motion arrows and tracks.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run directory written by vo-run")
+    p.add_argument("--data-root", metavar="ROOT",
+                   help="data root (KITTI layout) to find images/GT if run.json's paths moved")
+    p.add_argument("--out", metavar="FILE.rrd", help="output recording (default RUN_DIR/recording.rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the native viewer on the recording")
+    p.add_argument("--serve", action="store_true",
+                   help="host the web viewer on 127.0.0.1 (localhost only) until Ctrl-C")
+    p.add_argument("--every", type=int, default=DEFAULT_EVERY, metavar="N",
+                   help=f"log images/depth/clouds of every N-th frame (default {DEFAULT_EVERY})")
+    p.add_argument("--voxel", type=float, default=DEFAULT_VOXEL, metavar="M",
+                   help=f"voxel size of the clouds, metres with GT (default {DEFAULT_VOXEL}; 0=off)")
+    p.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH, metavar="M",
+                   help=f"drop points farther than this (default {DEFAULT_MAX_DEPTH})")
+    p.add_argument("--ply", metavar="FILE.ply",
+                   help="fuse the clouds into one map: log it at world/map and write it here")
+    p.add_argument("--align", choices=ALIGN_METHODS, default=DEFAULT_ALIGN,
+                   help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN})")
+    p.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY,
+                   help=f"JPEG quality of logged images (default {DEFAULT_JPEG_QUALITY})")
+    p.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve")
+    p.add_argument("--grpc-port", type=int, default=9876, help="gRPC port for --serve")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="vo-viz: %(message)s")
+    try:
+        out = write_recording(args.run_dir, out=args.out, data_root=args.data_root,
+                              every=args.every, voxel=args.voxel, ply=args.ply,
+                              spawn=args.spawn, serve=args.serve, max_depth=args.max_depth,
+                              align=args.align, jpeg_quality=args.jpeg_quality,
+                              web_port=args.web_port, grpc_port=args.grpc_port,
+                              progress=not args.quiet)
+    except (RunDirError, RunDirNotFoundError, ValueError) as exc:
+        print(f"vo-viz: error: {exc}", file=sys.stderr)
+        return 2
+    if out is not None and not args.quiet:
+        print(f"vo-viz: wrote {out}" + (f" and {args.ply}" if args.ply else ""), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
