@@ -63,7 +63,6 @@ def write_sequence(root: Path, name: str = "00", n: int = 8, size=(96, 48), mask
 
 def _have_real_model() -> bool:
     try:
-        import vo.config
         import vo.model  # noqa: F401
     except ImportError:
         return False
