@@ -1,0 +1,153 @@
+"""One entry point for every data source: open sequences or a training dataset by format name.
+
+Formats:
+
+``kitti``
+    KITTI odometry layout (``ROOT/sequences/NN``), :func:`vo.data.open_sequence`.
+``kitti-raw``
+    KITTI raw drives (``ROOT/DATE/DATE_drive_NNNN_sync``), both colour cameras of each drive
+    as separate sequences (:mod:`vo.data.kitti_raw`).
+``cityscapes``
+    ``leftImg8bit_sequence`` with the seed paper's crop (:mod:`vo.data.cityscapes`).
+``folder``
+    ``ROOT`` itself, or ``ROOT/NAME`` for each name, is a folder of frames
+    (:mod:`vo.data.image_folder`); intrinsics from ``K``/``calib`` or files in the folder.
+``struct2depth``
+    the original's strip folder (:mod:`vo.data.struct2depth`); a dataset only.
+
+Split hygiene: odometry sequences 09 and 10 (raw drives 2011_09_30_drive_0033/0034) are the
+standard pose test sequences. Training sets refuse them unless ``allow_test_drives``; with
+``names=None`` they are left out with a warning.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+from vo.data.kitti import SequenceError, available_sequences, open_sequence
+from vo.data.kitti_raw import TestDriveError, open_raw_sequences
+from vo.paths import resolve_data_root
+
+FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder", "struct2depth")
+SEQUENCE_FORMATS = FORMATS[:-1]
+ODOMETRY_TEST_SEQUENCES = ("09", "10")
+
+
+def _check_format(fmt: str, allowed=FORMATS) -> None:
+    if fmt not in allowed:
+        raise ValueError(f"unknown data format {fmt!r}; choose one of {', '.join(allowed)}")
+
+
+def open_sequences(fmt: str, data_root: str | os.PathLike | None,
+                   names: list[str] | None = None, *, K=None, calib=None,
+                   fps: float | None = None, size: tuple[int, int] | None = None,
+                   camera: int | None = None, frame_step: int | None = None) -> list:
+    """Sequences of any format, without split checks (for inference and preparation).
+
+    ``names=None`` opens every sequence of the root. ``size`` (W, H) sets the Cityscapes crop
+    aspect (default 416x128); ``K``/``calib``/``fps`` apply to ``folder``; ``camera`` to
+    ``kitti``; ``frame_step`` to ``cityscapes`` (default 2, as the original).
+    """
+    _check_format(fmt, SEQUENCE_FORMATS)
+    if fmt == "kitti":
+        root = resolve_data_root(data_root)
+        if names is None:
+            names = available_sequences(root)
+            if not names:
+                raise SequenceError(f"{root}: no sequences in KITTI layout (ROOT/sequences/NN)")
+        return [open_sequence(n, root, camera=camera) for n in names]
+    if data_root is None:
+        raise ValueError(f"format {fmt!r} needs --data-root")
+    root = Path(data_root).expanduser()
+    if fmt == "kitti-raw":
+        return open_raw_sequences(root, names, check_split=False)
+    if fmt == "cityscapes":
+        from vo.data.cityscapes import open_cityscapes
+
+        aspect = size[0] / size[1] if size else 416 / 128
+        return open_cityscapes(root, names, frame_step=frame_step or 2, aspect=aspect)
+    from vo.data.image_folder import list_images, open_image_folder
+
+    if names is None:
+        try:
+            list_images(root)
+            return [open_image_folder(root, K=K, calib=calib, fps=fps)]
+        except SequenceError:
+            subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+            if not subs:
+                raise
+            return [open_image_folder(p, K=K, calib=calib, fps=fps) for p in subs]
+    return [open_image_folder(root / n if (root / n).is_dir() else Path(n), K=K, calib=calib,
+                              fps=fps) for n in names]
+
+
+def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
+                            names: list[str] | None = None, *,
+                            allow_test_drives: bool = False, **kwargs) -> list:
+    """Sequences for training: like :func:`open_sequences`, with the split-hygiene check.
+
+    Raises :class:`vo.data.kitti_raw.TestDriveError` (a ``SequenceError``) when the set holds
+    odometry 09/10 (``kitti``) or raw drives 2011_09_30_drive_0033/0034 (``kitti-raw``), unless
+    ``allow_test_drives`` (then a loud warning). With ``names=None`` they are skipped instead.
+    """
+    _check_format(fmt, SEQUENCE_FORMATS)
+    if fmt == "kitti-raw":
+        if data_root is None:
+            raise ValueError("format 'kitti-raw' needs --data-root (the KITTI raw root)")
+        return open_raw_sequences(data_root, names, allow_test_drives=allow_test_drives)
+    if fmt == "kitti":
+        root = resolve_data_root(data_root)
+        if names is None:
+            names = available_sequences(root)
+            test = [n for n in names if n in ODOMETRY_TEST_SEQUENCES]
+            if test and not allow_test_drives:
+                warnings.warn(f"skipping the odometry test sequences {test} from the training "
+                              f"set; pass allow_test_drives to include them", stacklevel=2)
+                names = [n for n in names if n not in ODOMETRY_TEST_SEQUENCES]
+            if not names:
+                raise SequenceError(f"{root}: no training sequences in KITTI layout")
+        for n in names:
+            if str(n) in ODOMETRY_TEST_SEQUENCES:
+                msg = (f"KITTI odometry sequence {n} is a standard pose test sequence; "
+                       f"training on it leaks the test set into pose evaluation")
+                if not allow_test_drives:
+                    raise TestDriveError(msg + " (pass allow_test_drives=True / "
+                                               "--allow-test-drives to train on it anyway)")
+                warnings.warn("WARNING: " + msg, stacklevel=2)
+        kwargs.pop("size", None)
+        return open_sequences("kitti", root, names, **kwargs)
+    return open_sequences(fmt, data_root, names, **kwargs)
+
+
+def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
+                           names: list[str] | None = None, size: tuple[int, int] = (416, 128),
+                           augment: bool = True, max_instances: int = 8, seed: int = 8964,
+                           *, allow_test_drives: bool = False, **kwargs):
+    """A torch Dataset of training triplets for any format (items as TripletDataset's).
+
+    ``struct2depth``: :class:`vo.data.struct2depth.Struct2DepthStrips` over ``data_root``
+    (``names`` are not used: ``train.txt`` lists the strips). Other formats:
+    :class:`vo.data.TripletDataset` over :func:`open_training_sequences`. Extra keyword
+    arguments go to the sequence openers (``K``, ``calib``, ``fps``, ``camera``, ``frame_step``).
+    """
+    _check_format(fmt)
+    if fmt == "struct2depth":
+        from vo.data.struct2depth import Struct2DepthStrips
+
+        if data_root is None:
+            raise ValueError("format 'struct2depth' needs --data-root (the strip folder)")
+        if names:
+            warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
+                          "the strips)", stacklevel=2)
+        return Struct2DepthStrips(data_root, size=size, augment=augment,
+                                  max_instances=max_instances, seed=seed)
+    from vo.data.dataset import TripletDataset
+
+    if fmt == "cityscapes":
+        kwargs.setdefault("size", size)
+    seqs = open_training_sequences(fmt, data_root, names, allow_test_drives=allow_test_drives,
+                                   **kwargs)
+    return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
+                          seed=seed)
