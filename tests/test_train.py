@@ -394,3 +394,14 @@ def test_shipped_configs_resolve(tmp_path):
     for f in files:
         cfg, _ = resolved(["--config", str(f), "--data-root", str(tmp_path), "--sequences", "00"])
         assert cfg["train"]["seed"] == 8964, f
+
+
+def test_time_limit_stops_with_a_checkpoint(tmp_path):
+    write_sequence(tmp_path, "00", n=6)
+    cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "50", "--ckpt-every", "100",
+                                "--time-limit-s", "1e-6"))
+    summary = _run(cfg)
+    assert summary["step"] == 1
+    _, meta = state_of(tmp_path / "o" / "last.safetensors")
+    assert meta["step"] == 1
+    assert (tmp_path / "o" / "step_0000001.safetensors").is_file()

@@ -10,7 +10,7 @@ Configuration precedence: built-in defaults < ``--config FILE`` (JSON, the
 sections below, any subset) < explicit flags. With ``--resume`` the saved
 configuration takes the defaults' place, and any difference outside the
 run-control section (``run``: out, steps, ckpt_every, log_every, workers,
-device, tensorboard) is an error that lists the differing keys.
+device, tensorboard, time_limit_s) is an error that lists the differing keys.
 
 The resolved configuration (sections ``data``, ``train``, ``model``, ``run``)
 is written to ``DIR/config.json`` and into every checkpoint. ``DIR`` holds:
@@ -109,6 +109,7 @@ def default_config() -> dict[str, Any]:
             "workers": 0,
             "device": "auto",
             "tensorboard": False,
+            "time_limit_s": None,
         },
     }
 
@@ -231,7 +232,8 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
     for flag, field in LOSS_FLAGS.items():
         if flag in given:
             o["model"][field] = given[flag]
-    for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard"):
+    for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard",
+                 "time_limit_s"):
         if name in given:
             o["run"][name] = given[name]
     if "out" in given:
@@ -268,6 +270,9 @@ def validate_config(cfg: dict[str, Any]) -> None:
             raise ConfigError(f"run.{key} must be a positive int, got {r[key]!r}")
     if not isinstance(r["workers"], int) or r["workers"] < 0:
         raise ConfigError(f"run.workers must be an int >= 0, got {r['workers']!r}")
+    if r["time_limit_s"] is not None and not (
+            isinstance(r["time_limit_s"], (int, float)) and r["time_limit_s"] > 0):
+        raise ConfigError(f"run.time_limit_s must be > 0 seconds or null, got {r['time_limit_s']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
     from vo.config import ModelConfig
@@ -314,7 +319,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
                 f"({cfg['run']['out']}/last.safetensors) in {len(diffs)} key(s):\n  "
                 + "\n  ".join(diffs)
                 + "\nOnly run-control keys (steps, ckpt_every, log_every, workers, device, "
-                "tensorboard) may change on resume; start a new --out for a different configuration."
+                "tensorboard, time_limit_s) may change on resume; start a new --out for a different configuration."
             )
     return cfg, saved
 
@@ -648,8 +653,16 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
                           for k, v in record.items()}
                 writers.log(record)
                 t_window, steps_window = now, 0
-            if step % int(r["ckpt_every"]) == 0 or step == total:
+            out_of_time = (r["time_limit_s"] is not None
+                           and time.monotonic() - t_start >= float(r["time_limit_s"]))
+            if r["time_limit_s"] is not None:
+                out_of_time = not vdist.all_true(not out_of_time, info)
+            if step % int(r["ckpt_every"]) == 0 or step == total or out_of_time:
                 save(step)
+            if out_of_time:
+                bar.write(f"time limit of {r['time_limit_s']} s reached at step {step}; "
+                          "checkpoint written (continue with --resume)")
+                break
     finally:
         bar.close()
         writers.close()
@@ -712,6 +725,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, help="DataLoader worker processes (default 0)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto: GPU if present")
     g.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars")
+    g.add_argument("--time-limit-s", type=float,
+                   help="stop (with a checkpoint) after this many seconds of training")
     g.add_argument("--print-config", action="store_true",
                    help="print the resolved configuration and exit")
     return p
