@@ -19,6 +19,7 @@ from viz import cli
 from viz.geometry import (
     Sim3,
     fallback_align,
+    fallback_fit,
     gt_object_motion,
     object_motion_vector,
     sim3_between,
@@ -286,7 +287,7 @@ def test_geometry_helpers():
     gt = pred.copy()
     gt[:, :3, 3] *= 3.0
     np.testing.assert_allclose(fallback_align(gt, pred, "scale"), gt, atol=1e-12)
-    np.testing.assert_allclose(fallback_align(true.poses(pred), pred, "7dof"), true.poses(pred),
+    np.testing.assert_allclose(fallback_align(true.poses(pred), pred, "sim3"), true.poses(pred),
                                atol=1e-9)
     # GT object motion M_k of the object's origin is the world displacement, seen from camera k
     T_w_k, T_w_o0, T_w_o1 = pred[0], pred[1], pred[2]
@@ -302,3 +303,20 @@ def test_preprocess_crop_then_resize():
     assert out.shape == (10, 10) and out.min() >= 10 and (out % 40).max() < 30
     with pytest.raises(ValueError, match="unknown preprocess"):
         preprocess(img, {"kind": "warp"}, (10, 10))
+
+
+@pytest.mark.parametrize("method", ["scale", "sim3", "se3", "sim3-scale"])
+def test_fallback_alignment_agrees_with_eval(method):
+    align = pytest.importorskip("eval.align")
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(2)
+    pred = np.tile(np.eye(4), (8, 1, 1))
+    pred[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (8, 3))).as_matrix()
+    pred[:, :3, 3] = np.cumsum(rng.normal(0, 1, (8, 3)), axis=0)
+    gt = Sim3(3.0, Rotation.from_rotvec([0.0, 0.2, 0.05]).as_matrix(), np.ones(3)).poses(pred)
+    gt[:, :3, 3] += rng.normal(0, 0.05, (8, 3))
+    R, t, s = align.fit_alignment(gt, pred, method)
+    mine = fallback_fit(gt, pred, method)
+    assert mine.s == pytest.approx(s, rel=1e-9)
+    np.testing.assert_allclose(mine.R, R, atol=1e-9)
+    np.testing.assert_allclose(mine.t, t, atol=1e-9)

@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 
-from .geometry import ALIGN_METHODS
+from .geometry import ALIGN_ALIASES, ALIGN_METHODS
 from .recording import (
     DEFAULT_ALIGN,
     DEFAULT_EVERY,
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"drop points farther than this (default {DEFAULT_MAX_DEPTH})")
     p.add_argument("--ply", metavar="FILE.ply",
                    help="fuse the clouds into one map: log it at world/map and write it here")
-    p.add_argument("--align", choices=ALIGN_METHODS, default=DEFAULT_ALIGN,
+    p.add_argument("--align", choices=[*ALIGN_METHODS, *ALIGN_ALIASES], default=DEFAULT_ALIGN,
                    help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN})")
     p.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY,
                    help=f"JPEG quality of logged images (default {DEFAULT_JPEG_QUALITY})")

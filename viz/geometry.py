@@ -12,7 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-ALIGN_METHODS = ("scale", "7dof", "6dof", "none")
+# vo-eval's names (eval.align.METHODS) and the kitti-odom-eval synonyms it accepts.
+ALIGN_METHODS = ("none", "scale", "se3", "sim3", "sim3-scale")
+ALIGN_ALIASES = {"6dof": "se3", "7dof": "sim3", "scale_7dof": "sim3-scale"}
 
 
 @dataclass
@@ -63,31 +65,53 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> Sim3:
     return Sim3(s, R, mu_d - s * R @ mu_s)
 
 
-def fallback_align(gt: np.ndarray, pred: np.ndarray, method: str) -> np.ndarray:
-    """Align predicted poses (N, 4, 4) to GT (N, 4, 4), both re-based (REFERENCE.md protocol).
+def fallback_fit(gt: np.ndarray, pred: np.ndarray, method: str) -> Sim3:
+    """Fit the similarity that aligns predicted poses (N, 4, 4) to GT (N, 4, 4), both re-based.
 
-    ``scale``: ``s = sum(pred*gt)/sum(pred^2)`` on positions; ``7dof``: Umeyama
-    with scale on positions applied to the poses; ``6dof``: without scale.
-    Used only when ``eval.align`` is not importable.
+    REFERENCE.md protocol, vo-eval's method names: ``scale``: ``s =
+    sum(pred*gt)/sum(pred^2)`` on positions; ``sim3`` (7dof): Umeyama with
+    scale on positions; ``se3`` (6dof): without scale; ``sim3-scale``: only
+    the scale of the Umeyama fit. Used only when ``eval.align`` is not importable.
     """
-    if method == "none":
-        return pred.copy()
+    method = ALIGN_ALIASES.get(method, method)
     p, g = pred[:, :3, 3], gt[:, :3, 3]
+    if method == "none":
+        return Sim3()
     if method == "scale":
         den = float((p * p).sum())
-        return Sim3(float((p * g).sum()) / den if den > 0 else 1.0).poses(pred)
-    if method in ("7dof", "6dof"):
-        return umeyama(p, g, with_scale=method == "7dof").poses(pred)
+        return Sim3(float((p * g).sum()) / den if den > 0 else 1.0)
+    if method in ("sim3", "se3", "sim3-scale"):
+        fit = umeyama(p, g, with_scale=method != "se3")
+        return Sim3(fit.s) if method == "sim3-scale" else fit
     raise ValueError(f"unknown alignment {method!r}, expected one of {ALIGN_METHODS}")
 
 
-def align_function():
-    """``(align, source)``: ``eval.align.align_trajectory`` when present, else the local fallback."""
+def fallback_align(gt: np.ndarray, pred: np.ndarray, method: str) -> np.ndarray:
+    """Aligned predicted poses (N, 4, 4): :func:`fallback_fit` applied to ``pred``."""
+    return fallback_fit(gt, pred, method).poses(pred)
+
+
+def fit_sim3(gt: np.ndarray, pred: np.ndarray, method: str) -> tuple[Sim3, str]:
+    """``(similarity, implementation)`` aligning re-based ``pred`` to re-based ``gt`` as vo-eval does.
+
+    Prefers ``eval.align.fit_alignment`` (vo-eval's own fit, returning R, t, s);
+    else ``eval.align.align_trajectory`` with the similarity recovered from its
+    output; else the local :func:`fallback_fit`.
+    """
     try:
-        from eval.align import align_trajectory  # torch-free sibling package
+        from eval.align import fit_alignment  # torch-free sibling package
     except ImportError:
-        return fallback_align, "viz.geometry.fallback_align"
-    return align_trajectory, "eval.align.align_trajectory"
+        fit_alignment = None
+    if fit_alignment is not None:
+        R, t, s = fit_alignment(gt, pred, method)
+        return Sim3(float(s), np.asarray(R, float), np.asarray(t, float)), \
+            "eval.align.fit_alignment"
+    try:
+        from eval.align import align_trajectory
+    except ImportError:
+        return fallback_fit(gt, pred, method), "viz.geometry.fallback_fit"
+    aligned = np.asarray(align_trajectory(gt, pred, method), dtype=float)
+    return sim3_between(pred, aligned), "eval.align.align_trajectory"
 
 
 def sim3_between(pred: np.ndarray, aligned: np.ndarray) -> Sim3:

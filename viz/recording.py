@@ -49,13 +49,12 @@ import rerun as rr
 from .blueprint import make_blueprint
 from .geometry import (
     Sim3,
-    align_function,
+    fit_sim3,
     gt_object_motion,
     motion_matrix,
     object_motion_vector,
     per_frame_errors,
     rebase,
-    sim3_between,
 )
 from .pointcloud import (
     MapAccumulator,
@@ -73,7 +72,7 @@ DEFAULT_EVERY = 1
 DEFAULT_VOXEL = 0.25  # metres with GT, network units otherwise
 DEFAULT_MAX_DEPTH = 80.0  # KITTI's evaluation cap; same units as DEFAULT_VOXEL
 DEFAULT_JPEG_QUALITY = 85
-DEFAULT_ALIGN = "scale"
+DEFAULT_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
 APP_ID = "vo-viz"
 
 
@@ -92,21 +91,23 @@ class Alignment:
 def align_run(run: Run, method: str = DEFAULT_ALIGN) -> Alignment:
     """Re-base GT to the run's first frame and align the prediction to it (vo-eval protocol).
 
-    Uses ``eval.align.align_trajectory`` when importable, else the local
-    fallback; the similarity that maps prediction to aligned prediction is
-    recovered so depth and clouds follow it.
+    The fitted similarity (scale s; rotation and offset for se3/sim3) is
+    kept so depth, clouds and object motion follow the trajectory. A
+    degenerate fit (e.g. sim3 on a straight path) falls back to ``scale``
+    with a warning rather than failing the recording.
     """
-    if run.gt_poses is None or method == "none":
-        return Alignment("none", "no ground truth" if run.gt_poses is None else "disabled",
-                         Sim3(), run.poses.copy(), None if run.gt_poses is None
-                         else rebase(run.gt_poses), None if run.gt_poses is None
-                         else np.linalg.inv(run.gt_poses[0]))
+    if run.gt_poses is None:
+        return Alignment("none", "no ground truth", Sim3(), run.poses.copy(), None, None)
     gt = rebase(run.gt_poses)
     pred = rebase(run.poses)
-    align, source = align_function()
-    aligned = np.asarray(align(gt, pred, method), dtype=float)
-    return Alignment(method, source, sim3_between(pred, aligned), aligned, gt,
-                     np.linalg.inv(run.gt_poses[0]))
+    try:
+        sim3, source = fit_sim3(gt, pred, method)
+    except ValueError as exc:
+        fallback = "scale" if method not in ("scale", "none") else "none"
+        log.warning("%s alignment failed (%s); using %s", method, exc, fallback)
+        method = fallback
+        sim3, source = fit_sim3(gt, pred, "scale") if fallback == "scale" else (Sim3(), "none")
+    return Alignment(method, source, sim3, sim3.poses(pred), gt, np.linalg.inv(run.gt_poses[0]))
 
 
 def _colour(key: str) -> tuple[int, int, int]:
