@@ -1,0 +1,376 @@
+"""struct2depth for one triplet: the networks wired through the geometry into the training loss.
+
+A training batch is a dict (see ``vo.data.TripletDataset``):
+
+- ``images`` float (B, 3, 3, H, W): frames (k-1, k, k+1) in [0, 1];
+- ``K`` float (B, 3, 3) at the network size;
+- motion mode only: ``masks`` int64 (B, 3, H, W) instance ids aligned over the triplet (0 =
+  background) and ``instance_classes`` int64 (B, M) class id of instance ``j + 1`` (-1 = none).
+
+Frame names (DESIGN.md): the ego-motion net gives ``T_k-1_k`` and ``T_k_k+1``; inverse-warping
+source ``s`` into the middle frame ``k`` needs ``T_s_k``: ``T_k-1_k`` itself, and
+``T_k+1_k = inv(T_k_k+1)``.
+
+Object motions (semantics used throughout this module): for instance ``j`` and source ``s``,
+``O_s`` (4x4) maps a point of the object at time ``k``, in camera-``k`` coordinates, to where
+that point is at time ``s``, still in camera-``k`` coordinates (the motion of the object from
+``k`` to ``s`` as seen from a camera fixed at pose ``k``). The source camera then sees the point
+at ``T_s_k @ O_s @ X``, so ``T_s_k @ O_s`` is the transform that reconstructs the object's
+pixels. The object net's two 6-vectors are read like the ego net's (as the motion of a camera
+relative to the object): vector 0 gives ``O_k-1`` and vector 1 gives ``inv(O_k+1)``.
+:func:`object_motions_in_camera_frames` converts ``O`` into the run directory's ``M_k``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vo.config import ModelConfig
+from vo.geometry import compose, inverse_warp, invert, pyramid_intrinsics
+from vo.losses import (
+    l1_error,
+    min_over_sources,
+    size_constraint_loss,
+    smoothness_loss,
+    ssim_error,
+)
+from vo.networks import DepthNet, MotionNet
+
+__all__ = [
+    "ObjectMotions",
+    "Struct2Depth",
+    "object_motions_in_camera_frames",
+    "reconstruct_middle",
+]
+
+
+class ObjectMotions(NamedTuple):
+    """Per-instance object motions of a batch of triplets.
+
+    transforms (B, M, 2, 4, 4): ``[O_k-1, O_k+1]`` per instance (module docstring), identity
+    where the instance is absent; ids (M,) the instance ids, column ``j`` is id ``ids[j]``;
+    present (B, M) bool: the instance is in the middle frame of that sample.
+    """
+
+    transforms: torch.Tensor
+    ids: torch.Tensor
+    present: torch.Tensor
+
+
+def object_motions_in_camera_frames(object_transforms: torch.Tensor,
+                                    ego: torch.Tensor) -> torch.Tensor:
+    """Convert ``[O_k-1, O_k+1]`` into the run directory's per-pair object motions.
+
+    object_transforms (..., 2, 4, 4) as returned in :class:`ObjectMotions`; ego (..., 2, 4, 4)
+    ``[T_k-1_k, T_k_k+1]`` (same leading dims, or one fewer: broadcast over instances).
+    Returns (..., 2, 4, 4) ``[M_k-1, M_k]`` where ``M_i`` moves a point of the object at time
+    ``i`` to its position at time ``i+1``, both in camera-``i`` coordinates
+    (docs/run-directory.md):
+    ``M_k = O_k+1`` and ``M_k-1 = T_k-1_k @ inv(O_k-1) @ T_k_k-1``.
+    """
+    if object_transforms.shape[-3:] != (2, 4, 4) or ego.shape[-3:] != (2, 4, 4):
+        raise ValueError(f"expected (..., 2, 4, 4) tensors, got {tuple(object_transforms.shape)}"
+                         f" and {tuple(ego.shape)}")
+    if ego.dim() == object_transforms.dim() - 1:
+        ego = ego.unsqueeze(-4)
+    ego = ego.expand_as(object_transforms)
+    lead = object_transforms.shape[:-3]
+    O = object_transforms.reshape(-1, 2, 4, 4)
+    E = ego.reshape(-1, 2, 4, 4)
+    T_km1_k = E[:, 0]
+    m_prev = compose(compose(T_km1_k, invert(O[:, 0])), invert(T_km1_k))
+    return torch.stack([m_prev, O[:, 1]], dim=1).view(*lead, 2, 4, 4)
+
+
+def reconstruct_middle(
+    sources: torch.Tensor,
+    ego_warped: torch.Tensor,
+    background: torch.Tensor,
+    depth: torch.Tensor,
+    T_src_tgt: torch.Tensor,
+    K: torch.Tensor,
+    object_transforms: torch.Tensor,
+    object_masks: torch.Tensor,
+    object_batch_index: torch.Tensor,
+    object_warp: str = "double",
+) -> torch.Tensor:
+    """Compose the reconstruction of the middle frame from each source (struct2depth Sec. 3.1).
+
+    Background pixels come from the ego-warped source; the pixels of object ``n`` (its mask in
+    the middle frame) from warping with the object's motion: ``object_warp="double"`` (the
+    paper) warps the *ego-warped* image again with ``O_s`` using the middle depth;
+    ``"composed"`` warps the source once with ``T_s_k @ O_s`` (exact for rigid objects, where
+    the double warp reads the intermediate image at the depth of whatever is there).
+
+    sources, ego_warped (B, 2, 3, H, W) for sources (k-1, k+1); background (B, 2, 1, H, W) 0/1;
+    depth (B, 1, H, W) middle depth; T_src_tgt (B, 2, 4, 4) ``[T_k-1_k, T_k+1_k]``; K (B, 3, 3);
+    object_transforms (N, 2, 4, 4) ``[O_k-1, O_k+1]``; object_masks (N, H, W) middle-frame
+    masks; object_batch_index (N,) sample of each object. Returns (B, 2, 3, H, W).
+    """
+    _B, S, C, H, W = sources.shape
+    recon = ego_warped * background
+    N = object_transforms.shape[0]
+    if N == 0:
+        return recon
+    idx = object_batch_index
+    depth_n = depth[idx].repeat_interleave(S, 0)
+    K_n = K[idx].repeat_interleave(S, 0)
+    if object_warp == "double":
+        image_n = ego_warped[idx].reshape(N * S, C, H, W)
+        T_n = object_transforms.reshape(N * S, 4, 4)
+    elif object_warp == "composed":
+        image_n = sources[idx].reshape(N * S, C, H, W)
+        T_n = compose(T_src_tgt[idx].reshape(N * S, 4, 4), object_transforms.reshape(N * S, 4, 4))
+    else:
+        raise ValueError(f"object_warp must be 'double' or 'composed', got {object_warp!r}")
+    warped, _ = inverse_warp(image_n, depth_n, T_n, K_n)
+    contrib = warped.view(N, S, C, H, W) * object_masks[:, None, None].to(warped.dtype)
+    return recon.index_add(0, idx, contrib)
+
+
+def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class Struct2Depth(nn.Module):
+    """Depth, ego-motion and object-motion networks plus the learnable object height priors.
+
+    ``forward(batch)`` returns the training loss of a batch of triplets and its terms (see
+    :meth:`forward`); ``predict_*`` give the quantities a run writes. No method switches
+    ``train()`` / ``eval()`` or disables gradients: callers decide (inference should use
+    ``model.eval()`` and ``torch.no_grad()``; online refinement needs gradients).
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config if config is not None else ModelConfig()
+        cfg = self.config
+        t_scale, r_scale = cfg.motion_scales
+        self.depth_net = DepthNet(scales=cfg.scales, activation=cfg.activation)
+        self.ego_net = MotionNet(t_scale, r_scale, cfg.rotation)
+        self.object_net = MotionNet(t_scale, r_scale, cfg.rotation)
+        self.height_priors = nn.Parameter(torch.tensor(cfg.initial_height_priors()))
+
+    # ------------------------------------------------------------------------ predictions
+
+    def predict_disparities(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """images (B, 3, H, W) in [0, 1] -> disparities, finest first (see DepthNet)."""
+        return self.depth_net(images)
+
+    def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W) at the finest scale (1/disp)."""
+        return 1.0 / self.depth_net(images)[0]
+
+    def predict_ego_motion(self, images: torch.Tensor,
+                           masks: torch.Tensor | None = None) -> torch.Tensor:
+        """images (B, 3, 3, H, W) frames (k-1, k, k+1) -> (B, 2, 4, 4) ``[T_k-1_k, T_k_k+1]``.
+
+        masks: None, or (B, 3, H, W) instance ids: then the net sees only pixels that are
+        background in all three frames (motion mode; a model trained in motion mode should be
+        given masks whenever they exist).
+        """
+        static = None if masks is None else self.static_mask(masks)
+        return self.ego_net.transforms(self.ego_net(images, static))
+
+    def predict_object_motions(self, images: torch.Tensor, depth_mid: torch.Tensor,
+                               ego: torch.Tensor, K: torch.Tensor, masks: torch.Tensor,
+                               instance_ids: torch.Tensor | None = None) -> ObjectMotions:
+        """Object motions of every instance of the middle frame.
+
+        images (B, 3, 3, H, W); depth_mid (B, 1, H, W) middle-frame depth; ego (B, 2, 4, 4)
+        ``[T_k-1_k, T_k_k+1]``; K (B, 3, 3); masks (B, 3, H, W) aligned instance ids;
+        instance_ids (M,) ids to evaluate (default: every positive id of the middle frames).
+        Returns :class:`ObjectMotions` (``O`` semantics in the module docstring; convert with
+        :func:`object_motions_in_camera_frames`).
+        """
+        if instance_ids is None:
+            instance_ids = torch.unique(masks[:, 1])
+            instance_ids = instance_ids[instance_ids > 0]
+        instance_ids = instance_ids.to(masks.device)
+        M = instance_ids.numel()
+        B = images.shape[0]
+        inst = masks[:, :, None] == instance_ids.view(1, 1, M, 1, 1)  # B, 3, M, H, W
+        present = inst[:, 1].flatten(2).any(-1)
+        T_src_tgt = torch.stack([ego[:, 0], invert(ego[:, 1])], dim=1)
+        warped_img, _warped_any, warped_inst = self._ego_warp(images, depth_mid, T_src_tgt, K,
+                                                             masks, inst)
+        O, idx_b, idx_j, _ = self._object_transforms(images, warped_img, warped_inst, inst,
+                                                     present)
+        out = torch.eye(4, dtype=images.dtype, device=images.device).repeat(B, M, 2, 1, 1)
+        out[idx_b, idx_j] = O
+        return ObjectMotions(out, instance_ids, present)
+
+    # ----------------------------------------------------------------------------- pieces
+
+    @staticmethod
+    def static_mask(masks: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) ids -> (B, 1, H, W) float: 1 where background in all three frames."""
+        if masks.dim() != 4 or masks.shape[1] != 3:
+            raise ValueError(f"masks must be (B, 3, H, W) instance ids, got "
+                             f"{tuple(masks.shape)}")
+        return (masks == 0).all(dim=1, keepdim=True).float()
+
+    def _ego_warp(self, images, depth, T_src_tgt, K, masks, inst=None):
+        """Ego-warp sources k-1, k+1 into k, with their any-instance masks and (optionally) the
+        per-instance masks as extra channels of one warp. Returns images (B, 2, 3, H, W),
+        any-instance (B, 2, 1, H, W) and per-instance (B, 2, M, H, W) masks (thresholded), or
+        None for the masks not requested."""
+        B, _, C, H, W = images.shape
+        src = images[:, [0, 2]]  # B, 2, 3, H, W
+        chans = [src]
+        if masks is not None:
+            chans.append((masks[:, [0, 2], None] > 0).to(images.dtype))
+        if inst is not None:
+            chans.append(inst[:, [0, 2]].to(images.dtype))
+        stack = torch.cat(chans, dim=2)
+        Ctot = stack.shape[2]
+        warped, _ = inverse_warp(stack.reshape(B * 2, Ctot, H, W),
+                                 depth.repeat_interleave(2, 0),
+                                 T_src_tgt.reshape(B * 2, 4, 4), K.repeat_interleave(2, 0))
+        warped = warped.view(B, 2, Ctot, H, W)
+        thr = self.config.mask_threshold
+        w_img = warped[:, :, :C]
+        w_any = (warped[:, :, C:C + 1] > thr).to(images.dtype) if masks is not None else None
+        w_inst = (warped[:, :, C + 1:] > thr) if inst is not None else None
+        return w_img, w_any, w_inst
+
+    def _object_transforms(self, images, warped_img, warped_inst, inst, present):
+        """Run the object net on each present instance (inputs detached, as the original).
+
+        Returns ``(O (N, 2, 4, 4), idx_b (N,), idx_j (N,), raw vectors (N, 2, 6))``."""
+        idx_b, idx_j = present.nonzero(as_tuple=True)
+        frames = torch.stack([warped_img[:, 0], images[:, 1], warped_img[:, 1]], dim=1)
+        frames_n = frames[idx_b].detach()
+        masks_n = torch.stack([warped_inst[idx_b, 0, idx_j], inst[idx_b, 1, idx_j],
+                               warped_inst[idx_b, 1, idx_j]], dim=1)[:, :, None]
+        vectors = self.object_net(frames_n, masks_n.to(images.dtype))
+        A = self.object_net.transforms(vectors)
+        O = torch.stack([A[:, 0], invert(A[:, 1])], dim=1)
+        return O, idx_b, idx_j, vectors
+
+    def _priors_for(self, classes: torch.Tensor) -> torch.Tensor:
+        """(B, M) class ids (-1 = none) -> (B, M) height priors (clamped positive)."""
+        priors = self.height_priors.clamp_min(1e-4)
+        if self.config.size_prior == "global":
+            return priors[0].expand(classes.shape)
+        if bool((classes >= self.config.num_classes).any()):
+            raise ValueError(f"instance_classes holds class ids >= num_classes "
+                             f"({self.config.num_classes}): {classes.max().item()}")
+        return priors[classes.clamp_min(0)]
+
+    # ------------------------------------------------------------------------------ loss
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        """Training loss of a batch of triplets (struct2depth Eq. 2-6, original defaults).
+
+        Per scale ``s`` (depth upsampled to full resolution with ``depth_upsampling``): L1 and
+        SSIM errors of the reconstructions of frame k from k-1 and k+1, each reduced by the
+        per-pixel minimum over the two sources and averaged (no validity mask, as the
+        original); smoothness of the mean-normalised disparity weighted ``1 / 2**s``; in motion
+        mode the object size constraint on the middle frame's instances. Terms are summed over
+        scales. ``total = l1_weight * l1 + ssim_weight * ssim + smooth_weight * smoothness_raw +
+        size_weight * size_raw``.
+
+        Returns ``(total, terms)`` with weighted terms ``photometric`` (L1 + SSIM parts),
+        ``smoothness``, ``size`` (0 in baseline mode), ``total``, and the unweighted ``l1``,
+        ``ssim``, ``smoothness_raw``, ``size_raw`` (all 0-dim tensors; only ``total`` carries
+        the graph that matters, the others may be detached by the caller).
+        """
+        cfg = self.config
+        images, K = batch["images"], batch["K"]
+        if images.dim() != 5 or images.shape[1:3] != (3, 3):
+            raise ValueError(f"batch['images'] must be (B, 3, 3, H, W), got "
+                             f"{tuple(images.shape)}")
+        B, _, C, H, W = images.shape
+        if K.shape != (B, 3, 3):
+            raise ValueError(f"batch['K'] must be ({B}, 3, 3), got {tuple(K.shape)}")
+        motion = cfg.mode == "motion"
+        target = images[:, 1]
+        disps = self.depth_net(target)
+
+        if motion:
+            for key in ("masks", "instance_classes"):
+                if key not in batch:
+                    raise ValueError(f"motion mode needs batch[{key!r}] (instance masks); "
+                                     f"the batch has {sorted(batch)}")
+            masks = batch["masks"]
+            classes = batch["instance_classes"]
+            if masks.shape != (B, 3, H, W):
+                raise ValueError(f"batch['masks'] must be ({B}, 3, {H}, {W}), got "
+                                 f"{tuple(masks.shape)}")
+            if classes.dim() != 2 or classes.shape[0] != B:
+                raise ValueError(f"batch['instance_classes'] must be ({B}, M), got "
+                                 f"{tuple(classes.shape)}")
+            M = classes.shape[1]
+            ids = torch.arange(1, M + 1, device=masks.device)
+            inst = masks[:, :, None] == ids.view(1, 1, M, 1, 1)  # B, 3, M, H, W
+            present = inst[:, 1].flatten(2).any(-1) & (classes >= 0)
+            ego_vec = self.ego_net(images, self.static_mask(masks))
+        else:
+            masks = inst = None
+            ego_vec = self.ego_net(images)
+        ego = self.ego_net.transforms(ego_vec)
+        T_src_tgt = torch.stack([ego[:, 0], invert(ego[:, 1])], dim=1)  # [T_k-1_k, T_k+1_k]
+
+        zero = images.new_zeros(())
+        l1 = ssim = smooth = size = zero
+        O = idx_b = idx_j = obj_vec = None
+        for s, disp in enumerate(disps):
+            if cfg.depth_upsampling:
+                depth_s = _resize(1.0 / disp, (H, W))
+                images_s, K_s, masks_s, inst_s = images, K, masks, inst
+            else:
+                size_s = tuple(disp.shape[-2:])
+                depth_s = 1.0 / disp
+                images_s = _resize(images.view(B, 3 * C, H, W), size_s).view(B, 3, C, *size_s)
+                K_s = pyramid_intrinsics(K, s)
+                masks_s = inst_s = None
+                if motion:
+                    masks_s = F.interpolate(masks.float(), size=size_s, mode="nearest").long()
+                    inst_s = masks_s[:, :, None] == ids.view(1, 1, M, 1, 1)
+            target_s = images_s[:, 1]
+            need_inst = motion and O is None
+            w_img, w_any, w_inst = self._ego_warp(images_s, depth_s, T_src_tgt, K_s,
+                                                  masks_s, inst_s if need_inst else None)
+            if motion:
+                if O is None:  # object motion once, from the finest scale's ego warp
+                    O, idx_b, idx_j, obj_vec = self._object_transforms(
+                        images_s, w_img, w_inst, inst_s, present)
+                target_bg = (masks_s[:, 1:2] == 0).to(images.dtype)[:, None]  # B,1,1,h,w
+                background = target_bg * (1.0 - w_any)
+                recon = reconstruct_middle(
+                    images_s[:, [0, 2]], w_img, background, depth_s, T_src_tgt, K_s, O,
+                    inst_s[idx_b, 1, idx_j], idx_b, cfg.object_warp)
+            else:
+                recon = w_img
+            tgt = target_s[:, None].expand_as(recon)
+            l1_maps = l1_error(recon.flatten(0, 1), tgt.flatten(0, 1))
+            l1_maps = l1_maps.view(B, 2, *l1_maps.shape[1:]).transpose(0, 1)
+            l1 = l1 + min_over_sources(l1_maps).mean()
+            ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
+            ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
+            ssim = ssim + min_over_sources(ssim_maps).mean()
+            smooth = smooth + smoothness_loss(disp, _resize(target, tuple(disp.shape[-2:]))) \
+                / (2 ** s)
+            if motion and cfg.size_weight > 0:
+                size = size + size_constraint_loss(
+                    depth_s, inst_s[:, 1], self._priors_for(classes), K_s[:, 1, 1],
+                    present)[0]
+
+        photometric = cfg.l1_weight * l1 + cfg.ssim_weight * ssim
+        smoothness = cfg.smooth_weight * smooth
+        size_term = cfg.size_weight * size
+        total = photometric + smoothness + size_term
+        if obj_vec is not None:
+            # Keeps the object net in the graph when a batch has no instance (DDP bookkeeping).
+            total = total + 0.0 * obj_vec.sum()
+        terms = {"total": total, "photometric": photometric, "smoothness": smoothness,
+                 "size": size_term, "l1": l1, "ssim": ssim, "smoothness_raw": smooth,
+                 "size_raw": size}
+        return total, terms
