@@ -142,6 +142,8 @@ def test_model_only_file_is_small_and_cannot_resume(tmp_path):
     assert tensors["model/bn.num_batches_tracked"].dtype == torch.int64
     size32 = ckpt.save_model_only(net, CFG, tmp_path / "m32.safetensors", dtype=torch.float32)
     assert size32 > size16
+    tensors32, _ = ckpt.read_checkpoint(tmp_path / "m32.safetensors")
+    assert torch.equal(tensors32["model/conv.weight"], net.conv.weight.detach())
     with pytest.raises(CheckpointError, match="cannot resume"):
         ckpt.load_training_state(path, Net(), None)
     with pytest.raises(ValueError, match="over the"):
@@ -159,16 +161,33 @@ def test_load_model_builds_struct2depth_in_eval_mode(tmp_path):
     model = Struct2Depth(mc)
     cfg = {"model": mc.to_dict()}
     path = tmp_path / "s2d.safetensors"
-    size = ckpt.save_model_only(model, cfg, path)
+    size = ckpt.save_model_only(model, cfg, path)  # auto: int8 when float16 is too big
     assert size <= ckpt.MODEL_ONLY_LIMIT_BYTES
     loaded, cfg_back, info = ckpt.load_model(path)
     assert not loaded.training and cfg_back == cfg and info["kind"] == "model"
     for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
         assert b.dtype == a.dtype, k
         if a.is_floating_point():
-            torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3, msg=k)
+            tol = 0.51 * float(a.abs().max()) / 127 + 1e-3
+            torch.testing.assert_close(b, a, rtol=0, atol=tol, msg=k)
+    model.eval()
+    x = torch.rand(2, 3, 64, 192)
+    with torch.no_grad():
+        d_ref, d_q = model.predict_depth(x), loaded.predict_depth(x)
+    rel = ((d_q - d_ref).abs() / d_ref).mean().item()
+    assert rel < 0.05, rel  # shipped weights predict (nearly) the same depth
     # a checkpoint whose config names no model section, or whose weights do not fit
     bad = tmp_path / "bad.safetensors"
     ckpt.save_model_only(Net(), cfg, bad)
     with pytest.raises(CheckpointError, match=r"bad.safetensors.*(missing|unexpected) keys"):
         ckpt.load_model(bad)
+
+
+def test_int8_quantisation_error_is_bounded():
+    torch.manual_seed(0)
+    w = torch.randn(16, 8, 3, 3) * torch.linspace(0.01, 2.0, 16).reshape(-1, 1, 1, 1)
+    q, scale = ckpt.quantize_int8(w)
+    assert q.dtype == torch.int8 and scale.shape == (16, 1, 1, 1)
+    err = (q.float() * scale - w).abs()
+    assert (err <= scale / 2 + 1e-7).all()
+    assert q.abs().amax(dim=(1, 2, 3)).eq(127).all()  # each channel uses the full range

@@ -366,59 +366,114 @@ def load_training_state(
 # --------------------------------------------------------------- model only
 
 
+def quantize_int8(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric per-output-channel int8 quantisation of a weight tensor (ndim >= 2).
+
+    Returns ``(q, scale)`` with ``q`` int8 of ``weight``'s shape and ``scale``
+    float32 of shape ``(out, 1, ...)`` so that ``q * scale`` approximates
+    ``weight`` to within ``scale / 2`` per element.
+    """
+    w = weight.detach().float()
+    amax = w.abs().reshape(w.shape[0], -1).amax(dim=1).clamp_min(1e-12)
+    scale = (amax / 127.0).reshape(-1, *([1] * (w.dim() - 1)))
+    q = torch.round(w / scale).clamp(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def _model_tensors(model: torch.nn.Module, kind: str) -> dict[str, torch.Tensor]:
+    tensors = {}
+    for k, v in model.state_dict().items():
+        if not v.is_floating_point():
+            tensors[f"model/{k}"] = v
+        elif kind == "int8" and v.dim() >= 2 and v.numel() >= 1024:
+            q, scale = quantize_int8(v)
+            tensors[f"model/{k}"] = q
+            tensors[f"qscale/{k}"] = scale
+        elif kind == "float32":
+            tensors[f"model/{k}"] = v.float()
+        else:  # float16, and the small tensors (biases, norms) of int8 files
+            tensors[f"model/{k}"] = v.half()
+    return tensors
+
+
 def save_model_only(
     model: torch.nn.Module,
     cfg: dict[str, Any],
     path: str | os.PathLike,
-    dtype: torch.dtype = torch.float16,
+    dtype: torch.dtype | str = "auto",
     info: dict[str, Any] | None = None,
     limit_bytes: int | None = MODEL_ONLY_LIMIT_BYTES,
 ) -> int:
     """Write the weights of ``model`` and its config, for shipping and for ``vo-run``.
 
-    Floating-point tensors are stored as ``dtype`` (float16 by default: the
-    ResNet-18 depth net alone has ~14M parameters, 56 MB in float32, 28 MB in
-    float16); integer buffers (batch-norm counters) keep their type.
-    :func:`load_model` casts back to float32.
+    Storage (``dtype``): ``torch.float32``; ``torch.float16``; ``"int8"``:
+    weight tensors (conv/linear, >= 1024 elements) quantised symmetrically per
+    output channel (:func:`quantize_int8`, scales in ``qscale/<key>``), the
+    small tensors in float16; ``"auto"`` (default): float16 if the file fits
+    ``limit_bytes``, else int8. The full model (ResNet-18 depth net 14.3M
+    parameters, ego and object nets 1.6M each) is 35 MB in float16, over the
+    30 MB budget of the shipped checkpoint, and about 18 MB as int8. Integer
+    buffers (batch-norm counters) keep their type. :func:`load_model` restores
+    float32 weights.
 
     Args:
         model: a ``Struct2Depth`` (DDP wrapper unwrapped).
         cfg: full config dict with the model's part under ``"model"``.
         path: target ``.safetensors`` file; written atomically.
-        dtype: ``torch.float16`` or ``torch.float32``.
-        limit_bytes: refuse to write a file larger than this (default 30 MB).
+        limit_bytes: refuse to write a file larger than this (default 30 MiB).
 
     Returns:
         Size of the file in bytes.
     """
-    if dtype not in (torch.float16, torch.float32):
-        raise ValueError(f"save_model_only: dtype must be float16 or float32, got {dtype}")
+    kinds = {torch.float16: "float16", torch.float32: "float32", "float16": "float16",
+             "float32": "float32", "int8": "int8", "auto": "auto"}
+    if dtype not in kinds:
+        raise ValueError(f"save_model_only: dtype must be float16, float32, 'int8' or 'auto', "
+                         f"got {dtype!r}")
+    kind = kinds[dtype]
     if "model" not in cfg:
         raise ValueError("save_model_only: cfg must hold the model config under 'model'")
     model = _unwrap(model)
-    tensors = {}
-    for k, v in model.state_dict().items():
-        tensors[f"model/{k}"] = v.to(dtype) if v.is_floating_point() else v
     n_params = sum(p.numel() for p in model.parameters())
-    metadata = {
-        "format": FORMAT,
-        "version": str(VERSION),
-        "kind": "model",
-        "step": str(int((info or {}).get("step", 0))),
-        "dtype": str(dtype).replace("torch.", ""),
-        "config": json.dumps(cfg, sort_keys=True),
-        "info": json.dumps(
-            {"torch": torch.__version__, "parameters": n_params, **(info or {})}, sort_keys=True
-        ),
-    }
-    data = _serialise(tensors, metadata)
+
+    def encode(kind: str) -> bytes:
+        metadata = {
+            "format": FORMAT,
+            "version": str(VERSION),
+            "kind": "model",
+            "step": str(int((info or {}).get("step", 0))),
+            "dtype": kind,
+            "config": json.dumps(cfg, sort_keys=True),
+            "info": json.dumps(
+                {"torch": torch.__version__, "parameters": n_params, **(info or {})},
+                sort_keys=True,
+            ),
+        }
+        return _serialise(_model_tensors(model, kind), metadata)
+
+    if kind == "auto":
+        data = encode("float16")
+        if limit_bytes is not None and len(data) > limit_bytes:
+            data = encode("int8")
+    else:
+        data = encode(kind)
     if limit_bytes is not None and len(data) > limit_bytes:
         raise ValueError(
             f"save_model_only: {path} would be {len(data) / 1e6:.1f} MB, over the "
-            f"{limit_bytes / 1e6:.1f} MB limit (store as float16?)"
+            f"{limit_bytes / 1e6:.1f} MB limit (store as float16 or int8?)"
         )
     atomic_write_bytes(path, data)
     return len(data)
+
+
+def dequantized_state(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The ``model/`` state dict with int8 weights multiplied back by their ``qscale/``."""
+    state = model_state_from(tensors)
+    for k in list(state):
+        scale = tensors.get(f"qscale/{k}")
+        if scale is not None:
+            state[k] = state[k].float() * scale.float()
+    return state
 
 
 def load_model(
@@ -452,7 +507,7 @@ def load_model(
     except (TypeError, ValueError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {path}: model config does not fit ModelConfig ({exc})") from exc
     model = Struct2Depth(mc)
-    state = model_state_from(tensors)
+    state = dequantized_state(tensors)
     check_state_dict(path, model, state)
     expected = model.state_dict()
     state = {k: v.to(expected[k].dtype) for k, v in state.items()}
