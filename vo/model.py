@@ -23,6 +23,8 @@ relative to the object): vector 0 gives ``O_k-1`` and vector 1 gives ``inv(O_k+1
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import NamedTuple
 
 import torch
@@ -205,6 +207,40 @@ class Struct2Depth(nn.Module):
         out = torch.eye(4, dtype=images.dtype, device=images.device).repeat(B, M, 2, 1, 1)
         out[idx_b, idx_j] = O
         return ObjectMotions(out, instance_ids, present)
+
+    def predict_object_motions_camk(self, images: torch.Tensor, depth_mid: torch.Tensor,
+                                    ego: torch.Tensor, K: torch.Tensor,
+                                    masks: torch.Tensor) -> torch.Tensor:
+        """Object motions in the run directory's convention, for ids renumbered 1..M.
+
+        Same inputs as :meth:`predict_object_motions` with ids ``1..masks.max()``; returns
+        (B, M, 2, 4, 4) ``[M_k-1, M_k]`` (see :func:`object_motions_in_camera_frames`); column
+        ``j - 1`` is instance id ``j``; identity where the instance is not in the middle frame.
+        """
+        M = int(masks.max().item()) if masks.numel() else 0
+        ids = torch.arange(1, M + 1, device=masks.device)
+        motions = self.predict_object_motions(images, depth_mid, ego, K, masks, ids)
+        out = object_motions_in_camera_frames(motions.transforms, ego)
+        eye = torch.eye(4, dtype=out.dtype, device=out.device)
+        return torch.where(motions.present[:, :, None, None, None], out, eye)
+
+    @contextmanager
+    def loss_weights(self, **weights: float) -> Iterator[None]:
+        """Temporarily override loss weights, e.g. ``with model.loss_weights(smooth=0.01):``
+        for online refinement. Keys: ``l1``, ``ssim``, ``smooth``, ``size``."""
+        names = {k: f"{k}_weight" for k in ("l1", "ssim", "smooth", "size")}
+        unknown = sorted(set(weights) - set(names))
+        if unknown:
+            raise ValueError(f"loss_weights: unknown weights {unknown}; known {sorted(names)}")
+        saved = {k: getattr(self.config, names[k]) for k in weights}
+        try:
+            for k, v in weights.items():
+                if v is not None:
+                    setattr(self.config, names[k], float(v))
+            yield
+        finally:
+            for k, v in saved.items():
+                setattr(self.config, names[k], v)
 
     # ----------------------------------------------------------------------------- pieces
 
