@@ -7,8 +7,8 @@ import warnings
 import numpy as np
 import pytest
 from test_datasets_trees import (
-    P_rect,
     RAW_SIZE,
+    P_rect,
     frame_image,
     velo_points_for_pixels,
     write_raw_drive,
@@ -150,6 +150,7 @@ def test_eigen_npz_in_split_order_loads_without_pickle(tmp_path):
         assert z["depth_0001"][4, 4] == pytest.approx(7.0)
         assert z["depth_0000"].dtype == np.float32
     names2, depths2 = read_depth_npz(out)
+    assert len(depths2) == 2 and depths2[1][4, 4] == pytest.approx(7.0)
     assert names2 == ["2011_09_26/2011_09_26_drive_0001_sync 0000000008 l",
                       "2011_09_26/2011_09_26_drive_0001_sync 0000000003 l"]
     assert not list(out.parent.glob(".*tmp*"))

@@ -57,7 +57,7 @@ def crop_box(size: tuple[int, int], aspect: float = 416 / 128,
     w, h = size
     half = (1.0 - keep_rows) / 2.0
     y0, y1 = int(h * half), int(h * (1.0 - half))
-    crop_w = min(w, int(round((y1 - y0) * aspect)))
+    crop_w = min(w, round((y1 - y0) * aspect))
     x0 = (w - crop_w) // 2
     return x0, y0, x0 + crop_w, y1
 

@@ -59,7 +59,7 @@ def velo_to_image(date_dir: Path, camera: int = 2) -> tuple[np.ndarray, tuple[in
     R_rect[:3, :3] = _need(cam, "R_rect_00", 9, path).reshape(3, 3)
     P_rect = _need(cam, f"P_rect_0{camera}", 12, path).reshape(3, 4)
     size = _need(cam, f"S_rect_0{camera}", 2, path)
-    return P_rect @ R_rect @ velo_to_cam(date_dir), (int(round(size[0])), int(round(size[1])))
+    return P_rect @ R_rect @ velo_to_cam(date_dir), (round(size[0]), round(size[1]))
 
 
 def project_depth(points: np.ndarray, P_velo_to_img: np.ndarray, size: tuple[int, int],
