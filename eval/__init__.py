@@ -13,6 +13,6 @@ RPE as the kitti-odom-eval tool computes them), :mod:`eval.trajectory`
 :mod:`eval.cli`.
 """
 
-__all__ = ["EvalInputError", "DegenerateAlignmentError"]
+__all__ = ["DegenerateAlignmentError", "EvalInputError"]
 
 from eval.errors import DegenerateAlignmentError, EvalInputError

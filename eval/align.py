@@ -116,11 +116,17 @@ def apply_alignment(pred: np.ndarray, rot: np.ndarray, trans: np.ndarray, scale:
 
 
 def align_trajectory(gt: np.ndarray, pred: np.ndarray, method: str) -> np.ndarray:
-    """Align predicted poses to ground truth; returns the aligned ``(N, 4, 4)`` prediction.
+    """Align predicted poses to ground truth; returns the aligned ``(N, 4, 4)`` prediction
+    expressed in the ground truth's world frame (ready to overlay on ``gt``).
 
-    ``gt`` and ``pred`` hold the same N frames, each already re-based (see
-    :func:`rebase`); positions are fitted (Umeyama 1991 for se3/sim3) and the
-    transform is applied to the full poses, as kitti-odom-eval does.
+    Both trajectories hold the same N frames, in any world frames. As
+    kitti-odom-eval does, both are re-based on their first pose, the alignment
+    is fitted on the re-based positions (Umeyama 1991 for se3/sim3, the
+    least-squares factor for scale) and applied to the full poses; the result
+    is then mapped back by ``gt[0]``: ``gt[0] @ A(inv(pred[0]) @ pred)``. With
+    ``none`` this just makes the prediction start at ``gt[0]``.
     """
-    rot, trans, s = fit_alignment(gt, pred, method)
-    return apply_alignment(pred, rot, trans, s)
+    gt, pred = as_pose_stack(gt, "gt"), as_pose_stack(pred, "pred")
+    gt_rebased, pred_rebased = rebase(gt), rebase(pred)
+    rot, trans, s = fit_alignment(gt_rebased, pred_rebased, method)
+    return gt[:1] @ apply_alignment(pred_rebased, rot, trans, s)

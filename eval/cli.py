@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -135,11 +136,11 @@ def _cmd_traj(a) -> None:
 
     def f(k, d=4):
         v = res.get(k)
-        return "n/a" if v is None or v != v else f"{v:.{d}f}"
+        return "n/a" if v is None or math.isnan(v) else f"{v:.{d}f}"
 
     _print(res, a.json, [
-        f"frames {res['first_frame']}..{res['last_frame']} ({res['frame_count']} poses), align {res['align']}"
-        f" (scale {res['align_scale']:.6g})",
+        (f"frames {res['first_frame']}..{res['last_frame']} ({res['frame_count']} poses), align {res['align']}"
+        f" (scale {res['align_scale']:.6g})"),
         f"ATE (m):                  {f('ate')}",
         f"RPE trans (m):            {f('rpe_trans')}",
         f"RPE rot (deg):            {f('rpe_rot')}",
@@ -218,8 +219,8 @@ def _cmd_objects(a) -> None:
         v = res.get(k)
         return "n/a" if v is None else f"{v:.{d}f}"
 
-    lines = [f"{res['obj_count']} object motions matched ({res['obj_unmatched']} without ground truth), "
-             f"ego scale {res['ego_scale']:.6g}",
+    lines = [(f"{res['obj_count']} object motions matched ({res['obj_unmatched']} without ground truth), "
+             f"ego scale {res['ego_scale']:.6g}"),
              "                      predicted   static (M = I)",
              f"translation (m)       {f('obj_trans_err'):>9}   {f('static_trans_err'):>9}",
              f"rotation (deg)        {f('obj_rot_err'):>9}   {f('static_rot_err'):>9}",

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.errors import EvalFileNotFoundError, EvalInputError
-from eval.geometry import RIGID_TOL, check_rigid, chain, motions_from_poses
+from eval.geometry import RIGID_TOL, chain, check_rigid, motions_from_poses
 
 PathLike = str | os.PathLike
 
@@ -324,7 +324,7 @@ def format_snippet(times: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndar
     """Text of one snippet file: ``timestamp tx ty tz qx qy qz qw`` per line, ``%f``."""
     lines = []
     for t, p, q in zip(times, positions, quats_xyzw):
-        lines.append("%f %f %f %f %f %f %f %f" % (t, p[0], p[1], p[2], q[0], q[1], q[2], q[3]))
+        lines.append(f"{t:f} {p[0]:f} {p[1]:f} {p[2]:f} {q[0]:f} {q[1]:f} {q[2]:f} {q[3]:f}")
     return "\n".join(lines) + "\n"
 
 

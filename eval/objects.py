@@ -22,9 +22,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from eval.errors import EvalFileNotFoundError, EvalInputError
-from eval.geometry import check_rigid, inverse, rotation_angle, se3_from_rt
+from eval.geometry import check_rigid, inverse, se3_from_rt
 from eval.io import PathLike, read_run, select_frames
 from eval.trajectory import align_to_gt
 
@@ -84,6 +85,12 @@ def read_pred_objects(path: PathLike) -> list[dict]:
     return records
 
 
+def _angle_deg(rot: np.ndarray) -> float:
+    """Rotation angle in degrees, through the quaternion: object rotations per frame are
+    small, where ``arccos((trace - 1) / 2)`` loses half of the digits."""
+    return float(np.degrees(Rotation.from_matrix(rot).magnitude()))
+
+
 def _stats(values: list[float]) -> dict:
     arr = np.asarray(values, dtype=np.float64)
     if arr.size == 0:
@@ -127,11 +134,11 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
         m_gt = inverse(cam[None])[0] @ b[1] @ inverse(a[1][None])[0] @ cam
         m_pred = se3_from_rt(rec["r"], rec["t"] * scale)[0]
         t_err = float(np.linalg.norm(m_pred[:3, 3] - m_gt[:3, 3]))
-        r_err = float(np.degrees(rotation_angle(m_gt[:3, :3].T @ m_pred[:3, :3])))
+        r_err = _angle_deg(m_gt[:3, :3].T @ m_pred[:3, :3])
         errs["t"].append(t_err)
         errs["r"].append(r_err)
         errs["st"].append(float(np.linalg.norm(m_gt[:3, 3])))
-        errs["sr"].append(float(np.degrees(rotation_angle(m_gt))))
+        errs["sr"].append(_angle_deg(m_gt[:3, :3]))
         cls = per_class.setdefault(rec.get("class") or a[0], {"t": [], "r": []})
         cls["t"].append(t_err)
         cls["r"].append(r_err)

@@ -15,7 +15,15 @@ import numpy as np
 from eval.ate5 import ate_snippet_files, ate_snippets
 from eval.errors import EvalFileNotFoundError, EvalInputError
 from eval.geometry import RIGID_TOL
-from eval.io import PathLike, is_run_dir, read_poses, read_poses_indexed, read_run, read_snippet_dir, select_frames
+from eval.io import (
+    PathLike,
+    is_run_dir,
+    read_poses,
+    read_poses_indexed,
+    read_run,
+    read_snippet_dir,
+    select_frames,
+)
 from eval.trajectory import align_to_gt, trajectory_metrics
 
 ENV_GT_DIR = "VO_KITTI_GT"

@@ -7,11 +7,23 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.align import align_trajectory, fit_alignment, rebase
-from eval.ate5 import (ate_constant_snippet, ate_snippets, snippet_errors, snippet_positions_from_motions,
-                       snippet_positions_from_poses, snippet_starts)
+from eval.ate5 import (
+    ate_constant_snippet,
+    ate_snippets,
+    snippet_errors,
+    snippet_positions_from_motions,
+    snippet_positions_from_poses,
+    snippet_starts,
+)
 from eval.errors import DegenerateAlignmentError, EvalInputError
 from eval.geometry import chain, matrix_to_quaternion_xyzw, motions_from_poses, rotation_angle
-from eval.kitti_odom import ate_rmse, path_distances, rpe_consecutive, segment_errors, summarise_segments
+from eval.kitti_odom import (
+    ate_rmse,
+    path_distances,
+    rpe_consecutive,
+    segment_errors,
+    summarise_segments,
+)
 from eval.trajectory import evaluate_trajectory
 
 
@@ -133,11 +145,23 @@ def test_umeyama_recovers_known_transform(method, scale):
     pred = rebase(pred)
     aligned = align_trajectory(gt, pred, method)
     np.testing.assert_allclose(aligned[:, :3, 3], gt[:, :3, 3], atol=1e-9)
-    r, t, s = fit_alignment(gt, pred, method)
+    r, _t, s = fit_alignment(gt, pred, method)
     np.testing.assert_allclose(r, rot.T, atol=1e-9)
     assert s == pytest.approx(1.0 / scale)
     # The rigid part is applied to the rotations too (kitti-odom-eval: A @ P).
     np.testing.assert_allclose(aligned[:, :3, :3], np.broadcast_to(rot.T, (40, 3, 3)), atol=1e-9)
+
+
+def test_align_trajectory_returns_prediction_in_gt_world():
+    gt = wiggly(30)
+    world = poses_from_xyz([[50, 1, -20]], [[0.1, 2.0, -0.3]])[0]
+    pred = world @ gt
+    pred[:, :3, 3] *= 3.0                       # other world, other scale
+    for method in ("scale", "sim3"):
+        np.testing.assert_allclose(align_trajectory(gt, pred, method), gt, atol=1e-8)
+    # none: the prediction is only moved to start at gt[0]
+    same = align_trajectory(gt, world @ gt, "none")
+    np.testing.assert_allclose(same, gt, atol=1e-8)
 
 
 def test_sim3_scale_applies_only_the_scale():
@@ -193,7 +217,7 @@ def test_rpe_hand_computed_mean_not_rmse():
     assert t == pytest.approx(expected_t)
     assert r == pytest.approx(np.degrees(0.01))
     # Gaps: only pairs of consecutive frame indices count.
-    t2, r2, pairs2 = rpe_consecutive(gt[[0, 1, 3, 4]], pred[[0, 1, 3, 4]], np.array([0, 1, 3, 4]))
+    _t2, _r2, pairs2 = rpe_consecutive(gt[[0, 1, 3, 4]], pred[[0, 1, 3, 4]], np.array([0, 1, 3, 4]))
     assert pairs2 == 2
 
 

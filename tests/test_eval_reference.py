@@ -116,7 +116,7 @@ def test_ate5_snippet_counts_and_perfect_prediction():
 
 def test_ate5_from_reference_snippet_folder_equals_ate_of_gt():
     # The GT snippets scored as a prediction: error = the generator's re-orthonormalisation only.
-    from eval.summary import load_prediction, ate5_of
+    from eval.summary import ate5_of, load_prediction
 
     pred = load_prediction(SNIPPETS / "09", gt_path=GT / "poses" / "09.txt")
     res = ate5_of(pred, length=3)
@@ -139,14 +139,14 @@ def test_mean_odometry_baseline_reproduces_published_seq09():
 def test_evaluate_run_on_example_pose_file_finds_gt_by_sequence(monkeypatch):
     monkeypatch.setenv("VO_KITTI_GT", str(GT))
     res = evaluate_run(EXAMPLES / "example_1" / "10.txt", align="sim3")
-    t_err, r_err, ate, *_ = KITTI_ODOM_EVAL[("example_1", "10", "sim3")]
+    t_err, _r_err, ate, *_ = KITTI_ODOM_EVAL[("example_1", "10", "sim3")]
     assert res["ate"] == pytest.approx(ate, rel=1e-5)
     assert res["t_err"] == pytest.approx(t_err, rel=1e-5)
     assert res["ate5_count"] == 1197 and res["sequence"] == "10"
 
 
 def test_example_0_ate5_skips_windows_over_missing_frames():
-    gf, gp = _poses(GT / "poses" / "09.txt")
+    _gf, gp = _poses(GT / "poses" / "09.txt")
     pf, pp = _poses(EXAMPLES / "example_0" / "09.txt")
     res = ate_snippets(gp[pf], pp, length=5, frames=pf)
     assert res["count"] == 1589 - 4 and res["starts"][0] == 2
