@@ -1,0 +1,164 @@
+"""Online refinement (the paper's "R"): adapt the model to each triplet at inference.
+
+Casser et al., Sec. 3.4 "Online refinement": before predicting a triplet, take K optimisation
+steps of the training losses on that triplet alone, predict, then restore the trained weights.
+Defaults follow the original implementation: K = 20, Adam lr 1e-4, batch 1, smoothness 0.01,
+object size 0.0005; if the refined ego-motion translation is nearly zero (< 0.01) the unrefined
+prediction is kept.
+
+Differences from the original, on purpose:
+
+* A fresh Adam state for every triplet (the original carried its moment estimates over from one
+  triplet to the next, so "restore the weights" did not fully restore the optimiser).
+* Batch-norm layers stay in evaluation mode while refining (running statistics are neither used
+  from a batch of one nor corrupted by it); their affine parameters still adapt.
+* Collapse guard: self-supervised adaptation on hard real video can collapse to zero motion with
+  disparity saturated at its upper bound. After refining we check for that (fraction of pixels at
+  the disparity ceiling, vanishing translation) and fall back to the unrefined prediction.
+
+``continuous=True`` is the cheaper variant: the adapted weights (and one optimiser) carry over
+from triplet to triplet with fewer steps each; a detected collapse resets them to the trained
+weights.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+
+DISPARITY_CEILING = 10.01  # 10 * sigmoid + 0.01 at its upper bound
+
+
+@dataclass
+class RefineConfig:
+    steps: int = 20
+    lr: float = 1e-4
+    smooth_weight: float = 0.01
+    size_weight: float = 0.0005
+    min_translation: float = 0.01
+    continuous: bool = False
+    continuous_steps: int = 5
+    collapse_disp_fraction: float = 0.5  # fraction of pixels at >= 95% of the disparity ceiling
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class RefineStats:
+    triplets: int = 0
+    kept_unrefined_small_motion: int = 0
+    collapsed: int = 0
+    resets: int = 0
+    steps_taken: int = 0
+    history: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d.pop("history")
+        return d
+
+
+@contextlib.contextmanager
+def loss_weights(model: torch.nn.Module, smooth: float, size: float):
+    """Temporarily train ``model`` with other smoothness / object-size weights."""
+    saved = model.config
+    model.config = dataclasses.replace(saved, smooth_weight=smooth, size_weight=size)
+    try:
+        yield
+    finally:
+        model.config = saved
+
+
+def _set_bn_eval(module: torch.nn.Module) -> None:
+    for m in module.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+class Refiner:
+    """Per-triplet (or continuous) online refinement around a trained :class:`Struct2Depth`."""
+
+    def __init__(self, model: torch.nn.Module, cfg: RefineConfig | None = None):
+        self.model = model
+        self.cfg = cfg or RefineConfig()
+        self.trained_state = copy.deepcopy(model.state_dict())
+        self.stats = RefineStats()
+        self._optimizer = None
+
+    def _new_optimizer(self) -> torch.optim.Optimizer:
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.cfg.lr, betas=(0.9, 0.999))
+
+    def restore(self) -> None:
+        """Back to the trained weights (and, in continuous mode, a fresh optimiser)."""
+        self.model.load_state_dict(self.trained_state)
+        self._optimizer = None
+
+    def adapt(self, batch: dict[str, torch.Tensor], steps: int) -> list[float]:
+        """Take ``steps`` optimisation steps of the refinement losses on ``batch``."""
+        model = self.model
+        if self._optimizer is None or not self.cfg.continuous:
+            self._optimizer = self._new_optimizer()
+        opt = self._optimizer
+        model.train()
+        _set_bn_eval(model)
+        losses = []
+        with loss_weights(model, smooth=self.cfg.smooth_weight, size=self.cfg.size_weight):
+            for _ in range(steps):
+                opt.zero_grad(set_to_none=True)
+                loss, _terms = model(batch)
+                if not torch.isfinite(loss):
+                    break
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+        model.eval()
+        self.stats.steps_taken += len(losses)
+        return losses
+
+    @staticmethod
+    def collapsed(disparity: torch.Tensor, translation_norm: float, cfg: RefineConfig) -> bool:
+        """Collapse: most pixels at the disparity ceiling, or the motion vanished."""
+        saturated = (disparity >= 0.95 * DISPARITY_CEILING).float().mean().item()
+        return saturated >= cfg.collapse_disp_fraction or translation_norm < 1e-4
+
+    def refine_and_predict(self, batch: dict[str, torch.Tensor], predict) -> dict:
+        """Refine on one triplet, run ``predict(model, batch) -> dict`` and decide what to keep.
+
+        ``predict`` must return at least ``ego`` (1, 2, 4, 4) and ``disparity`` (1, 1, H, W).
+        Returns the chosen prediction dict with ``refined`` (bool) and ``reason``.
+        """
+        cfg = self.cfg
+        self.stats.triplets += 1
+        with torch.no_grad():
+            base = predict(self.model, batch)
+        steps = cfg.continuous_steps if cfg.continuous else cfg.steps
+        losses = self.adapt(batch, steps)
+        with torch.no_grad():
+            refined = predict(self.model, batch)
+        t_norm = float(refined["ego"][..., :3, 3].norm(dim=-1).mean())
+        reason = "refined"
+        chosen = refined
+        if not losses:
+            reason, chosen = "non-finite loss", base
+        elif self.collapsed(refined["disparity"], t_norm, cfg):
+            reason, chosen = "collapse", base
+            self.stats.collapsed += 1
+        elif t_norm < cfg.min_translation:
+            reason, chosen = "small motion", base
+            self.stats.kept_unrefined_small_motion += 1
+        if not cfg.continuous or reason == "collapse" or reason == "non-finite loss":
+            if cfg.continuous:
+                self.stats.resets += 1
+            self.restore()
+        chosen = dict(chosen)
+        chosen["refined"] = reason == "refined"
+        chosen["reason"] = reason
+        self.stats.history.append({"reason": reason, "loss_first": losses[0] if losses else None,
+                                   "loss_last": losses[-1] if losses else None})
+        return chosen

@@ -1,0 +1,470 @@
+"""``vo-run``: depth, ego-motion and object motion over a whole sequence, into a run directory.
+
+The sequence is streamed: at most ``batch + 2`` preprocessed frames are held at once, depth is
+written frame by frame, so memory stays flat whatever the sequence's length.
+
+Which of the overlapping 3-frame predictions is used: the 3-frame network predicts, for the
+triplet centred at k, both ``T_k-1_k`` and ``T_k_k+1``; every inner pair ``(k, k+1)`` is thus
+predicted twice, by the triplets centred at k and at k+1. Both are estimates of the same motion
+from the same training objective, so by default (``--pair-motion mean``) we average them on
+SE(3) (mean of the two se(3) logs, mapped back with exp), which cancels part of their noise;
+``forward`` (only the triplet centred at k, whose middle-frame depth is frame k's) and
+``backward`` are available. The first and last pairs have one estimate only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+import warnings
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from vo.data.kitti import SequenceError, available_sequences, open_sequence
+from vo.data.preprocess import Preprocess, parse_size
+from vo.paths import repository_root, resolve_data_root
+
+MODES = ("baseline", "motion", "refine", "motion+refine")
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "struct2depth_synth.safetensors"
+
+
+class RunError(ValueError):
+    """Bad input to vo-run, with a message that says what was expected."""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def parse_frames(text: str | None, n: int, name: str) -> tuple[int, int]:
+    """``A:B`` (Python slice semantics, B exclusive, either side may be empty) -> (a, b)."""
+    if not text:
+        a, b = 0, n
+    else:
+        try:
+            left, right = text.split(":")
+            a = int(left) if left else 0
+            b = int(right) if right else n
+        except ValueError:
+            raise RunError(f"--frames must look like A:B (e.g. 0:100), got {text!r}") from None
+        if a < 0 or b > n or a >= b:
+            raise RunError(f"--frames {text} is out of bounds for sequence {name} "
+                           f"({n} frames: valid is 0 <= A < B <= {n})")
+    if b - a < 3:
+        raise RunError(f"sequence {name} frames {a}:{b} hold {b - a} frames; vo-run needs "
+                       "at least 3 (one triplet)")
+    return a, b
+
+
+def _se3_mean(T_a, T_b):
+    import torch
+
+    from vo.geometry import se3_exp, se3_log
+
+    xi = (se3_log(T_a[None]) + se3_log(T_b[None])) / 2
+    return se3_exp(xi)[0]
+
+
+def FrameProgress(total: int, label: str):  # noqa: N802 - a small factory of a bar class
+    """A progress bar in frames and frames/s (the training bar speaks in steps)."""
+    from vo.progress import Progress, format_duration
+
+    class _Bar(Progress):
+        def line(self) -> str:
+            frac = 0.0 if self.total <= 0 else min(1.0, self._step / self.total)
+            filled = round(frac * self.width)
+            bar = "#" * filled + "-" * (self.width - filled)
+            return (f"{label}: frame {self._step}/{self.total} [{bar}] {self.rate():.2f} frames/s"
+                    f" | ETA {format_duration(self.eta())}")
+
+    return _Bar(total=total, every_s=10.0)
+
+
+class TripletPredictor:
+    """Everything vo-run asks of the model for one batch of triplets."""
+
+    def __init__(self, model, use_masks: bool):
+        self.model = model
+        self.use_masks = use_masks
+
+    def __call__(self, model, batch) -> dict:
+        import torch
+
+        images = batch["images"]
+        masks = batch["masks"] if self.use_masks else None
+        depth_all = model.predict_depth(images.flatten(0, 1)).unflatten(0, images.shape[:2])
+        ego = model.predict_ego_motion(images, masks=masks)
+        out = {"depth": depth_all, "disparity": 1.0 / depth_all[:, 1], "ego": ego}
+        if masks is not None:
+            from vo.model import object_motions_in_camera_frames
+
+            ids = torch.arange(1, batch["instance_classes"].shape[1] + 1, device=images.device)
+            om = model.predict_object_motions(images, depth_all[:, 1], ego, batch["K"], masks,
+                                              instance_ids=ids)
+            out["objects"] = object_motions_in_camera_frames(om.transforms, ego)
+        return out
+
+
+def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
+                 frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
+                 pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
+                 config: dict | None = None, overwrite: bool = False, progress: bool = True,
+                 data_root: Path | None = None) -> Path:
+    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md)."""
+    import torch
+
+    from vo.data.instances import keep_common_ids, renumber
+    from vo.data.dataset import class_index
+    from vo.progress import Progress
+    from vo.refine import Refiner, RefineConfig
+    from vo.rundir import RunWriter
+
+    if mode not in MODES:
+        raise RunError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if pair_motion not in ("mean", "forward", "backward"):
+        raise RunError(f"pair_motion must be mean, forward or backward, got {pair_motion!r}")
+    a, b = frames if frames else parse_frames(None, len(seq), seq.name)
+    n = b - a
+    use_masks = mode.startswith("motion")
+    if use_masks and not seq.has_masks:
+        raise RunError(f"mode {mode} needs instance masks, but {seq.path} has no "
+                       f"instances_{seq.camera}/ folder (run vo-prep masks, or use --mode "
+                       f"{'refine' if 'refine' in mode else 'baseline'})")
+    refine = "refine" in mode
+    if refine:
+        batch = 1
+        refiner = Refiner(model, refine_cfg or RefineConfig())
+    pre = Preprocess(tuple(size), seq.native_size)
+    K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
+    class_of = {i: class_index(c) for i, c in seq.class_map.items()}
+    max_instances = 8
+    predictor = TripletPredictor(model, use_masks)
+
+    cache: OrderedDict[int, tuple] = OrderedDict()
+
+    def load(j: int):
+        if j not in cache:
+            img = torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float() / 255.0
+            mask = pre.mask(seq.read_mask(j)) if use_masks else None
+            cache[j] = (img, mask)
+        return cache[j]
+
+    writer = RunWriter(out, overwrite=overwrite)
+    writer.first_frame = a
+    t0 = time.perf_counter()
+    bar = FrameProgress(total=n, label=f"vo-run {seq.name} {mode}") if progress else None
+    try:
+        writer.write_times(seq.times[a:b])
+        writer.add_first_pose()
+        # estimates of pair j (frames a+j, a+j+1), j = 0..n-2: from centre j (backward slot)
+        # and centre j+1's... see module docstring.
+        fwd: dict[int, torch.Tensor] = {}
+        bwd: dict[int, torch.Tensor] = {}
+        next_pair = 0
+        depth_done = 0
+        centres = list(range(a + 1, b - 1))
+        for start in range(0, len(centres), batch):
+            chunk = centres[start:start + batch]
+            for j in list(cache):
+                if j < chunk[0] - 1:
+                    del cache[j]
+            imgs, masks_l, classes_l, orig_ids = [], [], [], []
+            for c in chunk:
+                trip = [load(j) for j in (c - 1, c, c + 1)]
+                imgs.append(torch.stack([t[0] for t in trip]))
+                if use_masks:
+                    aligned = keep_common_ids([t[1] for t in trip])
+                    m, cl, order = renumber(aligned, class_of, max_instances)
+                    masks_l.append(torch.from_numpy(m))
+                    classes_l.append(torch.from_numpy(cl))
+                    orig_ids.append(order)
+            bt = {"images": torch.stack(imgs).to(device), "K": K.expand(len(chunk), 3, 3)}
+            if use_masks:
+                bt["masks"] = torch.stack(masks_l).to(device)
+                bt["instance_classes"] = torch.stack(classes_l).to(device)
+            else:
+                h, w = size[1], size[0]
+                bt["masks"] = torch.zeros(len(chunk), 3, h, w, dtype=torch.int64, device=device)
+                bt["instance_classes"] = torch.full((len(chunk), max_instances), -1,
+                                                    dtype=torch.int64, device=device)
+            if refine:
+                pred = refiner.refine_and_predict(bt, predictor)
+            else:
+                with torch.no_grad():
+                    pred = predictor(model, bt)
+            ego = pred["ego"].detach().double().cpu()
+            depth = pred["depth"].detach().float().cpu()
+            for i, c in enumerate(chunk):
+                p = c - a  # index of the centre within the run
+                bwd[p - 1] = ego[i, 0]   # T_c-1_c
+                fwd[p] = ego[i, 1]       # T_c_c+1
+                if p == 1:
+                    writer.add_depth(a, depth[i, 0, 0].numpy())
+                writer.add_depth(c, depth[i, 1, 0].numpy())
+                if p == n - 2:
+                    writer.add_depth(b - 1, depth[i, 2, 0].numpy())
+                if use_masks and "objects" in pred:
+                    _write_objects(writer, pred["objects"], i, c, orig_ids[i], seq, bt, depth, K)
+            # emit every pair whose estimates are all in: pair j gets them from the
+            # centres j and j+1, clipped to the centres that exist (1 .. n-2)
+            last_centre = chunk[-1] - a
+            while next_pair <= n - 2 and min(next_pair + 1, n - 2) <= last_centre:
+                f, bk = fwd.pop(next_pair, None), bwd.pop(next_pair, None)
+                if f is not None and bk is not None:
+                    T = {"mean": None, "forward": f, "backward": bk}[pair_motion]
+                    if T is None:
+                        T = _se3_mean(f, bk)
+                else:
+                    T = f if f is not None else bk
+                writer.add_motion(T.numpy())
+                next_pair += 1
+            depth_done = chunk[-1] - a + 1 + (1 if chunk[-1] == b - 2 else 0)
+            if bar:
+                bar.update(depth_done)
+        if next_pair != n - 1:
+            raise RuntimeError(f"internal error: wrote {next_pair} motions for {n} frames")
+        elapsed = time.perf_counter() - t0
+        manifest = {
+            "sequence": seq.name,
+            "data_root": str(Path(data_root).resolve()) if data_root else str(seq.path.parent.parent),
+            "camera": seq.camera,
+            "image_dir": str(seq.image_dir.resolve()),
+            "mode": mode,
+            "first_frame": a,
+            "frame_count": n,
+            "image_size": list(size),
+            "native_size": list(seq.native_size),
+            "preprocess": pre.to_dict(),
+            "intrinsics": K.cpu().double().tolist(),
+            "checkpoint": checkpoint_info or {},
+            "config": {**(config or {}), "pair_motion": pair_motion,
+                       "refine": refiner.cfg.to_dict() if refine else None},
+            "gt_poses": str(seq.pose_file.resolve()) if seq.pose_file else None,
+            "has_objects": bool(use_masks),
+            "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
+            "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
+        }
+        if refine:
+            manifest["refinement"] = refiner.stats.to_dict()
+        if use_masks:
+            _write_tracks(writer)
+        if bar:
+            bar.close()
+        return writer.finish(manifest)
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _mask_centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray):
+    """Pixel centroid and mean back-projected 3D point of a boolean mask (camera coords)."""
+    v, u = np.nonzero(mask)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return [float(u.mean()), float(v.mean())], [float(x.mean()), float(y.mean()), float(z.mean())]
+
+
+def _write_objects(writer, objects, i: int, centre: int, orig_ids: list[int], seq, bt, depth,
+                   K) -> None:
+    """objects.jsonl records for the pair (centre, centre+1) and, at the run's start,
+    (centre-1, centre). ``objects``: (B, M, 2, 4, 4) motions in the run-directory convention."""
+    from vo.geometry import so3_log
+
+    import torch
+
+    Kn = K.cpu().double().numpy()
+    masks = bt["masks"][i].cpu().numpy()
+    motions = objects[i].detach().double().cpu()
+    slots = [(1, centre, 1)]
+    if not hasattr(writer, "_objects_started"):
+        writer._objects_started = True
+        slots.insert(0, (0, centre - 1, 0))
+    for frame_slot, frame, which in slots:
+        d = depth[i, frame_slot, 0].numpy()
+        for j, oid in enumerate(orig_ids, start=1):
+            m = masks[frame_slot] == j
+            if not m.any():
+                continue
+            M = motions[j - 1, which]
+            r = so3_log(M[:3, :3][None])[0]
+            px, cam = _mask_centroid(m, d, Kn)
+            rec = {"frame": int(frame), "id": int(oid),
+                   "class": seq.class_map.get(int(oid), "other"),
+                   "t": [float(v) for v in M[:3, 3]], "r": [float(v) for v in r],
+                   "centroid_px": px, "centroid_cam": cam, "pixels": int(m.sum())}
+            writer.add_object(rec)
+            writer.__dict__.setdefault("_obj_records", []).append(rec)
+    del torch
+
+
+def _write_tracks(writer) -> None:
+    """Chain each instance's per-frame motions (with the ego trajectory) into world tracks.
+
+    A track starts at the observed 3D centroid (world frame) and each next position is the
+    previous one moved by the object's world-frame motion ``T_w_k @ M_k @ T_k_w``. Where an id
+    disappears and comes back, the track restarts at the observed centroid; ``breaks`` lists
+    the indices where it did.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from vo.data.kitti import read_kitti_poses
+
+    records = getattr(writer, "_obj_records", [])
+    writer._poses.flush()
+    poses = read_kitti_poses(writer.tmp / "poses.txt")
+    base = writer.first_frame
+    tracks: dict[int, dict] = {}
+    for rec in sorted(records, key=lambda r: (r["id"], r["frame"])):
+        k = rec["frame"] - base
+        if not 0 <= k < len(poses) - 1:
+            continue
+        T_w_k = poses[k]
+        M = np.eye(4)
+        M[:3, :3] = Rotation.from_rotvec(rec["r"]).as_matrix()
+        M[:3, 3] = rec["t"]
+        tr = tracks.setdefault(rec["id"], {"id": rec["id"], "class": rec["class"],
+                                           "frames": [], "positions": [], "breaks": []})
+        if not tr["frames"] or tr["frames"][-1] != rec["frame"]:
+            if tr["frames"]:
+                tr["breaks"].append(len(tr["frames"]))
+            c_w = T_w_k @ np.array([*rec["centroid_cam"], 1.0])
+            tr["frames"].append(rec["frame"])
+            tr["positions"].append([float(v) for v in c_w[:3]])
+        prev = np.array([*tr["positions"][-1], 1.0])
+        nxt = T_w_k @ M @ np.linalg.inv(T_w_k) @ prev
+        tr["frames"].append(rec["frame"] + 1)
+        tr["positions"].append([float(v) for v in nxt[:3]])
+    writer.write_json("object_tracks.json", {"tracks": list(tracks.values())})
+
+
+def baselines_available() -> bool:
+    """The mean-odometry baseline needs the KITTI ground truth of 00-08."""
+    from eval.summary import default_gt_dir
+
+    gt = default_gt_dir()
+    return gt is not None and (Path(gt) / "poses" / "00.txt").is_file()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vo-run",
+        description="Run the struct2depth networks over a sequence: depth for every frame, "
+                    "ego-motion for every pair, object motions when masks exist; writes a run "
+                    "directory and prints the ATE when ground truth exists. "
+                    "`vo-run demo` generates the synthetic demo sequence and uses the shipped "
+                    "checkpoint.")
+    p.add_argument("sequence", help="sequence name under DATA_ROOT/sequences (e.g. 09), or 'demo'")
+    p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
+                   "repository's sequences/ folder)")
+    p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
+                   f"{SHIPPED_CHECKPOINT.name})")
+    p.add_argument("--mode", default="baseline", choices=MODES)
+    p.add_argument("--frames", help="A:B frame range (B exclusive)")
+    p.add_argument("--size", help="network input WxH (default: the checkpoint's)")
+    p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
+    p.add_argument("--batch", type=int, default=1, help="triplets per forward pass")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
+    p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
+                   help="which of the two overlapping 3-frame estimates of a pair to use")
+    p.add_argument("--refine-steps", type=int, default=20)
+    p.add_argument("--refine-lr", type=float, default=1e-4)
+    p.add_argument("--refine-continuous", action="store_true",
+                   help="carry adapted weights from triplet to triplet (fewer steps each)")
+    p.add_argument("--refine-continuous-steps", type=int, default=5)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
+    p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except (RunError, SequenceError, FileExistsError) as exc:
+        print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args) -> int:
+    import torch
+
+    from vo.checkpoint import CheckpointError, load_model
+    from vo.refine import RefineConfig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_root = resolve_data_root(args.data_root)
+    if args.sequence == "demo":
+        from vo.synth import ensure_demo
+
+        ensure_demo(data_root)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the 10 Hz notice is repeated in the manifest
+            seq = open_sequence(args.sequence, data_root, camera=args.camera)
+    except SequenceError as exc:
+        if not (data_root / "sequences" / args.sequence).is_dir():
+            avail = available_sequences(data_root)
+            raise RunError(f"unknown sequence {args.sequence!r} under {data_root} "
+                           f"(available: {', '.join(avail) or 'none'}; "
+                           f"'demo' generates the synthetic demo)") from None
+        raise
+    frames = parse_frames(args.frames, len(seq), seq.name)
+    ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    if not ckpt.is_file():
+        raise RunError(f"checkpoint {ckpt} not found")
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        model, cfg, info = load_model(ckpt, device=device)
+    except CheckpointError as exc:
+        raise RunError(str(exc)) from None
+    model_cfg = cfg.get("model", {})
+    trained_size = cfg.get("data", {}).get("size", (416, 128))
+    size = parse_size(args.size) if args.size else tuple(trained_size)
+    if args.mode.startswith("motion") and model_cfg.get("mode") != "motion":
+        raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
+                       f"was trained in {model_cfg.get('mode')!r} mode")
+    out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
+    refine_cfg = RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
+                              continuous=args.refine_continuous,
+                              continuous_steps=args.refine_continuous_steps)
+    run_dir = run_sequence(
+        seq, model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
+        device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
+        checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
+                         "step": info.get("step")},
+        config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root)
+    print(f"run directory: {run_dir}")
+    if not args.no_eval and seq.poses is not None:
+        from eval.table import build_table, to_markdown
+
+        try:
+            print(to_markdown(build_table([run_dir], baselines=baselines_available())))
+        except ValueError as exc:  # the run is written; a degenerate GT only costs the table
+            print(f"vo-run: evaluation skipped: {exc}", file=sys.stderr)
+    if args.rerun:
+        from viz.recording import write_recording
+
+        rrd = write_recording(run_dir, data_root=data_root)
+        print(f"recording: {rrd}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

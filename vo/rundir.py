@@ -1,0 +1,114 @@
+"""Writing the run directory (format: docs/run-directory.md), complete or absent."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from vo import __version__
+from vo.data.kitti import atomic_write_text
+
+RUN_FORMAT = "vo-run"
+RUN_FORMAT_VERSION = 1
+
+
+def _pose_line(T: np.ndarray) -> str:
+    return " ".join(f"{v:.9e}" for v in np.asarray(T, dtype=np.float64)[:3, :4].reshape(-1))
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"vo": __version__, "python": platform.python_version(), "numpy": np.__version__}
+    try:
+        import torch
+
+        versions["torch"] = torch.__version__
+    except ImportError:  # pragma: no cover - vo needs torch, this only keeps the writer honest
+        pass
+    return versions
+
+
+class RunWriter:
+    """Streams a run into ``RUN_DIR.partial-<pid>`` and renames it to ``RUN_DIR`` on success.
+
+    Until :meth:`finish` nothing exists under the final name, so an interrupted run never
+    leaves files that look finished. An existing ``RUN_DIR`` is replaced only by a finished
+    run (moved aside, then removed), never half-overwritten.
+    """
+
+    def __init__(self, out: Path, overwrite: bool = False):
+        self.out = Path(out).resolve()
+        if self.out.exists() and not overwrite:
+            raise FileExistsError(f"{self.out}: run directory exists (use --overwrite)")
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.out.with_name(f"{self.out.name}.partial-{os.getpid()}")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        (self.tmp / "depth").mkdir(parents=True)
+        self._poses = open(self.tmp / "poses.txt", "w")
+        self._motions = open(self.tmp / "motions.txt", "w")
+        self._objects = None
+        self.frames_written = 0
+        self.T_w_k = np.eye(4)
+
+    # The trajectory is chained here: T_w_k+1 = T_w_k @ T_k_k+1.
+    def add_first_pose(self) -> None:
+        self._poses.write(_pose_line(self.T_w_k) + "\n")
+
+    def add_motion(self, T_k_k1: np.ndarray) -> np.ndarray:
+        """Append ``T_k_k+1``; returns ``T_w_k+1``."""
+        T_k_k1 = np.asarray(T_k_k1, dtype=np.float64)
+        if not np.all(np.isfinite(T_k_k1)):
+            raise FloatingPointError("non-finite motion predicted; refusing to write it")
+        self._motions.write(_pose_line(T_k_k1) + "\n")
+        self.T_w_k = self.T_w_k @ T_k_k1
+        self._poses.write(_pose_line(self.T_w_k) + "\n")
+        return self.T_w_k
+
+    def add_depth(self, frame: int, depth: np.ndarray) -> None:
+        """Depth of absolute frame ``frame`` as float16 (H, W)."""
+        depth = np.asarray(depth, dtype=np.float32).squeeze()
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be (H, W), got {depth.shape}")
+        np.save(self.tmp / "depth" / f"{frame:06d}.npy", depth.astype(np.float16))
+        self.frames_written += 1
+
+    def add_object(self, record: dict) -> None:
+        if self._objects is None:
+            self._objects = open(self.tmp / "objects.jsonl", "w")
+        self._objects.write(json.dumps(record) + "\n")
+
+    def write_json(self, name: str, data: dict) -> None:
+        atomic_write_text(self.tmp / name, json.dumps(data, indent=1) + "\n")
+
+    def write_times(self, times: np.ndarray) -> None:
+        atomic_write_text(self.tmp / "times.txt", "".join(f"{t:.6e}\n" for t in times))
+
+    def finish(self, manifest: dict) -> Path:
+        """Close the files, write ``run.json`` last and move the run into place."""
+        for f in (self._poses, self._motions, self._objects):
+            if f is not None:
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+        manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
+                    "versions": package_versions()}
+        self.write_json("run.json", manifest)
+        if self.out.exists():
+            old = self.out.with_name(f"{self.out.name}.old-{os.getpid()}")
+            os.replace(self.out, old)
+            os.replace(self.tmp, self.out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(self.tmp, self.out)
+        return self.out
+
+    def abort(self) -> None:
+        for f in (self._poses, self._motions, self._objects):
+            if f is not None and not f.closed:
+                f.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
