@@ -175,3 +175,6 @@ def test_planted_velodyne_points_aim_at_their_pixels():
     proj = (P_rect(2) @ T @ homog.T).T
     np.testing.assert_allclose(proj[:, 0] / proj[:, 2], [11.0, 1.0], atol=1e-4)
     np.testing.assert_allclose(proj[:, 1] / proj[:, 2], [6.0, 1.0], atol=1e-4)
+
+
+REPO_ROOT = Path(__file__).resolve().parents[1]

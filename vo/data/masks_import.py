@@ -125,22 +125,36 @@ def mask_to_counts(mask: np.ndarray) -> list[int]:
 
 
 def polygons_to_mask(polygons: list[list[float]], size: tuple[int, int]) -> np.ndarray:
-    """COCO polygons ``[[x1, y1, x2, y2, ...], ...]`` (pixel coordinates) -> bool (H, W).
+    """COCO polygons ``[[x1, y1, x2, y2, ...], ...]`` -> bool (H, W).
 
-    Rasterised with OpenCV at 1/8-pixel precision; pixels whose centre lies inside are set
-    (pycocotools' own rasteriser differs by at most the boundary pixels).
+    COCO coordinates are continuous (pixel (c, r) covers [c, c+1] x [r, r+1]); a pixel is set
+    when its centre (c + 0.5, r + 0.5) lies inside a polygon (even-odd rule, scanline per row;
+    each polygon is filled on its own, several polygons are united). pycocotools' rasteriser
+    may differ from this on boundary pixels only.
     """
-    h, w = size
-    canvas = np.zeros((h, w), dtype=np.uint8)
-    shift = 3
+    h, w = (int(v) for v in size)
+    out = np.zeros((h, w), dtype=bool)
+    centres_x = np.arange(w) + 0.5
     for poly in polygons:
         xy = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
         if len(xy) < 3:
             continue
-        # COCO coordinates put pixel centres at +0.5; OpenCV at integers.
-        pts = np.round((xy - 0.5) * (1 << shift)).astype(np.int32)
-        cv2.fillPoly(canvas, [pts], 1, lineType=cv2.LINE_8, shift=shift)
-    return canvas.astype(bool)
+        x0, y0 = xy[:, 0], xy[:, 1]
+        x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+        r_lo = max(0, int(np.floor(y0.min() - 0.5)))
+        r_hi = min(h - 1, int(np.ceil(y0.max())))
+        fill = np.zeros((h, w), dtype=bool)
+        for r in range(r_lo, r_hi + 1):
+            yc = r + 0.5
+            crosses = ((y0 <= yc) & (y1 > yc)) | ((y1 <= yc) & (y0 > yc))
+            if not crosses.any():
+                continue
+            t = (yc - y0[crosses]) / (y1[crosses] - y0[crosses])
+            xs = np.sort(x0[crosses] + t * (x1[crosses] - x0[crosses]))
+            for xa, xb in zip(xs[0::2], xs[1::2]):
+                fill[r] |= (centres_x >= xa) & (centres_x < xb)
+        out |= fill
+    return out
 
 
 def decode_segmentation(seg, height: int, width: int, where: str = "segmentation") -> np.ndarray:
