@@ -1,0 +1,278 @@
+"""Tests of vo.model and vo.config: the triplet pipeline, object-motion composition, gradients."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vo import geometry as g
+from vo.config import ConfigError, ModelConfig
+from vo.model import Struct2Depth, object_motions_in_camera_frames, reconstruct_middle
+
+H, W = 32, 64
+
+
+def _K(B, W=W, H=H, f=40.0):
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    return K.expand(B, 3, 3).clone()
+
+
+def _batch(B=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    masks = torch.zeros(B, 3, H, W, dtype=torch.long)
+    masks[:, :, 10:22, 18:34] = 1
+    masks[0, 0, 4:12, 44:54] = 2
+    masks[0, 1, 4:12, 46:56] = 2
+    masks[0, 2, 4:12, 48:58] = 2
+    classes = torch.tensor([[0, 3, -1], [0, -1, -1]])[:B]
+    return {"images": torch.rand(B, 3, 3, H, W, generator=gen), "K": _K(B), "masks": masks,
+            "instance_classes": classes}
+
+
+# ------------------------------------------------------------------------------------- config
+
+
+def test_config_round_trip_and_validation():
+    cfg = ModelConfig(mode="motion", size_prior="global", motion_scaling="original")
+    d = cfg.to_dict()
+    assert ModelConfig.from_dict(d) == cfg
+    assert cfg.motion_scales == (0.001, 0.001)
+    assert ModelConfig().motion_scales == (0.001, 0.01)
+    assert ModelConfig(motion_scaling="custom", translation_scale=0.01,
+                       rotation_scale=0.1).motion_scales == (0.01, 0.1)
+    with pytest.raises(ConfigError, match="unknown model configuration keys.*smoth_weight"):
+        ModelConfig.from_dict({"smoth_weight": 0.1})
+    with pytest.raises(ConfigError, match="mode"):
+        ModelConfig(mode="both")
+    with pytest.raises(ConfigError, match="smooth_weight"):
+        ModelConfig(smooth_weight=-1)
+    with pytest.raises(ConfigError, match="scales"):
+        ModelConfig(scales=5)
+    with pytest.raises(ConfigError, match="custom"):
+        ModelConfig(translation_scale=0.1)
+    with pytest.raises(ConfigError, match="class_names"):
+        ModelConfig(num_classes=3)
+    priors = ModelConfig().initial_height_priors()
+    assert len(priors) == ModelConfig().num_classes
+    assert priors[0] == pytest.approx(0.1)  # car, the original's global initial value
+    assert priors[1] > priors[0] and priors[3] > priors[0]  # truck and person taller than car
+    assert ModelConfig(size_prior="global").initial_height_priors() == [0.1]
+
+
+# ----------------------------------------------------------------------- composition geometry
+
+
+def _render(cam, obj, H=48, W=96, f=60.0, z_bg=8.0, z_obj=4.0, half=(1.0, 0.6)):
+    """Ray-cast a textured background plane and a textured box face (axis-aligned cameras).
+
+    cam, obj: world positions (3,) of the camera centre and of the box face centre."""
+    K = _K(1, W, H, f)[0].double()
+    pix = g.pixel_grid(H, W, torch.float64).view(3, -1)
+    rays = torch.linalg.inv(K) @ pix  # z = 1
+    lam_o = z_obj - cam[2]
+    X_o = cam[:, None] + lam_o * rays
+    lx, ly = X_o[0] - obj[0], X_o[1] - obj[1]
+    hit = (lx.abs() < half[0]) & (ly.abs() < half[1])
+    lam_b = z_bg - cam[2]
+    X_b = cam[:, None] + lam_b * rays
+    bg = torch.stack([0.5 + 0.2 * torch.sin(2.0 * X_b[0]) * torch.cos(1.5 * X_b[1]),
+                      0.4 + 0.2 * torch.cos(1.7 * X_b[0] + 0.5),
+                      0.5 + 0.2 * torch.sin(2.3 * X_b[1] + 0.3 * X_b[0])])
+    ob = torch.stack([0.8 + 0.15 * torch.sin(4.0 * lx + 1.0),
+                      0.2 + 0.15 * torch.cos(3.0 * ly) * torch.sin(2.0 * lx),
+                      0.3 + 0.15 * torch.cos(5.0 * lx - 2.0 * ly)])
+    image = torch.where(hit[None], ob, bg).view(3, H, W)
+    depth = torch.where(hit, torch.full_like(lam_b, lam_o), torch.full_like(lam_b, lam_b))
+    return image, depth.view(1, H, W), hit.view(H, W), K
+
+
+def _translation(t):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, 3] = torch.as_tensor(t, dtype=torch.float64)
+    return T
+
+
+def _erode(mask, kh, kw):
+    m = mask[None, None].double()
+    return (-F.max_pool2d(-m, (kh, kw), 1, (kh // 2, kw // 2)))[0, 0] > 0.5
+
+
+@pytest.mark.parametrize("object_warp", ["composed", "double"])
+def test_object_warp_composition_reconstructs_moving_box(object_warp):
+    cams = [torch.tensor([-0.1, 0.0, -0.3]), torch.zeros(3), torch.tensor([0.12, 0.0, 0.3])]
+    objs = [torch.tensor([-0.25, 0.2, 0.0]), torch.tensor([0.0, 0.2, 0.0]),
+            torch.tensor([0.25, 0.2, 0.0])]
+    frames = [_render(c.double(), o.double()) for c, o in zip(cams, objs)]
+    K = frames[1][3][None]
+    images = torch.stack([f[0] for f in frames])[None]  # 1, 3, 3, H, W
+    depth = frames[1][1][None]
+    masks = torch.stack([f[2] for f in frames])[None]  # 1, 3, H, W bool
+    # ground truth in the model's conventions (camera k = world here: c_k = 0, no rotation)
+    T_src_tgt = torch.stack([_translation(cams[1] - cams[0]),
+                             _translation(cams[1] - cams[2])])[None]  # [T_k-1_k, T_k+1_k]
+    O_gt = torch.stack([_translation(objs[0] - objs[1]), _translation(objs[2] - objs[1])])[None]
+    Hh, Ww = depth.shape[-2:]
+
+    sources = images[:, [0, 2]]
+    ego_warped, warped_masks, valid = [], [], []
+    for i in range(2):
+        w, v = g.inverse_warp(torch.cat([sources[:, i], masks[:, [0, 2][i], None].double()], 1),
+                              depth, T_src_tgt[:, i], K)
+        ego_warped.append(w[:, :3])
+        warped_masks.append(w[:, 3:] > 0.5)
+        valid.append(v)
+    ego_warped = torch.stack(ego_warped, 1)
+    background = ((~masks[:, 1, None, None]) & ~torch.stack(warped_masks, 1)).double()
+    target = images[0, 1]
+    obj_mid = masks[:, 1]
+
+    def recon_with(O):
+        return reconstruct_middle(sources, ego_warped, background, depth, T_src_tgt, K, O,
+                                  obj_mid, torch.tensor([0]), object_warp)[0]
+
+    recon = recon_with(O_gt)
+    still = recon_with(torch.eye(4, dtype=torch.float64).expand(1, 2, 4, 4))
+    # object interior: for the double warp the object-moved point must land on the object in
+    # the middle frame too (its depth is read there), hence a wider erosion along the motion
+    inner = _erode(obj_mid[0], 3, 3 if object_warp == "composed" else 11)
+    assert inner.sum() > 100
+    for i in range(2):
+        ok = inner & (valid[i][0, 0] > 0)
+        err = (recon[i] - target).abs()[:, ok]
+        err_still = (still[i] - target).abs()[:, ok]
+        assert err.mean() < 0.01, (i, err.mean())
+        assert err_still.mean() > 5 * err.mean()
+        # static background, away from the box and its old positions
+        bg = _erode(background[0, i, 0] > 0, 5, 5) & (valid[i][0, 0] > 0)
+        assert bg.sum() > 0.5 * Hh * Ww
+        assert (recon[i] - target).abs()[:, bg].mean() < 0.01
+
+
+def test_object_motions_in_camera_frames_matches_run_directory_definition():
+    gen = torch.Generator().manual_seed(0)
+
+    def rand_T():
+        xi = torch.cat([torch.randn(1, 3, generator=gen, dtype=torch.float64),
+                        0.3 * torch.randn(1, 3, generator=gen, dtype=torch.float64)], -1)
+        return g.se3_exp(xi)[0]
+
+    T_w_c = [rand_T() for _ in range(3)]  # cameras k-1, k, k+1
+    T_w_o = [rand_T() for _ in range(3)]  # the object at the same times
+    inv = torch.linalg.inv
+    # O_s: object at time k -> time s, in camera-k coordinates
+    O = torch.stack([inv(T_w_c[1]) @ T_w_o[s] @ inv(T_w_o[1]) @ T_w_c[1] for s in (0, 2)])
+    ego = torch.stack([inv(T_w_c[0]) @ T_w_c[1], inv(T_w_c[1]) @ T_w_c[2]])
+    got = object_motions_in_camera_frames(O[None, None], ego[None])[0, 0]
+    # docs/run-directory.md: M_k = T_k_w @ T_w_o(k+1) @ inv(T_w_o(k)) @ T_w_k
+    M_prev = inv(T_w_c[0]) @ T_w_o[1] @ inv(T_w_o[0]) @ T_w_c[0]
+    M_k = inv(T_w_c[1]) @ T_w_o[2] @ inv(T_w_o[1]) @ T_w_c[1]
+    assert torch.allclose(got[0], M_prev, atol=1e-10)
+    assert torch.allclose(got[1], M_k, atol=1e-10)
+    # and O is what reconstructs: a source camera sees object points at T_s_k @ O_s @ X
+    X = torch.tensor([0.3, -0.2, 5.0, 1.0], dtype=torch.float64)  # on the object at time k
+    X_obj = inv(T_w_o[1]) @ T_w_c[1] @ X  # object-fixed coordinates
+    for i, s in enumerate((0, 2)):
+        seen = inv(T_w_c[s]) @ T_w_o[s] @ X_obj
+        T_s_k = inv(T_w_c[s]) @ T_w_c[1]
+        assert torch.allclose(T_s_k @ O[i] @ X, seen, atol=1e-10)
+    with pytest.raises(ValueError, match="2, 4, 4"):
+        object_motions_in_camera_frames(torch.eye(4)[None], ego)
+
+
+# ------------------------------------------------------------------------------------- model
+
+
+@pytest.fixture(scope="module")
+def motion_model():
+    torch.manual_seed(0)
+    return Struct2Depth(ModelConfig(mode="motion"))
+
+
+def test_forward_terms_and_gradients_reach_everything(motion_model):
+    model = motion_model.train()
+    model.zero_grad()
+    loss, terms = model(_batch())
+    for key in ("photometric", "smoothness", "size", "total", "l1", "ssim"):
+        assert key in terms and terms[key].dim() == 0 and torch.isfinite(terms[key])
+    assert torch.allclose(terms["total"],
+                          terms["photometric"] + terms["smoothness"] + terms["size"])
+    assert terms["size"] > 0
+    loss.backward()
+    for name in ("depth_net", "ego_net", "object_net"):
+        grads = [p.grad for p in getattr(model, name).parameters() if p.grad is not None]
+        assert grads and sum(gr.abs().sum() for gr in grads) > 0, name
+    pg = model.height_priors.grad
+    assert pg is not None and pg[0] != 0 and pg[3] != 0  # the car and person instances
+    assert pg[1] == 0  # no truck in the batch
+
+
+def test_baseline_mode_forward_and_scales():
+    torch.manual_seed(1)
+    for up in (True, False):
+        model = Struct2Depth(ModelConfig(mode="baseline", depth_upsampling=up))
+        loss, terms = model({"images": torch.rand(2, 3, 3, H, W), "K": _K(2)})
+        assert terms["size"] == 0 and torch.isfinite(loss)
+        if up:
+            loss.backward()
+            assert model.ego_net.head.weight.grad.abs().sum() > 0
+            assert model.object_net.head.weight.grad is None  # not used in baseline
+    with pytest.raises(ValueError, match="masks"):
+        Struct2Depth(ModelConfig(mode="motion"))({"images": torch.rand(1, 3, 3, H, W),
+                                                  "K": _K(1)})
+
+
+def test_motion_mode_without_instances(motion_model):
+    b = _batch()
+    b["masks"].zero_()
+    b["instance_classes"].fill_(-1)
+    loss, terms = motion_model(b)
+    assert terms["size"] == 0 and torch.isfinite(loss)
+
+
+def test_static_mask_hides_objects_from_ego_net(motion_model):
+    model = motion_model.eval()
+    b = _batch(seed=3)
+    changed = b["images"].clone()
+    inside = (b["masks"] > 0).any(1)  # B, H, W: anywhere an object is in some frame
+    changed = torch.where(inside[:, None, None], torch.rand_like(changed), changed)
+    with torch.no_grad():
+        e1 = model.predict_ego_motion(b["images"], b["masks"])
+        e2 = model.predict_ego_motion(changed, b["masks"])
+        e3 = model.predict_ego_motion(changed)
+        e4 = model.predict_ego_motion(b["images"])
+    assert e1.shape == (2, 2, 4, 4)
+    assert torch.allclose(e1, e2, atol=1e-7)
+    assert not torch.allclose(e3, e4, atol=1e-7)
+
+
+def test_predictions_shapes_and_eval_batch_invariance(motion_model):
+    model = motion_model.eval()
+    b = _batch()
+    with torch.no_grad():
+        depth = model.predict_depth(b["images"][:, 1])
+        assert depth.shape == (2, 1, H, W) and bool((depth > 0).all())
+        single = model.predict_depth(b["images"][:1, 1])
+        assert torch.allclose(single, depth[:1], atol=1e-5)
+        ego = model.predict_ego_motion(b["images"], b["masks"])
+        om = model.predict_object_motions(b["images"], depth, ego, b["K"], b["masks"])
+        assert om.transforms.shape == (2, 2, 2, 4, 4)
+        assert om.ids.tolist() == [1, 2]
+        assert om.present.tolist() == [[True, True], [True, False]]
+        assert torch.equal(om.transforms[1, 1], torch.eye(4).expand(2, 4, 4))
+        camk = model.predict_object_motions_camk(b["images"], depth, ego, b["K"], b["masks"])
+        assert camk.shape == (2, 2, 2, 4, 4)
+        assert torch.allclose(camk[0, 0, 1], om.transforms[0, 0, 1])
+        R = camk[..., :3, :3]
+        assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=1e-5)
+
+
+def test_loss_weights_override(motion_model):
+    model = motion_model.train()
+    b = _batch()
+    torch.manual_seed(0)
+    with model.loss_weights(smooth=0.0, size=0.0):
+        assert model.config.smooth_weight == 0.0
+        _, terms = model(b)
+    assert terms["smoothness"] == 0 and terms["size"] == 0
+    assert model.config.smooth_weight == 0.04 and model.config.size_weight == 0.0005
+    with pytest.raises(ValueError, match="unknown"), model.loss_weights(smoothness=0.1):
+        pass
