@@ -27,7 +27,16 @@ from viz.geometry import (
 from viz.pointcloud import preprocess
 from viz.recording import align_run, write_recording
 from viz.runreader import RunDirError, RunDirNotFoundError, read_run
-from viz.synthetic import CAMERA_HEIGHT, FAR_Z, WALL_X, make_run_dir
+from viz.synthetic import (
+    CAMERA_HEIGHT,
+    CAR_HALF,
+    FAR_Z,
+    STREET_CX,
+    WALL_X,
+    car_pose,
+    gt_trajectory,
+    make_run_dir,
+)
 
 N_FRAMES = 5
 FIRST = 2
@@ -152,19 +161,27 @@ def test_annotation_labels_class_and_id(recording):
     assert arrow_labels == ["car 3"]
 
 
+def _inside_car(X_seq: np.ndarray, frame: int, margin: float = 0.15) -> np.ndarray:
+    cam_z = gt_trajectory(frame + 1)[frame, 2, 3]
+    c = car_pose(frame, cam_z)[:3, 3]
+    return np.all(np.abs(X_seq - c) <= CAR_HALF + margin, axis=1)
+
+
 def test_depth_and_clouds_scaled_onto_ground_truth(recording):
-    """Points of every frame lie on the scene's planes in metres (scale 4 recovered)."""
+    """Points of every frame lie on the scene's surfaces in metres (scale 4 recovered)."""
     _, _, ents = recording
-    gt = np.loadtxt(Path(read_run(recording[0].parent).gt_pose_file)).reshape(-1, 3, 4)
-    G0_inv = np.linalg.inv(np.vstack([gt[FIRST], [0, 0, 0, 1]]))
+    gt = gt_trajectory(FIRST + N_FRAMES)
     for f in FRAMES:
         pts = np.asarray(rows_at(ents["/world/points"], "Points3D:positions", f)[0])
         assert len(pts) == 32 * 16  # voxel 0: every pixel, all depths valid and < max_depth
-        cam_z = (G0_inv @ np.append(gt[f][:, 3], 1.0))[2]
-        # the street's planes are defined in the run's world (GT re-based to frame FIRST)
-        d = np.min(np.stack([np.abs(pts[:, 1] - CAMERA_HEIGHT), np.abs(np.abs(pts[:, 0]) - WALL_X),
-                             np.abs(pts[:, 2] - (cam_z + FAR_Z))]), axis=0)
-        assert np.max(d) < 0.1, (f, np.max(d))
+        # the display world is the GT re-based to the run's first frame: back to the sequence's
+        X = (gt[FIRST] @ np.c_[pts, np.ones(len(pts))].T).T[:, :3]
+        d = np.min(np.stack([np.abs(X[:, 1] - CAMERA_HEIGHT),
+                             np.abs(np.abs(X[:, 0] - STREET_CX) - WALL_X),
+                             np.abs(X[:, 2] - (gt[f, 2, 3] + FAR_Z))]), axis=0)
+        on_car = _inside_car(X, f)
+        assert 0 < on_car.sum() < 100
+        assert np.max(d[~on_car]) < 0.1, (f, np.max(d[~on_car]))
     depth = rows_at(ents["/world/camera/depth"], "DepthImage:buffer", FRAMES[0])[0][0]
     fmt = rows_at(ents["/world/camera/depth"], "DepthImage:format", FRAMES[0])[0][0]
     assert fmt["width"] == 32 and fmt["height"] == 16
@@ -174,17 +191,22 @@ def test_depth_and_clouds_scaled_onto_ground_truth(recording):
 
 def test_object_arrows_match_ground_truth(recording):
     _, _, ents = recording
+    gt = gt_trajectory(FIRST + N_FRAMES)
     for f in FRAMES[:-1]:
         po = np.asarray(rows_at(ents["/world/objects/pred"], "Arrows3D:origins", f)[0])
         pv = np.asarray(rows_at(ents["/world/objects/pred"], "Arrows3D:vectors", f)[0])
-        go = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:origins", f)[0])
         gv = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:vectors", f)[0])
-        np.testing.assert_allclose(pv, gv, atol=1e-4)
-        np.testing.assert_allclose(po, go, atol=1e-4)
-        assert np.linalg.norm(gv) == pytest.approx(0.5, abs=1e-4)  # the car's 0.5 m/frame
+        go = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:origins", f)[0])
+        # the car translates without turning: every point of it moves by the same vector
+        np.testing.assert_allclose(pv, gv, atol=2e-3)
+        X = (gt[FIRST] @ np.append(po[0], 1.0))[:3]
+        assert _inside_car(X[None], f)[0]  # mask centroid: on the car (its visible face)
+        Xg = (gt[FIRST] @ np.append(go[0], 1.0))[:3]
+        assert _inside_car(Xg[None], f, margin=1e-6)[0]  # GT arrow starts at the car's origin
     tr = np.asarray(rows_at(ents["/world/objects/tracks"], "LineStrips3D:strips")[0][0])
     gtr = np.asarray(rows_at(ents["/world/objects/gt_tracks"], "LineStrips3D:strips")[0][0])
-    np.testing.assert_allclose(tr, gtr, atol=1e-4)
+    assert tr.shape == gtr.shape == (N_FRAMES, 3)
+    assert np.ptp(tr - gtr, axis=0).max() < 2e-3  # same path, offset by centroid - origin
 
 
 def test_alignment_and_errors(run_dir, recording):

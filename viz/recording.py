@@ -285,6 +285,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
             if k % every:
                 continue
             depth = load_depth(run, frame) * np.float32(s)
+            # 0 is rerun's "no depth"; non-finite or float16-overflowing values would poison it.
+            depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
             rgb = None
             ipath = run.image_path(frame)
             if ipath is not None:

@@ -1,7 +1,8 @@
 """Fabricate a run directory and its KITTI-layout sequence folder (tests and benchmarks).
 
-The scene is a street: a ground plane 1.65 m below the camera, walls 8 m
-to each side and a far wall, seen by a camera driving forward with a slow yaw.
+The scene is a street: a ground plane 1.65 m below the camera, walls 10 m
+to each side, a far wall 60 m ahead, seen by a camera driving forward along
+gentle curves; the images, masks and depth are ray-cast from it.
 The "network" sees it up to scale: predicted depth and translations are the
 metric ones divided by ``net_scale``. One car (instance 3) drives across.
 Everything is written in the real file formats (run.json, poses.txt,
@@ -19,7 +20,8 @@ import cv2
 import numpy as np
 
 CAMERA_HEIGHT = 1.65
-WALL_X = 8.0
+WALL_X = 10.0  # walls at STREET_CX +- WALL_X
+STREET_CX = 3.2
 FAR_Z = 60.0
 CAR_ID = 3
 
@@ -32,121 +34,178 @@ def _pose(x: float, z: float, yaw: float) -> np.ndarray:
     return T
 
 
-def gt_trajectory(n: int, step: float = 1.0, yaw_rate: float = 0.01) -> np.ndarray:
-    """(n, 4, 4) camera-to-world poses of a car driving forward (+z) with a slow yaw."""
-    poses, x, z, yaw = [], 0.0, 0.0, 0.0
-    for _ in range(n):
+def gt_trajectory(n: int, step: float = 1.0) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses driving forward (+z) along gentle S-curves
+    (yaw ``0.08 sin(i / 40)``), so the path stays within the street (x in [0, 6.4] m)."""
+    poses, x, z = [], 0.0, 0.0
+    for i in range(n):
+        yaw = 0.08 * np.sin(i / 40.0)
         poses.append(_pose(x, z, yaw))
         x += step * np.sin(yaw)
         z += step * np.cos(yaw)
-        yaw += yaw_rate
     return np.array(poses)
 
 
-def street_depth(K: np.ndarray, size: tuple[int, int], T_w_c: np.ndarray) -> np.ndarray:
-    """Metric depth (H, W) of the street scene seen from ``T_w_c``: nearest plane along each ray."""
+CAR_HALF = np.array([0.8, 0.75, 2.0])  # half extents (m): width, height, length
+
+
+def render_street(K: np.ndarray, size: tuple[int, int], T_w_c: np.ndarray,
+                  car_T_w_o: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast the street scene from ``T_w_c`` (sequence world): metric depth (H, W),
+    BGR image (H, W, 3) uint8 and instance mask (H, W) uint16 (the car is ``CAR_ID``).
+
+    Pixel (u, v) looks along ``K^-1 [u, v, 1]`` (integer pixel coordinates, as
+    open3d and the networks back-project). The ground is a checkerboard with
+    lane marks, the walls are striped, the far wall is plain.
+    """
     W, H = size
-    u, v = np.meshgrid(np.arange(W), np.arange(H))  # pixel (u, v) at integer coordinates, as in K
-    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
     R, o = T_w_c[:3, :3], T_w_c[:3, 3]
-    rays_w = rays_c @ R.T  # z-depth = lambda for rays_c with unit z
+    rays_w = rays_c @ R.T  # a ray of unit camera-z: its parameter is the depth
     best = np.full((H, W), np.inf)
-    for axis, value in ((1, CAMERA_HEIGHT), (0, WALL_X), (0, -WALL_X), (2, o[2] + FAR_Z)):
+    which = np.zeros((H, W), np.int8)
+    for i, (axis, value) in enumerate(((1, CAMERA_HEIGHT), (0, STREET_CX + WALL_X), (0, STREET_CX - WALL_X),
+                                       (2, o[2] + FAR_Z)), start=1):
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = (value - o[axis]) / rays_w[..., axis]
         lam[~np.isfinite(lam) | (lam <= 0)] = np.inf
-        best = np.minimum(best, lam)
-    return best
+        closer = lam < best
+        best[closer], which[closer] = lam[closer], i
+    if car_T_w_o is not None:  # slab test against the car's box, in the car's frame
+        Ro, to = car_T_w_o[:3, :3], car_T_w_o[:3, 3]
+        o_o, d_o = Ro.T @ (o - to), rays_w @ Ro
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-CAR_HALF - o_o) / d_o, (CAR_HALF - o_o) / d_o
+        t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
+        t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+        hit = (t_near <= t_far) & (t_near > 0) & (t_near < best)
+        best[hit], which[hit] = t_near[hit], 5
+    X = o + rays_w * best[..., None]
+    img = np.zeros((H, W, 3), np.float32)
+    ground = which == 1
+    chk = ((np.floor(X[..., 0] / 2) + np.floor(X[..., 2] / 2)) % 2)[ground]
+    img[ground] = np.stack([90 + 25 * chk] * 3, -1)
+    lane = ground & (np.abs(X[..., 0] - STREET_CX) < 0.12) & ((X[..., 2] % 6) < 3)
+    img[lane] = (230, 230, 230)
+    for i, base in ((2, (60, 90, 170)), (3, (150, 110, 70))):
+        m = which == i
+        stripe = ((X[..., 2][m] % 4) < 2)[:, None]
+        img[m] = np.where(stripe, np.array(base, np.float32), np.array(base, np.float32) * 0.7)
+    img[which == 4] = (200, 170, 140)
+    img[which == 5] = (40, 40, 210)
+    mask = np.where(which == 5, CAR_ID, 0).astype(np.uint16)
+    return best, img.clip(0, 255).astype(np.uint8), mask
+
+
+def car_pose(i: int, cam_z: float) -> np.ndarray:
+    """``T_w_o`` of the car at frame i: it weaves in the street 12-15 m ahead, without turning."""
+    T = np.eye(4)
+    T[:3, 3] = [STREET_CX + 3.0 * np.sin(0.07 * i), CAMERA_HEIGHT - CAR_HALF[1],
+                cam_z + 12.0 + 3.0 * np.sin(0.05 * i)]
+    return T
 
 
 def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (32, 16),
                  native: tuple[int, int] = (64, 32), net_scale: float = 4.0,
                  first_frame: int = 0, sequence: str = "09", objects: bool = True,
-                 seed: int = 0) -> Path:
+                 yaw_drift: float = 0.0) -> Path:
     """Write ``root/data`` (KITTI layout) and ``root/run`` (a vo-run run directory); return the run.
 
     Frames ``first_frame .. first_frame + n_frames - 1`` of a sequence of
-    ``first_frame + n_frames + 1`` frames. Predicted poses are the GT's with
-    translations divided by ``net_scale`` (so scale alignment recovers
-    ``net_scale`` exactly), depth likewise.
+    ``first_frame + n_frames + 1`` frames. Predicted poses are the GT's,
+    re-based to the run's first frame, with translations divided by
+    ``net_scale`` (so alignment recovers ``net_scale`` exactly) and an extra
+    ``yaw_drift`` (rad) per frame; depth is the true one divided by
+    ``net_scale``. Object lines follow docs/run-directory.md: ``centroid_cam``
+    is the mean of the back-projected mask pixels, tracks chain ``M_k``.
     """
-    rng = np.random.default_rng(seed)
+    from scipy.spatial.transform import Rotation
+
     root = Path(root)
     W, H = size
     Wn, Hn = native
     n_seq = first_frame + n_frames + 1
-    K = np.array([[0.9 * W, 0, W / 2], [0, 0.9 * W, H / 2], [0, 0, 1.0]])
+    K = np.array([[0.58 * W, 0, W / 2], [0, 0.58 * W * (H / W) * (Wn / Hn), H / 2], [0, 0, 1.0]])
+    K_native = np.diag([Wn / W, Hn / H, 1.0]) @ K
 
     seq_dir = root / "data" / "sequences" / sequence
     img_dir = seq_dir / "image_2"
     img_dir.mkdir(parents=True, exist_ok=True)
+    mask_dir = seq_dir / "instances_2"
     (root / "data" / "poses").mkdir(parents=True, exist_ok=True)
-    gt_world = gt_trajectory(n_seq)
-    # The sequence's world is its frame 0; the run starts at first_frame.
+    gt_world = gt_trajectory(n_seq)  # the sequence's world is its frame 0, as in KITTI
     gt_file = root / "data" / "poses" / f"{sequence}.txt"
     np.savetxt(gt_file, gt_world[:, :3, :4].reshape(-1, 12), fmt="%.9e")
     (seq_dir / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(n_seq)))
-
-    # Car: drives along +x in front of the camera, 10 m ahead of the run's first frame.
-    car_T = []
-    for i in range(n_seq):
-        T = np.eye(4)
-        T[:3, 3] = [-3.0 + 0.5 * i, CAMERA_HEIGHT - 0.8, gt_world[first_frame, 2, 3] + 10.0]
-        car_T.append(T)
+    car_T = [car_pose(i, gt_world[i, 2, 3]) for i in range(n_seq)] if objects else None
     if objects:
-        with open(seq_dir / "objects.txt", "w") as f:
-            for i, T in enumerate(car_T):
-                f.write(f"{i} {CAR_ID} car " + " ".join(f"{v:.9e}" for v in T[:3, :4].ravel())
-                        + "\n")
-        mask_dir = seq_dir / "instances_2"
         mask_dir.mkdir(exist_ok=True)
         (mask_dir / "classes.json").write_text(json.dumps({str(CAR_ID): "car"}))
-
-    base = rng.integers(40, 200, size=(Hn, Wn, 3)).astype(np.float32)
-    base = cv2.GaussianBlur(base, (0, 0), 3)
-    for i in range(n_seq):
-        shift = np.roll(base, i * 2, axis=1)
-        cv2.imwrite(str(img_dir / f"{i:06d}.png"), shift.astype(np.uint8))
-        if objects:
-            m = np.zeros((Hn, Wn), np.uint16)
-            m[Hn // 2: Hn // 2 + Hn // 4, Wn // 3: Wn // 3 + Wn // 5] = CAR_ID
-            cv2.imwrite(str(seq_dir / "instances_2" / f"{i:06d}.png"), m)
+        with open(seq_dir / "objects.txt", "w") as f:
+            f.writelines(f"{i} {CAR_ID} car " + " ".join(f"{v:.9e}" for v in T[:3, :4].ravel())
+                        + "\n" for i, T in enumerate(car_T))
 
     run = root / "run"
     (run / "depth").mkdir(parents=True, exist_ok=True)
     frames = list(range(first_frame, first_frame + n_frames))
+    masks_net = {}
+    depth_m = {}
+    for i in range(n_seq):
+        _, img, mask = render_street(K_native, native, gt_world[i], car_T[i] if objects else None)
+        cv2.imwrite(str(img_dir / f"{i:06d}.png"), img)
+        if objects:
+            cv2.imwrite(str(mask_dir / f"{i:06d}.png"), mask)
+        if i in frames:
+            d, _, m = render_street(K, size, gt_world[i], car_T[i] if objects else None)
+            depth_m[i], masks_net[i] = d, m
+            np.save(run / "depth" / f"{i:06d}.npy", (d / net_scale).astype(np.float16))
+
     G = np.linalg.inv(gt_world[first_frame]) @ gt_world[frames]  # re-based metric truth
-    pred = G.copy()
-    pred[:, :3, 3] /= net_scale
+    drift = np.eye(4)
+    drift[:3, :3] = Rotation.from_rotvec([0.0, yaw_drift, 0.0]).as_matrix()
+    motions = np.linalg.inv(G[:-1]) @ G[1:]
+    motions[:, :3, 3] /= net_scale
+    motions = motions @ drift
+    pred = [np.eye(4)]
+    for M in motions:
+        pred.append(pred[-1] @ M)
+    pred = np.array(pred)
     np.savetxt(run / "poses.txt", pred[:, :3, :4].reshape(-1, 12), fmt="%.9e")
-    motions = np.linalg.inv(pred[:-1]) @ pred[1:]
     np.savetxt(run / "motions.txt", motions[:, :3, :4].reshape(-1, 12), fmt="%.9e")
     (run / "times.txt").write_text("".join(f"{0.1 * f:.6e}\n" for f in frames))
-    for k, f in enumerate(frames):
-        d = street_depth(K, size, G[k]) / net_scale
-        np.save(run / "depth" / f"{f:06d}.npy", d.astype(np.float16))
 
     if objects:
-        from scipy.spatial.transform import Rotation
-
-        T_r_w = np.linalg.inv(gt_world[first_frame])  # run world <- sequence world
-        lines = []
-        # The last frame of the run has no pair (k, k+1) inside the run: no line for it.
-        for k, f in enumerate(frames[:-1]):
-            T_w_k = G[k]
-            o_k, o_k1 = T_r_w @ car_T[f], T_r_w @ car_T[f + 1]
-            M_k = np.linalg.inv(T_w_k) @ o_k1 @ np.linalg.inv(o_k) @ T_w_k
-            c_cam = (np.linalg.inv(T_w_k) @ o_k[:, 3])[:3]
+        lines, track_frames, track_pos = [], [], []
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        for k, f in enumerate(frames[:-1]):  # pairs (k, k+1) inside the run
+            m = masks_net[f] == CAR_ID
+            if not m.any():
+                continue
+            T_w_k = gt_world[f]
+            M_k = np.linalg.inv(T_w_k) @ car_T[f + 1] @ np.linalg.inv(car_T[f]) @ T_w_k
+            d = depth_m[f][m] / net_scale
+            pts = np.stack([(u[m] - K[0, 2]) / K[0, 0] * d, (v[m] - K[1, 2]) / K[1, 1] * d, d], -1)
+            c_cam = pts.mean(0)
             lines.append(json.dumps({
                 "frame": f, "id": CAR_ID, "class": "car",
                 "t": (M_k[:3, 3] / net_scale).tolist(),
                 "r": Rotation.from_matrix(M_k[:3, :3]).as_rotvec().tolist(),
-                "centroid_px": [float(W / 2), float(H / 2)],
-                "centroid_cam": (c_cam / net_scale).tolist(), "pixels": 12}))
-        track_pos = [((T_r_w @ car_T[f])[:3, 3] / net_scale).tolist() for f in frames]
-        (run / "objects.jsonl").write_text("\n".join(lines) + "\n")
-        (run / "object_tracks.json").write_text(json.dumps(
-            {"tracks": [{"id": CAR_ID, "class": "car", "frames": frames, "positions": track_pos}]}))
+                "centroid_px": [float(u[m].mean()), float(v[m].mean())],
+                "centroid_cam": c_cam.tolist(), "pixels": int(m.sum())}))
+            M_net = M_k.copy()
+            M_net[:3, 3] /= net_scale
+            if not track_pos:
+                track_frames.append(f)
+                track_pos.append(pred[k] @ np.append(c_cam, 1.0))
+            if track_frames[-1] == f:  # the track continues while the car stays in view
+                track_frames.append(f + 1)
+                track_pos.append(pred[k] @ M_net @ np.linalg.inv(pred[k]) @ track_pos[-1])
+        (run / "objects.jsonl").write_text("".join(line + "\n" for line in lines))
+        (run / "object_tracks.json").write_text(json.dumps({"tracks": [
+            {"id": CAR_ID, "class": "car", "frames": track_frames,
+             "positions": [p[:3].tolist() for p in track_pos]}] if track_pos else []}))
 
     manifest = {
         "format": "vo-run", "version": 1, "sequence": sequence,

@@ -1,0 +1,172 @@
+"""Render a still picture of a vo-viz recording (for READMEs and reports), from the .rrd itself.
+
+Reads the recording back with ``rerun.chunk.RrdReader`` and draws, with
+matplotlib (headless), a bird's-eye view (world x right, z forward; the
+camera's y points down) of the fused map or the per-frame clouds, the
+predicted and ground-truth trajectories, object tracks and motion arrows,
+next to the input image, predicted depth and instance masks of one frame.
+
+    python -m viz.render RECORDING.rrd OUT.png [--frame N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _load(path: Path) -> dict[str, list]:
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list] = {}
+    for ch in RrdReader(path).stream():
+        rb = ch.to_record_batch()
+        frames = rb.column("frame").to_pylist() if "frame" in rb.schema.names else [None] * rb.num_rows
+        for name in rb.schema.names:
+            if ":" not in name:
+                continue
+            vals = rb.column(name).to_pylist()
+            rows.setdefault(f"{ch.entity_path}#{name}", []).extend(zip(frames, vals))
+    return rows
+
+
+def _get(rows, entity, comp, frame="static"):
+    out = []
+    for f, v in rows.get(f"/{entity}#{comp}", []):
+        if v is None:
+            continue
+        if frame == "static" and f is None or frame == "all" or f == frame:
+            out.append((f, v))
+    return out
+
+
+def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
+                     frame: int | None = None, max_points: int = 200_000) -> Path:
+    """Draw ``rrd`` into ``out_png`` (written atomically); ``frame`` for the image strip (default: middle)."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _load(Path(rrd))
+    frames = sorted({f for f, _ in _get(rows, "world/camera/depth", "DepthImage:buffer", "all")})
+    if not frames:
+        raise ValueError(f"{rrd}: no world/camera/depth rows (not a vo-viz recording?)")
+    frame = frames[len(frames) // 2] if frame is None else frame
+
+    pm = _get(rows, "world/map", "Points3D:positions")
+    if pm:
+        pts = np.asarray(pm[0][1], dtype=float)
+        cols = np.asarray(_get(rows, "world/map", "Points3D:colors")[0][1], dtype=np.uint32)
+    else:
+        pl = _get(rows, "world/points", "Points3D:positions", "all")
+        cl = _get(rows, "world/points", "Points3D:colors", "all")
+        pts = np.concatenate([np.asarray(v, float) for _, v in pl])
+        cols = np.concatenate([np.asarray(v, np.uint32) for _, v in cl])
+    rgb = np.stack([(cols >> 24) & 255, (cols >> 16) & 255, (cols >> 8) & 255], -1) / 255.0
+    if len(pts) > max_points:
+        keep = np.random.default_rng(0).choice(len(pts), max_points, replace=False)
+        pts, rgb = pts[keep], rgb[keep]
+
+    fig = plt.figure(figsize=(13, 6.2), dpi=110)
+    ax = fig.add_axes([0.04, 0.07, 0.5, 0.86])
+    ax.scatter(pts[:, 0], pts[:, 2], c=rgb, s=0.4, linewidths=0, rasterized=True)
+    for ent, colour, lab in (("world/trajectory/gt", "tab:green", "ground truth"),
+                             ("world/trajectory/pred", "tab:orange", "prediction (aligned)")):
+        s = _get(rows, ent, "LineStrips3D:strips")
+        if s:
+            xyz = np.asarray(s[0][1][0])
+            ax.plot(xyz[:, 0], xyz[:, 2], color=colour, lw=2, label=lab)
+    for ent, style, lab in (("world/objects/gt_tracks", ":", "GT object track"),
+                            ("world/objects/tracks", "-", "object track")):
+        for _, strips in _get(rows, ent, "LineStrips3D:strips"):
+            for i, strip in enumerate(strips):
+                xyz = np.asarray(strip)
+                ax.plot(xyz[:, 0], xyz[:, 2], style, color="tab:purple" if style == "-"
+                        else "tab:green", lw=1.5, label=lab if i == 0 else None)
+    for ent, colour, lab in (("world/objects/pred", "tab:red", "object motion"),
+                             ("world/objects/gt", "tab:green", "GT object motion")):
+        o = _get(rows, ent, "Arrows3D:origins", "all")
+        v = _get(rows, ent, "Arrows3D:vectors", "all")
+        first = True
+        for (f, oo), (_, vv) in zip(o, v):
+            if f % max(1, len(frames) // 12) and f != frame:
+                continue
+            oo, vv = np.asarray(oo), np.asarray(vv)
+            ax.quiver(oo[:, 0], oo[:, 2], vv[:, 0], vv[:, 2], color=colour, angles="xy",
+                      scale_units="xy", scale=1 / 3, width=0.004, label=lab if first else None)
+            first = False
+    cam = [(f, v) for f, v in _get(rows, "world/camera", "Transform3D:translation", "all")
+           if f == frame]
+    if cam:
+        c = np.asarray(cam[0][1]).reshape(-1)
+        ax.plot(c[0], c[2], "k^", ms=9, label=f"camera, frame {frame}")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (right) [m with GT]")
+    ax.set_ylabel("z (forward)")
+    ax.set_title("bird's-eye view: fused cloud, trajectories, object motion")
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.85)
+
+    panels = []
+    enc = _get(rows, "world/camera/image", "EncodedImage:blob", frame)
+    if enc:
+        buf = np.frombuffer(bytes(enc[0][1][0]), np.uint8)
+        panels.append(("input image", cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR),
+                                                   cv2.COLOR_BGR2RGB), None))
+    for ent, title, cmap in (("world/camera/depth", "predicted depth", "turbo"),
+                             ("world/camera/segmentation", "instance masks", "tab20")):
+        arch = "DepthImage" if "depth" in ent else "SegmentationImage"
+        b = _get(rows, ent, f"{arch}:buffer", frame)
+        fm = _get(rows, ent, f"{arch}:format", frame)
+        if b and fm:
+            f0 = fm[0][1][0]
+            dtype = {"depth": np.float16}.get("depth" if "depth" in ent else "", np.uint16)
+            img = np.frombuffer(bytes(b[0][1][0]), dtype).reshape(f0["height"], f0["width"])
+            panels.append((title, img.astype(float), cmap))
+    err = _get(rows, "errors/translation", "Scalars:scalars", "all")
+    n = len(panels) + (1 if err else 0)
+    for i, (title, img, cmap) in enumerate(panels):
+        a = fig.add_axes([0.58, 0.93 - (i + 1) * 0.86 / n + 0.03, 0.4, 0.86 / n - 0.05])
+        a.imshow(img, cmap=cmap, interpolation="nearest")
+        a.set_title(f"{title}, frame {frame}", fontsize=9)
+        a.axis("off")
+    if err:
+        a = fig.add_axes([0.62, 0.07, 0.35, 0.86 / n - 0.08])
+        e = sorted((f, v[0]) for f, v in err)
+        a.plot([f for f, _ in e], [v for _, v in e], color="tab:blue")
+        a.set_title("trajectory error after alignment", fontsize=9)
+        a.set_xlabel("frame", fontsize=8)
+        a.tick_params(labelsize=7)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    bio = io.BytesIO()
+    fig.savefig(bio, format="png")
+    plt.close(fig)
+    tmp = out_png.with_name(f".{out_png.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(bio.getvalue())
+    os.replace(tmp, out_png)
+    return out_png
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m viz.render", description=__doc__.splitlines()[0])
+    p.add_argument("rrd", metavar="RECORDING.rrd")
+    p.add_argument("out", metavar="OUT.png")
+    p.add_argument("--frame", type=int, help="frame of the image strip (default: the middle one)")
+    a = p.parse_args(argv)
+    try:
+        print(render_recording(a.rrd, a.out, frame=a.frame))
+    except (ValueError, OSError) as exc:
+        print(f"viz.render: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
