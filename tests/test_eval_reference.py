@@ -150,3 +150,14 @@ def test_example_0_ate5_skips_windows_over_missing_frames():
     pf, pp = _poses(EXAMPLES / "example_0" / "09.txt")
     res = ate_snippets(gp[pf], pp, length=5, frames=pf)
     assert res["count"] == 1589 - 4 and res["starts"][0] == 2
+
+
+def test_cli_table_on_examples_with_baselines(capsys):
+    from eval.cli import main
+
+    files = [str(EXAMPLES / ex / f"{s}.txt") for ex in ("example_0", "example_1") for s in ("09", "10")]
+    assert main(["table", *files, "--gt-dir", str(GT), "--baselines", "--align", "7dof"]) == 0
+    md = capsys.readouterr().out
+    assert "| example_1 | 0.0142 ± 0.0077 | 0.0120 ± 0.0086 |" in md
+    assert "| Mean odometry | 0.0324 ± 0.0258 | 0.0238 ± 0.0233 |" in md
+    assert "| example_1 | 10 | 3.356 | 0.0467 | 0.0426 | 2.221 | 0.369 |" in md
