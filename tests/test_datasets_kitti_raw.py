@@ -182,3 +182,47 @@ def test_absent_default_split_says_how_to_give_one(tmp_path, monkeypatch):
     monkeypatch.setenv("VO_SPLITS_DIR", str(tmp_path))
     with pytest.raises(FileNotFoundError, match="--split FILE"):
         default_split_file("no_such_split.txt")
+
+
+# --- oxts ground truth poses ---------------------------------------------------------------
+
+def _write_oxts(drive, records):
+    d = drive / "oxts" / "data"
+    d.mkdir(parents=True)
+    for k, rec in enumerate(records):
+        rest = [0.0] * 24 + [4, 10, 4, 4, 4]  # velocities, accelerations, accuracies, modes
+        (d / f"{k:010d}.txt").write_text(" ".join(f"{v:.12g}" for v in list(rec) + rest))
+    (drive.parent / "calib_imu_to_velo.txt").write_text(
+        "calib_time: 25-May-2012 16:47:16\nR: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
+
+
+def test_oxts_poses_drive_forward_and_turn_in_camera_coordinates(tmp_path):
+    drive = write_raw_drive(tmp_path, frames=4, cameras=(2,))
+    lat = 49.0
+    metre_deg = np.rad2deg(1.0 / (np.cos(np.deg2rad(lat)) * 6378137.0))
+    # heading east (yaw 0) at 1 m a frame for frames 0..2, then turn left 30 degrees in place
+    recs = [(lat, 8.4 + k * metre_deg, 110.0, 0.0, 0.0, 0.0) for k in range(3)]
+    recs.append((lat, 8.4 + 2 * metre_deg, 110.0, 0.0, 0.0, np.deg2rad(30)))
+    _write_oxts(drive, recs)
+    (seq,) = open_raw_sequences(tmp_path, ["2011_09_26_drive_0001_sync_02"])
+    assert seq.poses.shape == (4, 4, 4)
+    np.testing.assert_allclose(seq.poses[0], np.eye(4), atol=1e-9)
+    # IMU forward is camera z: 1 m per frame along +z, no sideways motion.
+    np.testing.assert_allclose(seq.poses[:3, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2]],
+                               atol=1e-6)
+    # Turning left (yaw +30 deg, about the up axis = -y_cam): forward becomes (-sin, 0, cos).
+    fwd = seq.poses[3, :3, :3] @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(fwd, [-0.5, 0.0, np.sqrt(3) / 2], atol=1e-9)
+    # Turning in place rotates about the IMU, which sits at o = T_VELO_CAM + baseline offset
+    # (0.06, -0.08, -0.27) in camera 2 coordinates (identity IMU-to-velodyne): it stays put.
+    o = np.array([0.06, -0.08, -0.27, 1.0])
+    np.testing.assert_allclose(seq.poses[3] @ o, o + [0, 0, 2, 0], atol=1e-6)
+    np.testing.assert_allclose(seq.poses[2] @ o, o + [0, 0, 2, 0], atol=1e-6)
+    assert np.linalg.norm(seq.poses[3, :3, 3] - [0, 0, 2]) > 0.1  # the camera swung round
+
+
+def test_oxts_record_count_must_match_frames(tmp_path):
+    drive = write_raw_drive(tmp_path, frames=3, cameras=(2,))
+    _write_oxts(drive, [(49.0, 8.4, 110.0, 0, 0, 0)] * 2)
+    with pytest.raises(SequenceError, match="2 oxts records for 3 frames"):
+        open_raw_sequences(tmp_path, ["2011_09_26_drive_0001_sync"])

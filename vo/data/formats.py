@@ -124,13 +124,16 @@ def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
 def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                            names: list[str] | None = None, size: tuple[int, int] = (416, 128),
                            augment: bool = True, max_instances: int = 8, seed: int = 8964,
-                           *, allow_test_drives: bool = False, **kwargs):
+                           *, allow_test_drives: bool = False, id_alignment: str | None = None,
+                           **kwargs):
     """A torch Dataset of training triplets for any format (items as TripletDataset's).
 
     ``struct2depth``: :class:`vo.data.struct2depth.Struct2DepthStrips` over ``data_root``
     (``names`` are not used: ``train.txt`` lists the strips). Other formats:
     :class:`vo.data.TripletDataset` over :func:`open_training_sequences`. Extra keyword
     arguments go to the sequence openers (``K``, ``calib``, ``fps``, ``camera``, ``frame_step``).
+    ``id_alignment``: ``"iou"`` (greedy IoU per triplet, the default for sequences) or ``"ids"``
+    (trust stored ids; the default for strips, whose ids were aligned when written).
     """
     _check_format(fmt)
     if fmt == "struct2depth":
@@ -142,7 +145,8 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
             warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
                           "the strips)", stacklevel=2)
         return Struct2DepthStrips(data_root, size=size, augment=augment,
-                                  max_instances=max_instances, seed=seed)
+                                  max_instances=max_instances, seed=seed,
+                                  id_alignment=id_alignment or "ids")
     from vo.data.dataset import TripletDataset
 
     if fmt == "cityscapes":
@@ -150,4 +154,4 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
     seqs = open_training_sequences(fmt, data_root, names, allow_test_drives=allow_test_drives,
                                    **kwargs)
     return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
-                          seed=seed)
+                          seed=seed, id_alignment=id_alignment or "iou")

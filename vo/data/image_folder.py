@@ -145,6 +145,7 @@ class ImageListSequence:
         if poses is not None and len(poses) != len(self):
             raise SequenceError(f"{path}: {len(poses)} poses for {len(self)} frames")
         self.poses = poses
+        self.pose_file: Path | None = None  # ground truth from a KITTI pose file, if any
         self.mask_dir = Path(mask_dir) if mask_dir is not None else self.path / "instances"
         self.depth_dir = None
 

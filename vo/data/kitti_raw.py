@@ -12,7 +12,11 @@
 
 Both colour cameras of a drive are separate training sequences, named
 ``2011_09_26_drive_0001_sync_02`` and ``..._03`` as the original struct2depth preparation did.
-Raw drives carry no ground-truth camera poses here (``poses`` is None).
+Ground-truth poses, when ``oxts/data`` (one GPS/IMU record per frame) and
+``calib_imu_to_velo.txt`` are present: the KITTI devkit's ``convertOxtsToPose`` (Mercator
+projection with the first frame's latitude scale, ``R = Rz(yaw) Ry(pitch) Rx(roll)``), then
+moved into the rectified camera: ``T_w_c(k) = T_c_imu @ inv(T_imu0_w) T_w_imu(k) @ inv(T_c_imu)``,
+so frame 0 is the identity, as in KITTI odometry pose files. Otherwise ``poses`` is None.
 """
 
 from __future__ import annotations
@@ -159,6 +163,67 @@ def available_drives(root: str | os.PathLike) -> list[str]:
     return out
 
 
+EARTH_RADIUS_M = 6378137.0
+
+
+def read_oxts(drive_dir: Path, count: int) -> np.ndarray | None:
+    """(N, 6) lat, lon (deg), alt (m), roll, pitch, yaw (rad) of ``oxts/data``; None when the
+    drive has no oxts folder. SequenceError when it has one but not one record per frame."""
+    d = Path(drive_dir) / "oxts" / "data"
+    if not d.is_dir():
+        return None
+    files = sorted(d.glob("*.txt"))
+    if len(files) != count:
+        raise SequenceError(f"{d}: {len(files)} oxts records for {count} frames")
+    out = np.empty((count, 6))
+    for i, f in enumerate(files):
+        try:
+            values = [float(v) for v in f.read_text().split()]
+        except ValueError:
+            raise SequenceError(f"{f}: non-numeric oxts record") from None
+        if len(values) < 6:
+            raise SequenceError(f"{f}: oxts record needs lat lon alt roll pitch yaw, got "
+                                f"{len(values)} numbers")
+        out[i] = values[:6]
+    return out
+
+
+def oxts_to_poses(oxts: np.ndarray) -> np.ndarray:
+    """GPS/IMU records (N, 6) -> (N, 4, 4) ``T_imu0_imuk`` (KITTI devkit convertOxtsToPose)."""
+    oxts = np.asarray(oxts, dtype=np.float64)
+    scale = np.cos(np.deg2rad(oxts[0, 0]))
+    poses = np.tile(np.eye(4), (len(oxts), 1, 1))
+    for k, (lat, lon, alt, roll, pitch, yaw) in enumerate(oxts):
+        tx = scale * EARTH_RADIUS_M * np.deg2rad(lon)
+        ty = scale * EARTH_RADIUS_M * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0))
+        cr, sr, cp, sp, cy, sy = (np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch),
+                                  np.cos(yaw), np.sin(yaw))
+        Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        poses[k, :3, :3] = Rz @ Ry @ Rx
+        poses[k, :3, 3] = (tx, ty, alt)
+    return np.linalg.inv(poses[0]) @ poses
+
+
+def imu_to_rect_camera(date_dir: Path, camera: int) -> np.ndarray:
+    """``T_camC_imu`` (4x4): IMU -> rectified camera C (translation of ``P_rect_0C`` included)."""
+    date_dir = Path(date_dir)
+    path = date_dir / "calib_imu_to_velo.txt"
+    calib = parse_raw_calib(path)
+    T_velo_imu = np.eye(4)
+    T_velo_imu[:3, :3] = _need(calib, "R", 9, path).reshape(3, 3)
+    T_velo_imu[:3, 3] = _need(calib, "T", 3, path)
+    cam_path = date_dir / "calib_cam_to_cam.txt"
+    cam = read_cam_to_cam(date_dir)
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = _need(cam, "R_rect_00", 9, cam_path).reshape(3, 3)
+    P = _need(cam, f"P_rect_0{camera}", 12, cam_path).reshape(3, 4)
+    T_c_rect0 = np.eye(4)
+    T_c_rect0[:3, 3] = np.linalg.solve(P[:, :3], P[:, 3])
+    return T_c_rect0 @ R_rect @ velo_to_cam(date_dir) @ T_velo_imu
+
+
 class RawSequence(ImageListSequence):
     """One colour camera of one KITTI raw drive. ``K_native`` = ``P_rect_0C[:, :3]``."""
 
@@ -181,8 +246,14 @@ class RawSequence(ImageListSequence):
         else:
             warnings.warn(f"{ts} not found: assuming 10 Hz timestamps", stacklevel=2)
             times = np.arange(len(files), dtype=np.float64) / 10.0
+        poses = None
+        oxts = read_oxts(drive_dir, len(files))
+        if oxts is not None and (date_dir / "calib_imu_to_velo.txt").is_file():
+            T_c_imu = imu_to_rect_camera(date_dir, camera)
+            poses = T_c_imu @ oxts_to_poses(oxts) @ np.linalg.inv(T_c_imu)
         super().__init__(f"{drive_dir.name}_0{camera}", drive_dir, files, self.P[:, :3].copy(),
-                         times, camera=camera, mask_dir=drive_dir / f"instances_0{camera}")
+                         times, camera=camera, poses=poses,
+                         mask_dir=drive_dir / f"instances_0{camera}")
 
 
 def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
