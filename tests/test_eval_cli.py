@@ -193,3 +193,14 @@ def test_subprocess_traj_json(tmp_path):
                          capture_output=True, text=True, check=False, env=_env(tmp_path), cwd=REPO, timeout=60)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["frame_count"] == 40
+
+
+def test_snippets_from_run_use_sequence_times(tmp_path, capsys):
+    gt_dir = kitti_layout(tmp_path / "kitti")
+    gt_file = gt_dir / "poses" / "77.txt"
+    run = make_run(tmp_path / "run", gt_file, drive(40)[5:25], data_root=str(gt_dir), first_frame=5,
+                   frame_count=20)
+    assert main(["snippets", "--pred", str(run), "--length", "3", "--out", str(tmp_path / "s")]) == 0
+    starts, _, _ = read_snippet_dir(tmp_path / "s")
+    np.testing.assert_array_equal(starts, np.arange(5, 23))
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "s" / "000005.txt")[:, 0], [0.5, 0.6, 0.7], atol=1e-6)
