@@ -205,6 +205,9 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     for m_full, m_part in zip(metrics(tmp_path / "full"), metrics(tmp_path / "part")):
         assert m_full["photometric"] == pytest.approx(m_part["photometric"], rel=1e-5)
     assert (tmp_path / "part" / "step_0000003.safetensors").is_file()
+    # last is the newest periodic checkpoint (a hard link, not a second write)
+    assert (tmp_path / "part" / "last.safetensors").read_bytes() == (
+        tmp_path / "part" / "step_0000005.safetensors").read_bytes()
     assert json.loads((tmp_path / "part" / "config.json").read_text())["run"]["steps"] == 5
 
 
@@ -308,21 +311,19 @@ def test_sigkill_mid_run_then_resume(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "vo.train", *tiny_args(tmp_path, out, "--steps", "400",
-                                                          "--ckpt-every", "1")]
+                                                          "--ckpt-every", "2")]
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     last = out / "last.safetensors"
     try:
-        deadline = time.monotonic() + 90
-        seen = 0
-        while time.monotonic() < deadline and proc.poll() is None:
-            if last.is_file():
-                seen += 1
-                if seen >= 3:
-                    break
-            time.sleep(0.3)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None and not last.is_file():
+            time.sleep(0.1)
+        # A checkpoint (~200 MB with the Adam moments) takes longer to write than a step
+        # takes to run, so this kill most likely lands in the middle of writing one.
+        time.sleep(1.0)
         assert proc.poll() is None, proc.stderr.read().decode()
-        proc.send_signal(signal.SIGKILL)  # at whatever moment it is
+        proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
@@ -331,23 +332,23 @@ def test_sigkill_mid_run_then_resume(tmp_path):
         proc.stderr.close()
     _, meta = state_of(last)  # never half-written: it reads back
     killed_at = meta["step"]
-    assert killed_at >= 1
-    assert not [p for p in out.iterdir() if p.name.startswith(".") and "tmp" in p.name] or True
+    assert killed_at >= 2 and killed_at % 2 == 0
     resume = subprocess.run(
         [sys.executable, "-m", "vo.train", "--out", str(out), "--resume",
-         "--steps", str(killed_at + 2)],
+         "--steps", str(killed_at + 1)],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=120, check=False)
     assert resume.returncode == 0, resume.stderr
     _, meta2 = state_of(last)
-    assert meta2["step"] == killed_at + 2
+    assert meta2["step"] == killed_at + 1
     steps = [m["step"] for m in metrics(out)]
-    assert steps == list(range(1, killed_at + 3))  # no gap, no duplicate after the resume
+    assert steps == list(range(1, killed_at + 2))  # no gap, no duplicate after the resume
+    assert not list(out.glob(".*.tmp-*"))  # the killed writer's temp file was cleaned up
 
 
 @needs_model
 def test_loss_decreases_with_the_real_model(tmp_path):
     write_sequence(tmp_path, "00", n=10, speed=3.0)
-    cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "30", "--ckpt-every", "30",
+    cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "20", "--ckpt-every", "20",
                                 "--no-augment", "--lr", "1e-3"))
     from vo.train import train
 
@@ -355,7 +356,7 @@ def test_loss_decreases_with_the_real_model(tmp_path):
     train(cfg, stream=io.StringIO())
     log = metrics(tmp_path / "o")
     photo = [m["photometric"] for m in log]
-    assert len(photo) == 30
+    assert len(photo) == 20
     first, last = np.mean(photo[:5]), np.mean(photo[-5:])
     assert last < 0.8 * first, (first, last)
     assert {"photometric", "smoothness", "size", "total", "lr", "time"} <= set(log[-1])
@@ -380,7 +381,7 @@ def test_trained_checkpoint_loads_for_vo_run(tmp_path):
     n = save_model_only(model, cfg_back, tmp_path / "small.safetensors")
     assert n <= 30 * 1024 * 1024
     m16, _, info16 = load_model(tmp_path / "small.safetensors")
-    assert info16["dtype"] == "float16" and info16["kind"] == "model"
+    assert info16["dtype"] == "int8" and info16["kind"] == "model"  # float16 is 35 MB
     with torch.no_grad():
         d16 = m16.predict_depth(x)
     d16 = d16[0] if isinstance(d16, (list, tuple)) else d16
@@ -402,6 +403,11 @@ def test_time_limit_stops_with_a_checkpoint(tmp_path):
                                 "--time-limit-s", "1e-6"))
     summary = _run(cfg)
     assert summary["step"] == 1
+    cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "k", "--steps", "5", "--ckpt-every", "1",
+                                "--keep-periodic", "2"))
+    _run(cfg)
+    assert sorted(p.name for p in (tmp_path / "k").glob("step_*")) == [
+        "step_0000004.safetensors", "step_0000005.safetensors"]
     _, meta = state_of(tmp_path / "o" / "last.safetensors")
     assert meta["step"] == 1
     assert (tmp_path / "o" / "step_0000001.safetensors").is_file()

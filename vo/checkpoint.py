@@ -72,6 +72,28 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def publish_as(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Make ``dst`` an atomic copy of the finished file ``src`` (a hard link when possible).
+
+    A training checkpoint holds weights and two Adam moments (~210 MB for the
+    full model); linking avoids writing it twice for ``step_N`` and ``last``.
+    """
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:  # file systems without hard links
+        atomic_write_bytes(dst, src.read_bytes())
+        return
+    try:
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(dst.parent)
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
@@ -91,12 +113,52 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _flat(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    flat, seen = {}, set()
+    for k, v in tensors.items():
+        v = v.detach().to("cpu").contiguous()
+        ptr = (v.untyped_storage().data_ptr(), v.storage_offset()) if v.numel() else None
+        # Tied or viewed tensors must not share storage (safetensors refuses that).
+        if ptr is not None and ptr in seen:
+            v = v.clone()
+        elif ptr is not None:
+            seen.add(ptr)
+        flat[k] = v
+    return flat
+
+
 def _serialise(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
     from safetensors.torch import save
 
-    # Clone so that tied or viewed tensors never share storage (safetensors refuses that).
-    flat = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
-    return save(flat, metadata=metadata)
+    return save(_flat(tensors), metadata=metadata)
+
+
+def atomic_save_tensors(
+    path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str]
+) -> int:
+    """Write a safetensors file atomically, streaming it to disk (no copy in memory).
+
+    Returns the size in bytes.
+    """
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        save_file(_flat(tensors), str(tmp), metadata=metadata)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        size = tmp.stat().st_size
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return size
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -287,9 +349,7 @@ def save_training_checkpoint(
         "rng": json.dumps(rng_js),
         "info": json.dumps(full_info, sort_keys=True),
     }
-    data = _serialise(tensors, metadata)
-    atomic_write_bytes(path, data)
-    return len(data)
+    return atomic_save_tensors(path, tensors, metadata)
 
 
 def model_state_from(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -19,7 +19,8 @@ is written to ``DIR/config.json`` and into every checkpoint. ``DIR`` holds:
   ``lr``, ``grad_norm``, ``time`` (training seconds since the run began, summed
   over resumes), ``wall`` (unix time), ``it_per_s``, ``skipped`` (non-finite
   steps so far);
-- ``last.safetensors`` and ``step_NNNNNNN.safetensors``: checkpoints (see
+- ``last.safetensors`` and the newest ``run.keep_periodic`` ``step_NNNNNNN.safetensors``
+  (``last`` is a hard link to the newest): checkpoints (see
   :mod:`vo.checkpoint`), written atomically;
 - ``tb/`` with TensorBoard scalars when ``--tensorboard`` and tensorboard is installed.
 
@@ -110,6 +111,7 @@ def default_config() -> dict[str, Any]:
             "device": "auto",
             "tensorboard": False,
             "time_limit_s": None,
+            "keep_periodic": 5,
         },
     }
 
@@ -233,7 +235,7 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
         if flag in given:
             o["model"][field] = given[flag]
     for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard",
-                 "time_limit_s"):
+                 "time_limit_s", "keep_periodic"):
         if name in given:
             o["run"][name] = given[name]
     if "out" in given:
@@ -273,6 +275,8 @@ def validate_config(cfg: dict[str, Any]) -> None:
     if r["time_limit_s"] is not None and not (
             isinstance(r["time_limit_s"], (int, float)) and r["time_limit_s"] > 0):
         raise ConfigError(f"run.time_limit_s must be > 0 seconds or null, got {r['time_limit_s']!r}")
+    if not isinstance(r["keep_periodic"], int) or r["keep_periodic"] < 0:
+        raise ConfigError(f"run.keep_periodic must be an int >= 0, got {r['keep_periodic']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
     from vo.config import ModelConfig
@@ -526,6 +530,8 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
         )
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
+        for stale in out.glob(".*.tmp-*"):
+            stale.unlink(missing_ok=True)  # left by a process killed mid-write
         ckpt.atomic_write_text(out / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
     vdist.barrier(info)
 
@@ -595,9 +601,13 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
             "train_time_s": elapsed_before + (time.monotonic() - t_start),
             "skipped": skipped_total,
         }
-        ckpt.save_training_checkpoint(out / f"step_{step_done:07d}.safetensors", model,
-                                      optimizer, step_done, cfg, extra)
-        ckpt.save_training_checkpoint(last_path, model, optimizer, step_done, cfg, extra)
+        periodic = out / f"step_{step_done:07d}.safetensors"
+        ckpt.save_training_checkpoint(periodic, model, optimizer, step_done, cfg, extra)
+        ckpt.publish_as(periodic, last_path)
+        keep = int(r["keep_periodic"])
+        if keep:
+            for old in sorted(out.glob("step_*.safetensors"))[:-keep]:
+                old.unlink(missing_ok=True)
 
     try:
         for batch in loader:
@@ -725,6 +735,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, help="DataLoader worker processes (default 0)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto: GPU if present")
     g.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars")
+    g.add_argument("--keep-periodic", type=int,
+                   help="keep the newest N step_*.safetensors (default 5; 0 keeps all)")
     g.add_argument("--time-limit-s", type=float,
                    help="stop (with a checkpoint) after this many seconds of training")
     g.add_argument("--print-config", action="store_true",
