@@ -18,6 +18,7 @@ for the "static objects" baseline (M = identity), and, when
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -108,7 +109,7 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
     M = identity baseline on the same pairs), ``obj_unmatched`` (predicted
     pairs without ground truth), ``ego_scale``, ``per_class``, ``stats`` (mean,
     rmse, median of each error) and, with ``object_tracks.json``,
-    ``track_count``, ``track_err`` (m, RMSE of displacement from the track's
+    ``track_count`` (track pieces scored), ``track_err`` (m, RMSE of displacement from the track's
     first frame), ``track_final_err`` (m, mean at the last frame) and
     ``static_track_err``.
     """
@@ -190,18 +191,22 @@ def _track_errors(path: Path, run: dict, gt_obj: dict, scale: float) -> dict:
             raise EvalInputError(f"{path}: track without id/frames/positions ({exc})") from None
         if pos.shape != (len(frames), 3):
             raise EvalInputError(f"{path}: track {oid}: {len(frames)} frames but positions of shape {pos.shape}")
-        keep = [i for i, f in enumerate(frames) if (f, oid) in gt_obj]
-        if len(keep) < 2:
-            continue
-        used += 1
-        pred_w = (base_pred[:3, :3] @ pos[keep].T).T + base_pred[:3, 3]
-        gt_w = np.stack([(base_gt @ gt_obj[(frames[i], oid)][1])[:3, 3] for i in keep])
-        d_pred = scale * (pred_w - pred_w[0])
-        d_gt = gt_w - gt_w[0]
-        e = np.linalg.norm(d_pred - d_gt, axis=1)
-        sq.extend((e[1:] ** 2).tolist())
-        static_sq.extend((np.linalg.norm(d_gt[1:], axis=1) ** 2).tolist())
-        final.append(float(e[-1]))
+        # vo-run restarts a track at a fresh mask centroid after a gap ("breaks": indices
+        # where a new piece starts); each piece is scored from its own first frame.
+        cuts = [0] + sorted(int(b) for b in tr.get("breaks", []) if 0 < int(b) < len(frames)) + [len(frames)]
+        for lo, hi in itertools.pairwise(cuts):
+            keep = [i for i in range(lo, hi) if (frames[i], oid) in gt_obj]
+            if len(keep) < 2:
+                continue
+            used += 1
+            pred_w = (base_pred[:3, :3] @ pos[keep].T).T + base_pred[:3, 3]
+            gt_w = np.stack([(base_gt @ gt_obj[(frames[i], oid)][1])[:3, 3] for i in keep])
+            d_pred = scale * (pred_w - pred_w[0])
+            d_gt = gt_w - gt_w[0]
+            e = np.linalg.norm(d_pred - d_gt, axis=1)
+            sq.extend((e[1:] ** 2).tolist())
+            static_sq.extend((np.linalg.norm(d_gt[1:], axis=1) ** 2).tolist())
+            final.append(float(e[-1]))
     if not used:
         return {"track_count": 0, "track_err": None, "track_final_err": None, "static_track_err": None}
     return {"track_count": used, "track_err": float(np.sqrt(np.mean(sq))),

@@ -17,7 +17,7 @@ import numpy as np
 from eval.ate5 import ate_constant_snippet, mean_snippet
 from eval.errors import EvalInputError
 from eval.io import PathLike, read_poses_indexed, write_text_atomic
-from eval.summary import evaluate_prediction, jsonable, load_prediction
+from eval.summary import default_gt_dir, evaluate_prediction, jsonable, load_prediction
 
 TRAIN_SEQUENCES = tuple(f"{i:02d}" for i in range(9))
 FULL_KEYS = ("ate", "rpe_trans", "rpe_rot", "t_err", "r_err")
@@ -45,9 +45,14 @@ def build_table(preds: list[PathLike], align: str = "sim3", length: int = 5, dat
                 train_sequences: tuple[str, ...] = TRAIN_SEQUENCES, keep_arrays: bool = False) -> dict:
     """Evaluate runs (or pose files) and the optional baselines.
 
+    ``gt_dir`` (KITTI ground truth, also for the baselines) defaults to
+    :func:`eval.summary.default_gt_dir`.
+
     Returns ``{"align", "length", "sequences", "rows": [{"method", "sequence", ...metric keys}]}``;
     baseline rows have only the snippet ATE keys.
     """
+    if gt_dir is None:
+        gt_dir = default_gt_dir()
     rows, seen = [], set()
     gt_by_seq: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for p in preds:
@@ -63,8 +68,6 @@ def build_table(preds: list[PathLike], align: str = "sim3", length: int = 5, dat
         rows.append(res)
         gt_by_seq.setdefault(seq, (pred["gt_frames_all"], pred["gt_poses_all"]))
     if baselines:
-        if gt_dir is None:
-            raise EvalInputError("baselines need the KITTI ground-truth folder (--gt-dir)")
         train = []
         for s in train_sequences:
             f = Path(gt_dir) / "poses" / f"{s}.txt"

@@ -119,3 +119,19 @@ def test_bad_objects_files(tmp_path):
     (run / "objects.jsonl").write_text('{"frame": 0, "id": 3}\n')
     with pytest.raises(EvalInputError, match="objects.jsonl:1"):
         evaluate_objects(run, gt_objects)
+
+
+def test_track_breaks_score_each_piece_from_its_start(tmp_path):
+    run, gt_objects, _cams, _objs = write_scene(tmp_path)
+    tracks = json.loads((run / "object_tracks.json").read_text())
+    tr = tracks["tracks"][0]
+    # Second piece restarts 1 network unit off (a new mask centroid): harmless with breaks,
+    # an error of 1 / UNITS metres without.
+    tr["positions"] = [p if i < 6 else [p[0] + 1.0, p[1], p[2]] for i, p in enumerate(tr["positions"])]
+    tr["breaks"] = [6]
+    (run / "object_tracks.json").write_text(json.dumps(tracks))
+    res = evaluate_objects(run, gt_objects)
+    assert res["track_count"] == 2 and res["track_err"] < 1e-9
+    tr["breaks"] = []
+    (run / "object_tracks.json").write_text(json.dumps(tracks))
+    assert evaluate_objects(run, gt_objects)["track_final_err"] == pytest.approx(1 / UNITS, rel=1e-9)
