@@ -141,3 +141,22 @@ def test_second_sequence_appends_to_train_list(seq, tmp_path):
     assert len(lines) == 8 and len(set(lines)) == 8
     classes = json.loads((tmp_path / "s" / "04" / "0000000001_classes.json").read_text())
     assert classes == {"3": "car", "9": "person"}
+
+
+def test_round_trip_on_real_kitti_frames(kitti_mini, tmp_path):
+    """Real gray KITTI odometry frames (1226x370) -> 416x128 strips -> identical items."""
+    seq = open_sequence("06", kitti_mini, camera=0)
+    lines = write_strips(seq, tmp_path / "s", size=(416, 128), step=5)
+    assert len(lines) == len(range(0, 51, 5)) - 2
+    strip = cv2.imread(str(tmp_path / "s" / "06" / "0000000005.png"), cv2.IMREAD_UNCHANGED)
+    assert strip.shape == (128, 1248, 3)
+    K = parse_cam(tmp_path / "s" / "06" / "0000000005_cam.txt")
+    assert K[0, 0] == pytest.approx(707.0912 * 416 / 1226)
+    got = Struct2DepthStrips(tmp_path / "s")
+    item = got[3]
+    ref = TripletDataset([seq], size=(416, 128))
+    # strip 3 is frames 15, 20, 25; TripletDataset item 19 is frames 19, 20, 21: compare the
+    # middle frame and K, which are the same frame and camera.
+    assert torch.equal(item["images"][1], ref[19]["images"][1])
+    assert torch.allclose(item["K"], ref[19]["K"])
+    assert item["masks"].abs().sum() == 0 and (item["instance_classes"] == -1).all()
