@@ -276,3 +276,64 @@ def test_loss_weights_override(motion_model):
     assert model.config.smooth_weight == 0.04 and model.config.size_weight == 0.0005
     with pytest.raises(ValueError, match="unknown"), model.loss_weights(smoothness=0.1):
         pass
+
+
+class _Fixed(torch.nn.Module):
+    """Stands in for a network: returns fixed outputs (ground truth), whatever the input."""
+
+    def __init__(self, out, per_input=False):
+        super().__init__()
+        self.out = out
+        self.per_input = per_input
+        self.rotation = "euler"
+
+    def forward(self, x, masks=None):
+        if self.per_input:
+            return self.out.expand(x.shape[0], *self.out.shape[1:])
+        return self.out
+
+    def transforms(self, vectors):
+        return MotionNetTransforms(vectors)
+
+
+def MotionNetTransforms(vectors):  # noqa: N802 - mirrors MotionNet.transforms
+    B = vectors.shape[0]
+    return g.motion_vector_to_matrix(vectors.reshape(B * 2, 6)).view(B, 2, 4, 4)
+
+
+def test_end_to_end_conventions_with_ground_truth_networks():
+    """Ground-truth depth, ego-motion and object motion in place of the networks: the pipeline's
+    frame conventions must make the photometric loss small, and swapping them must not."""
+    cams = [torch.tensor([-0.3, 0.05, -0.1]), torch.zeros(3), torch.tensor([0.1, 0.0, 0.3])]
+    objs = [torch.tensor([-0.25, 0.2, 0.0]), torch.tensor([0.0, 0.2, 0.0]),
+            torch.tensor([0.25, 0.2, 0.0])]
+    frames = [_render(c.double(), o.double()) for c, o in zip(cams, objs)]
+    batch = {"images": torch.stack([f[0] for f in frames])[None].float(),
+             "K": frames[1][3][None].float(),
+             "masks": torch.stack([f[2] for f in frames])[None].long(),
+             "instance_classes": torch.tensor([[0, -1]])}
+    disp = 1.0 / frames[1][1][None].float()
+    # ego vectors: [T_k-1_k, T_k_k+1] translations (no rotation)
+    ego_vec = torch.zeros(1, 2, 6)
+    ego_vec[0, 0, :3] = cams[1] - cams[0]
+    ego_vec[0, 1, :3] = cams[2] - cams[1]
+    # object vectors read like ego ones: vector 0 -> O_k-1, vector 1 -> inv(O_k+1)
+    obj_vec = torch.zeros(1, 2, 6)
+    obj_vec[0, 0, :3] = objs[0] - objs[1]
+    obj_vec[0, 1, :3] = -(objs[2] - objs[1])
+
+    def loss_of(mode, ego, obj):
+        model = Struct2Depth(ModelConfig(mode=mode, scales=1))
+        model.depth_net = _Fixed([disp])
+        model.ego_net = _Fixed(ego)
+        model.object_net = _Fixed(obj, per_input=True)
+        return model(batch)[1]["l1"].item()
+
+    good_motion = loss_of("motion", ego_vec, obj_vec)
+    good_baseline = loss_of("baseline", ego_vec, obj_vec)
+    # (what remains is out-of-view and occluded pixels: the loss has no validity mask)
+    assert good_motion < 0.012
+    assert good_baseline > 1.4 * good_motion  # the box moves: only motion mode explains it
+    assert loss_of("motion", ego_vec.flip(1), obj_vec) > 3 * good_motion  # swapped pairs
+    assert loss_of("motion", -ego_vec, obj_vec) > 3 * good_motion  # inverted ego-motion
+    assert loss_of("motion", ego_vec, -obj_vec) > 1.5 * good_motion  # inverted object motion
