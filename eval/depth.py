@@ -168,7 +168,7 @@ def open_depth_set(path: PathLike) -> DepthSet:
             raise EvalInputError(f"{path}: expected a folder, a run directory, .npz or .npy")
         npz = np.load(path, allow_pickle=False)
         keys = list(npz.keys())
-        depth_keys = sorted(k for k in keys if re.fullmatch(r"depth_\d+", k))
+        depth_keys = sorted((k for k in keys if re.fullmatch(r"depth_\d+", k)), key=lambda k: int(k[6:]))
         if depth_keys:
             names = [str(n) for n in npz["names"]] if "names" in keys else [k[6:] for k in depth_keys]
             if len(names) != len(depth_keys):
