@@ -137,3 +137,18 @@ def test_folder_frame_of_another_size_fails_clearly(tmp_path):
     seq = open_image_folder(tmp_path / "a", K="30,30,9.5,4.5")
     with pytest.raises(SequenceError, match="frame_009.png: size 22x10"):
         seq.read_image(4)
+
+
+def test_trainer_config_builder_for_other_formats(tmp_path):
+    from vo.data.formats import dataset_from_config
+
+    write_cityscapes(tmp_path, frames=6)
+    cfg = {"data": {"format": "cityscapes", "data_root": str(tmp_path), "sequences": [],
+                    "size": [26, 8], "augment": False, "max_instances": 4,
+                    "id_alignment": "iou"},
+           "train": {"seed": 1}, "model": {"mode": "baseline"}}
+    ds = dataset_from_config(cfg)
+    assert len(ds) == 1 and ds[0]["instance_classes"].shape == (4,)
+    cfg["model"]["mode"] = "motion"
+    with pytest.raises(ValueError, match="vo-prep masks"):
+        dataset_from_config(cfg)

@@ -155,3 +155,34 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                                    **kwargs)
     return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
                           seed=seed, id_alignment=id_alignment or "iou")
+
+
+def dataset_from_config(cfg: dict) -> object:
+    """``vo.train`` dataset builder (``register_format(fmt, dataset_from_config)``).
+
+    Reads ``cfg["data"]``: ``format``, ``data_root``, ``sequences`` (empty = all; ignored for
+    struct2depth), ``size``, ``augment``, ``max_instances``, ``id_alignment``, optional
+    ``allow_test_drives``, ``K``, ``calib``, ``fps``; the seed from ``cfg["train"]["seed"]``.
+    In motion mode (``cfg["model"]["mode"] == "motion"``) a set without any instance masks is
+    an error (ValueError), as for the KITTI builder.
+    """
+    d = cfg["data"]
+    fmt = d["format"]
+    extra = {k: d[k] for k in ("K", "calib", "fps") if d.get(k) is not None and fmt == "folder"}
+    # Strips hold ids aligned when they were written (ours and the original's): trust them.
+    id_alignment = "ids" if fmt == "struct2depth" else d.get("id_alignment")
+    ds = build_training_dataset(
+        fmt, d.get("data_root"), list(d.get("sequences") or []) or None,
+        size=tuple(d.get("size", (416, 128))), augment=bool(d.get("augment", True)),
+        max_instances=int(d.get("max_instances", 8)),
+        seed=int(cfg.get("train", {}).get("seed", 8964)),
+        allow_test_drives=bool(d.get("allow_test_drives", False)),
+        id_alignment=id_alignment, **extra)
+    if cfg.get("model", {}).get("mode") == "motion":
+        seqs = getattr(ds, "sequences", None)
+        if seqs is not None and not any(s.has_masks for s in seqs):
+            raise ValueError(
+                f"mode 'motion' needs instance masks, but no sequence under {d.get('data_root')} "
+                f"has them; make them with `vo-prep masks` or `vo-prep import-masks`, or train "
+                f"with --mode baseline")
+    return ds
