@@ -293,10 +293,10 @@ class _Fixed(torch.nn.Module):
         return self.out
 
     def transforms(self, vectors):
-        return MotionNetTransforms(vectors)
+        return _motion_transforms(vectors)
 
 
-def MotionNetTransforms(vectors):  # noqa: N802 - mirrors MotionNet.transforms
+def _motion_transforms(vectors):
     B = vectors.shape[0]
     return g.motion_vector_to_matrix(vectors.reshape(B * 2, 6)).view(B, 2, 4, 4)
 
