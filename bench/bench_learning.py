@@ -1,0 +1,177 @@
+"""Learning check of issue 4: does a bounded CPU budget of vo-train teach depth?
+
+Renders synthetic street sequences with ``vo.synth.generate`` (training:
+``mixed`` scenario; held out, other seeds: a ``mixed`` and a ``lead``
+sequence, the latter with a car driving ahead at the camera's speed), trains
+baseline and motion mode for the same wall-clock budget from the same
+initial weights, and prints median-scaled depth Abs Rel (Eigen protocol of
+``eval.depth``: per-image median scaling, clamp to [1e-3, cap], no crop) on the
+held-out sequences, for the untrained and the trained networks:
+
+* ``all``: every pixel with ground truth (< cap);
+* ``moving``: pixels of objects whose world pose changes between frames
+  (from ``objects.txt``), scaled with the whole image's median ratio;
+* ``lead car``: the moving-object pixels of the ``lead`` sequence.
+
+Printed, not asserted. Example (about 25 minutes on 2 cores)::
+
+    PYTHONPATH=. python bench/bench_learning.py --minutes 10 --threads 2
+
+A short smoke run: ``--minutes 0.5 --frames 24 --size 128x48``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def moving_ids(seq, frame: int, tol_m: float = 0.01) -> set[int]:
+    """Ids of objects whose world pose moves by more than ``tol_m`` around ``frame``."""
+    objs = seq.objects() or []
+    by_id: dict[int, dict[int, np.ndarray]] = {}
+    for o in objs:
+        by_id.setdefault(o.id, {})[o.frame] = o.T_w_o
+    out = set()
+    for oid, poses in by_id.items():
+        here = poses.get(frame)
+        if here is None:
+            continue
+        for other in (frame - 1, frame + 1):
+            if other in poses and np.linalg.norm(poses[other][:3, 3] - here[:3, 3]) > tol_m:
+                out.add(oid)
+                break
+    return out
+
+
+@torch.no_grad()
+def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 1) -> dict:
+    """Mean per-image Abs Rel over all GT pixels and over moving-object pixels."""
+    from eval.depth import compute_errors, evaluate_image, resize_to
+    from vo.data import Resize
+
+    pre = Resize(size, seq.native_size)
+    model.eval()
+    all_rel, mov_rel, mov_px = [], [], 0
+    for i in range(0, len(seq), every):
+        gt = seq.read_depth(i)
+        img = torch.from_numpy(pre.image(seq.read_image(i))).permute(2, 0, 1)[None].float() / 255
+        depth = model.predict_depth(img)
+        depth = depth[0] if isinstance(depth, (list, tuple)) else depth
+        pred = depth[0, 0].cpu().numpy()
+        res = evaluate_image(gt, pred, cap=cap, crop=None)
+        if res is None:
+            continue
+        metrics, ratio = res
+        all_rel.append(metrics["abs_rel"])
+        ids = moving_ids(seq, i)
+        mask = seq.read_mask(i)
+        if ids and mask is not None:
+            sel = np.isin(mask, list(ids)) & (gt > 1e-3) & (gt < cap)
+            if sel.sum() >= 20:
+                p = np.clip(resize_to(pred, *gt.shape)[sel] * ratio, 1e-3, cap)
+                mov_rel.append(compute_errors(gt[sel].astype(np.float64), p)["abs_rel"])
+                mov_px += int(sel.sum())
+    return {
+        "abs_rel": float(np.mean(all_rel)) if all_rel else float("nan"),
+        "moving_abs_rel": float(np.mean(mov_rel)) if mov_rel else float("nan"),
+        "images": len(all_rel), "moving_images": len(mov_rel), "moving_pixels": mov_px,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--minutes", type=float, default=10.0, help="training budget per mode")
+    p.add_argument("--modes", default="baseline,motion")
+    p.add_argument("--size", default="208x64", help="render and network size WxH")
+    p.add_argument("--frames", type=int, default=120, help="frames per training sequence")
+    p.add_argument("--train-seqs", type=int, default=2)
+    p.add_argument("--test-frames", type=int, default=30)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--workdir", default=None, help="keep data and runs here (default: temp)")
+    p.add_argument("--json", default=None, help="also write the results to this file")
+    a = p.parse_args(argv)
+
+    from vo import train as T
+    from vo.checkpoint import load_model
+    from vo.config import ModelConfig
+    from vo.data import open_sequence, parse_size
+    from vo.model import Struct2Depth
+    from vo.synth import generate
+
+    torch.set_num_threads(a.threads)
+    size = parse_size(a.size)
+    work = Path(a.workdir) if a.workdir else Path(tempfile.mkdtemp(prefix="bench_learning_"))
+    root = work / "data"
+    t0 = time.monotonic()
+    train_names = [f"train{i}" for i in range(a.train_seqs)]
+    specs = [(n, a.frames, 100 + i, "mixed") for i, n in enumerate(train_names)]
+    specs += [("held_mixed", a.test_frames, 900, "mixed"), ("held_lead", a.test_frames, 901, "lead")]
+    for name, frames, seed, scenario in specs:
+        if not (root / "sequences" / name).is_dir():
+            generate(name, root, frames=frames, seed=seed, size=size, scenario=scenario)
+    print(f"data: {len(train_names)} x {a.frames} training frames, held out "
+          f"{a.test_frames} + {a.test_frames}, {size[0]}x{size[1]} "
+          f"({time.monotonic() - t0:.0f} s to render) in {root}", flush=True)
+    held = {"mixed": open_sequence("held_mixed", root), "lead": open_sequence("held_lead", root)}
+
+    results = {}
+    for mode in [m.strip() for m in a.modes.split(",") if m.strip()]:
+        T.seed_everything(8964)
+        untrained = Struct2Depth(ModelConfig(mode=mode))  # the initial weights vo-train starts from
+        before = {k: evaluate(untrained, s, size) for k, s in held.items()}
+        out = work / f"run_{mode}"
+        argv_train = ["--data-root", str(root), "--sequences", ",".join(train_names),
+                      "--mode", mode, "--size", a.size, "--batch", str(a.batch),
+                      "--lr", str(a.lr), "--steps", "100000000", "--ckpt-every", "100000000",
+                      "--log-every", "10", "--device", a.device, "--out", str(out),
+                      "--time-limit-s", str(a.minutes * 60)]
+        cfg, _ = T.resolve_config(T.build_parser().parse_args(argv_train))
+        resume = (out / "last.safetensors").is_file()
+        t1 = time.monotonic()
+        summary = T.train(cfg, resume=resume, stream=sys.stderr if sys.stderr.isatty() else io.StringIO())
+        train_s = time.monotonic() - t1
+        model, _, _ = load_model(out / "last.safetensors")  # evaluated on the CPU
+        after = {k: evaluate(model, s, size) for k, s in held.items()}
+        log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        results[mode] = {"steps": summary["step"], "train_s": train_s, "before": before,
+                         "after": after,
+                         "photometric_first": log[0].get("photometric") if log else None,
+                         "photometric_last": log[-1].get("photometric") if log else None}
+
+    print(f"\n{'mode':9} {'steps':>6} {'held-out':9} {'AbsRel untrained':>17} {'trained':>8} "
+          f"{'moving untrained':>17} {'trained':>8}")
+    for mode, r in results.items():
+        for seq_kind in ("mixed", "lead"):
+            b, f = r["before"][seq_kind], r["after"][seq_kind]
+            print(f"{mode:9} {r['steps']:6d} {seq_kind:9} {b['abs_rel']:17.3f} {f['abs_rel']:8.3f} "
+                  f"{b['moving_abs_rel']:17.3f} {f['moving_abs_rel']:8.3f}")
+    if "baseline" in results and "motion" in results:
+        mb, mm = results["baseline"]["after"], results["motion"]["after"]
+        print(f"\nmoving-object Abs Rel, baseline vs motion: mixed {mb['mixed']['moving_abs_rel']:.3f} "
+              f"vs {mm['mixed']['moving_abs_rel']:.3f}; lead car {mb['lead']['moving_abs_rel']:.3f} "
+              f"vs {mm['lead']['moving_abs_rel']:.3f}")
+    print(f"(budget {a.minutes:g} min per mode, batch {a.batch}, {a.threads} threads; "
+          f"total {time.monotonic() - t0:.0f} s; runs in {work})")
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
