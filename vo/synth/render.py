@@ -47,10 +47,16 @@ _HAZE = np.array([0.74, 0.79, 0.85], np.float32)
 SAMPLE_OFFSETS = np.array([[0.0, 0.0], [-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]], np.float32)
 
 
-def _hash(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Deterministic pseudo-random value in [0, 1) from integer-valued cells."""
-    h = np.sin(a * 12.9898 + b * 78.233 + c * 37.719).astype(np.float64) * 43758.5453
-    return (h - np.floor(h)).astype(np.float32)
+def _hash(a: np.ndarray, b: np.ndarray, c: np.ndarray | float) -> np.ndarray:
+    """Deterministic pseudo-random value in [0, 1) per integer cell (a, b, c), float32."""
+    with np.errstate(over="ignore"):
+        h = np.asarray(a, np.float32).astype(np.int64).astype(np.uint32) * np.uint32(73856093)
+        h ^= np.asarray(b, np.float32).astype(np.int64).astype(np.uint32) * np.uint32(19349663)
+        h ^= np.asarray(np.asarray(c, np.float32) * 1000.0).astype(np.int64).astype(np.uint32) * np.uint32(83492791)
+        h ^= h >> np.uint32(13)
+        h *= np.uint32(1274126177)
+        h ^= h >> np.uint32(16)
+    return (h & np.uint32(0xFFFFFF)).astype(np.float32) * np.float32(1.0 / 16777216.0)
 
 
 def _intersect_box(o, d, inv, lo, hi):
@@ -352,12 +358,17 @@ class Renderer:
         n_world = n_local.copy()
         if np.any(on_obj):
             n_world[on_obj] = np.einsum("nij,nj->ni", Ro, n_local[on_obj])
+        # size of a pixel on the surface, for texture filtering: range / fx / cos(incidence)
+        dh = d[hit]
+        rng_len = th * np.sqrt((dh * dh).sum(1))
+        cos_inc = np.abs((n_world * dh).sum(1)) / np.sqrt((dh * dh).sum(1))
+        fp = (rng_len / np.float32(self.K[0, 0]) / np.maximum(cos_inc, 0.08)).astype(np.float32)
         mat = self.material[ph]
         albedo = np.empty((len(hit), 3), np.float32)
         for m in np.unique(mat):
             sel = np.nonzero(mat == m)[0]
             fn = _MATERIALS[int(m)]
-            albedo[sel] = fn(self, p_local[sel], n_local[sel], ph[sel], ch[sel])
+            albedo[sel] = fn(self, p_local[sel], n_local[sel], ph[sel], ch[sel], fp[sel])
         lambert = np.maximum(n_world @ _SUN, 0.0)
         shade = 0.58 + 0.52 * lambert
         col = albedo * shade[:, None]
@@ -384,10 +395,10 @@ def _sky(d: np.ndarray) -> np.ndarray:
     return (col * (1 - 0.7 * cloud) + 0.93 * 0.7 * cloud).astype(np.float32)
 
 
-def _road(r: Renderer, p, n, pid, code):
+def _road(r: Renderer, p, n, pid, code, fp):
     x, z = p[:, 0], p[:, 2]
-    base = 0.31 + 0.035 * tx.fbm(x, z, 3.0, 3) + 0.03 * tx.fbm(x, z, 25.0, 2, tx.NOISE_B)
-    grain = 0.035 * tx.sample(tx.NOISE_B, x * 30.0, z * 30.0)
+    base = 0.31 + 0.035 * tx.fbm(x, z, 3.0, 3, footprint=fp) + 0.03 * tx.fbm(x, z, 25.0, 2, tx.NOISE_B)
+    grain = 0.03 * tx.sample(tx.NOISE_B, x * 24.0, z * 24.0) * tx.fade(fp, 4.0 / 24.0)
     base = base + grain
     lat_ns = x - np.round(x / BLOCK_PITCH) * BLOCK_PITCH
     lat_ew = z - np.round(z / BLOCK_PITCH) * BLOCK_PITCH
@@ -408,102 +419,116 @@ def _road(r: Renderer, p, n, pid, code):
         incoming |= (other > 0) & (lat < 0) & (lat > -3.5) if not east else (other > 0) & (lat > 0) & (lat < 3.5)
         stop = (np.abs(other) > 9.6) & (np.abs(other) < 10.0) & incoming
         paint |= seg & ((dash & (np.abs(other) > 10.0)) | (edge & (np.abs(other) > 9.4)) | zebra | stop)
-    wear = 0.78 + 0.08 * tx.fbm(x, z, 1.5, 2, tx.NOISE_B)
+    wear = 0.78 + 0.08 * tx.fbm(x, z, 1.5, 2, tx.NOISE_B, footprint=fp)
     gutter = np.minimum(ROAD_HALF - np.abs(lat_ns), ROAD_HALF - np.abs(lat_ew))
     base = base * (0.86 + 0.14 * tx.smoothstep(0.0, 0.5, np.where(on_ns & on_ew, 1.0, gutter)))
     g = np.where(paint, wear, base)
     return np.stack([g, g, g * 1.02], 1)
 
 
-def _sidewalk(r: Renderer, p, n, pid, code):
+def _sidewalk(r: Renderer, p, n, pid, code, fp):
     x, z = p[:, 0], p[:, 2]
     g = r.geom32[pid]
     top = code == 3
     tile = 0.5
     gu, gv = np.mod(x, tile), np.mod(z, tile)
-    grout = (np.minimum(gu, tile - gu) < 0.018) | (np.minimum(gv, tile - gv) < 0.018)
-    tile_var = 0.05 * (_hash(np.floor(x / tile), np.floor(z / tile), np.float32(3.0)) - 0.5)
-    base = 0.60 + 0.05 * tx.fbm(x, z, 1.2, 3) + tile_var
-    base = np.where(grout, base * 0.72, base)
+    grout = (np.minimum(gu, tile - gu) < 0.022) | (np.minimum(gv, tile - gv) < 0.022)
+    tile_var = 0.05 * tx.fade(fp, 2 * tile) * (_hash(np.floor(x / tile), np.floor(z / tile), np.float32(3.0)) - 0.5)
+    base = 0.60 + 0.05 * tx.fbm(x, z, 1.2, 3, footprint=fp) + tile_var
+    base = np.where(grout, base * (1.0 - 0.22 * tx.fade(fp, tile)), base)
     edge = np.minimum.reduce([x - g[:, 0], g[:, 3] - x, z - g[:, 2], g[:, 5] - z])
     curb_top = edge < 0.28
-    curb_col = 0.70 + 0.04 * tx.fbm(x + z, -p[:, 1], 0.8, 2)
+    curb_col = 0.70 + 0.04 * tx.fbm(x + z, -p[:, 1], 0.8, 2, footprint=fp)
     val = np.where(top & ~curb_top, base, curb_col)
-    val = np.where(top & curb_top, curb_col + 0.03 * tx.fbm(x, z, 0.6, 2), val)
+    val = np.where(top & curb_top, curb_col + 0.03 * tx.fbm(x, z, 0.6, 2, footprint=fp), val)
     return np.stack([val, val * 0.985, val * 0.96], 1)
 
 
-def _building(r: Renderer, p, n, pid, code):
+def _building(r: Renderer, p, n, pid, code, fp):
+    """Facades: plaster, brick or curtain-wall colour with a grid of windows, shops or a door."""
     g = r.geom32[pid]
     col = r.colour[pid]
     rnd = r.colour2[pid]
-    floor_h, spacing, style, shop = (r.param[pid, k] for k in range(4))
+    prm = r.param[pid]
+    floor_h, spacing, style, shop = prm[:, 0], prm[:, 1], prm[:, 2], prm[:, 3]
     axis = code // 2
     along_x = axis == 2  # a face normal to z runs along x
-    u = np.where(along_x, p[:, 0] - g[:, 0], p[:, 2] - g[:, 2])
+    ucoord = np.where(along_x, p[:, 0], p[:, 2])
+    u = ucoord - np.where(along_x, g[:, 0], g[:, 2])
     width = np.where(along_x, g[:, 3] - g[:, 0], g[:, 5] - g[:, 2])
     v = -p[:, 1]  # height above the road
     height = -g[:, 1]
-    ucoord = np.where(along_x, p[:, 0], p[:, 2])
-    plaster = 1.0 + 0.07 * tx.fbm(ucoord, v, 2.5, 3) + 0.04 * tx.fbm(ucoord, v, 0.4, 2, tx.NOISE_B)
-    brick = style == 1
-    # bricks: 25 x 7.5 cm courses, offset every other row; only a shade change
-    row = np.floor(v / 0.075)
-    bu = np.mod(ucoord / 0.25 + 0.5 * np.mod(row, 2), 1.0)
-    mortar = (bu < 0.08) | (np.mod(v / 0.075, 1.0) < 0.15)
-    plaster = np.where(brick, plaster * np.where(mortar, 0.85, 1.0 + 0.06 * (_hash(row, np.floor(ucoord / 0.25), rnd[:, 0]) - 0.5)), plaster)
-    albedo = col * plaster[:, None]
-
+    plaster = 1.0 + 0.07 * tx.fbm(ucoord, v, 2.5, 3, footprint=fp) + 0.04 * tx.fbm(ucoord, v, 0.4, 2, tx.NOISE_B, footprint=fp)
+    bi = np.nonzero(style == 1)[0]
+    if len(bi):
+        # bricks: 25 x 7.5 cm courses, offset every other row; only a shade change
+        vb, ub = v[bi], ucoord[bi]
+        row = np.floor(vb / 0.075)
+        bu = ub / 0.25 + 0.5 * (row - 2 * np.floor(row / 2))
+        bu -= np.floor(bu)
+        fr = vb / 0.075 - row
+        mortar = (bu < 0.08) | (fr < 0.15)
+        fb = fp[bi]
+        brick = 1.0 + 0.08 * tx.fade(fb, 0.5) * (_hash(row, np.floor(ub / 0.25), rnd[bi, 0]) - 0.5)
+        plaster[bi] *= np.where(mortar, 1.0 - 0.12 * tx.fade(fb, 0.15), brick)
     floor = np.floor(v / floor_h)
     fv = v / floor_h - floor
-    n_cols = np.maximum(1.0, np.floor((width - 1.0) / spacing))
-    margin = (width - n_cols * spacing) / 2
-    cu = (u - margin) / spacing
-    colidx = np.floor(cu)
-    fu = cu - colidx
-    inside = (colidx >= 0) & (colidx < n_cols) & (v < height - 0.9)
-    ww = np.where(style == 2, 0.86, np.where(style == 1, 0.42, 0.48))
-    wv0 = np.where(style == 2, 0.12, 0.30)
-    wv1 = np.where(style == 2, 0.92, 0.80)
-    win = inside & (floor >= 1) & (np.abs(fu - 0.5) < ww / 2) & (fv > wv0) & (fv < wv1)
-    frame = win & ((np.abs(fu - 0.5) > ww / 2 - 0.035) | (fv < wv0 + 0.03) | (fv > wv1 - 0.03))
-    shopwin = inside & (floor == 0) & (shop > 0.5) & (np.abs(fu - 0.5) < 0.44) & (fv > 0.12) & (fv < 0.78)
-    door = inside & (floor == 0) & (shop < 0.5) & (colidx == np.floor(n_cols / 2)) & (np.abs(fu - 0.5) < 0.2) & (fv < 0.72)
-    lit = _hash(colidx, floor, rnd[:, 1] * 97.0)
-    refl = tx.fbm(ucoord * 0.7, v, 6.0, 2, tx.NOISE_B)
-    glass = np.stack([0.13 + 0.05 * refl, 0.16 + 0.06 * refl, 0.21 + 0.07 * refl], 1)
-    curtain = np.array([0.62, 0.56, 0.46], np.float32) * (0.8 + 0.2 * lit[:, None])
-    wcol = np.where((lit > 0.8)[:, None], curtain, glass * (0.8 + 0.5 * lit[:, None]))
-    albedo = np.where(win[:, None], wcol, albedo)
-    albedo = np.where(frame[:, None], np.array([0.85, 0.84, 0.80], np.float32), albedo)
-    display = np.stack([0.25 + 0.2 * refl, 0.22 + 0.15 * rnd[:, 2] + 0.1 * refl, 0.2 + 0.1 * refl], 1)
-    albedo = np.where(shopwin[:, None], display, albedo)
-    albedo = np.where(door[:, None], np.array([0.30, 0.20, 0.13], np.float32) * (1 + 0.1 * refl[:, None]), albedo)
     # string course at every floor line and a darker plinth
-    ledge = (floor >= 1) & (fv < 0.05)
-    albedo = np.where(ledge[:, None], albedo * 0.82, albedo)
-    albedo = np.where((v < 0.45 + CURB_HEIGHT)[:, None] & ~shopwin[:, None], albedo * 0.7, albedo)
-    roof = axis == 1
-    albedo = np.where(roof[:, None], np.array([0.3, 0.28, 0.27], np.float32), albedo)
+    plaster = np.where((floor >= 1) & (fv < 0.05), plaster * 0.82, plaster)
+    albedo = col * plaster[:, None]
+
+    n_cols = np.maximum(1.0, np.floor((width - 1.0) / spacing))
+    cu = (u - (width - n_cols * spacing) / 2) / spacing
+    colidx = np.floor(cu)
+    fu = np.abs(cu - colidx - 0.5)
+    inside = (colidx >= 0) & (colidx < n_cols) & (v < height - 0.9) & (axis != 1)
+    office = style == 2
+    ww = np.where(office, 0.43, np.where(style == 1, 0.21, 0.24))
+    wv0 = np.where(office, 0.12, 0.30)
+    wv1 = np.where(office, 0.92, 0.80)
+    win = inside & (floor >= 1) & (fu < ww) & (fv > wv0) & (fv < wv1)
+    ground = inside & (floor == 0)
+    shopwin = ground & (shop > 0.5) & (fu < 0.44) & (fv > 0.12) & (fv < 0.78)
+    door = ground & (shop < 0.5) & (colidx == np.floor(n_cols / 2)) & (fu < 0.2) & (fv < 0.72)
+    plinth = (v < 0.45 + CURB_HEIGHT) & ~shopwin & ~door
+    albedo[plinth] *= 0.7
+    wi = np.nonzero(win | shopwin | door)[0]
+    if len(wi):
+        refl = tx.fbm(ucoord[wi] * 0.7, v[wi], 6.0, 2, tx.NOISE_B)
+        lit = _hash(colidx[wi], floor[wi], rnd[wi, 1])
+        glass = np.stack([0.13 + 0.05 * refl, 0.16 + 0.06 * refl, 0.21 + 0.07 * refl], 1) * (0.8 + 0.5 * lit[:, None])
+        curtain = np.array([0.62, 0.56, 0.46], np.float32) * (0.8 + 0.2 * lit[:, None])
+        wcol = np.where((lit > 0.8)[:, None], curtain, glass)
+        fw = fu[wi]
+        fvw = fv[wi]
+        frame = (fw > ww[wi] - 0.035) | (fvw < wv0[wi] + 0.03) | (fvw > wv1[wi] - 0.03)
+        fw_k = ((frame & win[wi]) * tx.fade(fp[wi], 0.25))[:, None]
+        wcol = wcol * (1.0 - fw_k) + np.array([0.85, 0.84, 0.80], np.float32) * fw_k
+        s_i = shopwin[wi]
+        wcol[s_i] = np.stack([0.25 + 0.2 * refl[s_i], 0.22 + 0.15 * rnd[wi[s_i], 2] + 0.1 * refl[s_i], 0.2 + 0.1 * refl[s_i]], 1)
+        d_i = door[wi]
+        wcol[d_i] = np.array([0.30, 0.20, 0.13], np.float32) * (1 + 0.1 * refl[d_i, None])
+        albedo[wi] = wcol
+    albedo[axis == 1] = (0.3, 0.28, 0.27)  # roofs
     return albedo
 
 
-def _pole(r: Renderer, p, n, pid, code):
-    base = 0.40 + 0.04 * tx.fbm(p[:, 0] + p[:, 2], p[:, 1], 0.5, 2)
+def _pole(r: Renderer, p, n, pid, code, fp):
+    base = 0.40 + 0.04 * tx.fbm(p[:, 0] + p[:, 2], p[:, 1], 0.5, 2, footprint=fp)
     return np.stack([base, base * 1.02, base * 1.05], 1)
 
 
-def _trunk(r: Renderer, p, n, pid, code):
+def _trunk(r: Renderer, p, n, pid, code, fp):
     g = r.geom32[pid]
     ang = np.arctan2(p[:, 2] - g[:, 2], p[:, 0] - g[:, 0]) * 0.14
-    bark = 1.0 + 0.25 * tx.fbm(ang * 3.0, p[:, 1], 0.35, 3)
+    bark = 1.0 + 0.25 * tx.fbm(ang * 3.0, p[:, 1], 0.35, 3, footprint=fp)
     return r.colour[pid] * bark[:, None]
 
 
-def _foliage(r: Renderer, p, n, pid, code):
+def _foliage(r: Renderer, p, n, pid, code, fp):
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     lam = 0.9
-    leaves = (tx.fbm(x, y, lam, 3) + tx.fbm(y + 11.0, z, lam, 3, tx.NOISE_B) + tx.fbm(z, x + 5.0, lam, 3)) / 1.7
+    leaves = (tx.fbm(x, y, lam, 3, footprint=fp) + tx.fbm(y + 11.0, z, lam, 3, tx.NOISE_B, footprint=fp) + tx.fbm(z, x + 5.0, lam, 3, footprint=fp)) / 1.7
     g = r.geom32[pid]
     below = np.clip((y - g[:, 1]) / g[:, 3], -1, 1)  # +1 at the bottom of the crown
     k = (0.85 + 0.35 * leaves) * (1.0 - 0.25 * np.maximum(below, 0))
@@ -512,7 +537,7 @@ def _foliage(r: Renderer, p, n, pid, code):
     return col
 
 
-def _body(r: Renderer, p, n, pid, code):
+def _body(r: Renderer, p, n, pid, code, fp):
     """Car (and truck cargo) body, in object coordinates: x right, y down, z forward."""
     g = r.geom32[pid]
     col = r.colour[pid].copy()
@@ -543,7 +568,7 @@ def _body(r: Renderer, p, n, pid, code):
     return albedo
 
 
-def _glass(r: Renderer, p, n, pid, code):
+def _glass(r: Renderer, p, n, pid, code, fp):
     """Car cabin: glass with body-coloured roof and pillars."""
     g = r.geom32[pid]
     col = r.colour[pid]
@@ -559,17 +584,17 @@ def _glass(r: Renderer, p, n, pid, code):
     return np.where((roof | pillar)[:, None], col * (1.0 + 0.03 * refl[:, None]), glass).astype(np.float32)
 
 
-def _wheel(r: Renderer, p, n, pid, code):
+def _wheel(r: Renderer, p, n, pid, code, fp):
     g = r.geom32[pid]
     rad = np.hypot(p[:, 1] - g[:, 1], p[:, 2] - g[:, 2]) / g[:, 3]
     rim = (code > 0) & (rad < 0.58)
     hub = (code > 0) & (rad < 0.15)
-    val = np.where(rim, 0.55, 0.07) + 0.02 * tx.fbm(p[:, 1], p[:, 2], 0.2, 1)
+    val = np.where(rim, 0.55, 0.07) + 0.02 * tx.fbm(p[:, 1], p[:, 2], 0.2, 1, footprint=fp)
     val = np.where(hub, 0.3, val)
     return np.repeat(val[:, None], 3, 1)
 
 
-def _bus(r: Renderer, p, n, pid, code):
+def _bus(r: Renderer, p, n, pid, code, fp):
     """Bus or truck cab: paint with a window band (and a windscreen)."""
     g = r.geom32[pid]
     col = r.colour[pid]
@@ -595,17 +620,17 @@ def _bus(r: Renderer, p, n, pid, code):
     return albedo
 
 
-def _cloth(r: Renderer, p, n, pid, code):
+def _cloth(r: Renderer, p, n, pid, code, fp):
     size_h = r.param[pid, 0]
     hg = size_h / 2 - p[:, 1]
-    weave = 1.0 + 0.08 * tx.fbm(p[:, 0] + p[:, 2], p[:, 1], 0.3, 2)
+    weave = 1.0 + 0.08 * tx.fbm(p[:, 0] + p[:, 2], p[:, 1], 0.3, 2, footprint=fp)
     col = np.where((hg < 0.88)[:, None], r.colour2[pid], r.colour[pid])
     shoe = hg < 0.08
     col = np.where(shoe[:, None], np.float32(0.08), col)
     return col * weave[:, None]
 
 
-def _skin(r: Renderer, p, n, pid, code):
+def _skin(r: Renderer, p, n, pid, code, fp):
     g = r.geom32[pid]
     hair = (p[:, 1] - g[:, 1]) < -0.02
     back = p[:, 2] - g[:, 2] < -0.02

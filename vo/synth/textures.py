@@ -52,17 +52,17 @@ def sample(tile: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     if n == 0:
         return np.zeros(0, np.float32)
     rows = -(-n // _REMAP_COLS)
-    pad = rows * _REMAP_COLS - n
-    # wrap before casting so that large world coordinates keep float32 precision
-    mu = np.mod(u, TILE).astype(np.float32)
-    mv = np.mod(v, TILE).astype(np.float32)
-    if pad:
-        mu = np.concatenate([mu, np.zeros(pad, np.float32)])
-        mv = np.concatenate([mv, np.zeros(pad, np.float32)])
+    maps = np.zeros((2, rows * _REMAP_COLS), np.float32)
+    # wrap into the tile before remap so that large world coordinates keep
+    # float32 precision (np.mod is several times slower than this)
+    for k, w in enumerate((u, v)):
+        w = np.asarray(w, np.float32)
+        np.multiply(np.floor(w * np.float32(1.0 / TILE)), np.float32(-TILE), out=maps[k, :n])
+        maps[k, :n] += w
     out = cv2.remap(
         tile,
-        mu.reshape(rows, _REMAP_COLS),
-        mv.reshape(rows, _REMAP_COLS),
+        maps[0].reshape(rows, _REMAP_COLS),
+        maps[1].reshape(rows, _REMAP_COLS),
         interpolation=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_WRAP,
     )
@@ -76,12 +76,16 @@ def fbm(
     octaves: int = 3,
     tile: np.ndarray = NOISE,
     gain: float = 0.55,
+    footprint: np.ndarray | None = None,
 ) -> np.ndarray:
     """Fractional Brownian motion on a surface, in metres.
 
     u, v: surface coordinates in metres, (N,). ``base_wavelength``: size in
     metres of the coarsest features; each further octave halves it (with an
     irrational factor and offset so that the tile period never lines up).
+    ``footprint``: optional size of a pixel on the surface (m), (N,); octaves
+    finer than the pixel fade out (see :func:`fade`), as a mipmap would, so
+    that distant surfaces do not alias.
     Returns float32 (N,), roughly zero mean, standard deviation ~1.
     """
     out = np.zeros(u.shape[0], np.float32)
@@ -92,7 +96,10 @@ def fbm(
         # feature size of the tile is ~4 texels
         scale = 4.0 / wavelength
         off = 37.3 * (octave + 1)
-        out += amp * sample(tile, u * scale + off, v * scale - 0.7 * off)
+        octave_value = sample(tile, u * scale + off, v * scale - 0.7 * off)
+        if footprint is not None:
+            octave_value *= fade(footprint, wavelength)
+        out += amp * octave_value
         total += amp * amp
         amp *= gain
         wavelength /= 2.1
@@ -108,3 +115,18 @@ def smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:
 def box_mask(x: np.ndarray, lo: float, hi: float, soft: float = 0.01) -> np.ndarray:
     """Soft indicator of lo < x < hi (soft edges of width ``soft`` metres)."""
     return smoothstep(lo - soft, lo + soft, x) * (1.0 - smoothstep(hi - soft, hi + soft, x))
+
+
+def fade(footprint: np.ndarray, wavelength: float | np.ndarray) -> np.ndarray:
+    """Weight of a texture feature of ``wavelength`` metres seen with a pixel ``footprint``.
+
+    1 while a pixel covers under a quarter of the wavelength, 0 from half a
+    wavelength (the Nyquist limit) on: the mipmapping idea, per feature.
+    """
+    return 1.0 - smoothstep_array(0.25 * wavelength, 0.5 * wavelength, footprint)
+
+
+def smoothstep_array(edge0, edge1, x: np.ndarray) -> np.ndarray:
+    """:func:`smoothstep` with array-valued edges."""
+    t = np.clip((x - edge0) / (edge1 - edge0), 0.0, 1.0)
+    return (t * t * (3.0 - 2.0 * t)).astype(np.float32)

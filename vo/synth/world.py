@@ -183,13 +183,21 @@ def _add_block(prims: Primitives, seed: int, i: int, j: int) -> None:
         param=(3.2, 3.0, 0, 0),
     )
     side_len = fx1 - fx0
-    # four sides: (axis along which the side runs, fixed coordinate, inward sign)
+    # rows along the south and north sides span the whole side; the west and
+    # east rows fit between their corner buildings, so that no two facades are
+    # coplanar and overlapping (they would z-fight from frame to frame)
+    corner = {}  # (row side, 0 = west end / 1 = east end) -> depth taken at that corner
     for side in range(4):
-        a = 0.0
-        while a < side_len - 3.0:
-            width = min(rng.uniform(8.0, 19.0), side_len - a)
-            if side_len - a - width < 5.0:
-                width = side_len - a
+        if side < 2:
+            a, end = 0.0, side_len
+        else:
+            k = side - 2
+            a = corner.get((0, k), 0.0) + 0.05
+            end = side_len - corner.get((1, k), 0.0) - 0.05
+        while a < end - 3.0:
+            width = min(rng.uniform(8.0, 19.0), end - a)
+            if end - a - width < 5.0:
+                width = end - a
             if rng.random() < 0.12:
                 a += rng.uniform(2.0, 5.0)  # an alley
                 continue
@@ -216,6 +224,10 @@ def _add_block(prims: Primitives, seed: int, i: int, j: int) -> None:
             else:  # east side, facade faces +x
                 box = [fx1 - d1, -height, fz0 + lo, fx1 - d0, 0.0, fz0 + hi]
             prims.add(BOX, box, MAT_BUILDING, colour=np.clip(colour, 0, 1), colour2=rng.uniform(0, 1, 3), param=param)
+            if side < 2 and lo == 0.0:
+                corner[(side, 0)] = d1
+            if side < 2 and hi >= side_len - 1e-9:
+                corner[(side, 1)] = d1
             a = hi
     # street furniture on the sidewalk: lamps on some sides, trees on others
     for side in range(4):
@@ -288,7 +300,7 @@ def _truck_parts(prims: Primitives, obj: int, size, colour) -> None:
 
 
 def _person_parts(prims: Primitives, obj: int, size, colour, colour2) -> None:
-    w, h, length = size
+    h = size[1]
     body_h = h - 0.3
     prims.add(CYL, [0.0, h / 2 - body_h / 2, 0.0, 0.2, body_h / 2, 1], MAT_CLOTH, colour=colour, colour2=colour2, obj=obj, param=(h, 0, 0, 0))
     prims.add(SPHERE, [0.0, -h / 2 + 0.14, 0.0, 0.13], MAT_SKIN, colour=(0.80, 0.62, 0.50), obj=obj)
@@ -376,9 +388,7 @@ def build_world(
                 continue
             if np.min(np.linalg.norm(moving_xz(sp[2]) - xz, axis=1)) < min_dist:
                 return False
-        if include_camera and np.min(np.linalg.norm(cam_xz - xz, axis=1)) < min_dist:
-            return False
-        return True
+        return not (include_camera and np.min(np.linalg.norm(cam_xz - xz, axis=1)) < min_dist)
 
     if scenario in ("lead", "mixed"):
         cls, size = "car", (1.8, 1.5, 4.4)
