@@ -160,3 +160,22 @@ def test_round_trip_on_real_kitti_frames(kitti_mini, tmp_path):
     assert torch.equal(item["images"][1], ref[19]["images"][1])
     assert torch.allclose(item["K"], ref[19]["K"])
     assert item["masks"].abs().sum() == 0 and (item["instance_classes"] == -1).all()
+
+
+def test_8bit_fseg_renumbers_large_ids_and_keeps_their_classes(tmp_path):
+    masks = {k: m.astype(np.uint16) for k, m in moving_box_masks(SIZE, 4).items()}
+    for m in masks.values():
+        m[m == 3] = 300
+        m[m == 9] = 7000
+    write_kitti_odometry(tmp_path / "k", "05", frames=4, size=SIZE, masks=masks,
+                         classes={300: "bus", 7000: "bicycle"})
+    seq = open_sequence("05", tmp_path / "k")
+    write_strips(seq, tmp_path / "s", size=SIZE, fseg_bits=8)
+    seg = cv2.imread(str(tmp_path / "s" / "05" / "0000000001-fseg.png"), cv2.IMREAD_UNCHANGED)
+    assert seg.dtype == np.uint8 and set(np.unique(seg)) == {0, 1, 2}
+    classes = json.loads((tmp_path / "s" / "05" / "0000000001_classes.json").read_text())
+    assert sorted(classes.values()) == ["bicycle", "bus"]
+    ref = TripletDataset([seq], size=SIZE)
+    got = Struct2DepthStrips(tmp_path / "s")
+    for i in range(len(ref)):
+        _same_items(ref[i], got[i])
