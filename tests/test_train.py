@@ -186,29 +186,34 @@ def _run(cfg, resume=False, factory=standin_factory):
 
 @needs_model
 def test_resume_reproduces_uninterrupted_run(tmp_path):
-    write_sequence(tmp_path, "00", n=9)
-    full, _ = resolved(tiny_args(tmp_path, tmp_path / "full", "--steps", "5", "--ckpt-every", "5"))
-    _run(full)
-    part, _ = resolved(tiny_args(tmp_path, tmp_path / "part", "--steps", "3", "--ckpt-every", "3"))
-    _run(part)
-    resumed, saved = resolved(tiny_args(tmp_path, tmp_path / "part", "--steps", "5", "--resume"))
-    assert saved is not None
-    _run(resumed, resume=True)
+    # The real model in motion mode, with augmentation and a worker process: 2 + 2 steps
+    # must give what 4 uninterrupted steps give.
+    from vo.train import build_model
+
+    write_sequence(tmp_path, "00", n=9, masks=True)
+    extra = ("--mode", "motion", "--workers", "1")
+    full, _ = resolved(tiny_args(tmp_path, tmp_path / "full", "--steps", "4", *extra))
+    _run(full, factory=build_model)
+    part, _ = resolved(tiny_args(tmp_path, tmp_path / "part", "--steps", "2", *extra))
+    _run(part, factory=build_model)
+    resumed, saved = resolved(["--out", str(tmp_path / "part"), "--resume", "--steps", "4"])
+    assert saved is not None and resumed["model"]["mode"] == "motion"
+    _run(resumed, resume=True, factory=build_model)
     a, meta_a = state_of(tmp_path / "full" / "last.safetensors")
     b, meta_b = state_of(tmp_path / "part" / "last.safetensors")
-    assert meta_a["step"] == meta_b["step"] == 5
+    assert meta_a["step"] == meta_b["step"] == 4
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=k)
-    steps_full = [m["step"] for m in metrics(tmp_path / "full")]
-    steps_part = [m["step"] for m in metrics(tmp_path / "part")]
-    assert steps_full == steps_part == [1, 2, 3, 4, 5]
-    for m_full, m_part in zip(metrics(tmp_path / "full"), metrics(tmp_path / "part")):
-        assert m_full["photometric"] == pytest.approx(m_part["photometric"], rel=1e-5)
-    assert (tmp_path / "part" / "step_0000003.safetensors").is_file()
+    assert any(not torch.equal(a[k], v) for k, v in state_of(
+        tmp_path / "part" / "step_0000002.safetensors")[0].items())  # it did train
+    log_full, log_part = metrics(tmp_path / "full"), metrics(tmp_path / "part")
+    assert [m["step"] for m in log_full] == [m["step"] for m in log_part] == [1, 2, 3, 4]
+    for m_full, m_part in zip(log_full, log_part):
+        assert m_full["total"] == pytest.approx(m_part["total"], rel=1e-5)
     # last is the newest periodic checkpoint (a hard link, not a second write)
     assert (tmp_path / "part" / "last.safetensors").read_bytes() == (
-        tmp_path / "part" / "step_0000005.safetensors").read_bytes()
-    assert json.loads((tmp_path / "part" / "config.json").read_text())["run"]["steps"] == 5
+        tmp_path / "part" / "step_0000004.safetensors").read_bytes()
+    assert json.loads((tmp_path / "part" / "config.json").read_text())["run"]["steps"] == 4
 
 
 @needs_model
