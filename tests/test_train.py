@@ -306,6 +306,20 @@ def test_progress_bar_quiet_off_tty():
     assert silent.getvalue() == ""
     assert format_duration(3725) == "1:02:05" and format_duration(65) == "1:05"
 
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty = Tty()
+    bar = Progress(3, stream=tty)
+    bar.update(1, {"total": 1.0})
+    bar.write("warning: something")
+    bar.update(3, {"total": 0.5})
+    bar.close()
+    text = tty.getvalue()
+    assert text.count("\r") >= 3 and "warning: something\n" in text
+    assert text.rstrip().endswith("ETA 0:00") and "step 3/3" in text
+
 
 # ------------------------------------------- real model, end to end
 
