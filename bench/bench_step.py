@@ -4,7 +4,7 @@
         [--steps 5] [--warmup 1] [--device cpu|cuda] [--modes baseline,motion]
 
 Inputs are synthetic (random frames, rectangular instances moving a few pixels per frame), which
-is all a timing needs. Prints one line per mode and the motion/baseline ratio (target <= 1.5).
+is all a timing needs. Steps of the modes alternate (median reported). Prints one line per mode and the motion/baseline ratio (target <= 1.5).
 Timings, not assertions: the machine may be shared, so read them as indicative.
 """
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import time
 
 import torch
@@ -40,7 +41,8 @@ def make_batch(batch: int, width: int, height: int, instances: int, device: str,
     return {k: v.to(device) for k, v in out.items()}
 
 
-def time_mode(mode: str, batch: dict, steps: int, warmup: int, device: str) -> float:
+def make_stepper(mode: str, batch: dict, device: str):
+    """A closure taking one full training step of a fresh model in ``mode``."""
     from vo.config import ModelConfig
     from vo.model import Struct2Depth
 
@@ -54,16 +56,26 @@ def time_mode(mode: str, batch: dict, steps: int, warmup: int, device: str) -> f
         loss.backward()
         opt.step()
 
-    for _ in range(warmup):
-        step()
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / steps
+    return step
+
+
+def time_modes(modes: list[str], batch: dict, steps: int, warmup: int,
+               device: str) -> dict[str, float]:
+    """Median seconds per step of each mode. Steps of the modes alternate, so that load from
+    other processes on a shared machine hits all modes alike."""
+    steppers = {m: make_stepper(m, batch, device) for m in modes}
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    for i in range(warmup + steps):
+        for m in modes:
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            steppers[m]()
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            if i >= warmup:
+                times[m].append(time.perf_counter() - t0)
+    return {m: statistics.median(t) for m, t in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,10 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device: {args.device} ({device_name}); size {width}x{height}, batch {args.batch}, "
           f"{args.instances} instances/sample, {args.steps} timed steps after {args.warmup} "
           f"warm-up")
-    results = {}
-    for mode in args.modes.split(","):
-        results[mode] = time_mode(mode, batch, args.steps, args.warmup, args.device)
-        print(f"{mode:9s} {results[mode]:.3f} s/step")
+    results = time_modes(args.modes.split(","), batch, args.steps, args.warmup, args.device)
+    for mode, sec in results.items():
+        print(f"{mode:9s} {sec:.3f} s/step (median)")
     if "baseline" in results and "motion" in results:
         print(f"motion / baseline = {results['motion'] / results['baseline']:.2f} "
               f"(target <= 1.5)")
