@@ -14,7 +14,8 @@ metadata key              contents
 ``config``                JSON: the full resolved configuration; the model's
                           part is ``config["model"]`` (``ModelConfig.to_dict()``)
 ``step``                  completed optimiser steps (decimal string)
-``dtype``                 dtype the float weights were stored in
+``dtype``                 how float weights are stored: ``float32`` (training),
+                          ``float16`` or ``int8`` (weights-only files)
 ``optimizer``             JSON: ``param_groups`` and non-tensor per-parameter
                           state (training checkpoints only)
 ``rng``                   JSON: python ``random`` and numpy generator states
@@ -22,8 +23,10 @@ metadata key              contents
 ========================  ==================================================
 
 Tensor names: ``model/<state-dict key>`` (weights and buffers),
-``optim/<param index>/<state key>`` (Adam moments and step counters) and
-``rng/torch_cpu``, ``rng/cuda/<device>`` (uint8 generator states).
+``optim/<param index>/<state key>`` (Adam moments and step counters),
+``rng/torch_cpu``, ``rng/cuda/<device>`` (uint8 generator states) and, in
+``int8`` files, ``qscale/<state-dict key>`` (float32 per-output-channel scales:
+weight = int8 value * scale).
 
 Writes go to a temporary file in the same directory, are ``fsync``-ed and
 renamed over the target, then the directory is ``fsync``-ed: a reader sees
