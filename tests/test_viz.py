@@ -342,3 +342,33 @@ def test_fallback_alignment_agrees_with_eval(method):
     assert mine.s == pytest.approx(s, rel=1e-9)
     np.testing.assert_allclose(mine.R, R, atol=1e-9)
     np.testing.assert_allclose(mine.t, t, atol=1e-9)
+
+
+def test_serve_binds_localhost_only(recording, monkeypatch):
+    from viz import recording as rec_mod
+
+    calls = []
+
+    class FakePopen:
+        def __init__(self, cmd, **kw):
+            calls.append(cmd)
+
+        def wait(self, timeout=None):
+            return 0
+
+    monkeypatch.setattr(rec_mod.subprocess, "Popen", FakePopen)
+    rec_mod.serve_web(recording[0], web_port=19090, grpc_port=19876)
+    cmd = calls[0]
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1" and "0.0.0.0" not in cmd
+    assert "--serve-web" in cmd and cmd[-1] == str(recording[0])
+
+
+def test_render_picture_from_recording(recording, tmp_path):
+    import cv2
+
+    from viz.render import render_recording
+
+    png = render_recording(recording[0], tmp_path / "pic.png")
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 600
+    assert img.std() > 10  # something was drawn

@@ -75,7 +75,7 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
         pts, rgb = pts[keep], rgb[keep]
 
     fig = plt.figure(figsize=(13, 6.2), dpi=110)
-    ax = fig.add_axes([0.04, 0.07, 0.5, 0.86])
+    ax = fig.add_axes([0.06, 0.08, 0.48, 0.85])
     ax.scatter(pts[:, 0], pts[:, 2], c=rgb, s=0.4, linewidths=0, rasterized=True)
     for ent, colour, lab in (("world/trajectory/gt", "tab:green", "ground truth"),
                              ("world/trajectory/pred", "tab:orange", "prediction (aligned)")):
@@ -107,6 +107,13 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
     if cam:
         c = np.asarray(cam[0][1]).reshape(-1)
         ax.plot(c[0], c[2], "k^", ms=9, label=f"camera, frame {frame}")
+    traj = _get(rows, "world/trajectory/pred", "LineStrips3D:strips")
+    if traj:  # frame the path, not the far outliers of the cloud
+        xyz = np.asarray(traj[0][1][0])
+        lo, hi = xyz.min(0), xyz.max(0)
+        pad = max(15.0, 0.08 * float(np.ptp(xyz[:, [0, 2]])))
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[2] - pad, hi[2] + pad)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (right) [m with GT]")
     ax.set_ylabel("z (forward)")
@@ -119,16 +126,29 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
         buf = np.frombuffer(bytes(enc[0][1][0]), np.uint8)
         panels.append(("input image", cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR),
                                                    cv2.COLOR_BGR2RGB), None))
-    for ent, title, cmap in (("world/camera/depth", "predicted depth", "turbo"),
-                             ("world/camera/segmentation", "instance masks", "tab20")):
-        arch = "DepthImage" if "depth" in ent else "SegmentationImage"
+    for ent, arch, title in (("world/camera/depth", "DepthImage", "predicted depth"),
+                             ("world/camera/segmentation", "SegmentationImage", "instance masks")):
         b = _get(rows, ent, f"{arch}:buffer", frame)
         fm = _get(rows, ent, f"{arch}:format", frame)
-        if b and fm:
-            f0 = fm[0][1][0]
-            dtype = {"depth": np.float16}.get("depth" if "depth" in ent else "", np.uint16)
-            img = np.frombuffer(bytes(b[0][1][0]), dtype).reshape(f0["height"], f0["width"])
-            panels.append((title, img.astype(float), cmap))
+        if not (b and fm):
+            continue
+        f0 = fm[0][1][0]
+        dtype = np.float16 if arch == "DepthImage" else np.uint16
+        img = np.frombuffer(bytes(b[0][1][0]), dtype).reshape(f0["height"], f0["width"])
+        if arch == "DepthImage":
+            panels.append((title, img.astype(float), "turbo"))
+            continue
+        ctx = _get(rows, ent, "AnnotationContext:context")
+        colour = {c["class_id"]: c["class_description"]["info"]["color"]
+                  for c in (ctx[0][1][0] if ctx else [])}
+        base = panels[0][1].astype(float) / 255 if panels and panels[0][2] is None \
+            else np.zeros(img.shape + (3,))
+        over = base.copy()
+        for i in np.unique(img[img > 0]):
+            c = colour.get(int(i), 0xFF0000FF)
+            over[img == i] = 0.45 * base[img == i] + 0.55 * np.array(
+                [(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255]) / 255
+        panels.append((title + " over the image", over, None))
     err = _get(rows, "errors/translation", "Scalars:scalars", "all")
     n = len(panels) + (1 if err else 0)
     for i, (title, img, cmap) in enumerate(panels):
@@ -140,7 +160,7 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
         a = fig.add_axes([0.62, 0.07, 0.35, 0.86 / n - 0.08])
         e = sorted((f, v[0]) for f, v in err)
         a.plot([f for f, _ in e], [v for _, v in e], color="tab:blue")
-        a.set_title("trajectory error after alignment", fontsize=9)
+        a.set_title("trajectory error after alignment (m with GT)", fontsize=9)
         a.set_xlabel("frame", fontsize=8)
         a.tick_params(labelsize=7)
     out_png = Path(out_png)
