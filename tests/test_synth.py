@@ -233,8 +233,10 @@ def test_ground_truth_warp_is_photometrically_consistent(root):
             moved = np.linalg.norm(objects[(k + 1, i)][1][:3, 3] - objects[(k, i)][1][:3, 3])
             if moved < 0.3:
                 continue  # parked, or a pedestrian barely moving
-            # the static warp is wrong on a moving object: large error (where it stays in view)
-            wrong = err[m & (inst_k > 0)].mean()
+            if (m & visible_obj).sum() < 50:
+                continue  # leaving the view or hidden in frame k+1
+            # the static warp is wrong on a moving object: large error
+            wrong = err[m].mean()
             right = err_obj[m & visible_obj].mean()
             assert right < 5.0, (k, i, right)  # sharp lamps and trim on a small car
             assert wrong > 3.0 * right, (k, i, wrong, right)

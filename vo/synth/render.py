@@ -311,18 +311,18 @@ class Renderer:
 
     # -- shading -----------------------------------------------------------
     def _normals(self, pids, codes, p_local):
+        """Surface normals in each primitive's frame, (N, 3) float32."""
         n = np.zeros_like(p_local)
         kind = self.kind[pids]
-        g = self.geom32[pids]
-        box = kind == BOX
-        axis = (codes // 2).astype(np.int64)
-        sign = np.where(codes % 2 == 1, -1.0, 1.0).astype(np.float32)
-        bi = np.nonzero(box)[0]
-        n[bi, axis[bi]] = sign[bi]
+        axis = (codes >> 1).astype(np.int64)
+        sign = np.float32(1.0) - np.float32(2.0) * (codes & 1).astype(np.float32)
+        rows = np.arange(len(pids))
+        n[rows, axis] = sign  # boxes; overwritten below for the others
         ci = np.nonzero(kind == CYL)[0]
         if len(ci):
-            cax = g[ci, 5].astype(np.int64)
-            radial = p_local[ci] - g[ci, :3]
+            g = self.geom32[pids[ci]]
+            cax = g[:, 5].astype(np.int64)
+            radial = p_local[ci] - g[:, :3]
             radial[np.arange(len(ci)), cax] = 0.0
             radial /= np.linalg.norm(radial, axis=1, keepdims=True) + 1e-9
             cap = codes[ci] > 0
@@ -331,7 +331,8 @@ class Renderer:
             n[ci] = radial
         si = np.nonzero(kind == SPHERE)[0]
         if len(si):
-            n[si] = (p_local[si] - g[si, :3]) / g[si, 3:4]
+            g = self.geom32[pids[si]]
+            n[si] = (p_local[si] - g[:, :3]) / g[:, 3:4]
         return n
 
     def _shade(self, o, d, t, pids, codes, obj_pose) -> np.ndarray:
@@ -360,20 +361,26 @@ class Renderer:
             n_world[on_obj] = np.einsum("nij,nj->ni", Ro, n_local[on_obj])
         # size of a pixel on the surface, for texture filtering: range / fx / cos(incidence)
         dh = d[hit]
-        rng_len = th * np.sqrt((dh * dh).sum(1))
-        cos_inc = np.abs((n_world * dh).sum(1)) / np.sqrt((dh * dh).sum(1))
-        fp = (rng_len / np.float32(self.K[0, 0]) / np.maximum(cos_inc, 0.08)).astype(np.float32)
+        dlen = np.sqrt(np.einsum("ij,ij->i", dh, dh))
+        cos_inc = np.abs(np.einsum("ij,ij->i", n_world, dh)) / dlen
+        fp = th * dlen
+        fp *= np.float32(1.0 / self.K[0, 0])
+        fp /= np.maximum(cos_inc, np.float32(0.08))
         mat = self.material[ph]
         albedo = np.empty((len(hit), 3), np.float32)
         for m in np.unique(mat):
             sel = np.nonzero(mat == m)[0]
             fn = _MATERIALS[int(m)]
             albedo[sel] = fn(self, p_local[sel], n_local[sel], ph[sel], ch[sel], fp[sel])
-        lambert = np.maximum(n_world @ _SUN, 0.0)
-        shade = 0.58 + 0.52 * lambert
-        col = albedo * shade[:, None]
-        haze = (1.0 - np.exp(-th / 700.0)).astype(np.float32)[:, None]
-        out[hit] = col * (1.0 - haze) + _HAZE * haze
+        shade = n_world @ _SUN
+        np.maximum(shade, 0.0, out=shade)
+        shade *= np.float32(0.52)
+        shade += np.float32(0.58)
+        albedo *= shade[:, None]
+        haze = np.exp(th * np.float32(-1.0 / 700.0))
+        haze = np.float32(1.0) - haze
+        albedo += (_HAZE - albedo) * haze[:, None]
+        out[hit] = albedo
         return out
 
 
@@ -543,7 +550,7 @@ def _body(r: Renderer, p, n, pid, code, fp):
     col = r.colour[pid].copy()
     w = r.param[pid, 0]
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    paint = 1.0 + 0.03 * tx.fbm(x + z, y, 0.8, 2)
+    paint = 1.0 + 0.03 * tx.fbm(x + z, y, 0.8, 2, footprint=fp)
     albedo = col * paint[:, None]
     h_rel = (y - g[:, 1]) / np.maximum(g[:, 4] - g[:, 1], 1e-3)  # 0 at the top of the body, 1 at its bottom
     axis = code // 2
@@ -556,7 +563,7 @@ def _body(r: Renderer, p, n, pid, code, fp):
     tail = rear & (ax > w / 2 - 0.45) & (ax < w / 2 - 0.08) & (h_rel > 0.1) & (h_rel < 0.35)
     plate = (front | rear) & (ax < 0.26) & (h_rel > 0.45) & (h_rel < 0.62)
     trim = side & (h_rel > 0.72)
-    seam = side & ((np.abs(z - 0.15) < 0.015) | (np.abs(z + 0.95) < 0.015)) & (h_rel > 0.05)
+    seam = side & ((np.abs(z - 0.15) < 0.02) | (np.abs(z + 0.95) < 0.02)) & (h_rel > 0.05)
     bumper = (front | rear) & (h_rel > 0.65)
     albedo = np.where(grille[:, None], np.float32(0.08), albedo)
     albedo = np.where(bumper[:, None], albedo * 0.35 + 0.05, albedo)
@@ -564,7 +571,7 @@ def _body(r: Renderer, p, n, pid, code, fp):
     albedo = np.where(tail[:, None], np.array([0.75, 0.06, 0.05], np.float32), albedo)
     albedo = np.where(plate[:, None], np.array([0.92, 0.92, 0.90], np.float32), albedo)
     albedo = np.where(trim[:, None], np.float32(0.1), albedo)
-    albedo = np.where(seam[:, None], albedo * 0.5, albedo)
+    albedo = np.where(seam[:, None], albedo * (1.0 - 0.5 * tx.fade(fp, 0.12))[:, None], albedo)
     return albedo
 
 
@@ -574,7 +581,7 @@ def _glass(r: Renderer, p, n, pid, code, fp):
     col = r.colour[pid]
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     h_rel = (y - g[:, 1]) / np.maximum(g[:, 4] - g[:, 1], 1e-3)
-    refl = tx.fbm(x + 0.3 * z, y * 2.0, 1.2, 2, tx.NOISE_B)
+    refl = tx.fbm(x + 0.3 * z, y * 2.0, 1.2, 2, tx.NOISE_B, footprint=fp)
     glass = np.stack([0.09 + 0.03 * refl, 0.11 + 0.03 * refl, 0.14 + 0.04 * refl], 1) + (0.22 * (1 - h_rel))[:, None] * 0.4
     axis = code // 2
     pillar = ((axis == 0) & ((z - g[:, 2] < 0.12) | (g[:, 5] - z < 0.12) | (np.abs(z - (g[:, 2] + g[:, 5]) / 2) < 0.05)))

@@ -121,12 +121,8 @@ def fade(footprint: np.ndarray, wavelength: float | np.ndarray) -> np.ndarray:
     """Weight of a texture feature of ``wavelength`` metres seen with a pixel ``footprint``.
 
     1 while a pixel covers under a quarter of the wavelength, 0 from half a
-    wavelength (the Nyquist limit) on: the mipmapping idea, per feature.
+    wavelength (the Nyquist limit) on, linear in between: the mipmapping
+    idea, per feature.
     """
-    return 1.0 - smoothstep_array(0.25 * wavelength, 0.5 * wavelength, footprint)
-
-
-def smoothstep_array(edge0, edge1, x: np.ndarray) -> np.ndarray:
-    """:func:`smoothstep` with array-valued edges."""
-    t = np.clip((x - edge0) / (edge1 - edge0), 0.0, 1.0)
-    return (t * t * (3.0 - 2.0 * t)).astype(np.float32)
+    w = np.float32(2.0) - footprint * (np.float32(4.0) / np.asarray(wavelength, np.float32))
+    return np.clip(w, 0.0, 1.0, out=w)

@@ -83,16 +83,11 @@ class Path:
         x = np.interp(s, self.s, self.x)
         z = np.interp(s, self.s, self.z)
         psi = np.interp(s, self.s, self.psi)
-        for end, sign in ((self.s[-1], 1.0), (self.s[0], -1.0)):
-            beyond = (s - end) * sign > 0
+        for idx, beyond in ((-1, s > self.s[-1]), (0, s < self.s[0])):
             if np.any(beyond):
-                idx = -1 if sign > 0 else 0
-                extra = s[beyond] - end
                 h = heading(self.psi[idx])
-                x = np.where(beyond, self.x[idx] + h[0] * (s - end), x)
-                z = np.where(beyond, self.z[idx] + h[1] * (s - end), z)
-                psi = np.where(beyond, self.psi[idx], psi)
-                del extra
+                x = np.where(beyond, self.x[idx] + h[0] * (s - self.s[idx]), x)
+                z = np.where(beyond, self.z[idx] + h[1] * (s - self.s[idx]), z)
         return x, z, psi
 
 

@@ -435,7 +435,9 @@ def build_world(
             lane_pt = street_pt + right_of(psi) * LANE
             along = v * (t - t[f_meet]) + rng.uniform(-3.0, 3.0)
             xz = lane_pt + along[:, None] * heading(psi)
-            if not clear_of_others(xz, 7.0):
+            # lanes are 3.5 m apart: passing the camera or the lead car is fine,
+            # coming within 3 m of one (a left turn across its lane) is not
+            if not clear_of_others(xz, 3.0):
                 continue
             specs.append((cls, size, _pose(xz[:, 0], -size[1] / 2, xz[:, 1], psi), "oncoming", v, _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))], None))
         # pedestrians pacing along sidewalks near the route
