@@ -234,6 +234,15 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         if next_pair != n - 1:
             raise RuntimeError(f"internal error: wrote {next_pair} motions for {n} frames")
         elapsed = time.perf_counter() - t0
+        gt_poses_path = None
+        if getattr(seq, "pose_file", None):
+            gt_poses_path = str(Path(seq.pose_file).resolve())
+        elif getattr(seq, "poses", None) is not None:
+            # e.g. KITTI raw poses from GPS/IMU: keep a copy so the run stays self-contained
+            from vo.data.kitti import write_kitti_poses
+
+            write_kitti_poses(writer.tmp / "gt_poses.txt", seq.poses)
+            gt_poses_path = str(writer.out / "gt_poses.txt")
         manifest = {
             "sequence": seq.name,
             "data_root": str(Path(data_root).resolve()) if data_root else str(seq.path.parent.parent),
@@ -249,7 +258,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             "checkpoint": checkpoint_info or {},
             "config": {**(config or {}), "pair_motion": pair_motion,
                        "refine": refiner.cfg.to_dict() if refine else None},
-            "gt_poses": str(seq.pose_file.resolve()) if seq.pose_file else None,
+            "gt_poses": gt_poses_path,
             "has_objects": bool(use_masks),
             "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
             "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
@@ -375,6 +384,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
     p.add_argument("--batch", type=int, default=1, help="triplets per forward pass")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--format", default="kitti",
+                   choices=("kitti", "kitti-raw", "cityscapes", "folder"),
+                   help="data layout of --data-root (see docs/datasets.md)")
+    p.add_argument("--K", help="fx,fy,cx,cy for --format folder")
+    p.add_argument("--fps", type=float, help="frame rate for --format folder (default 10)")
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
@@ -415,9 +429,16 @@ def _main(args) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the 10 Hz notice is repeated in the manifest
-            seq = open_sequence(args.sequence, data_root, camera=args.camera)
+            if args.format == "kitti":
+                seq = open_sequence(args.sequence, data_root, camera=args.camera)
+            else:
+                from vo.data.formats import open_sequences
+
+                K = [float(v) for v in args.K.split(",")] if args.K else None
+                seq = open_sequences(args.format, data_root, [args.sequence], K=K, fps=args.fps,
+                                     size=parse_size(args.size) if args.size else None)[0]
     except SequenceError as exc:
-        if not (data_root / "sequences" / args.sequence).is_dir():
+        if args.format == "kitti" and not (data_root / "sequences" / args.sequence).is_dir():
             avail = available_sequences(data_root)
             raise RunError(f"unknown sequence {args.sequence!r} under {data_root} "
                            f"(available: {', '.join(avail) or 'none'}; "

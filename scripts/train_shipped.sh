@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Reproduce the shipped checkpoint: generate the synthetic training sequences, train with
+# configs/shipped.json for a wall-clock budget, export the weights-only file vo-run uses.
+#   bash scripts/train_shipped.sh [DATA_ROOT] [OUT_DIR] [SECONDS]
+# Re-running resumes the training in OUT_DIR (same step numbering) for another SECONDS.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=${1:-/tmp/struct2depth-synth}
+OUT=${2:-runs/train-shipped}
+SECONDS_BUDGET=${3:-3600}
+TRAIN="train1,train2,train3,train4,train5,train6"
+i=0
+for spec in train1:1:mixed train2:2:traffic train3:3:lead train4:4:static \
+            train5:5:mixed train6:6:traffic test1:101:mixed test2:102:lead; do
+  IFS=: read -r name seed scenario <<<"$spec"
+  if [ ! -f "$ROOT/poses/$name.txt" ]; then
+    vo-synth "$name" --data-root "$ROOT" --frames 150 --seed "$seed" --scenario "$scenario" --size 416x128
+  fi
+done
+RESUME=""
+[ -f "$OUT/last.safetensors" ] && RESUME="--resume"
+vo-train --config configs/shipped.json --data-root "$ROOT" --sequences "$TRAIN" --out "$OUT" \
+  --time-limit-s "$SECONDS_BUDGET" $RESUME
+python3 -m vo.export "$OUT/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
