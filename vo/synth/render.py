@@ -6,6 +6,9 @@ instance id, which are therefore exact for the surface seen at the centre
 (never a blend of two surfaces). Ray directions have a camera-frame z
 component of 1, so the ray parameter of a hit *is* the camera depth z.
 
+Colour is shaded adaptively (see :meth:`Renderer._adaptive_colour`): the
+two diagonal sub-samples everywhere, all four at geometric and texture edges.
+
 Primitives are culled per frame by projecting their bounding boxes: only the
 rays in a primitive's screen rectangle are tested, primitives are visited
 front to back, and a primitive whose nearest possible depth lies behind
@@ -259,7 +262,7 @@ class Renderer:
         obj_pose = np.stack([ob.poses[frame] for ob in self.world.objects]) if self.world.objects else np.zeros((0, 4, 4))
         if len(self.part_obj):
             pose = obj_pose[self.part_obj]
-            cw = np.einsum("nij,nkj->nki", pose[:, :3, :3], self.part_corners) + pose[:, None, :3, 3]
+            cw = np.matmul(self.part_corners, pose[:, :3, :3].transpose(0, 2, 1)) + pose[:, None, :3, 3]
             orect, ozmin, ovis = self._rects((cw - T_m_c[:3, 3]) @ Rm)
             for n in np.nonzero(ovis)[0]:
                 jobs.append((ozmin[n], "o", 1 + self.n_static + n, orect[n]))
@@ -287,10 +290,38 @@ class Renderer:
 
         depth = np.where(pid[0] >= 0, tbuf[0], 0.0).astype(np.float32)
         inst = np.where(pid[0] >= 0, self.inst_of_prim[np.maximum(pid[0], 0)], 0).astype(np.uint16)
-        colour = self._shade(o, d[1:].reshape(-1, 3), tbuf[1:].reshape(-1), pid[1:].reshape(-1), code[1:].reshape(-1), obj_pose)
-        rgb = colour.reshape(S - 1, H, W, 3).mean(0)
+        rgb = self._adaptive_colour(o, d[1:], tbuf[1:], pid[1:], code[1:], obj_pose)
         rgb = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
         return rgb, depth, inst
+
+    def _adaptive_colour(self, o, d, t, pids, codes, obj_pose) -> np.ndarray:
+        """Anti-aliased colour (H, W, 3) from the four sub-pixel rays, shaded adaptively.
+
+        Adaptive supersampling: the diagonal pair of sub-samples is shaded
+        everywhere; the other two only where the pixel straddles a geometric
+        edge (its sub-samples hit different primitives or faces) or where the
+        diagonal pair's colours differ (a texture edge such as a lane
+        marking). The result is the mean of the samples shaded, so smooth
+        areas cost half.
+        """
+        n_s, h, w = pids.shape
+        geo_edge = ~((pids == pids[0]).all(0) & (codes == codes[0]).all(0))
+        need = np.zeros((n_s, h, w), bool)
+        need[0] = need[3] = True
+        need[1] = need[2] = geo_edge
+        colour = np.zeros((n_s * h * w, 3), np.float32)
+        flat_d, flat_t, flat_p, flat_c = d.reshape(-1, 3), t.reshape(-1), pids.reshape(-1), codes.reshape(-1)
+        idx = np.nonzero(need.reshape(-1))[0]
+        colour[idx] = self._shade(o, flat_d[idx], flat_t[idx], flat_p[idx], flat_c[idx], obj_pose)
+        colour = colour.reshape(n_s, h, w, 3)
+        texture_edge = (np.abs(colour[0] - colour[3]).max(-1) > 0.03) & ~geo_edge
+        if texture_edge.any():
+            more = np.zeros((n_s, h, w), bool)
+            more[1] = more[2] = texture_edge
+            idx = np.nonzero(more.reshape(-1))[0]
+            colour.reshape(-1, 3)[idx] = self._shade(o, flat_d[idx], flat_t[idx], flat_p[idx], flat_c[idx], obj_pose)
+            need |= more
+        return colour.sum(0) / need.sum(0)[..., None].astype(np.float32)
 
     def _cast(self, p, o, d, inv, views) -> None:
         tb, pidv, codev = views
@@ -341,37 +372,46 @@ class Renderer:
         sky = pids < 0
         if np.any(sky):
             out[sky] = _sky(d[sky])
-        hit = np.nonzero(~sky)[0]
+        # hits sorted by material, so each material works on one contiguous slice
+        mat_all = np.where(sky, MAT_SKY, self.material[np.maximum(pids, 0)])
+        order = np.argsort(mat_all, kind="stable")
+        counts = np.bincount(mat_all, minlength=len(_MATERIALS) + 1)
+        hit = order[counts[MAT_SKY]:]
         if len(hit) == 0:
             return out
         ph = pids[hit]
         th = t[hit]
-        p_world = o + th[:, None] * d[hit]
+        dh = d[hit]
+        p_world = o + th[:, None] * dh
         obj = self.obj[ph]
-        p_local = p_world.copy()
-        on_obj = obj >= 0
-        if np.any(on_obj):
+        p_local = p_world
+        on_obj = np.nonzero(obj >= 0)[0]
+        if len(on_obj):
+            p_local = p_world.copy()
             Ro = obj_pose[obj[on_obj], :3, :3].astype(np.float32)
             po = obj_pose[obj[on_obj], :3, 3].astype(np.float32)
-            p_local[on_obj] = np.einsum("nji,nj->ni", Ro, p_world[on_obj] - po)
+            p_local[on_obj] = np.matmul((p_world[on_obj] - po)[:, None, :], Ro)[:, 0]
         ch = codes[hit]
         n_local = self._normals(ph, ch, p_local)
-        n_world = n_local.copy()
-        if np.any(on_obj):
-            n_world[on_obj] = np.einsum("nij,nj->ni", Ro, n_local[on_obj])
+        n_world = n_local
+        if len(on_obj):
+            n_world = n_local.copy()
+            n_world[on_obj] = np.matmul(Ro, n_local[on_obj][:, :, None])[:, :, 0]
         # size of a pixel on the surface, for texture filtering: range / fx / cos(incidence)
-        dh = d[hit]
         dlen = np.sqrt(np.einsum("ij,ij->i", dh, dh))
         cos_inc = np.abs(np.einsum("ij,ij->i", n_world, dh)) / dlen
         fp = th * dlen
         fp *= np.float32(1.0 / self.K[0, 0])
         fp /= np.maximum(cos_inc, np.float32(0.08))
-        mat = self.material[ph]
         albedo = np.empty((len(hit), 3), np.float32)
-        for m in np.unique(mat):
-            sel = np.nonzero(mat == m)[0]
-            fn = _MATERIALS[int(m)]
-            albedo[sel] = fn(self, p_local[sel], n_local[sel], ph[sel], ch[sel], fp[sel])
+        start = 0
+        for m in range(1, len(counts)):
+            c = int(counts[m])
+            if c == 0:
+                continue
+            sl = slice(start, start + c)
+            albedo[sl] = _MATERIALS[m](self, p_local[sl], n_local[sl], ph[sl], ch[sl], fp[sl])
+            start += c
         shade = n_world @ _SUN
         np.maximum(shade, 0.0, out=shade)
         shade *= np.float32(0.52)
