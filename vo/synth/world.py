@@ -53,6 +53,8 @@ MAT_CLOTH = 10
 MAT_SKIN = 11
 MAT_BUS = 12
 
+PARK_REACH = 40.0  #: parked cars line streets within this distance of the route (m)
+
 CLASSES = ("car", "truck", "bus", "person", "bicycle", "motorcycle")
 
 _FACADE_COLOURS = np.array(
@@ -323,6 +325,14 @@ def _pose(x, y, z, psi) -> np.ndarray:
     return T
 
 
+def _snap_to_street(xz: np.ndarray, psi: float) -> np.ndarray:
+    """The point on the centre line of the street running along ``psi`` nearest to ``xz``."""
+    out = np.array(xz, np.float64)
+    k = 0 if abs(np.sin(psi)) < 0.5 else 1  # a street along z has its centre line at x = i*P
+    out[k] = np.round(out[k] / BLOCK_PITCH) * BLOCK_PITCH
+    return out
+
+
 def _street_edges_near(points: np.ndarray, radius: float) -> tuple[set, set]:
     """Grid blocks (i, j) and street edges within ``radius`` of route points (x, z)."""
     blocks, edges = set(), set()
@@ -431,7 +441,7 @@ def build_world(
             cls, size = _vehicle(rng)
             v = rng.uniform(7.0, 12.0)
             # the street centre line through the camera's position, then its left lane
-            street_pt = cam_xz[f_meet] - right_of(psi_c) * LANE
+            street_pt = _snap_to_street(cam_xz[f_meet], psi_c)
             lane_pt = street_pt + right_of(psi) * LANE
             along = v * (t - t[f_meet]) + rng.uniform(-3.0, 3.0)
             xz = lane_pt + along[:, None] * heading(psi)
@@ -448,7 +458,7 @@ def build_world(
             psi_c = np.round(psi_c / (np.pi / 2)) * (np.pi / 2)
             ahead = drive.s[f0] + rng.uniform(8.0, 40.0)
             ax, az, _ = route.path.at(ahead)
-            street_pt = np.array([ax, az]) - right_of(psi_c) * LANE
+            street_pt = _snap_to_street(np.array([ax, az]), psi_c)
             side = rng.choice([-1.0, 1.0])
             lat = side * (ROAD_HALF + rng.uniform(1.6, 2.9))
             base = street_pt + right_of(psi_c) * lat
@@ -469,7 +479,17 @@ def build_world(
             )
 
     # parked cars along both curbs of nearby streets, clear of intersections
+    # only on streets the route passes or touches: parked cars further away
+    # would hide behind buildings, yet cost a line per frame in objects.txt
+    near_edges = []
     for edge in sorted(edges):
+        start, direction, length, _ = _edge_geometry(edge)
+        rel = route_pts - start
+        along = np.clip(rel @ direction, 0.0, length)
+        dist = np.linalg.norm(rel - along[:, None] * direction, axis=1)
+        if dist.min() < PARK_REACH:
+            near_edges.append(edge)
+    for edge in near_edges:
         erng = _block_rng(seed, edge[1], edge[2], 9 + (edge[0] == "ew"))
         start, direction, length, psi_edge = _edge_geometry(edge)
         for side in (-1.0, 1.0):

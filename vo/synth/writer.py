@@ -113,6 +113,11 @@ def _row12(T: np.ndarray) -> str:
     return " ".join(f"{v:.9e}" for v in T[:3, :4].reshape(-1))
 
 
+def _row12_short(T: np.ndarray) -> str:
+    # 7 significant digits: 0.1 mm at 1 km, and half the size of %.9e
+    return " ".join(f"{v:.7g}" for v in T[:3, :4].reshape(-1))
+
+
 def _write_png(path: Path, array: np.ndarray) -> None:
     if not cv2.imwrite(str(path), array):
         raise OSError(f"could not write {path}")
@@ -188,7 +193,7 @@ def generate(
         lines = []
         for f in range(frames):
             for ob in world.objects:
-                lines.append(f"{f} {ob.id} {ob.cls} {_row12(T_w_m @ ob.poses[f])}\n")
+                lines.append(f"{f} {ob.id} {ob.cls} {_row12_short(T_w_m @ ob.poses[f])}\n")
         (tmp / "objects.txt").write_text("".join(lines))
         for f in range(frames):
             rgb, depth, inst = renderer.render(f)
