@@ -313,6 +313,18 @@ class Struct2Depth(nn.Module):
         scales. ``total = l1_weight * l1 + ssim_weight * ssim + smooth_weight * smoothness_raw +
         size_weight * size_raw``.
 
+        Motion mode (the paper's M), with the choices made where the paper and code leave room:
+        the ego net sees the frames masked by :meth:`static_mask`; sources k-1 and k+1 are
+        ego-warped into k together with their instance masks (thresholded at
+        ``mask_threshold``); the object net runs once per instance present in the middle frame
+        (class id >= 0), on the finest scale's ego-warped frames times that instance's warped
+        masks, inputs detached (the original ran it at every scale but used the finest
+        result); background pixels are those with id 0 in the middle frame and no instance in
+        the *ego-warped* source (the original compared the unwarped source mask); object pixels
+        are composed by :func:`reconstruct_middle`. The size constraint uses the middle frame's
+        depth and masks (the only depth the losses use here), at every scale, averaged over
+        instances and summed over scales like the photometric terms.
+
         Returns ``(total, terms)`` with weighted terms ``photometric`` (L1 + SSIM parts),
         ``smoothness``, ``size`` (0 in baseline mode), ``total``, and the unweighted ``l1``,
         ``ssim``, ``smoothness_raw``, ``size_raw`` (all 0-dim tensors; only ``total`` carries
