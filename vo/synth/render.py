@@ -184,7 +184,6 @@ class Renderer:
         self.obj = np.concatenate([[-1], cat["obj"]]).astype(np.int32)
         lo, hi = _prim_bounds(st["kind"], st["geom"])
         self.static_corners = _aabb_corners(lo, hi)
-        self.static_zmin_world = lo  # unused placeholder for symmetry
         plo, phi = _prim_bounds(pa["kind"], pa["geom"])
         self.part_corners = _aabb_corners(plo, phi)  # in object frames
         self.part_obj = pa["obj"]
