@@ -101,6 +101,9 @@ def test_default_output_and_verify(recording, run_dir):
     out, _, _ = recording
     assert out == run_dir / "recording.rrd" and out.stat().st_size > 0
     assert not list(run_dir.glob(".recording.rrd.tmp-*"))
+    reader = RrdReader(out)
+    assert [r.application_id for r in reader.recordings()] == ["vo-viz"]
+    assert len(reader.blueprints()) == 1  # the default layout travels with the file
     rerun_cli = shutil.which("rerun")
     if rerun_cli is None:
         pytest.skip("the `rerun` CLI from rerun-sdk is not on PATH")
@@ -372,3 +375,35 @@ def test_render_picture_from_recording(recording, tmp_path):
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 600
     assert img.std() > 10  # something was drawn
+
+
+def test_map_accumulator_voxel_means_are_exact():
+    from viz.pointcloud import MapAccumulator
+
+    rng = np.random.default_rng(3)
+    clouds = []
+    for _ in range(7):
+        pcd = o3d.geometry.PointCloud()
+        pcd.points = o3d.utility.Vector3dVector(rng.uniform(-2, 2, (200, 3)))
+        pcd.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, (200, 3)))
+        clouds.append(pcd)
+    pts = np.concatenate([np.asarray(c.points) for c in clouds])
+    cols = np.concatenate([np.asarray(c.colors) for c in clouds])
+    keys = [tuple(k) for k in np.floor(pts / 0.5).astype(int)]
+    expect = {}
+    for k, p, c in zip(keys, pts, cols):
+        e = expect.setdefault(k, [np.zeros(3), np.zeros(3), 0])
+        e[0] += p
+        e[1] += c
+        e[2] += 1
+    for flush in (1, 2, 3, 100):  # merge order must not change the voxel means
+        acc = MapAccumulator(0.5, flush_every=flush)
+        for c in clouds:
+            acc.add(c)
+        out = acc.result()
+        got_p, got_c = np.asarray(out.points), np.asarray(out.colors)
+        assert len(got_p) == len(expect)
+        for p, c in zip(got_p, got_c):
+            e = expect[tuple(np.floor(p / 0.5).astype(int))]
+            np.testing.assert_allclose(p, e[0] / e[2], atol=1e-9)
+            np.testing.assert_allclose(c, e[1] / e[2], atol=1e-9)

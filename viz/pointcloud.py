@@ -87,33 +87,88 @@ def backproject(depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, rgb: np.nda
     return pcd
 
 
-class MapAccumulator:
-    """Fuses per-frame clouds into one down-sampled map without holding every point.
+_KEY_BITS = 21  # per axis: +-2^20 voxels (+-262 km at 0.25 m)
+_KEY_OFF = 1 << (_KEY_BITS - 1)
 
-    Re-down-samples every ``flush_every`` added clouds so memory stays bounded
-    by the map's surface, not the run's length.
+
+class _Block:
+    """Voxels in sorted key order with their sums, so blocks merge exactly by count."""
+
+    def __init__(self, keys, xyz, rgb, count):
+        self.keys, self.xyz, self.rgb, self.count = keys, xyz, rgb, count
+
+    @staticmethod
+    def reduce(keys, xyz, rgb, count) -> _Block:
+        uk, inv = np.unique(keys, return_inverse=True)
+        n = len(uk)
+        sx = np.stack([np.bincount(inv, xyz[:, i], n) for i in range(3)], 1)
+        sc = np.stack([np.bincount(inv, rgb[:, i], n) for i in range(3)], 1)
+        return _Block(uk, sx, sc, np.bincount(inv, count, n))
+
+    def merge(self, other: _Block) -> _Block:
+        return _Block.reduce(np.concatenate([self.keys, other.keys]),
+                             np.concatenate([self.xyz, other.xyz]),
+                             np.concatenate([self.rgb, other.rgb]),
+                             np.concatenate([self.count, other.count]))
+
+
+class MapAccumulator:
+    """Fuses per-frame clouds into one voxel map: each voxel holds the mean of its points.
+
+    Clouds are binned into voxels of ``voxel`` (same units as the points) in
+    blocks of ``flush_every`` frames; blocks are merged like a binary counter
+    (a block merges into its neighbour once it is at least half its size), so
+    the total work is O(N log N) in the run length and memory stays near the
+    map's size, instead of re-down-sampling the whole map every few frames.
     """
 
     def __init__(self, voxel: float, flush_every: int = 25) -> None:
-        self.voxel = voxel
+        if voxel <= 0:
+            raise ValueError(f"the fused map needs a voxel size > 0, got {voxel}")
+        self.voxel = float(voxel)
         self.flush_every = flush_every
-        self._pcd = o3d.geometry.PointCloud()
-        self._pending = 0
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._blocks: list[_Block] = []
+
+    def _keys(self, pts: np.ndarray) -> np.ndarray:
+        ijk = np.floor(pts / self.voxel).astype(np.int64) + _KEY_OFF
+        np.clip(ijk, 0, (1 << _KEY_BITS) - 1, out=ijk)
+        return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
 
     def add(self, pcd: o3d.geometry.PointCloud) -> None:
-        self._pcd += pcd
-        self._pending += 1
-        if self._pending >= self.flush_every:
+        """Add a cloud (world frame); its colours, if any, are averaged per voxel."""
+        pts = np.asarray(pcd.points, dtype=np.float64)
+        if not len(pts):
+            return
+        cols = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() \
+            else np.full_like(pts, 0.5)
+        self._pending.append((pts, cols))
+        if len(self._pending) >= self.flush_every:
             self._flush()
 
     def _flush(self) -> None:
-        if self.voxel > 0 and len(self._pcd.points):
-            self._pcd = self._pcd.voxel_down_sample(self.voxel)
-        self._pending = 0
+        if not self._pending:
+            return
+        pts = np.concatenate([p for p, _ in self._pending])
+        cols = np.concatenate([c for _, c in self._pending])
+        self._pending = []
+        self._blocks.append(_Block.reduce(self._keys(pts), pts, cols, np.ones(len(pts))))
+        while len(self._blocks) >= 2 and 2 * len(self._blocks[-1].keys) >= len(self._blocks[-2].keys):
+            last = self._blocks.pop()
+            self._blocks[-1] = self._blocks[-1].merge(last)
 
     def result(self) -> o3d.geometry.PointCloud:
+        """The fused map: one point per occupied voxel (mean position and colour)."""
         self._flush()
-        return self._pcd
+        while len(self._blocks) >= 2:
+            last = self._blocks.pop()
+            self._blocks[-1] = self._blocks[-1].merge(last)
+        pcd = o3d.geometry.PointCloud()
+        if self._blocks:
+            b = self._blocks[0]
+            pcd.points = o3d.utility.Vector3dVector(b.xyz / b.count[:, None])
+            pcd.colors = o3d.utility.Vector3dVector(np.clip(b.rgb / b.count[:, None], 0, 1))
+        return pcd
 
 
 def write_ply(pcd: o3d.geometry.PointCloud, path: str | Path) -> Path:

@@ -245,7 +245,9 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run.path.resolve()}")
     blueprint = make_blueprint(has_images, has_masks, al.gt is not None)
     rec.save(tmp, default_blueprint=blueprint)
-    accumulator = MapAccumulator(voxel) if (want_map or ply is not None) else None
+    # The map needs a grid even when the per-frame clouds are not down-sampled.
+    accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
+        if (want_map or ply is not None) else None
     try:
         _log_static(rec, run, al, has_masks, image_plane=1.0)
         if gt_tracks:
