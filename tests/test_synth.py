@@ -306,3 +306,28 @@ def test_ensure_demo_is_idempotent(tmp_path, monkeypatch):
     (path / "image_2" / "000001.png").unlink()  # incomplete now
     ensure_demo(tmp_path)
     assert calls == ["demo", "demo"]
+
+
+def test_drive_stops_turns_and_lead_car_keeps_its_distance():
+    from vo.synth.writer import plan_scene
+
+    scene = plan_scene(120, 0, (W, H), "mixed")
+    T_w_c = scene.T_w_m @ scene.world.T_m_c
+    steps = np.linalg.norm(np.diff(T_w_c[:, :3, 3], axis=0), axis=1)
+    assert scene.stops, "the first intersection always has a stop"
+    first, last = scene.stops[0]
+    assert 4 <= last - first <= 10
+    assert np.all(steps[first:last] < 0.01)  # standing (suspension settles by millimetres)
+    assert 0.85 < steps[:5].mean() < 1.2  # KITTI-like cruising before braking
+    yaw = np.unwrap(np.arctan2(T_w_c[:, 0, 2], T_w_c[:, 2, 2]))
+    assert abs(yaw[-1] - yaw[0]) > np.deg2rad(60)  # it turned at the intersection
+    pitch = np.arcsin(-T_w_c[:, 1, 2])
+    assert 0 < np.abs(pitch).max() < np.deg2rad(3)
+    lead = [ob for ob in scene.world.objects if ob.role == "lead"]
+    assert len(lead) == 1 and lead[0].id == 1
+    gap = np.linalg.norm(lead[0].poses[:, [0, 2], 3] - scene.world.T_m_c[:, [0, 2], 3], axis=1)
+    straight = slice(0, first)  # before the turn the gap along the road is the distance
+    assert gap[straight].std() < 0.2 and 8.0 < gap[straight].mean() < 15.0
+    # the lead car moves exactly as fast as the camera along the route
+    lead_steps = np.linalg.norm(np.diff(lead[0].poses[:, [0, 2], 3], axis=0), axis=1)
+    assert np.allclose(lead_steps[:first], steps[:first], atol=0.06)

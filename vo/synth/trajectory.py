@@ -206,7 +206,7 @@ class Drive:
     s: np.ndarray  #: arc length (m), (F,)
     v: np.ndarray  #: speed (m/s), (F,)
     a: np.ndarray  #: longitudinal acceleration (m/s^2), (F,)
-    stops: list[tuple[int, int]]  #: (first, last) frame of each stop
+    stops: list[tuple[int, int]]  #: (first, last) frame of each stop: frames first..last stand still
 
 
 def simulate_drive(
@@ -232,7 +232,6 @@ def simulate_drive(
     s, v = 0.0, cruise
     hold = 0
     s_out, v_out, a_out = [], [], []
-    stop_frames: list[tuple[int, int]] = []
     stop_idx = 0
     for f in range(frames):
         s_out.append(s)
@@ -240,8 +239,6 @@ def simulate_drive(
         v_before = v
         if hold > 0:
             hold -= 1
-            if hold == 0:
-                stop_frames[-1] = (stop_frames[-1][0], f)
             a_out.append(0.0)
             continue
         for _ in range(sub):
@@ -262,10 +259,21 @@ def simulate_drive(
                 break
         if stop_idx < len(stops) and v == 0.0:
             hold = stops[stop_idx][1]
-            stop_frames.append((f + 1, f + 1 + hold))
             stop_idx += 1
         a_out.append((v - v_before) / FRAME_DT)
-    return Drive(np.array(s_out), np.array(v_out), np.array(a_out), stop_frames)
+    s_arr = np.array(s_out)
+    still = np.abs(np.diff(s_arr)) < 1e-9  # frame f and f+1 at the same place
+    stop_runs: list[tuple[int, int]] = []
+    f = 0
+    while f < len(still):
+        if still[f]:
+            g = f
+            while g + 1 < len(still) and still[g + 1]:
+                g += 1
+            stop_runs.append((f, g + 1))  # frames f..g+1 share one position
+            f = g + 1
+        f += 1
+    return Drive(s_arr, np.array(v_out), np.array(a_out), stop_runs)
 
 
 def smooth_noise(rng: np.random.Generator, n: int, amplitude: float, periods=(4.0, 1.7, 0.9)) -> np.ndarray:
@@ -274,6 +282,14 @@ def smooth_noise(rng: np.random.Generator, n: int, amplitude: float, periods=(4.
     out = np.zeros(n)
     for p in periods:
         out += np.sin(2 * np.pi * t / (p * rng.uniform(0.8, 1.25)) + rng.uniform(0, 2 * np.pi))
+    return amplitude * out / np.sqrt(len(periods) / 2)
+
+
+def _noise_along(rng: np.random.Generator, s: np.ndarray, amplitude: float, periods) -> np.ndarray:
+    """Smooth zero-mean jitter as a function of arc length ``s`` (periods in metres)."""
+    out = np.zeros(len(s))
+    for p in periods:
+        out += np.sin(2 * np.pi * s / (p * rng.uniform(0.8, 1.25)) + rng.uniform(0, 2 * np.pi))
     return amplitude * out / np.sqrt(len(periods) / 2)
 
 
@@ -293,11 +309,15 @@ def camera_poses(rng: np.random.Generator, route: Route, drive: Drive) -> np.nda
     # accelerations are smoothed because a suspension lags them
     kernel = np.array([0.25, 0.5, 0.25])
     a_lon = np.convolve(np.pad(drive.a, 1, mode="edge"), kernel, "valid")
-    pitch = 0.004 * a_lon + smooth_noise(rng, n, np.deg2rad(0.3))
-    roll = -0.003 * a_lat + smooth_noise(rng, n, np.deg2rad(0.25))
-    yaw = psi + smooth_noise(rng, n, np.deg2rad(0.25))
-    lateral = smooth_noise(rng, n, 0.05, periods=(6.0, 3.0))
-    height = CAMERA_HEIGHT + smooth_noise(rng, n, 0.01, periods=(1.1, 0.6))
+    # a standing car keeps its place and heading and barely shakes: lateral
+    # wander and yaw jitter are functions of the distance driven, the rest
+    # is damped at low speed
+    moving = 0.1 + 0.9 * np.clip(drive.v / 5.0, 0.0, 1.0)
+    pitch = 0.004 * a_lon + moving * smooth_noise(rng, n, np.deg2rad(0.3))
+    roll = -0.003 * a_lat + moving * smooth_noise(rng, n, np.deg2rad(0.25))
+    yaw = psi + _noise_along(rng, drive.s, np.deg2rad(0.25), (40.0, 17.0, 9.0))
+    lateral = _noise_along(rng, drive.s, 0.05, (60.0, 30.0))
+    height = CAMERA_HEIGHT + moving * smooth_noise(rng, n, 0.01, periods=(1.1, 0.6))
     r = right_of(psi)
     T = np.tile(np.eye(4), (n, 1, 1))
     T[:, :3, :3] = rot_y(yaw) @ rot_x(pitch) @ rot_z(roll)
