@@ -504,7 +504,9 @@ def _building(r: Renderer, p, n, pid, code, fp):
     width = np.where(along_x, g[:, 3] - g[:, 0], g[:, 5] - g[:, 2])
     v = -p[:, 1]  # height above the road
     height = -g[:, 1]
-    plaster = 1.0 + 0.07 * tx.fbm(ucoord, v, 2.5, 3, footprint=fp) + 0.04 * tx.fbm(ucoord, v, 0.4, 2, tx.NOISE_B, footprint=fp)
+    plaster = 1.0 + 0.08 * tx.fbm(ucoord, v, 2.5, 3, footprint=fp) + 0.05 * tx.fbm(ucoord, v, 0.4, 2, tx.NOISE_B, footprint=fp)
+    # rain streaks: noise stretched vertically, darker towards the ground
+    plaster -= 0.06 * np.maximum(tx.fbm(ucoord * 3.0, v * 0.3, 3.0, 2, tx.NOISE_B, footprint=fp), 0.0)
     bi = np.nonzero(style == 1)[0]
     if len(bi):
         # bricks: 25 x 7.5 cm courses, offset every other row; only a shade change
@@ -538,6 +540,9 @@ def _building(r: Renderer, p, n, pid, code, fp):
     door = ground & (shop < 0.5) & (colidx == np.floor(n_cols / 2)) & (fu < 0.2) & (fv < 0.72)
     plinth = (v < 0.45 + CURB_HEIGHT) & ~shopwin & ~door
     albedo[plinth] *= 0.7
+    # window sills: a light ledge under each upper-floor window
+    sill = inside & (floor >= 1) & (fu < ww + 0.04) & (fv > wv0 - 0.05) & (fv <= wv0) & ~office
+    albedo[sill] = albedo[sill] * 0.4 + np.float32(0.5)
     wi = np.nonzero(win | shopwin | door)[0]
     if len(wi):
         refl = tx.fbm(ucoord[wi] * 0.7, v[wi], 6.0, 2, tx.NOISE_B)
