@@ -172,8 +172,10 @@ def generate(
         raise SynthError(f"size must be at least 16x16 pixels, got {width}x{height}")
     seq_dir = root / "sequences" / name
     pose_path = root / "poses" / f"{name}.txt"
-    if (seq_dir.exists() or pose_path.exists()) and not force:
-        raise SequenceExistsError(f"{seq_dir} already exists; pass --force (force=True) to overwrite it")
+    if not force:
+        for existing in (seq_dir, pose_path):
+            if existing.exists():
+                raise SequenceExistsError(f"{existing} already exists; pass --force (force=True) to overwrite it")
     scene = plan_scene(int(frames), int(seed), (width, height), scenario)
     world = scene.world
     renderer = Renderer(world, scene.K, width, height)
