@@ -528,6 +528,8 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
             f"{out} already holds a run ({last_path}); pass --resume to continue it or "
             "choose another --out"
         )
+    # Open the data first: a bad sequence fails before anything is written.
+    ds = dataset if dataset is not None else build_dataset(cfg)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
         for stale in out.glob(".*.tmp-*"):
@@ -541,7 +543,6 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
         # Ranks share the cores: one intra-op thread each keeps them from fighting.
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // info.world_size))
 
-    ds = dataset if dataset is not None else build_dataset(cfg)
     model = model_factory(cfg).to(info.device)
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
