@@ -308,13 +308,38 @@ def _person_parts(prims: Primitives, obj: int, size, colour, colour2) -> None:
     prims.add(SPHERE, [0.0, -h / 2 + 0.14, 0.0, 0.13], MAT_SKIN, colour=(0.80, 0.62, 0.50), obj=obj)
 
 
-def _vehicle(rng: np.random.Generator) -> tuple[str, tuple[float, float, float]]:
+def _vehicle(rng: np.random.Generator, two_wheelers: bool = False) -> tuple[str, tuple[float, float, float]]:
+    """A random vehicle class and bounding-box size (x width, y height, z length) in metres."""
     u = rng.random()
     if u < 0.06:
         return "bus", (2.5, 3.1, rng.uniform(10.5, 12.0))
     if u < 0.13:
         return "truck", (2.3, rng.uniform(2.8, 3.3), rng.uniform(6.5, 8.0))
+    if two_wheelers and u < 0.21:
+        return "motorcycle", (0.8, rng.uniform(1.55, 1.7), 2.1)
+    if two_wheelers and u < 0.27:
+        return "bicycle", (0.6, rng.uniform(1.7, 1.85), 1.8)
     return "car", (rng.uniform(1.72, 1.86), rng.uniform(1.42, 1.6), rng.uniform(3.9, 4.8))
+
+
+def _two_wheeler_parts(prims: Primitives, obj: int, size, colour, colour2, motor: bool) -> None:
+    """Motorcycle or bicycle with its rider, one rigid instance."""
+    _, h, length = size
+    ground = h / 2
+    r = 0.31 if motor else 0.34
+    half = 0.06 if motor else 0.025
+    for z in (length / 2 - r - 0.02, -length / 2 + r + 0.02):
+        prims.add(CYL, [0.0, ground - r, z, r, half, 0], MAT_WHEEL, colour=(0.06, 0.06, 0.06), obj=obj)
+    if motor:
+        prims.add(BOX, [-0.2, ground - 0.95, -0.55, 0.2, ground - 0.35, 0.6], MAT_BODY, colour=colour, obj=obj, param=(0.4, h, length, 0))
+    else:
+        # top tube and seat tube: thin, so the bicycle does not read as a scooter
+        prims.add(BOX, [-0.03, ground - 0.86, -0.35, 0.03, ground - 0.78, 0.5], MAT_BODY, colour=colour, obj=obj, param=(0.06, h, length, 0))
+        prims.add(BOX, [-0.03, ground - 0.86, -0.16, 0.03, ground - 0.33, -0.08], MAT_BODY, colour=colour, obj=obj, param=(0.06, h, length, 0))
+    seat = 0.8 if motor else 0.95
+    torso_top = h - 0.28
+    prims.add(CYL, [0.0, ground - (seat + torso_top) / 2, -0.1, 0.19, (torso_top - seat) / 2, 1], MAT_CLOTH, colour=colour2, colour2=(0.15, 0.15, 0.18), obj=obj, param=(h, 0, 0, 0))
+    prims.add(SPHERE, [0.0, -h / 2 + 0.14, -0.05, 0.14], MAT_SKIN if not motor else MAT_BODY, colour=(0.80, 0.62, 0.50) if not motor else (0.1, 0.1, 0.12), obj=obj, param=(0.28, 0.28, 0.28, 0))
 
 
 def _pose(x, y, z, psi) -> np.ndarray:
@@ -420,8 +445,8 @@ def build_world(
             centre = np.asarray(inter.centre)
             for k, direction in enumerate((1.0, -1.0)):
                 psi = cross_psi if direction > 0 else cross_psi + np.pi
-                cls, size = _vehicle(rng)
-                v = rng.uniform(7.0, 10.0)
+                cls, size = _vehicle(rng, two_wheelers=True)
+                v = rng.uniform(4.0, 6.0) if cls == "bicycle" else rng.uniform(7.0, 10.0)
                 lane_pt = centre + right_of(psi) * LANE
                 t_pass = t_mid - 0.9 * k + rng.uniform(-0.3, 0.3)
                 along = v * (t - t_pass)
@@ -438,8 +463,8 @@ def build_world(
             _, _, psi_c = route.path.at(drive.s[f_meet])
             psi_c = np.round(psi_c / (np.pi / 2)) * (np.pi / 2)
             psi = psi_c + np.pi
-            cls, size = _vehicle(rng)
-            v = rng.uniform(7.0, 12.0)
+            cls, size = _vehicle(rng, two_wheelers=True)
+            v = rng.uniform(4.0, 6.0) if cls == "bicycle" else rng.uniform(7.0, 12.0)
             # the street centre line through the camera's position, then its left lane
             street_pt = _snap_to_street(cam_xz[f_meet], psi_c)
             lane_pt = street_pt + right_of(psi) * LANE
@@ -523,6 +548,9 @@ def build_world(
             _truck_parts(parts, k, size, colour)
         elif cls == "person":
             _person_parts(parts, k, size, colour, colour2)
+        elif cls in ("motorcycle", "bicycle"):
+            rider = _CLOTH_COLOURS[(k * 7) % len(_CLOTH_COLOURS)]
+            _two_wheeler_parts(parts, k, size, colour, rider, cls == "motorcycle")
         else:  # pragma: no cover - guarded by CLASSES
             raise ValueError(f"unknown class {cls!r}")
     return World(static, parts, objects, T_m_c)
