@@ -15,6 +15,13 @@ A sequence ``NAME`` under a data root ``DIR`` is written as::
 The world frame ``w`` of the output is the camera frame of frame 0 (x right,
 y down, z forward); ``T_w_c = T_m_c0^-1 @ T_m_c`` and ``T_w_o = T_m_c0^-1 @
 T_m_o``. Depth is the camera z coordinate (not the ray length).
+
+``objects.txt`` holds, for every frame and every object (all objects exist in
+all frames), ``frame id class`` and the row-major 3x4 ``T_w_o``. The object
+frame ``o`` has its origin at the centre of the object's bounding box, x to
+the object's right, y down, z along its heading (the camera convention
+applied to the object); a point fixed on object i moves from camera k to
+camera k+1 as ``T_w_c(k+1)^-1 T_w_o(k+1) T_w_o(k)^-1 T_w_c(k)``.
 """
 
 from __future__ import annotations
