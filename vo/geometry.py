@@ -18,6 +18,7 @@ import math
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 
 __all__ = [
     "GeometryShapeError",
@@ -27,6 +28,7 @@ __all__ = [
     "crop_intrinsics",
     "euler_to_matrix",
     "inverse_warp",
+    "inverse_warp_piecewise",
     "invert",
     "matrix_to_euler",
     "motion_vector_to_matrix",
@@ -317,26 +319,30 @@ def bilinear_sample(
     if padding == "border":
         u = u.clamp(0, W - 1)
         v = v.clamp(0, H - 1)
-    elif padding != "zeros":
+    elif padding == "zeros":
+        # Beyond one pixel outside, every neighbour is padding: the value is 0 either way.
+        u = u.clamp(-1, W)
+        v = v.clamp(-1, H)
+    else:
         raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
+    # A zero border (1 column each side, 1 row on top, 2 below, plus one trailing element)
+    # lets the four neighbours be gathered without per-corner bounds tests: an out-of-image
+    # neighbour reads a zero, and a column index of W + 1 + 1 wraps onto the next row's zero
+    # padding column, always with weight 0 or a zero value.
+    Wp = W + 2
+    padded = F.pad(image, (1, 1, 1, 2)).reshape(B, C, (H + 3) * Wp)
+    padded = F.pad(padded, (0, 1))
     x0 = torch.floor(u)
     y0 = torch.floor(v)
     wx1 = u - x0
     wy1 = v - y0
     wx0 = 1.0 - wx1
     wy0 = 1.0 - wy1
-    x0i = x0.long()
-    y0i = y0.long()
-    flat = image.reshape(B, C, H * W)
-    out = None
-    for dx, dy, w in ((0, 0, wx0 * wy0), (1, 0, wx1 * wy0), (0, 1, wx0 * wy1),
-                      (1, 1, wx1 * wy1)):
-        xi = x0i + dx
-        yi = y0i + dy
-        inside = (xi >= 0) & (xi <= W - 1) & (yi >= 0) & (yi <= H - 1)
-        idx = (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1))[:, None, :].expand(B, C, -1)
-        val = torch.gather(flat, 2, idx) * (w * inside.to(w.dtype))[:, None, :]
-        out = val if out is None else out + val
+    base = ((y0.long() + 1) * Wp + (x0.long() + 1))[:, None, :].expand(B, C, -1)
+    out = torch.gather(padded, 2, base) * (wx0 * wy0)[:, None]
+    out = out + torch.gather(padded, 2, base + 1) * (wx1 * wy0)[:, None]
+    out = out + torch.gather(padded, 2, base + Wp) * (wx0 * wy1)[:, None]
+    out = out + torch.gather(padded, 2, base + Wp + 1) * (wx1 * wy1)[:, None]
     return out
 
 
@@ -377,6 +383,60 @@ def inverse_warp(
     pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
     d = depth_target.reshape(B, 1, H * W).to(dtype)
     delta = M @ (pix * d) + Kt
+    z = d + delta[:, 2:3]
+    z_safe = torch.where(z.abs() < 1e-7, torch.full_like(z, 1e-7), z)
+    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
+    u, v = uv[:, 0], uv[:, 1]
+    warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
+    return warped, inside.view(B, 1, H, W).to(dtype)
+
+
+def inverse_warp_piecewise(
+    source: torch.Tensor,
+    depth_target: torch.Tensor,
+    transforms: torch.Tensor,
+    labels: torch.Tensor,
+    K: torch.Tensor,
+    padding: Literal["zeros", "border"] = "zeros",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`inverse_warp` with a rigid motion per region of the target image.
+
+    Target pixel ``p`` is warped with ``transforms[b, labels[b, p]]`` (the motion of the rigid
+    body it belongs to, e.g. the background and each object instance), all in one sampling pass:
+    the cost of one warp however many regions there are.
+
+    source (B, C, H, W); depth_target (B, 1, H, W); transforms (B, P, 4, 4) ``T_src_tgt`` per
+    region; labels (B, 1, H, W) or (B, H, W) integer in ``[0, P)``; K (B, 3, 3).
+    Returns ``(warped (B, C, H, W), valid (B, 1, H, W))`` as :func:`inverse_warp`.
+    """
+    _check(source, "source", (None, None, None, None), "(B, C, H, W)")
+    B, C, H, W = source.shape
+    _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
+    _check(transforms, "transforms", (B, None, 4, 4), f"({B}, P, 4, 4)")
+    if labels.dim() == 4:
+        _check(labels, "labels", (B, 1, H, W), f"({B}, 1, {H}, {W})")
+    else:
+        _check(labels, "labels", (B, H, W), f"({B}, {H}, {W})")
+    _check_K(K)
+    if K.shape[0] != B:
+        raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
+    if labels.dtype.is_floating_point:
+        raise GeometryShapeError(f"labels must be integers, got {labels.dtype}")
+    P = transforms.shape[1]
+    dtype = source.dtype
+    K64 = K.double()[:, None]
+    eye = torch.eye(3, dtype=torch.float64, device=K.device)
+    M = (K64 @ transforms[..., :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
+    Kt = (K64 @ transforms[..., :3, 3:4].double()).to(dtype)[..., 0]  # B, P, 3
+    table = torch.cat([M.reshape(B, P, 9), Kt], dim=-1)  # B, P, 12
+    lab = labels.reshape(B, H * W).long()
+    per_pixel = torch.gather(table, 1, lab[:, :, None].expand(B, H * W, 12))  # B, HW, 12
+    pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
+    x = pix * depth_target.reshape(B, 1, H * W).to(dtype)  # B, 3, HW
+    m = per_pixel[..., :9].transpose(1, 2).reshape(B, 3, 3, H * W)
+    delta = (m * x[:, None]).sum(2) + per_pixel[..., 9:].transpose(1, 2)  # B, 3, HW
+    d = x[:, 2:3]
     z = d + delta[:, 2:3]
     z_safe = torch.where(z.abs() < 1e-7, torch.full_like(z, 1e-7), z)
     uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe

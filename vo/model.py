@@ -32,7 +32,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from vo.config import ModelConfig
-from vo.geometry import compose, inverse_warp, invert, pyramid_intrinsics
+from vo.geometry import (
+    compose,
+    inverse_warp,
+    inverse_warp_piecewise,
+    invert,
+    pyramid_intrinsics,
+)
 from vo.losses import (
     l1_error,
     min_over_sources,
@@ -113,25 +119,32 @@ def reconstruct_middle(
     object_transforms (N, 2, 4, 4) ``[O_k-1, O_k+1]``; object_masks (N, H, W) middle-frame
     masks; object_batch_index (N,) sample of each object. Returns (B, 2, 3, H, W).
     """
-    _B, S, C, H, W = sources.shape
-    recon = ego_warped * background
+    B, S, C, H, W = sources.shape
+    if object_warp not in ("double", "composed"):
+        raise ValueError(f"object_warp must be 'double' or 'composed', got {object_warp!r}")
     N = object_transforms.shape[0]
     if N == 0:
-        return recon
+        return ego_warped * background
     idx = object_batch_index
-    depth_n = depth[idx].repeat_interleave(S, 0)
-    K_n = K[idx].repeat_interleave(S, 0)
+    # Instance masks of one middle frame are disjoint, so one warp with a per-pixel choice of
+    # motion (label 0: background, n + 1: object n) equals the sum of per-object warps.
+    numbers = torch.arange(1, N + 1, device=idx.device, dtype=torch.long)
+    labels = torch.zeros(B, H * W, dtype=torch.long, device=idx.device).index_add(
+        0, idx, object_masks.reshape(N, H * W).long() * numbers[:, None])
+    objects = (labels > 0).to(ego_warped.dtype).view(B, 1, 1, H, W)
+    eye = torch.eye(4, dtype=object_transforms.dtype, device=object_transforms.device)
+    table = torch.cat([eye.expand(B, S, 1, 4, 4),
+                       object_transforms.transpose(0, 1)[None].expand(B, S, N, 4, 4)], dim=2)
     if object_warp == "double":
-        image_n = ego_warped[idx].reshape(N * S, C, H, W)
-        T_n = object_transforms.reshape(N * S, 4, 4)
-    elif object_warp == "composed":
-        image_n = sources[idx].reshape(N * S, C, H, W)
-        T_n = compose(T_src_tgt[idx].reshape(N * S, 4, 4), object_transforms.reshape(N * S, 4, 4))
+        image = ego_warped
     else:
-        raise ValueError(f"object_warp must be 'double' or 'composed', got {object_warp!r}")
-    warped, _ = inverse_warp(image_n, depth_n, T_n, K_n)
-    contrib = warped.view(N, S, C, H, W) * object_masks[:, None, None].to(warped.dtype)
-    return recon.index_add(0, idx, contrib)
+        image = sources
+        table = T_src_tgt[:, :, None] @ table
+    warped, _ = inverse_warp_piecewise(
+        image.reshape(B * S, C, H, W), depth.repeat_interleave(S, 0),
+        table.reshape(B * S, N + 1, 4, 4), labels.repeat_interleave(S, 0).view(B * S, H, W),
+        K.repeat_interleave(S, 0))
+    return warped.view(B, S, C, H, W) * (background + objects)
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -355,7 +368,10 @@ class Struct2Depth(nn.Module):
             if classes.dim() != 2 or classes.shape[0] != B:
                 raise ValueError(f"batch['instance_classes'] must be ({B}, M), got "
                                  f"{tuple(classes.shape)}")
-            M = classes.shape[1]
+            # Only the columns up to the last real instance matter (padding costs warps).
+            used = (classes >= 0).any(0).nonzero()
+            M = int(used.max().item()) + 1 if used.numel() else 0
+            classes = classes[:, :M]
             ids = torch.arange(1, M + 1, device=masks.device)
             inst = masks[:, :, None] == ids.view(1, 1, M, 1, 1)  # B, 3, M, H, W
             present = inst[:, 1].flatten(2).any(-1) & (classes >= 0)
