@@ -92,6 +92,10 @@ def default_config() -> dict[str, Any]:
             "augment": True,
             "max_instances": 8,
             "id_alignment": "iou",
+            "allow_test_drives": False,
+            "K": None,
+            "calib": None,
+            "fps": None,
         },
         "train": {
             "batch": 4,
@@ -222,6 +226,16 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
         o["data"]["size"] = list(parse_size(given["size"]))
     if "camera" in given:
         o["data"]["camera"] = given["camera"]
+    if given.get("allow_test_drives"):
+        o["data"]["allow_test_drives"] = True
+    if "K" in given:
+        try:
+            o["data"]["K"] = [float(v) for v in given["K"].split(",")]
+        except ValueError:
+            raise ConfigError(f"--K must be fx,fy,cx,cy, got {given['K']!r}") from None
+    for name in ("calib", "fps"):
+        if name in given:
+            o["data"][name] = given[name]
     if "augment" in given:
         o["data"]["augment"] = given["augment"]
     for name in ("batch", "lr", "seed", "max_nonfinite", "grad_clip"):
@@ -249,7 +263,7 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def validate_config(cfg: dict[str, Any]) -> None:
     """Check types and ranges; raise :class:`ConfigError` with the offending key."""
     d, t, r = cfg["data"], cfg["train"], cfg["run"]
-    if not d["sequences"]:
+    if not d["sequences"] and d["format"] == "kitti":
         raise ConfigError("data.sequences is empty: pass --sequences A,B,... (or put them in --config)")
     if not isinstance(d["sequences"], list) or not all(isinstance(s, str) for s in d["sequences"]):
         raise ConfigError(f"data.sequences must be a list of names, got {d['sequences']!r}")
@@ -334,8 +348,13 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
 def _build_kitti(cfg: dict[str, Any]) -> Dataset:
     from vo.data import TripletDataset, open_sequence
 
+    from vo.data.formats import open_training_sequences
+
     d = cfg["data"]
-    seqs = [open_sequence(name, d["data_root"], camera=d["camera"]) for name in d["sequences"]]
+    # split hygiene: odometry 09/10 are refused unless data.allow_test_drives
+    seqs = open_training_sequences("kitti", d["data_root"], list(d["sequences"]),
+                                   allow_test_drives=bool(d.get("allow_test_drives")),
+                                   camera=d["camera"])
     if cfg["model"].get("mode") == "motion":
         with_masks = [s.name for s in seqs if s.has_masks]
         if not with_masks:
@@ -367,6 +386,19 @@ DATASET_BUILDERS: dict[str, Callable[[dict[str, Any]], Dataset]] = {"kitti": _bu
 def register_format(name: str, builder: Callable[[dict[str, Any]], Dataset]) -> None:
     """Add a ``--format`` (e.g. kitti-raw, cityscapes): ``builder(cfg) -> Dataset``."""
     DATASET_BUILDERS[name] = builder
+
+
+def _build_other_format(cfg: dict[str, Any]) -> Dataset:
+    from vo.data.formats import dataset_from_config
+
+    try:
+        return dataset_from_config(cfg)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+for _fmt in ("kitti-raw", "cityscapes", "folder", "struct2depth"):
+    register_format(_fmt, _build_other_format)
 
 
 def build_dataset(cfg: dict[str, Any]) -> Dataset:
@@ -705,6 +737,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--format", help=f"dataset layout (default kitti; known: {', '.join(sorted(DATASET_BUILDERS))})")
     g.add_argument("--size", help="network input WIDTHxHEIGHT (default 416x128)")
     g.add_argument("--camera", type=int, help="camera index 0-3 (default: 2 if present, else 0)")
+    g.add_argument("--allow-test-drives", action="store_true",
+                   help="train on odometry 09/10 (raw 2011_09_30_drive_0033/0034) anyway; "
+                        "they are the pose test set, so this leaks it (warns loudly)")
+    g.add_argument("--K", help="fx,fy,cx,cy for --format folder")
+    g.add_argument("--calib", help="calibration file for --format folder")
+    g.add_argument("--fps", type=float, help="frame rate for --format folder (default 10)")
     g.add_argument("--augment", action=argparse.BooleanOptionalAction,
                    help="colour jitter + horizontal flip (default on)")
     g = p.add_argument_group("optimisation")
