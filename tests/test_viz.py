@@ -407,3 +407,11 @@ def test_map_accumulator_voxel_means_are_exact():
             e = expect[tuple(np.floor(p / 0.5).astype(int))]
             np.testing.assert_allclose(p, e[0] / e[2], atol=1e-9)
             np.testing.assert_allclose(c, e[1] / e[2], atol=1e-9)
+
+
+def test_all_points_dropped_warns_and_skips_ply(run_dir, tmp_path, caplog):
+    ply = tmp_path / "m.ply"
+    with caplog.at_level("WARNING", logger="viz.recording"):
+        out = write_recording(run_dir, out=tmp_path / "r.rrd", ply=ply, max_depth=0.01)
+    assert out.is_file() and not ply.exists()
+    assert "gives no points" in caplog.text and "not written" in caplog.text

@@ -246,6 +246,7 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     blueprint = make_blueprint(has_images, has_masks, al.gt is not None)
     rec.save(tmp, default_blueprint=blueprint)
     # The map needs a grid even when the per-frame clouds are not down-sampled.
+    warned_empty = False
     accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
         if (want_map or ply is not None) else None
     try:
@@ -312,6 +313,15 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
             pts = np.asarray(pcd.points, dtype=np.float32)
             cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
             rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.0]))
+            if not len(pts) and not warned_empty:
+                warned_empty = True
+                valid = depth[depth > 0]
+                log.warning("%s: frame %d gives no points: median depth %.3g after scaling by "
+                            "s=%.4g (%s alignment), --max-depth %.3g; a model whose depth and "
+                            "motion scales disagree needs --max-depth or --align none",
+                            run.depth_path(frame), frame,
+                            float(np.median(valid)) if len(valid) else float("nan"), s,
+                            al.method, max_depth)
             if accumulator is not None:
                 accumulator.add(pcd)
             if progress and (k % 100 == 0 or k == n - 1):
@@ -325,8 +335,10 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
                     np.asarray(fused.points, dtype=np.float32),
                     colors=(np.asarray(fused.colors) * 255).astype(np.uint8), radii=[-1.0]),
                     static=True)
-            if ply is not None:
+            if ply is not None and len(fused.points):
                 write_ply(fused, ply)
+            elif ply is not None:
+                log.warning("%s not written: the fused map has no points", ply)
         rec.flush()
         rec.disconnect()
         os.replace(tmp, out)
