@@ -162,6 +162,10 @@ def test_annotation_labels_class_and_id(recording):
     assert labels[3] == "car 3" and labels[0] == "background"
     arrow_labels = rows_at(ents["/world/objects/pred"], "Arrows3D:labels", FRAMES[0])[0]
     assert arrow_labels == ["car 3"]
+    # the parked car 4 of objects.txt neither moves nor is predicted: no arrow, no track
+    for f in FRAMES[:-1]:
+        assert rows_at(ents["/world/objects/gt"], "Arrows3D:labels", f)[0] == ["GT car 3"]
+    assert rows_at(ents["/world/objects/gt_tracks"], "LineStrips3D:labels")[0] == ["GT car 3"]
 
 
 def _inside_car(X_seq: np.ndarray, frame: int, margin: float = 0.15) -> np.ndarray:

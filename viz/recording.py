@@ -74,6 +74,7 @@ DEFAULT_MAX_DEPTH = 80.0  # KITTI's evaluation cap; same units as DEFAULT_VOXEL
 DEFAULT_JPEG_QUALITY = 85
 DEFAULT_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
 APP_ID = "vo-viz"
+MIN_MOTION = 1e-3  # GT objects moving less than this (m) per frame count as parked
 
 
 @dataclass
@@ -168,8 +169,14 @@ def _log_static(rec: rr.RecordingStream, run: Run, al: Alignment, has_masks: boo
                                    + "\n```", media_type=rr.MediaType.MARKDOWN), static=True)
 
 
-def _gt_object_data(run: Run, al: Alignment):
-    """Per frame: (origins, vectors, labels) of GT object motion in the display world; tracks."""
+def _gt_object_data(run: Run, al: Alignment, predicted: dict[int, set[int]]):
+    """GT object motion in the display world: ({frame: [(origin, vector, label)]}, tracks).
+
+    Synthetic sequences list every object of the map in ``objects.txt``
+    (hundreds of parked cars); only objects that move between k and k+1, or
+    that the run predicted at k, get an arrow, and only objects that move at
+    all get a track.
+    """
     if run.gt_objects is None or al.gt is None:
         return {}, []
     frame_to_k = {int(f): k for k, f in enumerate(run.frames)}
@@ -183,7 +190,9 @@ def _gt_object_data(run: Run, al: Alignment):
     tracks = []
     for oid, poses in by_obj.items():
         frames = sorted(poses)
-        tracks.append((oid, cls_of[oid], np.array([poses[f][:3, 3] for f in frames])))
+        path = np.array([poses[f][:3, 3] for f in frames])
+        if len(path) >= 2 and np.linalg.norm(np.diff(path, axis=0), axis=1).sum() > MIN_MOTION:
+            tracks.append((oid, cls_of[oid], path))
         for f in frames:
             if f + 1 not in poses:
                 continue
@@ -191,7 +200,9 @@ def _gt_object_data(run: Run, al: Alignment):
             M_k = gt_object_motion(T_w_k, poses[f], poses[f + 1])
             c_cam = (np.linalg.inv(T_w_k) @ np.append(poses[f][:3, 3], 1.0))[:3]
             v_world = T_w_k[:3, :3] @ object_motion_vector(M_k, c_cam)
-            per_frame.setdefault(f, []).append((poses[f][:3, 3], v_world, f"GT {cls_of[oid]} {oid}"))
+            if np.linalg.norm(v_world) > MIN_MOTION or oid in predicted.get(f, ()):
+                per_frame.setdefault(f, []).append(
+                    (poses[f][:3, 3], v_world, f"GT {cls_of[oid]} {oid}"))
     return per_frame, tracks
 
 
@@ -239,7 +250,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     by_frame: dict[int, list] = {}
     for o in run.objects:
         by_frame.setdefault(o.frame, []).append(o)
-    gt_arrows, gt_tracks = _gt_object_data(run, al)
+    gt_arrows, gt_tracks = _gt_object_data(
+        run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
     errors = per_frame_errors(al.gt, al.poses) if al.gt is not None else None
 
     rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run.path.resolve()}")

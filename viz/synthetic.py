@@ -24,6 +24,7 @@ WALL_X = 10.0  # walls at STREET_CX +- WALL_X
 STREET_CX = 3.2
 FAR_Z = 60.0
 CAR_ID = 3
+PARKED_ID = 4
 
 
 def _pose(x: float, z: float, yaw: float) -> np.ndarray:
@@ -146,6 +147,10 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
         with open(seq_dir / "objects.txt", "w") as f:
             f.writelines(f"{i} {CAR_ID} car " + " ".join(f"{v:.9e}" for v in T[:3, :4].ravel())
                         + "\n" for i, T in enumerate(car_T))
+            # A parked car behind the left wall (never seen), as vo-synth lists every object.
+            parked = " ".join(f"{v:.9e}" for v in np.eye(4)[:3, :4].ravel()).split()
+            parked[3], parked[11] = f"{STREET_CX - WALL_X - 5:.3f}", "20.0"
+            f.writelines(f"{i} {PARKED_ID} car " + " ".join(parked) + "\n" for i in range(n_seq))
 
     run = root / "run"
     (run / "depth").mkdir(parents=True, exist_ok=True)
