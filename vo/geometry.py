@@ -352,7 +352,8 @@ def inverse_warp(
     T_src_tgt: torch.Tensor,
     K: torch.Tensor,
     padding: Literal["zeros", "border"] = "zeros",
-) -> tuple[torch.Tensor, torch.Tensor]:
+    compute_valid: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Inverse-warp ``source`` into the target view (view synthesis, struct2depth Eq. 1).
 
     Every target pixel ``p`` is lifted with its depth, moved into the source camera and sampled:
@@ -363,7 +364,8 @@ def inverse_warp(
     into the source camera); K (B, 3, 3), shared by both views, in pixels of these tensors.
     Returns ``(warped (B, C, H, W), valid (B, 1, H, W))`` where ``valid`` is 1.0 for pixels that
     land inside the source image (within the outermost pixel centres) with positive source depth.
-    Identity motion reproduces the image exactly (bit for bit).
+    Identity motion reproduces the image exactly (bit for bit). With ``compute_valid=False``
+    the mask is skipped and ``None`` returned in its place (saves time when it is unused).
     """
     _check(source, "source", (None, None, None, None), "(B, C, H, W)")
     B, C, H, W = source.shape
@@ -384,10 +386,14 @@ def inverse_warp(
     d = depth_target.reshape(B, 1, H * W).to(dtype)
     delta = M @ (pix * d) + Kt
     z = d + delta[:, 2:3]
-    z_safe = torch.where(z.abs() < 1e-7, torch.full_like(z, 1e-7), z)
+    # Points at or behind the source camera get a tiny positive depth: they project far
+    # outside, sample zeros (or the border) and are flagged invalid.
+    z_safe = z.clamp_min(1e-7)
     uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
     u, v = uv[:, 0], uv[:, 1]
     warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
+    if not compute_valid:
+        return warped, None
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
     return warped, inside.view(B, 1, H, W).to(dtype)
 
@@ -399,7 +405,8 @@ def inverse_warp_piecewise(
     labels: torch.Tensor,
     K: torch.Tensor,
     padding: Literal["zeros", "border"] = "zeros",
-) -> tuple[torch.Tensor, torch.Tensor]:
+    compute_valid: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """:func:`inverse_warp` with a rigid motion per region of the target image.
 
     Target pixel ``p`` is warped with ``transforms[b, labels[b, p]]`` (the motion of the rigid
@@ -408,7 +415,7 @@ def inverse_warp_piecewise(
 
     source (B, C, H, W); depth_target (B, 1, H, W); transforms (B, P, 4, 4) ``T_src_tgt`` per
     region; labels (B, 1, H, W) or (B, H, W) integer in ``[0, P)``; K (B, 3, 3).
-    Returns ``(warped (B, C, H, W), valid (B, 1, H, W))`` as :func:`inverse_warp`.
+    Returns ``(warped (B, C, H, W), valid (B, 1, H, W) or None)`` as :func:`inverse_warp`.
     """
     _check(source, "source", (None, None, None, None), "(B, C, H, W)")
     B, C, H, W = source.shape
@@ -438,9 +445,13 @@ def inverse_warp_piecewise(
     delta = (m * x[:, None]).sum(2) + per_pixel[..., 9:].transpose(1, 2)  # B, 3, HW
     d = x[:, 2:3]
     z = d + delta[:, 2:3]
-    z_safe = torch.where(z.abs() < 1e-7, torch.full_like(z, 1e-7), z)
+    # Points at or behind the source camera get a tiny positive depth: they project far
+    # outside, sample zeros (or the border) and are flagged invalid.
+    z_safe = z.clamp_min(1e-7)
     uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
     u, v = uv[:, 0], uv[:, 1]
     warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
+    if not compute_valid:
+        return warped, None
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
     return warped, inside.view(B, 1, H, W).to(dtype)

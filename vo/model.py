@@ -143,7 +143,7 @@ def reconstruct_middle(
     warped, _ = inverse_warp_piecewise(
         image.reshape(B * S, C, H, W), depth.repeat_interleave(S, 0),
         table.reshape(B * S, N + 1, 4, 4), labels.repeat_interleave(S, 0).view(B * S, H, W),
-        K.repeat_interleave(S, 0))
+        K.repeat_interleave(S, 0), compute_valid=False)
     return warped.view(B, S, C, H, W) * (background + objects)
 
 
@@ -281,7 +281,8 @@ class Struct2Depth(nn.Module):
         Ctot = stack.shape[2]
         warped, _ = inverse_warp(stack.reshape(B * 2, Ctot, H, W),
                                  depth.repeat_interleave(2, 0),
-                                 T_src_tgt.reshape(B * 2, 4, 4), K.repeat_interleave(2, 0))
+                                 T_src_tgt.reshape(B * 2, 4, 4), K.repeat_interleave(2, 0),
+                                 compute_valid=False)
         warped = warped.view(B, 2, Ctot, H, W)
         thr = self.config.mask_threshold
         w_img = warped[:, :, :C]
