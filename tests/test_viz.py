@@ -363,6 +363,9 @@ def test_serve_binds_localhost_only(recording, monkeypatch):
         def wait(self, timeout=None):
             return 0
 
+        def poll(self):
+            return 0
+
     monkeypatch.setattr(rec_mod.subprocess, "Popen", FakePopen)
     rec_mod.serve_web(recording[0], web_port=19090, grpc_port=19876)
     cmd = calls[0]

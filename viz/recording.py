@@ -36,8 +36,10 @@ import json
 import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,7 +256,7 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
     errors = per_frame_errors(al.gt, al.poses) if al.gt is not None else None
 
-    rec = rr.RecordingStream(APP_ID, recording_id=f"{APP_ID}-{run.path.resolve()}")
+    rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge
     blueprint = make_blueprint(has_images, has_masks, al.gt is not None)
     rec.save(tmp, default_blueprint=blueprint)
     # The map needs a grid even when the per-frame clouds are not down-sampled.
@@ -365,9 +367,21 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
 
 
 def _rerun_cli() -> str:
+    """The ``rerun`` viewer binary of rerun-sdk (not a shell shim, so signals reach it)."""
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
     exe = shutil.which("rerun")
     if exe is None:
-        raise FileNotFoundError("the `rerun` command (from rerun-sdk) is not on PATH")
+        raise FileNotFoundError("the `rerun` viewer (from rerun-sdk) was not found")
     return exe
 
 
@@ -377,7 +391,7 @@ def open_native_viewer(rrd: Path) -> subprocess.Popen:
 
 
 def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
-    """Host the web viewer for ``rrd`` on 127.0.0.1 only, until interrupted.
+    """Host the web viewer for ``rrd`` on 127.0.0.1 only, until interrupted (Ctrl-C or SIGTERM).
 
     ``rr.serve_grpc`` / ``rr.serve_web_viewer`` of rerun-sdk 0.41 take no bind
     address and listen on 0.0.0.0 (checked with ``ss -ltn``), so this runs the
@@ -387,9 +401,25 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
            "--web-viewer-port", str(web_port), str(rrd)]
     print(f"vo-viz: web viewer at http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F"
           f"127.0.0.1%3A{grpc_port}%2Fproxy (Ctrl-C to stop)", file=sys.stderr)
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _stop)
     proc = subprocess.Popen(cmd)
     try:
         proc.wait()
     except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait(timeout=10)
+        pass
+    finally:
+        if proc.poll() is None:  # never leave a server behind
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
