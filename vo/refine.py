@@ -3,8 +3,10 @@
 Casser et al., Sec. 3.4 "Online refinement": before predicting a triplet, take K optimisation
 steps of the training losses on that triplet alone, predict, then restore the trained weights.
 Defaults follow the original implementation: K = 20, Adam lr 1e-4, batch 1, smoothness 0.01,
-object size 0.0005; if the refined ego-motion translation is nearly zero (< 0.01) the unrefined
-prediction is kept.
+object size 0.0005; if the refined ego-motion translation is nearly zero the unrefined
+prediction is kept (the original's test was ``|t| < 0.01`` in its network's units; monocular units
+are arbitrary, so by default we test ``|t| / median depth < 0.001`` instead, and offer the
+original's absolute test as ``small_motion="absolute"``).
 
 Differences from the original, on purpose:
 
@@ -13,8 +15,10 @@ Differences from the original, on purpose:
 * Batch-norm layers stay in evaluation mode while refining (running statistics are neither used
   from a batch of one nor corrupted by it); their affine parameters still adapt.
 * Collapse guard: self-supervised adaptation on hard real video can collapse to zero motion with
-  disparity saturated at its upper bound. After refining we check for that (fraction of pixels at
-  the disparity ceiling, vanishing translation) and fall back to the unrefined prediction.
+  disparity saturated at its upper bound. After refining we check for that: at least half of
+  the pixels at >= 95% of the disparity ceiling, or a translation that vanished (below a tenth
+  of the unrefined prediction's); then the unrefined prediction is kept and, in the continuous
+  variant, the weights go back to the trained ones.
 
 ``continuous=True`` is the cheaper variant: the adapted weights (and one optimiser) carry over
 from triplet to triplet with fewer steps each; a detected collapse resets them to the trained
@@ -39,7 +43,9 @@ class RefineConfig:
     lr: float = 1e-4
     smooth_weight: float = 0.01
     size_weight: float = 0.0005
-    min_translation: float = 0.01
+    min_translation: float = 0.001
+    small_motion: str = "relative"  # "relative": |t| / median depth; "absolute": |t| (original, 0.01)
+    collapse_translation_ratio: float = 0.1
     continuous: bool = False
     continuous_steps: int = 5
     collapse_disp_fraction: float = 0.5  # fraction of pixels at >= 95% of the disparity ceiling
@@ -122,10 +128,19 @@ class Refiner:
         return losses
 
     @staticmethod
-    def collapsed(disparity: torch.Tensor, translation_norm: float, cfg: RefineConfig) -> bool:
+    def collapsed(disparity: torch.Tensor, translation_norm: float, base_translation_norm: float,
+                  cfg: RefineConfig) -> bool:
         """Collapse: most pixels at the disparity ceiling, or the motion vanished."""
         saturated = (disparity >= 0.95 * DISPARITY_CEILING).float().mean().item()
-        return saturated >= cfg.collapse_disp_fraction or translation_norm < 1e-4
+        vanished = translation_norm < cfg.collapse_translation_ratio * base_translation_norm
+        return saturated >= cfg.collapse_disp_fraction or vanished
+
+    @staticmethod
+    def translation_measure(pred: dict, cfg: RefineConfig) -> float:
+        t_norm = float(pred["ego"][..., :3, 3].norm(dim=-1).mean())
+        if cfg.small_motion == "absolute":
+            return t_norm
+        return t_norm * float(pred["disparity"].median())
 
     def refine_and_predict(self, batch: dict[str, torch.Tensor], predict) -> dict:
         """Refine on one triplet, run ``predict(model, batch) -> dict`` and decide what to keep.
@@ -142,14 +157,15 @@ class Refiner:
         with torch.no_grad():
             refined = predict(self.model, batch)
         t_norm = float(refined["ego"][..., :3, 3].norm(dim=-1).mean())
+        t_base = float(base["ego"][..., :3, 3].norm(dim=-1).mean())
         reason = "refined"
         chosen = refined
         if not losses:
             reason, chosen = "non-finite loss", base
-        elif self.collapsed(refined["disparity"], t_norm, cfg):
+        elif self.collapsed(refined["disparity"], t_norm, t_base, cfg):
             reason, chosen = "collapse", base
             self.stats.collapsed += 1
-        elif t_norm < cfg.min_translation:
+        elif self.translation_measure(refined, cfg) < cfg.min_translation:
             reason, chosen = "small motion", base
             self.stats.kept_unrefined_small_motion += 1
         if not cfg.continuous or reason == "collapse" or reason == "non-finite loss":

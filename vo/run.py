@@ -397,6 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-continuous", action="store_true",
                    help="carry adapted weights from triplet to triplet (fewer steps each)")
     p.add_argument("--refine-continuous-steps", type=int, default=5)
+    p.add_argument("--refine-small-motion", choices=("relative", "absolute"), default="relative",
+                   help="keep the unrefined prediction when the refined translation is below "
+                        "--refine-min-translation: relative to the median depth (default) or "
+                        "absolute (the original, with 0.01)")
+    p.add_argument("--refine-min-translation", type=float,
+                   help="threshold of that test (default 0.001 relative, 0.01 absolute)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
     p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
@@ -462,9 +468,13 @@ def _main(args) -> int:
         raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
                        f"was trained in {model_cfg.get('mode')!r} mode")
     out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
+    min_t = args.refine_min_translation
+    if min_t is None:
+        min_t = 0.001 if args.refine_small_motion == "relative" else 0.01
     refine_cfg = RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
                               continuous=args.refine_continuous,
-                              continuous_steps=args.refine_continuous_steps)
+                              continuous_steps=args.refine_continuous_steps,
+                              small_motion=args.refine_small_motion, min_translation=min_t)
     run_dir = run_sequence(
         seq, model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
         device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
