@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                               align=args.align, jpeg_quality=args.jpeg_quality,
                               web_port=args.web_port, grpc_port=args.grpc_port,
                               progress=not args.quiet)
-    except (RunDirError, RunDirNotFoundError, ValueError) as exc:
+    except (RunDirError, RunDirNotFoundError, ValueError, OSError) as exc:
         print(f"vo-viz: error: {exc}", file=sys.stderr)
         return 2
     if out is not None and not args.quiet:
