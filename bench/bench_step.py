@@ -4,7 +4,7 @@
         [--steps 5] [--warmup 1] [--device cpu|cuda] [--modes baseline,motion]
 
 Inputs are synthetic (random frames, rectangular instances moving a few pixels per frame), which
-is all a timing needs. Steps of the modes alternate (median reported). Prints one line per mode and the motion/baseline ratio (target <= 1.5).
+is all a timing needs. Steps of the modes alternate; the minimum (least disturbed) and median are reported. Prints one line per mode and the motion/baseline ratio (target <= 1.5).
 Timings, not assertions: the machine may be shared, so read them as indicative.
 """
 
@@ -60,8 +60,8 @@ def make_stepper(mode: str, batch: dict, device: str):
 
 
 def time_modes(modes: list[str], batch: dict, steps: int, warmup: int,
-               device: str) -> dict[str, float]:
-    """Median seconds per step of each mode. Steps of the modes alternate, so that load from
+               device: str) -> dict[str, list[float]]:
+    """Seconds of each timed step of each mode. Steps of the modes alternate, so that load from
     other processes on a shared machine hits all modes alike."""
     steppers = {m: make_stepper(m, batch, device) for m in modes}
     times: dict[str, list[float]] = {m: [] for m in modes}
@@ -75,7 +75,7 @@ def time_modes(modes: list[str], batch: dict, steps: int, warmup: int,
                 torch.cuda.synchronize()
             if i >= warmup:
                 times[m].append(time.perf_counter() - t0)
-    return {m: statistics.median(t) for m, t in times.items()}
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,15 +100,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device: {args.device} ({device_name}); size {width}x{height}, batch {args.batch}, "
           f"{args.instances} instances/sample, {args.steps} timed steps after {args.warmup} "
           f"warm-up")
-    results = time_modes(args.modes.split(","), batch, args.steps, args.warmup, args.device)
-    for mode, sec in results.items():
-        print(f"{mode:9s} {sec:.3f} s/step (median)")
-    if "baseline" in results and "motion" in results:
-        print(f"motion / baseline = {results['motion'] / results['baseline']:.2f} "
-              f"(target <= 1.5)")
+    times = time_modes(args.modes.split(","), batch, args.steps, args.warmup, args.device)
+    # On a shared machine the fastest step is the least disturbed one (as timeit reports).
+    best = {m: min(t) for m, t in times.items()}
+    median = {m: statistics.median(t) for m, t in times.items()}
+    for mode in times:
+        print(f"{mode:9s} {best[mode]:.3f} s/step (min), {median[mode]:.3f} (median)")
+    if "baseline" in times and "motion" in times:
+        print(f"motion / baseline = {best['motion'] / best['baseline']:.2f} (min), "
+              f"{median['motion'] / median['baseline']:.2f} (median); target <= 1.5")
     if args.json:
         print(json.dumps({"device": args.device, "size": [width, height], "batch": args.batch,
-                          "instances": args.instances, "s_per_step": results}))
+                          "instances": args.instances, "s_per_step_min": best,
+                          "s_per_step_median": median, "steps": times}))
     return 0
 
 
