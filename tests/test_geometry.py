@@ -241,3 +241,19 @@ def test_piecewise_warp_equals_per_region_warps():
     assert torch.equal(g.inverse_warp_piecewise(src, depth, ident, labels, K)[0], src)
     with pytest.raises(ValueError, match="labels"):
         g.inverse_warp_piecewise(src, depth, T, labels.double(), K)
+
+
+def test_pixel_warp_equals_dense_warp_at_those_pixels():
+    B, H, W = 2, 10, 14
+    gen = torch.Generator().manual_seed(8)
+    src = torch.rand(B, 3, H, W, generator=gen, dtype=torch.float64)
+    depth = torch.rand(B, 1, H, W, generator=gen, dtype=torch.float64) + 2
+    T = g.se3_exp(0.1 * torch.randn(B, 6, generator=gen, dtype=torch.float64))
+    K = _K(B, W, H, 12.0, torch.float64)
+    b = torch.tensor([0, 0, 1, 1, 1, 0])
+    q = torch.tensor([0, 17, 139, 5, 77, 139])
+    for pad in ("zeros", "border"):
+        dense, _ = g.inverse_warp(src, depth, T, K, padding=pad)
+        vals = g.inverse_warp_pixels(src, depth, b, q, T[b], K, padding=pad)
+        assert vals.shape == (6, 3)
+        assert torch.allclose(vals, dense.flatten(2)[b, :, q], atol=1e-12)

@@ -29,6 +29,7 @@ __all__ = [
     "euler_to_matrix",
     "inverse_warp",
     "inverse_warp_piecewise",
+    "inverse_warp_pixels",
     "invert",
     "matrix_to_euler",
     "motion_vector_to_matrix",
@@ -455,3 +456,67 @@ def inverse_warp_piecewise(
         return warped, None
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
     return warped, inside.view(B, 1, H, W).to(dtype)
+
+
+def inverse_warp_pixels(
+    source: torch.Tensor,
+    depth_target: torch.Tensor,
+    batch_index: torch.Tensor,
+    pixel_index: torch.Tensor,
+    T_src_tgt: torch.Tensor,
+    K: torch.Tensor,
+    padding: Literal["zeros", "border"] = "zeros",
+) -> torch.Tensor:
+    """:func:`inverse_warp` evaluated at selected target pixels only, each with its own motion.
+
+    For sparse regions (object instances) this costs in proportion to the pixels asked for,
+    not to the image. source (B, C, H, W); depth_target (B, 1, H, W); batch_index (P,) and
+    pixel_index (P,) (flat ``v * W + u``) name the target pixels; T_src_tgt (P, 4, 4) the
+    motion of each; K (B, 3, 3). Returns the warped values (P, C).
+    """
+    _check(source, "source", (None, None, None, None), "(B, C, H, W)")
+    B, C, H, W = source.shape
+    _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
+    P = batch_index.shape[0]
+    _check(pixel_index, "pixel_index", (P,), f"({P},)")
+    _check(T_src_tgt, "T_src_tgt", (P, 4, 4), f"({P}, 4, 4)")
+    _check_K(K)
+    dtype = source.dtype
+    b = batch_index.long()
+    q = pixel_index.long()
+    K64 = K.double()[b]
+    eye = torch.eye(3, dtype=torch.float64, device=K.device)
+    M = (K64 @ T_src_tgt[:, :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
+    Kt = (K64 @ T_src_tgt[:, :3, 3:4].double()).to(dtype)[:, :, 0]
+    pix = torch.stack([(q % W).to(dtype), (q // W).to(dtype), torch.ones(P, dtype=dtype,
+                                                                          device=q.device)], 1)
+    d = depth_target.reshape(B, H * W)[b, q].to(dtype)[:, None]
+    delta = (M @ (pix * d)[:, :, None])[:, :, 0] + Kt  # P, 3
+    z = (d + delta[:, 2:3]).clamp_min(1e-7)
+    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z
+    u, v = uv[:, 0], uv[:, 1]
+    if padding == "border":
+        u = u.clamp(0, W - 1)
+        v = v.clamp(0, H - 1)
+    elif padding == "zeros":
+        u = u.clamp(-1, W)
+        v = v.clamp(-1, H)
+    else:
+        raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
+    # Same zero-bordered gather as bilinear_sample, over the images of the whole batch.
+    Wp = W + 2
+    L = (H + 3) * Wp + 1
+    padded = F.pad(F.pad(source, (1, 1, 1, 2)).reshape(B, C, (H + 3) * Wp), (0, 1))
+    flat = padded.transpose(0, 1).reshape(C, B * L)
+    x0 = torch.floor(u)
+    y0 = torch.floor(v)
+    wx1 = u - x0
+    wy1 = v - y0
+    wx0 = 1.0 - wx1
+    wy0 = 1.0 - wy1
+    base = (b * L + (y0.long() + 1) * Wp + (x0.long() + 1))[None].expand(C, P)
+    out = torch.gather(flat, 1, base) * (wx0 * wy0)
+    out = out + torch.gather(flat, 1, base + 1) * (wx1 * wy0)
+    out = out + torch.gather(flat, 1, base + Wp) * (wx0 * wy1)
+    out = out + torch.gather(flat, 1, base + Wp + 1) * (wx1 * wy1)
+    return out.transpose(0, 1)

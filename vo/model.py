@@ -35,7 +35,7 @@ from vo.config import ModelConfig
 from vo.geometry import (
     compose,
     inverse_warp,
-    inverse_warp_piecewise,
+    inverse_warp_pixels,
     invert,
     pyramid_intrinsics,
 )
@@ -126,25 +126,27 @@ def reconstruct_middle(
     if N == 0:
         return ego_warped * background
     idx = object_batch_index
-    # Instance masks of one middle frame are disjoint, so one warp with a per-pixel choice of
-    # motion (label 0: background, n + 1: object n) equals the sum of per-object warps.
+    # Instance masks of one middle frame are disjoint: every object pixel has one motion.
+    # Warping only those pixels costs in proportion to the objects' area, not N full images.
     numbers = torch.arange(1, N + 1, device=idx.device, dtype=torch.long)
     labels = torch.zeros(B, H * W, dtype=torch.long, device=idx.device).index_add(
         0, idx, object_masks.reshape(N, H * W).long() * numbers[:, None])
-    objects = (labels > 0).to(ego_warped.dtype).view(B, 1, 1, H, W)
-    eye = torch.eye(4, dtype=object_transforms.dtype, device=object_transforms.device)
-    table = torch.cat([eye.expand(B, S, 1, 4, 4),
-                       object_transforms.transpose(0, 1)[None].expand(B, S, N, 4, 4)], dim=2)
-    if object_warp == "double":
-        image = ego_warped
-    else:
-        image = sources
-        table = T_src_tgt[:, :, None] @ table
-    warped, _ = inverse_warp_piecewise(
-        image.reshape(B * S, C, H, W), depth.repeat_interleave(S, 0),
-        table.reshape(B * S, N + 1, 4, 4), labels.repeat_interleave(S, 0).view(B * S, H, W),
-        K.repeat_interleave(S, 0), compute_valid=False)
-    return warped.view(B, S, C, H, W) * (background + objects)
+    b_pix, q_pix = (labels > 0).nonzero(as_tuple=True)
+    n_pix = labels[b_pix, q_pix] - 1
+    image = ego_warped if object_warp == "double" else sources
+    batch_index, transforms = [], []
+    for s in range(S):
+        batch_index.append(b_pix * S + s)
+        T = object_transforms[n_pix, s]
+        transforms.append(T if object_warp == "double" else T_src_tgt[b_pix, s] @ T)
+    batch_index = torch.cat(batch_index)
+    pixel_index = q_pix.repeat(S)
+    values = inverse_warp_pixels(
+        image.reshape(B * S, C, H, W), depth.repeat_interleave(S, 0), batch_index, pixel_index,
+        torch.cat(transforms), K.repeat_interleave(S, 0))  # S*P, C
+    recon = (ego_warped * background).reshape(B * S, C, H * W).transpose(1, 2)
+    recon = recon.index_put((batch_index, pixel_index), values)
+    return recon.transpose(1, 2).reshape(B, S, C, H, W)
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
