@@ -56,10 +56,32 @@ def moving_ids(seq, frame: int, tol_m: float = 0.01) -> set[int]:
     return out
 
 
+def frame_depth_errors(seq, i: int, gt: np.ndarray, pred: np.ndarray, cap: float = 80.0):
+    """(Abs Rel over all GT pixels, (Abs Rel, pixels) over moving-object pixels or None).
+
+    Median scaling per image (the Eigen protocol of ``eval.depth``, no crop); the moving pixels
+    use the whole image's scale. (None, None) when the frame has no usable ground truth.
+    """
+    from eval.depth import compute_errors, evaluate_image, resize_to
+
+    res = evaluate_image(gt, pred, cap=cap, crop=None)
+    if res is None:
+        return None, None
+    metrics, ratio = res
+    ids = moving_ids(seq, i)
+    mask = seq.read_mask(i)
+    if ids and mask is not None:
+        sel = np.isin(mask, list(ids)) & (gt > 1e-3) & (gt < cap)
+        if sel.sum() >= 20:
+            p = np.clip(resize_to(pred, *gt.shape)[sel] * ratio, 1e-3, cap)
+            return metrics["abs_rel"], (compute_errors(gt[sel].astype(np.float64), p)["abs_rel"],
+                                        int(sel.sum()))
+    return metrics["abs_rel"], None
+
+
 @torch.no_grad()
 def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 1) -> dict:
     """Mean per-image Abs Rel over all GT pixels and over moving-object pixels."""
-    from eval.depth import compute_errors, evaluate_image, resize_to
     from vo.data import Resize
 
     pre = Resize(size, seq.native_size)
@@ -71,19 +93,13 @@ def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 
         depth = model.predict_depth(img)
         depth = depth[0] if isinstance(depth, (list, tuple)) else depth
         pred = depth[0, 0].cpu().numpy()
-        res = evaluate_image(gt, pred, cap=cap, crop=None)
-        if res is None:
+        rel, mov = frame_depth_errors(seq, i, gt, pred, cap)
+        if rel is None:
             continue
-        metrics, ratio = res
-        all_rel.append(metrics["abs_rel"])
-        ids = moving_ids(seq, i)
-        mask = seq.read_mask(i)
-        if ids and mask is not None:
-            sel = np.isin(mask, list(ids)) & (gt > 1e-3) & (gt < cap)
-            if sel.sum() >= 20:
-                p = np.clip(resize_to(pred, *gt.shape)[sel] * ratio, 1e-3, cap)
-                mov_rel.append(compute_errors(gt[sel].astype(np.float64), p)["abs_rel"])
-                mov_px += int(sel.sum())
+        all_rel.append(rel)
+        if mov is not None:
+            mov_rel.append(mov[0])
+            mov_px += mov[1]
     return {
         "abs_rel": float(np.mean(all_rel)) if all_rel else float("nan"),
         "moving_abs_rel": float(np.mean(mov_rel)) if mov_rel else float("nan"),

@@ -31,9 +31,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 def depth_errors(run_dir: Path, seq, cap: float = 80.0) -> dict:
     """Median-scaled Abs Rel of a run's depth against the sequence's GT depth."""
-    from bench_learning import moving_ids
-
-    from eval.depth import compute_errors, evaluate_image, resize_to
+    from bench_learning import frame_depth_errors
 
     manifest = json.loads((run_dir / "run.json").read_text())
     a, n = manifest["first_frame"], manifest["frame_count"]
@@ -41,18 +39,11 @@ def depth_errors(run_dir: Path, seq, cap: float = 80.0) -> dict:
     for i in range(a, a + n):
         gt = seq.read_depth(i)
         pred = np.load(run_dir / "depth" / f"{i:06d}.npy").astype(np.float32)
-        res = evaluate_image(gt, pred, cap=cap, crop=None)
-        if res is None:
-            continue
-        metrics, ratio = res
-        all_rel.append(metrics["abs_rel"])
-        ids = moving_ids(seq, i)
-        mask = seq.read_mask(i)
-        if ids and mask is not None:
-            sel = np.isin(mask, list(ids)) & (gt > 1e-3) & (gt < cap)
-            if sel.sum() >= 20:
-                p = np.clip(resize_to(pred, *gt.shape)[sel] * ratio, 1e-3, cap)
-                mov_rel.append(compute_errors(gt[sel].astype(np.float64), p)["abs_rel"])
+        rel, mov = frame_depth_errors(seq, i, gt, pred, cap)
+        if rel is not None:
+            all_rel.append(rel)
+        if mov is not None:
+            mov_rel.append(mov[0])
     return {"abs_rel": float(np.mean(all_rel)) if all_rel else None,
             "moving_abs_rel": float(np.mean(mov_rel)) if mov_rel else None}
 
