@@ -19,15 +19,15 @@ import time
 from pathlib import Path
 
 T0 = time.perf_counter()
-import numpy as np  # noqa: E402
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from eval.ate5 import ate_snippets  # noqa: E402
-from eval.io import read_poses, read_run, write_poses  # noqa: E402
-from eval.summary import evaluate_run  # noqa: E402
-from eval.trajectory import align_to_gt, trajectory_metrics  # noqa: E402
+from eval.ate5 import ate_snippets
+from eval.io import read_poses, read_run, write_poses
+from eval.summary import evaluate_run
+from eval.trajectory import align_to_gt, trajectory_metrics
 
 T_IMPORT = time.perf_counter() - T0
 DATA = Path(os.environ.get("VO_SHARED_DATA", REPO.parent / "shared" / "data"))

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -50,7 +49,7 @@ def inference_fps(model, size, batch, device, iters):
 def refine_cost(model, size, steps, continuous, triplets):
     import torch
 
-    from vo.refine import Refiner, RefineConfig
+    from vo.refine import RefineConfig, Refiner
     from vo.run import TripletPredictor
 
     w, h = size

@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import warnings
 from pathlib import Path
 
 import cv2
@@ -16,7 +11,7 @@ import pytest
 import torch
 
 from vo.data import open_sequence, read_kitti_poses
-from vo.refine import Refiner, RefineConfig
+from vo.refine import RefineConfig, Refiner
 from vo.run import RunError, main, parse_frames, run_sequence
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
-import os
 import sys
 import time
 import warnings
@@ -28,7 +26,7 @@ import numpy as np
 
 from vo.data.kitti import SequenceError, available_sequences, open_sequence
 from vo.data.preprocess import Preprocess, parse_size
-from vo.paths import repository_root, resolve_data_root
+from vo.paths import resolve_data_root
 
 MODES = ("baseline", "motion", "refine", "motion+refine")
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "struct2depth_synth.safetensors"
@@ -67,7 +65,6 @@ def parse_frames(text: str | None, n: int, name: str) -> tuple[int, int]:
 
 
 def _se3_mean(T_a, T_b):
-    import torch
 
     from vo.geometry import se3_exp, se3_log
 
@@ -75,7 +72,7 @@ def _se3_mean(T_a, T_b):
     return se3_exp(xi)[0]
 
 
-def FrameProgress(total: int, label: str):  # noqa: N802 - a small factory of a bar class
+def FrameProgress(total: int, label: str):
     """A progress bar in frames and frames/s (the training bar speaks in steps)."""
     from vo.progress import Progress, format_duration
 
@@ -123,10 +120,9 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md)."""
     import torch
 
-    from vo.data.instances import keep_common_ids, renumber
     from vo.data.dataset import class_index
-    from vo.progress import Progress
-    from vo.refine import Refiner, RefineConfig
+    from vo.data.instances import keep_common_ids, renumber
+    from vo.refine import RefineConfig, Refiner
     from vo.rundir import RunWriter
 
     if mode not in MODES:
@@ -288,9 +284,9 @@ def _write_objects(writer, objects, i: int, centre: int, orig_ids: list[int], se
                    K) -> None:
     """objects.jsonl records for the pair (centre, centre+1) and, at the run's start,
     (centre-1, centre). ``objects``: (B, M, 2, 4, 4) motions in the run-directory convention."""
-    from vo.geometry import so3_log
-
     import torch
+
+    from vo.geometry import so3_log
 
     Kn = K.cpu().double().numpy()
     masks = bt["masks"][i].cpu().numpy()
@@ -443,7 +439,7 @@ def _main(args) -> int:
                 K = [float(v) for v in args.K.split(",")] if args.K else None
                 seq = open_sequences(args.format, data_root, [args.sequence], K=K, fps=args.fps,
                                      size=parse_size(args.size) if args.size else None)[0]
-    except SequenceError as exc:
+    except SequenceError:
         if args.format == "kitti" and not (data_root / "sequences" / args.sequence).is_dir():
             avail = available_sequences(data_root)
             raise RunError(f"unknown sequence {args.sequence!r} under {data_root} "

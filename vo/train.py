@@ -346,8 +346,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
 
 
 def _build_kitti(cfg: dict[str, Any]) -> Dataset:
-    from vo.data import TripletDataset, open_sequence
-
+    from vo.data import TripletDataset
     from vo.data.formats import open_training_sequences
 
     d = cfg["data"]

@@ -20,7 +20,7 @@ __all__ = [
 ]
 
 
-def Resize(size, native_size=None):  # noqa: N802 - reads like a class, as the contract names it
+def Resize(size, native_size=None):
     """A :class:`Preprocess` that only resizes (``native_size`` may be given later)."""
     return Preprocess(tuple(size), tuple(native_size) if native_size else tuple(size))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import random
-from typing import Sequence as Seq
+from collections.abc import Sequence as Seq
 
 import numpy as np
 import torch
@@ -51,6 +51,22 @@ def color_jitter(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
         m = torch.linalg.inv(to_yiq) @ rot @ to_yiq
         out = torch.einsum("ij,fjhw->fihw", m, out)
     return out.clamp(0.0, 1.0)
+
+
+def augment_triplet(images: torch.Tensor, masks: torch.Tensor, K: np.ndarray,
+                    depth: torch.Tensor | None, seed: int, epoch: int, index: int):
+    """struct2depth's augmentation of one triplet: colour jitter, then a horizontal flip with
+    p = 0.5 that mirrors masks, depth and the principal point. The draw depends only on
+    (seed, epoch, index), so every reader augments a given triplet identically."""
+    rng = random.Random(hash((seed, epoch, index)) & 0xFFFFFFFF)
+    images = color_jitter(images, rng)
+    if rng.random() < 0.5:
+        images = images.flip(-1)
+        masks = masks.flip(-1)
+        if depth is not None:
+            depth = depth.flip(-1)
+        K = flip_intrinsics(K, images.shape[-1])
+    return images, masks, K, depth
 
 
 class TripletDataset(Dataset):
@@ -123,14 +139,8 @@ class TripletDataset(Dataset):
             depth = torch.from_numpy(pre.depth(seq.read_depth(k))).float()[None]
 
         if self.augment:
-            rng = random.Random(hash((self.seed, self.epoch, index)) & 0xFFFFFFFF)
-            images = color_jitter(images, rng)
-            if rng.random() < 0.5:
-                images = images.flip(-1)
-                masks_t = masks_t.flip(-1)
-                if depth is not None:
-                    depth = depth.flip(-1)
-                K = flip_intrinsics(K, w)
+            images, masks_t, K, depth = augment_triplet(images, masks_t, K, depth, self.seed,
+                                                        self.epoch, index)
 
         item = {
             "images": images.contiguous(),

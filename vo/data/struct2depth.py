@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 from pathlib import Path
 
 import cv2
@@ -32,10 +31,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vo.data.dataset import class_index, color_jitter
+from vo.data.dataset import augment_triplet, class_index
 from vo.data.instances import align_triplet_ids, renumber
 from vo.data.kitti import SequenceError, read_image_file
-from vo.data.preprocess import Preprocess, flip_intrinsics, scale_intrinsics
+from vo.data.preprocess import Preprocess, scale_intrinsics
 
 FILE_DIGITS = 10
 
@@ -301,12 +300,8 @@ class Struct2DepthStrips(Dataset):
 
         if self.augment:
             # The same draw as TripletDataset, so both readers augment a triplet identically.
-            rng = random.Random(hash((self.seed, self.epoch, index)) & 0xFFFFFFFF)
-            images = color_jitter(images, rng)
-            if rng.random() < 0.5:
-                images = images.flip(-1)
-                masks_t = masks_t.flip(-1)
-                K = flip_intrinsics(K, w)
+            images, masks_t, K, _ = augment_triplet(images, masks_t, K, None, self.seed,
+                                                    self.epoch, index)
         return {
             "images": images.contiguous(),
             "K": torch.from_numpy(np.asarray(K, dtype=np.float64)).float(),
