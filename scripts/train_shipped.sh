@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Reproduce the shipped checkpoint: generate the synthetic training sequences, train with
-# configs/shipped.json for a wall-clock budget, export the weights-only file vo-run uses.
-#   bash scripts/train_shipped.sh [DATA_ROOT] [OUT_DIR] [SECONDS]
-# Re-running resumes the training in OUT_DIR (same step numbering) for another SECONDS.
+# configs/shipped.json to STEPS steps (the shipped file: 1400, single-threaded, about 30 min on
+# 2 CPU cores), export the weights-only file vo-run uses.
+#   bash scripts/train_shipped.sh [DATA_ROOT] [OUT_DIR] [STEPS]
+# Re-running resumes the training in OUT_DIR (same step numbering and data order) up to STEPS.
+# The shipped training data came from vo-synth's first generator version; today's generator
+# draws somewhat different streets, so a re-run reproduces the recipe, not the bytes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-shipped}
-SECONDS_BUDGET=${3:-3600}
+STEPS=${3:-1400}
 TRAIN="train1,train2,train3,train4,train5,train6"
 i=0
 for spec in train1:1:mixed train2:2:traffic train3:3:lead train4:4:static \
@@ -19,6 +22,6 @@ for spec in train1:1:mixed train2:2:traffic train3:3:lead train4:4:static \
 done
 RESUME=""
 [ -f "$OUT/last.safetensors" ] && RESUME="--resume"
-vo-train --config configs/shipped.json --data-root "$ROOT" --sequences "$TRAIN" --out "$OUT" \
-  --time-limit-s "$SECONDS_BUDGET" $RESUME
+OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} vo-train --config configs/shipped.json --data-root "$ROOT" --sequences "$TRAIN" --out "$OUT" \
+  --steps "$STEPS" $RESUME
 python3 -m vo.export "$OUT/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
