@@ -68,15 +68,18 @@ def build_table(preds: list[PathLike], align: str = "sim3", length: int = 5, dat
         rows.append(res)
         gt_by_seq.setdefault(seq, (pred["gt_frames_all"], pred["gt_poses_all"]))
     if baselines:
-        train = []
-        for s in train_sequences:
-            f = Path(gt_dir) / "poses" / f"{s}.txt"
-            if not f.is_file():
-                raise EvalInputError(f"{f}: ground truth of training sequence {s} needed for 'mean odometry'")
-            train.append(read_poses_indexed(f)[1])
-        mean_xyz = mean_snippet(train, length)
+        # baselines="zero": only the zero-motion row, which needs no training ground truth
+        baseline_rows = [("Zero motion", np.zeros((length, 3)))]
+        if baselines != "zero":
+            train = []
+            for s in train_sequences:
+                f = Path(gt_dir) / "poses" / f"{s}.txt"
+                if not f.is_file():
+                    raise EvalInputError(f"{f}: ground truth of training sequence {s} needed for 'mean odometry'")
+                train.append(read_poses_indexed(f)[1])
+            baseline_rows.append(("Mean odometry", mean_snippet(train, length)))
         for seq, (frames, poses) in sorted(gt_by_seq.items()):
-            for label, xyz in (("Zero motion", np.zeros_like(mean_xyz)), ("Mean odometry", mean_xyz)):
+            for label, xyz in baseline_rows:
                 res = ate_constant_snippet(poses, xyz, frames)
                 rows.append({"method": label, "sequence": seq, "ate5_mean": res["mean"], "ate5_std": res["std"],
                              "ate5_count": res["count"], "ate5_length": length, "baseline": True})

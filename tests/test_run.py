@@ -145,7 +145,8 @@ def test_cli_end_to_end_with_objects(tmp_path, capsys):
                "--out", str(tmp_path / "run"), "--batch", "2"])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "ATE" in out or "ate" in out.lower()
+    assert "5-frame ATE" in out and "Zero motion" in out
+
     run = tmp_path / "run"
     recs = [json.loads(line) for line in (run / "objects.jsonl").read_text().splitlines()]
     assert {r["frame"] for r in recs} == {0, 1, 2, 3}
@@ -155,6 +156,19 @@ def test_cli_end_to_end_with_objects(tmp_path, capsys):
     assert np.isfinite(np.array(tracks[0]["positions"])).all()
     manifest = json.loads((run / "run.json").read_text())
     assert manifest["has_objects"] and len(manifest["checkpoint"]["sha256"]) == 64
+
+
+def test_zero_motion_baseline_needs_no_kitti_ground_truth(tmp_path):
+    from eval.table import build_table
+
+    gt = write_coded_sequence(tmp_path, "c", 8)
+    run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
+                       size=(32, 16), progress=False)
+    table = build_table([run], gt_dir=tmp_path / "nowhere", baselines="zero")
+    rows = {r["method"]: r for r in table["rows"]}
+    assert set(rows) == {"run", "Zero motion"}
+    assert rows["run"]["ate5_mean"] < 1e-4  # ground-truth motions chain back to ground truth
+    assert rows["Zero motion"]["ate5_mean"] > 0.1
 
 
 def test_bad_input_is_a_clear_error(tmp_path, capsys):

@@ -482,7 +482,8 @@ def _main(args) -> int:
         from eval.table import build_table, to_markdown
 
         try:
-            print(to_markdown(build_table([run_dir], baselines=baselines_available())))
+            print(to_markdown(build_table([run_dir],
+                                          baselines=baselines_available() or "zero")))
         except ValueError as exc:  # the run is written; a degenerate GT only costs the table
             print(f"vo-run: evaluation skipped: {exc}", file=sys.stderr)
     if args.rerun:
