@@ -25,19 +25,8 @@ PathLike = str | os.PathLike
 # ---------------------------------------------------------------------------
 
 def write_text_atomic(path: PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically; create the parent folder if needed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write ``text`` (UTF-8) to ``path`` atomically; create the parent folder if needed."""
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def write_bytes_atomic(path: PathLike, data: bytes) -> Path:

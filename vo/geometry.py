@@ -347,6 +347,26 @@ def bilinear_sample(
     return out
 
 
+
+def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
+                      delta: torch.Tensor, padding: str, compute_valid: bool
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Sample ``source`` where target pixels ``pix`` (1, 3, HW) at depth ``d`` (B, 1, HW) land
+    after the camera-frame displacement ``delta`` (B, 3, HW) (in pixel-scaled units, see
+    :func:`inverse_warp`); returns the warped image and the validity mask."""
+    B, C, H, W = source.shape
+    z = d + delta[:, 2:3]
+    # Points at or behind the source camera get a tiny positive depth: they project far
+    # outside, sample zeros (or the border) and are flagged invalid.
+    z_safe = z.clamp_min(1e-7)
+    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
+    u, v = uv[:, 0], uv[:, 1]
+    warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
+    if not compute_valid:
+        return warped, None
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
+    return warped, inside.view(B, 1, H, W).to(source.dtype)
+
 def inverse_warp(
     source: torch.Tensor,
     depth_target: torch.Tensor,
@@ -369,7 +389,7 @@ def inverse_warp(
     the mask is skipped and ``None`` returned in its place (saves time when it is unused).
     """
     _check(source, "source", (None, None, None, None), "(B, C, H, W)")
-    B, C, H, W = source.shape
+    B, _C, H, W = source.shape
     _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
     _check_K(K)
@@ -386,17 +406,7 @@ def inverse_warp(
     pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
     d = depth_target.reshape(B, 1, H * W).to(dtype)
     delta = M @ (pix * d) + Kt
-    z = d + delta[:, 2:3]
-    # Points at or behind the source camera get a tiny positive depth: they project far
-    # outside, sample zeros (or the border) and are flagged invalid.
-    z_safe = z.clamp_min(1e-7)
-    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
-    u, v = uv[:, 0], uv[:, 1]
-    warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
-    if not compute_valid:
-        return warped, None
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
-    return warped, inside.view(B, 1, H, W).to(dtype)
+    return _sample_displaced(source, pix, d, delta, padding, compute_valid)
 
 
 def inverse_warp_piecewise(
@@ -419,7 +429,7 @@ def inverse_warp_piecewise(
     Returns ``(warped (B, C, H, W), valid (B, 1, H, W) or None)`` as :func:`inverse_warp`.
     """
     _check(source, "source", (None, None, None, None), "(B, C, H, W)")
-    B, C, H, W = source.shape
+    B, _C, H, W = source.shape
     _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(transforms, "transforms", (B, None, 4, 4), f"({B}, P, 4, 4)")
     if labels.dim() == 4:
@@ -445,17 +455,7 @@ def inverse_warp_piecewise(
     m = per_pixel[..., :9].transpose(1, 2).reshape(B, 3, 3, H * W)
     delta = (m * x[:, None]).sum(2) + per_pixel[..., 9:].transpose(1, 2)  # B, 3, HW
     d = x[:, 2:3]
-    z = d + delta[:, 2:3]
-    # Points at or behind the source camera get a tiny positive depth: they project far
-    # outside, sample zeros (or the border) and are flagged invalid.
-    z_safe = z.clamp_min(1e-7)
-    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
-    u, v = uv[:, 0], uv[:, 1]
-    warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
-    if not compute_valid:
-        return warped, None
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
-    return warped, inside.view(B, 1, H, W).to(dtype)
+    return _sample_displaced(source, pix, d, delta, padding, compute_valid)
 
 
 def inverse_warp_pixels(

@@ -14,6 +14,22 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return inter / np.count_nonzero(a | b)
 
 
+def _best_unused(ref: np.ndarray, mask: np.ndarray, ids: np.ndarray, used: set[int],
+                 threshold: float) -> tuple[int | None, np.ndarray | None]:
+    """The id of ``mask`` not in ``used`` with the best IoU against ``ref``, and its pixels;
+    (None, None) when no IoU exceeds ``threshold``."""
+    best, best_iou = None, 0.0
+    for i in ids:
+        if int(i) in used:
+            continue
+        v = _iou(ref, mask == i)
+        if v > best_iou:
+            best, best_iou = int(i), v
+    if best is None or best_iou <= threshold:
+        return None, None
+    return best, mask == best
+
+
 def align_triplet_ids(masks: list[np.ndarray], threshold: float = IOU_THRESHOLD) -> list[np.ndarray]:
     """Greedy IoU alignment of instance ids across three frames (struct2depth's procedure).
 
@@ -35,30 +51,17 @@ def align_triplet_ids(masks: list[np.ndarray], threshold: float = IOU_THRESHOLD)
     used2: set[int] = set()
     for i0 in ids[0]:
         m0 = masks[0] == i0
-        best1, iou1 = None, 0.0
-        for i1 in ids[1]:
-            if i1 in used1:
-                continue
-            v = _iou(m0, masks[1] == i1)
-            if v > iou1:
-                best1, iou1 = i1, v
-        if best1 is None or iou1 <= threshold:
+        best1, m1 = _best_unused(m0, masks[1], ids[1], used1, threshold)
+        if best1 is None:
             continue
-        m1 = masks[1] == best1
-        best2, iou2 = None, 0.0
-        for i2 in ids[2]:
-            if i2 in used2:
-                continue
-            v = _iou(m1, masks[2] == i2)
-            if v > iou2:
-                best2, iou2 = i2, v
-        if best2 is None or iou2 <= threshold:
+        best2, m2 = _best_unused(m1, masks[2], ids[2], used2, threshold)
+        if best2 is None:
             continue
         used1.add(int(best1))
         used2.add(int(best2))
         out[0][m0] = i0
         out[1][m1] = i0
-        out[2][masks[2] == best2] = i0
+        out[2][m2] = i0
     return out
 
 
