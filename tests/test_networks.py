@@ -125,3 +125,28 @@ def test_motion_net_shapes_scaling_and_masks():
     assert torch.equal(T, torch.eye(4).expand(2, 2, 4, 4))
     with pytest.raises(ValueError, match="rotation"):
         MotionNet(rotation="quat")
+
+
+def test_motion_net_output_depends_on_the_frames_at_initialisation():
+    """Regression: with PyTorch's default init the seven unnormalised conv layers shrank the
+    features ~2.4x each, the output was the head's bias whatever the frames, and training
+    learned one constant motion. He init keeps the raw outputs input-dependent."""
+    torch.manual_seed(0)
+    net = MotionNet(translation_scale=1.0, rotation_scale=1.0)
+    frames = torch.rand(8, 3, 3, 64, 128)
+    with torch.no_grad():
+        raw = net(frames)
+    spread = raw.std(dim=0).mean().item()
+    assert spread > 0.01, f"raw motion outputs barely depend on the input (std {spread:.2e})"
+
+
+def test_depth_net_initial_disparity():
+    torch.manual_seed(0)
+    net = DepthNet(scales=4, initial_disparity=0.1).eval()
+    with torch.no_grad():
+        disps = net(torch.rand(2, 3, 64, 128))
+    for d in disps:  # the bias sets it; the heads' random weights spread it around that
+        assert 0.03 < d.mean().item() < 0.3
+    for bad in (0.01, 10.5, -1.0):
+        with pytest.raises(ValueError, match="initial_disparity"):
+            DepthNet(initial_disparity=bad)

@@ -173,11 +173,14 @@ class DepthNet(nn.Module):
     forward(images (B, 3, H, W) in [0, 1]) -> list of ``scales`` disparities, finest first:
     ``disp[s]`` has shape (B, 1, ceil(H / 2**s), ceil(W / 2**s)). H and W must be multiples of
     32 for the skips to line up without resizing (other sizes work, with resizing).
+    ``initial_disparity``: None (PyTorch's default init of the heads: disparity about 5 at
+    the start), or the disparity the heads' bias starts at.
     """
 
     filters = (16, 32, 64, 128, 256)
 
-    def __init__(self, scales: int = 4, activation: str = "relu") -> None:
+    def __init__(self, scales: int = 4, activation: str = "relu",
+                 initial_disparity: float | None = None) -> None:
         super().__init__()
         if not 1 <= scales <= 4:
             raise ValueError(f"DepthNet supports 1..4 disparity scales, got {scales}")
@@ -202,6 +205,15 @@ class DepthNet(nn.Module):
             if level < scales:
                 self.heads[str(level)] = nn.Conv2d(out_ch, 1, 3, 1, 1)
             in_ch = out_ch
+        if initial_disparity is not None:
+            # Start the heads where 10 * sigmoid(x) + 0.01 is near-exponential in x (low end),
+            # not at sigmoid(0) = 0.5 (disparity 5), where it is halfway to saturation.
+            if not 0.01 < initial_disparity < 10.01:
+                raise ValueError(f"initial_disparity must be in (0.01, 10.01), got "
+                                 f"{initial_disparity!r}")
+            p = (initial_disparity - 0.01) / 10.0
+            for head in self.heads.values():
+                nn.init.constant_(head.bias, float(torch.logit(torch.tensor(p))))
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
@@ -270,6 +282,14 @@ class MotionNet(nn.Module):
             layers += [nn.Conv2d(in_ch, out_ch, k, 2, k // 2), nn.ReLU(inplace=True)]
             in_ch = out_ch
         self.convs = nn.Sequential(*layers)
+        # He initialisation keeps the activations' scale through the seven unnormalised
+        # conv + ReLU layers. PyTorch's default shrinks it about 2.4x per layer, so the head saw
+        # features ~1e-3 of its input's scale and the net's output did not depend on the frames:
+        # it learned a constant motion and the depth net, given no parallax signal, went flat.
+        for layer in layers:
+            if isinstance(layer, nn.Conv2d):
+                nn.init.kaiming_normal_(layer.weight, mode="fan_in", nonlinearity="relu")
+                nn.init.zeros_(layer.bias)
         self.head = nn.Conv2d(in_ch, 12, 1)
         self.register_buffer("scale", torch.tensor([translation_scale] * 3
                                                    + [rotation_scale] * 3), persistent=False)
