@@ -56,6 +56,43 @@ def test_config_round_trip_and_validation():
     assert priors[0] == pytest.approx(0.1)  # car, the original's global initial value
     assert priors[1] > priors[0] and priors[3] > priors[0]  # truck and person taller than car
     assert ModelConfig(size_prior="global").initial_height_priors() == [0.1]
+    with pytest.raises(ConfigError, match="depth_normalisation"):
+        ModelConfig(depth_normalisation="median")
+    with pytest.raises(ConfigError, match="initial_disparity"):
+        ModelConfig(initial_disparity=20.0)
+    assert ModelConfig.from_dict(ModelConfig(initial_disparity=0.1).to_dict()).initial_disparity \
+        == 0.1
+
+
+@pytest.mark.parametrize("normalisation", ["none", "mean"])
+def test_depth_normalisation_takes_the_global_scale_out_of_the_loss(normalisation):
+    """With depth_normalisation='mean' multiplying every disparity by a constant changes
+    neither predict_depth nor any loss term (the scale cannot drift to the sigmoid's ceiling);
+    without it, it changes the photometric loss."""
+    torch.manual_seed(0)
+    model = Struct2Depth(ModelConfig(mode="motion", depth_normalisation=normalisation))
+    model.eval()
+    batch = _batch()
+    disp = [torch.rand(2, 1, H >> s, W >> s) + 0.5 for s in range(4)]
+    ego = torch.tensor([[0.02, 0.01, 0.3, 0.01, 0.02, 0.0],
+                        [0.01, -0.02, 0.25, 0.0, -0.01, 0.01]]).expand(2, 2, 6)
+    model.ego_net = _Fixed(ego)
+    results = []
+    for c in (1.0, 3.0):
+        model.depth_net.forward = (lambda c: (lambda x: [c * d for d in disp]))(c)
+        with torch.no_grad():
+            depth = model.predict_depth(batch["images"][:, 1])
+            _, terms = model(batch)
+        results.append((depth, terms))
+    (d1, t1), (d3, t3) = results
+    if normalisation == "mean":
+        assert d1.mean(dim=(1, 2, 3)) == pytest.approx(torch.ones(2), abs=1e-5)
+        assert torch.allclose(d1, d3, atol=1e-5)
+        for k in ("l1", "ssim", "smoothness_raw", "size_raw"):
+            assert t1[k].item() == pytest.approx(t3[k].item(), rel=1e-4, abs=1e-6), k
+    else:
+        assert torch.allclose(d1, 3 * d3, rtol=1e-5)
+        assert abs(t1["l1"].item() - t3["l1"].item()) > 1e-3
 
 
 # ----------------------------------------------------------------------- composition geometry

@@ -56,6 +56,11 @@ class ModelConfig:
     rotation: str = "euler"  # "euler" (R = Rx Ry Rz, original) | "axis_angle"
     activation: str = "relu"  # decoder activation: "relu" (original) | "elu"
     object_warp: str = "double"  # "double" (paper: re-warp the ego-warped image) | "composed"
+    # "none" (original) | "mean": the losses and predict_depth use depth / its per-image mean
+    # (Wang et al. 2018), which takes the global scale out of the depth net's hands.
+    depth_normalisation: str = "none"
+    # None (PyTorch default: disparity ~5 at the start) | the disparity the heads' bias starts at
+    initial_disparity: float | None = None
     mask_threshold: float = 0.5
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
@@ -69,6 +74,7 @@ class ModelConfig:
             "motion_scaling": ("intended", "original", "custom"),
             "rotation": ("euler", "axis_angle"), "activation": ("relu", "elu"),
             "object_warp": ("double", "composed"),
+            "depth_normalisation": ("none", "mean"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -100,6 +106,11 @@ class ModelConfig:
             raise ConfigError("ModelConfig.translation_scale/rotation_scale are only used with "
                               f"motion_scaling='custom', got motion_scaling="
                               f"{self.motion_scaling!r}")
+        if self.initial_disparity is not None and (
+                not isinstance(self.initial_disparity, (int, float))
+                or not 0.01 < self.initial_disparity < 10.01):
+            raise ConfigError(f"ModelConfig.initial_disparity must be None or a number in "
+                              f"(0.01, 10.01), got {self.initial_disparity!r}")
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"ModelConfig.mask_threshold must be in (0, 1), got "
                               f"{self.mask_threshold!r}")

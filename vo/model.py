@@ -169,7 +169,8 @@ class Struct2Depth(nn.Module):
         self.config = config if config is not None else ModelConfig()
         cfg = self.config
         t_scale, r_scale = cfg.motion_scales
-        self.depth_net = DepthNet(scales=cfg.scales, activation=cfg.activation)
+        self.depth_net = DepthNet(scales=cfg.scales, activation=cfg.activation,
+                                  initial_disparity=cfg.initial_disparity)
         self.ego_net = MotionNet(t_scale, r_scale, cfg.rotation)
         self.object_net = MotionNet(t_scale, r_scale, cfg.rotation)
         self.height_priors = nn.Parameter(torch.tensor(cfg.initial_height_priors()))
@@ -182,7 +183,15 @@ class Struct2Depth(nn.Module):
 
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
         """images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W) at the finest scale (1/disp)."""
-        return 1.0 / self.depth_net(images)[0]
+        return self.depth_from_disparity(self.depth_net(images)[0])
+
+    def depth_from_disparity(self, disparity: torch.Tensor) -> torch.Tensor:
+        """(B, 1, h, w) disparity -> the depth the losses use: ``1 / disparity``, divided by its
+        per-image mean with ``depth_normalisation="mean"``."""
+        depth = 1.0 / disparity
+        if self.config.depth_normalisation == "mean":
+            depth = depth / depth.mean(dim=(1, 2, 3), keepdim=True)
+        return depth
 
     def predict_ego_motion(self, images: torch.Tensor,
                            masks: torch.Tensor | None = None) -> torch.Tensor:
@@ -390,11 +399,11 @@ class Struct2Depth(nn.Module):
         O = idx_b = idx_j = obj_vec = None
         for s, disp in enumerate(disps):
             if cfg.depth_upsampling:
-                depth_s = _resize(1.0 / disp, (H, W))
+                depth_s = _resize(self.depth_from_disparity(disp), (H, W))
                 images_s, K_s, masks_s, inst_s = images, K, masks, inst
             else:
                 size_s = tuple(disp.shape[-2:])
-                depth_s = 1.0 / disp
+                depth_s = self.depth_from_disparity(disp)
                 images_s = _resize(images.view(B, 3 * C, H, W), size_s).view(B, 3, C, *size_s)
                 K_s = pyramid_intrinsics(K, s)
                 masks_s = inst_s = None
