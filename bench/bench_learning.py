@@ -109,14 +109,19 @@ def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default=str(REPO / "configs" / "shipped.json"),
+                   help="training recipe (its data size, mode and run sections are overridden; "
+                        "default: the shipped checkpoint's from-scratch recipe)")
     p.add_argument("--minutes", type=float, default=10.0, help="training budget per mode")
+    p.add_argument("--steps", type=int, default=None,
+                   help="train this many steps per mode instead of a wall-clock budget")
     p.add_argument("--modes", default="baseline,motion")
     p.add_argument("--size", default="208x64", help="render and network size WxH")
     p.add_argument("--frames", type=int, default=120, help="frames per training sequence")
     p.add_argument("--train-seqs", type=int, default=2)
     p.add_argument("--test-frames", type=int, default=30)
     p.add_argument("--batch", type=int, default=4)
-    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--lr", type=float, default=None, help="default: the config's")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
     p.add_argument("--workdir", default=None, help="keep data and runs here (default: temp)")
@@ -125,9 +130,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from vo import train as T
     from vo.checkpoint import load_model
-    from vo.config import ModelConfig
     from vo.data import open_sequence, parse_size
-    from vo.model import Struct2Depth
     from vo.synth import generate
 
     torch.set_num_threads(a.threads)
@@ -148,16 +151,19 @@ def main(argv: list[str] | None = None) -> int:
 
     results = {}
     for mode in [m.strip() for m in a.modes.split(",") if m.strip()]:
-        T.seed_everything(8964)
-        untrained = Struct2Depth(ModelConfig(mode=mode))  # the initial weights vo-train starts from
-        before = {k: evaluate(untrained, s, size) for k, s in held.items()}
         out = work / f"run_{mode}"
-        argv_train = ["--data-root", str(root), "--sequences", ",".join(train_names),
-                      "--mode", mode, "--size", a.size, "--batch", str(a.batch),
-                      "--lr", str(a.lr), "--steps", "100000000", "--ckpt-every", "100000000",
-                      "--log-every", "10", "--device", a.device, "--out", str(out),
-                      "--time-limit-s", str(a.minutes * 60)]
+        budget = (["--steps", str(a.steps)] if a.steps else
+                  ["--steps", "100000000", "--time-limit-s", str(a.minutes * 60)])
+        argv_train = ["--config", a.config, "--data-root", str(root),
+                      "--sequences", ",".join(train_names), "--mode", mode, "--size", a.size,
+                      "--batch", str(a.batch), "--ckpt-every", "100000000", "--log-every", "10",
+                      "--device", a.device, "--out", str(out), *budget]
+        if a.lr is not None:
+            argv_train += ["--lr", str(a.lr)]
         cfg, _ = T.resolve_config(T.build_parser().parse_args(argv_train))
+        T.seed_everything(int(cfg["train"]["seed"]))
+        untrained = T.build_model(cfg)  # the initial weights vo-train starts from
+        before = {k: evaluate(untrained, s, size) for k, s in held.items()}
         resume = (out / "last.safetensors").is_file()
         t1 = time.monotonic()
         summary = T.train(cfg, resume=resume, stream=sys.stderr if sys.stderr.isatty() else io.StringIO())
@@ -182,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nmoving-object Abs Rel, baseline vs motion: mixed {mb['mixed']['moving_abs_rel']:.3f} "
               f"vs {mm['mixed']['moving_abs_rel']:.3f}; lead car {mb['lead']['moving_abs_rel']:.3f} "
               f"vs {mm['lead']['moving_abs_rel']:.3f}")
-    print(f"(budget {a.minutes:g} min per mode, batch {a.batch}, {a.threads} threads; "
+    budget = f"{a.steps} steps" if a.steps else f"{a.minutes:g} min"
+    print(f"(budget {budget} per mode, config {a.config}, batch {a.batch}, {a.threads} threads; "
           f"total {time.monotonic() - t0:.0f} s; runs in {work})")
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=2))
