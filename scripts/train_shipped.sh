@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the shipped checkpoint: generate the synthetic training sequences, train with
-# configs/shipped.json to STEPS steps (the shipped file: 1400, single-threaded, about 30 min on
+# configs/shipped.json to STEPS steps (the shipped file: 3000, single-threaded, about 50 min on
 # 2 CPU cores), export the weights-only file vo-run uses.
 #   bash scripts/train_shipped.sh [DATA_ROOT] [OUT_DIR] [STEPS]
 # Re-running resumes the training in OUT_DIR (same step numbering and data order) up to STEPS.
@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-shipped}
-STEPS=${3:-1400}
+STEPS=${3:-3000}
 TRAIN="train1,train2,train3,train4,train5,train6"
 i=0
 for spec in train1:1:mixed train2:2:traffic train3:3:lead train4:4:static \
