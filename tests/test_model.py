@@ -77,9 +77,12 @@ def test_depth_normalisation_takes_the_global_scale_out_of_the_loss(normalisatio
     ego = torch.tensor([[0.02, 0.01, 0.3, 0.01, 0.02, 0.0],
                         [0.01, -0.02, 0.25, 0.0, -0.01, 0.01]]).expand(2, 2, 6)
     model.ego_net = _Fixed(ego)
+    def scaled(c):
+        return lambda images: [c * d for d in disp]
+
     results = []
     for c in (1.0, 3.0):
-        model.depth_net.forward = (lambda c: (lambda x: [c * d for d in disp]))(c)
+        model.depth_net.forward = scaled(c)
         with torch.no_grad():
             depth = model.predict_depth(batch["images"][:, 1])
             _, terms = model(batch)
