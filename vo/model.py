@@ -182,7 +182,8 @@ class Struct2Depth(nn.Module):
         return self.depth_net(images)
 
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W) at the finest scale (1/disp)."""
+        """images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W) at the finest scale, in the units
+        the motion nets' translations use (see :meth:`depth_from_disparity`)."""
         return self.depth_from_disparity(self.depth_net(images)[0])
 
     def depth_from_disparity(self, disparity: torch.Tensor) -> torch.Tensor:
