@@ -301,6 +301,41 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-7,
     return pixels
 
 
+def _zero_bordered(image: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, L) flat image with a zero border, rows ``W + 2`` long.
+
+    The border (1 column each side, 1 row on top, 2 below, plus one trailing element) lets the
+    four bilinear neighbours be gathered without per-corner bounds tests: an out-of-image
+    neighbour reads a zero, and a column index of W + 1 + 1 wraps onto the next row's zero
+    padding column, always with weight 0 or a zero value.
+    """
+    B, C, H, W = image.shape
+    return F.pad(F.pad(image, (1, 1, 1, 2)).reshape(B, C, (H + 3) * (W + 2)), (0, 1))
+
+
+def _bilinear_taps(u: torch.Tensor, v: torch.Tensor, H: int, W: int, padding: str):
+    """Pixel coordinates -> (index of the top-left neighbour in a :func:`_zero_bordered` image,
+    the offsets of the four neighbours, their weights)."""
+    if padding == "border":
+        u = u.clamp(0, W - 1)
+        v = v.clamp(0, H - 1)
+    elif padding == "zeros":
+        # Beyond one pixel outside, every neighbour is padding: the value is 0 either way.
+        u = u.clamp(-1, W)
+        v = v.clamp(-1, H)
+    else:
+        raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
+    Wp = W + 2
+    x0 = torch.floor(u)
+    y0 = torch.floor(v)
+    wx1 = u - x0
+    wy1 = v - y0
+    wx0 = 1.0 - wx1
+    wy0 = 1.0 - wy1
+    base = (y0.long() + 1) * Wp + (x0.long() + 1)
+    return base, (0, 1, Wp, Wp + 1), (wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1)
+
+
 def bilinear_sample(
     image: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
     padding: Literal["zeros", "border"] = "zeros",
@@ -317,35 +352,13 @@ def bilinear_sample(
     B, C, H, W = image.shape
     _check(u, "u", (B, None), f"({B}, N)")
     _check(v, "v", (B, u.shape[1]), f"({B}, {u.shape[1]})")
-    if padding == "border":
-        u = u.clamp(0, W - 1)
-        v = v.clamp(0, H - 1)
-    elif padding == "zeros":
-        # Beyond one pixel outside, every neighbour is padding: the value is 0 either way.
-        u = u.clamp(-1, W)
-        v = v.clamp(-1, H)
-    else:
-        raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
-    # A zero border (1 column each side, 1 row on top, 2 below, plus one trailing element)
-    # lets the four neighbours be gathered without per-corner bounds tests: an out-of-image
-    # neighbour reads a zero, and a column index of W + 1 + 1 wraps onto the next row's zero
-    # padding column, always with weight 0 or a zero value.
-    Wp = W + 2
-    padded = F.pad(image, (1, 1, 1, 2)).reshape(B, C, (H + 3) * Wp)
-    padded = F.pad(padded, (0, 1))
-    x0 = torch.floor(u)
-    y0 = torch.floor(v)
-    wx1 = u - x0
-    wy1 = v - y0
-    wx0 = 1.0 - wx1
-    wy0 = 1.0 - wy1
-    base = ((y0.long() + 1) * Wp + (x0.long() + 1))[:, None, :].expand(B, C, -1)
-    out = torch.gather(padded, 2, base) * (wx0 * wy0)[:, None]
-    out = out + torch.gather(padded, 2, base + 1) * (wx1 * wy0)[:, None]
-    out = out + torch.gather(padded, 2, base + Wp) * (wx0 * wy1)[:, None]
-    out = out + torch.gather(padded, 2, base + Wp + 1) * (wx1 * wy1)[:, None]
+    padded = _zero_bordered(image)
+    base, offsets, weights = _bilinear_taps(u, v, H, W, padding)
+    base = base[:, None, :].expand(B, C, -1)
+    out = torch.gather(padded, 2, base) * weights[0][:, None]
+    for o, w in zip(offsets[1:], weights[1:]):
+        out = out + torch.gather(padded, 2, base + o) * w[:, None]
     return out
-
 
 
 def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
@@ -494,29 +507,12 @@ def inverse_warp_pixels(
     delta = (M @ (pix * d)[:, :, None])[:, :, 0] + Kt  # P, 3
     z = (d + delta[:, 2:3]).clamp_min(1e-7)
     uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z
-    u, v = uv[:, 0], uv[:, 1]
-    if padding == "border":
-        u = u.clamp(0, W - 1)
-        v = v.clamp(0, H - 1)
-    elif padding == "zeros":
-        u = u.clamp(-1, W)
-        v = v.clamp(-1, H)
-    else:
-        raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
-    # Same zero-bordered gather as bilinear_sample, over the images of the whole batch.
-    Wp = W + 2
-    L = (H + 3) * Wp + 1
-    padded = F.pad(F.pad(source, (1, 1, 1, 2)).reshape(B, C, (H + 3) * Wp), (0, 1))
-    flat = padded.transpose(0, 1).reshape(C, B * L)
-    x0 = torch.floor(u)
-    y0 = torch.floor(v)
-    wx1 = u - x0
-    wy1 = v - y0
-    wx0 = 1.0 - wx1
-    wy0 = 1.0 - wy1
-    base = (b * L + (y0.long() + 1) * Wp + (x0.long() + 1))[None].expand(C, P)
-    out = torch.gather(flat, 1, base) * (wx0 * wy0)
-    out = out + torch.gather(flat, 1, base + 1) * (wx1 * wy0)
-    out = out + torch.gather(flat, 1, base + Wp) * (wx0 * wy1)
-    out = out + torch.gather(flat, 1, base + Wp + 1) * (wx1 * wy1)
+    padded = _zero_bordered(source)
+    L = padded.shape[-1]
+    flat = padded.transpose(0, 1).reshape(C, B * L)  # one gather over the whole batch
+    base, offsets, weights = _bilinear_taps(uv[:, 0], uv[:, 1], H, W, padding)
+    base = (b * L + base)[None].expand(C, P)
+    out = torch.gather(flat, 1, base) * weights[0]
+    for o, w in zip(offsets[1:], weights[1:]):
+        out = out + torch.gather(flat, 1, base + o) * w
     return out.transpose(0, 1)
