@@ -125,6 +125,24 @@ def test_identity_warp_is_exact_no_op():
     assert bool((valid == 1).all())
 
 
+def test_validity_at_the_border_does_not_depend_on_the_last_bit():
+    # A pixel-centre coordinate one rounding error outside the image (what an identity warp's
+    # matmul gives on some CPUs) is still inside; half a pixel outside is not. Values unchanged.
+    B, H, W, f, Z = 1, 8, 12, 30.0, 5.0
+    src = _texture(H, W)
+    depth = torch.full((B, 1, H, W), Z)
+    for sign in (-1.0, 1.0):
+        for axis in (0, 1):
+            T = torch.eye(4).unsqueeze(0)
+            T[0, axis, 3] = sign * 1e-6 * Z / f  # ~1e-6 px: rounding, not motion
+            warped, valid = g.inverse_warp(src, depth, T, _K(B, W, H, f))
+            assert bool((valid == 1).all()), (sign, axis)
+            assert torch.allclose(warped, src, atol=1e-5)
+            T[0, axis, 3] = sign * 0.5 * Z / f  # half a pixel: the edge row/column is outside
+            _, valid = g.inverse_warp(src, depth, T, _K(B, W, H, f))
+            assert not bool((valid == 1).all()), (sign, axis)
+
+
 def test_plane_translation_integer_shift():
     # fronto-parallel plane at depth Z; target->source moves points by +tx, so pixel u of the
     # target shows source pixel u + f tx / Z.

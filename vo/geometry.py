@@ -301,6 +301,12 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-7,
     return pixels
 
 
+# How far (in pixels) outside the outermost pixel centres a warped pixel may land and still
+# count as valid: well above float32 rounding of a coordinate (~1e-4 px at 416 px), far below
+# any real motion's sub-pixel shift that matters to the loss.
+VALID_BORDER_TOLERANCE_PX = 1e-3
+
+
 def _zero_bordered(image: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) -> (B, C, L) flat image with a zero border, rows ``W + 2`` long.
 
@@ -377,7 +383,12 @@ def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
     warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
     if not compute_valid:
         return warped, None
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
+    # A pixel-centre coordinate computed through a matmul can land one ulp outside the border
+    # (a pixel of row 0 at v = -1e-7): the mask must not depend on that last bit, so the
+    # border test has a small tolerance. The sampled values are not affected.
+    tol = VALID_BORDER_TOLERANCE_PX
+    inside = ((u >= -tol) & (u <= W - 1 + tol) & (v >= -tol) & (v <= H - 1 + tol)
+              & (z[:, 0] > 0))
     return warped, inside.view(B, 1, H, W).to(source.dtype)
 
 def inverse_warp(
@@ -397,7 +408,8 @@ def inverse_warp(
     source (B, C, H, W); depth_target (B, 1, H, W); T_src_tgt (B, 4, 4) (maps target-camera points
     into the source camera); K (B, 3, 3), shared by both views, in pixels of these tensors.
     Returns ``(warped (B, C, H, W), valid (B, 1, H, W))`` where ``valid`` is 1.0 for pixels that
-    land inside the source image (within the outermost pixel centres) with positive source depth.
+    land inside the source image (within the outermost pixel centres, give or take
+    ``VALID_BORDER_TOLERANCE_PX``) with positive source depth.
     Identity motion reproduces the image exactly (bit for bit). With ``compute_valid=False``
     the mask is skipped and ``None`` returned in its place (saves time when it is unused).
     """
