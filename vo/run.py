@@ -155,7 +155,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             cache[j] = (img, mask)
         return cache[j]
 
-    writer = RunWriter(out, overwrite=overwrite)
+    writer = RunWriter(out, overwrite=overwrite,
+                       protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     writer.first_frame = a
     t0 = time.perf_counter()
     bar = FrameProgress(total=n, label=f"vo-run {seq.name} {mode}") if progress else None

@@ -32,6 +32,76 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def is_run_dir(path: Path) -> bool:
+    """True when ``path/run.json`` says it is a run directory this toolkit wrote."""
+    try:
+        manifest = json.loads((Path(path) / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("format") == RUN_FORMAT
+
+
+def _is_within(inner: Path, outer: Path) -> bool:
+    try:
+        inner.relative_to(outer)
+        return True
+    except ValueError:
+        return False
+
+
+def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
+    """Refuse a run directory ``out`` that would destroy something the toolkit did not write.
+
+    ``out`` may not be, or contain, any path of ``protect`` (the data root, the sequence
+    folder); an existing ``out`` may only be replaced with ``overwrite`` and only when its
+    ``run.json`` says it is a run. Raises FileExistsError naming the directory.
+    """
+    out = Path(out).resolve()
+    for p in protect:
+        if p is None:
+            continue
+        p = Path(p).resolve()
+        if _is_within(p, out):
+            what = "is" if p == out else "contains"
+            raise FileExistsError(f"--out {out} {what} the input data {p}; choose another "
+                                  f"run directory")
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"{out}: run directory exists (use --overwrite)")
+        if not out.is_dir() or out.is_symlink() or not is_run_dir(out):
+            raise FileExistsError(f"{out} exists and is not a run directory (no run.json with "
+                                  f"\"format\": \"{RUN_FORMAT}\"); --overwrite replaces only "
+                                  f"runs, so remove or rename it yourself")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's process, or we cannot tell: leave it alone
+    return True
+
+
+def remove_stale_partials(out: Path) -> list[Path]:
+    """Remove ``OUT.partial-PID`` folders left by runs whose process is gone (killed runs)."""
+    out = Path(out)
+    removed = []
+    prefix = f"{out.name}.partial-"
+    try:
+        siblings = list(out.parent.iterdir())
+    except OSError:
+        return removed
+    for p in siblings:
+        pid = p.name[len(prefix):]
+        if (p.name.startswith(prefix) and pid.isdigit() and int(pid) != os.getpid()
+                and p.is_dir() and not p.is_symlink() and not _pid_alive(int(pid))):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
 class RunWriter:
     """Streams a run into ``RUN_DIR.partial-<pid>`` and renames it to ``RUN_DIR`` on success.
 
@@ -40,11 +110,12 @@ class RunWriter:
     run (moved aside, then removed), never half-overwritten.
     """
 
-    def __init__(self, out: Path, overwrite: bool = False):
+    def __init__(self, out: Path, overwrite: bool = False, protect: tuple = ()):
         self.out = Path(out).resolve()
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out}: run directory exists (use --overwrite)")
+        self.overwrite = overwrite
+        check_out_dir(self.out, overwrite, protect)
         self.out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_partials(self.out)
         self.tmp = self.out.with_name(f"{self.out.name}.partial-{os.getpid()}")
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
@@ -98,6 +169,13 @@ class RunWriter:
         manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
                     "versions": package_versions()}
         self.write_json("run.json", manifest)
+        try:
+            # again at the end: a directory may have appeared at the run's name meanwhile
+            check_out_dir(self.out, self.overwrite)
+        except FileExistsError as exc:
+            kept = self.out.with_name(f"{self.out.name}.new-{os.getpid()}")
+            os.replace(self.tmp, kept)
+            raise FileExistsError(f"{exc}; the finished run is kept in {kept}") from None
         if self.out.exists():
             old = self.out.with_name(f"{self.out.name}.old-{os.getpid()}")
             os.replace(self.out, old)
@@ -108,7 +186,14 @@ class RunWriter:
         return self.out
 
     def abort(self) -> None:
-        for f in (self._poses, self._motions, self._objects):
-            if f is not None and not f.closed:
-                f.close()
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        """Remove the partial directory, even when closing a file fails (ENOSPC on a full disk
+        surfaces at close, when the buffer is flushed)."""
+        try:
+            for f in (self._poses, self._motions, self._objects):
+                if f is not None and not f.closed:
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
+        finally:
+            shutil.rmtree(self.tmp, ignore_errors=True)

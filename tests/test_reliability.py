@@ -1,0 +1,120 @@
+"""Bad inputs and faults (issue 15): nothing lost, nothing silently wrong, no tracebacks.
+
+Each test is a row of docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_run import GroundTruthModel, write_coded_sequence
+from vo.data import open_sequence
+from vo.rundir import RunWriter
+from vo.run import run_sequence
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------- data loss: the run directory
+
+
+def _user_folder(path: Path) -> Path:
+    path.mkdir(parents=True)
+    (path / "thesis.tex").write_text("months of work")
+    return path
+
+
+def test_overwrite_refuses_a_directory_that_is_not_a_run(tmp_path):
+    write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    mine = _user_folder(tmp_path / "mine")
+    with pytest.raises(FileExistsError, match="not a run directory"):
+        run_sequence(seq, GroundTruthModel(np.stack([np.eye(4)] * 5)), mine, size=(32, 16),
+                     overwrite=True, progress=False)
+    assert (mine / "thesis.tex").read_text() == "months of work"
+    assert not list(tmp_path.glob("mine.partial-*"))
+
+
+def test_overwrite_replaces_a_previous_run(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    out = tmp_path / "run"
+    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), progress=False)
+    (out / "marker").write_text("old run")
+    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False)
+    assert not (out / "marker").exists() and (out / "run.json").is_file()
+
+
+@pytest.mark.parametrize("where", ["sequence", "data_root", "above"])
+def test_out_that_is_or_contains_the_input_is_refused(tmp_path, where):
+    gt = write_coded_sequence(tmp_path / "data", "c", 5)
+    root = tmp_path / "data"
+    seq = open_sequence("c", root)
+    out = {"sequence": seq.path, "data_root": root, "above": tmp_path}[where]
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    with pytest.raises(FileExistsError, match="input data"):
+        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
+                     progress=False, data_root=root)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def test_directory_appearing_during_the_run_is_not_replaced(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    out = tmp_path / "run"
+
+    class Intruder(GroundTruthModel):
+        def predict_depth(self, images):
+            if not out.exists():
+                _user_folder(out)
+            return super().predict_depth(images)
+
+    with pytest.raises(FileExistsError, match="kept in"):
+        run_sequence(seq, Intruder(gt), out, size=(32, 16), progress=False)
+    assert (out / "thesis.tex").read_text() == "months of work"
+    kept = list(tmp_path.glob("run.new-*"))
+    assert len(kept) == 1 and (kept[0] / "run.json").is_file()
+    assert not list(tmp_path.glob("run.partial-*"))
+
+
+def test_full_disk_at_close_still_removes_the_partial_directory(tmp_path):
+    writer = RunWriter(tmp_path / "run")
+    writer.add_first_pose()
+
+    class FullDisk:
+        closed = False
+
+        def close(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    writer._poses.close()
+    writer._poses = FullDisk()
+    with pytest.raises(OSError):
+        writer.finish({})
+    writer.abort()
+    assert not list(tmp_path.iterdir())
+
+
+def test_stale_partial_directories_of_dead_runs_are_removed(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f"run.partial-{dead.pid}"
+    (stale / "depth").mkdir(parents=True)
+    alive = tmp_path / f"run.partial-{os.getppid()}"  # a live process: leave it alone
+    alive.mkdir()
+    other = _user_folder(tmp_path / "run.partial-notapid")
+    writer = RunWriter(tmp_path / "run")
+    writer.abort()
+    assert not stale.exists()
+    assert alive.is_dir() and (other / "thesis.tex").is_file()
