@@ -118,3 +118,85 @@ def test_stale_partial_directories_of_dead_runs_are_removed(tmp_path):
     writer.abort()
     assert not stale.exists()
     assert alive.is_dir() and (other / "thesis.tex").is_file()
+
+
+# ------------------------------------------------------------- silently wrong: checkpoints
+
+
+def _rewrite_header(src: Path, dst: Path, edit) -> None:
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(src), framework="pt") as fh:
+        meta = dict(fh.metadata())
+        tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118
+    edit(meta, tensors)
+    save_file(tensors, str(dst), metadata=meta)
+
+
+def _model_file(tmp_path: Path) -> Path:
+    import torch
+
+    from vo.checkpoint import save_model_only
+    from vo.config import ModelConfig
+    from vo.model import Struct2Depth
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(mode="baseline", activation="elu")
+    path = tmp_path / "m.safetensors"
+    save_model_only(Struct2Depth(cfg), {"model": cfg.to_dict()}, path)
+    return path
+
+
+def test_checkpoint_with_an_edited_header_is_refused(tmp_path):
+    from vo.checkpoint import HASH_KEY, CheckpointError, load_model
+
+    good = _model_file(tmp_path)
+    model, cfg, info = load_model(good)  # the untouched file loads and is verified
+    assert cfg["model"]["activation"] == "elu" and info["path"] == str(good)
+
+    def to_relu(meta, tensors):
+        assert HASH_KEY in meta
+        meta["config"] = meta["config"].replace('"activation": "elu"', '"activation": "relu"')
+
+    edited = tmp_path / "edited.safetensors"
+    _rewrite_header(good, edited, to_relu)
+    with pytest.raises(CheckpointError, match="hash mismatch"):
+        load_model(edited)
+
+    def bump_weight(meta, tensors):
+        name = next(k for k, v in tensors.items() if v.is_floating_point() and v.numel() > 10)
+        tensors[name] = tensors[name].clone()
+        tensors[name].view(-1)[0] += 1
+
+    _rewrite_header(good, edited, bump_weight)
+    with pytest.raises(CheckpointError, match="hash mismatch"):
+        load_model(edited)
+
+
+def test_checkpoint_written_before_the_hash_still_loads(tmp_path):
+    from vo.checkpoint import HASH_KEY, load_model, read_checkpoint
+
+    old = tmp_path / "old.safetensors"
+    _rewrite_header(_model_file(tmp_path), old, lambda meta, t: meta.pop(HASH_KEY))
+    load_model(old)
+    assert read_checkpoint(old)[1]["content_verified"] is False
+
+
+def test_export_writes_the_content_hash(tmp_path):
+    import torch
+
+    from vo.checkpoint import HASH_KEY, read_checkpoint, save_training_checkpoint
+    from vo.config import ModelConfig
+    from vo.export import main as export_main
+    from vo.model import Struct2Depth
+
+    cfg = ModelConfig(mode="baseline")
+    model = Struct2Depth(cfg)
+    opt = torch.optim.Adam(model.parameters())
+    train = tmp_path / "last.safetensors"
+    save_training_checkpoint(train, model, opt, 3, {"model": cfg.to_dict()})
+    assert read_checkpoint(train)[1]["content_verified"] is True
+    assert export_main([str(train), str(tmp_path / "ship.safetensors")]) == 0
+    _, meta = read_checkpoint(tmp_path / "ship.safetensors")
+    assert meta["content_verified"] is True and len(meta[HASH_KEY]) == 64

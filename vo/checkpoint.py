@@ -20,6 +20,11 @@ metadata key              contents
                           state (training checkpoints only)
 ``rng``                   JSON: python ``random`` and numpy generator states
 ``info``                  JSON: torch version, world size, time written, ...
+``content_sha256``        SHA-256 over every tensor (name, dtype, shape, bytes)
+                          and every other metadata entry (:func:`content_hash`);
+                          checked on load, so an edited header (``elu`` ->
+                          ``relu``) or tensor is refused. Files written before
+                          it existed have none and load unchecked.
 ========================  ==================================================
 
 Tensor names: ``model/<state-dict key>`` (weights and buffers),
@@ -130,10 +135,33 @@ def _flat(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return flat
 
 
+HASH_KEY = "content_sha256"
+
+
+def content_hash(flat: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """SHA-256 over the tensors (sorted by name: name, dtype, shape, raw bytes) and the
+    metadata entries other than :data:`HASH_KEY` (sorted by key)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for key in sorted(k for k in metadata if k != HASH_KEY):
+        h.update(json.dumps([key, metadata[key]]).encode("utf-8"))
+    for name in sorted(flat):
+        t = flat[name].detach().to("cpu").contiguous()
+        h.update(json.dumps([name, str(t.dtype), list(t.shape)]).encode("utf-8"))
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _hashed(flat: dict[str, torch.Tensor], metadata: dict[str, str]) -> dict[str, str]:
+    return {**metadata, HASH_KEY: content_hash(flat, metadata)}
+
+
 def _serialise(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
     from safetensors.torch import save
 
-    return save(_flat(tensors), metadata=metadata)
+    flat = _flat(tensors)
+    return save(flat, metadata=_hashed(flat, metadata))
 
 
 def atomic_save_tensors(
@@ -149,7 +177,8 @@ def atomic_save_tensors(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        save_file(_flat(tensors), str(tmp), metadata=metadata)
+        flat = _flat(tensors)
+        save_file(flat, str(tmp), metadata=_hashed(flat, metadata))
         fd = os.open(tmp, os.O_RDONLY)
         try:
             os.fsync(fd)
@@ -212,6 +241,13 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
         )
     if "config" not in meta:
         raise CheckpointError(f"checkpoint {path}: metadata has no 'config'")
+    stored = raw_meta.get(HASH_KEY)
+    if stored is not None and stored != content_hash(tensors, raw_meta):
+        raise CheckpointError(
+            f"checkpoint {path}: content hash mismatch: its weights or metadata (config) were "
+            f"changed after it was written, so it may not be the network it says; refusing it"
+        )
+    meta["content_verified"] = stored is not None
     return tensors, meta
 
 
