@@ -200,3 +200,40 @@ def test_export_writes_the_content_hash(tmp_path):
     assert export_main([str(train), str(tmp_path / "ship.safetensors")]) == 0
     _, meta = read_checkpoint(tmp_path / "ship.safetensors")
     assert meta["content_verified"] is True and len(meta[HASH_KEY]) == 64
+
+
+# ------------------------------------------------------------------ data loss: vo-train disk
+
+
+def test_vo_train_full_disk_names_the_file_and_the_last_good_checkpoint(tmp_path, monkeypatch):
+    import io
+
+    import safetensors.torch
+    from safetensors import SafetensorError
+    from test_train import resolved, standin_factory, tiny_args, write_sequence
+
+    from vo.checkpoint import read_checkpoint
+    from vo.train import TrainingError, train
+
+    write_sequence(tmp_path, "00", n=6)
+    cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "out", "--steps", "4", "--ckpt-every", "2",
+                                "--no-augment"))
+    real_save = safetensors.torch.save_file
+    calls = []
+
+    def save_file(tensors, filename, metadata=None):
+        calls.append(filename)
+        if len(calls) == 2:  # the second checkpoint hits a full disk half-way
+            Path(filename).write_bytes(b"\0" * 100)
+            raise SafetensorError("Error while serializing: IoError(No space left on device)")
+        return real_save(tensors, filename, metadata=metadata)
+
+    monkeypatch.setattr(safetensors.torch, "save_file", save_file)
+    with pytest.raises(TrainingError) as err:
+        train(cfg, model_factory=standin_factory, stream=io.StringIO())
+    msg = str(err.value)
+    last = tmp_path / "out" / "last.safetensors"
+    assert "step_0000004.safetensors" in msg and "No space left" in msg
+    assert f"last good checkpoint is {last} (step 2)" in msg
+    assert read_checkpoint(last)[1]["step"] == 2  # intact
+    assert not list((tmp_path / "out").glob(".*.tmp-*"))

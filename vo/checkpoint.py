@@ -60,6 +60,26 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable, or does not fit the model."""
 
 
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint could not be written (a full disk, say); the file it would have replaced
+    is untouched."""
+
+
+def describe_checkpoint(path: str | os.PathLike) -> str:
+    """``"PATH (step N)"`` for an intact checkpoint, or why there is none (header only)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        return f"none ({path} was never written)"
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            step = (fh.metadata() or {}).get("step", "?")
+    except Exception as exc:  # safetensors has its own error type
+        return f"none ({path} is unreadable: {exc})"
+    return f"{path} (step {step})"
+
+
 # --------------------------------------------------------------------- file I/O
 
 
@@ -186,6 +206,10 @@ def atomic_save_tensors(
             os.close(fd)
         size = tmp.stat().st_size
         os.replace(tmp, path)
+    except Exception as exc:  # OSError, or safetensors' own error for ENOSPC
+        tmp.unlink(missing_ok=True)
+        raise CheckpointWriteError(f"cannot write checkpoint {path}: {exc} (is the disk "
+                                   f"full?); {path.name} was not replaced") from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

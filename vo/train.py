@@ -634,8 +634,12 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
             "skipped": skipped_total,
         }
         periodic = out / f"step_{step_done:07d}.safetensors"
-        ckpt.save_training_checkpoint(periodic, model, optimizer, step_done, cfg, extra)
-        ckpt.publish_as(periodic, last_path)
+        try:
+            ckpt.save_training_checkpoint(periodic, model, optimizer, step_done, cfg, extra)
+            ckpt.publish_as(periodic, last_path)
+        except (OSError, ckpt.CheckpointError) as exc:  # full disk: say what is left intact
+            raise TrainingError(f"step {step_done}: {exc}; the last good checkpoint is "
+                                f"{ckpt.describe_checkpoint(last_path)}") from None
         keep = int(r["keep_periodic"])
         if keep:
             for old in sorted(out.glob("step_*.safetensors"))[:-keep]:
