@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="alignment before scoring (default sim3; 6dof/7dof/scale_7dof = kitti-odom-eval names)")
     p.add_argument("--length", type=int, default=5, help="snippet length of the ATE-5 keys (default 5)")
     p.add_argument("--plot", metavar="DIR", help="write a top-view PNG into DIR")
+    p.add_argument("--save-results", metavar="FILE.zip",
+                   help="also write evo's result format (APE after this alignment) for evo_res")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = sub.add_parser("snippets", help="write L-frame snippets in the TUM/SfMLearner format")
@@ -129,10 +131,13 @@ def _cmd_traj(a) -> None:
                            rigid_tol=a.rigid_tol)
     if pred["kind"] == "snippets":
         raise ValueError(f"{a.pred}: a snippet folder has no full trajectory; use 'vo-eval ate5'")
-    res = evaluate_prediction(pred, align=a.align, length=a.length, keep_arrays=bool(a.plot))
+    res = evaluate_prediction(pred, align=a.align, length=a.length,
+                              keep_arrays=bool(a.plot or a.save_results))
     if a.plot:
         name = f"{pred['name']}_{pred['sequence'] or 'traj'}.png"
         res["plot"] = str(plot_top_view(res["_aligned"], Path(a.plot) / name, title=f"{pred['name']}"))
+    if a.save_results:
+        res["save_results"] = str(_save_evo_results(a.save_results, pred, res, a.align))
 
     def f(k, d=4):
         v = res.get(k)
@@ -148,6 +153,27 @@ def _cmd_traj(a) -> None:
         f"r_err (deg/100 m):        {f('r_err')}",
         f"{res['ate5_length']}-frame ATE (m):        {f('ate5_mean')} ± {f('ate5_std')} ({res['ate5_count']} snippets)",
     ] + ([f"plot: {res['plot']}"] if a.plot else []))
+
+
+def _save_evo_results(path: str, pred: dict, res: dict, align: str) -> Path:
+    import numpy as np
+
+    from eval.evo_results import ape_result, save_results
+    from eval.io import read_times
+
+    aligned = res["_aligned"]
+    stamps = pred.get("stamps")
+    run_times = Path(pred["path"]) / "times.txt"
+    if stamps is None and pred["kind"] == "run" and run_times.is_file():
+        stamps = read_times(run_times)
+    if stamps is not None and len(stamps) == len(pred["frames"]):
+        stamps = np.asarray(stamps)[np.searchsorted(pred["frames"], aligned.frames)]
+    else:
+        stamps = None
+    extra = {k: v for k, v in res.items() if not k.startswith("_")}
+    result = ape_result(aligned, est_name=pred["name"], ref_name=Path(str(pred["gt_path"])).name,
+                        align=align, stamps=stamps, extra=extra)
+    return save_results(path, result)
 
 
 def _cmd_snippets(a) -> None:

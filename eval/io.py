@@ -81,13 +81,61 @@ def _load_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(rows, dtype=np.float64), np.asarray(line_numbers)
 
 
+def pose_file_format(path: PathLike) -> str:
+    """``kitti``, ``tum`` (8 columns ``t tx ty tz qx qy qz qw``) or ``euroc`` (CSV, timestamp in
+    ns then position and quaternion w x y z) from the first data line of a pose file."""
+    path = Path(path)
+    if not path.is_file():
+        raise EvalFileNotFoundError(f"{path}: pose file not found")
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            if "," in text:
+                return "euroc"
+            return "tum" if len(text.split()) == 8 else "kitti"
+    return "kitti"
+
+
+def read_evo_trajectory(path: PathLike, fmt: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM or EuRoC trajectory through evo's ``file_interface``: ``(stamps (N,) s, poses
+    (N, 4, 4) T_w_k)``."""
+    from evo.tools import file_interface
+
+    path = Path(path)
+    fmt = fmt or pose_file_format(path)
+    readers = {"tum": file_interface.read_tum_trajectory_file,
+               "euroc": file_interface.read_euroc_csv_trajectory}
+    if fmt not in readers:
+        raise EvalInputError(f"{path}: not a TUM or EuRoC trajectory")
+    try:
+        traj = readers[fmt](str(path))
+    except (file_interface.FileInterfaceException, ValueError) as exc:
+        raise EvalInputError(f"{path}: not a valid {fmt.upper()} trajectory ({exc})") from None
+    if traj.num_poses == 0:
+        raise EvalInputError(f"{path}: empty pose file")
+    poses = np.asarray(traj.poses_se3, dtype=np.float64)
+    if not np.isfinite(poses).all():
+        raise EvalInputError(f"{path}: NaN or inf")
+    return np.asarray(traj.timestamps, dtype=np.float64), poses
+
+
+def read_pose_stamps(path: PathLike) -> np.ndarray | None:
+    """Timestamps (s) of a TUM/EuRoC trajectory file; ``None`` for KITTI pose files."""
+    if pose_file_format(path) == "kitti":
+        return None
+    return read_evo_trajectory(path)[0]
+
+
 def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
                ) -> tuple[np.ndarray | None, np.ndarray]:
-    """Read a KITTI pose file.
+    """Read a pose file: KITTI, or TUM / EuRoC through evo (:func:`read_evo_trajectory`).
 
-    Each line holds 12 numbers (row-major 3x4 ``[R|t]`` of ``T_w_k``) or 13
+    Each KITTI line holds 12 numbers (row-major 3x4 ``[R|t]`` of ``T_w_k``) or 13
     (an integer frame index first, as the kitti-odom-eval tool accepts; frames
-    may then be missing).
+    may then be missing). TUM and EuRoC files give one pose per line (frame indices
+    ``None``; their timestamps: :func:`read_pose_stamps`).
 
     Args:
         path: the file.
@@ -100,6 +148,12 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
         (line i is frame i); ``poses`` is ``(N, 4, 4)`` float64 in the same order.
     """
     path = Path(path)
+    fmt = pose_file_format(path)
+    if fmt != "kitti":
+        _, poses = read_evo_trajectory(path, fmt)
+        if rigid_tol is not None:
+            check_rigid(poses, what=str(path), tol=rigid_tol)
+        return None, poses
     table, lines = _load_table(path)
     if not np.isfinite(table).all():
         line = lines[int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])]
@@ -124,6 +178,26 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
     if rigid_tol is not None:
         check_rigid(poses, what=str(path), tol=rigid_tol, lines=lines)
     return frames, poses
+
+
+def associate_stamps(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff: float = 0.01
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(ia, ib)`` pairing each stamp of ``a`` with the nearest of ``b`` within
+    ``max_diff`` seconds (evo's ``associate_trajectories`` default), each ``b`` used once,
+    ascending in both."""
+    a, b = np.asarray(stamps_a, float), np.asarray(stamps_b, float)
+    order = np.argsort(b, kind="stable")
+    bs = b[order]
+    pos = np.clip(np.searchsorted(bs, a), 1, max(1, len(bs) - 1))
+    left, right = bs[pos - 1], bs[np.minimum(pos, len(bs) - 1)]
+    nearest = np.where(np.abs(a - left) <= np.abs(a - right), pos - 1, np.minimum(pos, len(bs) - 1))
+    ok = np.abs(bs[nearest] - a) <= max_diff
+    ia, ib = np.flatnonzero(ok), order[nearest[ok]]
+    _, first = np.unique(ib, return_index=True)
+    first.sort()
+    ia, ib = ia[first], ib[first]
+    keep = np.concatenate([[True], np.diff(ib) > 0]) if len(ib) else np.zeros(0, bool)
+    return ia[keep], ib[keep]
 
 
 def read_poses_indexed(path: PathLike, rigid_tol: float | None = RIGID_TOL

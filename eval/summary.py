@@ -17,12 +17,16 @@ from eval.errors import EvalFileNotFoundError, EvalInputError
 from eval.geometry import RIGID_TOL
 from eval.io import (
     PathLike,
+    associate_stamps,
     is_run_dir,
+    read_pose_stamps,
     read_poses,
     read_poses_indexed,
     read_run,
     read_snippet_dir,
+    read_times,
     select_frames,
+    sibling_times,
 )
 from eval.trajectory import align_to_gt, trajectory_metrics
 
@@ -100,6 +104,9 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
     gf, gp = read_poses_indexed(gt_file, rigid_tol=rigid_tol)
     out.update(gt_frames_all=gf, gt_poses_all=gp, gt_path=str(gt_file))
     if out["kind"] == "poses" and out["frames"] is None:
+        _match_by_time(out, pred, gt_file, gf)
+    if out["kind"] == "poses" and out["frames"] is None:
+        poses = out["poses"]
         if poses.shape[0] != gp.shape[0]:
             raise EvalInputError(
                 f"{pred}: {poses.shape[0]} poses but {gt_file} has {gp.shape[0]}; files of "
@@ -107,6 +114,31 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
             )
         out["frames"] = gf.copy()
     return out
+
+
+def _match_by_time(out: dict, pred: Path, gt_file: Path, gt_frames: np.ndarray) -> None:
+    """A timestamped prediction (TUM/EuRoC) against timestamped ground truth (TUM/EuRoC, or
+    KITTI with a times.txt beside it): pair poses by time as evo does (nearest within 10 ms)
+    and keep the pairs."""
+    pred_t = read_pose_stamps(pred)
+    if pred_t is None:
+        return
+    gt_t = read_pose_stamps(gt_file)
+    if gt_t is None:
+        times = sibling_times(gt_file)
+        if times is None:
+            return
+        gt_t = read_times(times)
+        if gt_t.shape[0] != gt_frames.shape[0]:
+            return
+    ia, ib = associate_stamps(pred_t, gt_t)
+    if len(ia) < 2:
+        raise EvalInputError(f"{pred}: fewer than 2 of its {len(pred_t)} timestamps match "
+                             f"{gt_file} within 10 ms ({pred_t[0]:.3f}..{pred_t[-1]:.3f} s vs "
+                             f"{gt_t[0]:.3f}..{gt_t[-1]:.3f} s)")
+    out["poses"] = out["poses"][ia]
+    out["frames"] = gt_frames[ib].copy()
+    out["stamps"] = pred_t[ia]
 
 
 def _gt_in_dir(root: PathLike, sequence: str | None) -> Path | None:
@@ -142,7 +174,14 @@ def evaluate_prediction(pred: dict, align: str = "sim3", length: int = 5, keep_a
     """All trajectory metrics of a loaded prediction: snippet ATE and full-trajectory metrics."""
     out = {"name": pred["name"], "sequence": pred["sequence"], "path": pred["path"],
            "gt_path": pred["gt_path"]}
-    out.update(ate5_keys(ate5_of(pred, length)))
+    try:
+        out.update(ate5_keys(ate5_of(pred, length)))
+    except EvalInputError:
+        if pred.get("stamps") is None:
+            raise
+        # matched by time (TUM/EuRoC): a subsampled trajectory may have no consecutive snippet
+        out.update(ate5_mean=float("nan"), ate5_std=float("nan"), ate5_count=0,
+                   ate5_length=length)
     if pred["kind"] != "snippets":
         aligned = align_to_gt(pred["gt_frames_all"], pred["gt_poses_all"], pred["frames"], pred["poses"],
                               align, pred["path"])

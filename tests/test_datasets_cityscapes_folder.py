@@ -116,8 +116,11 @@ def test_folder_calibration_files(tmp_path):
     (d / "K.txt").write_text("35 0 9.5\n0 36 4.5\n0 0 1\n")
     np.testing.assert_allclose(open_image_folder(d).K_native[1, 1], 36.0)
     (d / "K.txt").unlink()
-    with pytest.raises(SequenceError, match="--K fx,fy,cx,cy"):
-        open_image_folder(d)
+    # no intrinsics anywhere: a 60 degree field of view is assumed, and the warning says so
+    with pytest.warns(UserWarning, match="--K fx,fy,cx,cy"):
+        seq = open_image_folder(d)
+    assert seq.K_source["kind"] == "default"
+    np.testing.assert_allclose(seq.K_native[0, 2], (seq.native_size[0] - 1) / 2)
     with pytest.raises(ValueError, match="4 numbers"):
         parse_K("1,2,3")
 

@@ -18,13 +18,12 @@ import argparse
 import hashlib
 import sys
 import time
-import warnings
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
-from vo.data.kitti import SequenceError, available_sequences, open_sequence
+from vo.data.kitti import SequenceError
 from vo.data.preprocess import Preprocess, parse_size
 from vo.paths import resolve_data_root
 
@@ -252,6 +251,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             "native_size": list(seq.native_size),
             "preprocess": pre.to_dict(),
             "intrinsics": K.cpu().double().tolist(),
+            "intrinsics_source": getattr(seq, "K_source", None),
             "checkpoint": checkpoint_info or {},
             "config": {**(config or {}), "pair_motion": pair_motion,
                        "refine": refiner.cfg.to_dict() if refine else None},
@@ -370,30 +370,45 @@ def build_parser() -> argparse.ArgumentParser:
                     "directory and prints the ATE when ground truth exists. "
                     "`vo-run demo` generates the synthetic demo sequence and uses the shipped "
                     "checkpoint.")
-    p.add_argument("sequence", help="sequence name under DATA_ROOT/sequences (e.g. 09), or 'demo'")
+    p.add_argument("sequence", help="sequence name under DATA_ROOT/sequences (e.g. 09), 'demo', "
+                   "or a video file (.mp4/.avi/.mov: --format video is then implied)")
     p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
                    "repository's sequences/ folder)")
     p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
                    f"{SHIPPED_CHECKPOINT.name})")
-    p.add_argument("--mode", default="baseline", choices=MODES)
-    p.add_argument("--frames", help="A:B frame range (B exclusive)")
+    p.add_argument("--mode", default="baseline", choices=MODES,
+                   help="baseline: depth + ego-motion; motion: + object motion (needs masks); "
+                        "refine: online refinement; motion+refine: both (default baseline)")
+    p.add_argument("--frames", help="A:B frame range (B exclusive); for a video, source frame "
+                   "numbers, applied before --every/--fps")
     p.add_argument("--size", help="network input WxH (default: the checkpoint's)")
     p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
     p.add_argument("--batch", type=int, default=1, help="triplets per forward pass")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--format", default="kitti",
-                   choices=("kitti", "kitti-raw", "cityscapes", "folder"),
-                   help="data layout of --data-root (see docs/datasets.md)")
-    p.add_argument("--K", help="fx,fy,cx,cy for --format folder")
-    p.add_argument("--fps", type=float, help="frame rate for --format folder (default 10)")
+                   choices=("kitti", "kitti-raw", "cityscapes", "folder", "video"),
+                   help="data layout of --data-root (see docs/datasets.md); video: SEQUENCE is "
+                        "a video file (or a file under --data-root)")
+    p.add_argument("--K", help="folder/video: intrinsics fx,fy,cx,cy in pixels of the frames")
+    p.add_argument("--calib", metavar="FILE", help="folder/video: calibration file (KITTI "
+                   "calib.txt, a 3x3 matrix or 'fx fy cx cy')")
+    p.add_argument("--fov", type=float, metavar="DEG", help="folder/video: horizontal field of "
+                   "view in degrees when K is unknown (principal point at the centre); with "
+                   "none of --K/--calib/--fov a 60 degree view is assumed, with a warning")
+    p.add_argument("--fps", type=float, help="folder: frame rate of the frames when there is "
+                   "no times.txt (default 10); video: subsample to this many frames per second")
+    p.add_argument("--every", type=int, metavar="N", help="folder/video: keep every N-th frame")
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
-    p.add_argument("--refine-steps", type=int, default=20)
-    p.add_argument("--refine-lr", type=float, default=1e-4)
+    p.add_argument("--refine-steps", type=int, default=20,
+                   help="Adam steps of online refinement per triplet (default 20, the paper's)")
+    p.add_argument("--refine-lr", type=float, default=1e-4,
+                   help="learning rate of online refinement (default 1e-4)")
     p.add_argument("--refine-continuous", action="store_true",
                    help="carry adapted weights from triplet to triplet (fewer steps each)")
-    p.add_argument("--refine-continuous-steps", type=int, default=5)
+    p.add_argument("--refine-continuous-steps", type=int, default=5,
+                   help="steps per triplet with --refine-continuous (default 5)")
     p.add_argument("--refine-small-motion", choices=("relative", "absolute"), default="relative",
                    help="keep the unrefined prediction when the refined translation is below "
                         "--refine-min-translation: relative to the median depth (default) or "
@@ -429,25 +444,10 @@ def _main(args) -> int:
         from vo.synth import ensure_demo
 
         ensure_demo(data_root)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the 10 Hz notice is repeated in the manifest
-            if args.format == "kitti":
-                seq = open_sequence(args.sequence, data_root, camera=args.camera)
-            else:
-                from vo.data.formats import open_sequences
+    from vo.footage import open_run_input
 
-                K = [float(v) for v in args.K.split(",")] if args.K else None
-                seq = open_sequences(args.format, data_root, [args.sequence], K=K, fps=args.fps,
-                                     size=parse_size(args.size) if args.size else None)[0]
-    except SequenceError:
-        if args.format == "kitti" and not (data_root / "sequences" / args.sequence).is_dir():
-            avail = available_sequences(data_root)
-            raise RunError(f"unknown sequence {args.sequence!r} under {data_root} "
-                           f"(available: {', '.join(avail) or 'none'}; "
-                           f"'demo' generates the synthetic demo)") from None
-        raise
-    frames = parse_frames(args.frames, len(seq), seq.name)
+    seq, subsampled = open_run_input(args, data_root)
+    frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)
     ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")

@@ -159,6 +159,20 @@ class RunWriter:
     def write_times(self, times: np.ndarray) -> None:
         atomic_write_text(self.tmp / "times.txt", "".join(f"{t:.6e}\n" for t in times))
 
+    def write_tum_poses(self) -> None:
+        """``poses_tum.txt``: poses.txt as TUM lines ``t tx ty tz qx qy qz qw`` (evo_traj --tum),
+        timestamps from times.txt (10 Hz when the run has none)."""
+        from scipy.spatial.transform import Rotation
+
+        poses = np.loadtxt(self.tmp / "poses.txt", ndmin=2).reshape(-1, 3, 4)
+        tfile = self.tmp / "times.txt"
+        times = np.loadtxt(tfile, ndmin=1) if tfile.is_file() else np.arange(len(poses)) / 10.0
+        q = Rotation.from_matrix(poses[:, :, :3]).as_quat()  # x y z w
+        atomic_write_text(self.tmp / "poses_tum.txt", "".join(
+            f"{t:.6f} {p[0, 3]:.9e} {p[1, 3]:.9e} {p[2, 3]:.9e} "
+            f"{qi[0]:.9f} {qi[1]:.9f} {qi[2]:.9f} {qi[3]:.9f}\n"
+            for t, p, qi in zip(times[:len(poses)], poses, q)))
+
     def finish(self, manifest: dict) -> Path:
         """Close the files, write ``run.json`` last and move the run into place."""
         for f in (self._poses, self._motions, self._objects):
@@ -166,6 +180,7 @@ class RunWriter:
                 f.flush()
                 os.fsync(f.fileno())
                 f.close()
+        self.write_tum_poses()
         manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
                     "versions": package_versions()}
         self.write_json("run.json", manifest)

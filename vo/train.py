@@ -95,6 +95,9 @@ def default_config() -> dict[str, Any]:
             "allow_test_drives": False,
             "K": None,
             "calib": None,
+            "fov": None,
+            "every": None,
+            "frames": None,
             "fps": None,
         },
         "train": {
@@ -233,7 +236,7 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
             o["data"]["K"] = [float(v) for v in given["K"].split(",")]
         except ValueError:
             raise ConfigError(f"--K must be fx,fy,cx,cy, got {given['K']!r}") from None
-    for name in ("calib", "fps"):
+    for name in ("calib", "fps", "fov", "every", "frames"):
         if name in given:
             o["data"][name] = given[name]
     if "augment" in given:
@@ -396,7 +399,7 @@ def _build_other_format(cfg: dict[str, Any]) -> Dataset:
         raise ConfigError(str(exc)) from None
 
 
-for _fmt in ("kitti-raw", "cityscapes", "folder", "struct2depth"):
+for _fmt in ("kitti-raw", "cityscapes", "folder", "video", "struct2depth"):
     register_format(_fmt, _build_other_format)
 
 
@@ -743,9 +746,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--allow-test-drives", action="store_true",
                    help="train on odometry 09/10 (raw 2011_09_30_drive_0033/0034) anyway; "
                         "they are the pose test set, so this leaks it (warns loudly)")
-    g.add_argument("--K", help="fx,fy,cx,cy for --format folder")
-    g.add_argument("--calib", help="calibration file for --format folder")
-    g.add_argument("--fps", type=float, help="frame rate for --format folder (default 10)")
+    g.add_argument("--K", help="folder/video: intrinsics fx,fy,cx,cy in pixels of the frames")
+    g.add_argument("--calib", metavar="FILE", help="folder/video: calibration file (KITTI "
+                   "calib.txt, a 3x3 matrix or 'fx fy cx cy')")
+    g.add_argument("--fov", type=float, metavar="DEG", help="folder/video: horizontal field of "
+                   "view when K is unknown (principal point at the centre; default: 60, warned)")
+    g.add_argument("--fps", type=float, help="folder: frame rate when there is no times.txt "
+                   "(default 10); video: subsample to this many frames per second")
+    g.add_argument("--every", type=int, metavar="N", help="folder/video: keep every N-th frame")
+    g.add_argument("--frames", metavar="A:B", help="folder/video: source frame range (B "
+                   "exclusive), applied before --every/--fps")
     g.add_argument("--augment", action=argparse.BooleanOptionalAction,
                    help="colour jitter + horizontal flip (default on)")
     g = p.add_argument_group("optimisation")

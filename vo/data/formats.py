@@ -30,7 +30,7 @@ from vo.data.kitti import SequenceError, available_sequences, open_sequence
 from vo.data.kitti_raw import TestDriveError, open_raw_sequences
 from vo.paths import resolve_data_root
 
-FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder", "struct2depth")
+FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder", "video", "struct2depth")
 SEQUENCE_FORMATS = FORMATS[:-1]
 ODOMETRY_TEST_SEQUENCES = ("09", "10")
 
@@ -43,12 +43,14 @@ def _check_format(fmt: str, allowed=FORMATS) -> None:
 def open_sequences(fmt: str, data_root: str | os.PathLike | None,
                    names: list[str] | None = None, *, K=None, calib=None,
                    fps: float | None = None, size: tuple[int, int] | None = None,
-                   camera: int | None = None, frame_step: int | None = None) -> list:
+                   camera: int | None = None, frame_step: int | None = None,
+                   fov: float | None = None, every: int | None = None, frames=None) -> list:
     """Sequences of any format, without split checks (for inference and preparation).
 
     ``names=None`` opens every sequence of the root. ``size`` (W, H) sets the Cityscapes crop
-    aspect (default 416x128); ``K``/``calib``/``fps`` apply to ``folder``; ``camera`` to
-    ``kitti``; ``frame_step`` to ``cityscapes`` (default 2, as the original).
+    aspect (default 416x128); ``K``/``calib``/``fov``/``fps``/``every``/``frames`` apply to
+    ``folder`` and ``video`` (:mod:`vo.data.video`); ``camera`` to ``kitti``; ``frame_step`` to
+    ``cityscapes`` (default 2, as the original).
     """
     _check_format(fmt, SEQUENCE_FORMATS)
     if fmt == "kitti":
@@ -68,19 +70,28 @@ def open_sequences(fmt: str, data_root: str | os.PathLike | None,
 
         aspect = size[0] / size[1] if size else 416 / 128
         return open_cityscapes(root, names, frame_step=frame_step or 2, aspect=aspect)
+    if fmt == "video":
+        from vo.data.video import open_videos
+
+        return open_videos(root, names, K=K, calib=calib, fov=fov, fps=fps, frames=frames,
+                           every=every)
     from vo.data.image_folder import list_images, open_image_folder
+    from vo.data.video import subsample
+
+    def folder(p):
+        seq = open_image_folder(p, K=K, calib=calib, fps=fps, fov=fov)
+        return subsample(seq, frames, every)
 
     if names is None:
         try:
             list_images(root)
-            return [open_image_folder(root, K=K, calib=calib, fps=fps)]
+            return [folder(root)]
         except SequenceError:
             subs = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
             if not subs:
                 raise
-            return [open_image_folder(p, K=K, calib=calib, fps=fps) for p in subs]
-    return [open_image_folder(root / n if (root / n).is_dir() else Path(n), K=K, calib=calib,
-                              fps=fps) for n in names]
+            return [folder(p) for p in subs]
+    return [folder(root / n if (root / n).is_dir() else Path(n)) for n in names]
 
 
 def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
@@ -168,7 +179,8 @@ def dataset_from_config(cfg: dict) -> object:
     """
     d = cfg["data"]
     fmt = d["format"]
-    extra = {k: d[k] for k in ("K", "calib", "fps") if d.get(k) is not None and fmt == "folder"}
+    extra = {k: d[k] for k in ("K", "calib", "fps", "fov", "every", "frames")
+             if d.get(k) is not None and fmt in ("folder", "video")}
     # Strips hold ids aligned when they were written (ours and the original's): trust them.
     id_alignment = "ids" if fmt == "struct2depth" else d.get("id_alignment")
     ds = build_training_dataset(

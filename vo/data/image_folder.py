@@ -254,26 +254,21 @@ def read_K_file(path: Path) -> np.ndarray:
 
 def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None,
                       calib: str | os.PathLike | None = None, fps: float | None = None,
-                      name: str | None = None) -> ImageListSequence:
+                      name: str | None = None, fov: float | None = None) -> ImageListSequence:
     """A folder of frames of one video as a sequence.
 
-    Intrinsics, first found: ``K`` (3x3 or 'fx,fy,cx,cy'), ``calib`` file, ``FOLDER/calib.txt``,
-    ``FOLDER/K.txt``. Times: ``FOLDER/times.txt`` or ``arange(N) / fps`` (default 10 Hz).
+    Intrinsics (:func:`vo.intrinsics.resolve_intrinsics`), first found: ``K`` (3x3, 4 or 9
+    numbers, or 'fx,fy,cx,cy'), ``calib`` file, ``fov`` (degrees, horizontal),
+    ``FOLDER/calib.txt``, ``FOLDER/K.txt``, else an assumed field of view with a warning;
+    ``seq.K_source`` says which. Times: ``FOLDER/times.txt`` or ``arange(N) / fps`` (10 Hz).
     """
+    from vo.intrinsics import resolve_intrinsics
+
     folder = Path(path).expanduser()
     files = list_images(folder)
-    if K is not None:
-        K_file = parse_K(K) if isinstance(K, str) else np.asarray(K, dtype=np.float64)
-    elif calib is not None:
-        K_file = read_K_file(Path(calib))
-    elif (folder / "calib.txt").is_file():
-        K_file = read_K_file(folder / "calib.txt")
-    elif (folder / "K.txt").is_file():
-        K_file = read_K_file(folder / "K.txt")
-    else:
-        raise SequenceError(
-            f"{folder}: no intrinsics; pass --K fx,fy,cx,cy or --calib FILE, or put calib.txt "
-            f"(KITTI 'P0: ...' lines) or K.txt (3x3) in the folder")
+    K_file, K_source = resolve_intrinsics(*image_size(files[0]), K=K, calib=calib, fov=fov,
+                                          candidates=(folder / "calib.txt", folder / "K.txt"),
+                                          what=str(folder))
     times_file = folder / "times.txt"
     if times_file.is_file() and fps is None:
         try:
@@ -287,5 +282,7 @@ def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None
         if rate <= 0:
             raise ValueError(f"fps must be positive, got {fps}")
         times = np.arange(len(files), dtype=np.float64) / rate
-    return ImageListSequence(name or folder.name, folder, files, K_file, times, camera=0,
-                             mask_dir=folder / "instances")
+    seq = ImageListSequence(name or folder.name, folder, files, K_file, times, camera=0,
+                            mask_dir=folder / "instances")
+    seq.K_source = K_source.to_dict()
+    return seq
