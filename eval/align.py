@@ -18,9 +18,18 @@ Methods (``--align``):
 
 The Umeyama solution is evo's (``evo.core.geometry.umeyama_alignment``), the
 same equations that kitti-odom-eval uses.
+
+:func:`choose_alignment` adds a conditioning test: on a near-straight or short
+path the rotation about the direction of travel (the roll) is not determined by
+the positions, and Umeyama returns whatever the noise suggests (13 degrees on
+the demo drive). There it falls back to what the data do determine (the first
+pose and the scale) and says so. ``vo-viz`` uses it; it is the one place where
+that choice is made.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from evo.core.geometry import GeometryException, umeyama_alignment
@@ -130,3 +139,111 @@ def align_trajectory(gt: np.ndarray, pred: np.ndarray, method: str) -> np.ndarra
     gt_rebased, pred_rebased = rebase(gt), rebase(pred)
     rot, trans, s = fit_alignment(gt_rebased, pred_rebased, method)
     return gt[:1] @ apply_alignment(pred_rebased, rot, trans, s)
+
+
+#: Largest roll uncertainty (degrees) :func:`choose_alignment` accepts from a rotation fit.
+MAX_ROLL_UNCERTAINTY_DEG = 5.0
+#: Method used in place of each rotation-fitting method when its rotation is undetermined.
+FALLBACKS = {"sim3": "scale", "se3": "none"}
+
+
+@dataclass(frozen=True)
+class AlignmentChoice:
+    """The alignment :func:`choose_alignment` applied, and why.
+
+    Attributes:
+        requested: the method asked for (canonical name).
+        method: the method applied (``requested`` unless it fell back).
+        rotation, translation, scale: ``x -> s R x + t`` (as :func:`fit_alignment`).
+        roll_uncertainty_deg: how far the fitted rotation about the path's main
+            direction is from being pinned by the data (see :func:`roll_uncertainty_deg`);
+            ``nan`` where no rotation was fitted.
+        reason: empty when ``method == requested``, else why it fell back.
+    """
+
+    requested: str
+    method: str
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float
+    roll_uncertainty_deg: float
+    reason: str = ""
+
+    @property
+    def fell_back(self) -> bool:
+        return self.method != self.requested
+
+    def describe(self) -> str:
+        """One line for a report: ``sim3`` or ``scale (sim3 undetermined: ...)``."""
+        return self.method if not self.fell_back else f"{self.method} ({self.reason})"
+
+
+def roll_uncertainty_deg(gt: np.ndarray, pred: np.ndarray, rot: np.ndarray, trans: np.ndarray,
+                         scale: float) -> float:
+    """How loosely a fitted rotation is pinned about the ground truth's main direction (degrees).
+
+    The rotation about the direction the ground-truth positions mostly follow
+    (their first principal axis) is held only by how far they leave that line:
+    a roll of theta moves them by about ``theta * r_perp``, with ``r_perp`` the
+    RMS distance of the re-based GT positions from the line. The fit's own RMS
+    residual ``e`` hides any such motion, so the roll is known to about
+    ``atan(e / r_perp)``: 90 degrees for positions on a line, 0 for an exact fit.
+
+    Args:
+        gt, pred: ``(N, 4, 4)`` re-based poses of the same frames.
+        rot, trans, scale: the fitted ``x -> s R x + t``.
+    """
+    gt_xyz = as_pose_stack(gt, "gt")[:, :3, 3]
+    pred_xyz = as_pose_stack(pred, "pred")[:, :3, 3]
+    residual = gt_xyz - (scale * pred_xyz @ np.asarray(rot).T + np.asarray(trans))
+    e = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+    sv = np.linalg.svd(gt_xyz - gt_xyz.mean(axis=0), compute_uv=False) / np.sqrt(len(gt_xyz))
+    r_perp = float(np.hypot(sv[1], sv[2])) if len(sv) >= 3 else 0.0
+    if r_perp <= _COLLINEAR_RATIO * max(float(sv[0]), 1e-300):
+        return 90.0
+    return float(np.degrees(np.arctan2(e, r_perp)))
+
+
+def choose_alignment(gt: np.ndarray, pred: np.ndarray, method: str,
+                     max_roll_uncertainty_deg: float = MAX_ROLL_UNCERTAINTY_DEG) -> AlignmentChoice:
+    """:func:`fit_alignment`, falling back where the data do not determine the fit.
+
+    ``se3`` / ``sim3`` fall back (:data:`FALLBACKS`) to ``none`` / ``scale``,
+    i.e. the first poses stay on each other (both are re-based) and only the
+    scale is fitted, when the positions are degenerate (fewer than 3, identical
+    or collinear) or when :func:`roll_uncertainty_deg` exceeds
+    ``max_roll_uncertainty_deg`` (a near-straight or short path). ``scale`` on
+    an all-zero prediction falls back to ``none``. Other methods are
+    :func:`fit_alignment` unchanged.
+
+    Args:
+        gt, pred: ``(N, 4, 4)`` poses of the same frames, already re-based.
+        method: one of :data:`METHODS` (or a kitti-odom-eval synonym).
+    """
+    method = canonical_method(method)
+    nan = float("nan")
+    try:
+        rot, trans, s = fit_alignment(gt, pred, method)
+    except DegenerateAlignmentError as exc:
+        fallback = FALLBACKS.get(method, "none" if method == "scale" else None)
+        if fallback is None:
+            raise
+        reason = f"{method} undetermined: {str(exc).split('; use')[0]}"
+        inner = choose_alignment(gt, pred, fallback, max_roll_uncertainty_deg)
+        return AlignmentChoice(method, inner.method, inner.rotation, inner.translation,
+                               inner.scale, nan, reason if not inner.fell_back
+                               else f"{reason}; {inner.reason}")
+    if method not in FALLBACKS:
+        return AlignmentChoice(method, method, rot, trans, s, nan)
+    roll = roll_uncertainty_deg(gt, pred, rot, trans, s)
+    if roll <= max_roll_uncertainty_deg:
+        return AlignmentChoice(method, method, rot, trans, s, roll)
+    fallback = FALLBACKS[method]
+    inner = choose_alignment(gt, pred, fallback, max_roll_uncertainty_deg)
+    reason = (f"{method} undetermined: the path is too straight or short to fix the roll about "
+              f"its direction (uncertain by {roll:.0f} deg > {max_roll_uncertainty_deg:g}); "
+              "first poses kept on each other" + (", scale fitted" if inner.method == "scale" else ""))
+    if inner.fell_back:
+        reason += f"; {inner.reason}"
+    return AlignmentChoice(method, inner.method, inner.rotation, inner.translation, inner.scale,
+                           roll, reason)

@@ -16,14 +16,7 @@ o3d = pytest.importorskip("open3d")
 from rerun.chunk import RrdReader
 
 from viz import cli
-from viz.geometry import (
-    Sim3,
-    fallback_align,
-    fallback_fit,
-    gt_object_motion,
-    object_motion_vector,
-    sim3_between,
-)
+from viz.geometry import Similarity, gt_object_motion, object_motion_vector
 from viz.pointcloud import preprocess
 from viz.recording import align_run, write_recording
 from viz.runreader import RunDirError, RunDirNotFoundError, read_run
@@ -90,7 +83,8 @@ def run_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def recording(run_dir: Path) -> tuple[Path, Path, dict]:
     ply = run_dir.parent / "map.ply"
-    out = write_recording(run_dir, voxel=0.0, ply=ply)
+    # no sky mask, far cut beyond the far wall: every pixel is a point, checked against the scene
+    out = write_recording(run_dir, voxel=0.0, ply=ply, keep_sky=True, max_depth=80.0)
     return out, ply, read_rrd(out)
 
 
@@ -120,18 +114,22 @@ def test_entities_archetypes_and_rows_per_frame(recording):
         "world/camera/depth": "rerun.archetypes.DepthImage",
         "world/camera/segmentation": "rerun.archetypes.SegmentationImage",
         "world/points": "rerun.archetypes.Points3D",
-        "errors/translation": "rerun.archetypes.Scalars",
-        "errors/rotation_deg": "rerun.archetypes.Scalars",
+        "errors/position_m": "rerun.archetypes.Scalars",
+        "errors/relative_translation_m": "rerun.archetypes.Scalars",
+        "errors/relative_rotation_deg": "rerun.archetypes.Scalars",
     }
     for path, arch in per_frame.items():
         e = ents["/" + path]
         assert arch in e["archetypes"], (path, e["archetypes"])
         assert sorted(e["frames"]) == FRAMES, (path, e["frames"])  # one row per frame
-    # object motion exists for the pairs (k, k+1) inside the run: all frames but the last
+    # object motion exists for the pairs (k, k+1) inside the run: all frames but the last,
+    # which clears the arrows (latest-at would show the previous frame's)
     for path in ("world/objects/pred", "world/objects/gt"):
         e = ents["/" + path]
         assert "rerun.archetypes.Arrows3D" in e["archetypes"]
-        assert sorted(e["frames"]) == FRAMES[:-1], path
+        assert sorted(e["frames"]) == FRAMES, path
+        assert all(len(rows_at(e, "Arrows3D:vectors", f)) == 1 for f in FRAMES[:-1])
+        assert rows_at(e, "Arrows3D:vectors", FRAMES[-1]) == []
     static = {
         "world": "rerun.archetypes.ViewCoordinates",
         "world/map": "rerun.archetypes.Points3D",
@@ -161,11 +159,11 @@ def test_annotation_labels_class_and_id(recording):
     labels = {c["class_id"]: c["class_description"]["info"]["label"] for c in ctx}
     assert labels[3] == "car 3" and labels[0] == "background"
     arrow_labels = rows_at(ents["/world/objects/pred"], "Arrows3D:labels", FRAMES[0])[0]
-    assert arrow_labels == ["car 3"]
+    assert len(arrow_labels) == 1 and arrow_labels[0].startswith("car 3: ")
     # the parked car 4 of objects.txt neither moves nor is predicted: no arrow, no track
     for f in FRAMES[:-1]:
-        assert rows_at(ents["/world/objects/gt"], "Arrows3D:labels", f)[0] == ["GT car 3"]
-    assert rows_at(ents["/world/objects/gt_tracks"], "LineStrips3D:labels")[0] == ["GT car 3"]
+        assert len(rows_at(ents["/world/objects/gt"], "Arrows3D:vectors", f)[0]) == 1
+    assert len(rows_at(ents["/world/objects/gt_tracks"], "LineStrips3D:strips")[0]) == 1
 
 
 def _inside_car(X_seq: np.ndarray, frame: int, margin: float = 0.15) -> np.ndarray:
@@ -205,7 +203,8 @@ def test_object_arrows_match_ground_truth(recording):
         gv = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:vectors", f)[0])
         go = np.asarray(rows_at(ents["/world/objects/gt"], "Arrows3D:origins", f)[0])
         # the car translates without turning: every point of it moves by the same vector
-        np.testing.assert_allclose(pv, gv, atol=2e-3)
+        # (both drawn as velocity x 1 s: 10x the per-frame motion at 0.1 s a frame)
+        np.testing.assert_allclose(pv, gv, atol=2e-2)
         X = (gt[FIRST] @ np.append(po[0], 1.0))[:3]
         assert _inside_car(X[None], f)[0]  # mask centroid: on the car (its visible face)
         Xg = (gt[FIRST] @ np.append(go[0], 1.0))[:3]
@@ -220,8 +219,9 @@ def test_alignment_and_errors(run_dir, recording):
     al = align_run(read_run(run_dir))
     assert al.sim3.s == pytest.approx(NET_SCALE, rel=1e-6)
     _, _, ents = recording
-    errs = [rows_at(ents["/errors/translation"], "Scalars:scalars", f)[0][0] for f in FRAMES]
-    assert max(errs) < 1e-5
+    for name in ("position_m", "relative_translation_m", "relative_rotation_deg"):
+        errs = [rows_at(ents["/errors/" + name], "Scalars:scalars", f)[0][0] for f in FRAMES]
+        assert max(errs) < 1e-3, name  # arccos of 9-digit pose files: ~1e-4 deg
 
 
 def test_ply_written_and_matches_map(recording):
@@ -309,15 +309,10 @@ def test_geometry_helpers():
     pred = np.tile(np.eye(4), (6, 1, 1))
     pred[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.2, (6, 3))).as_matrix()
     pred[:, :3, 3] = rng.normal(0, 1, (6, 3))
-    true = Sim3(2.5, Rotation.from_rotvec([0.1, -0.3, 0.2]).as_matrix(), np.array([1.0, 2, 3]))
-    got = sim3_between(pred, true.poses(pred))
-    assert got.s == pytest.approx(2.5) and np.allclose(got.R, true.R) and np.allclose(got.t, true.t)
-    # scale alignment: s = sum(pred*gt)/sum(pred^2)
-    gt = pred.copy()
-    gt[:, :3, 3] *= 3.0
-    np.testing.assert_allclose(fallback_align(gt, pred, "scale"), gt, atol=1e-12)
-    np.testing.assert_allclose(fallback_align(true.poses(pred), pred, "sim3"), true.poses(pred),
-                               atol=1e-9)
+    sim = Similarity(2.5, Rotation.from_rotvec([0.1, -0.3, 0.2]).as_matrix(), np.array([1.0, 2, 3]))
+    moved = sim.poses(pred)
+    np.testing.assert_allclose(moved[:, :3, 3], sim.points(pred[:, :3, 3]), atol=1e-12)
+    np.testing.assert_allclose(moved[:, :3, :3], sim.R @ pred[:, :3, :3], atol=1e-12)
     # GT object motion M_k of the object's origin is the world displacement, seen from camera k
     T_w_k, T_w_o0, T_w_o1 = pred[0], pred[1], pred[2]
     M_k = gt_object_motion(T_w_k, T_w_o0, T_w_o1)
@@ -332,23 +327,6 @@ def test_preprocess_crop_then_resize():
     assert out.shape == (10, 10) and out.min() >= 10 and (out % 40).max() < 30
     with pytest.raises(ValueError, match="unknown preprocess"):
         preprocess(img, {"kind": "warp"}, (10, 10))
-
-
-@pytest.mark.parametrize("method", ["scale", "sim3", "se3", "sim3-scale"])
-def test_fallback_alignment_agrees_with_eval(method):
-    align = pytest.importorskip("eval.align")
-    from scipy.spatial.transform import Rotation
-    rng = np.random.default_rng(2)
-    pred = np.tile(np.eye(4), (8, 1, 1))
-    pred[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (8, 3))).as_matrix()
-    pred[:, :3, 3] = np.cumsum(rng.normal(0, 1, (8, 3)), axis=0)
-    gt = Sim3(3.0, Rotation.from_rotvec([0.0, 0.2, 0.05]).as_matrix(), np.ones(3)).poses(pred)
-    gt[:, :3, 3] += rng.normal(0, 0.05, (8, 3))
-    R, t, s = align.fit_alignment(gt, pred, method)
-    mine = fallback_fit(gt, pred, method)
-    assert mine.s == pytest.approx(s, rel=1e-9)
-    np.testing.assert_allclose(mine.R, R, atol=1e-9)
-    np.testing.assert_allclose(mine.t, t, atol=1e-9)
 
 
 def test_serve_binds_localhost_only(recording, monkeypatch):

@@ -6,14 +6,17 @@ import argparse
 import logging
 import sys
 
-from .geometry import ALIGN_ALIASES, ALIGN_METHODS
-from .recording import (
+from eval.align import ALIASES as ALIGN_ALIASES
+from eval.align import METHODS as ALIGN_METHODS
+
+# Not viz.recording: `vo-viz --help` must not import rerun or open3d (see main()).
+from .defaults import (
     DEFAULT_ALIGN,
     DEFAULT_EVERY,
     DEFAULT_JPEG_QUALITY,
     DEFAULT_MAX_DEPTH,
     DEFAULT_VOXEL,
-    write_recording,
+    heavy_import_error,
 )
 from .runreader import RunDirError, RunDirNotFoundError
 
@@ -37,11 +40,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, default=DEFAULT_VOXEL, metavar="M",
                    help=f"voxel size of the clouds, metres with GT (default {DEFAULT_VOXEL}; 0=off)")
     p.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH, metavar="M",
-                   help=f"drop points farther than this (default {DEFAULT_MAX_DEPTH})")
+                   help=f"drop cloud points farther than this (default {DEFAULT_MAX_DEPTH}; metres "
+                        "with GT, network units without)")
     p.add_argument("--ply", metavar="FILE.ply",
                    help="fuse the clouds into one map: log it at world/map and write it here")
     p.add_argument("--align", choices=[*ALIGN_METHODS, *ALIGN_ALIASES], default=DEFAULT_ALIGN,
-                   help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN})")
+                   help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN}); se3/sim3 "
+                        "fall back to first pose + scale where the path does not determine "
+                        "the rotation (eval.align.choose_alignment), said in the recording")
+    p.add_argument("--keep-sky", action="store_true",
+                   help="keep far pixels above the horizon (sky) in the clouds")
     p.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY,
                    help=f"JPEG quality of logged images (default {DEFAULT_JPEG_QUALITY})")
     p.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve")
@@ -54,10 +62,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="vo-viz: %(message)s")
     try:
+        from .recording import write_recording
+    except (ImportError, OSError) as exc:  # e.g. open3d without libusb-1.0
+        print(f"vo-viz: error: {heavy_import_error(exc)}", file=sys.stderr)
+        return 2
+    try:
         out = write_recording(args.run_dir, out=args.out, data_root=args.data_root,
                               every=args.every, voxel=args.voxel, ply=args.ply,
                               spawn=args.spawn, serve=args.serve, max_depth=args.max_depth,
-                              align=args.align, jpeg_quality=args.jpeg_quality,
+                              align=args.align, keep_sky=args.keep_sky,
+                              jpeg_quality=args.jpeg_quality,
                               web_port=args.web_port, grpc_port=args.grpc_port,
                               progress=not args.quiet)
     except (RunDirError, RunDirNotFoundError, ValueError, OSError) as exc:

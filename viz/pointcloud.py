@@ -65,16 +65,43 @@ def depth_colours(depth: np.ndarray, max_depth: float) -> np.ndarray:
                         cv2.COLOR_BGR2RGB)
 
 
+#: Above the horizon, pixels at least this fraction of the frame's largest depth are sky
+#: or far clutter: the depth network puts the sky at its cap, which would roof the street.
+SKY_FRACTION = 0.6
+
+
+def far_sky_mask(depth: np.ndarray, K: np.ndarray, fraction: float = SKY_FRACTION) -> np.ndarray:
+    """Pixels (H, W) bool to drop as sky: above the horizon and near the frame's depth cap.
+
+    The horizon of a camera looking along the road is the principal point's row
+    ``K[1, 2]``; above it, a pixel whose depth is at least ``fraction`` of the
+    frame's largest finite depth is taken for sky or far background. Below the
+    horizon nothing is dropped (the road and cars).
+    """
+    H, _ = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    if not valid.any():
+        return np.zeros(depth.shape, bool)
+    cap = float(depth[valid].max())
+    above = np.arange(H)[:, None] < float(K[1, 2])
+    return above & valid & (depth >= fraction * cap)
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, rgb: np.ndarray,
-                voxel: float, max_depth: float) -> o3d.geometry.PointCloud:
+                voxel: float, max_depth: float, drop: np.ndarray | None = None
+                ) -> o3d.geometry.PointCloud:
     """Back-project depth (H, W) with intrinsics K (3, 3) to a coloured world-frame cloud.
 
     ``X_w = T_w_c @ (d * K^-1 [u, v, 1])`` for every pixel with a finite depth in
-    ``(0, max_depth]`` (open3d drops zero and truncated depths), then a voxel
-    down-sample (``voxel`` in the depth's units, 0 = off) that averages colours.
+    ``(0, max_depth]`` (open3d drops zero and truncated depths) and not in
+    ``drop`` (H, W bool, e.g. :func:`far_sky_mask`), then a voxel down-sample
+    (``voxel`` in the depth's units, 0 = off) that averages colours.
     """
     H, W = depth.shape
-    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    keep = np.isfinite(depth) & (depth > 0)
+    if drop is not None:
+        keep &= ~drop
+    d = np.where(keep, depth, 0).astype(np.float32)
     intr = o3d.camera.PinholeCameraIntrinsic(W, H, float(K[0, 0]), float(K[1, 1]),
                                              float(K[0, 2]), float(K[1, 2]))
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(

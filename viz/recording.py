@@ -3,35 +3,39 @@
 Entity layout (one concept per path, camera pose and pinhole on one entity,
 rerun's structure_from_motion example):
 
-    world                      ViewCoordinates RDF (static)
-    world/camera               Transform3D T_w_c per frame, Pinhole (static)
-    world/camera/image         EncodedImage (JPEG) of the input frame
-    world/camera/depth         DepthImage, predicted depth (scaled, see below)
-    world/camera/segmentation  SegmentationImage of instance ids (+ AnnotationContext)
-    world/points               Points3D, the frame's back-projected cloud (world)
-    world/map                  Points3D, fused map of the run (static, optional)
-    world/trajectory/pred      LineStrips3D of the predicted camera path (static)
-    world/trajectory/gt        LineStrips3D of the ground truth (static)
-    world/objects/pred         Arrows3D per frame: object centroid -> predicted 3D motion
-    world/objects/gt           Arrows3D per frame: ground-truth object motion
-    world/objects/tracks       LineStrips3D of object_tracks.json (static)
-    world/objects/gt_tracks    LineStrips3D of the ground-truth object paths (static)
-    errors/translation         Scalars per frame: |t_pred - t_gt| after alignment
-    errors/rotation_deg        Scalars per frame: geodesic angle of R_gt^T R_pred
-    run                        TextDocument: the manifest summary (static)
+    world                        ViewCoordinates RDF (static)
+    world/camera                 Transform3D T_w_c per frame, Pinhole (static, sized to the scene)
+    world/camera/image           EncodedImage (JPEG) of the input frame (also on the frustum)
+    world/camera/depth           DepthImage, predicted depth (scaled, see below)
+    world/camera/segmentation    SegmentationImage of instance ids (+ AnnotationContext)
+    world/points                 Points3D, the frame's back-projected cloud (world), sky dropped
+    world/map                    Points3D, fused map of the run (static, optional)
+    world/trajectory/pred        LineStrips3D of the predicted camera path (static)
+    world/trajectory/gt          LineStrips3D of the ground truth (static)
+    world/trajectory/gt_now      Points3D per frame: where the ground-truth camera is
+    world/objects/pred           Arrows3D per frame: object centroid -> predicted velocity x 1 s
+    world/objects/gt             Arrows3D per frame: ground-truth velocity x 1 s
+    world/objects/tracks         LineStrips3D of object_tracks.json (static)
+    world/objects/gt_tracks      LineStrips3D of the ground-truth object paths (static)
+    errors/position_m            Scalars per frame: |t_pred - t_gt| after alignment (m)
+    errors/relative_translation_m  Scalars per frame: translation error of the step k-1 -> k (m)
+    errors/relative_rotation_deg   Scalars per frame: rotation error of the step k-1 -> k (deg)
+    legend/depth                 Image + labelled ticks: the depth colour scale (static)
+    run                          TextDocument: mode, checkpoint, alignment, ATE, legend (static)
 
 Timelines: ``frame`` (absolute frame index) and ``time`` (times.txt, seconds).
 
 Scale: depth is in network units (monocular, up to scale). With ground truth
-the trajectory is aligned as ``vo-eval`` aligns it, and the same similarity
-(scale s, and for 7dof/6dof a rotation and offset) moves the depth images,
-clouds, object arrows and tracks, so they sit on the ground truth in metres.
+the trajectory is aligned by :func:`eval.align.choose_alignment`, vo-eval's
+fit with its conditioning test (a near-straight or short path keeps the first
+poses together and fits the scale only, rather than invent a roll), and the
+same similarity moves the depth images, clouds, object arrows and tracks, so
+they sit on the ground truth in metres.
 """
 
 from __future__ import annotations
 
 import colorsys
-import hashlib
 import json
 import logging
 import os
@@ -48,20 +52,23 @@ import cv2
 import numpy as np
 import rerun as rr
 
+from eval.align import AlignmentChoice, choose_alignment, fit_alignment, rebase
+from eval.errors import DegenerateAlignmentError
+from eval.kitti_odom import ate_rmse
+
 from .blueprint import make_blueprint
 from .geometry import (
-    Sim3,
-    fit_sim3,
+    Similarity,
+    frame_errors,
     gt_object_motion,
     motion_matrix,
     object_motion_vector,
-    per_frame_errors,
-    rebase,
 )
 from .pointcloud import (
     MapAccumulator,
     backproject,
     depth_colours,
+    far_sky_mask,
     read_image_rgb,
     read_mask,
     write_ply,
@@ -72,69 +79,149 @@ log = logging.getLogger(__name__)
 
 DEFAULT_EVERY = 1
 DEFAULT_VOXEL = 0.25  # metres with GT, network units otherwise
-DEFAULT_MAX_DEPTH = 80.0  # KITTI's evaluation cap; same units as DEFAULT_VOXEL
+DEFAULT_MAX_DEPTH = 50.0  # clouds only; farther monocular depth is mostly clutter
 DEFAULT_JPEG_QUALITY = 85
 DEFAULT_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
 APP_ID = "vo-viz"
 MIN_MOTION = 1e-3  # GT objects moving less than this (m) per frame count as parked
+ARROW_SECONDS = 1.0  # object arrows show the motion over this long (velocity x 1 s)
+FRAMES_PER_SECOND = 10.0  # assumed without times.txt (KITTI's rate)
+
+PRED_COLOUR = (255, 140, 0)  # orange
+GT_COLOUR = (70, 160, 255)  # blue
+#: Hue bands (degrees) kept free for the prediction's orange and the ground truth's blue.
+RESERVED_HUES = ((15.0, 55.0), (185.0, 250.0))
+
+
+def instance_colour(inst: int) -> tuple[int, int, int]:
+    """The colour of an instance (its masks, predicted arrow and track), stable per id.
+
+    Hues follow the golden ratio by id (neighbouring ids far apart), squeezed
+    out of :data:`RESERVED_HUES` so no object looks like either trajectory.
+    """
+    free = 360.0 - sum(b - a for a, b in RESERVED_HUES)
+    h = (int(inst) * 0.6180339887) % 1.0 * free  # golden ratio of the free hue circle
+    for a, b in RESERVED_HUES:
+        if h >= a:
+            h += b - a
+    r, g, b = colorsys.hsv_to_rgb(h / 360.0, 0.8, 0.95)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def gt_shade(colour: tuple[int, int, int], amount: float = 0.55) -> tuple[int, int, int]:
+    """A lighter shade (mixed towards white): the ground truth of the same object."""
+    return tuple(int(round(c + (255 - c) * amount)) for c in colour)
 
 
 @dataclass
 class Alignment:
     """How the prediction was put on the ground truth (or not)."""
 
-    method: str
-    source: str
-    sim3: Sim3
+    choice: AlignmentChoice | None  # None without ground truth
+    sim3: Similarity
     poses: np.ndarray  # aligned T_w_k (N, 4, 4)
     gt: np.ndarray | None  # re-based GT (N, 4, 4)
     T_gt0_inv: np.ndarray | None  # inv(G_first): re-bases GT-world quantities (objects.txt)
 
+    @property
+    def method(self) -> str:
+        return self.choice.method if self.choice is not None else "none"
+
+    def describe(self) -> str:
+        return self.choice.describe() if self.choice is not None else "none (no ground truth)"
+
 
 def align_run(run: Run, method: str = DEFAULT_ALIGN) -> Alignment:
-    """Re-base GT to the run's first frame and align the prediction to it (vo-eval protocol).
+    """Re-base GT to the run's first frame and align the prediction to it.
 
-    The fitted similarity (scale s; rotation and offset for se3/sim3) is
-    kept so depth, clouds and object motion follow the trajectory. A
-    degenerate fit (e.g. sim3 on a straight path) falls back to ``scale``
-    with a warning rather than failing the recording.
+    :func:`eval.align.choose_alignment`: vo-eval's fit, falling back to first
+    pose + scale where the path does not determine the rotation (said in the
+    recording). The similarity is kept so depth, clouds and object motion
+    follow the trajectory.
     """
     if run.gt_poses is None:
-        return Alignment("none", "no ground truth", Sim3(), run.poses.copy(), None, None)
-    gt = rebase(run.gt_poses)
-    pred = rebase(run.poses)
-    try:
-        sim3, source = fit_sim3(gt, pred, method)
-    except ValueError as exc:
-        fallback = "scale" if method not in ("scale", "none") else "none"
-        log.warning("%s alignment failed (%s); using %s", method, exc, fallback)
-        method = fallback
-        sim3, source = fit_sim3(gt, pred, "scale") if fallback == "scale" else (Sim3(), "none")
-    return Alignment(method, source, sim3, sim3.poses(pred), gt, np.linalg.inv(run.gt_poses[0]))
-
-
-def _colour(key: str) -> tuple[int, int, int]:
-    """A stable, saturated colour per string (class name or instance)."""
-    h = int(hashlib.sha1(key.encode()).hexdigest()[:6], 16) / 0xFFFFFF
-    r, g, b = colorsys.hsv_to_rgb(h, 0.75, 0.95)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def _instance_colour(cls: str, inst: int) -> tuple[int, int, int]:
-    return _colour(f"{cls}:{inst}")
+        return Alignment(None, Similarity(), rebase(run.poses), None, None)
+    gt, pred = rebase(run.gt_poses), rebase(run.poses)
+    choice = choose_alignment(gt, pred, method)
+    if choice.fell_back:
+        log.warning("alignment: %s", choice.describe())
+    sim3 = Similarity(choice.scale, np.asarray(choice.rotation, float),
+                      np.asarray(choice.translation, float))
+    return Alignment(choice, sim3, sim3.poses(pred), gt, np.linalg.inv(run.gt_poses[0]))
 
 
 def _strip_ok(points: np.ndarray) -> bool:
     return len(points) >= 2 and bool(np.isfinite(points).all())
 
 
+def _frame_seconds(run: Run) -> np.ndarray:
+    """Seconds from each frame to the next (N,): times.txt, else 1 / FRAMES_PER_SECOND."""
+    n = len(run.frames)
+    if run.times is not None and n >= 2:
+        dt = np.diff(np.asarray(run.times, float))
+        dt = np.append(dt, dt[-1])
+        if np.all(dt > 0):
+            return dt
+    return np.full(n, 1.0 / FRAMES_PER_SECOND)
+
+
+def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
+                      cloud_note: str) -> str:
+    """The run summary shown in the text view: what was run, how it is aligned, how good it is."""
+    m = run.manifest
+    ck = m.get("checkpoint") or {}
+    ck_text = (f"`{Path(str(ck.get('path', '?'))).name}`"
+               + (f" (sha256 {str(ck['sha256'])[:12]}" if ck.get("sha256") else "")
+               + (f", step {ck['step']}" if ck.get("step") is not None else "")
+               + (")" if ck.get("sha256") else "")) if isinstance(ck, dict) else f"`{ck}`"
+    frames = run.frames
+    lines = [f"## {m.get('sequence', '?')} · {m.get('mode', '?')}", "",
+             f"- **checkpoint** {ck_text}",
+             f"- **frames** {int(frames[0])}..{int(frames[-1])} ({len(frames)})"]
+    if al.gt is not None:
+        ate, _ = ate_rmse(al.gt, al.poses)
+        lines += [f"- **alignment** {al.describe()}; scale {al.sim3.s:.4g}",
+                  f"- **ATE** {ate:.3f} m (this alignment)"]
+        requested = al.choice.requested
+        if al.choice.fell_back and requested in ("sim3", "se3"):
+            try:
+                R, t, s = fit_alignment(al.gt, rebase(run.poses), requested)
+                ate_req, _ = ate_rmse(al.gt, Similarity(s, R, t).poses(rebase(run.poses)))
+                lines.append(f"- vo-eval `--align {requested}` fits it anyway: ATE {ate_req:.3f} m")
+            except DegenerateAlignmentError:
+                pass
+    else:
+        lines.append("- **no ground truth**: poses and depth in network units (up to scale)")
+    lines += ["", "### Legend", "",
+              "- orange line + frustum: **prediction**; blue line + dot: **ground truth**",
+              "- each object its own colour; its ground truth a lighter shade",
+              f"- arrows: {arrow_note}",
+              f"- clouds: {cloud_note}",
+              f"- plots: aligned position error ({units}), error of each frame-to-frame step "
+              f"(translation {units}, rotation deg); 0 at the first frame"]
+    return "\n".join(lines) + "\n"
+
+
+def _log_depth_legend(rec: rr.RecordingStream, depth_max: float, units: str) -> None:
+    """A turbo colour bar with labelled ticks, the same mapping as the depth view."""
+    W, H = 256, 16
+    bar = cv2.applyColorMap(np.tile(np.arange(W, dtype=np.uint8), (H, 1)), cv2.COLORMAP_TURBO)
+    rec.log("legend/depth/bar", rr.Image(cv2.cvtColor(bar, cv2.COLOR_BGR2RGB)), static=True)
+    ticks = np.linspace(0.0, depth_max, 5)
+    rec.log("legend/depth/ticks", rr.Points2D(
+        [[t / depth_max * (W - 1), H + 2] for t in ticks], radii=[1.0],
+        colors=[(220, 220, 220)], labels=[f"{t:.0f} {units}" for t in ticks], show_labels=True),
+        static=True)
+
+
 def _log_static(rec: rr.RecordingStream, run: Run, al: Alignment, has_masks: bool,
-                image_plane: float) -> None:
+                image_plane: float, summary: str) -> None:
     W, H = run.image_size
     rec.log("world", rr.ViewCoordinates.RDF, static=True)
     rec.log("world/camera", rr.Pinhole(image_from_camera=run.intrinsics, resolution=[W, H],
                                         camera_xyz=rr.ViewCoordinates.RDF,
-                                        image_plane_distance=image_plane), static=True)
+                                        image_plane_distance=image_plane, color=PRED_COLOUR,
+                                        line_width=-2.0), static=True)
     if has_masks:
         ids = set(run.class_map)
         for o in run.objects:
@@ -142,42 +229,39 @@ def _log_static(rec: rr.RecordingStream, run: Run, al: Alignment, has_masks: boo
         infos = [rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0))]
         for i in sorted(ids - {0}):
             cls = run.class_map.get(i, "object")
-            infos.append(rr.AnnotationInfo(id=i, label=f"{cls} {i}", color=_instance_colour(cls, i)))
+            infos.append(rr.AnnotationInfo(id=i, label=f"{cls} {i}", color=instance_colour(i)))
         rec.log("world/camera/segmentation", rr.AnnotationContext(infos), static=True)
-    rec.log("world/trajectory/pred", rr.LineStrips3D([al.poses[:, :3, 3]], colors=[(255, 140, 0)],
-                                                      labels=["prediction"], radii=[-1.5]),
-            static=True)
+    # No labels on static lines: they would sit on every frame, one on top of the other.
+    rec.log("world/trajectory/pred", rr.LineStrips3D([al.poses[:, :3, 3]], colors=[PRED_COLOUR],
+                                                      radii=[-2.0]), static=True)
     if al.gt is not None:
-        rec.log("world/trajectory/gt", rr.LineStrips3D([al.gt[:, :3, 3]], colors=[(40, 200, 80)],
-                                                        labels=["ground truth"], radii=[-1.5]),
+        rec.log("world/trajectory/gt", rr.LineStrips3D([al.gt[:, :3, 3]], colors=[GT_COLOUR],
+                                                        radii=[-2.0]), static=True)
+        for name, unit, colour in (("position_m", "m", (255, 255, 255)),
+                                   ("relative_translation_m", "m", PRED_COLOUR),
+                                   ("relative_rotation_deg", "deg", (230, 60, 200))):
+            rec.log(f"errors/{name}", rr.SeriesLines(colors=[colour], names=[
+                name.replace("_m", f" ({unit})").replace("_deg", f" ({unit})").replace("_", " ")]),
                 static=True)
-    strips, colours, labels = [], [], []
+    strips, colours = [], []
     for tr in run.tracks:
         pos = al.sim3.points(tr.positions)
         if _strip_ok(pos):
             strips.append(pos)
-            colours.append(_instance_colour(tr.cls, tr.id))
-            labels.append(f"{tr.cls} {tr.id}")
+            colours.append(instance_colour(tr.id))
     if strips:
-        rec.log("world/objects/tracks", rr.LineStrips3D(strips, colors=colours, labels=labels,
-                                                         radii=[-1.0]), static=True)
-    summary = {k: run.manifest.get(k) for k in ("sequence", "camera", "mode", "first_frame",
-                                                "frame_count", "image_size", "checkpoint",
-                                                "motion_source", "timings")}
-    summary["alignment"] = {"method": al.method, "implementation": al.source,
-                            "scale": al.sim3.s, "gt_poses": str(run.gt_pose_file)
-                            if run.gt_pose_file else None}
-    rec.log("run", rr.TextDocument("```json\n" + json.dumps(summary, indent=2, default=str)
-                                   + "\n```", media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.log("world/objects/tracks", rr.LineStrips3D(strips, colors=colours, radii=[-1.0]),
+                static=True)
+    rec.log("run", rr.TextDocument(summary, media_type=rr.MediaType.MARKDOWN), static=True)
 
 
 def _gt_object_data(run: Run, al: Alignment, predicted: dict[int, set[int]]):
-    """GT object motion in the display world: ({frame: [(origin, vector, label)]}, tracks).
+    """GT object motion in the display world: ({frame: [(origin, vector, id)]}, tracks).
 
     Synthetic sequences list every object of the map in ``objects.txt``
     (hundreds of parked cars); only objects that move between k and k+1, or
     that the run predicted at k, get an arrow, and only objects that move at
-    all get a track.
+    all get a track. Vectors are per frame (callers scale them to velocity).
     """
     if run.gt_objects is None or al.gt is None:
         return {}, []
@@ -203,9 +287,28 @@ def _gt_object_data(run: Run, al: Alignment, predicted: dict[int, set[int]]):
             c_cam = (np.linalg.inv(T_w_k) @ np.append(poses[f][:3, 3], 1.0))[:3]
             v_world = T_w_k[:3, :3] @ object_motion_vector(M_k, c_cam)
             if np.linalg.norm(v_world) > MIN_MOTION or oid in predicted.get(f, ()):
-                per_frame.setdefault(f, []).append(
-                    (poses[f][:3, 3], v_world, f"GT {cls_of[oid]} {oid}"))
+                per_frame.setdefault(f, []).append((poses[f][:3, 3], v_world, oid))
     return per_frame, tracks
+
+
+def _scene_depth(run: Run, s: float) -> float:
+    """Median predicted depth of the first frame after scaling: the size of the scene."""
+    d = load_depth(run, int(run.frames[0])).astype(np.float64) * s
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(d)) if len(d) else 1.0
+
+
+def _object_stretch(run: Run, by_frame: dict[int, list]) -> tuple[int, int] | None:
+    """The longest run of consecutive frames with predicted objects: (first, last), or None."""
+    best, cur = None, None
+    for f in (int(f) for f in run.frames):
+        if by_frame.get(f):
+            cur = (cur[0], f) if cur is not None else (f, f)
+            if best is None or cur[1] - cur[0] > best[1] - best[0]:
+                best = cur
+        else:
+            cur = None
+    return best
 
 
 def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
@@ -213,19 +316,20 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
                     voxel: float = DEFAULT_VOXEL, ply: str | os.PathLike | None = None,
                     spawn: bool = False, serve: bool = False,
                     max_depth: float = DEFAULT_MAX_DEPTH, *, align: str = DEFAULT_ALIGN,
-                    log_map: bool | None = None, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
-                    web_port: int = 9090, grpc_port: int = 9876,
-                    progress: bool = False) -> Path | None:
+                    keep_sky: bool = False, log_map: bool | None = None,
+                    jpeg_quality: int = DEFAULT_JPEG_QUALITY, web_port: int = 9090,
+                    grpc_port: int = 9876, progress: bool = False) -> Path | None:
     """Replay a run directory into a Rerun recording; return the .rrd path.
 
     ``every``: log images, depth and clouds of every N-th frame (poses, errors
     and object arrows of all frames). ``voxel`` / ``max_depth``: cloud
     down-sampling size and far cut, in metres when GT exists (depth scaled by
-    the alignment scale), network units otherwise. ``ply``: also fuse the
-    per-frame clouds into one map, log it once at ``world/map`` and write it
-    as .ply (``log_map`` overrides whether it is logged). ``spawn``: open the
-    native viewer on the written file; ``serve``: host the web viewer on
-    127.0.0.1 only (blocks until interrupted). Default output
+    the alignment scale), network units otherwise. ``keep_sky``: keep the
+    pixels :func:`viz.pointcloud.far_sky_mask` drops from the clouds. ``ply``:
+    also fuse the per-frame clouds into one map, log it once at ``world/map``
+    and write it as .ply (``log_map`` overrides whether it is logged).
+    ``spawn``: open the native viewer on the written file; ``serve``: host the
+    web viewer on 127.0.0.1 only (blocks until interrupted). Default output
     ``RUN_DIR/recording.rrd``; written atomically. Raises RunDirError /
     RunDirNotFoundError naming the offending file.
     """
@@ -237,6 +341,7 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     run = read_run(run_dir, data_root=data_root)
     al = align_run(run, align)
     s = al.sim3.s
+    units = "m" if al.gt is not None else "units"
     out = Path(out) if out is not None else run.path / "recording.rrd"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
@@ -254,22 +359,36 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         by_frame.setdefault(o.frame, []).append(o)
     gt_arrows, gt_tracks = _gt_object_data(
         run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
-    errors = per_frame_errors(al.gt, al.poses) if al.gt is not None else None
+    errors = frame_errors(al.gt, al.poses) if al.gt is not None else None
+    dt = _frame_seconds(run)
+    per_second = "per second" if run.times is not None else f"per second at {FRAMES_PER_SECOND:g} fps"
+    arrow_note = (f"object velocity, drawn as the motion over {ARROW_SECONDS:g} s "
+                  f"(length = {units}/s {per_second}); labels on the current frame's objects only")
+    scene = _scene_depth(run, s)
+    depth_max = float(np.ceil(max(max_depth, 1e-6) / 10.0) * 10.0) if max_depth >= 10 else max_depth
+    cloud_note = (f"points up to {max_depth:g} {units}" + ("" if keep_sky else
+                  f", sky and far background dropped (above the horizon and beyond "
+                  f"60% of the frame's largest depth)"))
+    summary = _summary_markdown(run, al, units, arrow_note, cloud_note)
 
     rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge
-    blueprint = make_blueprint(has_images, has_masks, al.gt is not None)
+    stretch = _object_stretch(run, by_frame) or (None, None)
+    blueprint = make_blueprint(has_images, has_masks, al.gt is not None,
+                               start_frame=stretch[0], end_frame=stretch[1],
+                               fps=1.0 / float(np.median(dt)), eye=_eye(al.poses, scene))
     rec.save(tmp, default_blueprint=blueprint)
     # The map needs a grid even when the per-frame clouds are not down-sampled.
     warned_empty = False
     accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
         if (want_map or ply is not None) else None
     try:
-        _log_static(rec, run, al, has_masks, image_plane=1.0)
-        if gt_tracks:
+        _log_static(rec, run, al, has_masks, image_plane=float(np.clip(0.15 * scene, 0.5, 5.0)),
+                    summary=summary)
+        _log_depth_legend(rec, depth_max, units)
+        ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
+        if ok_tracks:
             rec.log("world/objects/gt_tracks", rr.LineStrips3D(
-                [p for _, _, p in gt_tracks if _strip_ok(p)],
-                colors=[(40, 200, 80)] * sum(_strip_ok(p) for _, _, p in gt_tracks),
-                labels=[f"GT {c} {i}" for i, c, p in gt_tracks if _strip_ok(p)],
+                [p for _, p in ok_tracks], colors=[gt_shade(instance_colour(i)) for i, _ in ok_tracks],
                 radii=[-1.0]), static=True)
         n = len(run.frames)
         for k, frame in enumerate(run.frames):
@@ -280,25 +399,35 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
             T_w_k = al.poses[k]
             rec.log("world/camera", rr.Transform3D(translation=T_w_k[:3, 3], mat3x3=T_w_k[:3, :3]))
             if errors is not None:
-                rec.log("errors/translation", rr.Scalars(float(errors[0][k])))
-                rec.log("errors/rotation_deg", rr.Scalars(float(errors[1][k])))
+                for name, values in errors.items():
+                    rec.log(f"errors/{name}", rr.Scalars(float(values[k])))
+                rec.log("world/trajectory/gt_now", rr.Points3D([al.gt[k, :3, 3]], colors=[GT_COLOUR],
+                                                               radii=[-6.0]))
+            to_velocity = ARROW_SECONDS / float(dt[k])
             objs = by_frame.get(frame, [])
             if objs:
                 origins, vectors, labels, colours = [], [], [], []
                 for o in objs:
                     M_k = motion_matrix(o.t * s, o.r)
                     c = o.centroid_cam * s
+                    v = T_w_k[:3, :3] @ object_motion_vector(M_k, c) * to_velocity
                     origins.append((T_w_k @ np.append(c, 1.0))[:3])
-                    vectors.append(T_w_k[:3, :3] @ object_motion_vector(M_k, c))
-                    labels.append(f"{o.cls} {o.id}")
-                    colours.append(_instance_colour(o.cls, o.id))
+                    vectors.append(v)
+                    labels.append(f"{o.cls} {o.id}: {np.linalg.norm(v) / ARROW_SECONDS:.1f} {units}/s")
+                    colours.append(instance_colour(o.id))
                 rec.log("world/objects/pred", rr.Arrows3D(origins=origins, vectors=vectors,
-                                                          labels=labels, colors=colours))
+                                                          labels=labels, colors=colours,
+                                                          radii=[-3.0], show_labels=True))
+            else:  # latest-at would keep showing the last frame's arrows
+                rec.log("world/objects/pred", rr.Clear(recursive=False))
             if frame in gt_arrows:
                 g = gt_arrows[frame]
                 rec.log("world/objects/gt", rr.Arrows3D(
-                    origins=[a for a, _, _ in g], vectors=[v for _, v, _ in g],
-                    labels=[lab for _, _, lab in g], colors=[(40, 200, 80)] * len(g)))
+                    origins=[a for a, _, _ in g], vectors=[v * to_velocity for _, v, _ in g],
+                    colors=[gt_shade(instance_colour(i)) for _, _, i in g], radii=[-3.0],
+                    show_labels=False))
+            elif gt_arrows:
+                rec.log("world/objects/gt", rr.Clear(recursive=False))
             if k % every:
                 continue
             depth = load_depth(run, frame) * np.float32(s)
@@ -317,16 +446,18 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
                 log.warning("%s: no image for frame %d", run.image_dir, frame)
             # float16 halves the recording; depth's own precision is float16 on disk.
             rec.log("world/camera/depth", rr.DepthImage(depth.astype(np.float16), meter=1.0,
-                                                        colormap="turbo"))
+                                                        colormap="turbo",
+                                                        depth_range=(0.0, depth_max)))
             mpath = run.mask_path(frame)
             if mpath is not None:
                 rec.log("world/camera/segmentation",
                         rr.SegmentationImage(read_mask(mpath, spec, size), opacity=0.5))
-            colours_img = rgb if rgb is not None else depth_colours(depth, max_depth)
-            pcd = backproject(depth, run.intrinsics, T_w_k, colours_img, voxel, max_depth)
+            colours_img = rgb if rgb is not None else depth_colours(depth, depth_max)
+            drop = None if keep_sky else far_sky_mask(depth, run.intrinsics)
+            pcd = backproject(depth, run.intrinsics, T_w_k, colours_img, voxel, max_depth, drop)
             pts = np.asarray(pcd.points, dtype=np.float32)
             cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
-            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.0]))
+            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.5]))
             if not len(pts) and not warned_empty:
                 warned_empty = True
                 valid = depth[depth > 0]
@@ -364,6 +495,21 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     elif spawn:
         open_native_viewer(out)
     return out
+
+
+def _eye(poses: np.ndarray, scene: float) -> tuple[np.ndarray, np.ndarray]:
+    """A chase view of the whole drive: (eye position, look target) in the display world.
+
+    Behind and above the first camera (RDF: up is -y), looking at a point
+    ahead of the path's middle, so the trajectory, the frustum and the cloud
+    in front of it are all in view (``span``: the drive's length or the scene's depth).
+    """
+    xyz = poses[:, :3, 3]
+    forward = poses[0, :3, 2]
+    span = max(float(np.linalg.norm(xyz[-1] - xyz[0])), scene, 1e-3)
+    target = xyz[0] + 0.55 * span * forward
+    eye = xyz[0] - 0.15 * span * forward + np.array([0.0, -0.4 * span, 0.0])
+    return eye, target
 
 
 def _rerun_cli() -> str:
