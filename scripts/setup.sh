@@ -6,12 +6,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
-  if [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
-  else
-    sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0
-  fi
+# - the viewer test (tests/test_viz_viewer.py) runs the real Rerun viewer headless; without a
+#   GPU it needs a Vulkan loader and Mesa's software driver (lavapipe).
+APT_PACKAGES=()
+ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || APT_PACKAGES+=(libusb-1.0-0)
+ldconfig -p 2>/dev/null | grep -q libvulkan.so.1 || APT_PACKAGES+=(libvulkan1)
+ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || APT_PACKAGES+=(mesa-vulkan-drivers)
+if [ ${#APT_PACKAGES[@]} -gt 0 ]; then
+  SUDO=""
+  [ "$(id -u)" = 0 ] || SUDO=sudo
+  $SUDO apt-get update -qq
+  $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${APT_PACKAGES[@]}"
 fi
 
 PY=${PYTHON:-python3}

@@ -36,7 +36,6 @@ they sit on the ground truth in metres.
 from __future__ import annotations
 
 import colorsys
-import json
 import logging
 import os
 import shutil
@@ -65,6 +64,7 @@ from .geometry import (
     object_motion_vector,
 )
 from .pointcloud import (
+    SKY_FRACTION,
     MapAccumulator,
     backproject,
     depth_colours,
@@ -110,7 +110,7 @@ def instance_colour(inst: int) -> tuple[int, int, int]:
 
 def gt_shade(colour: tuple[int, int, int], amount: float = 0.55) -> tuple[int, int, int]:
     """A lighter shade (mixed towards white): the ground truth of the same object."""
-    return tuple(int(round(c + (255 - c) * amount)) for c in colour)
+    return tuple(round(c + (255 - c) * amount) for c in colour)
 
 
 @dataclass
@@ -197,8 +197,8 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
               "- each object its own colour; its ground truth a lighter shade",
               f"- arrows: {arrow_note}",
               f"- clouds: {cloud_note}",
-              f"- plots: aligned position error ({units}), error of each frame-to-frame step "
-              f"(translation {units}, rotation deg); 0 at the first frame"]
+              (f"- plots: aligned position error ({units}), error of each frame-to-frame step "
+               f"(translation {units}, rotation deg); 0 at the first frame")]
     return "\n".join(lines) + "\n"
 
 
@@ -367,8 +367,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     scene = _scene_depth(run, s)
     depth_max = float(np.ceil(max(max_depth, 1e-6) / 10.0) * 10.0) if max_depth >= 10 else max_depth
     cloud_note = (f"points up to {max_depth:g} {units}" + ("" if keep_sky else
-                  f", sky and far background dropped (above the horizon and beyond "
-                  f"60% of the frame's largest depth)"))
+                  ", sky and far background dropped (above the horizon and beyond "
+                  f"{SKY_FRACTION:.0%} of the frame's largest depth; --keep-sky keeps them)"))
     summary = _summary_markdown(run, al, units, arrow_note, cloud_note)
 
     rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge

@@ -51,15 +51,20 @@ def screenshot(rrd: str | os.PathLike, png: str | os.PathLike, *, frame: int | N
     Without ``frame`` the viewer stays where the recording's blueprint opens it.
     Raises :class:`ViewerUnavailable` when the viewer does not start or answer.
     """
-    from rerun.experimental import ViewerClient
-
     rrd, png = Path(rrd).resolve(), Path(png).resolve()
     png.parent.mkdir(parents=True, exist_ok=True)
     port = _free_port()
     env = dict(os.environ)
     if not env.get("XDG_RUNTIME_DIR"):
         env["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="vo-viz-xdg-")
-    log = tempfile.TemporaryFile()
+    with tempfile.TemporaryFile() as log:
+        return _screenshot_with(log, rrd, png, frame, size, settle_s, tries, port, env)
+
+
+def _screenshot_with(log, rrd: Path, png: Path, frame: int | None, size: tuple[int, int],
+                     settle_s: float, tries: int, port: int, env: dict) -> Path:
+    from rerun.experimental import ViewerClient
+
     proc = subprocess.Popen([_rerun_cli(), "--headless", "--hide-welcome-screen",
                              "--window-size", f"{size[0]}x{size[1]}", "--port", str(port)],
                             stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -72,7 +77,7 @@ def screenshot(rrd: str | os.PathLike, png: str | os.PathLike, *, frame: int | N
             try:
                 client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
                 client.get_state()
-            except Exception as exc:  # not listening yet
+            except (RuntimeError, OSError, TimeoutError, ValueError) as exc:  # not listening yet
                 client, last = None, exc
                 time.sleep(0.5)
         if client is None:
@@ -88,7 +93,7 @@ def screenshot(rrd: str | os.PathLike, png: str | os.PathLike, *, frame: int | N
             try:
                 client.save_screenshot(str(png))
                 break
-            except Exception as exc:  # software rendering can miss the 15 s deadline once
+            except (RuntimeError, OSError, TimeoutError) as exc:  # software rendering: slow once
                 if attempt == tries - 1:
                     raise ViewerUnavailable(f"the viewer took no screenshot: {exc}") from exc
         return png
@@ -99,7 +104,6 @@ def screenshot(rrd: str | os.PathLike, png: str | os.PathLike, *, frame: int | N
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        log.close()
 
 
 def main(argv: list[str] | None = None) -> int:
