@@ -149,7 +149,7 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
             over[img == i] = 0.45 * base[img == i] + 0.55 * np.array(
                 [(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255]) / 255
         panels.append((title + " over the image", over, None))
-    err = _get(rows, "errors/translation", "Scalars:scalars", "all")
+    err = _get(rows, "errors/position_m", "Scalars:scalars", "all")
     n = len(panels) + (1 if err else 0)
     for i, (title, img, cmap) in enumerate(panels):
         a = fig.add_axes([0.58, 0.93 - (i + 1) * 0.86 / n + 0.03, 0.4, 0.86 / n - 0.05])
@@ -160,7 +160,7 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
         a = fig.add_axes([0.62, 0.07, 0.35, 0.86 / n - 0.08])
         e = sorted((f, v[0]) for f, v in err)
         a.plot([f for f, _ in e], [v for _, v in e], color="tab:blue")
-        a.set_title("trajectory error after alignment (m with GT)", fontsize=9)
+        a.set_title("aligned position error (m with GT)", fontsize=9)
         a.set_xlabel("frame", fontsize=8)
         a.tick_params(labelsize=7)
     out_png = Path(out_png)
