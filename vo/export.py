@@ -1,6 +1,11 @@
 """Export a training checkpoint as the small weights-only file that ``vo-run`` loads.
 
     python -m vo.export runs/train-shipped/last.safetensors vo/checkpoints/struct2depth_synth.safetensors
+    python -m vo.export --onnx onnx/                  # the shipped checkpoint's networks as ONNX
+    python -m vo.export runs/m/last.safetensors --onnx onnx/
+
+``--onnx DIR`` writes ``depth.onnx``, ``ego_motion.onnx``, ``object_motion.onnx`` and
+``onnx.json`` (:mod:`vo.onnx_export`; needs the ``onnx`` extra).
 """
 
 from __future__ import annotations
@@ -11,16 +16,32 @@ import sys
 from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m vo.export", description=__doc__.splitlines()[0])
-    p.add_argument("src", help="training checkpoint (.safetensors)")
-    p.add_argument("dst", help="weights-only output (.safetensors)")
+    p.add_argument("src", nargs="?", help="training checkpoint (.safetensors); with --onnx "
+                   "alone it defaults to the shipped checkpoint")
+    p.add_argument("dst", nargs="?", help="weights-only output (.safetensors)")
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "float16", "int8"),
                    help="storage: auto = float16 if it fits 30 MiB, else int8 per-channel")
+    p.add_argument("--onnx", metavar="DIR", help="write the depth and motion networks as ONNX "
+                   "(opset 17, dynamic batch) into DIR")
+    p.add_argument("--size", metavar="WxH", help="input size of the ONNX files (default: the "
+                   "checkpoint's)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
+    if args.onnx is None and (args.src is None or args.dst is None):
+        p.error("give SRC DST (weights-only export) and/or --onnx DIR")
 
     from vo.checkpoint import CheckpointError, load_model, save_model_only
 
+    if args.onnx is not None:
+        rc = _onnx(args)
+        if rc or args.dst is None:
+            return rc
     try:
         model, cfg, info = load_model(args.src)
     except CheckpointError as exc:
@@ -30,6 +51,26 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"source": Path(args.src).name, "step": info.get("step")}
     size = save_model_only(model, cfg, args.dst, dtype=args.dtype, info=meta)
     print(json.dumps({"dst": args.dst, "bytes": size, "step": info.get("step")}))
+    return 0
+
+
+def _onnx(args) -> int:
+    from vo.checkpoint import CheckpointError
+    from vo.data.preprocess import parse_size
+    from vo.onnx_export import export_onnx
+    from vo.run import SHIPPED_CHECKPOINT
+
+    src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
+    if not src.is_file():
+        print(f"vo.export: error: checkpoint {src} not found", file=sys.stderr)
+        return 2
+    try:
+        meta = export_onnx(src, args.onnx, size=parse_size(args.size) if args.size else None)
+    except (CheckpointError, ImportError, ValueError) as exc:
+        print(f"vo.export: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({"onnx": args.onnx, "opset": meta["opset"], "size": meta["size"],
+                      "files": sorted(meta["files"])}))
     return 0
 
 

@@ -47,6 +47,7 @@ from vo.losses import (
     ssim_error,
 )
 from vo.networks import DepthNet, MotionNet
+from vo.supervision import Supervision, pose_loss, scale_invariant_depth_loss
 
 __all__ = [
     "ObjectMotions",
@@ -328,7 +329,8 @@ class Struct2Depth(nn.Module):
 
     # ------------------------------------------------------------------------------ loss
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: dict[str, torch.Tensor],
+                supervision: Supervision | None = None) -> tuple[torch.Tensor, dict]:
         """Training loss of a batch of triplets (struct2depth Eq. 2-6, original defaults).
 
         Per scale ``s`` (depth upsampled to full resolution with ``depth_upsampling``): L1 and
@@ -355,6 +357,10 @@ class Struct2Depth(nn.Module):
         ``smoothness``, ``size`` (0 in baseline mode), ``total``, and the unweighted ``l1``,
         ``ssim``, ``smoothness_raw``, ``size_raw`` (all 0-dim tensors; only ``total`` carries
         the graph that matters, the others may be detached by the caller).
+
+        ``supervision`` (not the paper's; :mod:`vo.supervision`): weights of supervised terms
+        against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
+        ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
         """
         cfg = self.config
         images, K = batch["images"], batch["K"]
@@ -411,6 +417,8 @@ class Struct2Depth(nn.Module):
                 if motion:
                     masks_s = F.interpolate(masks.float(), size=size_s, mode="nearest").long()
                     inst_s = masks_s[:, :, None] == ids.view(1, 1, M, 1, 1)
+            if s == 0:
+                depth_full = _resize(depth_s, (H, W))
             target_s = images_s[:, 1]
             need_inst = motion and O is None
             w_img, w_any, w_inst = self._ego_warp(images_s, depth_s, T_src_tgt, K_s,
@@ -450,4 +458,37 @@ class Struct2Depth(nn.Module):
         terms = {"total": total, "photometric": photometric, "smoothness": smoothness,
                  "size": size_term, "l1": l1, "ssim": ssim, "smoothness_raw": smooth,
                  "size_raw": size}
+        if supervision is not None and supervision.active:
+            sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
+            for name, value in sup.items():
+                total = total + value
+                terms[name] = value
+            terms["total"] = total
         return total, terms
+
+    @staticmethod
+    def _supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:
+        """Weighted supervised terms (:mod:`vo.supervision`) of one batch; the ground-truth
+        translations are put into the prediction's unit by the depth's scale."""
+        for key in ("depth_gt", "ego_gt", "gt_valid"):
+            if key not in batch:
+                raise ValueError(f"supervision needs batch[{key!r}] (a dataset built with "
+                                 f"with_gt=True); the batch has {sorted(batch)}")
+        valid = batch["gt_valid"].to(torch.bool)
+        depth_loss, scale, used = scale_invariant_depth_loss(
+            depth, batch["depth_gt"].to(depth.dtype), valid, lam=sup.depth_lambda)
+        terms = {}
+        if sup.depth > 0:
+            terms["sup_depth"] = sup.depth * depth_loss
+        if sup.ego > 0:
+            terms["sup_ego"] = sup.ego * pose_loss(ego, batch["ego_gt"], scale, used,
+                                                   sup.rotation_weight)
+        if sup.objects > 0:
+            zero = depth.new_zeros(())
+            if O is None or idx_b is None or idx_b.numel() == 0 or "objects_gt" not in batch:
+                terms["sup_objects"] = zero
+            else:
+                ok = batch["objects_gt_valid"][idx_b, idx_j].to(torch.bool) & used[idx_b]
+                terms["sup_objects"] = sup.objects * pose_loss(
+                    O, batch["objects_gt"][idx_b, idx_j], scale[idx_b], ok, sup.rotation_weight)
+        return terms

@@ -128,18 +128,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_eigen_gt)
 
     p = sub.add_parser("masks", help="run an instance segmenter on a sequence")
-    p.add_argument("sequence", metavar="SEQ")
+    p.add_argument("sequence", metavar="SEQ", help="sequence name of the data root")
     _add_source(p)
     p.add_argument("--model", help="Mask R-CNN weights file (torchvision COCO model; default "
                                    "$VO_MASKRCNN_WEIGHTS), or module:factory of a plug-in "
                                    "segmenter with predict(image)")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="where the segmenter runs (default cpu)")
     p.add_argument("--score", type=float, default=0.5, help="minimum detection score")
     p.set_defaults(func=cmd_masks)
 
     p = sub.add_parser("import-masks", help="import masks from PNGs + class map or COCO JSON")
     p.add_argument("src", metavar="SRC", help="folder of instance-id PNGs, or a COCO JSON file")
-    p.add_argument("--sequence", required=True, metavar="SEQ")
+    p.add_argument("--sequence", required=True, metavar="SEQ",
+                   help="sequence of the data root the masks belong to")
     _add_source(p)
     p.add_argument("--link", choices=("auto", "keep", "iou"), default="auto",
                    help="keep source ids (stable) or link per-frame ids by IoU (auto: keep for "

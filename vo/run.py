@@ -384,7 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", help="network input WxH (default: the checkpoint's)")
     p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
     p.add_argument("--batch", type=int, default=1, help="triplets per forward pass")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                   help="where the networks run (default auto: GPU if present)")
     p.add_argument("--format", default="kitti",
                    choices=("kitti", "kitti-raw", "cityscapes", "folder", "video"),
                    help="data layout of --data-root (see docs/datasets.md); video: SEQUENCE is "

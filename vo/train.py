@@ -99,7 +99,12 @@ def default_config() -> dict[str, Any]:
             "every": None,
             "frames": None,
             "fps": None,
+            "domain_randomisation": False,
         },
+        # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
+        # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
+        "supervision": {"depth": 0.0, "ego": 0.0, "objects": 0.0, "depth_lambda": 0.85,
+                        "rotation_weight": 1.0},
         "train": {
             "batch": 4,
             "lr": 2e-4,
@@ -107,6 +112,7 @@ def default_config() -> dict[str, Any]:
             "seed": 8964,
             "max_nonfinite": 10,
             "grad_clip": None,
+            "init": None,
         },
         "model": _default_model_dict(),
         "run": {
@@ -186,8 +192,12 @@ def config_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[s
     """Keys (dotted) outside the ``run`` section whose values differ, as readable lines."""
     a = {k: v for k, v in flatten(saved).items() if not k.startswith(RUN_CONTROL_SECTION + ".")}
     b = {k: v for k, v in flatten(current).items() if not k.startswith(RUN_CONTROL_SECTION + ".")}
+    # A key added to the built-in defaults after the run was saved reads as its default.
+    defaults = flatten(default_config())
     diffs = []
     for key in sorted(set(a) | set(b)):
+        if key not in a and key in defaults and b.get(key) == defaults[key]:
+            continue
         if a.get(key, "<absent>") != b.get(key, "<absent>"):
             diffs.append(f"{key}: saved {a.get(key, '<absent>')!r}, now {b.get(key, '<absent>')!r}")
     return diffs
@@ -244,6 +254,8 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
     for name in ("batch", "lr", "seed", "max_nonfinite", "grad_clip"):
         if name in given:
             o["train"][name] = given[name]
+    if "init" in given:
+        o["train"]["init"] = str(Path(given["init"]).expanduser().resolve())
     if "beta1" in given or "beta2" in given:
         o["train"]["betas"] = [given.get("beta1", 0.9), given.get("beta2", 0.999)]
     if "mode" in given:
@@ -297,11 +309,21 @@ def validate_config(cfg: dict[str, Any]) -> None:
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
     from vo.config import ModelConfig
+    from vo.supervision import Supervision
 
     try:
         ModelConfig.from_dict(cfg["model"])
     except (TypeError, ValueError, KeyError) as exc:
         raise ConfigError(f"model config invalid: {exc}") from exc
+    try:
+        Supervision.from_dict(cfg.get("supervision"))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if t.get("init") is not None and not Path(str(t["init"])).is_file():
+        raise ConfigError(f"train.init (--init): no checkpoint file at {t['init']}")
+    if not isinstance(d.get("domain_randomisation", False), bool):
+        raise ConfigError(f"data.domain_randomisation must be true or false, got "
+                          f"{d['domain_randomisation']!r}")
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any] | None]:
@@ -379,7 +401,15 @@ def _build_kitti(cfg: dict[str, Any]) -> Dataset:
         max_instances=int(d["max_instances"]),
         seed=int(cfg["train"]["seed"]),
         id_alignment=d["id_alignment"],
+        with_gt=_supervision(cfg).active,
+        domain_randomisation=bool(d.get("domain_randomisation", False)),
     )
+
+
+def _supervision(cfg: dict[str, Any]):
+    from vo.supervision import Supervision
+
+    return Supervision.from_dict(cfg.get("supervision"))
 
 
 DATASET_BUILDERS: dict[str, Callable[[dict[str, Any]], Dataset]] = {"kitti": _build_kitti}
@@ -554,6 +584,17 @@ def train(
         vdist.cleanup()
 
 
+def _init_weights(model: torch.nn.Module, path: str) -> None:
+    """Start from another run's weights (a training or weights-only checkpoint of the same
+    architecture): a second training stage with another recipe, e.g. self-supervised
+    fine-tuning after supervised pre-training. The optimiser starts fresh."""
+    tensors, _meta = ckpt.read_checkpoint(path)
+    state = ckpt.dequantized_state(tensors)
+    ckpt.check_state_dict(path, model, state)
+    expected = model.state_dict()
+    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
+
+
 def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) -> dict[str, Any]:
     out = Path(cfg["run"]["out"])
     last_path = out / "last.safetensors"
@@ -585,6 +626,9 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
     start = 0
     elapsed_before = 0.0
     skipped_total = 0
+    if t.get("init") and not resume:
+        _init_weights(model, t["init"])
+    supervision = _supervision(cfg)
     if resume:
         meta = ckpt.load_training_state(last_path, model, optimizer, device=info.device)
         start = int(meta["step"])
@@ -651,7 +695,8 @@ def _train(cfg, resume, model_factory, dataset, stream, info: vdist.DistInfo) ->
     try:
         for batch in loader:
             batch = _to_device(batch, info.device)
-            loss, terms = train_model(batch)
+            loss, terms = (train_model(batch, supervision=supervision) if supervision.active
+                           else train_model(batch))
             finite = vdist.all_true(bool(torch.isfinite(loss.detach()).all()), info)
             optimizer.zero_grad(set_to_none=True)
             grad_norm = torch.tensor(float("nan"))
@@ -769,6 +814,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-nonfinite", type=int,
                    help="stop after this many consecutive non-finite steps (default 10)")
     g.add_argument("--grad-clip", type=float, help="clip the gradient norm (default: off)")
+    g.add_argument("--init", help="start from this checkpoint's weights (another training "
+                   "stage; a fresh optimiser)")
     g = p.add_argument_group("loss weights (model config)")
     g.add_argument("--w-l1", type=float, help="photometric L1 weight (default 0.85)")
     g.add_argument("--w-ssim", type=float, help="photometric SSIM weight (default 0.15)")

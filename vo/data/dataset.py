@@ -53,20 +53,62 @@ def color_jitter(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
     return out.clamp(0.0, 1.0)
 
 
+def randomise_domain(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
+    """Domain randomisation towards real cameras (not in struct2depth; for synthetic training).
+
+    Each with its own probability, the same draw for the three frames: gray (p = 0.5: KITTI's
+    odometry cameras 0/1 are gray, the rendered streets colour), exposure as a gamma in
+    [0.6, 1.6] with a gain in [0.7, 1.3] (p = 0.5), a Gaussian blur of sigma 0.4-1.2 px
+    (p = 0.3: real optics and motion blur; renders are sharp), sensor noise of std 0.005-0.03
+    (p = 0.3). ``images``: (F, 3, H, W) in [0, 1].
+    """
+    out = images
+    if rng.random() < 0.5:
+        gray = 0.299 * out[:, 0:1] + 0.587 * out[:, 1:2] + 0.114 * out[:, 2:3]
+        out = gray.expand_as(out)
+    if rng.random() < 0.5:
+        gamma, gain = rng.uniform(0.6, 1.6), rng.uniform(0.7, 1.3)
+        out = (out.clamp_min(0.0) ** gamma) * gain
+    if rng.random() < 0.3:
+        sigma = rng.uniform(0.4, 1.2)
+        radius = max(1, int(math.ceil(2 * sigma)))
+        x = torch.arange(-radius, radius + 1, dtype=out.dtype)
+        k = torch.exp(-x * x / (2 * sigma * sigma))
+        k = k / k.sum()
+        F_, C, H, W = out.shape
+        flat = out.reshape(F_ * C, 1, H, W)
+        flat = torch.nn.functional.pad(flat, (radius, radius, 0, 0), mode="replicate")
+        flat = torch.nn.functional.conv2d(flat, k.view(1, 1, 1, -1))
+        flat = torch.nn.functional.pad(flat, (0, 0, radius, radius), mode="replicate")
+        flat = torch.nn.functional.conv2d(flat, k.view(1, 1, -1, 1))
+        out = flat.reshape(F_, C, H, W)
+    if rng.random() < 0.3:
+        std = rng.uniform(0.005, 0.03)
+        gen = torch.Generator().manual_seed(rng.randrange(1 << 31))
+        out = out + std * torch.randn(out.shape, generator=gen, dtype=out.dtype)
+    return out.clamp(0.0, 1.0).contiguous()
+
+
 def augment_triplet(images: torch.Tensor, masks: torch.Tensor, K: np.ndarray,
-                    depth: torch.Tensor | None, seed: int, epoch: int, index: int):
+                    depth: torch.Tensor | None, seed: int, epoch: int, index: int,
+                    domain_randomisation: bool = False):
     """struct2depth's augmentation of one triplet: colour jitter, then a horizontal flip with
-    p = 0.5 that mirrors masks, depth and the principal point. The draw depends only on
-    (seed, epoch, index), so every reader augments a given triplet identically."""
+    p = 0.5 that mirrors masks, depth and the principal point (and, with
+    ``domain_randomisation``, :func:`randomise_domain` after the jitter). The draw depends only
+    on (seed, epoch, index), so every reader augments a given triplet identically.
+    Returns ``(images, masks, K, depth, flipped)``."""
     rng = random.Random(hash((seed, epoch, index)) & 0xFFFFFFFF)
     images = color_jitter(images, rng)
-    if rng.random() < 0.5:
+    flipped = rng.random() < 0.5
+    if flipped:
         images = images.flip(-1)
         masks = masks.flip(-1)
         if depth is not None:
             depth = depth.flip(-1)
         K = flip_intrinsics(K, images.shape[-1])
-    return images, masks, K, depth
+    if domain_randomisation:
+        images = randomise_domain(images, rng)
+    return images, masks, K, depth, flipped
 
 
 class TripletDataset(Dataset):
@@ -81,6 +123,15 @@ class TripletDataset(Dataset):
       ``index`` int64 (); ``depth_gt`` float32 (1, H, W) of the middle frame when the sequence
       has ``depth_2`` (metres, 0 = none), when ``with_depth``.
 
+    ``with_gt`` adds the ground truth the supervised losses use (:mod:`vo.supervision`), with
+    the same keys for every item so that batches of sequences with and without it collate:
+    ``depth_gt`` (1, H, W, zeros where unknown), ``ego_gt`` float32 (2, 4, 4)
+    ``[T_k-1_k, T_k_k+1]`` from the poses, ``gt_valid`` bool (): the sequence has both dense
+    depth and poses (synthetic data: without depth the metric translation has no unit the
+    network's can be matched to), ``objects_gt`` float32 (max_instances, 2, 4, 4)
+    ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.model`'s semantics) from ``objects.txt`` and
+    ``objects_gt_valid`` bool (max_instances,). Flipped triplets get mirrored motions.
+
     ``id_alignment``: ``"iou"`` (struct2depth's greedy IoU matching, the default) or ``"ids"``
     (trust ids that are stable across the sequence, e.g. synthetic ground truth).
     """
@@ -88,7 +139,8 @@ class TripletDataset(Dataset):
     def __init__(self, sequences: Seq[Sequence], size: tuple[int, int] = (416, 128),
                  augment: bool = False, max_instances: int = 8, seed: int = 8964,
                  id_alignment: str = "iou", with_depth: bool = False,
-                 box: tuple[int, int, int, int] | None = None):
+                 box: tuple[int, int, int, int] | None = None, with_gt: bool = False,
+                 domain_randomisation: bool = False):
         if not sequences:
             raise ValueError("TripletDataset needs at least one sequence")
         if id_alignment not in ("iou", "ids"):
@@ -99,7 +151,10 @@ class TripletDataset(Dataset):
         self.max_instances = max_instances
         self.seed = seed
         self.id_alignment = id_alignment
-        self.with_depth = with_depth
+        self.with_depth = with_depth or with_gt
+        self.with_gt = with_gt
+        self.domain_randomisation = domain_randomisation
+        self._object_poses: dict[int, dict[tuple[int, int], np.ndarray]] = {}
         self.epoch = 0
         self.pre = []
         self.items: list[tuple[int, int]] = []
@@ -129,18 +184,23 @@ class TripletDataset(Dataset):
         if seq.has_masks:
             raw = [pre.mask(seq.read_mask(j)) for j in (k - 1, k, k + 1)]
             aligned = align_triplet_ids(raw) if self.id_alignment == "iou" else keep_common_ids(raw)
-            masks, classes, _ = renumber(aligned, self.class_maps[si], self.max_instances)
+            masks, classes, order = renumber(aligned, self.class_maps[si], self.max_instances)
         else:
             masks = np.zeros((3, h, w), dtype=np.int64)
             classes = np.full(self.max_instances, -1, dtype=np.int64)
+            order = []
         masks_t = torch.from_numpy(masks)
         depth = None
         if self.with_depth and seq.has_depth:
             depth = torch.from_numpy(pre.depth(seq.read_depth(k))).float()[None]
 
+        if self.with_gt and depth is None:
+            depth = torch.zeros(1, h, w)
+        flipped = False
         if self.augment:
-            images, masks_t, K, depth = augment_triplet(images, masks_t, K, depth, self.seed,
-                                                        self.epoch, index)
+            images, masks_t, K, depth, flipped = augment_triplet(
+                images, masks_t, K, depth, self.seed, self.epoch, index,
+                self.domain_randomisation)
 
         item = {
             "images": images.contiguous(),
@@ -151,4 +211,44 @@ class TripletDataset(Dataset):
         }
         if depth is not None:
             item["depth_gt"] = depth.contiguous()
+        if self.with_gt:
+            item.update(self._ground_truth(si, k, order, flipped))
         return item
+
+    def _ground_truth(self, si: int, k: int, order: list[int], flipped: bool) -> dict:
+        """Ego and object motions of triplet ``k`` of sequence ``si`` (see the class docstring)."""
+        from vo.supervision import mirror_transform
+
+        seq = self.sequences[si]
+        eye = np.eye(4)
+        ego = np.stack([eye, eye])
+        valid = bool(seq.has_depth and seq.poses is not None)
+        objects = np.tile(eye, (self.max_instances, 2, 1, 1))
+        obj_valid = np.zeros(self.max_instances, dtype=bool)
+        if seq.poses is not None:
+            P = seq.poses
+            ego = np.stack([np.linalg.inv(P[k - 1]) @ P[k], np.linalg.inv(P[k]) @ P[k + 1]])
+            poses = self._objects_of(si)
+            T_k_w = np.linalg.inv(P[k])
+            for j, oid in enumerate(order[:self.max_instances]):
+                T = [poses.get((f, int(oid))) for f in (k - 1, k, k + 1)]
+                if any(t is None for t in T):
+                    continue
+                inv_k = np.linalg.inv(T[1])
+                # O_s = T_k_w T_w_o(s) inv(T_w_o(k)) T_w_k: the object's motion from k to s,
+                # seen from the camera fixed at pose k
+                objects[j] = [T_k_w @ T[s] @ inv_k @ P[k] for s in (0, 2)]
+                obj_valid[j] = valid
+        if flipped:
+            ego, objects = mirror_transform(ego), mirror_transform(objects)
+        return {"ego_gt": torch.from_numpy(ego).float(),
+                "gt_valid": torch.tensor(valid),
+                "objects_gt": torch.from_numpy(objects).float(),
+                "objects_gt_valid": torch.from_numpy(obj_valid)}
+
+    def _objects_of(self, si: int) -> dict[tuple[int, int], np.ndarray]:
+        """{(frame, id): T_w_o} of sequence ``si`` (empty without ``objects.txt``), read once."""
+        if si not in self._object_poses:
+            objs = self.sequences[si].objects() or []
+            self._object_poses[si] = {(o.frame, o.id): o.T_w_o for o in objs}
+        return self._object_poses[si]

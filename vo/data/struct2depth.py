@@ -300,7 +300,7 @@ class Struct2DepthStrips(Dataset):
 
         if self.augment:
             # The same draw as TripletDataset, so both readers augment a triplet identically.
-            images, masks_t, K, _ = augment_triplet(images, masks_t, K, None, self.seed,
+            images, masks_t, K, _, _ = augment_triplet(images, masks_t, K, None, self.seed,
                                                     self.epoch, index)
         return {
             "images": images.contiguous(),

@@ -154,7 +154,7 @@ class VideoSequence:
         return state
 
     def close(self) -> None:
-        if self._cap is not None:
+        if getattr(self, "_cap", None) is not None:
             self._cap.release()
             self._cap = None
 

@@ -1,0 +1,98 @@
+"""vo-depth (issue 13): depth of images, folders and videos (.npy/.png/.ply, metric scale), and
+split lists whose predictions vo-eval depth pairs with vo-prep eigen-gt's ground truth."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.test_own_footage import write_folder, write_video
+from vo.depth_cli import colourise, main, read_ply_vertices
+
+
+def test_colour_map_uses_a_robust_range():
+    depth = np.full((10, 10), 10.0, np.float32)
+    depth[:, 5:] = 5.0
+    depth[0, 0] = 1e-3  # one absurdly near pixel must not flatten the rest
+    rgb = colourise(depth, "magma", (5, 95))
+    assert rgb.shape == (10, 10, 3) and rgb.dtype == np.uint8
+    assert not np.array_equal(rgb[5, 2], rgb[5, 7])
+    with pytest.raises(ValueError, match="--cmap"):
+        colourise(depth, "no-such-map")
+
+
+def test_video_to_npy_png_ply_with_metric_scale(tmp_path, capsys):
+    clip = write_video(tmp_path / "clip.mp4", n=9)
+    rel, met = tmp_path / "rel", tmp_path / "met"
+    assert main([str(clip), "--every", "4", "--out", str(rel), "--threads", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" not in err  # K is not needed without --ply: nothing assumed, nothing said
+    assert main([str(clip), "--every", "4", "--out", str(met), "--scale", "2", "--ply",
+                 "--K", "60,60,31.5,15.5", "--cmap", "viridis", "--threads", "1"]) == 0
+    names = ["000000", "000004", "000008"]
+    assert sorted(p.stem for p in met.glob("*.npy")) == names
+    d_rel, d_met = np.load(rel / "000004.npy"), np.load(met / "000004.npy")
+    assert d_met.dtype == np.float32 and d_met.ndim == 2
+    np.testing.assert_allclose(d_met, 2 * d_rel, rtol=1e-5)
+    png = cv2.imread(str(met / "000004.png"))
+    assert png.shape == (*d_met.shape, 3)
+    v = read_ply_vertices(met / "000004.ply")
+    assert len(v) == d_met.size
+    np.testing.assert_allclose(np.sort(v["z"]), np.sort(d_met.reshape(-1)), rtol=1e-6)
+    info = json.loads((met / "depth.json").read_text())
+    assert info["units"].startswith("metres") and info["scale"] == 2.0
+    assert info["intrinsics_source"]["kind"] == "K" and info["frames"] == names
+
+
+def test_single_image_full_res_and_folder(tmp_path):
+    folder = write_folder(tmp_path / "frames", n=3)
+    out = tmp_path / "one"
+    assert main([str(folder / "000001.png"), "--full-res", "--no-png", "--out", str(out)]) == 0
+    assert np.load(out / "000001.npy").shape == (32, 64)
+    assert not (out / "000001.png").exists()
+    out = tmp_path / "all"
+    assert main([str(folder), str(folder / "000002.png"), "--out", str(out)]) == 0
+    assert len(list((out / "frames").glob("*.npy"))) == 3  # one folder per input
+    assert (out / "000002" / "000002.npy").is_file()
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["nowhere.mp4"], "nowhere.mp4"),
+    (["IMG", "--cmap", "nope"], "--cmap"),
+    (["IMG", "--range", "90,10"], "--range"),
+    (["--split", "S"], "--raw"),
+    (["IMG", "--checkpoint", "missing.safetensors"], "--checkpoint"),
+    (["IMG", "--scale", "-1"], "--scale"),
+])
+def test_bad_input_exits_2_naming_it(tmp_path, capsys, argv, needle):
+    write_folder(tmp_path / "f", n=1)
+    subst = {"IMG": str(tmp_path / "f" / "000000.png"), "S": str(tmp_path / "split.txt")}
+    rc = main([subst.get(a, a) for a in argv] + ["--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and "Traceback" not in err
+
+
+def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp_path):
+    """End to end on the real raw drive: split file -> vo-prep eigen-gt -> vo-depth -> vo-eval."""
+    raw = shared_data / "kitti-raw-mini"
+    drive = "2011_09_26/2011_09_26_drive_0009_sync"
+    velo = sorted((raw / drive / "velodyne_points" / "data").glob("*.bin"))
+    if not velo:
+        pytest.skip(f"KITTI raw drive {drive} not found under {raw}")
+    split = tmp_path / "split.txt"
+    split.write_text("".join(f"{drive} {int(p.stem)} l\n" for p in velo[:3]))
+    from eval.cli import main as eval_main
+    from vo.prep import main as prep_main
+
+    gt, preds = tmp_path / "eigen_gt.npz", tmp_path / "preds.npz"
+    assert prep_main(["eigen-gt", "--raw", str(raw), "--split", str(split), "--out", str(gt)]) == 0
+    assert main(["--split", str(split), "--raw", str(raw), "--out", str(preds),
+                 "--threads", "1"]) == 0
+    from eval.depth import evaluate_depth
+
+    res = evaluate_depth(gt, preds)
+    assert res["count"] == 3 and 0 < res["abs_rel"] < 1.0
+    assert eval_main(["depth", "--gt", str(gt), "--pred", str(preds), "--json"]) == 0

@@ -1,0 +1,129 @@
+"""Supervised losses against synthetic ground truth (vo-synth: exact depth, camera and object poses).
+
+Not part of struct2depth: an optional pre-training signal for from-scratch training, where the
+self-supervised losses alone learn slowly (docs/training.md). Every term is written so that it
+agrees with the self-supervised model's units: the networks' depth is up to scale (and, with
+``depth_normalisation="mean"``, divided by its per-image mean), so
+
+* depth is compared **scale-invariantly** (Eigen et al. 2014, Eq. 4: the variance of the log
+  ratio ``g = log D - log D*`` plus ``(1 - lambda)`` times its squared mean), and
+* the same per-image scale ``s = exp(mean g)`` (the geometric mean of ``D / D*``, detached) puts
+  the ground-truth translations, in metres, into the prediction's unit: ``t* s``. Pose and depth
+  supervision thus teach one consistent scale, the one the photometric loss sees.
+
+Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True``):
+``depth_gt`` (B, 1, H, W) metres of the middle frame (0 = none), ``ego_gt`` (B, 2, 4, 4)
+``[T_k-1_k, T_k_k+1]``, ``gt_valid`` (B,) bool (depth and poses known), ``objects_gt``
+(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.model`) and
+``objects_gt_valid`` (B, M) bool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """Weights of the supervised terms (0 = off) and the scale-invariance of the depth term."""
+
+    depth: float = 0.0
+    ego: float = 0.0
+    objects: float = 0.0
+    depth_lambda: float = 0.85  # 1: fully scale-invariant; 0: plain log-L2
+    rotation_weight: float = 1.0  # relative to translation inside the pose terms
+
+    @property
+    def active(self) -> bool:
+        return self.depth > 0 or self.ego > 0 or self.objects > 0
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> Supervision:
+        if not d:
+            return cls()
+        known = {"depth", "ego", "objects", "depth_lambda", "rotation_weight"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"supervision: unknown keys {unknown}; known {sorted(known)}")
+        values = {}
+        for key, value in d.items():
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"supervision.{key} must be a number >= 0, got {value!r}")
+            values[key] = float(value)
+        if values.get("depth_lambda", 0.85) > 1:
+            raise ValueError(f"supervision.depth_lambda must be in [0, 1], got "
+                             f"{values['depth_lambda']}")
+        return cls(**values)
+
+
+def scale_invariant_depth_loss(depth: torch.Tensor, depth_gt: torch.Tensor,
+                               valid: torch.Tensor | None = None, lam: float = 0.85,
+                               min_pixels: int = 16) -> tuple[torch.Tensor, torch.Tensor,
+                                                               torch.Tensor]:
+    """Eigen et al.'s scale-invariant log loss, per image, and the scale that aligns the two.
+
+    depth (B, 1, H, W) > 0 predicted; depth_gt (B, 1, H, W) metres, <= 0 or non-finite = none;
+    valid (B,) bool: images allowed to contribute (default all). Per image with at least
+    ``min_pixels`` valid pixels: ``g = log depth - log depth_gt``, loss
+    ``mean(g^2) - lam * mean(g)^2``; ``scale = exp(mean(g))`` (so ``depth ~ scale * depth_gt``).
+    Returns ``(loss averaged over the contributing images (0 if none), scale (B,) detached,
+    used (B,) bool)``.
+    """
+    if depth.shape != depth_gt.shape or depth.dim() != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth and depth_gt must both be (B, 1, H, W), got "
+                         f"{tuple(depth.shape)} and {tuple(depth_gt.shape)}")
+    B = depth.shape[0]
+    pix = torch.isfinite(depth_gt) & (depth_gt > 0)
+    count = pix.flatten(1).sum(-1)
+    used = count >= min_pixels
+    if valid is not None:
+        used = used & valid.to(torch.bool)
+    safe_gt = torch.where(pix, depth_gt, torch.ones_like(depth_gt))
+    g = torch.where(pix, torch.log(depth.clamp_min(1e-6)) - torch.log(safe_gt),
+                    torch.zeros_like(depth))
+    n = count.clamp_min(1).to(depth.dtype)
+    mean_g = g.flatten(1).sum(-1) / n
+    mean_g2 = (g * g).flatten(1).sum(-1) / n
+    per_image = mean_g2 - lam * mean_g * mean_g
+    scale = torch.where(used, torch.exp(mean_g.detach()), torch.ones(B, dtype=depth.dtype,
+                                                                     device=depth.device))
+    if not bool(used.any()):
+        return depth.new_zeros(()), scale, used
+    return per_image[used].mean(), scale, used
+
+
+def pose_loss(T_pred: torch.Tensor, T_gt: torch.Tensor, scale: torch.Tensor,
+              valid: torch.Tensor, rotation_weight: float = 1.0) -> torch.Tensor:
+    """L1 between predicted and ground-truth rigid motions, in the prediction's unit.
+
+    T_pred, T_gt (N, K, 4, 4); scale (N,) multiplies the ground-truth translations (metres ->
+    the prediction's unit); valid (N,) bool. Per motion: ``sum |t - scale t*|`` plus
+    ``rotation_weight * sum |R - R*|`` (entries of the matrices: smooth at R = R*, where the
+    angle's gradient is not). Mean over the valid motions (0 if none).
+    """
+    if T_pred.shape != T_gt.shape or T_pred.shape[-2:] != (4, 4):
+        raise ValueError(f"T_pred and T_gt must both be (N, K, 4, 4), got "
+                         f"{tuple(T_pred.shape)} and {tuple(T_gt.shape)}")
+    valid = valid.to(torch.bool)
+    if not bool(valid.any()):
+        return T_pred.new_zeros(())
+    Tp, Tg, s = T_pred[valid], T_gt[valid].to(T_pred.dtype), scale[valid].to(T_pred.dtype)
+    t_err = (Tp[..., :3, 3] - s[:, None, None] * Tg[..., :3, 3]).abs().sum(-1)
+    r_err = (Tp[..., :3, :3] - Tg[..., :3, :3]).abs().sum((-2, -1))
+    return (t_err + rotation_weight * r_err).mean()
+
+
+def mirror_transform(T) -> object:
+    """The motion seen in the horizontally flipped image: ``F T F`` with ``F = diag(-1,1,1,1)``.
+
+    Works on numpy arrays and tensors of shape (..., 4, 4)."""
+    sign = [-1.0, 1.0, 1.0, 1.0]
+    if isinstance(T, torch.Tensor):
+        f = torch.tensor(sign, dtype=T.dtype, device=T.device)
+    else:
+        import numpy as np
+
+        f = np.asarray(sign, dtype=T.dtype)
+    return T * f[:, None] * f[None, :]
