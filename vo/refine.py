@@ -16,9 +16,11 @@ Differences from the original, on purpose:
   from a batch of one nor corrupted by it); their affine parameters still adapt.
 * Collapse guard: self-supervised adaptation on hard real video can collapse to zero motion with
   disparity saturated at its upper bound. After refining we check for that: at least half of
-  the pixels at >= 95% of the disparity ceiling, or a translation that vanished (below a tenth
-  of the unrefined prediction's); then the unrefined prediction is kept and, in the continuous
-  variant, the weights go back to the trained ones.
+  the pixels of the network's *raw* disparity (``10 sigmoid + 0.01``, before any depth
+  normalisation: a mean-normalised depth is ~1 whatever the saturation) at >= 95% of its
+  ceiling, or a translation that vanished (below a tenth of the unrefined prediction's); then
+  the unrefined prediction is kept and, in the continuous variant, the weights go back to the
+  trained ones.
 
 ``continuous=True`` is the cheaper variant: the adapted weights (and one optimiser) carry over
 from triplet to triplet with fewer steps each; a detected collapse resets them to the trained
@@ -130,22 +132,30 @@ class Refiner:
     @staticmethod
     def collapsed(disparity: torch.Tensor, translation_norm: float, base_translation_norm: float,
                   cfg: RefineConfig) -> bool:
-        """Collapse: most pixels at the disparity ceiling, or the motion vanished."""
+        """Collapse: most pixels of the raw disparity at its ceiling, or the motion vanished.
+
+        ``disparity``: the depth net's raw output (``10 sigmoid + 0.01``), not 1 / depth."""
         saturated = (disparity >= 0.95 * DISPARITY_CEILING).float().mean().item()
         vanished = translation_norm < cfg.collapse_translation_ratio * base_translation_norm
         return saturated >= cfg.collapse_disp_fraction or vanished
 
     @staticmethod
     def translation_measure(pred: dict, cfg: RefineConfig) -> float:
+        """Mean translation norm, absolute or relative to the median depth (translations and
+        ``inverse_depth`` share one unit; ``disparity`` where a predictor gives no
+        ``inverse_depth``, i.e. depth = 1 / disparity)."""
         t_norm = float(pred["ego"][..., :3, 3].norm(dim=-1).mean())
         if cfg.small_motion == "absolute":
             return t_norm
-        return t_norm * float(pred["disparity"].median())
+        inv = pred.get("inverse_depth", pred["disparity"])
+        return t_norm * float(inv.median())
 
     def refine_and_predict(self, batch: dict[str, torch.Tensor], predict) -> dict:
         """Refine on one triplet, run ``predict(model, batch) -> dict`` and decide what to keep.
 
-        ``predict`` must return at least ``ego`` (1, 2, 4, 4) and ``disparity`` (1, 1, H, W).
+        ``predict`` must return at least ``ego`` (1, 2, 4, 4) and ``disparity`` (1, 1, H, W), the
+        raw middle disparity; ``inverse_depth`` (1 / depth in the translations' unit) too when
+        the model normalises its depth.
         Returns the chosen prediction dict with ``refined`` (bool) and ``reason``.
         """
         cfg = self.cfg

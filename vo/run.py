@@ -63,12 +63,14 @@ def parse_frames(text: str | None, n: int, name: str) -> tuple[int, int]:
     return a, b
 
 
-def _se3_mean(T_a, T_b):
+def _se3_mean(T_a, T_b) -> np.ndarray:
+    """Mean of two rigid motions on SE(3): exp of the mean of their se(3) logs."""
+    import torch
 
     from vo.geometry import se3_exp, se3_log
 
-    xi = (se3_log(T_a[None]) + se3_log(T_b[None])) / 2
-    return se3_exp(xi)[0]
+    Ta, Tb = (torch.as_tensor(np.asarray(T), dtype=torch.float64)[None] for T in (T_a, T_b))
+    return se3_exp((se3_log(Ta) + se3_log(Tb)) / 2)[0].numpy()
 
 
 def FrameProgress(total: int, label: str):
@@ -87,25 +89,37 @@ def FrameProgress(total: int, label: str):
 
 
 class TripletPredictor:
-    """Everything vo-run asks of the model for one batch of triplets."""
+    """Everything vo-run asks of the model for one batch of triplets.
 
-    def __init__(self, model, use_masks: bool):
-        self.model = model
+    ``depth_mid`` given (plain runs: every frame's depth is computed once, outside): only the
+    motions. None (refinement, where the weights change per triplet): the adapted weights'
+    depth of all three frames as well, with the raw middle disparity (``disparity``, what the
+    collapse guard reads) and the middle inverse depth in the translations' unit
+    (``inverse_depth``, what the small-motion test reads).
+    """
+
+    def __init__(self, use_masks: bool):
         self.use_masks = use_masks
 
-    def __call__(self, model, batch) -> dict:
+    def __call__(self, model, batch, depth_mid=None) -> dict:
         import torch
 
         images = batch["images"]
         masks = batch["masks"] if self.use_masks else None
-        depth_all = model.predict_depth(images.flatten(0, 1)).unflatten(0, images.shape[:2])
+        out = {}
+        if depth_mid is None:
+            disp = model.predict_disparities(images.flatten(0, 1))[0]
+            depth_all = model.depth_from_disparity(disp).unflatten(0, images.shape[:2])
+            depth_mid = depth_all[:, 1]
+            out.update(depth=depth_all, disparity=disp.unflatten(0, images.shape[:2])[:, 1],
+                       inverse_depth=1.0 / depth_mid)
         ego = model.predict_ego_motion(images, masks=masks)
-        out = {"depth": depth_all, "disparity": 1.0 / depth_all[:, 1], "ego": ego}
+        out["ego"] = ego
         if masks is not None:
             from vo.model import object_motions_in_camera_frames
 
             ids = torch.arange(1, batch["instance_classes"].shape[1] + 1, device=images.device)
-            om = model.predict_object_motions(images, depth_all[:, 1], ego, batch["K"], masks,
+            om = model.predict_object_motions(images, depth_mid, ego, batch["K"], masks,
                                               instance_ids=ids)
             out["objects"] = object_motions_in_camera_frames(om.transforms, ego)
         return out
@@ -115,7 +129,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
                  pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
-                 data_root: Path | None = None) -> Path:
+                 data_root: Path | None = None, scale_chain: str = "auto") -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md)."""
     import torch
 
@@ -143,9 +157,18 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
     class_of = {i: class_index(c) for i, c in seq.class_map.items()}
     max_instances = 8
-    predictor = TripletPredictor(model, use_masks)
+    predictor = TripletPredictor(use_masks)
+    from vo.scale import ScaleChain, scaled_translation
+
+    if scale_chain not in ("auto", "depth", "none"):
+        raise RunError(f"scale_chain must be auto, depth or none, got {scale_chain!r}")
+    if scale_chain == "auto":
+        normalised = getattr(getattr(model, "config", None), "depth_normalisation", "none")
+        scale_chain = "depth" if normalised == "mean" else "none"
+    chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain == "depth")
 
     cache: OrderedDict[int, tuple] = OrderedDict()
+    depth_cache: dict[int, torch.Tensor] = {}
 
     def load(j: int):
         if j not in cache:
@@ -153,6 +176,15 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             mask = pre.mask(seq.read_mask(j)) if use_masks else None
             cache[j] = (img, mask)
         return cache[j]
+
+    def depth_once(frames_needed: list[int]) -> None:
+        """Each frame's depth once, batched over the frames not seen yet (plain runs)."""
+        todo = [j for j in frames_needed if j not in depth_cache]
+        if todo:
+            with torch.no_grad():
+                d = model.predict_depth(torch.stack([load(j)[0] for j in todo]).to(device))
+            for j, dj in zip(todo, d):
+                depth_cache[j] = dj
 
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
@@ -162,10 +194,12 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     try:
         writer.write_times(seq.times[a:b])
         writer.add_first_pose()
-        # estimates of pair j (frames a+j, a+j+1), j = 0..n-2: from centre j (backward slot)
-        # and centre j+1's... see module docstring.
-        fwd: dict[int, torch.Tensor] = {}
-        bwd: dict[int, torch.Tensor] = {}
+        # estimates of pair j (frames a+j, a+j+1), j = 0..n-2, in the run's unit: from centre
+        # j (backward slot) and centre j+1's... see module docstring.
+        fwd: dict[int, np.ndarray] = {}
+        bwd: dict[int, np.ndarray] = {}
+        fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
+        prev_scaled_depth = None
         next_pair = 0
         depth_done = 0
         centres = list(range(a + 1, b - 1))
@@ -174,6 +208,9 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             for j in list(cache):
                 if j < chunk[0] - 1:
                     del cache[j]
+            for j in list(depth_cache):
+                if j < chunk[0] - 1:
+                    del depth_cache[j]
             imgs, masks_l, classes_l, orig_ids = [], [], [], []
             for c in chunk:
                 trip = [load(j) for j in (c - 1, c, c + 1)]
@@ -195,22 +232,43 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                                                     dtype=torch.int64, device=device)
             if refine:
                 pred = refiner.refine_and_predict(bt, predictor)
+                depth = pred["depth"].detach().float().cpu()
+
+                def raw_depth(i: int, j: int, c: int, _d=depth) -> np.ndarray:
+                    return _d[i, j - c + 1, 0].numpy()
             else:
+                depth_once(sorted({j for c in chunk for j in (c - 1, c, c + 1)}))
+                mid = torch.stack([depth_cache[c] for c in chunk])
                 with torch.no_grad():
-                    pred = predictor(model, bt)
-            ego = pred["ego"].detach().double().cpu()
-            depth = pred["depth"].detach().float().cpu()
+                    pred = predictor(model, bt, depth_mid=mid)
+
+                def raw_depth(i: int, j: int, c: int) -> np.ndarray:
+                    return depth_cache[j][0].float().cpu().numpy()
+            ego = pred["ego"].detach().double().cpu().numpy()
             for i, c in enumerate(chunk):
                 p = c - a  # index of the centre within the run
-                bwd[p - 1] = ego[i, 0]   # T_c-1_c
-                fwd[p] = ego[i, 1]       # T_c_c+1
                 if p == 1:
-                    writer.add_depth(a, depth[i, 0, 0].numpy())
-                writer.add_depth(c, depth[i, 1, 0].numpy())
-                if p == n - 2:
-                    writer.add_depth(b - 1, depth[i, 2, 0].numpy())
+                    d_first = raw_depth(i, a, c)
+                    chain.start(d_first)
+                    prev_scaled_depth = d_first
+                    writer.add_depth(a, d_first)
+                d_c = raw_depth(i, c, c)
+                g_c = chain.step(d_c, T_fwd=fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
+                scaled_c = (d_c * g_c).astype(np.float32)
+                writer.add_depth(c, scaled_c)
+                bwd[p - 1] = scaled_translation(ego[i, 0], g_c)   # T_c-1_c
+                fwd[p] = scaled_translation(ego[i, 1], g_c)       # T_c_c+1
+                fwd_raw[c] = ego[i, 1]
                 if use_masks and "objects" in pred:
-                    _write_objects(writer, pred["objects"], i, c, orig_ids[i], seq, bt, depth, K)
+                    objects_c = scaled_translation(pred["objects"][i].detach().double().cpu()
+                                                   .numpy(), g_c)
+                    _write_objects(writer, objects_c, c, orig_ids[i], seq, bt["masks"][i],
+                                   [prev_scaled_depth, scaled_c], K)
+                prev_scaled_depth = scaled_c
+                if p == n - 2:
+                    d_last = raw_depth(i, b - 1, c)
+                    g_last = chain.step(d_last, T_fwd=fwd_raw.pop(c, None), T_bwd=None)
+                    writer.add_depth(b - 1, (d_last * g_last).astype(np.float32))
             # emit every pair whose estimates are all in: pair j gets them from the
             # centres j and j+1, clipped to the centres that exist (1 .. n-2)
             last_centre = chunk[-1] - a
@@ -222,7 +280,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                         T = _se3_mean(f, bk)
                 else:
                     T = f if f is not None else bk
-                writer.add_motion(T.numpy())
+                writer.add_motion(np.asarray(T))
                 next_pair += 1
             depth_done = chunk[-1] - a + 1 + (1 if chunk[-1] == b - 2 else 0)
             if bar:
@@ -256,9 +314,13 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             "config": {**(config or {}), "pair_motion": pair_motion,
                        "refine": refiner.cfg.to_dict() if refine else None},
             "gt_poses": gt_poses_path,
+            "assumptions": list(getattr(seq, "assumptions", None) or []),
             "has_objects": bool(use_masks),
             "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
             "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
+            "units": _units(scale_chain, getattr(getattr(model, "config", None),
+                                                 "depth_normalisation", "none"), a),
+            "scale_chain": chain.summary(),
         }
         if refine:
             manifest["refinement"] = refiner.stats.to_dict()
@@ -281,29 +343,43 @@ def _mask_centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray):
     return [float(u.mean()), float(v.mean())], [float(x.mean()), float(y.mean()), float(z.mean())]
 
 
-def _write_objects(writer, objects, i: int, centre: int, orig_ids: list[int], seq, bt, depth,
-                   K) -> None:
+def _units(scale_chain: str, normalisation: str, first: int) -> dict:
+    """run.json's statement of the unit of depth, translations, objects and tracks."""
+    if scale_chain == "depth":
+        unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
+                "motion brought to it by vo.scale's depth-warp ratio chain")
+    elif normalisation == "mean":
+        unit = "each triplet's own middle-frame mean depth (not chained: --scale-chain none)"
+    else:
+        unit = "the depth network's own (monocular, up to one global scale)"
+    return {"length": unit, "depth": unit, "translation": unit, "scale_chain": scale_chain,
+            "metric": False}
+
+
+def _write_objects(writer, motions: np.ndarray, centre: int, orig_ids: list[int], seq, masks,
+                   depths: list[np.ndarray], K) -> None:
     """objects.jsonl records for the pair (centre, centre+1) and, at the run's start,
-    (centre-1, centre). ``objects``: (B, M, 2, 4, 4) motions in the run-directory convention."""
+    (centre-1, centre). ``motions``: (M, 2, 4, 4) of this triplet in the run directory's
+    convention and unit; ``masks`` (3, H, W) ids; ``depths`` the run-unit depth of frames
+    centre-1 and centre."""
     import torch
 
     from vo.geometry import so3_log
 
     Kn = K.cpu().double().numpy()
-    masks = bt["masks"][i].cpu().numpy()
-    motions = objects[i].detach().double().cpu()
+    masks = masks.cpu().numpy()
     slots = [(1, centre, 1)]
     if not hasattr(writer, "_objects_started"):
         writer._objects_started = True
         slots.insert(0, (0, centre - 1, 0))
     for frame_slot, frame, which in slots:
-        d = depth[i, frame_slot, 0].numpy()
+        d = depths[frame_slot]
         for j, oid in enumerate(orig_ids, start=1):
             m = masks[frame_slot] == j
             if not m.any():
                 continue
             M = motions[j - 1, which]
-            r = so3_log(M[:3, :3][None])[0]
+            r = so3_log(torch.from_numpy(M[:3, :3])[None])[0]
             px, cam = _mask_centroid(m, d, Kn)
             rec = {"frame": int(frame), "id": int(oid),
                    "class": seq.class_map.get(int(oid), "other"),
@@ -311,7 +387,6 @@ def _write_objects(writer, objects, i: int, centre: int, orig_ids: list[int], se
                    "centroid_px": px, "centroid_cam": cam, "pixels": int(m.sum())}
             writer.add_object(rec)
             writer.__dict__.setdefault("_obj_records", []).append(rec)
-    del torch
 
 
 def _write_tracks(writer) -> None:
@@ -402,6 +477,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
+    p.add_argument("--scale-chain", default="auto", choices=("auto", "depth", "none"),
+                   help="bring every frame's depth and motion into the first frame's unit by "
+                        "the depth-warp ratio chain (vo.scale); auto: when the model's depth "
+                        "is mean-normalised (each frame in its own unit)")
     p.add_argument("--refine-steps", type=int, default=20,
                    help="Adam steps of online refinement per triplet (default 20, the paper's)")
     p.add_argument("--refine-lr", type=float, default=1e-4,
@@ -423,13 +502,58 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Numeric flags of vo-run and their ranges (vo.validate): refused, never clamped.
+RUN_FLAG_RULES = {
+    "batch": {"minimum": 1, "integer": True},
+    "threads": {"minimum": 1, "integer": True},
+    "refine_steps": {"minimum": 1, "integer": True},
+    "refine_lr": {"above": 0},
+    "refine_continuous_steps": {"minimum": 1, "integer": True},
+    "refine_min_translation": {"minimum": 0},
+    "fps": {"above": 0},
+    "fov": {"above": 0, "maximum": 179},
+    "every": {"minimum": 1, "integer": True},
+    "camera": {"minimum": 0, "maximum": 3, "integer": True},
+}
+
+
+def validate_args(args) -> None:
+    """Refuse out-of-range flags before anything is read or written (RunError names it)."""
+    from vo.data.preprocess import parse_size
+    from vo.validate import FlagError, check_args
+
+    try:
+        check_args(args, RUN_FLAG_RULES)
+    except FlagError as exc:
+        raise RunError(str(exc)) from None
+    if getattr(args, "size", None):
+        try:
+            parse_size(args.size)
+        except ValueError as exc:
+            raise RunError(f"--size: {exc}") from None
+    if getattr(args, "device", None) == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RunError("--device cuda: no CUDA device is available to this torch "
+                           f"({torch.__version__}); use --device cpu or auto")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        validate_args(args)
         return _main(args)
     except (RunError, SequenceError, FileExistsError) as exc:
         print(f"vo-run: error: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:  # bad values met past the checks (--K abc, a checkpoint, ...)
+        print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vo-run: interrupted; no run directory was written (the partial one is removed)",
+              file=sys.stderr)
+        return 130
 
 
 def _main(args) -> int:
@@ -448,6 +572,8 @@ def _main(args) -> int:
     from vo.footage import open_run_input
 
     seq, subsampled = open_run_input(args, data_root)
+    for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
+        print(f"vo-run: warning: {note}", file=sys.stderr)
     frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)
     ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if not ckpt.is_file():
@@ -466,6 +592,11 @@ def _main(args) -> int:
         raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
                        f"was trained in {model_cfg.get('mode')!r} mode")
     out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
+    from vo.rundir import check_out_dir
+
+    # before any work: an --out that would destroy the input or a user's folder
+    check_out_dir(out, args.overwrite, protect=(data_root, getattr(seq, "path", None),
+                                                getattr(seq, "image_dir", None)))
     min_t = args.refine_min_translation
     if min_t is None:
         min_t = 0.001 if args.refine_small_motion == "relative" else 0.01
@@ -478,7 +609,8 @@ def _main(args) -> int:
         device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
-        config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root)
+        config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
+        scale_chain=args.scale_chain)
     print(f"run directory: {run_dir}")
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown

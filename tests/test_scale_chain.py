@@ -1,0 +1,152 @@
+"""One unit per run (vo.scale): per-frame depth units chained into one trajectory.
+
+The decisive test feeds ground truth through the real run engine: a stand-in model returns
+vo-synth's exact depth multiplied by a different random factor per frame (each frame in its own
+unit, as a mean-normalised network's), with every triplet's translations in its middle frame's
+unit. Without chaining the full-trajectory Sim(3) ATE is large; with it ~0.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eval.align import align_trajectory
+from vo.data import open_sequence, read_kitti_poses
+from vo.data.preprocess import Preprocess
+from vo.scale import ScaleChain, pair_scale_ratio, warped_depth_ratio
+
+
+def _synth(tmp_path: Path, frames: int = 24, seed: int = 3):
+    from vo.synth import generate
+
+    generate("chain", tmp_path, frames=frames, seed=seed, scenario="static", size=(208, 64))
+    return open_sequence("chain", tmp_path)
+
+
+class PerFrameUnitModel:
+    """Stands in for a mean-normalised network: exact depth and motion, each in its own unit.
+
+    Frames are recognised by their preprocessed pixels. Frame k's depth is ``f_k`` times the
+    ground truth (so its unit is ``1 / f_k`` metres), the translations of the triplet centred at
+    c are in frame c's unit (metres times ``f_c``).
+    """
+
+    class _Cfg:
+        depth_normalisation = "mean"
+
+    def __init__(self, seq, size, factors):
+        pre = Preprocess(size, seq.native_size)
+        self.config = self._Cfg()
+        self.images = [torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float()
+                       / 255.0 for j in range(len(seq))]
+        depth = [pre.depth(seq.read_depth(j)) for j in range(len(seq))]
+        # sky (no depth) gets a far value, as a network would give it
+        self.depth = [np.where(d > 0, d, 300.0).astype(np.float32) for d in depth]
+        self.poses = seq.poses
+        self.f = factors
+
+    def _frame(self, image: torch.Tensor) -> int:
+        for j, im in enumerate(self.images):
+            if torch.equal(im, image.cpu()):
+                return j
+        raise AssertionError("unknown frame")
+
+    def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
+        out = [torch.from_numpy(self.depth[self._frame(im)] * self.f[self._frame(im)])[None]
+               for im in images]
+        return torch.stack(out)
+
+    def predict_ego_motion(self, images: torch.Tensor, masks=None) -> torch.Tensor:
+        out = []
+        for trip in images:
+            c = self._frame(trip[1])
+            P = self.poses
+            T = np.stack([np.linalg.inv(P[c - 1]) @ P[c], np.linalg.inv(P[c]) @ P[c + 1]])
+            T[:, :3, 3] *= self.f[c]
+            out.append(torch.from_numpy(T).float())
+        return torch.stack(out)
+
+
+def _ate_sim3(gt: np.ndarray, pred: np.ndarray) -> float:
+    aligned = align_trajectory(gt, pred, "sim3")
+    return float(np.sqrt(np.mean(np.sum((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+
+
+@pytest.mark.parametrize("pair_motion", ["mean", "forward"])
+def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
+    from vo.run import run_sequence
+
+    seq = _synth(tmp_path)
+    n = len(seq)
+    rng = np.random.default_rng(0)
+    factors = np.exp(rng.uniform(np.log(0.3), np.log(3.0), n))
+    model = PerFrameUnitModel(seq, (208, 64), factors)
+    gt = seq.poses
+    path_len = float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+
+    runs = {}
+    for chain in ("depth", "none"):
+        out = run_sequence(seq, model, tmp_path / f"run-{chain}", size=(208, 64),
+                           pair_motion=pair_motion, progress=False, scale_chain=chain)
+        runs[chain] = out
+    pred = read_kitti_poses(runs["depth"] / "poses.txt")
+    unchained = read_kitti_poses(runs["none"] / "poses.txt")
+    ate = _ate_sim3(gt, pred)
+    ate_none = _ate_sim3(gt, unchained)
+    assert ate < 0.005 * path_len, (ate, path_len)
+    assert ate_none > 20 * ate  # the chaining is what makes it consistent
+
+    # depth maps in the same unit: frame k's written depth / GT is one constant (1 / f_0 scale)
+    manifest = json.loads((runs["depth"] / "run.json").read_text())
+    assert manifest["units"]["scale_chain"] == "depth"
+    assert "frame 0" in manifest["units"]["depth"]
+    ratios = []
+    for k in (0, n // 2, n - 1):
+        d = np.load(runs["depth"] / "depth" / f"{k:06d}.npy")
+        valid = model.depth[k] < 299
+        ratios.append(float(np.median(d[valid] / model.depth[k][valid])))
+    assert np.allclose(ratios, factors[0], rtol=0.01), (ratios, factors[0])
+    # the global unit is the first frame's: translations come out in metres * f_0
+    scale = np.linalg.norm(pred[-1, :3, 3]) / np.linalg.norm(gt[-1, :3, 3])
+    assert scale == pytest.approx(factors[0], rel=0.01)
+
+
+def test_warped_ratio_is_the_unit_ratio():
+    """A plane at 10 m seen from two cameras 1 m apart: depth in units 2 m and 0.5 m."""
+    H, W = 32, 48
+    K = np.array([[40.0, 0, W / 2 - 0.5], [0, 40.0, H / 2 - 0.5], [0, 0, 1]])
+    T_0_1 = np.eye(4)
+    T_0_1[2, 3] = 1.0  # camera 1 is 1 m ahead
+    z0 = np.full((H, W), 10.0)
+    z1 = np.full((H, W), 9.0)
+    d0, d1 = z0 / 2.0, z1 / 0.5   # units u0 = 2 m, u1 = 0.5 m
+    T_unit0 = T_0_1.copy()
+    T_unit0[:3, 3] /= 2.0
+    T_unit1 = T_0_1.copy()
+    T_unit1[:3, 3] /= 0.5
+    r_fwd = warped_depth_ratio(d0, d1, np.linalg.inv(T_unit0), K)
+    assert r_fwd == pytest.approx(0.5 / 2.0, rel=1e-9)
+    assert pair_scale_ratio(d0, d1, K, T_unit0, None) == pytest.approx(0.25, rel=1e-9)
+    assert pair_scale_ratio(d0, d1, K, None, T_unit1) == pytest.approx(0.25, rel=1e-9)
+    assert pair_scale_ratio(d0, d1, K, T_unit0, T_unit1) == pytest.approx(0.25, rel=1e-9)
+
+
+def test_no_overlap_falls_back_to_one_and_is_counted():
+    H, W = 16, 16
+    K = np.array([[10.0, 0, 7.5], [0, 10.0, 7.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 1e3  # everything leaves the image
+    chain = ScaleChain(K)
+    chain.start(np.ones((H, W)))
+    assert chain.step(np.ones((H, W)) * 3, T_fwd=T) == 1.0
+    assert chain.summary()["fallbacks"] == 1
+    off = ScaleChain(K, enabled=False)
+    off.start(np.ones((H, W)))
+    assert off.step(np.ones((H, W)) * 3, T_fwd=np.eye(4)) == 1.0
+    assert math.isclose(ScaleChain(K).start(np.ones((H, W))), 1.0)

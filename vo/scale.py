@@ -1,0 +1,139 @@
+"""One unit for a whole run: chaining the per-frame scale of a monocular depth network.
+
+A monocular network's depth is up to scale, and with ``depth_normalisation="mean"`` each depth
+map is divided by its own mean: frame k's depth is in units ``u_k`` ("the mean depth of frame
+k"), and the translations of the triplet centred at k are in the same ``u_k`` (the losses tie
+them together). Chaining those translations as if they shared one unit bends the trajectory's
+scale with every change of the scene's mean depth (a truck passing, a wall ending).
+
+The ratio ``r_k = u_k+1 / u_k`` is measured from the geometry itself: back-project frame k's
+depth, move it into camera k+1 with the pair's motion, and compare the depth it lands at with
+frame k+1's own depth there (the median of the per-pixel ratios, robust to occlusions and
+moving objects). With the motion predicted by the triplet centred at k (in ``u_k``) this warps
+k into k+1 (the *forward* estimate); with the one of the triplet centred at k+1 (in ``u_k+1``)
+it warps k+1 into k (*backward*); both, when present, are averaged in log. Then
+``g_k+1 = g_k r_k`` with ``g_first = 1``: multiplying frame k's depth and the translations of
+the triplet centred at k by ``g_k`` puts everything into the first frame's unit (its mean
+depth). Numpy only; the run engine (:mod:`vo.run`) streams frames through :class:`ScaleChain`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: fewer valid warped pixels than this fraction of the image: no ratio (fall back to 1)
+MIN_VALID_FRACTION = 0.02
+
+
+def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: np.ndarray,
+                       K: np.ndarray) -> float | None:
+    """``median(z_warped / depth_dst)`` over the pixels of ``depth_src`` that land in the image.
+
+    depth_src, depth_dst (H, W) positive; T_dst_src (4, 4) maps points of the source camera
+    (in the *source* depth's unit) into the destination camera; K (3, 3) of that image size.
+    The ratio is ``u_dst / u_src`` (the destination's unit over the source's). None when fewer
+    than :data:`MIN_VALID_FRACTION` of the pixels give a valid comparison.
+    """
+    depth_src = np.asarray(depth_src, dtype=np.float64)
+    depth_dst = np.asarray(depth_dst, dtype=np.float64)
+    if depth_src.ndim != 2 or depth_src.shape != depth_dst.shape:
+        raise ValueError(f"depth maps must be (H, W) of one size, got {depth_src.shape} and "
+                         f"{depth_dst.shape}")
+    H, W = depth_src.shape
+    v, u = np.mgrid[0:H, 0:W]
+    z = depth_src.reshape(-1)
+    pix = np.stack([u.reshape(-1), v.reshape(-1), np.ones(H * W)])
+    X = (np.linalg.inv(K) @ pix) * z
+    Y = T_dst_src[:3, :3] @ X + T_dst_src[:3, 3:4]
+    zd = Y[2]
+    ok = np.isfinite(zd) & (zd > 1e-6) & np.isfinite(z) & (z > 0)
+    proj = K @ Y[:, ok]
+    uu = np.rint(proj[0] / proj[2]).astype(np.int64)
+    vv = np.rint(proj[1] / proj[2]).astype(np.int64)
+    inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    if inside.sum() < MIN_VALID_FRACTION * H * W:
+        return None
+    d = depth_dst[vv[inside], uu[inside]]
+    zw = zd[ok][inside]
+    good = np.isfinite(d) & (d > 0)
+    if good.sum() < MIN_VALID_FRACTION * H * W:
+        return None
+    ratio = float(np.exp(np.median(np.log(zw[good] / d[good]))))
+    return ratio if math.isfinite(ratio) and ratio > 0 else None
+
+
+def pair_scale_ratio(depth_k: np.ndarray, depth_k1: np.ndarray, K: np.ndarray,
+                     T_k_k1_unit_k: np.ndarray | None = None,
+                     T_k_k1_unit_k1: np.ndarray | None = None) -> float | None:
+    """``u_k+1 / u_k`` from the two frames' depths and whichever estimates of ``T_k_k+1`` exist.
+
+    ``T_k_k1_unit_k``: the pair's motion with its translation in frame k's unit (from the
+    triplet centred at k); ``T_k_k1_unit_k1``: in frame k+1's unit (from the one centred at
+    k+1). Returns the geometric mean of the available estimates, or None if none is valid.
+    """
+    logs = []
+    if T_k_k1_unit_k is not None:
+        r = warped_depth_ratio(depth_k, depth_k1, np.linalg.inv(T_k_k1_unit_k), K)
+        if r is not None:
+            logs.append(math.log(r))
+    if T_k_k1_unit_k1 is not None:
+        r = warped_depth_ratio(depth_k1, depth_k, T_k_k1_unit_k1, K)  # = u_k / u_k+1
+        if r is not None:
+            logs.append(-math.log(r))
+    if not logs:
+        return None
+    return math.exp(sum(logs) / len(logs))
+
+
+def scaled_translation(T: np.ndarray, scale: float) -> np.ndarray:
+    """``T`` (..., 4, 4) with its translation multiplied by ``scale``."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[..., :3, 3] *= scale
+    return out
+
+
+class ScaleChain:
+    """Streams the frames of a run in order and returns each frame's scale ``g_k``.
+
+    ``start(depth_first)`` gives ``g = 1``; then, for each next frame,
+    ``step(depth, T_fwd, T_bwd)`` with the motion of the pair (previous, this frame) in the
+    previous frame's unit (``T_fwd``) and/or this frame's unit (``T_bwd``), either may be None.
+    Multiply frame k's depth and the translations predicted in its unit by ``g_k``.
+    ``enabled=False`` returns 1 for every frame (models whose depth is in one unit already).
+    """
+
+    def __init__(self, K: np.ndarray, enabled: bool = True):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.enabled = enabled
+        self.scale = 1.0
+        self.ratios: list[float] = []
+        self.fallbacks = 0
+        self._depth: np.ndarray | None = None
+
+    def start(self, depth_first: np.ndarray) -> float:
+        self._depth = np.asarray(depth_first)
+        self.scale = 1.0
+        return self.scale
+
+    def step(self, depth: np.ndarray, T_fwd: np.ndarray | None = None,
+             T_bwd: np.ndarray | None = None) -> float:
+        if self._depth is None:
+            raise RuntimeError("ScaleChain.step before start")
+        if self.enabled:
+            r = pair_scale_ratio(self._depth, depth, self.K, T_fwd, T_bwd)
+            if r is None:
+                r = 1.0
+                self.fallbacks += 1
+            self.ratios.append(r)
+            self.scale *= r
+        self._depth = np.asarray(depth)
+        return self.scale
+
+    def summary(self) -> dict:
+        """What run.json records about the chaining."""
+        r = np.asarray(self.ratios) if self.ratios else np.ones(1)
+        return {"enabled": self.enabled, "pairs": len(self.ratios),
+                "fallbacks": self.fallbacks, "final_scale": self.scale,
+                "ratio_min": float(r.min()), "ratio_max": float(r.max())}
