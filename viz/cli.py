@@ -67,11 +67,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-viz: error: {heavy_import_error(exc)}", file=sys.stderr)
         return 2
     try:
-        from .recording import write_recording
-    except (ImportError, OSError) as exc:  # e.g. open3d without libusb-1.0
-        print(f"vo-viz: error: {heavy_import_error(exc)}", file=sys.stderr)
-        return 2
-    try:
         out = write_recording(args.run_dir, out=args.out, data_root=args.data_root,
                               every=args.every, voxel=args.voxel, ply=args.ply,
                               spawn=args.spawn, serve=args.serve, max_depth=args.max_depth,
