@@ -62,6 +62,8 @@ class ModelConfig:
     # None (PyTorch default: disparity ~5 at the start) | the disparity the heads' bias starts at
     initial_disparity: float | None = None
     mask_threshold: float = 0.5
+    # monodepth2's auto-masking of pixels that the unwarped sources explain better (off: paper)
+    auto_mask: bool = False
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
     def __post_init__(self) -> None:
@@ -111,6 +113,9 @@ class ModelConfig:
                 or not 0.01 < self.initial_disparity < 10.01):
             raise ConfigError(f"ModelConfig.initial_disparity must be None or a number in "
                               f"(0.01, 10.01), got {self.initial_disparity!r}")
+        if not isinstance(self.auto_mask, bool):
+            raise ConfigError(f"ModelConfig.auto_mask must be true or false, got "
+                              f"{self.auto_mask!r}")
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"ModelConfig.mask_threshold must be in (0, 1), got "
                               f"{self.mask_threshold!r}")

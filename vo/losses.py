@@ -62,6 +62,27 @@ def min_over_sources(errors: torch.Tensor) -> torch.Tensor:
     return errors.min(dim=0).values
 
 
+def auto_mask(reprojection: torch.Tensor, identity: torch.Tensor) -> torch.Tensor:
+    """Auto-masking of stationary pixels (Godard et al. 2019, monodepth2, Eq. 5; not struct2depth).
+
+    ``mu = [min_s pe(I_t, I_s->t) < min_s pe(I_t, I_s)]``: a pixel counts only where warping
+    explains it better than not moving at all, which drops pixels that do not change between
+    frames (a camera at rest, objects moving with the camera, uniform regions). reprojection,
+    identity (S, B, 1, H, W) per-pixel photometric errors of the warped and of the unwarped
+    sources -> (B, 1, H, W) float 0/1 (no gradient).
+    """
+    if reprojection.shape != identity.shape or reprojection.dim() != 5:
+        raise ValueError(f"auto_mask expects two (S, B, 1, H, W) tensors, got "
+                         f"{tuple(reprojection.shape)} and {tuple(identity.shape)}")
+    return (reprojection.min(0).values < identity.min(0).values).to(reprojection.dtype).detach()
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` (B, C, H, W) over the pixels where ``mask`` (B, 1, H, W) is 1 (0 if none)."""
+    weight = mask.expand_as(x)
+    return (x * weight).sum() / weight.sum().clamp_min(1.0)
+
+
 def smoothness_loss(disparity: torch.Tensor, image: torch.Tensor,
                     normalise: bool = True) -> torch.Tensor:
     """Edge-aware smoothness (struct2depth / Godard et al.): scalar.

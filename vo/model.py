@@ -40,7 +40,9 @@ from vo.geometry import (
     pyramid_intrinsics,
 )
 from vo.losses import (
+    auto_mask,
     l1_error,
+    masked_mean,
     min_over_sources,
     size_constraint_loss,
     smoothness_loss,
@@ -437,10 +439,16 @@ class Struct2Depth(nn.Module):
             tgt = target_s[:, None].expand_as(recon)
             l1_maps = l1_error(recon.flatten(0, 1), tgt.flatten(0, 1))
             l1_maps = l1_maps.view(B, 2, *l1_maps.shape[1:]).transpose(0, 1)
-            l1 = l1 + min_over_sources(l1_maps).mean()
             ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
             ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
-            ssim = ssim + min_over_sources(ssim_maps).mean()
+            if cfg.auto_mask:
+                keep = self._auto_mask(images_s[:, [0, 2]], tgt, l1_maps, ssim_maps)
+                l1 = l1 + masked_mean(min_over_sources(l1_maps),
+                                      F.pad(keep, (1, 1, 1, 1), mode="replicate"))
+                ssim = ssim + masked_mean(min_over_sources(ssim_maps), keep)
+            else:
+                l1 = l1 + min_over_sources(l1_maps).mean()
+                ssim = ssim + min_over_sources(ssim_maps).mean()
             smooth = smooth + smoothness_loss(disp, _resize(target, tuple(disp.shape[-2:]))) \
                 / (2 ** s)
             if motion and cfg.size_weight > 0:
@@ -465,6 +473,21 @@ class Struct2Depth(nn.Module):
                 terms[name] = value
             terms["total"] = total
         return total, terms
+
+    def _auto_mask(self, sources, target, l1_maps, ssim_maps) -> torch.Tensor:
+        """(B, 1, h-2, w-2) auto-mask (:func:`vo.losses.auto_mask`) on SSIM's valid grid, with
+        the photometric loss's own weights combining L1 and SSIM into one error per pixel."""
+        cfg = self.config
+        S, B = l1_maps.shape[:2]
+        flat_src, flat_tgt = sources.transpose(0, 1).flatten(0, 1), target.flatten(0, 1)
+        id_l1 = l1_error(flat_src, flat_tgt).view(S, B, *l1_maps.shape[2:])
+        id_ssim = ssim_error(flat_src, flat_tgt).view(S, B, *ssim_maps.shape[2:])
+
+        def combined(l1_m, ssim_m):
+            return (cfg.l1_weight * l1_m[..., 1:-1, 1:-1].mean(2, keepdim=True)
+                    + cfg.ssim_weight * ssim_m.mean(2, keepdim=True))
+
+        return auto_mask(combined(l1_maps, ssim_maps), combined(id_l1, id_ssim))
 
     @staticmethod
     def _supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:

@@ -1,0 +1,246 @@
+"""Every figure issue 11 asks of a checkpoint, with the baselines beside each.
+
+    python bench/bench_model.py [CKPT ...] [--shared ../shared/data] [--synth ROOT]
+        [--sizes 416x128,ckpt] [--refine continuous[,triplet]] [--json OUT.json]
+
+1. Real KITTI odometry clips 06 and 01 (first 51 frames, gray, never trained on): 5-frame ATE
+   and full-trajectory Sim(3) ATE of ``vo-run`` (plain and refined), beside zero motion, mean
+   odometry (the mean 5-frame snippet of 00-08 without the clip) from ``vo-eval``'s table.
+2. Real depth: KITTI raw 2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50 against their
+   velodyne (Eigen protocol: GT projected into camera 2, median scaling, 80 m cap, Garg crop),
+   beside a constant depth map.
+3. Held-out synthetic (test1 mixed traffic seed 101, test2 lead car seed 102 of
+   scripts/train_shipped.sh; ``--synth`` root): depth Abs Rel on all pixels and on moving-object
+   pixels (the lead car), trained vs the untrained network of the same config; object-motion
+   translation error of a motion-mode run vs the "every object static" baseline.
+
+Printed, never asserted. Held-out data (07, drive 0009) is scored, never tuned on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+CLIPS = ("06", "01")
+
+
+def _run(seq, model, out: Path, mode: str, size, refine_cfg=None) -> Path:
+    from vo.run import run_sequence
+
+    return run_sequence(seq, model, out, mode=mode, size=size, refine_cfg=refine_cfg,
+                        progress=False, frames=(0, len(seq)))
+
+
+def kitti_clips(model, cfg, shared: Path, sizes, refine_modes, work: Path) -> list[dict]:
+    from eval.summary import evaluate_run
+    from eval.table import build_table
+    from vo.data import open_sequence
+    from vo.refine import RefineConfig
+
+    root = shared / "kitti-odometry-mini"
+    rows = []
+    for name in CLIPS:
+        seq = open_sequence(name, root)
+        base = None
+        for size in sizes:
+            variants = [("plain", "baseline", None)]
+            if "continuous" in refine_modes:
+                variants.append(("refine-continuous", "refine",
+                                 RefineConfig(continuous=True, continuous_steps=5)))
+            if "triplet" in refine_modes:
+                variants.append(("refine-triplet", "refine", RefineConfig()))
+            for label, mode, rc in variants:
+                t0 = time.perf_counter()
+                run = _run(seq, model, work / f"{name}-{label}-{size[0]}x{size[1]}", mode, size, rc)
+                res = evaluate_run(run)
+                rows.append({"clip": name, "size": f"{size[0]}x{size[1]}", "variant": label,
+                             "ate5": res["ate5_mean"], "ate5_std": res["ate5_std"],
+                             "ate_sim3": res["ate"], "s": time.perf_counter() - t0})
+                print(json.dumps(rows[-1]), flush=True)
+                if base is None:
+                    base = run
+        train = tuple(f"{i:02d}" for i in range(9) if f"{i:02d}" != name)
+        table = build_table([base], baselines=True, gt_dir=shared / "kitti-odometry-gt",
+                            train_sequences=train)
+        for key, label in (("zero", "zero motion"), ("mean", "mean odometry")):
+            cell = _baseline_cell(table, key, name)
+            if cell is not None:
+                rows.append({"clip": name, "size": "-", "variant": label, "ate5": cell,
+                             "ate5_std": None, "ate_sim3": None, "s": 0.0})
+                print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def _baseline_cell(table: dict, key: str, seq: str):
+    """The 5-frame ATE of a baseline row of vo-eval's table (zero motion / mean odometry)."""
+    for row in table["rows"]:
+        if row.get("baseline") and key in row["method"].lower() and row["sequence"] == seq:
+            return row["ate5_mean"]
+    return None
+
+
+def raw_depth(models: dict, shared: Path, sizes, work: Path) -> list[dict]:
+    from eval.depth import evaluate_image
+    from vo.data.velodyne import eigen_ground_truth
+
+    raw = shared / "kitti-raw-mini"
+    drive = "2011_09_26/2011_09_26_drive_0009_sync"
+    frames = list(range(0, 51, 5))
+    split = work / "split_0009.txt"
+    split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n" for f in frames))
+    names, gts = eigen_ground_truth(raw, split, vel_depth=True)
+    import cv2
+
+    images = [cv2.imread(str(raw / drive / "image_02" / "data" / f"{f:010d}.png"),
+                         cv2.IMREAD_COLOR)[..., ::-1] for f in frames]
+    rows = []
+
+    def score(label, preds):
+        rels = []
+        for gt, pred in zip(gts, preds):
+            res = evaluate_image(gt, pred, cap=80.0, crop="garg", scaling="median")
+            if res is not None:
+                rels.append(res[0]["abs_rel"])
+        rows.append({"what": label, "abs_rel": float(np.mean(rels)), "images": len(rels)})
+        print(json.dumps(rows[-1]), flush=True)
+
+    score("constant depth", [np.ones_like(g) for g in gts])
+    for label, model in models.items():
+        for size in sizes:
+            preds = []
+            for img in images:
+                x = cv2.resize(np.ascontiguousarray(img), size, interpolation=cv2.INTER_AREA)
+                t = torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0
+                with torch.no_grad():
+                    preds.append(model.predict_depth(t)[0, 0].numpy())
+            score(f"{label} {size[0]}x{size[1]}", preds)
+    return rows
+
+
+def synthetic(model, cfg, synth_root: Path, work: Path) -> list[dict]:
+    from bench_learning import evaluate
+
+    from eval.objects import evaluate_objects
+    from vo.config import ModelConfig
+    from vo.data import open_sequence
+    from vo.model import Struct2Depth
+
+    size = tuple(cfg["data"]["size"])
+    torch.manual_seed(int(cfg["train"]["seed"]))
+    untrained = Struct2Depth(ModelConfig.from_dict(cfg["model"])).eval()
+    rows = []
+    for name in ("test1", "test2"):
+        seq = open_sequence(name, synth_root)
+        before = evaluate(untrained, seq, size, every=3)
+        after = evaluate(model, seq, size, every=3)
+        row = {"sequence": name, "abs_rel_untrained": before["abs_rel"],
+               "abs_rel": after["abs_rel"], "moving_untrained": before["moving_abs_rel"],
+               "moving": after["moving_abs_rel"]}
+        if cfg["model"]["mode"] == "motion" and seq.has_masks:
+            run = _run(seq, model, work / f"{name}-motion", "motion", size)
+            obj = evaluate_objects(run, seq.path / "objects.txt")
+            row.update(obj_trans_err=obj["obj_trans_err"], static_trans_err=obj["static_trans_err"],
+                       obj_count=obj["obj_count"])
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def _size(text: str, cfg) -> tuple[int, int]:
+    if text == "ckpt":
+        return tuple(cfg["data"]["size"])
+    w, h = text.lower().split("x")
+    return int(w), int(h)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoints", nargs="*",
+                   default=[str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors")])
+    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
+                                                      str(REPO.parent / "shared" / "data")))
+    p.add_argument("--synth", default="/tmp/struct2depth-synth",
+                   help="root holding the held-out synthetic test1/test2")
+    p.add_argument("--sizes", default="416x128,ckpt")
+    p.add_argument("--refine", default="continuous", help="continuous,triplet or none")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: kitti,depth,synth")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--json", help="write every row to this file")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+
+    from vo.checkpoint import load_model
+
+    shared = Path(args.shared)
+    skip = set(args.skip.split(",")) - {""}
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        models = {}
+        for ck in args.checkpoints:
+            model, cfg, info = load_model(ck)
+            label = f"{Path(ck).stem}@{info.get('step')}"
+            models[label] = model
+            sizes = list(dict.fromkeys(_size(s, cfg) for s in args.sizes.split(",")))
+            print(f"== {label} ({cfg['model']['mode']}, trained at {cfg['data']['size']})",
+                  flush=True)
+            if "kitti" not in skip:
+                refine = [] if args.refine == "none" else args.refine.split(",")
+                out.setdefault("kitti", {})[label] = kitti_clips(model, cfg, shared, sizes,
+                                                                 refine, work / label)
+            if "synth" not in skip and Path(args.synth, "sequences", "test1").is_dir():
+                out.setdefault("synth", {})[label] = synthetic(model, cfg, Path(args.synth),
+                                                               work / label)
+        if "depth" not in skip:
+            sizes = list(dict.fromkeys(_size(s, cfg) for s in args.sizes.split(",")))
+            out["depth"] = raw_depth(models, shared, sizes, work)
+    _print_tables(out)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+def _print_tables(out: dict) -> None:
+    for label, rows in out.get("kitti", {}).items():
+        print(f"\n### KITTI clips, {label} (5-frame ATE m; full-trajectory Sim(3) ATE m)\n")
+        print("| clip | size | variant | ATE-5 | ± | Sim(3) ATE | s |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            f = (lambda v: "—" if v is None else f"{v:.4f}")
+            print(f"| {r['clip']} | {r['size']} | {r['variant']} | {f(r['ate5'])} | "
+                  f"{f(r['ate5_std'])} | {f(r['ate_sim3'])} | {r['s']:.0f} |")
+    if "depth" in out:
+        print("\n### Raw drive 0009, frames 0,5..50 vs velodyne (Eigen: median, 80 m, Garg)\n")
+        print("| prediction | Abs Rel | images |")
+        print("|---|---|---|")
+        for r in out["depth"]:
+            print(f"| {r['what']} | {r['abs_rel']:.3f} | {r['images']} |")
+    for label, rows in out.get("synth", {}).items():
+        print(f"\n### Held-out synthetic, {label}\n")
+        print("| seq | Abs Rel untrained | trained | moving untrained | moving trained | "
+              "obj t err | static t err |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['sequence']} | {r['abs_rel_untrained']:.3f} | {r['abs_rel']:.3f} | "
+                  f"{r['moving_untrained']:.3f} | {r['moving']:.3f} | "
+                  f"{r.get('obj_trans_err', float('nan')):.3f} | "
+                  f"{r.get('static_trans_err', float('nan')):.3f} |")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
