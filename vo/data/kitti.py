@@ -37,18 +37,104 @@ class SequenceError(ValueError):
     """A sequence on disk is missing or does not have the expected layout."""
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(W, H) from a PNG header, or None when the file is not a PNG."""
-    with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+def read_text_file(path: Path, what: str = "text file") -> str:
+    """A text file's contents as UTF-8, with SequenceError naming the file (and the line of a
+    byte that is not UTF-8) instead of a bare OSError / UnicodeDecodeError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SequenceError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise SequenceError(f"{path}:{line}: {what} is not UTF-8 text (byte "
+                            f"0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def _finite_numbers(values: list[str], path: Path, lineno: int, what: str) -> np.ndarray:
+    try:
+        numbers = np.array([float(v) for v in values], dtype=np.float64)
+    except ValueError:
+        raise SequenceError(f"{path}:{lineno}: non-numeric value in {what}") from None
+    if not np.all(np.isfinite(numbers)):
+        raise SequenceError(f"{path}:{lineno}: {what} must be finite numbers, got "
+                            f"{' '.join(values)[:80]!r}")
+    return numbers
+
+
+def read_times_file(path: Path, n_frames: int) -> np.ndarray:
+    """A ``times.txt`` (one timestamp in seconds a line) for ``n_frames`` frames.
+
+    Timestamps match frames by index: a file with more lines than frames (the first N frames
+    of a sequence copied with its full ``times.txt``) is fine, one with fewer is refused. Every
+    value must be finite and the times non-decreasing; errors name the file and the line.
+    """
+    path = Path(path)
+    times, lines = [], []
+    for lineno, line in enumerate(read_text_file(path, "timestamps").splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 1:
+            raise SequenceError(f"{path}:{lineno}: expected one timestamp a line, got "
+                                f"{len(parts)} fields")
+        times.append(float(_finite_numbers(parts, path, lineno, "a timestamp")[0]))
+        lines.append(lineno)
+    if len(times) < n_frames:
+        raise SequenceError(f"{path}: {len(times)} timestamps but {n_frames} frames (one a "
+                            f"frame, matched by index)")
+    times_arr = np.asarray(times[:n_frames], dtype=np.float64)
+    back = np.nonzero(np.diff(times_arr) < 0)[0]
+    if back.size:
+        k = int(back[0]) + 1
+        raise SequenceError(f"{path}:{lines[k]}: timestamps must not decrease "
+                            f"({times_arr[k]!r} after {times_arr[k - 1]!r})")
+    return times_arr
+
+
+def _png_header(path: Path) -> tuple[int, int, int] | None:
+    """(W, H, colour type) from a PNG header, or None when the file is not a PNG."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+    except OSError as exc:
+        raise SequenceError(f"{path}: cannot read image ({exc.strerror or exc})") from None
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
         return None
     width, height = struct.unpack(">II", head[16:24])
-    return int(width), int(height)
+    return int(width), int(height), head[25]
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(W, H) from a PNG header, or None when the file is not a PNG."""
+    header = _png_header(path)
+    return None if header is None else header[:2]
+
+
+def list_frame_files(folder: Path, suffixes=IMAGE_SUFFIXES) -> list[Path]:
+    """Sorted image files of ``folder``; an entry named like a frame that is not a regular
+    file (a FIFO, a directory, a dangling symlink) is refused by name rather than read (a
+    FIFO would block) or silently skipped (the frame numbering would shift)."""
+    folder = Path(folder)
+    try:
+        entries = sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes)
+    except OSError as exc:
+        raise SequenceError(f"{folder}: cannot list ({exc.strerror or exc})") from None
+    for p in entries:
+        if not p.is_file():
+            kind = ("a dangling symlink" if p.is_symlink() and not p.exists()
+                    else "a directory" if p.is_dir() else "not a regular file (FIFO, socket "
+                    "or device)")
+            raise SequenceError(f"{p}: named like a frame but is {kind}; remove it or rename it")
+    return entries
 
 
 def _check_png_complete(path: Path) -> None:
     """Raise SequenceError if a PNG file is truncated (no IEND chunk at its end)."""
+    if not path.is_file():
+        raise SequenceError(f"{path}: not a regular file")
     size = path.stat().st_size
     if size < 45:
         raise SequenceError(f"{path}: file too small to be a PNG image ({size} bytes)")
@@ -64,8 +150,11 @@ def read_image_file(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray
     path = Path(path)
     if not path.is_file():
         raise SequenceError(f"{path}: image file not found")
-    if path.suffix.lower() == ".png":
-        _check_png_complete(path)
+    try:
+        if path.suffix.lower() == ".png":
+            _check_png_complete(path)
+    except OSError as exc:
+        raise SequenceError(f"{path}: cannot read image ({exc.strerror or exc})") from None
     image = cv2.imread(str(path), flags)
     if image is None:
         raise SequenceError(f"{path}: unreadable image (corrupt file or unknown format)")
@@ -82,23 +171,25 @@ def parse_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise SequenceError(f"{path}: calibration file not found (expected lines 'P0: ...')")
     out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "calibration").splitlines(), start=1):
         line = line.strip()
         if not line:
             continue
         if ":" not in line:
             raise SequenceError(f"{path}:{lineno}: expected 'LABEL: numbers', got {line[:60]!r}")
         label, values = line.split(":", 1)
-        try:
-            numbers = np.array([float(v) for v in values.split()], dtype=np.float64)
-        except ValueError:
-            raise SequenceError(f"{path}:{lineno}: non-numeric value in {label!r}") from None
+        numbers = _finite_numbers(values.split(), path, lineno, repr(label))
         if label.startswith("P") or label == "Tr":
             if numbers.size != 12:
                 raise SequenceError(
                     f"{path}:{lineno}: {label} must have 12 numbers (3x4), got {numbers.size}"
                 )
             numbers = numbers.reshape(3, 4)
+            if label.startswith("P") and not (numbers[0, 0] > 0 and numbers[1, 1] > 0):
+                raise SequenceError(
+                    f"{path}:{lineno}: {label} focal lengths must be > 0 pixels, got "
+                    f"fx={numbers[0, 0]:g} fy={numbers[1, 1]:g}"
+                )
         out[label.strip()] = numbers
     if not any(k.startswith("P") for k in out):
         raise SequenceError(f"{path}: no projection matrix (P0..P3) found")
@@ -185,7 +276,8 @@ class Sequence:
         self.image_dir = self.path / f"image_{self.camera}"
         if not self.image_dir.is_dir():
             raise SequenceError(f"{self.image_dir}: image folder not found")
-        files = sorted(p for p in self.image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = list_frame_files(self.image_dir)
+        self.assumptions: list[str] = []  # recorded in run.json by vo-run
         if not files:
             raise SequenceError(f"{self.image_dir}: no images (*.png, *.jpg)")
         self.image_files = files
@@ -221,7 +313,7 @@ class Sequence:
             cls_file = self.mask_dir / "classes.json"
             if cls_file.is_file():
                 try:
-                    raw = json.loads(cls_file.read_text())
+                    raw = json.loads(read_text_file(cls_file, "class map"))
                     self.class_map = {int(k): str(v) for k, v in raw.items()}
                 except (ValueError, AttributeError) as exc:
                     raise SequenceError(
@@ -233,8 +325,15 @@ class Sequence:
     # --- layout checks -------------------------------------------------------------------
     def _check_sizes(self, files: list[Path]) -> tuple[int, int]:
         first = None
+        gray, colour = [], 0
         for p in files:
-            size = _png_size(p) if p.suffix.lower() == ".png" else None
+            header = _png_header(p) if p.suffix.lower() == ".png" else None
+            size = header[:2] if header else None
+            if header:
+                if header[2] in (0, 4):  # PNG colour types gray, gray + alpha
+                    gray.append(p)
+                else:
+                    colour += 1
             if size is None:
                 if p.suffix.lower() == ".png":
                     raise SequenceError(f"{p}: not a PNG file (bad header)")
@@ -248,22 +347,21 @@ class Sequence:
                     f"{first[0]}x{first[1]} ({files[0].name}); all frames must share one size"
                 )
         assert first is not None
+        if gray and colour:
+            note = (f"{len(gray)} gray image(s) in the colour sequence {self.image_dir} "
+                    f"(first: {gray[0].name}): each is repeated to 3 channels")
+            self.assumptions.append(note)
+            warnings.warn(note, stacklevel=3)
         return first
 
     def _read_times(self) -> np.ndarray:
         f = self.path / "times.txt"
         if not f.is_file():
-            warnings.warn(
-                f"{f} not found: assuming {DEFAULT_RATE_HZ:g} Hz timestamps", stacklevel=3
-            )
+            note = f"{f} not found: assuming {DEFAULT_RATE_HZ:g} Hz timestamps"
+            self.assumptions.append(note)
+            warnings.warn(note, stacklevel=3)
             return np.arange(len(self), dtype=np.float64) / DEFAULT_RATE_HZ
-        try:
-            times = np.loadtxt(f, dtype=np.float64, ndmin=1)
-        except ValueError as exc:
-            raise SequenceError(f"{f}: malformed timestamps ({exc})") from None
-        if times.ndim != 1 or len(times) != len(self):
-            raise SequenceError(f"{f}: {times.size} timestamps but {len(self)} frames")
-        return times
+        return read_times_file(f, len(self))
 
     def _find_pose_file(self) -> Path | None:
         for candidate in (self.path.parent.parent / "poses" / f"{self.name}.txt",
@@ -341,7 +439,7 @@ class Sequence:
 def read_objects(path: Path) -> list[ObjectPose]:
     """Parse ``objects.txt``: ``frame id class`` then the 12 numbers of ``T_w_o`` a line."""
     out = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "object poses").splitlines(), start=1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from vo.data.image_folder import ImageListSequence, list_images
-from vo.data.kitti import SequenceError
+from vo.data.kitti import SequenceError, read_text_file
 
 COLOUR_CAMERAS = (2, 3)
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
@@ -55,16 +55,20 @@ def parse_raw_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise SequenceError(f"{path}: calibration file not found")
     out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "calibration").splitlines(), start=1):
         if not line.strip():
             continue
         if ":" not in line:
             raise SequenceError(f"{path}:{lineno}: expected 'key: values', got {line[:60]!r}")
         key, value = line.split(":", 1)
         try:
-            out[key.strip()] = np.array([float(v) for v in value.split()], dtype=np.float64)
+            numbers = np.array([float(v) for v in value.split()], dtype=np.float64)
         except ValueError:
             continue  # calib_time and other text fields
+        if not np.all(np.isfinite(numbers)):
+            raise SequenceError(f"{path}:{lineno}: {key.strip()} must be finite numbers, got "
+                                f"{value.strip()[:80]!r}")
+        out[key.strip()] = numbers
     return out
 
 
@@ -105,7 +109,7 @@ def read_timestamps(path: Path) -> np.ndarray:
     the first line (nanosecond digits kept)."""
     path = Path(path)
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_file(path, "timestamps").splitlines(), start=1):
         line = line.strip()
         if not line:
             continue
@@ -240,9 +244,11 @@ class RawSequence(ImageListSequence):
         ts = drive_dir / f"image_0{camera}" / "timestamps.txt"
         if ts.is_file():
             times = read_timestamps(ts)
-            if len(times) != len(files):
+            # Matched by index: more lines than images is the first N frames of a drive.
+            if len(times) < len(files):
                 raise SequenceError(f"{ts}: {len(times)} timestamps but {len(files)} frames "
                                     f"in {image_dir}")
+            times = times[:len(files)]
         else:
             warnings.warn(f"{ts} not found: assuming 10 Hz timestamps", stacklevel=2)
             times = np.arange(len(files), dtype=np.float64) / 10.0
