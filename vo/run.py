@@ -129,8 +129,12 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
                  pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
-                 data_root: Path | None = None, scale_chain: str = "auto") -> Path:
-    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md)."""
+                 data_root: Path | None = None, scale_chain: str = "auto",
+                 pipeline: bool = True, read_ahead: int = 4) -> Path:
+    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
+
+    ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
+    written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's."""
     import torch
 
     from vo.data.dataset import class_index
@@ -170,11 +174,16 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     cache: OrderedDict[int, tuple] = OrderedDict()
     depth_cache: dict[int, torch.Tensor] = {}
 
+    def read_frame(j: int):
+        img = torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float() / 255.0
+        mask = pre.mask(seq.read_mask(j)) if use_masks else None
+        return img, mask
+
+    reader = None
+
     def load(j: int):
         if j not in cache:
-            img = torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float() / 255.0
-            mask = pre.mask(seq.read_mask(j)) if use_masks else None
-            cache[j] = (img, mask)
+            cache[j] = reader.get(j) if reader is not None else read_frame(j)
         return cache[j]
 
     def depth_once(frames_needed: list[int]) -> None:
@@ -188,6 +197,11 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
 
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
+    if pipeline:
+        from vo.pipeline import FrameReader, ThreadedWriter
+
+        writer = ThreadedWriter(writer)
+        reader = FrameReader(read_frame, range(a, b), ahead=read_ahead)
     writer.first_frame = a
     t0 = time.perf_counter()
     bar = FrameProgress(total=n, label=f"vo-run {seq.name} {mode}") if progress else None
@@ -287,6 +301,9 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                 bar.update(depth_done)
         if next_pair != n - 1:
             raise RuntimeError(f"internal error: wrote {next_pair} motions for {n} frames")
+        if pipeline:
+            reader.close()
+            writer.flush()
         elapsed = time.perf_counter() - t0
         gt_poses_path = None
         if getattr(seq, "pose_file", None):
@@ -330,6 +347,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             bar.close()
         return writer.finish(manifest)
     except BaseException:
+        if reader is not None:
+            reader.close()
         writer.abort()
         raise
 
@@ -499,6 +518,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
     p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
     p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--backend", default="torch", choices=("torch", "onnx"),
+                   help="plain modes: run the networks with torch (batch norm folded) or ONNX "
+                        "Runtime (default torch; see vo.backends)")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "int8"),
+                   help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
+                        "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
+                        "calibrated on the run's frames)")
+    p.add_argument("--no-pipeline", action="store_true",
+                   help="read and write in the main loop (no reader/writer threads)")
     return p
 
 
@@ -604,13 +632,32 @@ def _main(args) -> int:
                               continuous=args.refine_continuous,
                               continuous_steps=args.refine_continuous_steps,
                               small_motion=args.refine_small_motion, min_translation=min_t)
+    run_model = model
+    inference = {"backend": "torch", "precision": "fp32", "wrapped": False}
+    if "refine" in args.mode:
+        if args.backend != "torch" or args.precision != "fp32":
+            raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
+                           "torch --precision fp32 only (see the --refine-* options)")
+    else:
+        from vo.backends import BackendError, calibration_frames, inference_model
+
+        calib = None
+        if args.backend == "onnx" and args.precision == "int8":
+            calib = calibration_frames(seq, size, frames)
+        try:
+            run_model = inference_model(model, args.backend, args.precision, device=device,
+                                        calibration=calib, size=tuple(size))
+        except BackendError as exc:
+            raise RunError(str(exc)) from None
+        inference = {**run_model.describe(), "wrapped": True}
+    cfg = {**cfg, "inference": inference}
     run_dir = run_sequence(
-        seq, model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
+        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
         device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain)
+        scale_chain=args.scale_chain, pipeline=not args.no_pipeline)
     print(f"run directory: {run_dir}")
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown

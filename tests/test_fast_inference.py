@@ -1,0 +1,180 @@
+"""Issue 12: backends and precisions agree with fp32; the pipelined vo-run writes what the serial
+loop writes; reader/writer errors reach the caller. No timings are asserted."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from vo.backends import BackendError, InferenceModel, cpu_supports_bf16, fold_batchnorm
+from vo.config import ModelConfig
+from vo.data import open_sequence
+from vo.model import Struct2Depth
+from vo.pipeline import FrameReader, ThreadedWriter
+from vo.run import run_sequence
+
+W, H = 64, 32
+
+
+def _model(seed: int = 0) -> Struct2Depth:
+    torch.manual_seed(seed)
+    model = Struct2Depth(ModelConfig(depth_normalisation="mean", initial_disparity=0.1)).eval()
+    with torch.no_grad():  # non-trivial BN statistics, so folding has something to fold
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+                m.weight.uniform_(0.8, 1.2)
+    return model
+
+
+def _frames(n: int = 2, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(n, 3, H // 4, W // 4, generator=g)
+    return torch.nn.functional.interpolate(base, size=(H, W), mode="bilinear")  # smooth images
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(((a - b).abs() / b.abs()).mean())
+
+
+def test_folded_batchnorm_is_exact():
+    model = _model()
+    x = _frames()
+    folded = fold_batchnorm(model.depth_net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x)[0], model.depth_net(x)[0], rtol=1e-4, atol=1e-5)
+    fp32 = InferenceModel(model, "torch", "fp32")
+    frames = torch.stack([_frames(3, s) for s in (1, 2)])
+    with torch.no_grad():
+        torch.testing.assert_close(fp32.predict_depth(x), model.predict_depth(x), rtol=1e-4,
+                                   atol=1e-5)
+        torch.testing.assert_close(fp32.predict_ego_motion(frames),
+                                   model.predict_ego_motion(frames), rtol=1e-4, atol=1e-6)
+    assert fp32.config is model.config and fp32.static_mask is not None  # the rest: the model's
+
+
+@pytest.mark.skipif(not cpu_supports_bf16(), reason="this CPU has no native bfloat16")
+def test_bf16_is_within_tolerance_of_fp32():
+    model = _model()
+    x = _frames()
+    frames = torch.stack([_frames(3, s) for s in (1, 2)])
+    bf16 = InferenceModel(model, "torch", "bf16")
+    with torch.no_grad():
+        d32, e32 = model.predict_depth(x), model.predict_ego_motion(frames)
+    d16, e16 = bf16.predict_depth(x), bf16.predict_ego_motion(frames)
+    assert d16.dtype == torch.float32 and e16.dtype == torch.float32
+    assert _rel(d16, d32) < 0.02
+    assert float((e16[..., :3, 3] - e32[..., :3, 3]).norm()) < 0.02 * float(
+        e32[..., :3, 3].norm()) + 1e-5
+
+
+def test_unsupported_combinations_say_why():
+    model = _model()
+    with pytest.raises(BackendError, match="onnx"):
+        InferenceModel(model, "torch", "int8")
+    with pytest.raises(BackendError, match="bf16"):
+        InferenceModel(model, "onnx", "bf16", size=(W, H))
+    with pytest.raises(BackendError, match="backend"):
+        InferenceModel(model, "tensorrt", "fp32")
+
+
+def test_onnx_fp32_and_int8_agree_with_torch(tmp_path):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    model = _model()
+    x = _frames(2, 5)
+    frames = torch.stack([_frames(3, s) for s in (1, 2)])
+    with torch.no_grad():
+        d32, e32 = model.predict_depth(x), model.predict_ego_motion(frames)
+    onnx32 = InferenceModel(model, "onnx", "fp32", onnx_dir=tmp_path, size=(W, H))
+    torch.testing.assert_close(onnx32.predict_depth(x), d32, rtol=1e-3, atol=1e-4)
+    torch.testing.assert_close(onnx32.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+    int8 = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H),
+                          calibration=_frames(4, 9))
+    assert _rel(int8.predict_depth(x), d32) < 0.05
+    torch.testing.assert_close(int8.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+
+
+def _write_sequence(root: Path, n: int) -> None:
+    seq = root / "sequences" / "p"
+    (seq / "image_2").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (H, W * 2, 3), dtype=np.uint8)
+    base = cv2.GaussianBlur(base, (5, 5), 2)
+    for i in range(n):
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), base[:, 2 * i:2 * i + W])
+    P = f"40 0 {W / 2} 0 0 40 {H / 2} 0 0 0 1 0"
+    (seq / "calib.txt").write_text(f"P2: {P}\n")
+    (seq / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(n)))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_pipeline_writes_what_the_serial_loop_writes(tmp_path, batch):
+    _write_sequence(tmp_path, 9)
+    seq = open_sequence("p", tmp_path)
+    model = InferenceModel(_model(), "torch", "fp32")
+    runs = {}
+    for pipeline in (False, True):
+        runs[pipeline] = run_sequence(seq, model, tmp_path / f"run-{pipeline}", size=(W, H),
+                                      batch=batch, progress=False, pipeline=pipeline,
+                                      read_ahead=2)
+    files = sorted(p.relative_to(runs[False]) for p in runs[False].rglob("*") if p.is_file())
+    assert Path("poses.txt") in files and Path("depth/000008.npy") in files
+    assert files == sorted(p.relative_to(runs[True]) for p in runs[True].rglob("*")
+                           if p.is_file())
+    for f in files:
+        if f.name != "run.json":  # timings differ
+            assert (runs[False] / f).read_bytes() == (runs[True] / f).read_bytes(), f
+
+
+def test_reader_order_and_errors():
+    seen = []
+    reader = FrameReader(lambda j: seen.append(j) or j * 10, range(5), ahead=2)
+    assert reader.get(0) == 0 and reader.get(2) == 20  # skipping is fine
+    with pytest.raises(RuntimeError, match="after frame"):
+        reader.get(1) if reader.get(3) == 30 else None
+    reader.close()
+
+    def bad(j):
+        if j == 2:
+            raise OSError("frame 2 is unreadable")
+        return j
+
+    reader = FrameReader(bad, range(5), ahead=1)
+    assert reader.get(0) == 0 and reader.get(1) == 1
+    with pytest.raises(OSError, match="unreadable"):
+        reader.get(2)
+    reader.close()
+
+
+def test_writer_runs_calls_in_order_and_raises_their_errors():
+    class Sink:
+        def __init__(self):
+            self.calls = []
+
+        def add_depth(self, frame, depth):
+            if frame < 0:
+                raise OSError("disk full")
+            self.calls.append(frame)
+
+        def finish(self, manifest):
+            return list(self.calls)
+
+        def abort(self):
+            self.calls.append("aborted")
+
+    w = ThreadedWriter(Sink(), maxsize=2)
+    for j in range(20):
+        w.add_depth(j, None)
+    assert w.finish({}) == list(range(20))
+    w = ThreadedWriter(Sink())
+    w.add_depth(-1, None)
+    with pytest.raises(OSError, match="disk full"):
+        w.flush()
+    w.abort()

@@ -1,0 +1,304 @@
+"""Inference backends for ``vo-run``: the same depth and ego-motion, cheaper (issue 12).
+
+:func:`inference_model` wraps a trained :class:`vo.model.Struct2Depth` in an object with the
+two methods the plain ``vo-run`` loop calls, ``predict_depth`` and ``predict_ego_motion``;
+everything else (object motion, the config, refinement's training forward) goes to the wrapped
+model unchanged, in float32.
+
+``backend="torch"``
+    The networks with batch norm folded into the convolutions (eval mode: exact up to float
+    rounding) and, for ``precision="bf16"``, weights and activations in bfloat16, channels-last
+    (oneDNN's AMX / AVX512-BF16 kernels; several times the fp32 rate on CPUs that have them, and
+    far slower emulation on those that do not, hence :func:`cpu_supports_bf16`). On CUDA,
+    ``bf16`` is autocast mixed precision instead (unmeasured here: no GPU in this session).
+``backend="onnx"``
+    ONNX Runtime sessions of :mod:`vo.onnx_export`'s files; ``precision="int8"`` quantises the
+    depth net statically (QDQ, per-channel int8 weights, uint8 activations calibrated on frames
+    of the sequence being run); the ego-motion net stays float32 (it is ~5% of the arithmetic
+    and the trajectory's only input).
+
+Depth comes back float32 whatever the precision: the disparity is cast before ``1 / disp``
+and the mean normalisation, so the scale chain and the files see float32 as before.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+BACKENDS = ("torch", "onnx")
+PRECISIONS = ("fp32", "bf16", "int8")
+
+
+class BackendError(ValueError):
+    """A backend / precision / device combination that cannot run here, and why."""
+
+
+def cpu_flags() -> set[str]:
+    """The CPU feature flags of /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_supports_bf16() -> bool:
+    """Native bfloat16 arithmetic (AVX512-BF16 or AMX-BF16), as oneDNN needs for speed."""
+    flags = cpu_flags()
+    native = bool(flags & {"avx512_bf16", "amx_bf16"})
+    try:
+        native = native and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        pass
+    return native and torch.backends.mkldnn.is_available()
+
+
+def fold_batchnorm(net: nn.Module) -> nn.Module:
+    """A copy of ``net`` (eval mode) with every ``conv -> BatchNorm2d`` pair of the ResNet
+    folded into the conv (the BN becomes ``Identity``)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    from vo.networks import BasicBlock, ResNet18Encoder
+
+    net = copy.deepcopy(net).eval()
+    for m in net.modules():
+        if isinstance(m, BasicBlock):
+            m.conv1, m.bn1 = fuse_conv_bn_eval(m.conv1, m.bn1), nn.Identity()
+            m.conv2, m.bn2 = fuse_conv_bn_eval(m.conv2, m.bn2), nn.Identity()
+            if m.downsample is not None:
+                m.downsample = nn.Sequential(fuse_conv_bn_eval(m.downsample[0],
+                                                               m.downsample[1]))
+        elif isinstance(m, ResNet18Encoder):
+            m.conv1, m.bn1 = fuse_conv_bn_eval(m.conv1, m.bn1), nn.Identity()
+    return net
+
+
+class InferenceModel:
+    """``predict_depth`` / ``predict_ego_motion`` of ``model`` through a backend; any other
+    attribute is the wrapped model's (see the module docstring)."""
+
+    def __init__(self, model, backend: str = "torch", precision: str = "fp32",
+                 device: str = "cpu", onnx_dir: str | Path | None = None,
+                 calibration: torch.Tensor | None = None, size: tuple[int, int] | None = None,
+                 ego_fp32: bool = False):
+        if backend not in BACKENDS:
+            raise BackendError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if precision not in PRECISIONS:
+            raise BackendError(f"--precision must be one of {', '.join(PRECISIONS)}, got "
+                               f"{precision!r}")
+        dev = torch.device(device)
+        if backend == "onnx" and dev.type != "cpu":
+            raise BackendError("--backend onnx runs on the CPU here (onnxruntime's CPU provider);"
+                               " use --backend torch with --device cuda")
+        if backend == "onnx" and precision == "bf16":
+            raise BackendError("--backend onnx has no bf16 kernels on the CPU; use --backend "
+                               "torch --precision bf16, or --precision int8")
+        if backend == "torch" and precision == "int8":
+            raise BackendError("--precision int8 is ONNX Runtime static quantisation: use "
+                               "--backend onnx --precision int8")
+        if precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
+            raise BackendError("--precision bf16: this CPU has no native bfloat16 (no "
+                               "avx512_bf16 / amx_bf16 flag); it would be emulated and slower "
+                               "than fp32. Use --precision fp32 or --backend onnx --precision "
+                               "int8")
+        self.model = model
+        self.backend, self.precision, self.device = backend, precision, dev
+        self.ego_fp32 = ego_fp32
+        self.config = model.config
+        if backend == "torch":
+            self._init_torch()
+        else:
+            self._init_onnx(onnx_dir, calibration, size)
+
+    def __getattr__(self, name):  # only called for what this class does not define
+        return getattr(self.__dict__["model"], name)
+
+    def describe(self) -> dict:
+        return {"backend": self.backend, "precision": self.precision,
+                "device": str(self.device), "threads": torch.get_num_threads(),
+                "ego_fp32": self.ego_fp32 or self.precision == "int8",
+                "cpu_bf16": cpu_supports_bf16()}
+
+    # ------------------------------------------------------------------------------ torch
+    def _init_torch(self) -> None:
+        depth = fold_batchnorm(self.model.depth_net)
+        ego = copy.deepcopy(self.model.ego_net).eval()
+        self._autocast = None
+        self._dtype = torch.float32
+        if self.precision == "bf16":
+            if self.device.type == "cpu":
+                self._dtype = torch.bfloat16
+                depth = depth.to(torch.bfloat16)
+                if not self.ego_fp32:
+                    ego = ego.to(torch.bfloat16)
+            else:  # CUDA: mixed precision, float32 weights
+                self._autocast = torch.bfloat16
+        cl = self.device.type == "cuda" or self.precision == "bf16"
+        self._channels_last = cl
+        if cl:
+            depth = depth.to(memory_format=torch.channels_last)
+        self._depth_net, self._ego_net = depth.to(self.device), ego.to(self.device)
+
+    def _run(self, fn, x):
+        if self._autocast is not None:
+            with torch.autocast(self.device.type, dtype=self._autocast):
+                return fn(x)
+        return fn(x)
+
+    # ------------------------------------------------------------------------------ onnx
+    def _init_onnx(self, onnx_dir, calibration, size) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise BackendError("--backend onnx needs onnxruntime: pip install "
+                               "'struct2depth-vo[onnx]'") from None
+        if size is None:
+            raise BackendError("--backend onnx needs the network size (W, H)")
+        W, H = size
+        root = Path(onnx_dir) if onnx_dir else default_onnx_cache()
+        key = _state_key(self.model, size)
+        d = root / key
+        if not (d / "depth.onnx").is_file() or not (d / "ego_motion.onnx").is_file():
+            export_model_onnx(self.model, d, size)
+        depth_file = d / "depth.onnx"
+        if self.precision == "int8":
+            if calibration is None:
+                calibration = torch.rand(4, 3, H, W)
+            cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
+            depth_file = d / f"depth_int8_{cal_key}.onnx"
+            if not depth_file.is_file():
+                quantize_depth_int8(d / "depth.onnx", depth_file, calibration)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = torch.get_num_threads()
+        so.inter_op_num_threads = 1
+        prov = ["CPUExecutionProvider"]
+        self._depth_sess = ort.InferenceSession(str(depth_file), so, providers=prov)
+        self._ego_sess = ort.InferenceSession(str(d / "ego_motion.onnx"), so, providers=prov)
+        self.onnx_files = {"depth": str(depth_file), "ego_motion": str(d / "ego_motion.onnx")}
+
+    # ------------------------------------------------------------------------------ API
+    def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
+        """As :meth:`vo.model.Struct2Depth.predict_depth`; float32 out."""
+        if self.backend == "onnx":
+            x = np.ascontiguousarray(images.detach().cpu().float().numpy())
+            d = self._depth_sess.run(["depth"], {"images": x})[0]
+            return torch.from_numpy(d).to(images.device)
+        x = images.to(self.device, self._dtype)
+        if self._channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.no_grad():
+            disp = self._run(lambda t: self._depth_net(t)[0], x)
+        disp = disp.float().contiguous()
+        return self.model.depth_from_disparity(disp)
+
+    def predict_ego_motion(self, images: torch.Tensor, masks: torch.Tensor | None = None):
+        """As :meth:`vo.model.Struct2Depth.predict_ego_motion`; float32 out."""
+        if self.backend == "onnx" and masks is None:
+            x = np.ascontiguousarray(images.detach().cpu().float().numpy())
+            T = self._ego_sess.run(["transforms"], {"frames": x})[0]
+            return torch.from_numpy(T).to(images.device)
+        if self.backend == "onnx":  # masked ego-motion: not in the exported graph
+            return self.model.predict_ego_motion(images, masks=masks)
+        static = None if masks is None else self.model.static_mask(masks)
+        dtype = torch.float32 if self.ego_fp32 else self._dtype
+        x = images.to(self.device, dtype)
+        if static is not None:
+            static = static.to(dtype)
+        with torch.no_grad():
+            vec = self._run(lambda t: self._ego_net(t, static), x)
+        return self.model.ego_net.transforms(vec.float())
+
+
+def default_onnx_cache() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "struct2depth-vo" / "onnx"
+
+
+def _state_key(model, size) -> str:
+    """A folder name for the exported files of these weights at this size."""
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        if k.startswith(("depth_net.", "ego_net.")):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    h.update(repr(tuple(size)).encode())
+    return f"{h.hexdigest()[:16]}-{size[0]}x{size[1]}"
+
+
+def export_model_onnx(model, out_dir: Path, size) -> None:
+    """depth.onnx and ego_motion.onnx of an in-memory model, with vo.onnx_export's wrappers
+    (the same graphs as ``python -m vo.export --onnx``)."""
+    from vo.onnx_export import _export, _wrappers
+
+    W, H = size
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = copy.deepcopy(model).cpu().eval()
+    depth, ego, _ = _wrappers(model)
+    tmp = out_dir / f".tmp-{os.getpid()}"
+    tmp.mkdir(exist_ok=True)
+    with torch.no_grad():
+        _export(depth, (torch.rand(2, 3, H, W),), tmp / "depth.onnx", ["images"], ["depth"])
+        _export(ego, (torch.rand(2, 3, 3, H, W),), tmp / "ego_motion.onnx", ["frames"],
+                ["vectors", "transforms"])
+    for name in ("depth.onnx", "ego_motion.onnx"):
+        os.replace(tmp / name, out_dir / name)
+    tmp.rmdir()
+
+
+def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None:
+    """Static QDQ quantisation of the depth graph: per-channel int8 weights, uint8 activations
+    with MinMax ranges over ``calibration`` (N, 3, H, W) frames in [0, 1]."""
+    from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
+                                          quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    frames = [{"images": calibration[i:i + 1].float().numpy()} for i in range(len(calibration))]
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(frames)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    pre = dst.with_name(dst.stem + f".pre-{os.getpid()}.onnx")
+    tmp = dst.with_name(dst.stem + f".tmp-{os.getpid()}.onnx")
+    try:
+        quant_pre_process(str(src), str(pre))
+        quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
+                        per_channel=True, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8)
+        os.replace(tmp, dst)
+    finally:
+        for p in (pre, tmp):
+            if p.exists():
+                p.unlink()
+
+
+def inference_model(model, backend: str = "torch", precision: str = "fp32",
+                    device: str = "cpu", **kwargs):
+    """An :class:`InferenceModel` of ``model`` (batch norm folded even in fp32)."""
+    return InferenceModel(model, backend=backend, precision=precision, device=device, **kwargs)
+
+
+def calibration_frames(seq, size, frames: tuple[int, int], count: int = 8) -> torch.Tensor:
+    """``count`` frames spread evenly over ``frames`` of ``seq``, preprocessed as vo-run does:
+    the int8 depth net's activation ranges are calibrated on the footage it will see."""
+    from vo.data.preprocess import Preprocess
+
+    pre = Preprocess(tuple(size), seq.native_size)
+    a, b = frames
+    idx = sorted(set(np.linspace(a, b - 1, min(count, b - a)).round().astype(int).tolist()))
+    imgs = [torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float() / 255.0
+            for j in idx]
+    return torch.stack(imgs)
