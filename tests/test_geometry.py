@@ -240,27 +240,6 @@ def test_bilinear_sample_matches_grid_sample():
         g.bilinear_sample(img, u, v, "reflection")
 
 
-def test_piecewise_warp_equals_per_region_warps():
-    B, H, W = 2, 12, 20
-    gen = torch.Generator().manual_seed(7)
-    src = torch.rand(B, 3, H, W, generator=gen, dtype=torch.float64)
-    depth = torch.rand(B, 1, H, W, generator=gen, dtype=torch.float64) + 2
-    xi = 0.05 * torch.randn(B * 3, 6, generator=gen, dtype=torch.float64)
-    T = g.se3_exp(xi).view(B, 3, 4, 4)
-    labels = torch.randint(0, 3, (B, H, W), generator=gen)
-    K = _K(B, W, H, 15.0, torch.float64)
-    warped, valid = g.inverse_warp_piecewise(src, depth, T, labels, K)
-    for p in range(3):
-        ref, ref_valid = g.inverse_warp(src, depth, T[:, p], K)
-        sel = (labels == p)[:, None].expand_as(ref)
-        assert torch.allclose(warped[sel], ref[sel], atol=1e-12)
-        assert torch.equal(valid[(labels == p)[:, None]], ref_valid[(labels == p)[:, None]])
-    ident = torch.eye(4, dtype=torch.float64).expand(B, 3, 4, 4)
-    assert torch.equal(g.inverse_warp_piecewise(src, depth, ident, labels, K)[0], src)
-    with pytest.raises(ValueError, match="labels"):
-        g.inverse_warp_piecewise(src, depth, T, labels.double(), K)
-
-
 def test_pixel_warp_equals_dense_warp_at_those_pixels():
     B, H, W = 2, 10, 14
     gen = torch.Generator().manual_seed(8)

@@ -298,7 +298,8 @@ def test_predictions_shapes_and_eval_batch_invariance(motion_model):
         assert om.ids.tolist() == [1, 2]
         assert om.present.tolist() == [[True, True], [True, False]]
         assert torch.equal(om.transforms[1, 1], torch.eye(4).expand(2, 4, 4))
-        camk = model.predict_object_motions_camk(b["images"], depth, ego, b["K"], b["masks"])
+        camk = object_motions_in_camera_frames(om.transforms, ego)
+        camk = torch.where(om.present[:, :, None, None, None], camk, torch.eye(4))
         assert camk.shape == (2, 2, 2, 4, 4)
         assert torch.allclose(camk[0, 0, 1], om.transforms[0, 0, 1])
         R = camk[..., :3, :3]

@@ -28,7 +28,6 @@ __all__ = [
     "crop_intrinsics",
     "euler_to_matrix",
     "inverse_warp",
-    "inverse_warp_piecewise",
     "inverse_warp_pixels",
     "invert",
     "matrix_to_euler",
@@ -367,6 +366,33 @@ def bilinear_sample(
     return out
 
 
+def _motion_in_pixels(K: torch.Tensor, T_src_tgt: torch.Tensor, dtype: torch.dtype
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., 3, 3) intrinsics and (..., 4, 4) motions -> ``(K R K^-1 - I, K t)`` as (..., 3, 3)
+    and (..., 3, 1) in ``dtype``, the two parts of the pixel displacement
+    ``K (R D K^-1 p + t) - D p = (K R K^-1 - I)(D p) + K t`` (see :func:`inverse_warp`).
+
+    The 3x3 products are taken in float64, so identity motion gives a displacement of exactly
+    zero, hence an exact no-op warp."""
+    K64 = K.double()
+    eye = torch.eye(3, dtype=torch.float64, device=K.device)
+    M = (K64 @ T_src_tgt[..., :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
+    Kt = (K64 @ T_src_tgt[..., :3, 3:4].double()).to(dtype)
+    return M, Kt
+
+
+def _displaced_uv(pix_xy: torch.Tensor, d: torch.Tensor, delta: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Source-image coordinates of target pixels ``pix_xy`` at depth ``d`` moved by the
+    displacement ``delta`` (the channel axis is 1: (N, 2, ...), (N, 1, ...), (N, 3, ...)):
+    ``uv = p + (delta_xy - p * delta_z) / z`` with ``z = d + delta_z``. Returns ``(uv, z)``;
+    points at or behind the source camera get a tiny positive depth in the division, so they
+    project far outside (callers test ``z > 0``)."""
+    z = d + delta[:, 2:3]
+    uv = pix_xy + (delta[:, :2] - pix_xy * delta[:, 2:3]) / z.clamp_min(1e-7)
+    return uv, z
+
+
 def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
                       delta: torch.Tensor, padding: str, compute_valid: bool
                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -374,11 +400,8 @@ def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
     after the camera-frame displacement ``delta`` (B, 3, HW) (in pixel-scaled units, see
     :func:`inverse_warp`); returns the warped image and the validity mask."""
     B, C, H, W = source.shape
-    z = d + delta[:, 2:3]
-    # Points at or behind the source camera get a tiny positive depth: they project far
-    # outside, sample zeros (or the border) and are flagged invalid.
-    z_safe = z.clamp_min(1e-7)
-    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z_safe
+    # Points at or behind the source camera sample zeros (or the border), flagged invalid.
+    uv, z = _displaced_uv(pix[:, :2], d, delta)
     u, v = uv[:, 0], uv[:, 1]
     warped = bilinear_sample(source, u, v, padding).view(B, C, H, W)
     if not compute_valid:
@@ -390,6 +413,7 @@ def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
     inside = ((u >= -tol) & (u <= W - 1 + tol) & (v >= -tol) & (v <= H - 1 + tol)
               & (z[:, 0] > 0))
     return warped, inside.view(B, 1, H, W).to(source.dtype)
+
 
 def inverse_warp(
     source: torch.Tensor,
@@ -421,65 +445,12 @@ def inverse_warp(
     if K.shape[0] != B:
         raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
     dtype = source.dtype
-    # K (R D K^-1 p + t) = D p + [(K R K^-1 - I)(D p) + K t]. Writing the projection as the
-    # target pixel plus a displacement (3x3 products in float64) makes identity motion give a
-    # displacement of exactly zero, hence an exact no-op warp.
-    K64 = K.double()
-    eye = torch.eye(3, dtype=torch.float64, device=K.device)
-    M = (K64 @ T_src_tgt[:, :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
-    Kt = (K64 @ T_src_tgt[:, :3, 3:4].double()).to(dtype)
+    # The projection written as the target pixel plus a displacement: identity motion is an
+    # exact no-op (see _motion_in_pixels).
+    M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
     pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
     d = depth_target.reshape(B, 1, H * W).to(dtype)
     delta = M @ (pix * d) + Kt
-    return _sample_displaced(source, pix, d, delta, padding, compute_valid)
-
-
-def inverse_warp_piecewise(
-    source: torch.Tensor,
-    depth_target: torch.Tensor,
-    transforms: torch.Tensor,
-    labels: torch.Tensor,
-    K: torch.Tensor,
-    padding: Literal["zeros", "border"] = "zeros",
-    compute_valid: bool = True,
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """:func:`inverse_warp` with a rigid motion per region of the target image.
-
-    Target pixel ``p`` is warped with ``transforms[b, labels[b, p]]`` (the motion of the rigid
-    body it belongs to, e.g. the background and each object instance), all in one sampling pass:
-    the cost of one warp however many regions there are.
-
-    source (B, C, H, W); depth_target (B, 1, H, W); transforms (B, P, 4, 4) ``T_src_tgt`` per
-    region; labels (B, 1, H, W) or (B, H, W) integer in ``[0, P)``; K (B, 3, 3).
-    Returns ``(warped (B, C, H, W), valid (B, 1, H, W) or None)`` as :func:`inverse_warp`.
-    """
-    _check(source, "source", (None, None, None, None), "(B, C, H, W)")
-    B, _C, H, W = source.shape
-    _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
-    _check(transforms, "transforms", (B, None, 4, 4), f"({B}, P, 4, 4)")
-    if labels.dim() == 4:
-        _check(labels, "labels", (B, 1, H, W), f"({B}, 1, {H}, {W})")
-    else:
-        _check(labels, "labels", (B, H, W), f"({B}, {H}, {W})")
-    _check_K(K)
-    if K.shape[0] != B:
-        raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
-    if labels.dtype.is_floating_point:
-        raise GeometryShapeError(f"labels must be integers, got {labels.dtype}")
-    P = transforms.shape[1]
-    dtype = source.dtype
-    K64 = K.double()[:, None]
-    eye = torch.eye(3, dtype=torch.float64, device=K.device)
-    M = (K64 @ transforms[..., :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
-    Kt = (K64 @ transforms[..., :3, 3:4].double()).to(dtype)[..., 0]  # B, P, 3
-    table = torch.cat([M.reshape(B, P, 9), Kt], dim=-1)  # B, P, 12
-    lab = labels.reshape(B, H * W).long()
-    per_pixel = torch.gather(table, 1, lab[:, :, None].expand(B, H * W, 12))  # B, HW, 12
-    pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
-    x = pix * depth_target.reshape(B, 1, H * W).to(dtype)  # B, 3, HW
-    m = per_pixel[..., :9].transpose(1, 2).reshape(B, 3, 3, H * W)
-    delta = (m * x[:, None]).sum(2) + per_pixel[..., 9:].transpose(1, 2)  # B, 3, HW
-    d = x[:, 2:3]
     return _sample_displaced(source, pix, d, delta, padding, compute_valid)
 
 
@@ -509,16 +480,12 @@ def inverse_warp_pixels(
     dtype = source.dtype
     b = batch_index.long()
     q = pixel_index.long()
-    K64 = K.double()[b]
-    eye = torch.eye(3, dtype=torch.float64, device=K.device)
-    M = (K64 @ T_src_tgt[:, :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
-    Kt = (K64 @ T_src_tgt[:, :3, 3:4].double()).to(dtype)[:, :, 0]
+    M, Kt = _motion_in_pixels(K[b], T_src_tgt, dtype)
     pix = torch.stack([(q % W).to(dtype), (q // W).to(dtype), torch.ones(P, dtype=dtype,
                                                                           device=q.device)], 1)
     d = depth_target.reshape(B, H * W)[b, q].to(dtype)[:, None]
-    delta = (M @ (pix * d)[:, :, None])[:, :, 0] + Kt  # P, 3
-    z = (d + delta[:, 2:3]).clamp_min(1e-7)
-    uv = pix[:, :2] + (delta[:, :2] - pix[:, :2] * delta[:, 2:3]) / z
+    delta = (M @ (pix * d)[:, :, None])[:, :, 0] + Kt[:, :, 0]  # P, 3
+    uv, _z = _displaced_uv(pix[:, :2], d, delta)
     padded = _zero_bordered(source)
     L = padded.shape[-1]
     flat = padded.transpose(0, 1).reshape(C, B * L)  # one gather over the whole batch

@@ -72,6 +72,38 @@ class ObjectMotions(NamedTuple):
     present: torch.Tensor
 
 
+class _MotionInputs(NamedTuple):
+    """Motion mode's inputs of :meth:`Struct2Depth.forward`: masks (B, 3, H, W) ids, classes
+    (B, M), ids (M,) = 1..M, inst (B, 3, M, H, W) per-instance masks, present (B, M)."""
+
+    masks: torch.Tensor
+    classes: torch.Tensor
+    ids: torch.Tensor
+    inst: torch.Tensor
+    present: torch.Tensor
+
+
+class _ScaleInputs(NamedTuple):
+    """What one scale's loss sees: depth (B, 1, h, w), images (B, 3, 3, h, w), K (B, 3, 3),
+    masks (B, 3, h, w) and inst (B, 3, M, h, w) (None in baseline mode)."""
+
+    depth: torch.Tensor
+    images: torch.Tensor
+    K: torch.Tensor
+    masks: torch.Tensor | None
+    inst: torch.Tensor | None
+
+
+class _Objects(NamedTuple):
+    """The object net's output on the present instances: O (N, 2, 4, 4), their sample and
+    column indices idx_b, idx_j (N,), and the raw vectors (N, 2, 6)."""
+
+    O: torch.Tensor
+    idx_b: torch.Tensor
+    idx_j: torch.Tensor
+    vectors: torch.Tensor
+
+
 def object_motions_in_camera_frames(object_transforms: torch.Tensor,
                                     ego: torch.Tensor) -> torch.Tensor:
     """Convert ``[O_k-1, O_k+1]`` into the run directory's per-pair object motions.
@@ -236,22 +268,6 @@ class Struct2Depth(nn.Module):
         out[idx_b, idx_j] = O
         return ObjectMotions(out, instance_ids, present)
 
-    def predict_object_motions_camk(self, images: torch.Tensor, depth_mid: torch.Tensor,
-                                    ego: torch.Tensor, K: torch.Tensor,
-                                    masks: torch.Tensor) -> torch.Tensor:
-        """Object motions in the run directory's convention, for ids renumbered 1..M.
-
-        Same inputs as :meth:`predict_object_motions` with ids ``1..masks.max()``; returns
-        (B, M, 2, 4, 4) ``[M_k-1, M_k]`` (see :func:`object_motions_in_camera_frames`); column
-        ``j - 1`` is instance id ``j``; identity where the instance is not in the middle frame.
-        """
-        M = int(masks.max().item()) if masks.numel() else 0
-        ids = torch.arange(1, M + 1, device=masks.device)
-        motions = self.predict_object_motions(images, depth_mid, ego, K, masks, ids)
-        out = object_motions_in_camera_frames(motions.transforms, ego)
-        eye = torch.eye(4, dtype=out.dtype, device=out.device)
-        return torch.where(motions.present[:, :, None, None, None], out, eye)
-
     @contextmanager
     def loss_weights(self, **weights: float) -> Iterator[None]:
         """Temporarily override loss weights, e.g. ``with model.loss_weights(smooth=0.01):``
@@ -364,114 +380,164 @@ class Struct2Depth(nn.Module):
         against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
         ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
         """
-        cfg = self.config
-        images, K = batch["images"], batch["K"]
-        if images.dim() != 5 or images.shape[1:3] != (3, 3):
-            raise ValueError(f"batch['images'] must be (B, 3, 3, H, W), got "
-                             f"{tuple(images.shape)}")
-        B, _, C, H, W = images.shape
-        if K.shape != (B, 3, 3):
-            raise ValueError(f"batch['K'] must be ({B}, 3, 3), got {tuple(K.shape)}")
-        motion = cfg.mode == "motion"
-        target = images[:, 1]
-        disps = self.depth_net(target)
-
-        if motion:
-            for key in ("masks", "instance_classes"):
-                if key not in batch:
-                    raise ValueError(f"motion mode needs batch[{key!r}] (instance masks); "
-                                     f"the batch has {sorted(batch)}")
-            masks = batch["masks"]
-            classes = batch["instance_classes"]
-            if masks.shape != (B, 3, H, W):
-                raise ValueError(f"batch['masks'] must be ({B}, 3, {H}, {W}), got "
-                                 f"{tuple(masks.shape)}")
-            if classes.dim() != 2 or classes.shape[0] != B:
-                raise ValueError(f"batch['instance_classes'] must be ({B}, M), got "
-                                 f"{tuple(classes.shape)}")
-            # Only the columns up to the last real instance matter (padding costs warps).
-            used = (classes >= 0).any(0).nonzero()
-            M = int(used.max().item()) + 1 if used.numel() else 0
-            classes = classes[:, :M]
-            ids = torch.arange(1, M + 1, device=masks.device)
-            inst = masks[:, :, None] == ids.view(1, 1, M, 1, 1)  # B, 3, M, H, W
-            present = inst[:, 1].flatten(2).any(-1) & (classes >= 0)
-            ego_vec = self.ego_net(images, self.static_mask(masks))
-        else:
-            masks = inst = None
-            ego_vec = self.ego_net(images)
-        ego = self.ego_net.transforms(ego_vec)
-        T_src_tgt = torch.stack([ego[:, 0], invert(ego[:, 1])], dim=1)  # [T_k-1_k, T_k+1_k]
-
-        zero = images.new_zeros(())
-        l1 = ssim = smooth = size = zero
-        O = idx_b = idx_j = obj_vec = None
+        images, K = self._check_batch(batch)
+        H, W = images.shape[-2:]
+        disps = self.depth_net(images[:, 1])
+        motion = self._motion_inputs(batch, images)  # None in baseline mode
+        ego, T_src_tgt = self._source_transforms(images, motion)
+        raw = dict.fromkeys(("l1", "ssim", "smooth", "size"), images.new_zeros(()))
+        objects = depth_full = None
         for s, disp in enumerate(disps):
-            if cfg.depth_upsampling:
-                depth_s = _resize(self.depth_from_disparity(disp), (H, W))
-                images_s, K_s, masks_s, inst_s = images, K, masks, inst
-            else:
-                size_s = tuple(disp.shape[-2:])
-                depth_s = self.depth_from_disparity(disp)
-                images_s = _resize(images.view(B, 3 * C, H, W), size_s).view(B, 3, C, *size_s)
-                K_s = pyramid_intrinsics(K, s)
-                masks_s = inst_s = None
-                if motion:
-                    masks_s = F.interpolate(masks.float(), size=size_s, mode="nearest").long()
-                    inst_s = masks_s[:, :, None] == ids.view(1, 1, M, 1, 1)
+            scale = self._scale_inputs(s, disp, images, K, motion)
             if s == 0:
-                depth_full = _resize(depth_s, (H, W))
-            target_s = images_s[:, 1]
-            need_inst = motion and O is None
-            w_img, w_any, w_inst = self._ego_warp(images_s, depth_s, T_src_tgt, K_s,
-                                                  masks_s, inst_s if need_inst else None)
-            if motion:
-                if O is None:  # object motion once, from the finest scale's ego warp
-                    O, idx_b, idx_j, obj_vec = self._object_transforms(
-                        images_s, w_img, w_inst, inst_s, present)
-                target_bg = (masks_s[:, 1:2] == 0).to(images.dtype)[:, None]  # B,1,1,h,w
-                background = target_bg * (1.0 - w_any)
-                recon = reconstruct_middle(
-                    images_s[:, [0, 2]], w_img, background, depth_s, T_src_tgt, K_s, O,
-                    inst_s[idx_b, 1, idx_j], idx_b, cfg.object_warp)
-            else:
-                recon = w_img
-            tgt = target_s[:, None].expand_as(recon)
-            l1_maps = l1_error(recon.flatten(0, 1), tgt.flatten(0, 1))
-            l1_maps = l1_maps.view(B, 2, *l1_maps.shape[1:]).transpose(0, 1)
-            ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
-            ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
-            if cfg.auto_mask:
-                keep = self._auto_mask(images_s[:, [0, 2]], tgt, l1_maps, ssim_maps)
-                l1 = l1 + masked_mean(min_over_sources(l1_maps),
-                                      F.pad(keep, (1, 1, 1, 1), mode="replicate"))
-                ssim = ssim + masked_mean(min_over_sources(ssim_maps), keep)
-            else:
-                l1 = l1 + min_over_sources(l1_maps).mean()
-                ssim = ssim + min_over_sources(ssim_maps).mean()
-            smooth = smooth + smoothness_loss(disp, _resize(target, tuple(disp.shape[-2:]))) \
-                / (2 ** s)
-            if motion and cfg.size_weight > 0:
-                size = size + size_constraint_loss(
-                    depth_s, inst_s[:, 1], self._priors_for(classes), K_s[:, 1, 1],
-                    present)[0]
-
-        photometric = cfg.l1_weight * l1 + cfg.ssim_weight * ssim
-        smoothness = cfg.smooth_weight * smooth
-        size_term = cfg.size_weight * size
-        total = photometric + smoothness + size_term
-        if obj_vec is not None:
-            # Keeps the object net in the graph when a batch has no instance (DDP bookkeeping).
-            total = total + 0.0 * obj_vec.sum()
-        terms = {"total": total, "photometric": photometric, "smoothness": smoothness,
-                 "size": size_term, "l1": l1, "ssim": ssim, "smoothness_raw": smooth,
-                 "size_raw": size}
+                depth_full = _resize(scale.depth, (H, W))
+            recon, objects = self._reconstruct(scale, T_src_tgt, motion, objects)
+            for name, value in self._scale_loss(s, disp, images[:, 1], scale, recon,
+                                                motion).items():
+                raw[name] = raw[name] + value
+        total, terms = self._weighted_terms(raw, objects)
         if supervision is not None and supervision.active:
+            O, idx_b, idx_j = objects[:3] if objects is not None else (None, None, None)
             sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
             for name, value in sup.items():
                 total = total + value
                 terms[name] = value
             terms["total"] = total
+        return total, terms
+
+    # ------------------------------------------------------------------- steps of forward
+
+    @staticmethod
+    def _check_batch(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's ``images`` (B, 3, 3, H, W) and ``K`` (B, 3, 3), shapes checked."""
+        images, K = batch["images"], batch["K"]
+        if images.dim() != 5 or images.shape[1:3] != (3, 3):
+            raise ValueError(f"batch['images'] must be (B, 3, 3, H, W), got "
+                             f"{tuple(images.shape)}")
+        B = images.shape[0]
+        if K.shape != (B, 3, 3):
+            raise ValueError(f"batch['K'] must be ({B}, 3, 3), got {tuple(K.shape)}")
+        return images, K
+
+    def _motion_inputs(self, batch: dict, images: torch.Tensor) -> _MotionInputs | None:
+        """Motion mode: the batch's masks and classes (checked), trimmed to the columns up to
+        the last real instance, with the per-instance masks; None in baseline mode."""
+        if self.config.mode != "motion":
+            return None
+        B, _, _, H, W = images.shape
+        for key in ("masks", "instance_classes"):
+            if key not in batch:
+                raise ValueError(f"motion mode needs batch[{key!r}] (instance masks); "
+                                 f"the batch has {sorted(batch)}")
+        masks = batch["masks"]
+        classes = batch["instance_classes"]
+        if masks.shape != (B, 3, H, W):
+            raise ValueError(f"batch['masks'] must be ({B}, 3, {H}, {W}), got "
+                             f"{tuple(masks.shape)}")
+        if classes.dim() != 2 or classes.shape[0] != B:
+            raise ValueError(f"batch['instance_classes'] must be ({B}, M), got "
+                             f"{tuple(classes.shape)}")
+        # Only the columns up to the last real instance matter (padding costs warps).
+        used = (classes >= 0).any(0).nonzero()
+        M = int(used.max().item()) + 1 if used.numel() else 0
+        classes = classes[:, :M]
+        ids = torch.arange(1, M + 1, device=masks.device)
+        inst = masks[:, :, None] == ids.view(1, 1, M, 1, 1)  # B, 3, M, H, W
+        present = inst[:, 1].flatten(2).any(-1) & (classes >= 0)
+        return _MotionInputs(masks, classes, ids, inst, present)
+
+    def _source_transforms(self, images: torch.Tensor, motion: _MotionInputs | None
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ego-motion ``[T_k-1_k, T_k_k+1]`` (B, 2, 4, 4) and the transforms that warp the
+        sources into k, ``[T_k-1_k, T_k+1_k]`` (B, 2, 4, 4); the ego net sees only the static
+        pixels in motion mode."""
+        static = None if motion is None else self.static_mask(motion.masks)
+        ego = self.ego_net.transforms(self.ego_net(images, static))
+        return ego, torch.stack([ego[:, 0], invert(ego[:, 1])], dim=1)
+
+    def _scale_inputs(self, s: int, disp: torch.Tensor, images: torch.Tensor, K: torch.Tensor,
+                      motion: _MotionInputs | None) -> _ScaleInputs:
+        """Depth, images, intrinsics and masks at which scale ``s``'s loss is taken: full
+        resolution with ``depth_upsampling`` (depth upsampled), else the disparity's own."""
+        if self.config.depth_upsampling:
+            H, W = images.shape[-2:]
+            depth = _resize(self.depth_from_disparity(disp), (H, W))
+            masks, inst = (None, None) if motion is None else (motion.masks, motion.inst)
+            return _ScaleInputs(depth, images, K, masks, inst)
+        B, _, C, H, W = images.shape
+        size = tuple(disp.shape[-2:])
+        depth = self.depth_from_disparity(disp)
+        images_s = _resize(images.view(B, 3 * C, H, W), size).view(B, 3, C, *size)
+        masks = inst = None
+        if motion is not None:
+            M = motion.ids.numel()
+            masks = F.interpolate(motion.masks.float(), size=size, mode="nearest").long()
+            inst = masks[:, :, None] == motion.ids.view(1, 1, M, 1, 1)
+        return _ScaleInputs(depth, images_s, pyramid_intrinsics(K, s), masks, inst)
+
+    def _reconstruct(self, scale: _ScaleInputs, T_src_tgt: torch.Tensor,
+                     motion: _MotionInputs | None, objects: _Objects | None
+                     ) -> tuple[torch.Tensor, _Objects | None]:
+        """Reconstructions (B, 2, 3, h, w) of frame k from k-1 and k+1 at one scale, and the
+        object motions (computed once, from the first scale's ego warp)."""
+        need_inst = motion is not None and objects is None
+        w_img, w_any, w_inst = self._ego_warp(scale.images, scale.depth, T_src_tgt, scale.K,
+                                              scale.masks, scale.inst if need_inst else None)
+        if motion is None:
+            return w_img, None
+        if objects is None:
+            objects = _Objects(*self._object_transforms(scale.images, w_img, w_inst, scale.inst,
+                                                        motion.present))
+        O, idx_b, idx_j, _ = objects
+        target_bg = (scale.masks[:, 1:2] == 0).to(scale.images.dtype)[:, None]  # B,1,1,h,w
+        background = target_bg * (1.0 - w_any)
+        recon = reconstruct_middle(
+            scale.images[:, [0, 2]], w_img, background, scale.depth, T_src_tgt, scale.K, O,
+            scale.inst[idx_b, 1, idx_j], idx_b, self.config.object_warp)
+        return recon, objects
+
+    def _scale_loss(self, s: int, disp: torch.Tensor, target: torch.Tensor,
+                    scale: _ScaleInputs, recon: torch.Tensor, motion: _MotionInputs | None
+                    ) -> dict[str, torch.Tensor]:
+        """Unweighted terms of scale ``s``: ``l1``, ``ssim`` (per-pixel minimum over the
+        sources, auto-masked when configured), ``smooth`` (weighted ``1 / 2**s``) and, in
+        motion mode with a size weight, ``size``."""
+        cfg = self.config
+        B = recon.shape[0]
+        tgt = scale.images[:, 1][:, None].expand_as(recon)
+        l1_maps = l1_error(recon.flatten(0, 1), tgt.flatten(0, 1))
+        l1_maps = l1_maps.view(B, 2, *l1_maps.shape[1:]).transpose(0, 1)
+        ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
+        ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
+        if cfg.auto_mask:
+            keep = self._auto_mask(scale.images[:, [0, 2]], tgt, l1_maps, ssim_maps)
+            terms = {"l1": masked_mean(min_over_sources(l1_maps),
+                                       F.pad(keep, (1, 1, 1, 1), mode="replicate")),
+                     "ssim": masked_mean(min_over_sources(ssim_maps), keep)}
+        else:
+            terms = {"l1": min_over_sources(l1_maps).mean(),
+                     "ssim": min_over_sources(ssim_maps).mean()}
+        terms["smooth"] = smoothness_loss(disp, _resize(target, tuple(disp.shape[-2:]))) \
+            / (2 ** s)
+        if motion is not None and cfg.size_weight > 0:
+            terms["size"] = size_constraint_loss(
+                scale.depth, scale.inst[:, 1], self._priors_for(motion.classes), scale.K[:, 1, 1],
+                motion.present)[0]
+        return terms
+
+    def _weighted_terms(self, raw: dict, objects: _Objects | None) -> tuple[torch.Tensor, dict]:
+        """``total`` and the terms :meth:`forward` returns, from the unweighted sums."""
+        cfg = self.config
+        photometric = cfg.l1_weight * raw["l1"] + cfg.ssim_weight * raw["ssim"]
+        smoothness = cfg.smooth_weight * raw["smooth"]
+        size_term = cfg.size_weight * raw["size"]
+        total = photometric + smoothness + size_term
+        if objects is not None:
+            # Keeps the object net in the graph when a batch has no instance (DDP bookkeeping).
+            total = total + 0.0 * objects.vectors.sum()
+        terms = {"total": total, "photometric": photometric, "smoothness": smoothness,
+                 "size": size_term, "l1": raw["l1"], "ssim": raw["ssim"],
+                 "smoothness_raw": raw["smooth"], "size_raw": raw["size"]}
         return total, terms
 
     def _auto_mask(self, sources, target, l1_maps, ssim_maps) -> torch.Tensor:

@@ -29,9 +29,7 @@ weights.
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import dataclasses
 from dataclasses import dataclass, field
 
 import torch
@@ -71,17 +69,6 @@ class RefineStats:
         return d
 
 
-@contextlib.contextmanager
-def loss_weights(model: torch.nn.Module, smooth: float, size: float):
-    """Temporarily train ``model`` with other smoothness / object-size weights."""
-    saved = model.config
-    model.config = dataclasses.replace(saved, smooth_weight=smooth, size_weight=size)
-    try:
-        yield
-    finally:
-        model.config = saved
-
-
 def _set_bn_eval(module: torch.nn.Module) -> None:
     for m in module.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -116,7 +103,7 @@ class Refiner:
         model.train()
         _set_bn_eval(model)
         losses = []
-        with loss_weights(model, smooth=self.cfg.smooth_weight, size=self.cfg.size_weight):
+        with model.loss_weights(smooth=self.cfg.smooth_weight, size=self.cfg.size_weight):
             for _ in range(steps):
                 opt.zero_grad(set_to_none=True)
                 loss, _terms = model(batch)
