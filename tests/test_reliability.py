@@ -415,3 +415,31 @@ def test_gray_png_in_a_colour_sequence_is_converted_with_a_warning(tmp_path):
     img = seq.read_image(2)
     assert img.shape == (16, 32, 3) and int(img[0, 0, 0]) == 40
     assert any("gray" in a for a in seq.assumptions)
+
+
+@pytest.mark.parametrize("flags,name", [
+    (["--grad-clip", "-1"], "--grad-clip"), (["--grad-clip", "0"], "--grad-clip"),
+    (["--lr", "inf"], "--lr"), (["--lr", "nan"], "--lr"), (["--seed", "-1"], "--seed"),
+    (["--beta1", "1.5"], "--beta1"), (["--batch", "0"], "batch"),
+])
+def test_vo_train_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
+    from test_train import tiny_args, write_sequence
+
+    from vo.train import main
+
+    write_sequence(tmp_path, "00", n=4)
+    rc = main(tiny_args(tmp_path, tmp_path / "out", *flags))
+    err = capsys.readouterr().err
+    assert rc == 2 and name in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("flags,name", [(["--seed", "-1"], "--seed"),
+                                        (["--frames", "2"], "--frames")])
+def test_vo_synth_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
+    from vo.synth.cli import main
+
+    rc = main(["s", "--data-root", str(tmp_path), "--quiet", *flags])
+    err = capsys.readouterr().err
+    assert rc == 2 and name in err
+    assert not (tmp_path / "sequences").exists()

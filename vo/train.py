@@ -275,6 +275,27 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {k: v for k, v in o.items() if v}
 
 
+def _check_numbers(t: dict[str, Any], d: dict[str, Any]) -> None:
+    """Finite, in-range optimisation numbers (a negative grad_clip reverses the gradient)."""
+    from vo.validate import FlagError, check_number
+
+    rules = [("train.grad_clip (--grad-clip)", t.get("grad_clip"), {"above": 0}),
+             ("train.lr (--lr)", t.get("lr"), {"above": 0}),
+             ("train.seed (--seed)", t.get("seed"), {"minimum": 0, "integer": True}),
+             ("data.fps (--fps)", d.get("fps"), {"above": 0})]
+    betas = t.get("betas")
+    if not (isinstance(betas, (list, tuple)) and len(betas) == 2):
+        raise ConfigError(f"train.betas must be [beta1, beta2], got {betas!r}")
+    rules += [(f"train.betas[{i}] (--beta{i + 1})", b, {"minimum": 0, "maximum": 0.999999,
+                                                        "optional": False})
+              for i, b in enumerate(betas)]
+    for name, value, rule in rules:
+        try:
+            check_number(name, value, **rule)
+        except FlagError as exc:
+            raise ConfigError(str(exc)) from None
+
+
 def validate_config(cfg: dict[str, Any]) -> None:
     """Check types and ranges; raise :class:`ConfigError` with the offending key."""
     d, t, r = cfg["data"], cfg["train"], cfg["run"]
@@ -289,6 +310,7 @@ def validate_config(cfg: dict[str, Any]) -> None:
     size = d["size"]
     if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
         raise ConfigError(f"data.size must be [W, H] positive ints, got {size!r}")
+    _check_numbers(t, d)
     for key, lo in (("batch", 1),):
         if not isinstance(t[key], int) or t[key] < lo:
             raise ConfigError(f"train.{key} must be an int >= {lo}, got {t[key]!r}")

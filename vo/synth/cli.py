@@ -37,6 +37,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vo-synth`` and ``python -m vo.synth``."""
     args = build_parser().parse_args(argv)
+    from vo.validate import FlagError, check_number
+
+    try:
+        # numpy would reject seed -1 with a traceback; refuse it here, by name
+        check_number("--seed", args.seed, minimum=0, maximum=2**32 - 1, integer=True)
+        check_number("--frames", args.frames, minimum=3, integer=True)
+    except FlagError as exc:
+        print(f"vo-synth: error: {exc}", file=sys.stderr)
+        return 2
     try:
         root = resolve_data_root(args.data_root)
         custom = any(v is not None for v in (args.frames, args.seed, args.size, args.scenario))
