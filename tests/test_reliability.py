@@ -443,3 +443,14 @@ def test_vo_synth_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
     err = capsys.readouterr().err
     assert rc == 2 and name in err
     assert not (tmp_path / "sequences").exists()
+
+
+def test_vo_train_resume_from_a_weights_only_file_says_so(tmp_path, capsys):
+    from vo.train import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    _model_file(tmp_path).rename(out / "last.safetensors")
+    rc = main(["--out", str(out), "--resume", "--steps", "5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "weights-only file cannot resume" in err

@@ -362,6 +362,10 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         if not last.is_file():
             raise ConfigError(f"--resume: no checkpoint to resume from at {last}")
         _, meta = ckpt.read_checkpoint(last)
+        if meta.get("kind") != "training":
+            raise ConfigError(f"--resume: {last} is a {meta.get('kind')!r} checkpoint; a "
+                              f"weights-only file cannot resume (it has no optimiser state); "
+                              f"start a new run with --init {last} instead")
         saved = meta["config"]
         base = deep_update(base, {k: v for k, v in saved.items() if k in base and
                                   k not in ("format", "version")}, f"{last} config")
