@@ -1,27 +1,51 @@
 #!/usr/bin/env bash
-# Reproduce the shipped checkpoint: generate the synthetic training sequences, train with
-# configs/shipped.json to STEPS steps (the shipped file: 3000, single-threaded, about 50 min on
-# 2 CPU cores), export the weights-only file vo-run uses.
-#   bash scripts/train_shipped.sh [DATA_ROOT] [OUT_DIR] [STEPS]
-# Re-running resumes the training in OUT_DIR (same step numbering and data order) up to STEPS.
-# The shipped training data came from vo-synth's first generator version; today's generator
-# draws somewhat different streets, so a re-run reproduces the recipe, not the bytes.
+# Reproduce the shipped checkpoint (docs/training.md): generate the synthetic training and
+# held-out sequences, train stage 1 (configs/shipped.json: supervised by the synthetic ground
+# truth + struct2depth's self-supervised losses) and stage 2 (configs/shipped_finetune.json:
+# from stage 1's weights, self-supervised on synthetic streets and the real KITTI colour clip
+# 04, oversampled), then export the weights-only file vo-run uses.
+#   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_ROOT] [STEPS1] [STEPS2]
+# KITTI_ROOT: a KITTI odometry root holding sequences/04 (default ../shared/data/kitti-odometry-mini);
+# 06, 01, 07 and 09/10 are never trained on. Re-running resumes each stage in OUT_DIR.
+# The generator draws the same streets for the same seeds; thread scheduling makes the bytes of
+# a re-run differ slightly, not the recipe.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-shipped}
-STEPS=${3:-3000}
-TRAIN="train1,train2,train3,train4,train5,train6"
-i=0
-for spec in train1:1:mixed train2:2:traffic train3:3:lead train4:4:static \
-            train5:5:mixed train6:6:traffic test1:101:mixed test2:102:lead; do
+KITTI=${3:-../shared/data/kitti-odometry-mini}
+STEPS1=${4:-2200}
+STEPS2=${5:-1800}
+for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
+            train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
+            train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do
   IFS=: read -r name seed scenario <<<"$spec"
+  frames=300; case $name in test*) frames=150;; esac
   if [ ! -f "$ROOT/poses/$name.txt" ]; then
-    vo-synth "$name" --data-root "$ROOT" --frames 150 --seed "$seed" --scenario "$scenario" --size 416x128
+    vo-synth "$name" --data-root "$ROOT" --frames "$frames" --seed "$seed" --scenario "$scenario" --size 416x128 --quiet
   fi
 done
-RESUME=""
-[ -f "$OUT/last.safetensors" ] && RESUME="--resume"
-OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} vo-train --config configs/shipped.json --data-root "$ROOT" --sequences "$TRAIN" --out "$OUT" \
-  --steps "$STEPS" $RESUME
-python3 -m vo.export "$OUT/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+# stage 1: supervised + self-supervised on synthetic streets
+RESUME=""; [ -f "$OUT/stage1/last.safetensors" ] && RESUME="--resume"
+vo-train --config configs/shipped.json --data-root "$ROOT" \
+  --sequences train1,train2,train3,train4,train5,train6,train7,train8 --out "$OUT/stage1" \
+  --steps "$STEPS1" $RESUME
+# stage 2: a data root of symlinks (synthetic train1-12 + 20 copies of KITTI 04, ~21% real)
+MIX="$OUT/mix"
+mkdir -p "$MIX/sequences" "$MIX/poses"
+SEQS=""
+for t in $(seq 1 12); do
+  ln -sfn "$(realpath "$ROOT/sequences/train$t")" "$MIX/sequences/train$t"
+  ln -sf "$(realpath "$ROOT/poses/train$t.txt")" "$MIX/poses/train$t.txt"
+  SEQS="$SEQS,train$t"
+done
+for c in a b c d e f g h i j k l m n o p q r s t; do
+  ln -sfn "$(realpath "$KITTI/sequences/04")" "$MIX/sequences/04$c"
+  ln -sf "$(realpath "$KITTI/poses/04.txt")" "$MIX/poses/04$c.txt"
+  SEQS="$SEQS,04$c"
+done
+RESUME="--init $OUT/stage1/last.safetensors"; [ -f "$OUT/stage2/last.safetensors" ] && RESUME="--resume"
+vo-train --config configs/shipped_finetune.json --data-root "$MIX" --sequences "${SEQS#,}" \
+  --out "$OUT/stage2" --steps "$STEPS2" $RESUME
+python3 -m vo.export "$OUT/stage2/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors

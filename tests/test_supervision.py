@@ -168,3 +168,48 @@ def test_supervised_training_step_reduces_the_supervised_terms(synth_seq):
     assert "sup_depth" not in plain
     with pytest.raises(ValueError, match="with_gt"):
         model({k: v for k, v in batch.items() if k != "ego_gt"}, supervision=sup)
+
+
+def _resolved(argv):
+    from vo.train import build_parser, resolve_config
+
+    return resolve_config(build_parser().parse_args(argv))[0]
+
+
+def test_vo_train_supervised_stage_then_init_stage(synth_seq, tmp_path):
+    """Stage 1 with the supervision section logs the supervised terms; stage 2 starts from its
+    weights with --init (and a fresh optimiser), self-supervised."""
+    import io
+    import json as _json
+
+    from vo.checkpoint import model_state_from, read_checkpoint
+    from vo.train import ConfigError, train
+
+    root = str(synth_seq.path.parent.parent)
+    common = ["--data-root", root, "--sequences", "sup", "--size", "64x32", "--batch", "2",
+              "--device", "cpu", "--log-every", "1", "--mode", "motion"]
+    cfg1 = _resolved([*common, "--out", str(tmp_path / "s1"), "--steps", "2",
+                      "--set", "supervision.depth=1", "--set", "supervision.ego=10"])
+    torch.set_num_threads(1)
+    train(cfg1, stream=io.StringIO())
+    log = [_json.loads(line) for line in (tmp_path / "s1" / "metrics.jsonl").open()]
+    assert {"sup_depth", "sup_ego"} <= set(log[-1]) and log[-1]["sup_depth"] > 0
+    s1 = model_state_from(read_checkpoint(tmp_path / "s1" / "last.safetensors")[0])
+
+    cfg2 = _resolved([*common, "--out", str(tmp_path / "s2"), "--steps", "1", "--lr", "1e-12",
+                      "--init", str(tmp_path / "s1" / "last.safetensors")])
+    assert cfg2["train"]["init"].endswith("last.safetensors")
+    train(cfg2, stream=io.StringIO())
+    log2 = [_json.loads(line) for line in (tmp_path / "s2" / "metrics.jsonl").open()]
+    assert "sup_depth" not in log2[-1]
+    s2 = model_state_from(read_checkpoint(tmp_path / "s2" / "last.safetensors")[0])
+    w = "depth_net.heads.0.weight"
+    assert torch.allclose(s1[w], s2[w], atol=1e-6)  # started from stage 1 (lr ~0)
+    cfg3 = _resolved([*common, "--out", str(tmp_path / "s3"), "--steps", "1", "--lr", "1e-12"])
+    train(cfg3, stream=io.StringIO())
+    s3 = model_state_from(read_checkpoint(tmp_path / "s3" / "last.safetensors")[0])
+    assert not torch.allclose(s1[w], s3[w], atol=1e-6)  # without --init: fresh weights
+    with pytest.raises(ConfigError, match="--init"):
+        _resolved([*common, "--out", str(tmp_path / "s4"), "--init", str(tmp_path / "none")])
+    with pytest.raises(ConfigError, match="supervision.depth"):
+        _resolved([*common, "--out", str(tmp_path / "s5"), "--set", "supervision.depth=-1"])
