@@ -62,12 +62,25 @@ def rebase(poses: np.ndarray) -> np.ndarray:
 
 def scale_factor(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> float:
     """Least-squares scale ``sum(gt * pred) / sum(pred**2)`` of ``(N, 3)`` positions."""
-    denom = float(np.sum(pred_xyz ** 2))
+    with np.errstate(over="ignore", invalid="ignore"):
+        denom = float(np.sum(pred_xyz ** 2))
+        num = float(np.sum(gt_xyz * pred_xyz))
+    if not (np.isfinite(denom) and np.isfinite(num)):
+        # 1e300 m translations overflow: an inf denominator would give scale 0 and a finite,
+        # wrong error, so refuse instead
+        raise EvalInputError(
+            f"scale alignment: the least-squares sums are not finite (sum pred^2 = {denom:g}, "
+            f"sum gt*pred = {num:g}); the positions are too large to score (max |pred| = "
+            f"{float(np.max(np.abs(pred_xyz))):g})"
+        )
     if not denom > 0.0:
         raise DegenerateAlignmentError(
             "scale alignment: all predicted positions are zero (a zero-motion trajectory has no scale)"
         )
-    return float(np.sum(gt_xyz * pred_xyz)) / denom
+    scale = num / denom
+    if not np.isfinite(scale):
+        raise EvalInputError(f"scale alignment: the scale {scale:g} is not finite")
+    return scale
 
 
 def fit_alignment(gt: np.ndarray, pred: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -106,9 +119,17 @@ def fit_alignment(gt: np.ndarray, pred: np.ndarray, method: str) -> tuple[np.nda
             "use --align scale (or none)"
         )
     try:
-        rot, trans, s = umeyama_alignment(pred_xyz.T, gt_xyz.T, with_scale=(method != "se3"))
+        with np.errstate(over="ignore", invalid="ignore"):
+            rot, trans, s = umeyama_alignment(pred_xyz.T, gt_xyz.T, with_scale=(method != "se3"))
     except GeometryException as exc:
         raise DegenerateAlignmentError(f"{method} alignment failed: {exc}") from None
+    except np.linalg.LinAlgError as exc:  # SVD of an overflowed (inf/nan) covariance
+        raise EvalInputError(f"{method} alignment: not finite ({exc}); the positions are too "
+                             f"large to score") from None
+    if not (np.isfinite(s) and np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))
+            and s > 0):
+        raise EvalInputError(f"{method} alignment: the fitted scale {float(s):g} / rotation / "
+                             f"translation is not finite (positions too large to score?)")
     if method == "sim3-scale":
         return eye, zero, float(s)
     return rot, trans, float(s)

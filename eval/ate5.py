@@ -78,12 +78,24 @@ def snippet_errors(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> np.ndarray:
     pred_xyz = np.asarray(pred_xyz, dtype=np.float64)
     if gt_xyz.shape != pred_xyz.shape or gt_xyz.ndim != 3 or gt_xyz.shape[2] != 3:
         raise EvalInputError(f"snippet positions must both be (M, L, 3): gt {gt_xyz.shape}, pred {pred_xyz.shape}")
-    pred = pred_xyz + (gt_xyz[:, :1] - pred_xyz[:, :1])
-    num = np.sum(gt_xyz * pred, axis=(1, 2))
-    den = np.sum(pred ** 2, axis=(1, 2))
-    scale = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
-    resid = scale[:, None, None] * pred - gt_xyz
-    return np.sqrt(np.sum(resid ** 2, axis=(1, 2))) / gt_xyz.shape[1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        pred = pred_xyz + (gt_xyz[:, :1] - pred_xyz[:, :1])
+        num = np.sum(gt_xyz * pred, axis=(1, 2))
+        den = np.sum(pred ** 2, axis=(1, 2))
+        bad = ~(np.isfinite(num) & np.isfinite(den))
+        if bad.any():
+            # an overflowed sum (1e300 m translations) would give scale 0 and a finite, wrong
+            # error: refuse it
+            k = int(np.nonzero(bad)[0][0])
+            raise EvalInputError(f"5-frame ATE: the least-squares scale of snippet {k} is not "
+                                 f"finite (sum pred^2 = {den[k]:g}); its positions are too large "
+                                 f"to score (max |pred| = {float(np.max(np.abs(pred_xyz[k]))):g})")
+        scale = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+        resid = scale[:, None, None] * pred - gt_xyz
+        errors = np.sqrt(np.sum(resid ** 2, axis=(1, 2))) / gt_xyz.shape[1]
+    if not np.all(np.isfinite(errors)):
+        raise EvalInputError("5-frame ATE: an error is not finite (positions too large to score)")
+    return errors
 
 
 def summarise(errors: np.ndarray, length: int, starts: np.ndarray | None = None) -> dict:

@@ -149,6 +149,18 @@ class DepthSet:
         return self._loader(i)
 
 
+def _np_load(path: Path):
+    """``np.load`` without pickles, its errors naming the file (a pickled, truncated or
+    non-NumPy file otherwise fails with numpy's bare message)."""
+    import zipfile
+
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise EvalInputError(f"{path}: not a readable NumPy .npy/.npz file without pickled "
+                             f"objects ({exc})") from None
+
+
 def open_depth_set(path: PathLike) -> DepthSet:
     """Open depth maps from a run directory (``depth/NNNNNN.npy``), a folder of
     ``.npy``/``.png`` files, or an ``.npz``: either ``names`` + ``depth_0000`` ...
@@ -158,7 +170,7 @@ def open_depth_set(path: PathLike) -> DepthSet:
         raise EvalFileNotFoundError(f"{path}: depth source not found")
     if path.is_file():
         if path.suffix == ".npy":
-            arr = np.load(path, allow_pickle=False)
+            arr = _np_load(path)
             if arr.ndim == 2:
                 arr = arr[None]
             if arr.ndim != 3:
@@ -166,7 +178,7 @@ def open_depth_set(path: PathLike) -> DepthSet:
             return DepthSet([str(i) for i in range(arr.shape[0])], lambda i: arr[i], str(path), named=False)
         if path.suffix != ".npz":
             raise EvalInputError(f"{path}: expected a folder, a run directory, .npz or .npy")
-        npz = np.load(path, allow_pickle=False)
+        npz = _np_load(path)
         keys = list(npz.keys())
         depth_keys = sorted((k for k in keys if re.fullmatch(r"depth_\d+", k)), key=lambda k: int(k[6:]))
         if depth_keys:
@@ -193,7 +205,7 @@ def open_depth_set(path: PathLike) -> DepthSet:
 
     def load(i: int) -> np.ndarray:
         f = files[i]
-        return read_png_depth(f) if f.suffix == ".png" else np.load(f, allow_pickle=False)
+        return read_png_depth(f) if f.suffix == ".png" else _np_load(f)
 
     return DepthSet([f.stem for f in files], load, str(folder))
 

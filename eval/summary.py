@@ -8,6 +8,7 @@ The keys of the returned dicts are the ``--json`` keys of ``vo-eval``
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,14 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
                    gt_frames_all=run["gt_frames_all"], gt_poses_all=run["gt_poses_all"],
                    gt_path=run["gt_path"], manifest=run["manifest"])
         return out
+    if pred.is_dir() and re.search(r"\.(partial|new)-\d+$", pred.name):
+        kind = "partial" if ".partial-" in pred.name else "new"
+        raise EvalInputError(
+            f"{pred}: an interrupted run (vo-run writes RUN.partial-PID while it runs and renames "
+            f"it when it finishes); score the finished run directory instead"
+            if kind == "partial" else
+            f"{pred}: a finished run vo-run could not move into place (a directory appeared at "
+            f"its name); rename it to a run directory name first")
     sequence = _sequence_from_name(pred)
     if pred.is_dir():
         starts, xyz, _ = read_snippet_dir(pred)
@@ -177,8 +186,10 @@ def evaluate_prediction(pred: dict, align: str = "sim3", length: int = 5, keep_a
     try:
         out.update(ate5_keys(ate5_of(pred, length)))
     except EvalInputError:
-        if pred.get("stamps") is None:
+        short = pred["kind"] != "snippets" and len(pred["frames"]) < length
+        if pred.get("stamps") is None and not short:
             raise
+        # fewer poses than one snippet: the full-trajectory metrics still apply
         # matched by time (TUM/EuRoC): a subsampled trajectory may have no consecutive snippet
         out.update(ate5_mean=float("nan"), ate5_std=float("nan"), ate5_count=0,
                    ate5_length=length)

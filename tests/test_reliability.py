@@ -454,3 +454,66 @@ def test_vo_train_resume_from_a_weights_only_file_says_so(tmp_path, capsys):
     rc = main(["--out", str(out), "--resume", "--steps", "5"])
     err = capsys.readouterr().err
     assert rc == 2 and "weights-only file cannot resume" in err
+
+
+# ------------------------------------------------------------------------ vo-eval
+
+
+def _eval_files(tmp_path: Path, n: int = 40, scale: float = 1.0):
+    from test_eval_cli import drive, noisy
+
+    from eval.io import write_poses
+
+    gt, pred = tmp_path / "gt.txt", tmp_path / "pred.txt"
+    write_poses(gt, drive(n))
+    p = noisy(drive(n, seed=2))
+    p[:, :3, 3] *= scale
+    write_poses(pred, p)
+    return gt, pred
+
+
+@pytest.mark.parametrize("argv", [["ate5"], ["traj", "--align", "sim3"],
+                                  ["traj", "--align", "scale"]])
+def test_vo_eval_overflowing_scale_is_refused_not_scored(tmp_path, capsys, argv):
+    from eval.cli import main
+
+    gt, pred = _eval_files(tmp_path, scale=1e300)
+    rc = main([*argv, "--gt", str(gt), "--pred", str(pred), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 2 and "not finite" in captured.err and captured.out == ""
+
+
+def test_vo_eval_traj_on_four_poses_scores_the_full_trajectory(tmp_path, capsys):
+    from eval.cli import main
+
+    gt, pred = _eval_files(tmp_path, n=4)
+    assert main(["traj", "--gt", str(gt), "--pred", str(pred), "--align", "scale", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frame_count"] == 4 and out["ate"] > 0 and out["ate5_count"] == 0
+
+
+def test_vo_eval_on_a_partial_run_directory_says_interrupted(tmp_path, capsys):
+    from test_eval_cli import drive, make_run, noisy
+
+    from eval.cli import main
+
+    gt, _ = _eval_files(tmp_path)
+    run = make_run(tmp_path / "runs" / f"r.partial-{os.getpid()}", gt, noisy(drive(40)))
+    (run / "run.json").unlink()  # written last: a partial directory has none
+    rc = main(["traj", "--pred", str(run)])
+    assert rc == 2 and "an interrupted run" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content", [b"garbage", b"PK\x03\x04 truncated zip"])
+def test_vo_eval_depth_unreadable_npz_names_the_file(tmp_path, capsys, content):
+    from eval.cli import main
+
+    bad = tmp_path / "gt.npz"
+    bad.write_bytes(content)
+    pickled = tmp_path / "pred.npy"
+    np.save(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    for argv in (["--gt", str(bad), "--pred", str(pickled)], ["--gt", str(pickled), "--pred", str(bad)]):
+        rc = main(["depth", *argv])
+        err = capsys.readouterr().err
+        assert rc == 2 and "not a readable NumPy" in err
+        assert str(bad) in err or str(pickled) in err
