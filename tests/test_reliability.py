@@ -517,3 +517,46 @@ def test_vo_eval_depth_unreadable_npz_names_the_file(tmp_path, capsys, content):
         err = capsys.readouterr().err
         assert rc == 2 and "not a readable NumPy" in err
         assert str(bad) in err or str(pickled) in err
+
+
+# ------------------------------------------------------------------- COCO mask import
+
+
+@pytest.mark.parametrize("track", [-5, 3.7, 0, 70000, "7", True])
+def test_coco_track_id_that_does_not_fit_a_16_bit_mask_is_refused(tmp_path, track):
+    from test_datasets_trees import write_kitti_odometry
+
+    from vo.data.kitti import SequenceError
+    from vo.data.masks_import import import_masks
+
+    size = (40, 16)
+    write_kitti_odometry(tmp_path / "kitti", "03", frames=3, size=size)
+    seq = open_sequence("03", tmp_path / "kitti")
+    images = [{"id": k, "file_name": f"image_2/{k:06d}.png", "height": 16, "width": 40}
+              for k in range(3)]
+    anns = [{"id": k, "image_id": k, "category_id": 3, "track_id": 2 if k else track,
+             "segmentation": [[3, 2, 13, 2, 13, 9, 3, 9]]} for k in range(3)]
+    src = tmp_path / "coco.json"
+    src.write_text(json.dumps({"images": images, "annotations": anns,
+                               "categories": [{"id": 3, "name": "car"}]}))
+    with pytest.raises(SequenceError, match=r"annotations\[0\]: track_id must be an integer"):
+        import_masks(src, seq, link="keep")
+    assert not seq.has_masks  # nothing written
+
+
+def test_coco_integer_track_ids_are_kept(tmp_path):
+    from test_datasets_trees import write_kitti_odometry
+
+    from vo.data.masks_import import import_masks
+
+    write_kitti_odometry(tmp_path / "kitti", "03", frames=3, size=(40, 16))
+    images = [{"id": k, "file_name": f"image_2/{k:06d}.png", "height": 16, "width": 40}
+              for k in range(3)]
+    anns = [{"id": k, "image_id": k, "category_id": 3, "track_id": 4.0 if k == 1 else 4,
+             "segmentation": [[3, 2, 13, 2, 13, 9, 3, 9]]} for k in range(3)]
+    src = tmp_path / "coco.json"
+    src.write_text(json.dumps({"images": images, "annotations": anns,
+                               "categories": [{"id": 3, "name": "car"}]}))
+    import_masks(src, open_sequence("03", tmp_path / "kitti"), link="keep")
+    seq = open_sequence("03", tmp_path / "kitti")
+    assert {int(seq.read_mask(k)[5, 8]) for k in range(3)} == {4}

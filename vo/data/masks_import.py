@@ -401,6 +401,14 @@ def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
             raise SequenceError(f"{where}: {exc}") from None
         _mask_size_ok(sequence, m.shape, where)
         track = ann.get("track_id", ann.get("instance_id"))
+        if track is not None:
+            # ids go into 16-bit masks: -5 would wrap to 65531, 3.7 be truncated to 3
+            if (isinstance(track, bool) or not isinstance(track, (int, float))
+                    or track != int(track) or not 1 <= track <= 65535):
+                key = "track_id" if "track_id" in ann else "instance_id"
+                raise SequenceError(f"{where}: {key} must be an integer 1..65535 (0 is the "
+                                    f"background), got {track!r}")
+            track = int(track)
         frames[image_frame[int(ann["image_id"])]].append(
             (_served(sequence, m), cls, float(ann.get("score", 1.0)), track))
     if link == "keep":
