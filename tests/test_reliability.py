@@ -560,3 +560,86 @@ def test_coco_integer_track_ids_are_kept(tmp_path):
     import_masks(src, open_sequence("03", tmp_path / "kitti"), link="keep")
     seq = open_sequence("03", tmp_path / "kitti")
     assert {int(seq.read_mask(k)[5, 8]) for k in range(3)} == {4}
+
+
+# ------------------------------------------------------------------------- vo-viz
+
+
+def _viz_main(argv):
+    from viz.cli import main
+
+    return main(argv)
+
+
+def test_vo_viz_out_that_is_a_directory_is_refused_before_any_work(tmp_path, capsys,
+                                                                     monkeypatch):
+    # checked before the run directory is even read (the run does not exist here)
+    import viz.cli
+
+    monkeypatch.setattr(viz.cli, "_port_free", lambda port: True)
+    (tmp_path / "existing").mkdir()
+    for flag in ("--out", "--ply"):
+        rc = _viz_main([str(tmp_path / "run"), flag, str(tmp_path / "existing")])
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{flag} {tmp_path / 'existing'} is a directory" in err
+
+
+def test_vo_viz_serve_on_a_taken_port_is_refused(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rc = _viz_main([str(tmp_path / "run"), "--serve", "--web-port", str(port)])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"--web-port {port}: the port is already in use" in err
+
+
+@pytest.mark.parametrize("flags", [["--every", "0"], ["--voxel", "-1"], ["--max-depth", "nan"],
+                                   ["--jpeg-quality", "0"], ["--web-port", "70000"]])
+def test_vo_viz_refuses_out_of_range_numbers(tmp_path, capsys, flags):
+    rc = _viz_main([str(tmp_path / "run"), *flags])
+    assert rc == 2 and flags[0] in capsys.readouterr().err
+
+
+def test_vo_viz_serve_child_failing_is_an_error(tmp_path, monkeypatch):
+    try:
+        import viz.recording
+    except (ImportError, OSError) as exc:  # open3d without libusb
+        pytest.skip(f"viz.recording cannot load: {exc}")
+
+    monkeypatch.setattr(viz.recording, "_rerun_cli", lambda: sys.executable)
+
+    class Exits3:
+        def __init__(self, cmd):
+            self.returncode = 3
+
+        def wait(self, timeout=None):
+            return 3
+
+        def poll(self):
+            return 3
+
+    monkeypatch.setattr(viz.recording.subprocess, "Popen", Exits3)
+    with pytest.raises(OSError, match="exited with status 3"):
+        viz.recording.serve_web(tmp_path / "x.rrd", web_port=1, grpc_port=2)
+
+
+# ------------------------------------------------------------- tests that could not fail
+
+
+def test_viz_tests_skip_with_the_reason_when_open3d_cannot_load(tmp_path):
+    fake = tmp_path / "fake" / "open3d"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text(
+        'raise OSError("libusb-1.0.so.0: cannot open shared object file")\n')
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(tmp_path / "fake"), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
+                           str(REPO / "tests" / "test_viz.py")], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=300)
+    out = proc.stdout + proc.stderr
+    # a module-level skip (pytest's 5: nothing collected), not a collection error (2)
+    assert proc.returncode in (0, 5), out
+    assert "1 skipped" in out and "libusb-1.0" in out and "error" not in out.lower()

@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 
 rr = pytest.importorskip("rerun")
-o3d = pytest.importorskip("open3d")
+try:
+    import open3d as o3d
+except (ImportError, OSError) as exc:  # OSError: open3d's libusb-1.0 / GL libraries missing
+    pytest.skip(f"open3d cannot load ({exc}); scripts/setup.sh installs what it needs",
+                allow_module_level=True)
 from rerun.chunk import RrdReader
 
 from viz import cli

@@ -58,9 +58,52 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def check_args(args) -> str | None:
+    """Everything that would make vo-viz fail after the work is done, checked before it:
+    numeric ranges, an output path that is a directory, a --serve port already taken.
+    Returns the error message, or None."""
+    import math
+    from pathlib import Path
+
+    for flag, value, ok, expected in (
+            ("--every", args.every, lambda v: v >= 1, ">= 1"),
+            ("--voxel", args.voxel, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+            ("--max-depth", args.max_depth, lambda v: math.isfinite(v) and v > 0,
+             "a finite number > 0"),
+            ("--jpeg-quality", args.jpeg_quality, lambda v: 1 <= v <= 100, "1..100"),
+            ("--web-port", args.web_port, lambda v: 1 <= v <= 65535, "1..65535"),
+            ("--grpc-port", args.grpc_port, lambda v: 1 <= v <= 65535, "1..65535")):
+        if not ok(value):
+            return f"{flag} must be {expected}, got {value!r}"
+    for flag, value in (("--out", args.out), ("--ply", args.ply)):
+        if value is not None and Path(value).is_dir():
+            return f"{flag} {value} is a directory; give a file name ({flag} DIR/name)"
+    if args.serve:
+        for flag, port in (("--web-port", args.web_port), ("--grpc-port", args.grpc_port)):
+            if not _port_free(port):
+                return (f"{flag} {port}: the port is already in use on 127.0.0.1 (another "
+                        f"viewer?); choose another with {flag}")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="vo-viz: %(message)s")
+    problem = check_args(args)
+    if problem:
+        print(f"vo-viz: error: {problem}", file=sys.stderr)
+        return 2
     try:
         from .recording import write_recording
     except (ImportError, OSError) as exc:  # e.g. open3d without libusb-1.0

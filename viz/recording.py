@@ -556,7 +556,10 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
         previous = signal.signal(signal.SIGTERM, _stop)
     proc = subprocess.Popen(cmd)
     try:
-        proc.wait()
+        status = proc.wait()
+        if status != 0:  # e.g. a port taken between the check and the bind
+            raise OSError(f"the rerun web viewer exited with status {status} (ports "
+                          f"{grpc_port}/{web_port} on 127.0.0.1 taken?)")
     except KeyboardInterrupt:
         pass
     finally:
