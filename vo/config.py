@@ -22,7 +22,9 @@ MOTION_SCALING = {
 
 
 class ConfigError(ValueError):
-    """An invalid model configuration value."""
+    """An invalid configuration: a model field, or a ``vo-train`` configuration (file, flag,
+    resume), the one class for both (``vo.train.ConfigError`` and ``vo.train_config.ConfigError``
+    are this class)."""
 
 
 @dataclass

@@ -136,6 +136,7 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                            names: list[str] | None = None, size: tuple[int, int] = (416, 128),
                            augment: bool = True, max_instances: int = 8, seed: int = 8964,
                            *, allow_test_drives: bool = False, id_alignment: str | None = None,
+                           with_gt: bool = False, domain_randomisation: bool = False,
                            **kwargs):
     """A torch Dataset of training triplets for any format (items as TripletDataset's).
 
@@ -145,6 +146,8 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
     arguments go to the sequence openers (``K``, ``calib``, ``fps``, ``camera``, ``frame_step``).
     ``id_alignment``: ``"iou"`` (greedy IoU per triplet, the default for sequences) or ``"ids"``
     (trust stored ids; the default for strips, whose ids were aligned when written).
+    ``with_gt`` and ``domain_randomisation`` go to :class:`vo.data.TripletDataset` (sequence
+    formats; strips have neither).
     """
     _check_format(fmt)
     if fmt == "struct2depth":
@@ -165,24 +168,34 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
     seqs = open_training_sequences(fmt, data_root, names, allow_test_drives=allow_test_drives,
                                    **kwargs)
     return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
-                          seed=seed, id_alignment=id_alignment or "iou")
+                          seed=seed, id_alignment=id_alignment or "iou", with_gt=with_gt,
+                          domain_randomisation=domain_randomisation)
 
 
-def dataset_from_config(cfg: dict) -> object:
-    """``vo.train`` dataset builder (``register_format(fmt, dataset_from_config)``).
+def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
+    """The training dataset of a ``vo-train`` configuration (``vo.train_config`` registers it
+    for every format).
 
     Reads ``cfg["data"]``: ``format``, ``data_root``, ``sequences`` (empty = all; ignored for
     struct2depth), ``size``, ``augment``, ``max_instances``, ``id_alignment``, optional
-    ``allow_test_drives``, ``K``, ``calib``, ``fps``; the seed from ``cfg["train"]["seed"]``.
+    ``allow_test_drives``, ``camera`` (kitti), ``K``, ``calib``, ``fps``, ``fov``, ``every``,
+    ``frames`` (folder, video), ``domain_randomisation``; the seed from
+    ``cfg["train"]["seed"]``; ``with_gt``: the supervised terms' ground truth in every item.
     In motion mode (``cfg["model"]["mode"] == "motion"``) a set without any instance masks is
-    an error (ValueError), as for the KITTI builder.
+    an error (ValueError); sequences without masks in a set that has some are warned about
+    (their triplets train as if the whole scene were static).
     """
     d = cfg["data"]
     fmt = d["format"]
     extra = {k: d[k] for k in ("K", "calib", "fps", "fov", "every", "frames")
              if d.get(k) is not None and fmt in ("folder", "video")}
+    if fmt == "kitti":
+        extra["camera"] = d.get("camera")
     # Strips hold ids aligned when they were written (ours and the original's): trust them.
     id_alignment = "ids" if fmt == "struct2depth" else d.get("id_alignment")
+    if fmt != "struct2depth":
+        extra.update(with_gt=with_gt,
+                     domain_randomisation=bool(d.get("domain_randomisation", False)))
     ds = build_training_dataset(
         fmt, d.get("data_root"), list(d.get("sequences") or []) or None,
         size=tuple(d.get("size", (416, 128))), augment=bool(d.get("augment", True)),
@@ -191,10 +204,22 @@ def dataset_from_config(cfg: dict) -> object:
         allow_test_drives=bool(d.get("allow_test_drives", False)),
         id_alignment=id_alignment, **extra)
     if cfg.get("model", {}).get("mode") == "motion":
-        seqs = getattr(ds, "sequences", None)
-        if seqs is not None and not any(s.has_masks for s in seqs):
-            raise ValueError(
-                f"mode 'motion' needs instance masks, but no sequence under {d.get('data_root')} "
-                f"has them; make them with `vo-prep masks` or `vo-prep import-masks`, or train "
-                f"with --mode baseline")
+        _check_motion_masks(getattr(ds, "sequences", None), fmt, d)
     return ds
+
+
+def _check_motion_masks(seqs, fmt: str, d: dict) -> None:
+    """Motion mode: at least one sequence with instance masks; warn about those without."""
+    if seqs is None:
+        return
+    if not any(s.has_masks for s in seqs):
+        names = ", ".join(d.get("sequences") or [s.name for s in seqs])
+        layout = " (expected sequences/NN/instances_C/NNNNNN.png)" if fmt == "kitti" else ""
+        raise ValueError(
+            f"mode 'motion' needs instance masks, but none of the sequences {names} under "
+            f"{d.get('data_root')} has them{layout}; make them with `vo-prep masks` or "
+            f"`vo-prep import-masks`, or train with --mode baseline")
+    without = [s.name for s in seqs if not s.has_masks]
+    if without:
+        warnings.warn(f"mode motion: sequences {', '.join(without)} have no instance masks; "
+                      "their triplets train as if the whole scene were static", stacklevel=3)

@@ -1,0 +1,421 @@
+"""Configuration of ``vo-train``: the built-in defaults, ``--config`` files, flags, resume
+checks, and the dataset each ``data.format`` names.
+
+Precedence: built-in defaults < ``--config FILE`` (JSON, the sections ``data``, ``supervision``,
+``train``, ``model``, ``run``, any subset) < explicit flags. With ``--resume`` the saved
+configuration takes the defaults' place, and any difference outside the run-control section
+(``run``) is an error that lists the differing keys. Every error is a
+:class:`vo.config.ConfigError` naming the key, the flag or the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from vo.config import ConfigError
+
+__all__ = [
+    "CONFIG_FORMAT",
+    "CONFIG_VERSION",
+    "DATASET_BUILDERS",
+    "LOSS_FLAGS",
+    "RUN_CONTROL_SECTION",
+    "ConfigError",
+    "build_dataset",
+    "config_differences",
+    "deep_update",
+    "default_config",
+    "flatten",
+    "load_config_file",
+    "register_format",
+    "resolve_config",
+    "supervision_of",
+    "validate_config",
+]
+
+CONFIG_FORMAT = "vo-train-config"
+CONFIG_VERSION = 1
+# Keys that control how a run proceeds, not what it computes: they may change on --resume.
+RUN_CONTROL_SECTION = "run"
+
+# Loss-weight flags and the ModelConfig field each sets.
+LOSS_FLAGS: dict[str, str] = {
+    "w_l1": "l1_weight",
+    "w_ssim": "ssim_weight",
+    "w_smooth": "smooth_weight",
+    "w_size": "size_weight",
+    "size_prior": "size_prior",
+}
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def default_config() -> dict[str, Any]:
+    """The built-in defaults: struct2depth's published training recipe."""
+    return {
+        "format": CONFIG_FORMAT,
+        "version": CONFIG_VERSION,
+        "data": {
+            "format": "kitti",
+            "data_root": None,
+            "sequences": [],
+            "camera": None,
+            "size": [416, 128],
+            "augment": True,
+            "max_instances": 8,
+            "id_alignment": "iou",
+            "allow_test_drives": False,
+            "K": None,
+            "calib": None,
+            "fov": None,
+            "every": None,
+            "frames": None,
+            "fps": None,
+            "domain_randomisation": False,
+        },
+        # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
+        # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
+        "supervision": {"depth": 0.0, "ego": 0.0, "objects": 0.0, "depth_lambda": 0.85,
+                        "rotation_weight": 1.0},
+        "train": {
+            "batch": 4,
+            "lr": 2e-4,
+            "betas": [0.9, 0.999],
+            "seed": 8964,
+            "max_nonfinite": 10,
+            "grad_clip": None,
+            "init": None,
+        },
+        "model": _default_model_dict(),
+        "run": {
+            "out": "runs/train",
+            "steps": 1000,
+            "ckpt_every": 500,
+            "log_every": 10,
+            "workers": 0,
+            "device": "auto",
+            "tensorboard": False,
+            "time_limit_s": None,
+            "keep_periodic": 5,
+        },
+    }
+
+
+def _default_model_dict() -> dict[str, Any]:
+    from vo.config import ModelConfig
+
+    return ModelConfig().to_dict()
+
+
+def deep_update(base: dict[str, Any], override: dict[str, Any], where: str) -> dict[str, Any]:
+    """Return ``base`` updated by ``override`` section by section; unknown keys are errors."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if key not in out:
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(out))})")
+        if isinstance(out[key], dict) and key != "model":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: {key!r} must be an object")
+            out[key] = deep_update(out[key], value, f"{where}: {key}")
+        elif key == "model":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: 'model' must be an object")
+            unknown = sorted(set(value) - set(out["model"]))
+            if unknown:
+                raise ConfigError(
+                    f"{where}: unknown model keys {unknown} (known: {', '.join(sorted(out['model']))})"
+                )
+            out["model"] = {**out["model"], **copy.deepcopy(value)}
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a ``--config`` JSON file (any subset of the sections)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"--config {p}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--config {p}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {p}: expected a JSON object with sections data/train/model/run")
+    data.pop("format", None)
+    data.pop("version", None)
+    data.pop("comment", None)
+    return data
+
+
+def flatten(cfg: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` → ``{"a.b": 1}``."""
+    out: dict[str, Any] = {}
+    for k, v in cfg.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """Keys (dotted) outside the ``run`` section whose values differ, as readable lines."""
+    a = {k: v for k, v in flatten(saved).items() if not k.startswith(RUN_CONTROL_SECTION + ".")}
+    b = {k: v for k, v in flatten(current).items() if not k.startswith(RUN_CONTROL_SECTION + ".")}
+    # A key added to the built-in defaults after the run was saved reads as its default.
+    defaults = flatten(default_config())
+    diffs = []
+    for key in sorted(set(a) | set(b)):
+        if key not in a and key in defaults and b.get(key) == defaults[key]:
+            continue
+        if a.get(key, "<absent>") != b.get(key, "<absent>"):
+            diffs.append(f"{key}: saved {a.get(key, '<absent>')!r}, now {b.get(key, '<absent>')!r}")
+    return diffs
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) != 2:
+            raise ConfigError(f"--set {item!r}: the key must be SECTION.KEY, e.g. model.smooth_weight")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(parts[0], {})[parts[1]] = value
+    return out
+
+
+def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """Only the flags the user typed (argparse defaults are SUPPRESSed)."""
+    from vo.data import parse_size
+
+    given = vars(args)
+    o: dict[str, dict[str, Any]] = {"data": {}, "train": {}, "model": {}, "run": {}}
+    if "data_root" in given:
+        o["data"]["data_root"] = str(Path(given["data_root"]).expanduser().resolve())
+    if "sequences" in given:
+        seqs = [s.strip() for s in given["sequences"].split(",") if s.strip()]
+        if not seqs:
+            raise ConfigError("--sequences: give at least one sequence name (A,B,...)")
+        o["data"]["sequences"] = seqs
+    if "format" in given:
+        o["data"]["format"] = given["format"]
+    if "size" in given:
+        o["data"]["size"] = list(parse_size(given["size"]))
+    if "camera" in given:
+        o["data"]["camera"] = given["camera"]
+    if given.get("allow_test_drives"):
+        o["data"]["allow_test_drives"] = True
+    if "K" in given:
+        try:
+            o["data"]["K"] = [float(v) for v in given["K"].split(",")]
+        except ValueError:
+            raise ConfigError(f"--K must be fx,fy,cx,cy, got {given['K']!r}") from None
+    for name in ("calib", "fps", "fov", "every", "frames"):
+        if name in given:
+            o["data"][name] = given[name]
+    if "augment" in given:
+        o["data"]["augment"] = given["augment"]
+    for name in ("batch", "lr", "seed", "max_nonfinite", "grad_clip"):
+        if name in given:
+            o["train"][name] = given[name]
+    if "init" in given:
+        o["train"]["init"] = str(Path(given["init"]).expanduser().resolve())
+    if "beta1" in given or "beta2" in given:
+        o["train"]["betas"] = [given.get("beta1", 0.9), given.get("beta2", 0.999)]
+    if "mode" in given:
+        o["model"]["mode"] = given["mode"]
+    for flag, field in LOSS_FLAGS.items():
+        if flag in given:
+            o["model"][field] = given[flag]
+    for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard",
+                 "time_limit_s", "keep_periodic"):
+        if name in given:
+            o["run"][name] = given[name]
+    if "out" in given:
+        o["run"]["out"] = str(Path(given["out"]).expanduser().resolve())
+    if given.get("set"):
+        for sec, vals in _parse_set(given["set"]).items():
+            o.setdefault(sec, {}).update(vals)
+    return {k: v for k, v in o.items() if v}
+
+
+def _check_numbers(t: dict[str, Any], d: dict[str, Any]) -> None:
+    """Finite, in-range optimisation numbers (a negative grad_clip reverses the gradient)."""
+    from vo.validate import FlagError, check_number
+
+    rules = [("train.grad_clip (--grad-clip)", t.get("grad_clip"), {"above": 0}),
+             ("train.lr (--lr)", t.get("lr"), {"above": 0}),
+             ("train.seed (--seed)", t.get("seed"), {"minimum": 0, "integer": True}),
+             ("data.fps (--fps)", d.get("fps"), {"above": 0})]
+    betas = t.get("betas")
+    if not (isinstance(betas, (list, tuple)) and len(betas) == 2):
+        raise ConfigError(f"train.betas must be [beta1, beta2], got {betas!r}")
+    rules += [(f"train.betas[{i}] (--beta{i + 1})", b, {"minimum": 0, "maximum": 0.999999,
+                                                        "optional": False})
+              for i, b in enumerate(betas)]
+    for name, value, rule in rules:
+        try:
+            check_number(name, value, **rule)
+        except FlagError as exc:
+            raise ConfigError(str(exc)) from None
+
+
+def validate_config(cfg: dict[str, Any]) -> None:
+    """Check types and ranges; raise :class:`ConfigError` with the offending key."""
+    d, t, r = cfg["data"], cfg["train"], cfg["run"]
+    if not d["sequences"] and d["format"] == "kitti":
+        raise ConfigError("data.sequences is empty: pass --sequences A,B,... (or put them in --config)")
+    if not isinstance(d["sequences"], list) or not all(isinstance(s, str) for s in d["sequences"]):
+        raise ConfigError(f"data.sequences must be a list of names, got {d['sequences']!r}")
+    if d["format"] not in DATASET_BUILDERS:
+        raise ConfigError(
+            f"data.format {d['format']!r} is not supported (known: {', '.join(sorted(DATASET_BUILDERS))})"
+        )
+    size = d["size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise ConfigError(f"data.size must be [W, H] positive ints, got {size!r}")
+    _check_numbers(t, d)
+    for key, lo in (("batch", 1),):
+        if not isinstance(t[key], int) or t[key] < lo:
+            raise ConfigError(f"train.{key} must be an int >= {lo}, got {t[key]!r}")
+    if not (isinstance(t["lr"], (int, float)) and t["lr"] > 0):
+        raise ConfigError(f"train.lr must be > 0, got {t['lr']!r}")
+    if not isinstance(t["max_nonfinite"], int) or t["max_nonfinite"] < 1:
+        raise ConfigError(f"train.max_nonfinite must be an int >= 1, got {t['max_nonfinite']!r}")
+    for key in ("steps", "ckpt_every", "log_every"):
+        if not isinstance(r[key], int) or r[key] < (0 if key == "steps" else 1):
+            raise ConfigError(f"run.{key} must be a positive int, got {r[key]!r}")
+    if not isinstance(r["workers"], int) or r["workers"] < 0:
+        raise ConfigError(f"run.workers must be an int >= 0, got {r['workers']!r}")
+    if r["time_limit_s"] is not None and not (
+            isinstance(r["time_limit_s"], (int, float)) and r["time_limit_s"] > 0):
+        raise ConfigError(f"run.time_limit_s must be > 0 seconds or null, got {r['time_limit_s']!r}")
+    if not isinstance(r["keep_periodic"], int) or r["keep_periodic"] < 0:
+        raise ConfigError(f"run.keep_periodic must be an int >= 0, got {r['keep_periodic']!r}")
+    if r["device"] not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
+    from vo.config import ModelConfig
+    from vo.supervision import Supervision
+
+    try:
+        ModelConfig.from_dict(cfg["model"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ConfigError(f"model config invalid: {exc}") from exc
+    try:
+        Supervision.from_dict(cfg.get("supervision"))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if t.get("init") is not None and not Path(str(t["init"])).is_file():
+        raise ConfigError(f"train.init (--init): no checkpoint file at {t['init']}")
+    if not isinstance(d.get("domain_randomisation", False), bool):
+        raise ConfigError(f"data.domain_randomisation must be true or false, got "
+                          f"{d['domain_randomisation']!r}")
+
+
+def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Defaults (or the saved run's config with --resume) < --config < flags.
+
+    Returns ``(config, saved_config_or_None)``.
+    """
+    base = default_config()
+    saved = None
+    given = vars(args)
+    if given.get("resume"):
+        out = Path(given.get("out", base["run"]["out"])).expanduser().resolve()
+        last = out / "last.safetensors"
+        if not last.is_file():
+            raise ConfigError(f"--resume: no checkpoint to resume from at {last}")
+        from vo.checkpoint import read_checkpoint
+
+        _, meta = read_checkpoint(last)
+        if meta.get("kind") != "training":
+            raise ConfigError(f"--resume: {last} is a {meta.get('kind')!r} checkpoint; a "
+                              f"weights-only file cannot resume (it has no optimiser state); "
+                              f"start a new run with --init {last} instead")
+        saved = meta["config"]
+        base = deep_update(base, {k: v for k, v in saved.items() if k in base and
+                                  k not in ("format", "version")}, f"{last} config")
+    cfg = base
+    if given.get("config"):
+        cfg = deep_update(cfg, load_config_file(given["config"]), f"--config {given['config']}")
+    cfg = deep_update(cfg, _flag_overrides(args), "command line")
+    if cfg["run"]["out"]:
+        cfg["run"]["out"] = str(Path(cfg["run"]["out"]).expanduser().resolve())
+    if cfg["data"]["data_root"] is None:
+        from vo.paths import resolve_data_root
+
+        cfg["data"]["data_root"] = str(resolve_data_root(None).resolve())
+    validate_config(cfg)
+    if saved is not None:
+        diffs = config_differences(saved, cfg)
+        if diffs:
+            raise ConfigError(
+                "--resume: the configuration differs from the saved run's "
+                f"({cfg['run']['out']}/last.safetensors) in {len(diffs)} key(s):\n  "
+                + "\n  ".join(diffs)
+                + "\nOnly run-control keys (steps, ckpt_every, log_every, workers, device, "
+                "tensorboard, time_limit_s) may change on resume; start a new --out for a different configuration."
+            )
+    return cfg, saved
+
+
+# ------------------------------------------------------------------------ data
+
+
+def supervision_of(cfg: dict[str, Any]):
+    """The :class:`vo.supervision.Supervision` of the ``supervision`` section."""
+    from vo.supervision import Supervision
+
+    return Supervision.from_dict(cfg.get("supervision"))
+
+
+def _dataset_from_config(cfg: dict[str, Any]):
+    """:func:`vo.data.formats.dataset_from_config`; a bad value is a :class:`ConfigError`, a
+    sequence on disk that cannot be read stays a ``SequenceError``."""
+    from vo.data.formats import dataset_from_config
+    from vo.data.kitti import SequenceError
+
+    try:
+        return dataset_from_config(cfg, with_gt=supervision_of(cfg).active)
+    except SequenceError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+# data.format -> builder(cfg) -> Dataset; every format of vo.data.formats by default.
+DATASET_BUILDERS: dict[str, Any] = {}
+
+
+def register_format(name: str, builder) -> None:
+    """Add a ``--format``: ``builder(cfg) -> Dataset`` (items as ``vo.data.TripletDataset``'s)."""
+    DATASET_BUILDERS[name] = builder
+
+
+for _fmt in ("kitti", "kitti-raw", "cityscapes", "folder", "video", "struct2depth"):
+    register_format(_fmt, _dataset_from_config)
+
+
+def build_dataset(cfg: dict[str, Any]):
+    """The training dataset the config describes, dispatched on ``data.format``.
+
+    Items are :class:`vo.data.TripletDataset` samples (dicts of fixed-shape tensors).
+    """
+    fmt = cfg["data"]["format"]
+    if fmt not in DATASET_BUILDERS:
+        raise ConfigError(f"data.format {fmt!r} is not supported (known: {', '.join(sorted(DATASET_BUILDERS))})")
+    return DATASET_BUILDERS[fmt](cfg)
