@@ -1,19 +1,33 @@
-"""vo-run benchmarks: inference frames/s, refinement cost, memory vs sequence length.
+"""vo-run speed (issue 12): the real vo-run end to end, the networks alone, monodepth2 beside them.
 
-    python bench/bench_run.py [--checkpoint CKPT] [--device cpu|cuda] [--quick]
+    python bench/bench_run.py [--data-root ROOT] [--sequence 06] [--size 416x128] [--threads 1]
+                              [--rounds 5] [--configs torch/fp32,torch/bf16,onnx/fp32,onnx/int8]
+                              [--no-monodepth2] [--memory] [--refine] [--quick]
 
-Prints (does not assert):
-  * frames/s of depth + ego-motion inference at 416x128, batch 1 and batch 4 (the depth net
-    once per frame, the 3-frame motion net once per triplet: what vo-run does per frame);
-  * seconds per frame of per-triplet refinement (20 steps) and of the continuous variant;
-  * peak resident memory of vo-run over a 100-frame and a 1,000-frame sequence (separate
-    processes), which must stay flat.
+Prints (asserts nothing; the machine may be shared, so every figure is the minimum over
+``--rounds`` interleaved rounds and the load average is printed with it):
+
+* the machine: CPU model, the flags that matter (avx2, fma, avx512*, bf16, amx, vnni), its own
+  fp32 (and, where native, bf16) matmul GFLOP/s on ``--threads`` threads;
+* the networks alone, per frame at ``--size``, batch 1: our depth net on one frame plus the
+  3-frame ego-motion net once (what vo-run computes per frame), per backend/precision, and
+  monodepth2's ResNet-18 depth net plus its pose net on one frame pair, same process,
+  interleaved; each with its GFLOP per frame, achieved GFLOP/s and that rate as a fraction of
+  the fp32 matmul rate;
+* ``vo-run`` end to end on a real clip (a subprocess per run: decode, resize, networks, scale
+  chain, writes): frames/s of the run's loop (run.json ``timings``, i.e. after imports and
+  model load) and of the whole process (start-up included), per configuration, and for the
+  best one without the reader/writer threads (``--no-pipeline``);
+* the targets: end to end >= 2x monodepth2's networks per frame, and >= 30 frames/s;
+* ``--memory``: peak RSS of vo-run over 100 and 1,000 frames (flat), ``--refine``: seconds per
+  frame of refinement (see bench_refine.py for its accuracy).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,46 +38,72 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8",
+         "avx_vnni")
 
 
-def inference_fps(model, size, batch, device, iters):
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def matmul_gflops(dtype, rounds: int, n: int = 1024) -> float:
     import torch
 
-    w, h = size
-    images = torch.rand(batch, 3, 3, h, w, device=device)
-    with torch.no_grad():
-        for _ in range(2):
-            model.predict_depth(images[:, 1])
-            model.predict_ego_motion(images)
-        if device == "cuda":
-            torch.cuda.synchronize()
+    a, b = torch.rand(n, n).to(dtype), torch.rand(n, n).to(dtype)
+    best = 1e9
+    for _ in range(2):
+        a @ b
+    for _ in range(max(3, rounds)):
         t = time.perf_counter()
-        for _ in range(iters):
-            model.predict_depth(images[:, 1])
-            model.predict_ego_motion(images)
-        if device == "cuda":
-            torch.cuda.synchronize()
-    return batch * iters / (time.perf_counter() - t)
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
 
 
-def refine_cost(model, size, steps, continuous, triplets):
+def count_gflop(fn) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        fn()
+    return fc.get_total_flops() / 1e9
+
+
+def interleaved(cands: dict, rounds: int) -> dict:
+    """min seconds of each candidate over ``rounds`` rounds, candidates interleaved per round."""
     import torch
 
-    from vo.refine import RefineConfig, Refiner
-    from vo.run import TripletPredictor
+    best = {k: float("inf") for k in cands}
+    with torch.no_grad():
+        for fn in cands.values():
+            fn()
+        for _ in range(rounds):
+            for k, fn in cands.items():
+                t = time.perf_counter()
+                fn()
+                best[k] = min(best[k], time.perf_counter() - t)
+    return best
 
-    w, h = size
-    refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
-                                          continuous_steps=steps))
-    pred = TripletPredictor(model, use_masks=False)
-    K = torch.tensor([[0.58 * w, 0, w / 2], [0, 1.92 * h, h / 2], [0, 0, 1.0]])[None]
+
+def run_vo(seq_args: list[str], out: Path, extra: list[str], threads: int) -> tuple[float, float, int]:
+    """One vo-run subprocess: (loop seconds from run.json, process wall seconds, frames)."""
+    cmd = [sys.executable, "-m", "vo.run", *seq_args, "--threads", str(threads), "--no-eval",
+           "--out", str(out), "--overwrite", *extra]
     t = time.perf_counter()
-    for _ in range(triplets):
-        batch = {"images": torch.rand(1, 3, 3, h, w), "K": K,
-                 "masks": torch.zeros(1, 3, h, w, dtype=torch.int64),
-                 "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
-        refiner.refine_and_predict(batch, pred)
-    return (time.perf_counter() - t) / triplets
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    wall = time.perf_counter() - t
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    man = json.loads((out / "run.json").read_text())
+    return man["timings"]["total_s"], wall, man["frame_count"]
 
 
 def write_noise_sequence(root: Path, name: str, n: int, size=(416, 128)):
@@ -92,7 +132,7 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
         " time.perf_counter()-t)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT")]
     if not line:
         raise RuntimeError(out.stderr[-2000:])
@@ -100,41 +140,191 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
     return float(rss), float(secs)
 
 
+def refine_cost(model, size, steps, continuous, triplets, **opts):
+    import torch
+
+    from vo.refine import RefineConfig, Refiner
+    from vo.run import TripletPredictor
+
+    w, h = size
+    refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
+                                          continuous_steps=steps, **opts))
+    pred = TripletPredictor(use_masks=False)
+    K = torch.tensor([[0.58 * w, 0, w / 2], [0, 1.92 * h, h / 2], [0, 0, 1.0]])[None]
+    best = float("inf")
+    for _ in range(triplets):
+        batch = {"images": torch.rand(1, 3, 3, h, w), "K": K,
+                 "masks": torch.zeros(1, 3, h, w, dtype=torch.int64),
+                 "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
+        t = time.perf_counter()
+        refiner.refine_and_predict(batch, pred)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--sequence", default="06", help="real clip for the end-to-end runs (not 07)")
+    p.add_argument("--size", default="416x128")
+    p.add_argument("--threads", type=int, default=None, help="default: torch's")
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--e2e-rounds", type=int, default=3)
+    p.add_argument("--configs", default="torch/fp32,torch/bf16,onnx/fp32,onnx/int8")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--quick", action="store_true", help="fewer iterations, skip the 1,000 frames")
-    p.add_argument("--memory-size", default="208x64",
-                   help="network size of the memory runs (memory flatness does not depend on it)")
+    p.add_argument("--no-monodepth2", action="store_true")
+    p.add_argument("--memory", action="store_true", help="peak RSS over 100 / 1,000 frames")
+    p.add_argument("--refine", action="store_true", help="seconds per frame of refinement")
+    p.add_argument("--quick", action="store_true", help="fewer rounds")
     args = p.parse_args()
     import torch
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    threads = torch.get_num_threads()
+    if args.quick:
+        args.rounds, args.e2e_rounds = 2, 1
+    from vo.backends import BackendError, InferenceModel, cpu_flags, cpu_supports_bf16
     from vo.checkpoint import load_model
+    from vo.data.preprocess import parse_size
+
+    W, H = parse_size(args.size)
+    flags = cpu_flags()
+    res: dict = {"cpu": cpu_model(), "flags": sorted(f for f in FLAGS if f in flags),
+                 "threads": threads, "size": [W, H], "load_average": os.getloadavg(),
+                 "torch": torch.__version__}
+    print(f"CPU {res['cpu']}; flags {' '.join(res['flags'])}; {os.cpu_count()} cores; "
+          f"torch {torch.__version__} on {threads} threads; load average "
+          f"{' '.join(f'{v:.1f}' for v in res['load_average'])}", flush=True)
+    peak = matmul_gflops(torch.float32, args.rounds)
+    res["matmul_fp32_gflops"] = peak
+    line = f"fp32 matmul (1024^3): {peak:.0f} GFLOP/s"
+    if cpu_supports_bf16():
+        res["matmul_bf16_gflops"] = matmul_gflops(torch.bfloat16, args.rounds)
+        line += f"; bf16 matmul: {res['matmul_bf16_gflops']:.0f} GFLOP/s (native bf16)"
+    print(line, flush=True)
 
     model, cfg, _ = load_model(args.checkpoint, device=args.device)
-    size = (416, 128)
-    res = {"device": args.device, "threads": torch.get_num_threads()}
-    for b in (1, 4):
-        res[f"fps_batch{b}"] = inference_fps(model, size, b, args.device, 3 if args.quick else 10)
-        print(f"depth + ego-motion inference, 416x128, batch {b}: {res[f'fps_batch{b}']:.1f} frames/s",
-              flush=True)
-    if args.device == "cpu":
-        n = 2 if args.quick else 3
-        res["refine_s_per_frame"] = refine_cost(model, size, 20, False, n)
-        print(f"per-triplet refinement (20 steps): {res['refine_s_per_frame']:.2f} s/frame", flush=True)
-        res["refine_continuous_s_per_frame"] = refine_cost(model, size, 5, True, n)
-        print(f"continuous refinement (5 steps): {res['refine_continuous_s_per_frame']:.2f} s/frame",
-              flush=True)
+    model.eval()
+    frame = torch.rand(1, 3, H, W, device=args.device)
+    trip = torch.rand(1, 3, 3, H, W, device=args.device)
+    with torch.no_grad():
+        g_depth = count_gflop(lambda: model.predict_depth(frame))
+        g_ego = count_gflop(lambda: model.predict_ego_motion(trip))
+    g_ours = g_depth + g_ego
+    res["gflop_per_frame"] = {"depth": g_depth, "ego": g_ego}
+
+    cands, gflop = {}, {}
+    for c in args.configs.split(","):
+        backend, precision = c.split("/")
+        try:
+            m = InferenceModel(model, backend, precision, device=args.device, size=(W, H))
+        except BackendError as exc:
+            print(f"{c}: skipped ({exc})")
+            continue
+        cands[f"ours {c}: depth"] = lambda m=m: m.predict_depth(frame)
+        cands[f"ours {c}: ego"] = lambda m=m: m.predict_ego_motion(trip)
+        gflop[f"ours {c}: depth"], gflop[f"ours {c}: ego"] = g_depth, g_ego
+    cands["ours unwrapped fp32: depth"] = lambda: model.predict_depth(frame)
+    cands["ours unwrapped fp32: ego"] = lambda: model.predict_ego_motion(trip)
+    gflop["ours unwrapped fp32: depth"], gflop["ours unwrapped fp32: ego"] = g_depth, g_ego
+    md2 = None
+    if not args.no_monodepth2:
+        try:
+            from monodepth2_standin import monodepth2_frame, monodepth2_nets
+
+            nets, standin = monodepth2_nets()
+            nets = tuple(n.to(args.device) for n in nets)
+            pair = torch.rand(1, 6, H, W, device=args.device)
+            enc, dec, penc, pdec = nets
+            cands["monodepth2: depth"] = lambda: dec(enc(frame))
+            cands["monodepth2: pose pair"] = lambda: pdec([penc(pair)])
+            with torch.no_grad():
+                gflop["monodepth2: depth"] = count_gflop(lambda: dec(enc(frame)))
+                gflop["monodepth2: pose pair"] = count_gflop(lambda: pdec([penc(pair)]))
+            md2 = "torchvision stand-in" if standin else "torchvision"
+        except ImportError as exc:
+            print(f"monodepth2 not installed ({exc}): pip install --no-deps monodepth2")
+    best = interleaved(cands, args.rounds)
+    print(f"\nnetworks alone, {W}x{H}, batch 1, min of {args.rounds} interleaved rounds, "
+          f"{threads} threads (GFLOP/s as a fraction of the fp32 matmul rate):")
+    nets_ms = {}
+    for k, s in best.items():
+        print(f"  {k:36s} {1e3 * s:7.1f} ms  {gflop[k]:6.2f} GFLOP  {gflop[k] / s:6.0f} GFLOP/s "
+              f"({gflop[k] / s / peak:.2f} of fp32 matmul)")
+    for k in best:
+        name = k.split(":")[0]
+        nets_ms[name] = nets_ms.get(name, 0.0) + 1e3 * best[k]
+    print("  per frame (depth + one motion):")
+    for name, ms in nets_ms.items():
+        g = sum(v for kk, v in gflop.items() if kk.startswith(name + ":"))
+        print(f"    {name:32s} {ms:7.1f} ms = {1e3 / ms:5.1f} frames/s "
+              f"({g * 1e3 / ms / peak:.2f} of fp32 matmul)")
+    res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
+    res["networks_per_frame_ms"] = nets_ms
+
+    # ------------------------------------------------------------------ end to end
+    seq_args = [args.sequence, "--data-root", args.data_root, "--size", f"{W}x{H}",
+                "--checkpoint", args.checkpoint, "--device", args.device]
+    e2e = {}
+    runs = [(c, ["--backend", c.split("/")[0], "--precision", c.split("/")[1]])
+            for c in args.configs.split(",") if f"ours {c}: depth" in cands]
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.e2e_rounds):
+            for c, extra in runs:
+                loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
+                old = e2e.get(c, (float("inf"), float("inf"), n))
+                e2e[c] = (min(old[0], loop), min(old[1], wall), n)
+        best_c = min(e2e, key=lambda c: e2e[c][0])
+        extra = dict(runs)[best_c] + ["--no-pipeline"]
+        for r in range(args.e2e_rounds):
+            loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
+            old = e2e.get(best_c + " --no-pipeline", (float("inf"), float("inf"), n))
+            e2e[best_c + " --no-pipeline"] = (min(old[0], loop), min(old[1], wall), n)
+    print(f"\nvo-run end to end on {args.sequence} ({e2e[best_c][2]} frames, {W}x{H}, "
+          f"{threads} threads, min of {args.e2e_rounds}): loop = decode + resize + networks + "
+          "scale chain + writes; process = with imports, model load, export/calibration")
+    for c, (loop, wall, n) in e2e.items():
+        ms = 1e3 * loop / n
+        print(f"  {c:28s} loop {n / loop:5.1f} frames/s ({ms:6.1f} ms/frame, "
+              f"{g_ours / ms * 1e3 / peak:.2f} of fp32 matmul); process {n / wall:5.1f} frames/s "
+              f"({wall:.1f} s)")
+    res["e2e"] = {c: {"loop_fps": v[2] / v[0], "process_fps": v[2] / v[1], "frames": v[2]}
+                  for c, v in e2e.items()}
+    ms_best = 1e3 * e2e[best_c][0] / e2e[best_c][2]
+    print("\ntargets:")
+    if "monodepth2" in nets_ms:
+        ratio = nets_ms["monodepth2"] / ms_best
+        res["target_vs_monodepth2"] = ratio
+        print(f"  end to end ({best_c}) {ms_best:.1f} ms/frame vs monodepth2's networks "
+              f"{nets_ms['monodepth2']:.1f} ms/frame ({md2}): {ratio:.2f}x (target >= 2x: "
+              f"{'met' if ratio >= 2 else 'SHORT by ' + format(2 / ratio, '.2f') + 'x'})")
+    fps = 1e3 / ms_best
+    res["target_fps"] = fps
+    print(f"  end to end {fps:.1f} frames/s (target >= 30: "
+          f"{'met' if fps >= 30 else 'SHORT by ' + format(30 / fps, '.2f') + 'x'})")
+
+    if args.memory and args.device == "cpu":
         with tempfile.TemporaryDirectory() as tmp:
             root = Path(tmp)
-            lengths = (100,) if args.quick else (100, 1000)
-            for n in lengths:
+            for n in ((100,) if args.quick else (100, 1000)):
                 write_noise_sequence(root, f"len{n}", n)
-                rss, secs = peak_rss_of_run(root, f"len{n}", args.checkpoint, args.memory_size)
+                rss, secs = peak_rss_of_run(root, f"len{n}", args.checkpoint, "208x64")
                 res[f"peak_rss_mb_{n}"] = rss
-                print(f"vo-run over {n} frames ({args.memory_size}): peak RSS {rss:.0f} MB, "
+                print(f"vo-run over {n} frames (208x64): peak RSS {rss:.0f} MB, "
                       f"{n / secs:.1f} frames/s", flush=True)
+    if args.refine and args.device == "cpu":
+        size = tuple(cfg["data"]["size"])
+        for name, steps, cont, opts in (
+                ("per-triplet 20 steps", 20, False, {}),
+                ("continuous 5 steps", 5, True, {}),
+                ("continuous 5 steps, adapt_scale=0.5 + bf16", 5, True,
+                 {"adapt_scale": 0.5, "adapt_precision": "bf16"} if cpu_supports_bf16()
+                 else {"adapt_scale": 0.5})):
+            s = refine_cost(model, size, steps, cont, 2 if args.quick else 3, **opts)
+            res[f"refine_s_per_frame {name}"] = s
+            print(f"refinement {name} at {size[0]}x{size[1]}: {s:.2f} s/frame", flush=True)
     print(json.dumps(res))
 
 

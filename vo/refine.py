@@ -29,6 +29,7 @@ weights.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass, field
 
@@ -49,6 +50,24 @@ class RefineConfig:
     continuous: bool = False
     continuous_steps: int = 5
     collapse_disp_fraction: float = 0.5  # fraction of pixels at >= 95% of the disparity ceiling
+    # Cheaper adaptation (issue 12; predictions stay at the run's resolution and precision):
+    # the triplet resized by this factor for the adaptation steps only (0.5: a quarter of the
+    # pixels; K scaled with it, masks nearest-neighbour), ...
+    adapt_scale: float = 1.0
+    # ... the adaptation loss over the finest N disparity scales only (None: all of the model's),
+    loss_scales: int | None = None
+    # ... and the adaptation's forward pass in bfloat16 autocast ("bf16", CPUs with native bf16
+    # or CUDA; the weights, gradients and Adam state stay float32).
+    adapt_precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        if not 0.1 <= self.adapt_scale <= 1.0:
+            raise ValueError(f"adapt_scale must be in [0.1, 1], got {self.adapt_scale!r}")
+        if self.loss_scales is not None and not 1 <= self.loss_scales <= 4:
+            raise ValueError(f"loss_scales must be 1..4 or None, got {self.loss_scales!r}")
+        if self.adapt_precision not in ("fp32", "bf16"):
+            raise ValueError(f"adapt_precision must be fp32 or bf16, got "
+                             f"{self.adapt_precision!r}")
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -67,6 +86,49 @@ class RefineStats:
         d = dict(self.__dict__)
         d.pop("history")
         return d
+
+
+def adaptation_batch(batch: dict[str, torch.Tensor], scale: float) -> dict[str, torch.Tensor]:
+    """``batch`` with its frames resized by ``scale`` (antialiased bilinear), ``K`` scaled to
+    match (pixel-centre convention) and the instance masks resized nearest-neighbour.
+    ``scale == 1``: ``batch`` itself."""
+    import torch.nn.functional as F
+
+    from vo.geometry import resize_intrinsics
+
+    if scale >= 1.0:
+        return batch
+    images = batch["images"]
+    B, T, C, H, W = images.shape
+    h, w = max(8, round(H * scale)), max(8, round(W * scale))
+    out = dict(batch)
+    out["images"] = F.interpolate(images.flatten(0, 1), size=(h, w), mode="bilinear",
+                                  align_corners=False, antialias=True).unflatten(0, (B, T))
+    out["K"] = resize_intrinsics(batch["K"], w / W, h / H)
+    if "masks" in batch:
+        m = batch["masks"]
+        out["masks"] = F.interpolate(m.float(), size=(h, w), mode="nearest").to(m.dtype)
+    return out
+
+
+@contextlib.contextmanager
+def finest_scales(model: torch.nn.Module, n: int | None):
+    """The depth net returns only its ``n`` finest disparities (the loss sums over what it
+    returns); the coarser heads still run, they feed the finer levels."""
+    if n is None:
+        yield
+        return
+    net = model.depth_net
+    full = type(net).forward
+
+    def forward(images):
+        return full(net, images)[:n]
+
+    net.forward = forward
+    try:
+        yield
+    finally:
+        del net.forward
 
 
 def _set_bn_eval(module: torch.nn.Module) -> None:
@@ -103,10 +165,16 @@ class Refiner:
         model.train()
         _set_bn_eval(model)
         losses = []
-        with model.loss_weights(smooth=self.cfg.smooth_weight, size=self.cfg.size_weight):
+        batch = adaptation_batch(batch, self.cfg.adapt_scale)
+        device = batch["images"].device.type
+        with model.loss_weights(smooth=self.cfg.smooth_weight, size=self.cfg.size_weight), \
+                finest_scales(model, self.cfg.loss_scales):
             for _ in range(steps):
                 opt.zero_grad(set_to_none=True)
-                loss, _terms = model(batch)
+                with (torch.autocast(device, dtype=torch.bfloat16)
+                      if self.cfg.adapt_precision == "bf16" else contextlib.nullcontext()):
+                    loss, _terms = model(batch)
+                loss = loss.float()
                 if not torch.isfinite(loss):
                     break
                 loss.backward()

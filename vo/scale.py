@@ -27,6 +27,25 @@ import numpy as np
 MIN_VALID_FRACTION = 0.02
 
 
+_RAYS: dict = {}
+
+
+def _rays(K: np.ndarray, H: int, W: int) -> np.ndarray:
+    """``K^-1 [u v 1]^T`` of every pixel (3, H*W), computed once per K and size (a run asks
+    for the same rays twice a frame; the same arithmetic as computing them each time)."""
+    key = (K.tobytes(), H, W)
+    rays = _RAYS.get(key)
+    if rays is None:
+        v, u = np.mgrid[0:H, 0:W]
+        pix = np.stack([u.reshape(-1), v.reshape(-1), np.ones(H * W)])
+        rays = np.linalg.inv(K) @ pix
+        rays.setflags(write=False)
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        _RAYS[key] = rays
+    return rays
+
+
 def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: np.ndarray,
                        K: np.ndarray) -> float | None:
     """``median(z_warped / depth_dst)`` over the pixels of ``depth_src`` that land in the image.
@@ -42,10 +61,8 @@ def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: 
         raise ValueError(f"depth maps must be (H, W) of one size, got {depth_src.shape} and "
                          f"{depth_dst.shape}")
     H, W = depth_src.shape
-    v, u = np.mgrid[0:H, 0:W]
     z = depth_src.reshape(-1)
-    pix = np.stack([u.reshape(-1), v.reshape(-1), np.ones(H * W)])
-    X = (np.linalg.inv(K) @ pix) * z
+    X = _rays(np.asarray(K, dtype=np.float64), H, W) * z
     Y = T_dst_src[:3, :3] @ X + T_dst_src[:3, 3:4]
     zd = Y[2]
     ok = np.isfinite(zd) & (zd > 1e-6) & np.isfinite(z) & (z > 0)

@@ -1,0 +1,148 @@
+"""Accuracy gates of vo-run's backends and precisions (issue 12), against the fp32 torch model.
+
+    python bench/bench_precision.py [--data-root ROOT] [--sequences 06,01] [--size 416x128]
+                                    [--synth-frames 30] [--threads 1]
+
+For every configuration (torch fp32 with batch norm folded, torch bf16, torch bf16 with the
+ego-motion net in fp32, onnx fp32, onnx int8):
+
+* depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
+  frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
+  (relative) of the fp32 model's Abs Rel;
+* 5-frame ATE of a full ``vo-run`` (:func:`vo.run.run_sequence`, baseline mode) on the real
+  clips (KITTI odometry 06 and 01 of ``shared/data/kitti-odometry-mini``; never 07), gate:
+  within 2% (relative) of the fp32 run's; also the largest per-pixel relative depth difference
+  against the fp32 run's written depth (median over frames).
+
+Prints a table and one JSON line; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+CONFIGS = [
+    ("torch", "fp32", False),
+    ("torch", "bf16", False),
+    ("torch", "bf16", True),
+    ("onnx", "fp32", False),
+    ("onnx", "int8", False),
+]
+SYNTH_SEEDS = {"gate_a": 9101, "gate_b": 9102}
+
+
+def label(backend, precision, ego_fp32):
+    return f"{backend}/{precision}" + ("+ego32" if ego_fp32 else "")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--sequences", default="06,01")
+    p.add_argument("--size", default="416x128")
+    p.add_argument("--synth-frames", type=int, default=30)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--configs", default="all", help="comma list of labels, or all")
+    args = p.parse_args()
+    if "07" in args.sequences.split(","):
+        raise SystemExit("07 is held out: not used for gates")
+    torch.set_num_threads(args.threads)
+
+    from bench_learning import evaluate
+
+    from vo.backends import InferenceModel, calibration_frames, cpu_supports_bf16
+    from vo.checkpoint import load_model
+    from vo.data import open_sequence
+    from vo.data.preprocess import parse_size
+    from vo.run import run_sequence
+    from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
+    from eval.summary import evaluate_run
+
+    size = tuple(parse_size(args.size))
+    model, cfg, _ = load_model(args.checkpoint)
+    model.eval()
+    configs = [c for c in CONFIGS if args.configs == "all" or label(*c) in args.configs.split(",")]
+    if not cpu_supports_bf16():
+        configs = [c for c in configs if c[1] != "bf16"]
+        print("this CPU has no native bf16: bf16 configurations skipped")
+    res: dict = {"size": list(size), "threads": args.threads, "configs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        import subprocess
+
+        for name, seed in SYNTH_SEEDS.items():
+            subprocess.run([sys.executable, "-m", "vo.synth", name, "--data-root", str(tmp),
+                            "--frames", str(args.synth_frames), "--seed", str(seed),
+                            "--size", f"{size[0]}x{size[1]}", "--quiet"], check=True,
+                           cwd=REPO)
+        synth = {n: open_sequence(n, tmp) for n in SYNTH_SEEDS}
+        real = {n: open_sequence(n, args.data_root) for n in args.sequences.split(",")}
+        runners = {"fp32 (unfused model)": model}
+        for backend, precision, ego32 in configs:
+            runners[label(backend, precision, ego32)] = (backend, precision, ego32)
+        ref = {}
+        for lab, spec in runners.items():
+            row = {}
+            for sname, seq in synth.items():
+                m = spec if not isinstance(spec, tuple) else InferenceModel(
+                    model, spec[0], spec[1], ego_fp32=spec[2], size=size,
+                    onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
+                    if spec[1] == "int8" else None)
+                row[f"absrel_{sname}"] = evaluate(m, seq, size)["abs_rel"]
+            for rname, seq in real.items():
+                m = spec if not isinstance(spec, tuple) else InferenceModel(
+                    model, spec[0], spec[1], ego_fp32=spec[2], size=size,
+                    onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
+                    if spec[1] == "int8" else None)
+                out = tmp / f"run-{rname}-{lab.replace('/', '_').replace(' ', '_')}"
+                run_sequence(seq, m, out, size=size, progress=False, data_root=Path(args.data_root))
+                row[f"ate5_{rname}"] = evaluate_run(out)["ate5_mean"]
+                depths = sorted((out / "depth").glob("*.npy"))
+                if lab == "fp32 (unfused model)":
+                    ref[rname] = out
+                else:
+                    diffs = []
+                    for f in depths:
+                        a = np.load(f).astype(np.float64)
+                        b = np.load(ref[rname] / "depth" / f.name).astype(np.float64)
+                        diffs.append(float(np.mean(np.abs(a - b) / b)))
+                    row[f"depth_reldiff_{rname}"] = float(np.median(diffs))
+            res["configs"][lab] = row
+            print(lab, json.dumps(row), flush=True)
+    base = res["configs"]["fp32 (unfused model)"]
+    keys = list(dict.fromkeys(k for row in res["configs"].values() for k in row))
+    print(f"\n| config ({size[0]}x{size[1]}) | " + " | ".join(keys) + " | gates |")
+    print("|---" * (len(keys) + 2) + "|")
+    for lab, row in res["configs"].items():
+        ok = True
+        cells = []
+        for k in keys:
+            v = row.get(k)
+            if v is None:
+                cells.append("—")
+            elif k.startswith("depth_reldiff"):
+                cells.append(f"{v:.4f}")
+            else:
+                rel = (v - base[k]) / base[k]
+                ok &= abs(rel) <= (0.01 if k.startswith("absrel") else 0.02)
+                cells.append(f"{v:.4f} ({100 * rel:+.2f}%)")
+        row["gates_pass"] = bool(ok)
+        print(f"| {lab} | " + " | ".join(cells) + f" | {'pass' if ok else 'FAIL'} |")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
