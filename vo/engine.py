@@ -1,0 +1,566 @@
+"""The ``vo-run`` engine: a model over a whole sequence, into a run directory (``vo.run`` is its
+command line).
+
+The sequence is streamed: at most ``batch + 2`` preprocessed frames are held at once, depth is
+written frame by frame, so memory stays flat whatever the sequence's length.
+
+Which of the overlapping 3-frame predictions is used: the 3-frame network predicts, for the
+triplet centred at k, both ``T_k-1_k`` and ``T_k_k+1``; every inner pair ``(k, k+1)`` is thus
+predicted twice, by the triplets centred at k and at k+1. Both are estimates of the same motion
+from the same training objective, so by default (``--pair-motion mean``) we average them on
+SE(3) (mean of the two se(3) logs, mapped back with exp), which cancels part of their noise;
+``forward`` (only the triplet centred at k, whose middle-frame depth is frame k's) and
+``backward`` are available (:data:`PAIR_MOTIONS`). The first and last pairs have one estimate
+only.
+
+Units: every frame's depth and motion are brought into the first frame's unit by
+:class:`vo.scale.ScaleChain` (``scale_chain="depth"``), each frame's depth computed once
+(plain runs) or by the refined weights of its triplet (refinement).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from vo.data.preprocess import Preprocess
+from vo.progress import Progress, format_duration
+
+__all__ = [
+    "MODES",
+    "PAIR_MOTIONS",
+    "FrameProgress",
+    "ObjectLog",
+    "RunError",
+    "TripletPredictor",
+    "parse_frames",
+    "run_sequence",
+    "sha256_file",
+]
+
+MODES = ("baseline", "motion", "refine", "motion+refine")
+MAX_INSTANCES = 8
+
+
+class RunError(ValueError):
+    """Bad input to vo-run, with a message that says what was expected."""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def parse_frames(text: str | None, n: int, name: str) -> tuple[int, int]:
+    """``A:B`` (Python slice semantics, B exclusive, either side may be empty) -> (a, b)."""
+    if not text:
+        a, b = 0, n
+    else:
+        try:
+            left, right = text.split(":")
+            a = int(left) if left else 0
+            b = int(right) if right else n
+        except ValueError:
+            raise RunError(f"--frames must look like A:B (e.g. 0:100), got {text!r}") from None
+        if a < 0 or b > n or a >= b:
+            raise RunError(f"--frames {text} is out of bounds for sequence {name} "
+                           f"({n} frames: valid is 0 <= A < B <= {n})")
+    if b - a < 3:
+        raise RunError(f"sequence {name} frames {a}:{b} hold {b - a} frames; vo-run needs "
+                       "at least 3 (one triplet)")
+    return a, b
+
+
+# ------------------------------------------------------------------ pair-motion strategies
+
+
+def _se3_mean(T_a, T_b) -> np.ndarray:
+    """Mean of two rigid motions on SE(3): exp of the mean of their se(3) logs."""
+    import torch
+
+    from vo.geometry import se3_exp, se3_log
+
+    Ta, Tb = (torch.as_tensor(np.asarray(T), dtype=torch.float64)[None] for T in (T_a, T_b))
+    return se3_exp((se3_log(Ta) + se3_log(Tb)) / 2)[0].numpy()
+
+
+# ``--pair-motion``: (T_k_k+1 from the triplet centred at k, the same from centre k+1) -> T.
+PAIR_MOTIONS = {
+    "mean": _se3_mean,
+    "forward": lambda forward, backward: forward,
+    "backward": lambda forward, backward: backward,
+}
+
+
+class PairMotions:
+    """The two estimates of each pair ``j`` (frames ``a+j``, ``a+j+1``), in the run's unit,
+    until both are in; then one motion by the chosen strategy (:data:`PAIR_MOTIONS`)."""
+
+    def __init__(self, n: int, choice: str) -> None:
+        self.n, self.choose = n, PAIR_MOTIONS[choice]
+        self.forward: dict[int, np.ndarray] = {}   # pair p from centre p: its T_c_c+1
+        self.backward: dict[int, np.ndarray] = {}  # pair p from centre p+1: its T_c-1_c
+        self.next_pair = 0
+
+    def add(self, p: int, T_prev_c: np.ndarray, T_c_next: np.ndarray) -> None:
+        """The estimates of the triplet centred at run index ``p``."""
+        self.backward[p - 1] = T_prev_c
+        self.forward[p] = T_c_next
+
+    def ready(self, last_centre: int):
+        """Yield every pair motion whose estimates are all in: pair j gets them from the
+        centres j and j+1, clipped to the centres that exist (1 .. n-2)."""
+        n = self.n
+        while self.next_pair <= n - 2 and min(self.next_pair + 1, n - 2) <= last_centre:
+            f = self.forward.pop(self.next_pair, None)
+            bk = self.backward.pop(self.next_pair, None)
+            if f is not None and bk is not None:
+                yield self.choose(f, bk)
+            else:
+                yield f if f is not None else bk
+            self.next_pair += 1
+
+
+# ---------------------------------------------------------------------------- predictions
+
+
+class FrameProgress(Progress):
+    """A progress bar in frames and frames/s (the training bar speaks in steps)."""
+
+    def __init__(self, total: int, label: str) -> None:
+        super().__init__(total=total, every_s=10.0)
+        self.label = label
+
+    def line(self) -> str:
+        frac = 0.0 if self.total <= 0 else min(1.0, self._step / self.total)
+        filled = round(frac * self.width)
+        bar = "#" * filled + "-" * (self.width - filled)
+        return (f"{self.label}: frame {self._step}/{self.total} [{bar}] {self.rate():.2f} "
+                f"frames/s | ETA {format_duration(self.eta())}")
+
+
+class TripletPredictor:
+    """Everything vo-run asks of the model for one batch of triplets.
+
+    ``depth_mid`` given (plain runs: every frame's depth is computed once, outside): only the
+    motions. None (refinement, where the weights change per triplet): the adapted weights'
+    depth of all three frames as well, with the raw middle disparity (``disparity``, what the
+    collapse guard reads) and the middle inverse depth in the translations' unit
+    (``inverse_depth``, what the small-motion test reads).
+    """
+
+    def __init__(self, use_masks: bool):
+        self.use_masks = use_masks
+
+    def __call__(self, model, batch, depth_mid=None) -> dict:
+        import torch
+
+        images = batch["images"]
+        masks = batch["masks"] if self.use_masks else None
+        out = {}
+        if depth_mid is None:
+            disp = model.predict_disparities(images.flatten(0, 1))[0]
+            depth_all = model.depth_from_disparity(disp).unflatten(0, images.shape[:2])
+            depth_mid = depth_all[:, 1]
+            out.update(depth=depth_all, disparity=disp.unflatten(0, images.shape[:2])[:, 1],
+                       inverse_depth=1.0 / depth_mid)
+        ego = model.predict_ego_motion(images, masks=masks)
+        out["ego"] = ego
+        if masks is not None:
+            from vo.model import object_motions_in_camera_frames
+
+            ids = torch.arange(1, batch["instance_classes"].shape[1] + 1, device=images.device)
+            om = model.predict_object_motions(images, depth_mid, ego, batch["K"], masks,
+                                              instance_ids=ids)
+            out["objects"] = object_motions_in_camera_frames(om.transforms, ego)
+        return out
+
+
+class FrameSource:
+    """The preprocessed frames (and, in plain runs, each frame's depth, computed once) of the
+    triplets being predicted; older ones are dropped as the run moves on."""
+
+    def __init__(self, seq, pre: Preprocess, use_masks: bool, model, device: str) -> None:
+        self.seq, self.pre, self.use_masks = seq, pre, use_masks
+        self.model, self.device = model, device
+        self.reader = None  # a vo.pipeline.FrameReader when frames are read ahead
+        self.cache: OrderedDict[int, tuple] = OrderedDict()
+        self.depth: dict = {}
+
+    def read(self, j: int):
+        """Frame ``j`` as (image (3, H, W) float in [0, 1], instance ids or None)."""
+        import torch
+
+        img = torch.from_numpy(self.pre.image(self.seq.read_image(j))).permute(2, 0, 1).float()
+        mask = self.pre.mask(self.seq.read_mask(j)) if self.use_masks else None
+        return img / 255.0, mask
+
+    def load(self, j: int):
+        if j not in self.cache:
+            self.cache[j] = self.reader.get(j) if self.reader is not None else self.read(j)
+        return self.cache[j]
+
+    def forget_before(self, j: int) -> None:
+        for cache in (self.cache, self.depth):
+            for k in [k for k in cache if k < j]:
+                del cache[k]
+
+    def depth_once(self, frames: list[int]) -> None:
+        """Each frame's depth once, batched over the frames not seen yet (plain runs)."""
+        import torch
+
+        todo = [j for j in frames if j not in self.depth]
+        if todo:
+            with torch.no_grad():
+                d = self.model.predict_depth(
+                    torch.stack([self.load(j)[0] for j in todo]).to(self.device))
+            for j, dj in zip(todo, d):
+                self.depth[j] = dj
+
+
+def _triplet_batch(frames: FrameSource, chunk: list[int], class_of: dict, K, size,
+                   device: str) -> tuple[dict, list]:
+    """The batch of the triplets centred at ``chunk`` (model input, see vo.model) and, in
+    motion mode, each triplet's original instance ids in column order."""
+    import torch
+
+    from vo.data.instances import keep_common_ids, renumber
+
+    imgs, masks_l, classes_l, orig_ids = [], [], [], []
+    for c in chunk:
+        trip = [frames.load(j) for j in (c - 1, c, c + 1)]
+        imgs.append(torch.stack([t[0] for t in trip]))
+        if frames.use_masks:
+            aligned = keep_common_ids([t[1] for t in trip])
+            m, cl, order = renumber(aligned, class_of, MAX_INSTANCES)
+            masks_l.append(torch.from_numpy(m))
+            classes_l.append(torch.from_numpy(cl))
+            orig_ids.append(order)
+    bt = {"images": torch.stack(imgs).to(device), "K": K.expand(len(chunk), 3, 3)}
+    if frames.use_masks:
+        bt["masks"] = torch.stack(masks_l).to(device)
+        bt["instance_classes"] = torch.stack(classes_l).to(device)
+    else:
+        h, w = size[1], size[0]
+        bt["masks"] = torch.zeros(len(chunk), 3, h, w, dtype=torch.int64, device=device)
+        bt["instance_classes"] = torch.full((len(chunk), MAX_INSTANCES), -1,
+                                            dtype=torch.int64, device=device)
+    return bt, orig_ids
+
+
+def _predict(frames: FrameSource, chunk: list[int], bt: dict, predictor, refiner):
+    """Predictions of one batch and ``raw_depth(i, j, c)``: frame ``j``'s depth (H, W) as the
+    triplet ``i`` (centred at ``c``) saw it, in the network's unit."""
+    import torch
+
+    if refiner is not None:
+        pred = refiner.refine_and_predict(bt, predictor)
+        depth = pred["depth"].detach().float().cpu()
+
+        def raw_depth(i: int, j: int, c: int) -> np.ndarray:
+            return depth[i, j - c + 1, 0].numpy()
+        return pred, raw_depth
+    frames.depth_once(sorted({j for c in chunk for j in (c - 1, c, c + 1)}))
+    mid = torch.stack([frames.depth[c] for c in chunk])
+    with torch.no_grad():
+        pred = predictor(frames.model, bt, depth_mid=mid)
+
+    def raw_depth(i: int, j: int, c: int) -> np.ndarray:
+        return frames.depth[j][0].float().cpu().numpy()
+    return pred, raw_depth
+
+
+# -------------------------------------------------------------------------------- objects
+
+
+def _mask_centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray):
+    """Pixel centroid and mean back-projected 3D point of a boolean mask (camera coords)."""
+    v, u = np.nonzero(mask)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return [float(u.mean()), float(v.mean())], [float(x.mean()), float(y.mean()), float(z.mean())]
+
+
+class ObjectLog:
+    """The run's ``objects.jsonl`` records, kept to chain them into ``object_tracks.json``."""
+
+    def __init__(self, seq, K) -> None:
+        self.class_map = seq.class_map
+        self.K = K.cpu().double().numpy()
+        self.records: list[dict] = []
+        self.started = False
+
+    def add(self, writer, motions: np.ndarray, centre: int, orig_ids: list[int], masks,
+            depths: list[np.ndarray]) -> None:
+        """Records of the pair (centre, centre+1) and, at the run's start, (centre-1, centre).
+        ``motions``: (M, 2, 4, 4) of this triplet in the run directory's convention and unit;
+        ``masks`` (3, H, W) ids; ``depths`` the run-unit depth of frames centre-1 and centre."""
+        import torch
+
+        from vo.geometry import so3_log
+
+        masks = masks.cpu().numpy()
+        slots = [(1, centre, 1)]
+        if not self.started:  # the run's first triplet also reports its first pair
+            self.started = True
+            slots.insert(0, (0, centre - 1, 0))
+        for frame_slot, frame, which in slots:
+            d = depths[frame_slot]
+            for j, oid in enumerate(orig_ids, start=1):
+                m = masks[frame_slot] == j
+                if not m.any():
+                    continue
+                M = motions[j - 1, which]
+                r = so3_log(torch.from_numpy(M[:3, :3])[None])[0]
+                px, cam = _mask_centroid(m, d, self.K)
+                rec = {"frame": int(frame), "id": int(oid),
+                       "class": self.class_map.get(int(oid), "other"),
+                       "t": [float(v) for v in M[:3, 3]], "r": [float(v) for v in r],
+                       "centroid_px": px, "centroid_cam": cam, "pixels": int(m.sum())}
+                writer.add_object(rec)
+                self.records.append(rec)
+
+    def tracks(self, poses: list[np.ndarray], first_frame: int) -> list[dict]:
+        """Chain each instance's per-frame motions (with the ego trajectory ``poses``, T_w_k
+        of the run's frames) into world tracks.
+
+        A track starts at the observed 3D centroid (world frame) and each next position is the
+        previous one moved by the object's world-frame motion ``T_w_k @ M_k @ T_k_w``. Where an
+        id disappears and comes back, the track restarts at the observed centroid; ``breaks``
+        lists the indices where it did.
+        """
+        from scipy.spatial.transform import Rotation
+
+        tracks: dict[int, dict] = {}
+        for rec in sorted(self.records, key=lambda r: (r["id"], r["frame"])):
+            k = rec["frame"] - first_frame
+            if not 0 <= k < len(poses) - 1:
+                continue
+            T_w_k = poses[k]
+            M = np.eye(4)
+            M[:3, :3] = Rotation.from_rotvec(rec["r"]).as_matrix()
+            M[:3, 3] = rec["t"]
+            tr = tracks.setdefault(rec["id"], {"id": rec["id"], "class": rec["class"],
+                                               "frames": [], "positions": [], "breaks": []})
+            if not tr["frames"] or tr["frames"][-1] != rec["frame"]:
+                if tr["frames"]:
+                    tr["breaks"].append(len(tr["frames"]))
+                c_w = T_w_k @ np.array([*rec["centroid_cam"], 1.0])
+                tr["frames"].append(rec["frame"])
+                tr["positions"].append([float(v) for v in c_w[:3]])
+            prev = np.array([*tr["positions"][-1], 1.0])
+            nxt = T_w_k @ M @ np.linalg.inv(T_w_k) @ prev
+            tr["frames"].append(rec["frame"] + 1)
+            tr["positions"].append([float(v) for v in nxt[:3]])
+        return list(tracks.values())
+
+
+# ------------------------------------------------------------------------------- the run
+
+
+def _units(scale_chain: str, normalisation: str, first: int) -> dict:
+    """run.json's statement of the unit of depth, translations, objects and tracks."""
+    if scale_chain == "depth":
+        unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
+                "motion brought to it by vo.scale's depth-warp ratio chain")
+    elif normalisation == "mean":
+        unit = "each triplet's own middle-frame mean depth (not chained: --scale-chain none)"
+    else:
+        unit = "the depth network's own (monocular, up to one global scale)"
+    return {"length": unit, "depth": unit, "translation": unit, "scale_chain": scale_chain,
+            "metric": False}
+
+
+def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model) -> str:
+    """Refuse a bad mode, strategy or scale chain; returns the scale chain ``auto`` means."""
+    if mode not in MODES:
+        raise RunError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if pair_motion not in PAIR_MOTIONS:
+        raise RunError(f"pair_motion must be mean, forward or backward, got {pair_motion!r}")
+    if mode.startswith("motion") and not seq.has_masks:
+        raise RunError(f"mode {mode} needs instance masks, but {seq.path} has no "
+                       f"instances_{seq.camera}/ folder (run vo-prep masks, or use --mode "
+                       f"{'refine' if 'refine' in mode else 'baseline'})")
+    if scale_chain not in ("auto", "depth", "none"):
+        raise RunError(f"scale_chain must be auto, depth or none, got {scale_chain!r}")
+    if scale_chain == "auto":
+        normalised = getattr(getattr(model, "config", None), "depth_normalisation", "none")
+        scale_chain = "depth" if normalised == "mean" else "none"
+    return scale_chain
+
+
+class _Run:
+    """The state of one run between batches: the scale chain, the pair estimates, the
+    trajectory in memory and the object log, written to ``writer`` as they complete."""
+
+    def __init__(self, writer, chain, a: int, b: int, pair_motion: str, objects) -> None:
+        self.writer, self.chain, self.a, self.b = writer, chain, a, b
+        self.pairs = PairMotions(b - a, pair_motion)
+        self.objects = objects  # an ObjectLog in motion mode, else None
+        self.fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
+        self.prev_scaled_depth = None
+        self.poses = [np.eye(4)]  # T_w_k, chained as the writer chains them
+
+    def add_triplet(self, i: int, c: int, ego: np.ndarray, pred: dict, raw_depth, masks,
+                    orig_ids) -> None:
+        """Depth, pair estimates and object records of triplet ``i`` (centred at ``c``)."""
+        from vo.scale import scaled_translation
+
+        p, writer, chain = c - self.a, self.writer, self.chain
+        if p == 1:
+            d_first = raw_depth(i, self.a, c)
+            chain.start(d_first)
+            self.prev_scaled_depth = d_first
+            writer.add_depth(self.a, d_first)
+        d_c = raw_depth(i, c, c)
+        g_c = chain.step(d_c, T_fwd=self.fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
+        scaled_c = (d_c * g_c).astype(np.float32)
+        writer.add_depth(c, scaled_c)
+        self.pairs.add(p, scaled_translation(ego[i, 0], g_c), scaled_translation(ego[i, 1], g_c))
+        self.fwd_raw[c] = ego[i, 1]
+        if self.objects is not None and "objects" in pred:
+            objects_c = scaled_translation(pred["objects"][i].detach().double().cpu().numpy(),
+                                           g_c)
+            self.objects.add(writer, objects_c, c, orig_ids[i], masks[i],
+                             [self.prev_scaled_depth, scaled_c])
+        self.prev_scaled_depth = scaled_c
+        if p == self.b - self.a - 2:
+            d_last = raw_depth(i, self.b - 1, c)
+            g_last = chain.step(d_last, T_fwd=self.fwd_raw.pop(c, None), T_bwd=None)
+            writer.add_depth(self.b - 1, (d_last * g_last).astype(np.float32))
+
+    def emit_pairs(self, last_centre: int) -> None:
+        for T in self.pairs.ready(last_centre):
+            T = np.asarray(T)
+            self.writer.add_motion(T)
+            self.poses.append(self.poses[-1] @ np.asarray(T, dtype=np.float64))
+
+
+def _gt_poses(seq, writer) -> str | None:
+    """Where the run's ground truth is: the sequence's pose file, or a copy in the run."""
+    if getattr(seq, "pose_file", None):
+        return str(Path(seq.pose_file).resolve())
+    if getattr(seq, "poses", None) is not None:
+        # e.g. KITTI raw poses from GPS/IMU: keep a copy so the run stays self-contained
+        from vo.data.kitti import write_kitti_poses
+
+        write_kitti_poses(writer.tmp / "gt_poses.txt", seq.poses)
+        return str(writer.out / "gt_poses.txt")
+    return None
+
+
+def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
+              refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root) -> dict:
+    """run.json (docs/run-directory.md)."""
+    manifest = {
+        "sequence": seq.name,
+        "data_root": str(Path(data_root).resolve()) if data_root else str(seq.path.parent.parent),
+        "camera": seq.camera,
+        "image_dir": str(seq.image_dir.resolve()),
+        "mode": mode,
+        "first_frame": a,
+        "frame_count": n,
+        "image_size": list(size),
+        "native_size": list(seq.native_size),
+        "preprocess": pre.to_dict(),
+        "intrinsics": K.cpu().double().tolist(),
+        "intrinsics_source": getattr(seq, "K_source", None),
+        "checkpoint": checkpoint_info or {},
+        "config": {**(config or {}), "pair_motion": pair_motion,
+                   "refine": refiner.cfg.to_dict() if refiner is not None else None},
+        "gt_poses": gt_poses,
+        "assumptions": list(getattr(seq, "assumptions", None) or []),
+        "has_objects": bool(use_masks),
+        "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
+        "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
+        "units": _units(scale_chain, getattr(getattr(model, "config", None),
+                                             "depth_normalisation", "none"), a),
+        "scale_chain": chain.summary(),
+    }
+    if refiner is not None:
+        manifest["refinement"] = refiner.stats.to_dict()
+    return manifest
+
+
+def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
+                 frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
+                 pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
+                 config: dict | None = None, overwrite: bool = False, progress: bool = True,
+                 data_root: Path | None = None, scale_chain: str = "auto",
+                 pipeline: bool = True, read_ahead: int = 4) -> Path:
+    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
+
+    ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
+    written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's."""
+    import torch
+
+    from vo.data.dataset import class_index
+    from vo.refine import RefineConfig, Refiner
+    from vo.rundir import RunWriter
+    from vo.scale import ScaleChain
+
+    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model)
+    a, b = frames if frames else parse_frames(None, len(seq), seq.name)
+    n, use_masks = b - a, mode.startswith("motion")
+    refiner = Refiner(model, refine_cfg or RefineConfig()) if "refine" in mode else None
+    batch = 1 if refiner is not None else batch
+    pre = Preprocess(tuple(size), seq.native_size)
+    K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
+    class_of = {i: class_index(c) for i, c in seq.class_map.items()}
+    predictor = TripletPredictor(use_masks)
+    chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain == "depth")
+    source = FrameSource(seq, pre, use_masks, model, device)
+    writer = RunWriter(out, overwrite=overwrite,
+                       protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
+    if pipeline:
+        from vo.pipeline import FrameReader, ThreadedWriter
+
+        writer = ThreadedWriter(writer)
+        source.reader = FrameReader(source.read, range(a, b), ahead=read_ahead)
+    writer.first_frame = a
+    t0 = time.perf_counter()
+    bar = FrameProgress(total=n, label=f"vo-run {seq.name} {mode}") if progress else None
+    try:
+        writer.write_times(seq.times[a:b])
+        writer.add_first_pose()
+        run = _Run(writer, chain, a, b, pair_motion, ObjectLog(seq, K) if use_masks else None)
+        centres = list(range(a + 1, b - 1))
+        for start in range(0, len(centres), batch):
+            chunk = centres[start:start + batch]
+            source.forget_before(chunk[0] - 1)
+            bt, orig_ids = _triplet_batch(source, chunk, class_of, K, size, device)
+            pred, raw_depth = _predict(source, chunk, bt, predictor, refiner)
+            ego = pred["ego"].detach().double().cpu().numpy()
+            for i, c in enumerate(chunk):
+                run.add_triplet(i, c, ego, pred, raw_depth, bt["masks"], orig_ids)
+            run.emit_pairs(chunk[-1] - a)
+            if bar:  # frames whose depth is written
+                bar.update(chunk[-1] - a + 1 + (1 if chunk[-1] == b - 2 else 0))
+        if run.pairs.next_pair != n - 1:
+            raise RuntimeError(f"internal error: wrote {run.pairs.next_pair} motions for {n} "
+                               "frames")
+        if pipeline:
+            source.reader.close()
+            writer.flush()
+        elapsed = time.perf_counter() - t0
+        manifest = _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config,
+                             pair_motion, refiner, _gt_poses(seq, writer), use_masks, elapsed,
+                             scale_chain, chain, data_root)
+        if use_masks:
+            writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
+        if bar:
+            bar.close()
+        return writer.finish(manifest)
+    except BaseException:
+        if source.reader is not None:
+            source.reader.close()
+        writer.abort()
+        raise
