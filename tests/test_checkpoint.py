@@ -152,7 +152,7 @@ def test_model_only_file_is_small_and_cannot_resume(tmp_path):
 
 
 def test_load_model_builds_struct2depth_in_eval_mode(tmp_path):
-    pytest.importorskip("vo.model", reason="vo.model not written yet")
+    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
     from vo.config import ModelConfig
     from vo.model import Struct2Depth
 

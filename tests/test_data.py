@@ -153,7 +153,16 @@ def test_intrinsics_follow_resize_crop_flip():
     assert K2[0, 2] == 24.5 and K2[1, 2] == 9.5 and K2[0, 0] == 50
     pre = Preprocess((50, 20), (100, 40), box=(0, 0, 100, 40))
     np.testing.assert_allclose(pre.K(K), K2)
-    assert flip_intrinsics(K, 100)[0, 2] == 49.5
+    # an off-centre principal point (at the centre, cx = (W-1)/2, a flip changes nothing):
+    # column u of the flipped image is column W-1-u of the original
+    K_off = np.array([[100.0, 0, 30.0], [0, 100, 19.5], [0, 0, 1]])
+    flipped = flip_intrinsics(K_off, 100)
+    assert flipped[0, 2] == 69.0 and flipped[0, 0] == 100 and flipped[1, 2] == 19.5
+    X = np.array([0.7, -0.2, 4.0])  # a point, and its mirror x -> -x
+    u = (K_off @ X)[0] / X[2]
+    u_mirror = (flipped @ (X * [-1, 1, 1]))[0] / X[2]
+    assert u_mirror == pytest.approx(100 - 1 - u)
+    np.testing.assert_array_equal(flip_intrinsics(flipped, 100), K_off)
     assert parse_size("416x128") == (416, 128)
     with pytest.raises(ValueError, match="WIDTHxHEIGHT"):
         parse_size("416")

@@ -24,6 +24,8 @@ holder = {}
 
 def factory(cfg):
     holder["model"] = T.build_model(cfg)
+    holder["init"] = {k: v.detach().contiguous().clone()
+                      for k, v in holder["model"].state_dict().items()}
     return holder["model"]
 
 dump = sys.argv[1]
@@ -32,12 +34,13 @@ summary = T.train(cfg, model_factory=factory)
 rank = int(os.environ["RANK"])
 state = {k: v.detach().contiguous().clone() for k, v in holder["model"].state_dict().items()}
 save_file(state, os.path.join(dump, f"rank{rank}.safetensors"))
+save_file(holder["init"], os.path.join(dump, f"rank{rank}_init.safetensors"))
 print("RANK", rank, "WORLD", summary["world_size"], "STEP", summary["step"])
 '''
 
 
 def test_torchrun_two_cpu_processes(tmp_path):
-    pytest.importorskip("vo.model", reason="vo.model not written yet")
+    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
     from safetensors.torch import load_file
 
     write_sequence(tmp_path, "00", n=12)
@@ -61,7 +64,12 @@ def test_torchrun_two_cpu_processes(tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
-    # the weights moved: a trained model, not the initial one
+    # the weights moved: a trained model, not the initial one (the same on both ranks)
+    init = load_file(dump / "rank0_init.safetensors")
+    assert all(torch.equal(init[k], v) for k, v in load_file(dump / "rank1_init.safetensors").items())
+    moved = [k for k in a if a[k].is_floating_point() and not torch.equal(a[k], init[k])]
+    assert any(k.startswith("depth_net") for k in moved) and any(k.startswith("ego_net")
+                                                                 for k in moved)
     assert sorted(p.name for p in out.iterdir()) == [
         "config.json", "last.safetensors", "metrics.jsonl", "step_0000002.safetensors",
         "step_0000003.safetensors"]

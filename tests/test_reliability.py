@@ -643,3 +643,14 @@ def test_viz_tests_skip_with_the_reason_when_open3d_cannot_load(tmp_path):
     # a module-level skip (pytest's 5: nothing collected), not a collection error (2)
     assert proc.returncode in (0, 5), out
     assert "1 skipped" in out and "libusb-1.0" in out and "error" not in out.lower()
+
+
+def test_a_broken_vo_model_import_fails_the_model_tests_instead_of_skipping(tmp_path):
+    code = ("import sys, pytest; sys.modules['vo.model'] = None; "  # import vo.model now raises
+            "sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', sys.argv[1], '-k', "
+            "'load_model_builds or torchrun or loss_decreases']))")
+    for name in ("test_checkpoint.py", "test_ddp.py", "test_train.py"):
+        proc = subprocess.run([sys.executable, "-c", code, str(REPO / "tests" / name)],
+                              capture_output=True, text=True, cwd=tmp_path, timeout=300)
+        out = proc.stdout + proc.stderr
+        assert proc.returncode != 0 and "skipped" not in out, (name, out[-2000:])

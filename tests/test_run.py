@@ -176,7 +176,7 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
     ckpt = _tiny_checkpoint(tmp_path / "ck.safetensors", mode="baseline")
     base = ["--data-root", str(tmp_path), "--checkpoint", str(ckpt), "--no-eval"]
     assert main(["nope", *base]) == 2
-    assert "unknown sequence 'nope'" in capsys.readouterr().err and True
+    assert "unknown sequence 'nope'" in capsys.readouterr().err
     assert main(["c", *base, "--frames", "3:9"]) == 2
     assert "out of bounds" in capsys.readouterr().err
     assert main(["c", *base, "--frames", "0:2"]) == 2
@@ -218,7 +218,22 @@ def test_refinement_changes_weights_and_restores_them(tmp_path):
             return {"ego": m.predict_ego_motion(b["images"]), "disparity": 1 / depth,
                     "depth": depth}
 
+    base = predict(model, batch)
+    # every branch, forced: the refined prediction is kept only when it passes both guards
+    refiner.cfg = RefineConfig(steps=2, min_translation=0.0)
+    refiner.collapsed = lambda *a: False
     out = refiner.refine_and_predict(batch, predict)
-    assert out["reason"] in ("refined", "collapse", "small motion")
+    assert out["reason"] == "refined" and out["refined"]
+    assert not torch.equal(out["ego"], base["ego"])  # the adapted weights' prediction
     assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
-    assert refiner.stats.triplets == 1 and refiner.stats.steps_taken == 4
+    refiner.cfg = RefineConfig(steps=2, min_translation=1e9)
+    out = refiner.refine_and_predict(batch, predict)
+    assert out["reason"] == "small motion" and not out["refined"]
+    assert torch.equal(out["ego"], base["ego"])  # the unrefined prediction
+    refiner.cfg = RefineConfig(steps=2, min_translation=0.0)
+    refiner.collapsed = lambda *a: True
+    out = refiner.refine_and_predict(batch, predict)
+    assert out["reason"] == "collapse" and torch.equal(out["ego"], base["ego"])
+    assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
+    assert refiner.stats.triplets == 3 and refiner.stats.steps_taken == 8
+    assert refiner.stats.collapsed == 1 and refiner.stats.kept_unrefined_small_motion == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -61,12 +62,6 @@ def write_sequence(root: Path, name: str = "00", n: int = 8, size=(96, 48), mask
     return seq
 
 
-def _have_real_model() -> bool:
-    try:
-        import vo.model  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 class StandIn(torch.nn.Module):
@@ -120,7 +115,17 @@ def metrics(out: Path) -> list[dict]:
     return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-needs_model = pytest.mark.skipif(not _have_real_model(), reason="vo.model not written yet")
+def needs_model(test):
+    """Marks a test that uses the real networks. vo.model is part of the package, so a broken
+    import must fail these tests, never skip them: the import is the test's first step."""
+
+    @functools.wraps(test)
+    def run(*args, **kwargs):
+        import vo.model  # noqa: F401
+
+        return test(*args, **kwargs)
+
+    return run
 
 
 # ------------------------------------------------------------------- tests

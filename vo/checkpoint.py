@@ -60,9 +60,9 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable, or does not fit the model."""
 
 
-class CheckpointWriteError(CheckpointError):
+class CheckpointWriteError(CheckpointError, OSError):
     """A checkpoint could not be written (a full disk, say); the file it would have replaced
-    is untouched."""
+    is untouched. Also an OSError, as the failure it reports."""
 
 
 def describe_checkpoint(path: str | os.PathLike) -> str:
