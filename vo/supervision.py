@@ -5,8 +5,9 @@ self-supervised losses alone learn slowly (docs/training.md). Every term is writ
 agrees with the self-supervised model's units: the networks' depth is up to scale (and, with
 ``depth_normalisation="mean"``, divided by its per-image mean), so
 
-* depth is compared **scale-invariantly** (Eigen et al. 2014, Eq. 4: the variance of the log
-  ratio ``g = log D - log D*`` plus ``(1 - lambda)`` times its squared mean), and
+* depth is compared **scale-invariantly** (Eigen et al. 2014, Eq. 4 with lambda = 1: the
+  variance of the log ratio ``g = log D - log D*``; see :class:`Supervision` for why not 0.85),
+  and
 * the same per-image scale ``s = exp(mean g)`` (the geometric mean of ``D / D*``, detached) puts
   the ground-truth translations, in metres, into the prediction's unit: ``t* s``. Pose and depth
   supervision thus teach one consistent scale, the one the photometric loss sees.
@@ -32,7 +33,11 @@ class Supervision:
     depth: float = 0.0
     ego: float = 0.0
     objects: float = 0.0
-    depth_lambda: float = 0.85  # 1: fully scale-invariant; 0: plain log-L2
+    # 1 (default): fully scale-invariant, the variance of the log ratio. Eigen's 0.85 keeps
+    # (1 - lambda) mean(g)^2, which a mean-normalised net cannot lower by its scale; it can only
+    # lower it by flattening its depth (mean(log D) - log mean(D) <= 0, 0 for a constant map),
+    # a pull towards blobs. Use < 1 only for a network whose depth carries its own scale.
+    depth_lambda: float = 1.0
     rotation_weight: float = 1.0  # relative to translation inside the pose terms
 
     @property
@@ -52,14 +57,14 @@ class Supervision:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"supervision.{key} must be a number >= 0, got {value!r}")
             values[key] = float(value)
-        if values.get("depth_lambda", 0.85) > 1:
+        if values.get("depth_lambda", 1.0) > 1:
             raise ValueError(f"supervision.depth_lambda must be in [0, 1], got "
                              f"{values['depth_lambda']}")
         return cls(**values)
 
 
 def scale_invariant_depth_loss(depth: torch.Tensor, depth_gt: torch.Tensor,
-                               valid: torch.Tensor | None = None, lam: float = 0.85,
+                               valid: torch.Tensor | None = None, lam: float = 1.0,
                                min_pixels: int = 16) -> tuple[torch.Tensor, torch.Tensor,
                                                                torch.Tensor]:
     """Eigen et al.'s scale-invariant log loss, per image, and the scale that aligns the two.

@@ -81,7 +81,7 @@ def default_config() -> dict[str, Any]:
         },
         # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
         # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
-        "supervision": {"depth": 0.0, "ego": 0.0, "objects": 0.0, "depth_lambda": 0.85,
+        "supervision": {"depth": 0.0, "ego": 0.0, "objects": 0.0, "depth_lambda": 1.0,
                         "rotation_weight": 1.0},
         "train": {
             "batch": 4,
