@@ -144,11 +144,9 @@ def read_pose_lines(path: Path, expect: int | None = None) -> np.ndarray:
 
 
 def _read_gt_poses(path: Path) -> tuple[np.ndarray | None, np.ndarray]:
-    """GT poses via ``eval.io.read_poses`` when the eval package provides it."""
-    try:
-        from eval.io import read_poses  # torch-free sibling package; the preferred reader
-    except ImportError:
-        return None, read_pose_lines(path)
+    """GT poses via ``eval.io.read_poses`` (eval ships beside viz and is torch-free)."""
+    from eval.io import read_poses
+
     idx, poses = read_poses(path)
     return (None if idx is None else np.asarray(idx, dtype=int)), np.asarray(poses, dtype=float)
 
