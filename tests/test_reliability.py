@@ -654,3 +654,16 @@ def test_a_broken_vo_model_import_fails_the_model_tests_instead_of_skipping(tmp_
                               capture_output=True, text=True, cwd=tmp_path, timeout=300)
         out = proc.stdout + proc.stderr
         assert proc.returncode != 0 and "skipped" not in out, (name, out[-2000:])
+
+
+def test_image_folder_with_a_fifo_named_like_a_frame_is_refused_by_name(tmp_path):
+    import cv2
+
+    from vo.data.image_folder import list_images
+    from vo.data.kitti import SequenceError
+
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i:06d}.png"), np.zeros((8, 8, 3), np.uint8))
+    os.mkfifo(tmp_path / "000003.png")
+    with pytest.raises(SequenceError, match="000003.png: named like a frame"):
+        list_images(tmp_path)

@@ -60,8 +60,10 @@ def list_images(folder: Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise SequenceError(f"{folder}: image folder not found")
-    files = sorted(p for p in folder.iterdir()
-                   if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    from vo.data.kitti import list_frame_files
+
+    # a FIFO / directory / dangling symlink named like a frame is refused by name
+    files = list_frame_files(folder, IMAGE_SUFFIXES)
     if not files:
         raise SequenceError(f"{folder}: no images (*.png, *.jpg)")
     return files
