@@ -178,3 +178,44 @@ def test_writer_runs_calls_in_order_and_raises_their_errors():
     with pytest.raises(OSError, match="disk full"):
         w.flush()
     w.abort()
+
+
+def _refine_batch():
+    K = torch.tensor([[[40.0, 0, W / 2 - 0.5], [0, 40.0, H / 2 - 0.5], [0, 0, 1]]])
+    return {"images": torch.stack([_frames(3, 4)]), "K": K,
+            "masks": torch.zeros(1, 3, H, W, dtype=torch.int64),
+            "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
+
+
+def test_cheaper_refinement_options_adapt_and_restore():
+    from vo.refine import RefineConfig, Refiner, adaptation_batch, finest_scales
+    from vo.run import TripletPredictor
+
+    batch = _refine_batch()
+    half = adaptation_batch(batch, 0.5)
+    assert half["images"].shape == (1, 3, 3, H // 2, W // 2)
+    assert half["masks"].shape == (1, 3, H // 2, W // 2) and half["masks"].dtype == torch.int64
+    # pixel-centre convention: the principal point at the centre stays at the centre
+    assert float(half["K"][0, 0, 2]) == pytest.approx(W / 4 - 0.5)
+    assert float(half["K"][0, 0, 0]) == pytest.approx(20.0)
+    assert adaptation_batch(batch, 1.0) is batch
+
+    model = _model()
+    with finest_scales(model, 1):
+        assert len(model.depth_net(batch["images"][:, 1])) == 1
+    assert len(model.depth_net(batch["images"][:, 1])) == model.config.scales  # restored
+
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    opts = {"adapt_scale": 0.5, "loss_scales": 1}
+    if cpu_supports_bf16():
+        opts["adapt_precision"] = "bf16"
+    refiner = Refiner(model, RefineConfig(steps=2, **opts))
+    pred = refiner.refine_and_predict(batch, TripletPredictor(use_masks=False))
+    assert refiner.stats.steps_taken == 2
+    assert pred["depth"].shape == (1, 3, 1, H, W)  # predictions at the run's size
+    for k, v in model.state_dict().items():  # per-triplet: the trained weights come back
+        torch.testing.assert_close(v, before[k])
+    with pytest.raises(ValueError, match="adapt_scale"):
+        RefineConfig(adapt_scale=0.0)
+    with pytest.raises(ValueError, match="adapt_precision"):
+        RefineConfig(adapt_precision="fp16")
