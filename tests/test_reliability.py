@@ -667,3 +667,44 @@ def test_image_folder_with_a_fifo_named_like_a_frame_is_refused_by_name(tmp_path
     os.mkfifo(tmp_path / "000003.png")
     with pytest.raises(SequenceError, match="000003.png: named like a frame"):
         list_images(tmp_path)
+
+
+def test_vo_viz_serve_child_does_not_outlive_a_killed_vo_viz(tmp_path):
+    import signal
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux-only")
+    try:
+        import viz.recording  # noqa: F401
+    except (ImportError, OSError) as exc:
+        pytest.skip(f"viz.recording cannot load: {exc}")
+    pidfile = tmp_path / "child.pid"
+    fake = tmp_path / "fake_rerun"
+    fake.write_text(f"#!{sys.executable}\nimport os, time\n"
+                    f"open({str(pidfile)!r}, 'w').write(str(os.getpid()))\ntime.sleep(120)\n")
+    fake.chmod(0o755)
+    code = ("import sys, viz.recording as r; r._rerun_cli = lambda: sys.argv[1]; "
+            "r.serve_web(r.Path('x.rrd'), web_port=1, grpc_port=2)")
+    parent = subprocess.Popen([sys.executable, "-c", code, str(fake)], cwd=tmp_path,
+                              stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(600):
+            if pidfile.is_file() and pidfile.read_text():
+                break
+            time.sleep(0.05)
+        child = int(pidfile.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        for _ in range(200):
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            os.kill(child, signal.SIGKILL)
+            pytest.fail("the server child outlived vo-viz killed by SIGKILL")
+    finally:
+        if parent.poll() is None:
+            parent.kill()

@@ -536,6 +536,18 @@ def open_native_viewer(rrd: Path) -> subprocess.Popen:
     return subprocess.Popen([_rerun_cli(), str(rrd)], start_new_session=True)
 
 
+def _die_with_parent() -> None:
+    """In the server child (Linux): ask for SIGTERM when vo-viz dies, even by SIGKILL, so no
+    web server is left listening behind it."""
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the terminate in serve_web still applies
+        pass
+
+
 def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
     """Host the web viewer for ``rrd`` on 127.0.0.1 only, until interrupted (Ctrl-C or SIGTERM).
 
@@ -554,7 +566,7 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _stop)
-    proc = subprocess.Popen(cmd)
+    proc = subprocess.Popen(cmd, preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     try:
         status = proc.wait()
         if status != 0:  # e.g. a port taken between the check and the bind
