@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 from test_train import write_sequence
 
@@ -40,8 +39,9 @@ print("RANK", rank, "WORLD", summary["world_size"], "STEP", summary["step"])
 
 
 def test_torchrun_two_cpu_processes(tmp_path):
-    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
     from safetensors.torch import load_file
+
+    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
 
     write_sequence(tmp_path, "00", n=12)
     driver = tmp_path / "driver.py"

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_run import GroundTruthModel, write_coded_sequence
+
 from vo.data import open_sequence
-from vo.rundir import RunWriter
 from vo.run import run_sequence
+from vo.rundir import RunWriter
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -152,7 +152,7 @@ def test_checkpoint_with_an_edited_header_is_refused(tmp_path):
     from vo.checkpoint import HASH_KEY, CheckpointError, load_model
 
     good = _model_file(tmp_path)
-    model, cfg, info = load_model(good)  # the untouched file loads and is verified
+    _, cfg, info = load_model(good)  # the untouched file loads and is verified
     assert cfg["model"]["activation"] == "elu" and info["path"] == str(good)
 
     def to_relu(meta, tensors):
@@ -612,7 +612,7 @@ def test_vo_viz_serve_child_failing_is_an_error(tmp_path, monkeypatch):
     monkeypatch.setattr(viz.recording, "_rerun_cli", lambda: sys.executable)
 
     class Exits3:
-        def __init__(self, cmd):
+        def __init__(self, cmd, **kwargs):
             self.returncode = 3
 
         def wait(self, timeout=None):
@@ -638,7 +638,7 @@ def test_viz_tests_skip_with_the_reason_when_open3d_cannot_load(tmp_path):
         [str(tmp_path / "fake"), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
                            str(REPO / "tests" / "test_viz.py")], capture_output=True, text=True,
-                          env=env, cwd=tmp_path, timeout=300)
+                          env=env, cwd=tmp_path, timeout=300, check=False)
     out = proc.stdout + proc.stderr
     # a module-level skip (pytest's 5: nothing collected), not a collection error (2)
     assert proc.returncode in (0, 5), out
@@ -651,7 +651,8 @@ def test_a_broken_vo_model_import_fails_the_model_tests_instead_of_skipping(tmp_
             "'load_model_builds or torchrun or loss_decreases']))")
     for name in ("test_checkpoint.py", "test_ddp.py", "test_train.py"):
         proc = subprocess.run([sys.executable, "-c", code, str(REPO / "tests" / name)],
-                              capture_output=True, text=True, cwd=tmp_path, timeout=300)
+                              capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                              check=False)
         out = proc.stdout + proc.stderr
         assert proc.returncode != 0 and "skipped" not in out, (name, out[-2000:])
 

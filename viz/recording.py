@@ -566,7 +566,9 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _stop)
-    proc = subprocess.Popen(cmd, preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+    # preexec_fn runs one prctl call, no Python locks are taken (safe despite threads)
+    proc = subprocess.Popen(cmd, preexec_fn=_die_with_parent if sys.platform == "linux"  # noqa: PLW1509
+                            else None)
     try:
         status = proc.wait()
         if status != 0:  # e.g. a port taken between the check and the bind

@@ -67,7 +67,7 @@ class CheckpointWriteError(CheckpointError, OSError):
 
 def describe_checkpoint(path: str | os.PathLike) -> str:
     """``"PATH (step N)"`` for an intact checkpoint, or why there is none (header only)."""
-    from safetensors import safe_open
+    from safetensors import SafetensorError, safe_open
 
     path = Path(path)
     if not path.is_file():
@@ -75,7 +75,7 @@ def describe_checkpoint(path: str | os.PathLike) -> str:
     try:
         with safe_open(str(path), framework="pt", device="cpu") as fh:
             step = (fh.metadata() or {}).get("step", "?")
-    except Exception as exc:  # safetensors has its own error type
+    except (OSError, SafetensorError) as exc:
         return f"none ({path} is unreadable: {exc})"
     return f"{path} (step {step})"
 
