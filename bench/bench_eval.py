@@ -80,15 +80,15 @@ def main() -> None:
         print(f"eval benchmark: {pred.shape[0]} poses; {source}")
         print(f"  {'import eval (numpy, scipy, evo)':<38} {T_IMPORT * 1000:8.1f} ms")
         data, _ = timed("read_run (poses, motions, GT)", lambda: read_run(run))
-        timed("5-frame ATE (1587 snippets)", lambda: ate_snippets(data["gt_poses"], data["poses"], 5,
-                                                                   pred_motions=data["motions"]))
+        timed("5-frame ATE (1587 snippets)", lambda: ate_snippets(data.gt_poses, data.poses, 5,
+                                                                   pred_motions=data.motions))
         for method in ("none", "scale", "se3", "sim3"):
             timed(f"traj metrics --align {method}", lambda m=method: trajectory_metrics(align_to_gt(
-                data["gt_frames_all"], data["gt_poses_all"], data["frames"], data["poses"], m)))
+                data.gt_frames_all, data.gt_poses_all, data.frames, data.poses, m)))
         res, t_all = timed("evaluate_run (all metrics, sim3)", lambda: evaluate_run(run))
         from eval.plot import plot_top_view
 
-        aligned = align_to_gt(data["gt_frames_all"], data["gt_poses_all"], data["frames"], data["poses"], "sim3")
+        aligned = align_to_gt(data.gt_frames_all, data.gt_poses_all, data.frames, data.poses, "sim3")
         _, t_plot = timed("top-view PNG (matplotlib Agg)", lambda: plot_top_view(aligned, tmp / "p.png"), 1)
         total = T_IMPORT + t_all
         print(f"  ATE-5 {res['ate5_mean']:.4f} ± {res['ate5_std']:.4f} m, ATE {res['ate']:.3f} m, "

@@ -189,9 +189,9 @@ def _cmd_snippets(a) -> None:
         source = Path(a.gt)
     elif is_run_dir(a.pred):
         run = read_run(a.pred)
-        frames, poses, times = run["frames"], run["poses"], run["times"]
+        frames, poses, times = run.frames, run.poses, run.times
         source = Path(a.pred)
-        manifest = run["manifest"]
+        manifest = run.manifest
         seq_times = Path(str(manifest.get("data_root", ""))) / "sequences" / str(manifest.get("sequence")) / "times.txt"
         if times is None and not a.times and manifest.get("data_root") and seq_times.is_file():
             times = read_times(seq_times, expected=int(frames[-1]) + 1)[frames]

@@ -1,85 +1,39 @@
-"""File formats: KITTI pose files, timestamps, run directories, TUM snippets.
+"""File formats eval reads beyond :mod:`rundir`: TUM / EuRoC trajectories (through evo),
+time association, SfMLearner snippets; KITTI pose files, run directories and the atomic
+write are :mod:`rundir`'s, re-exported here.
 
-Writers are atomic (temporary file in the same folder, then ``os.replace``).
-Readers raise :class:`~eval.errors.EvalInputError` naming the file and what
-was expected.
+Readers raise :class:`~eval.errors.EvalInputError` naming the file and what was expected.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from eval.errors import EvalFileNotFoundError, EvalInputError
-from eval.geometry import RIGID_TOL, chain, check_rigid, motions_from_poses
+from rundir import (  # noqa: F401  (re-exported: eval.io's names before rundir)
+    RIGID_TOL,
+    Run,
+    check_rigid,
+    find_gt_poses,
+    format_poses,
+    read_kitti_pose_file,
+    read_manifest,
+    select_frames,
+    write_bytes_atomic,
+    write_poses,
+    write_text_atomic,
+)
+from rundir import read_run as _read_run
 
 PathLike = str | os.PathLike
 
 
 # ---------------------------------------------------------------------------
-# atomic writing
-# ---------------------------------------------------------------------------
-
-def write_text_atomic(path: PathLike, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically; create the parent folder if needed."""
-    return write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def write_bytes_atomic(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically; create the parent folder if needed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-# ---------------------------------------------------------------------------
 # pose files
 # ---------------------------------------------------------------------------
-
-def _load_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    if not path.is_file():
-        raise EvalFileNotFoundError(f"{path}: pose file not found")
-    rows, line_numbers = [], []
-    width = None
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            try:
-                values = [float(v) for v in text.split()]
-            except ValueError as exc:
-                raise EvalInputError(f"{path}:{lineno}: not a number ({exc})") from None
-            if width is None:
-                width = len(values)
-                if width not in (12, 13):
-                    raise EvalInputError(
-                        f"{path}:{lineno}: expected 12 numbers (row-major 3x4 pose) or 13 "
-                        f"(frame index + 12), got {width}"
-                    )
-            elif len(values) != width:
-                raise EvalInputError(
-                    f"{path}:{lineno}: expected {width} numbers like the first line, got {len(values)}"
-                )
-            rows.append(values)
-            line_numbers.append(lineno)
-    if not rows:
-        raise EvalInputError(f"{path}: empty pose file")
-    return np.asarray(rows, dtype=np.float64), np.asarray(line_numbers)
-
 
 def pose_file_format(path: PathLike) -> str:
     """``kitti``, ``tum`` (8 columns ``t tx ty tz qx qy qz qw``) or ``euroc`` (CSV, timestamp in
@@ -154,29 +108,7 @@ def read_poses(path: PathLike, rigid_tol: float | None = RIGID_TOL
         if rigid_tol is not None:
             check_rigid(poses, what=str(path), tol=rigid_tol)
         return None, poses
-    table, lines = _load_table(path)
-    if not np.isfinite(table).all():
-        line = lines[int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])]
-        raise EvalInputError(f"{path}:{line}: NaN or inf")
-    frames = None
-    if table.shape[1] == 13:
-        raw = table[:, 0]
-        if np.any(raw != np.round(raw)) or np.any(raw < 0):
-            raise EvalInputError(f"{path}: the first of 13 columns must be a non-negative integer frame index")
-        frames = raw.astype(np.int64)
-        order = np.argsort(frames, kind="stable")
-        frames = frames[order]
-        table = table[order]
-        lines = lines[order]
-        dup = np.flatnonzero(np.diff(frames) == 0)
-        if dup.size:
-            raise EvalInputError(f"{path}: frame index {frames[dup[0]]} appears more than once")
-        table = table[:, 1:]
-    poses = np.zeros((table.shape[0], 4, 4))
-    poses[:, :3, :] = table.reshape(-1, 3, 4)
-    poses[:, 3, 3] = 1.0
-    if rigid_tol is not None:
-        check_rigid(poses, what=str(path), tol=rigid_tol, lines=lines)
+    frames, poses = read_kitti_pose_file(path, rigid_tol)
     return frames, poses
 
 
@@ -207,20 +139,6 @@ def read_poses_indexed(path: PathLike, rigid_tol: float | None = RIGID_TOL
     if frames is None:
         frames = np.arange(poses.shape[0], dtype=np.int64)
     return frames, poses
-
-
-def format_poses(poses: np.ndarray, frames: np.ndarray | None = None) -> str:
-    """KITTI text of ``(N, 4, 4)`` poses, with a leading frame-index column if ``frames`` is given."""
-    lines = []
-    for i, pose in enumerate(np.asarray(poses)):
-        numbers = " ".join(f"{v:.9e}" for v in pose[:3, :].reshape(-1))
-        lines.append(f"{int(frames[i])} {numbers}" if frames is not None else numbers)
-    return "\n".join(lines) + "\n"
-
-
-def write_poses(path: PathLike, poses: np.ndarray, frames: np.ndarray | None = None) -> Path:
-    """Write ``(N, 4, 4)`` poses in KITTI format (atomically)."""
-    return write_text_atomic(path, format_poses(poses, frames))
 
 
 def read_times(path: PathLike, expected: int | None = None) -> np.ndarray:
@@ -261,122 +179,13 @@ def is_run_dir(path: PathLike) -> bool:
     return p.is_dir() and (p / "run.json").is_file()
 
 
-def read_manifest(run_dir: PathLike) -> dict:
-    """Parse ``run.json`` of a run directory."""
-    path = Path(run_dir) / "run.json"
-    if not path.is_file():
-        raise EvalFileNotFoundError(f"{path}: not found; {run_dir} is not a run directory")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise EvalInputError(f"{path}: invalid JSON ({exc})") from None
-    if not isinstance(manifest, dict):
-        raise EvalInputError(f"{path}: expected a JSON object")
-    return manifest
-
-
-def find_gt_poses(manifest: dict, data_root: PathLike | None = None,
-                  gt_dir: PathLike | None = None) -> Path | None:
-    """Locate the ground-truth pose file of a run: ``gt_poses`` in the manifest, then the
-    KITTI layout under ``data_root`` (``poses/SEQ.txt``, ``sequences/SEQ/poses.txt``), then
-    ``gt_dir/poses/SEQ.txt``. Returns ``None`` if none exists."""
-    cands: list[Path] = []
-    if manifest.get("gt_poses"):
-        cands.append(Path(manifest["gt_poses"]))
-    seq = manifest.get("sequence")
-    roots = [r for r in (data_root, manifest.get("data_root"), gt_dir) if r]
-    if seq is not None:
-        for root in roots:
-            cands += [Path(root) / "poses" / f"{seq}.txt", Path(root) / "sequences" / str(seq) / "poses.txt"]
-    for cand in cands:
-        if cand.is_file():
-            return cand
-    return None
-
-
 def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
-             data_root: PathLike | None = None, rigid_tol: float | None = RIGID_TOL) -> dict:
-    """Read a run directory (docs/run-directory.md, format version 1).
-
-    Args:
-        run_dir: the directory.
-        gt_path: ground-truth pose file overriding the manifest's ``gt_poses``.
-        data_root: KITTI-layout root searched for ``poses/SEQ.txt`` if needed.
-        rigid_tol: rotation tolerance, ``None`` to skip the check.
-
-    Returns:
-        dict with ``manifest`` (run.json), ``poses`` ``(N, 4, 4)`` ``T_w_k``,
-        ``motions`` ``(N-1, 4, 4)`` ``T_k_k+1``, ``frames`` ``(N,)`` absolute frame
-        indices, ``gt_poses`` ``(N, 4, 4)`` ground truth of those frames or
-        ``None``; also ``gt_path``, ``gt_frames_all``/``gt_poses_all`` (the whole
-        ground-truth file, for the KITTI segment errors), ``times`` or ``None``,
-        and ``run_dir``.
-    """
-    run_dir = Path(run_dir)
-    manifest = read_manifest(run_dir)
-    first = int(manifest.get("first_frame", 0))
-    count = manifest.get("frame_count")
-    poses_path, motions_path = run_dir / "poses.txt", run_dir / "motions.txt"
-    poses = motions = None
-    if poses_path.is_file():
-        idx, poses = read_poses(poses_path, rigid_tol=rigid_tol)
-        if idx is not None:
-            raise EvalInputError(f"{poses_path}: run directories hold 12-column pose files")
-    if motions_path.is_file():
-        idx, motions = read_poses(motions_path, rigid_tol=rigid_tol)
-        if idx is not None:
-            raise EvalInputError(f"{motions_path}: run directories hold 12-column motion files")
-    if poses is None and motions is None:
-        raise EvalFileNotFoundError(f"{run_dir}: neither poses.txt nor motions.txt present")
-    if poses is None:
-        poses = chain(motions)
-    if motions is None:
-        motions = motions_from_poses(poses)
-    if motions.shape[0] != poses.shape[0] - 1:
-        raise EvalInputError(
-            f"{motions_path}: {motions.shape[0]} motions for {poses.shape[0]} poses in "
-            f"{poses_path}; expected {poses.shape[0] - 1}"
-        )
-    n = poses.shape[0]
-    if count is not None and int(count) != n:
-        raise EvalInputError(
-            f"{run_dir / 'run.json'}: frame_count {count} but {poses_path.name} has {n} lines"
-        )
-    frames = np.arange(first, first + n, dtype=np.int64)
-    times = None
-    if (run_dir / "times.txt").is_file():
-        times = read_times(run_dir / "times.txt")
-        if times.shape[0] != n:
-            raise EvalInputError(f"{run_dir / 'times.txt'}: {times.shape[0]} timestamps for {n} frames")
-    gt_file = Path(gt_path) if gt_path else find_gt_poses(manifest, data_root)
-    gt_poses = gt_frames_all = gt_poses_all = None
-    if gt_file is not None:
-        gt_frames_all, gt_poses_all = read_poses_indexed(gt_file, rigid_tol=rigid_tol)
-        gt_poses = select_frames(gt_frames_all, gt_poses_all, frames, str(gt_file))
-    return {
-        "manifest": manifest, "poses": poses, "motions": motions, "frames": frames,
-        "gt_poses": gt_poses, "gt_path": str(gt_file) if gt_file else None,
-        "gt_frames_all": gt_frames_all, "gt_poses_all": gt_poses_all,
-        "times": times, "run_dir": str(run_dir),
-    }
-
-
-def select_frames(frames_all: np.ndarray, poses_all: np.ndarray, wanted: np.ndarray,
-                  what: str) -> np.ndarray:
-    """Rows of ``poses_all`` (indexed by ``frames_all``) for the frame indices ``wanted``.
-
-    Raises :class:`EvalInputError` naming ``what`` and the first missing frame.
-    """
-    pos = np.searchsorted(frames_all, wanted)
-    ok = (pos < frames_all.shape[0])
-    ok[ok] = frames_all[pos[ok]] == wanted[ok]
-    if not ok.all():
-        missing = wanted[~ok]
-        raise EvalInputError(
-            f"{what}: no ground truth for frame {int(missing[0])} "
-            f"({missing.size} frames missing; it covers {int(frames_all[0])}..{int(frames_all[-1])})"
-        )
-    return poses_all[pos]
+             data_root: PathLike | None = None, rigid_tol: float | None = RIGID_TOL) -> Run:
+    """:func:`rundir.read_run` with ground truth in any pose format eval reads (KITTI, TUM,
+    EuRoC): a typed :class:`rundir.Run` (``poses``, ``motions``, ``frames``, ``gt_poses``,
+    ``gt_frames_all`` / ``gt_poses_all``, ``times``, ``manifest``, ...)."""
+    return _read_run(run_dir, gt_path=gt_path, data_root=data_root, rigid_tol=rigid_tol,
+                     gt_reader=lambda p: read_poses_indexed(p, rigid_tol=rigid_tol))
 
 
 # ---------------------------------------------------------------------------

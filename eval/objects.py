@@ -29,36 +29,26 @@ from eval.errors import EvalFileNotFoundError, EvalInputError
 from eval.geometry import check_rigid, inverse, se3_from_rt
 from eval.io import PathLike, read_run, select_frames
 from eval.trajectory import align_to_gt
+from rundir import read_objects_txt
 
 
 def read_gt_objects(path: PathLike) -> dict[tuple[int, int], tuple[str, np.ndarray]]:
-    """Parse ``objects.txt``: ``{(frame, id): (class, T_w_o (4, 4))}``."""
+    """Parse ``objects.txt`` (:func:`rundir.read_objects_txt`): ``{(frame, id): (class,
+    T_w_o (4, 4))}``; an object twice in one frame or a non-rigid pose is refused."""
     path = Path(path)
     if not path.is_file():
         raise EvalFileNotFoundError(f"{path}: ground-truth objects file not found")
     out: dict[tuple[int, int], tuple[str, np.ndarray]] = {}
-    line_of: list[int] = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            parts = line.split()
-            if not parts or parts[0].startswith("#"):
-                continue
-            if len(parts) != 15:
-                raise EvalInputError(f"{path}:{lineno}: expected 'frame id class' + 12 numbers, got {len(parts)} fields")
-            try:
-                frame, oid = int(parts[0]), int(parts[1])
-                numbers = np.array([float(v) for v in parts[3:]])
-            except ValueError as exc:
-                raise EvalInputError(f"{path}:{lineno}: {exc}") from None
-            pose = np.eye(4)
-            pose[:3, :] = numbers.reshape(3, 4)
-            line_of.append(lineno)
-            if (frame, oid) in out:
-                raise EvalInputError(f"{path}:{lineno}: object {oid} appears twice in frame {frame}")
-            out[(frame, oid)] = (parts[2], pose)
+    objects = read_objects_txt(path)
+    for obj in objects:
+        if (obj.frame, obj.id) in out:
+            raise EvalInputError(f"{path}:{obj.line}: object {obj.id} appears twice in frame "
+                                 f"{obj.frame}")
+        out[(obj.frame, obj.id)] = (obj.cls, obj.T_w_o)
     if not out:
         raise EvalInputError(f"{path}: no objects")
-    check_rigid(np.stack([v[1] for v in out.values()]), what=str(path), lines=np.asarray(line_of))
+    check_rigid(np.stack([v[1] for v in out.values()]), what=str(path),
+                lines=np.asarray([obj.line for obj in objects]))
     return out
 
 
@@ -115,13 +105,13 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
     """
     run_dir = Path(run_dir)
     run = read_run(run_dir, gt_path=gt_path, data_root=data_root)
-    if run["gt_poses"] is None:
+    if run.gt_poses is None:
         raise EvalInputError(f"{run_dir}: no ground-truth camera poses (give --gt POSES)")
-    scale = align_to_gt(run["gt_frames_all"], run["gt_poses_all"], run["frames"], run["poses"],
+    scale = align_to_gt(run.gt_frames_all, run.gt_poses_all, run.frames, run.poses,
                         "scale", str(run_dir / "poses.txt")).scale
     gt_obj = read_gt_objects(gt_objects)
     records = read_pred_objects(run_dir / "objects.jsonl")
-    gt_frames, gt_cams = run["gt_frames_all"], run["gt_poses_all"]
+    gt_frames, gt_cams = run.gt_frames_all, run.gt_poses_all
     errs = {k: [] for k in ("t", "r", "c", "st", "sr", "sc")}
     per_class: dict[str, dict[str, list[float]]] = {}
     unmatched = 0
@@ -131,7 +121,7 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
         if a is None or b is None or not np.isin([k], gt_frames).all():
             unmatched += 1
             continue
-        cam = select_frames(gt_frames, gt_cams, np.array([k]), str(gt_path or run["gt_path"]))[0]
+        cam = select_frames(gt_frames, gt_cams, np.array([k]), str(gt_path or run.gt_pose_file))[0]
         m_gt = inverse(cam[None])[0] @ b[1] @ inverse(a[1][None])[0] @ cam
         m_pred = se3_from_rt(rec["r"], rec["t"] * scale)[0]
         t_err = float(np.linalg.norm(m_pred[:3, 3] - m_gt[:3, 3]))
@@ -179,8 +169,8 @@ def _track_errors(path: Path, run: dict, gt_obj: dict, scale: float) -> dict:
         tracks = json.loads(path.read_text(encoding="utf-8"))["tracks"]
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise EvalInputError(f"{path}: expected {{'tracks': [...]}} ({exc})") from None
-    base_pred = inverse(run["poses"][:1])[0]
-    base_gt = inverse(run["gt_poses"][:1])[0]
+    base_pred = inverse(run.poses[:1])[0]
+    base_gt = inverse(run.gt_poses[:1])[0]
     sq, final, static_sq, used = [], [], [], 0
     for tr in tracks:
         try:

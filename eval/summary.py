@@ -76,13 +76,14 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
     out: dict = {"path": str(pred), "motions": None, "snippets": None, "manifest": None}
     if is_run_dir(pred):
         run = read_run(pred, gt_path=gt_path, data_root=data_root, rigid_tol=rigid_tol)
-        if run["gt_path"] is None and gt_dir is not None:
-            run = read_run(pred, gt_path=_gt_in_dir(gt_dir, run["manifest"].get("sequence")),
+        if run.gt_pose_file is None and gt_dir is not None:
+            run = read_run(pred, gt_path=_gt_in_dir(gt_dir, run.manifest.get("sequence")),
                            data_root=data_root, rigid_tol=rigid_tol)
-        out.update(kind="run", name=pred.name, sequence=run["manifest"].get("sequence"),
-                   frames=run["frames"], poses=run["poses"], motions=run["motions"],
-                   gt_frames_all=run["gt_frames_all"], gt_poses_all=run["gt_poses_all"],
-                   gt_path=run["gt_path"], manifest=run["manifest"])
+        out.update(kind="run", name=pred.name, sequence=run.manifest.get("sequence"),
+                   frames=run.frames, poses=run.poses, motions=run.motions,
+                   gt_frames_all=run.gt_frames_all, gt_poses_all=run.gt_poses_all,
+                   gt_path=None if run.gt_pose_file is None else str(run.gt_pose_file),
+                   manifest=run.manifest)
         return out
     if pred.is_dir() and re.search(r"\.(partial|new)-\d+$", pred.name):
         kind = "partial" if ".partial-" in pred.name else "new"

@@ -88,10 +88,10 @@ def test_read_run_reads_slices_gt_and_checks(tmp_path):
     gt = drive(30)
     run = make_run(tmp_path / "r", gt, gt[10:25], first=10)
     data = read_run(run)
-    assert data["poses"].shape == (15, 4, 4) and data["motions"].shape == (14, 4, 4)
-    np.testing.assert_array_equal(data["frames"], np.arange(10, 25))
-    np.testing.assert_allclose(data["gt_poses"], gt[10:25])
-    np.testing.assert_allclose(data["poses"][0], np.eye(4), atol=1e-9)
+    assert data.poses.shape == (15, 4, 4) and data.motions.shape == (14, 4, 4)
+    np.testing.assert_array_equal(data.frames, np.arange(10, 25))
+    np.testing.assert_allclose(data.gt_poses, gt[10:25])
+    np.testing.assert_allclose(data.poses[0], np.eye(4), atol=1e-9)
     res = evaluate_run(run, align="se3")
     assert res["ate"] < 1e-6 and res["ate5_count"] == 11 and res["first_frame"] == 10
 
@@ -100,7 +100,7 @@ def test_read_run_from_motions_only(tmp_path):
     gt = drive(12)
     run = make_run(tmp_path / "m", gt, gt, write_poses_file=False)
     data = read_run(run)
-    np.testing.assert_allclose(data["poses"], np.linalg.inv(gt[:1]) @ gt, atol=1e-7)
+    np.testing.assert_allclose(data.poses, np.linalg.inv(gt[:1]) @ gt, atol=1e-7)
 
 
 def test_read_run_errors(tmp_path):
@@ -117,7 +117,7 @@ def test_read_run_errors(tmp_path):
         read_run(run)
     (tmp_path / "f").mkdir()
     (tmp_path / "f" / "run.json").write_text("{not json")
-    with pytest.raises(EvalInputError, match="invalid JSON"):
+    with pytest.raises(EvalInputError, match="not valid JSON"):
         read_run(tmp_path / "f")
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import open3d as o3d
+
+from rundir import atomic_path
 
 from .runreader import RunDirError
 
@@ -201,10 +202,7 @@ class MapAccumulator:
 def write_ply(pcd: o3d.geometry.PointCloud, path: str | Path) -> Path:
     """Write a cloud as binary .ply atomically (temp file in the same folder, then rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.ply")
-    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-        tmp.unlink(missing_ok=True)
-        raise OSError(f"{path}: open3d could not write the point cloud")
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".ply") as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise OSError(f"{path}: open3d could not write the point cloud")
     return path

@@ -1,0 +1,47 @@
+"""The run directory's format name and version, and its manifest ``run.json``.
+
+A change that old readers would misread bumps :data:`RUN_FORMAT_VERSION`
+(docs/run-directory.md); readers refuse a version they do not know.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from rundir.errors import RunDirError, RunDirNotFoundError
+
+RUN_FORMAT = "vo-run"
+RUN_FORMAT_VERSION = 1
+
+
+def is_run_dir(path: str | os.PathLike) -> bool:
+    """True when ``path/run.json`` says it is a run directory this toolkit wrote."""
+    try:
+        manifest = json.loads((Path(path) / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("format") == RUN_FORMAT
+
+
+def read_manifest(run_dir: str | os.PathLike) -> dict:
+    """Parse and check ``run.json``: a JSON object with ``"format": "vo-run"`` and a version
+    this reader knows. Raises RunDirNotFoundError / RunDirError naming the file."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirNotFoundError(f"{run_dir}: run directory not found")
+    path = run_dir / "run.json"
+    if not path.is_file():
+        raise RunDirNotFoundError(f"{path}: missing (the run manifest written by vo-run); "
+                                  f"{run_dir} is not a run directory")
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunDirError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != RUN_FORMAT:
+        raise RunDirError(f"{path}: expected a JSON object with \"format\": \"{RUN_FORMAT}\"")
+    if manifest.get("version") != RUN_FORMAT_VERSION:
+        raise RunDirError(f"{path}: run-directory version {manifest.get('version')!r}, this "
+                          f"toolkit reads version {RUN_FORMAT_VERSION}")
+    return manifest

@@ -1,0 +1,211 @@
+"""Writing the run directory (format: docs/run-directory.md), complete or absent.
+
+:class:`RunWriter` streams a run into ``RUN_DIR.partial-<pid>`` and renames it into place as
+its last act; ``--overwrite`` replaces only a directory whose ``run.json`` says it is a run,
+never one that is or contains the input (:func:`check_out_dir`); ``.partial-PID`` folders of
+dead runs are removed (:func:`remove_stale_partials`). Torch-free: ``vo`` writes with it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from rundir.atomic import write_text_atomic
+from rundir.format import RUN_FORMAT, RUN_FORMAT_VERSION, is_run_dir
+from rundir.kitti import format_times, pose_line
+
+
+def package_versions() -> dict[str, str]:
+    """Versions recorded in ``run.json``: vo, python, numpy and torch when the writer's
+    process has it loaded (vo-run always has; this module never imports it)."""
+    vo = sys.modules.get("vo")
+    try:
+        vo_version = getattr(vo, "__version__", None) or metadata.version("struct2depth-vo")
+    except metadata.PackageNotFoundError:  # pragma: no cover - a source tree without install
+        vo_version = "unknown"
+    versions = {"vo": vo_version, "python": platform.python_version(), "numpy": np.__version__}
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        versions["torch"] = torch.__version__
+    return versions
+
+
+def _is_within(inner: Path, outer: Path) -> bool:
+    try:
+        inner.relative_to(outer)
+        return True
+    except ValueError:
+        return False
+
+
+def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
+    """Refuse a run directory ``out`` that would destroy something the toolkit did not write.
+
+    ``out`` may not be, or contain, any path of ``protect`` (the data root, the sequence
+    folder); an existing ``out`` may only be replaced with ``overwrite`` and only when its
+    ``run.json`` says it is a run. Raises FileExistsError naming the directory.
+    """
+    out = Path(out).resolve()
+    for p in protect:
+        if p is None:
+            continue
+        p = Path(p).resolve()
+        if _is_within(p, out):
+            what = "is" if p == out else "contains"
+            raise FileExistsError(f"--out {out} {what} the input data {p}; choose another "
+                                  f"run directory")
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"{out}: run directory exists (use --overwrite)")
+        if not out.is_dir() or out.is_symlink() or not is_run_dir(out):
+            raise FileExistsError(f"{out} exists and is not a run directory (no run.json with "
+                                  f"\"format\": \"{RUN_FORMAT}\"); --overwrite replaces only "
+                                  f"runs, so remove or rename it yourself")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's process, or we cannot tell: leave it alone
+    return True
+
+
+def remove_stale_partials(out: Path) -> list[Path]:
+    """Remove ``OUT.partial-PID`` folders left by runs whose process is gone (killed runs)."""
+    out = Path(out)
+    removed = []
+    prefix = f"{out.name}.partial-"
+    try:
+        siblings = list(out.parent.iterdir())
+    except OSError:
+        return removed
+    for p in siblings:
+        pid = p.name[len(prefix):]
+        if (p.name.startswith(prefix) and pid.isdigit() and int(pid) != os.getpid()
+                and p.is_dir() and not p.is_symlink() and not _pid_alive(int(pid))):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+class RunWriter:
+    """Streams a run into ``RUN_DIR.partial-<pid>`` and renames it to ``RUN_DIR`` on success.
+
+    Until :meth:`finish` nothing exists under the final name, so an interrupted run never
+    leaves files that look finished. An existing ``RUN_DIR`` is replaced only by a finished
+    run (moved aside, then removed), never half-overwritten.
+    """
+
+    def __init__(self, out: Path, overwrite: bool = False, protect: tuple = ()):
+        self.out = Path(out).resolve()
+        self.overwrite = overwrite
+        check_out_dir(self.out, overwrite, protect)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_partials(self.out)
+        self.tmp = self.out.with_name(f"{self.out.name}.partial-{os.getpid()}")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        (self.tmp / "depth").mkdir(parents=True)
+        self._poses = open(self.tmp / "poses.txt", "w")
+        self._motions = open(self.tmp / "motions.txt", "w")
+        self._objects = None
+        self.frames_written = 0
+        self.T_w_k = np.eye(4)
+
+    # The trajectory is chained here: T_w_k+1 = T_w_k @ T_k_k+1.
+    def add_first_pose(self) -> None:
+        self._poses.write(pose_line(self.T_w_k) + "\n")
+
+    def add_motion(self, T_k_k1: np.ndarray) -> np.ndarray:
+        """Append ``T_k_k+1``; returns ``T_w_k+1``."""
+        T_k_k1 = np.asarray(T_k_k1, dtype=np.float64)
+        if not np.all(np.isfinite(T_k_k1)):
+            raise FloatingPointError("non-finite motion predicted; refusing to write it")
+        self._motions.write(pose_line(T_k_k1) + "\n")
+        self.T_w_k = self.T_w_k @ T_k_k1
+        self._poses.write(pose_line(self.T_w_k) + "\n")
+        return self.T_w_k
+
+    def add_depth(self, frame: int, depth: np.ndarray) -> None:
+        """Depth of absolute frame ``frame`` as float16 (H, W)."""
+        depth = np.asarray(depth, dtype=np.float32).squeeze()
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be (H, W), got {depth.shape}")
+        np.save(self.tmp / "depth" / f"{frame:06d}.npy", depth.astype(np.float16))
+        self.frames_written += 1
+
+    def add_object(self, record: dict) -> None:
+        if self._objects is None:
+            self._objects = open(self.tmp / "objects.jsonl", "w")
+        self._objects.write(json.dumps(record) + "\n")
+
+    def write_json(self, name: str, data: dict) -> None:
+        write_text_atomic(self.tmp / name, json.dumps(data, indent=1) + "\n")
+
+    def write_times(self, times: np.ndarray) -> None:
+        write_text_atomic(self.tmp / "times.txt", format_times(times))
+
+    def write_tum_poses(self) -> None:
+        """``poses_tum.txt``: poses.txt as TUM lines ``t tx ty tz qx qy qz qw`` (evo_traj --tum),
+        timestamps from times.txt (10 Hz when the run has none)."""
+        from scipy.spatial.transform import Rotation
+
+        poses = np.loadtxt(self.tmp / "poses.txt", ndmin=2).reshape(-1, 3, 4)
+        tfile = self.tmp / "times.txt"
+        times = np.loadtxt(tfile, ndmin=1) if tfile.is_file() else np.arange(len(poses)) / 10.0
+        q = Rotation.from_matrix(poses[:, :, :3]).as_quat()  # x y z w
+        write_text_atomic(self.tmp / "poses_tum.txt", "".join(
+            f"{t:.6f} {p[0, 3]:.9e} {p[1, 3]:.9e} {p[2, 3]:.9e} "
+            f"{qi[0]:.9f} {qi[1]:.9f} {qi[2]:.9f} {qi[3]:.9f}\n"
+            for t, p, qi in zip(times[:len(poses)], poses, q)))
+
+    def finish(self, manifest: dict) -> Path:
+        """Close the files, write ``run.json`` last and move the run into place."""
+        for f in (self._poses, self._motions, self._objects):
+            if f is not None:
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+        self.write_tum_poses()
+        manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
+                    "versions": package_versions()}
+        self.write_json("run.json", manifest)
+        try:
+            # again at the end: a directory may have appeared at the run's name meanwhile
+            check_out_dir(self.out, self.overwrite)
+        except FileExistsError as exc:
+            kept = self.out.with_name(f"{self.out.name}.new-{os.getpid()}")
+            os.replace(self.tmp, kept)
+            raise FileExistsError(f"{exc}; the finished run is kept in {kept}") from None
+        if self.out.exists():
+            old = self.out.with_name(f"{self.out.name}.old-{os.getpid()}")
+            os.replace(self.out, old)
+            os.replace(self.tmp, self.out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(self.tmp, self.out)
+        return self.out
+
+    def abort(self) -> None:
+        """Remove the partial directory, even when closing a file fails (ENOSPC on a full disk
+        surfaces at close, when the buffer is flushed)."""
+        try:
+            for f in (self._poses, self._motions, self._objects):
+                if f is not None and not f.closed:
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
+        finally:
+            shutil.rmtree(self.tmp, ignore_errors=True)
