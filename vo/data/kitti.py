@@ -20,78 +20,22 @@ import json
 import os
 import struct
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from rundir import write_poses as write_kitti_poses  # noqa: F401  (vo.data's name)
+from rundir import write_text_atomic as atomic_write_text  # noqa: F401  (vo.data's name)
+from rundir.errors import SequenceError
+from rundir.kitti import ObjectPose, parse_calib, read_text_file, read_times_file
+from rundir.kitti import finite_numbers as _finite_numbers  # noqa: F401
+from rundir.kitti import read_objects_txt as read_objects
 from vo.paths import resolve_data_root
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEFAULT_RATE_HZ = 10.0
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-class SequenceError(ValueError):
-    """A sequence on disk is missing or does not have the expected layout."""
-
-
-def read_text_file(path: Path, what: str = "text file") -> str:
-    """A text file's contents as UTF-8, with SequenceError naming the file (and the line of a
-    byte that is not UTF-8) instead of a bare OSError / UnicodeDecodeError."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise SequenceError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data[:exc.start].count(b"\n") + 1
-        raise SequenceError(f"{path}:{line}: {what} is not UTF-8 text (byte "
-                            f"0x{data[exc.start]:02x} at offset {exc.start})") from None
-
-
-def _finite_numbers(values: list[str], path: Path, lineno: int, what: str) -> np.ndarray:
-    try:
-        numbers = np.array([float(v) for v in values], dtype=np.float64)
-    except ValueError:
-        raise SequenceError(f"{path}:{lineno}: non-numeric value in {what}") from None
-    if not np.all(np.isfinite(numbers)):
-        raise SequenceError(f"{path}:{lineno}: {what} must be finite numbers, got "
-                            f"{' '.join(values)[:80]!r}")
-    return numbers
-
-
-def read_times_file(path: Path, n_frames: int) -> np.ndarray:
-    """A ``times.txt`` (one timestamp in seconds a line) for ``n_frames`` frames.
-
-    Timestamps match frames by index: a file with more lines than frames (the first N frames
-    of a sequence copied with its full ``times.txt``) is fine, one with fewer is refused. Every
-    value must be finite and the times non-decreasing; errors name the file and the line.
-    """
-    path = Path(path)
-    times, lines = [], []
-    for lineno, line in enumerate(read_text_file(path, "timestamps").splitlines(), start=1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) != 1:
-            raise SequenceError(f"{path}:{lineno}: expected one timestamp a line, got "
-                                f"{len(parts)} fields")
-        times.append(float(_finite_numbers(parts, path, lineno, "a timestamp")[0]))
-        lines.append(lineno)
-    if len(times) < n_frames:
-        raise SequenceError(f"{path}: {len(times)} timestamps but {n_frames} frames (one a "
-                            f"frame, matched by index)")
-    times_arr = np.asarray(times[:n_frames], dtype=np.float64)
-    back = np.nonzero(np.diff(times_arr) < 0)[0]
-    if back.size:
-        k = int(back[0]) + 1
-        raise SequenceError(f"{path}:{lines[k]}: timestamps must not decrease "
-                            f"({times_arr[k]!r} after {times_arr[k - 1]!r})")
-    return times_arr
 
 
 def _png_header(path: Path) -> tuple[int, int, int] | None:
@@ -161,41 +105,6 @@ def read_image_file(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray
     return image
 
 
-def parse_calib(path: Path) -> dict[str, np.ndarray]:
-    """Parse a KITTI ``calib.txt``: ``LABEL: numbers`` lines -> {label: array}.
-
-    Projection matrices (``P0``..``P3``) come back as 3x4 arrays, ``Tr`` as 3x4, anything
-    else as a flat array.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise SequenceError(f"{path}: calibration file not found (expected lines 'P0: ...')")
-    out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(read_text_file(path, "calibration").splitlines(), start=1):
-        line = line.strip()
-        if not line:
-            continue
-        if ":" not in line:
-            raise SequenceError(f"{path}:{lineno}: expected 'LABEL: numbers', got {line[:60]!r}")
-        label, values = line.split(":", 1)
-        numbers = _finite_numbers(values.split(), path, lineno, repr(label))
-        if label.startswith("P") or label == "Tr":
-            if numbers.size != 12:
-                raise SequenceError(
-                    f"{path}:{lineno}: {label} must have 12 numbers (3x4), got {numbers.size}"
-                )
-            numbers = numbers.reshape(3, 4)
-            if label.startswith("P") and not (numbers[0, 0] > 0 and numbers[1, 1] > 0):
-                raise SequenceError(
-                    f"{path}:{lineno}: {label} focal lengths must be > 0 pixels, got "
-                    f"fx={numbers[0, 0]:g} fy={numbers[1, 1]:g}"
-                )
-        out[label.strip()] = numbers
-    if not any(k.startswith("P") for k in out):
-        raise SequenceError(f"{path}: no projection matrix (P0..P3) found")
-    return out
-
-
 def read_kitti_poses(path: Path) -> np.ndarray:
     """Read a KITTI pose file (12 numbers a line, row-major 3x4 ``T_w_c``) -> (N, 4, 4)."""
     path = Path(path)
@@ -212,25 +121,6 @@ def read_kitti_poses(path: Path) -> np.ndarray:
     return poses
 
 
-def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
-    """Write (N, 4, 4) poses as a KITTI pose file, atomically."""
-    path = Path(path)
-    poses = np.asarray(poses, dtype=np.float64)
-    lines = [" ".join(f"{v:.9e}" for v in p[:3, :4].reshape(-1)) for p in poses]
-    atomic_write_text(path, "\n".join(lines) + "\n")
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file so that readers never see it half-written."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def available_sequences(data_root: str | os.PathLike | None = None) -> list[str]:
     """Names of the sequences under ``ROOT/sequences`` (folders holding an image folder)."""
     root = resolve_data_root(data_root) / "sequences"
@@ -241,16 +131,6 @@ def available_sequences(data_root: str | os.PathLike | None = None) -> list[str]
         for p in root.iterdir()
         if p.is_dir() and any((p / f"image_{c}").is_dir() for c in range(4))
     )
-
-
-@dataclass
-class ObjectPose:
-    """One ground-truth object pose: ``T_w_o`` of object ``id`` at ``frame``."""
-
-    frame: int
-    id: int
-    cls: str
-    T_w_o: np.ndarray
 
 
 class Sequence:
@@ -434,25 +314,6 @@ class Sequence:
         if not p.is_file():
             return None
         return read_objects(p)
-
-
-def read_objects(path: Path) -> list[ObjectPose]:
-    """Parse ``objects.txt``: ``frame id class`` then the 12 numbers of ``T_w_o`` a line."""
-    out = []
-    for lineno, line in enumerate(read_text_file(path, "object poses").splitlines(), start=1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        if len(parts) != 15:
-            raise SequenceError(f"{path}:{lineno}: expected 'frame id class' + 12 numbers, "
-                                f"got {len(parts)} fields")
-        try:
-            T = np.eye(4)
-            T[:3, :4] = np.array([float(v) for v in parts[3:]]).reshape(3, 4)
-            out.append(ObjectPose(int(parts[0]), int(parts[1]), parts[2], T))
-        except ValueError:
-            raise SequenceError(f"{path}:{lineno}: non-numeric field") from None
-    return out
 
 
 def open_sequence(name: str, data_root: str | os.PathLike | None = None,
