@@ -3,8 +3,8 @@
     python bench/bench_precision.py [--data-root ROOT] [--sequences 06,01] [--size 416x128]
                                     [--synth-frames 30] [--threads 1]
 
-For every configuration (torch fp32 with batch norm folded, torch bf16, torch bf16 with the
-ego-motion net in fp32, onnx fp32, onnx int8):
+For every configuration (torch fp32 with batch norm folded, torch bf16 (ego-motion net in fp32,
+vo-run's choice), torch bf16 with the ego-motion net in bf16 too, onnx fp32, onnx int8):
 
 * depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
   frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
@@ -32,18 +32,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-CONFIGS = [
-    ("torch", "fp32", False),
-    ("torch", "bf16", False),
-    ("torch", "bf16", True),
-    ("onnx", "fp32", False),
-    ("onnx", "int8", False),
+CONFIGS = [  # (backend, precision, ego net in fp32)
+    ("torch", "fp32", True),
+    ("torch", "bf16", True),   # vo-run --precision bf16
+    ("torch", "bf16", False),  # the ego-motion net in bf16 too
+    ("onnx", "fp32", True),
+    ("onnx", "int8", True),
 ]
 SYNTH_SEEDS = {"gate_a": 9101, "gate_b": 9102}
 
 
 def label(backend, precision, ego_fp32):
-    return f"{backend}/{precision}" + ("+ego32" if ego_fp32 else "")
+    return f"{backend}/{precision}" + ("" if ego_fp32 else " ego-bf16")
 
 
 def main() -> int:

@@ -7,8 +7,9 @@ Runs ``vo-run --mode refine`` (in process, :func:`vo.run.run_sequence`) on the r
 the :class:`vo.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
 adaptation steps on a downscaled triplet), ``loss_scales`` (fewer disparity scales in the
 adaptation loss), ``adapt_precision="bf16"`` (bf16 autocast forward). Prints the cost per frame
-(the run's own loop time over its frames, min of --rounds), its ratio to the default's, and the
-ATE with its change against the default's; plus the unrefined run's ATE for reference.
+(the run's own loop time over its frames) and, for the ratio to the default's, the cost of one
+triplet's refinement with the variants interleaved (min over rounds: the shared machine's load
+moves), and the ATE with its change against the default's; plus the unrefined run's ATE for reference.
 Asserts nothing. The machine is shared: timings are min-of-N and say the load average.
 """
 
@@ -37,6 +38,36 @@ VARIANTS = {
 }
 
 
+def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> dict:
+    """Seconds of one ``refine_and_predict`` per variant on a real triplet, the variants
+    interleaved round by round (min over rounds): the load of a shared machine changes from
+    minute to minute, so the runs' own times are not comparable across variants."""
+    import time
+
+    from vo.data.preprocess import Preprocess
+    from vo.refine import RefineConfig, Refiner
+    from vo.run import TripletPredictor
+
+    pre = Preprocess(tuple(size), seq.native_size)
+    imgs = torch.stack([torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float()
+                        / 255.0 for j in (0, 1, 2)])[None]
+    W, H = size
+    batch = {"images": imgs, "K": torch.tensor(pre.K(seq.K_native), dtype=torch.float32)[None],
+             "masks": torch.zeros(1, 3, H, W, dtype=torch.int64),
+             "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
+    pred = TripletPredictor(use_masks=False)
+    best = {k: float("inf") for k in variants}
+    for _ in range(rounds):
+        for name, opts in variants.items():
+            refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
+                                                  continuous_steps=steps, **opts))
+            t = time.perf_counter()
+            refiner.refine_and_predict(batch, pred)
+            best[name] = min(best[name], time.perf_counter() - t)
+            refiner.restore()
+    return best
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
@@ -50,6 +81,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--rounds", type=int, default=1)
     p.add_argument("--variants", default="all")
+    p.add_argument("--cost-only", action="store_true", help="only the interleaved cost")
     args = p.parse_args()
     if "07" in args.sequences.split(","):
         raise SystemExit("07 is held out")
@@ -76,6 +108,13 @@ def main() -> int:
     print(f"load average {os.getloadavg()}, threads {args.threads}, size {size}, frames {a}:{b}, "
           f"{'continuous' if continuous else 'per-triplet'} {steps} steps", flush=True)
     res: dict = {}
+    cost = interleaved_cost(model, open_sequence(args.sequences.split(",")[0], args.data_root),
+                            size, variants, steps, continuous, max(3, args.rounds))
+    print("interleaved cost per triplet (s, min of rounds):", json.dumps(cost), flush=True)
+    if args.cost_only:
+        for k, v in cost.items():
+            print(f"  {k:40s} {v:.3f} s  {cost['default'] / v:.2f}x cheaper than default")
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.sequences.split(","):
             seq = open_sequence(name, args.data_root)
@@ -107,8 +146,9 @@ def main() -> int:
             continue
         base = res[f"{name}/default"]
         print(f"| {name} | {vname} | {row['s_per_frame']:.3f} | "
-              f"{base['s_per_frame'] / row['s_per_frame']:.2f}x cheaper | {row['ate5']:.4f} | "
+              f"{cost['default'] / cost[vname]:.2f}x cheaper | {row['ate5']:.4f} | "
               f"{100 * (row['ate5'] - base['ate5']) / base['ate5']:+.1f}% |")
+    res["interleaved_cost_s"] = cost
     print(json.dumps(res))
     return 0
 

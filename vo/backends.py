@@ -9,7 +9,9 @@ model unchanged, in float32.
     The networks with batch norm folded into the convolutions (eval mode: exact up to float
     rounding) and, for ``precision="bf16"``, weights and activations in bfloat16, channels-last
     (oneDNN's AMX / AVX512-BF16 kernels; several times the fp32 rate on CPUs that have them, and
-    far slower emulation on those that do not, hence :func:`cpu_supports_bf16`). On CUDA,
+    far slower emulation on those that do not, hence :func:`cpu_supports_bf16`). The ego-motion
+    net stays float32 unless ``ego_fp32=False``: it is ~5% of the arithmetic, bf16 bought it
+    ~1 ms a frame and cost +0.17% 5-frame ATE on clip 01 (bench/bench_precision.py). On CUDA,
     ``bf16`` is autocast mixed precision instead (unmeasured here: no GPU in this session).
 ``backend="onnx"``
     ONNX Runtime sessions of :mod:`vo.onnx_export`'s files; ``precision="int8"`` quantises the
@@ -90,7 +92,7 @@ class InferenceModel:
     def __init__(self, model, backend: str = "torch", precision: str = "fp32",
                  device: str = "cpu", onnx_dir: str | Path | None = None,
                  calibration: torch.Tensor | None = None, size: tuple[int, int] | None = None,
-                 ego_fp32: bool = False):
+                 ego_fp32: bool = True):
         if backend not in BACKENDS:
             raise BackendError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         if precision not in PRECISIONS:
@@ -126,7 +128,7 @@ class InferenceModel:
     def describe(self) -> dict:
         return {"backend": self.backend, "precision": self.precision,
                 "device": str(self.device), "threads": torch.get_num_threads(),
-                "ego_fp32": self.ego_fp32 or self.precision == "int8",
+                "ego_fp32": self.ego_fp32 or self.precision != "bf16",
                 "cpu_bf16": cpu_supports_bf16()}
 
     # ------------------------------------------------------------------------------ torch
