@@ -201,6 +201,13 @@ def test_cheaper_refinement_options_adapt_and_restore():
     assert adaptation_batch(batch, 1.0) is batch
 
     model = _model()
+    if cpu_supports_bf16():  # bf16 only inside the networks: geometry and losses see fp32
+        from vo.refine import adaptation_networks
+
+        with adaptation_networks(model, 2, bf16=True):
+            disps = model.depth_net(batch["images"][:, 1])
+            assert len(disps) == 2 and disps[0].dtype == torch.float32
+            assert model.ego_net(batch["images"]).dtype == torch.float32
     with finest_scales(model, 1):
         assert len(model.depth_net(batch["images"][:, 1])) == 1
     assert len(model.depth_net(batch["images"][:, 1])) == model.config.scales  # restored

@@ -56,8 +56,8 @@ class RefineConfig:
     adapt_scale: float = 1.0
     # ... the adaptation loss over the finest N disparity scales only (None: all of the model's),
     loss_scales: int | None = None
-    # ... and the adaptation's forward pass in bfloat16 autocast ("bf16", CPUs with native bf16
-    # or CUDA; the weights, gradients and Adam state stay float32).
+    # ... and the networks of the adaptation's forward pass in bfloat16 autocast ("bf16", CPUs
+    # with native bf16 or CUDA; geometry, losses, weights, gradients and Adam stay float32).
     adapt_precision: str = "fp32"
 
     def __post_init__(self) -> None:
@@ -112,23 +112,46 @@ def adaptation_batch(batch: dict[str, torch.Tensor], scale: float) -> dict[str, 
 
 
 @contextlib.contextmanager
-def finest_scales(model: torch.nn.Module, n: int | None):
-    """The depth net returns only its ``n`` finest disparities (the loss sums over what it
-    returns); the coarser heads still run, they feed the finer levels."""
-    if n is None:
+def adaptation_networks(model: torch.nn.Module, loss_scales: int | None = None,
+                        bf16: bool = False):
+    """While adapting: the depth net returns only its ``loss_scales`` finest disparities (the
+    loss sums over what it returns; the coarser heads still run, they feed the finer levels),
+    and with ``bf16`` the networks (only them: the warps, projections and losses stay float32,
+    bf16 pixel coordinates would be off by a pixel at 416 wide) run under bfloat16 autocast,
+    their outputs cast back to float32."""
+    nets = [n for n in (getattr(model, "depth_net", None), getattr(model, "ego_net", None),
+                        getattr(model, "object_net", None)) if n is not None]
+    if loss_scales is None and not bf16:
         yield
         return
-    net = model.depth_net
-    full = type(net).forward
 
-    def forward(images):
-        return full(net, images)[:n]
+    def patched(net, truncate):
+        full = type(net).forward
 
-    net.forward = forward
+        def forward(*args, **kwargs):
+            if bf16:
+                with torch.autocast(args[0].device.type, dtype=torch.bfloat16):
+                    out = full(net, *args, **kwargs)
+                out = ([t.float() for t in out] if isinstance(out, (list, tuple))
+                       else out.float())
+            else:
+                out = full(net, *args, **kwargs)
+            return out[:truncate] if truncate else out
+        return forward
+
+    patchable = nets if bf16 else nets[:1]
+    for net in patchable:
+        net.forward = patched(net, loss_scales if net is nets[0] else None)
     try:
         yield
     finally:
-        del net.forward
+        for net in patchable:
+            del net.forward
+
+
+def finest_scales(model: torch.nn.Module, n: int | None):
+    """:func:`adaptation_networks` with ``loss_scales=n`` only."""
+    return adaptation_networks(model, loss_scales=n)
 
 
 def _set_bn_eval(module: torch.nn.Module) -> None:
@@ -166,15 +189,12 @@ class Refiner:
         _set_bn_eval(model)
         losses = []
         batch = adaptation_batch(batch, self.cfg.adapt_scale)
-        device = batch["images"].device.type
         with model.loss_weights(smooth=self.cfg.smooth_weight, size=self.cfg.size_weight), \
-                finest_scales(model, self.cfg.loss_scales):
+                adaptation_networks(model, self.cfg.loss_scales,
+                                    bf16=self.cfg.adapt_precision == "bf16"):
             for _ in range(steps):
                 opt.zero_grad(set_to_none=True)
-                with (torch.autocast(device, dtype=torch.bfloat16)
-                      if self.cfg.adapt_precision == "bf16" else contextlib.nullcontext()):
-                    loss, _terms = model(batch)
-                loss = loss.float()
+                loss, _terms = model(batch)
                 if not torch.isfinite(loss):
                     break
                 loss.backward()
