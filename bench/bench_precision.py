@@ -62,16 +62,16 @@ def main() -> int:
 
     from bench_learning import evaluate
 
+    from eval.summary import evaluate_run
     from vo.backends import InferenceModel, calibration_frames, cpu_supports_bf16
     from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
     from vo.run import run_sequence
     from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
-    from eval.summary import evaluate_run
 
     size = tuple(parse_size(args.size))
-    model, cfg, _ = load_model(args.checkpoint)
+    model, _, _ = load_model(args.checkpoint)
     model.eval()
     configs = [c for c in CONFIGS if args.configs == "all" or label(*c) in args.configs.split(",")]
     if not cpu_supports_bf16():

@@ -46,9 +46,10 @@ FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "am
 
 def cpu_model() -> str:
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
     return "unknown"
@@ -97,7 +98,7 @@ def run_vo(seq_args: list[str], out: Path, extra: list[str], threads: int) -> tu
     cmd = [sys.executable, "-m", "vo.run", *seq_args, "--threads", str(threads), "--no-eval",
            "--out", str(out), "--overwrite", *extra]
     t = time.perf_counter()
-    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     wall = time.perf_counter() - t
     if p.returncode != 0:
@@ -132,6 +133,7 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
         " time.perf_counter()-t)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                         check=False,
                          env={**os.environ, "PYTHONPATH": str(REPO)})
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT")]
     if not line:
@@ -232,7 +234,7 @@ def main() -> None:
     md2 = None
     if not args.no_monodepth2:
         try:
-            from monodepth2_standin import monodepth2_frame, monodepth2_nets
+            from monodepth2_standin import monodepth2_nets
 
             nets, standin = monodepth2_nets()
             nets = tuple(n.to(args.device) for n in nets)

@@ -73,7 +73,7 @@ def install_torchvision_standin() -> bool:
         import torchvision.models  # noqa: F401
 
         return False
-    except Exception:
+    except Exception:  # noqa: BLE001, S110  (absent or broken: either way, the stand-in)
         pass
     tv = types.ModuleType("torchvision")
     models = types.ModuleType("torchvision.models")

@@ -260,8 +260,12 @@ def export_model_onnx(model, out_dir: Path, size) -> None:
 def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None:
     """Static QDQ quantisation of the depth graph: per-channel int8 weights, uint8 activations
     with MinMax ranges over ``calibration`` (N, 3, H, W) frames in [0, 1]."""
-    from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantType,
-                                          quantize_static)
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     frames = [{"images": calibration[i:i + 1].float().numpy()} for i in range(len(calibration))]

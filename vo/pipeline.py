@@ -57,7 +57,7 @@ class FrameReader:
                     return
                 if not self._put((j, self._load(j), None)):
                     return
-        except BaseException as exc:  # handed to the loop, raised there
+        except BaseException as exc:  # noqa: BLE001  (handed to the loop, raised there)
             self._put((None, None, exc))
             return
         self._put((None, _END, None))
@@ -112,7 +112,7 @@ class ThreadedWriter:
                 if self._error is None:
                     name, args, kwargs = job
                     getattr(self._writer, name)(*args, **kwargs)
-            except BaseException as exc:  # raised in the loop at its next call
+            except BaseException as exc:  # noqa: BLE001  (raised in the loop at its next call)
                 object.__setattr__(self, "_error", exc)
             finally:
                 self._q.task_done()

@@ -99,7 +99,7 @@ def adaptation_batch(batch: dict[str, torch.Tensor], scale: float) -> dict[str, 
     if scale >= 1.0:
         return batch
     images = batch["images"]
-    B, T, C, H, W = images.shape
+    B, T, _, H, W = images.shape
     h, w = max(8, round(H * scale)), max(8, round(W * scale))
     out = dict(batch)
     out["images"] = F.interpolate(images.flatten(0, 1), size=(h, w), mode="bilinear",
