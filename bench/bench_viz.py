@@ -2,7 +2,7 @@
 
 Fabricates a run directory the size of KITTI sequence 09 (1,591 frames at the
 network size 416x128, images on disk at 1241x376, one tracked car with masks
-and GT object poses) with ``viz.synthetic``, writes recordings with the given
+and GT object poses) with ``tests/viz_fixture.py``, writes recordings with the given
 settings and prints MB, seconds and frames/s for each. ``--frames`` measures
 a shorter run and extrapolates size linearly to ``--full`` frames (stated in
 the output). Prints figures; asserts nothing about time.
@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rerun.chunk import RrdReader
 
+from tests.viz_fixture import make_run_dir
 from viz.recording import DEFAULT_EVERY, DEFAULT_VOXEL, write_recording
-from viz.synthetic import make_run_dir
 
 
 def bytes_by_entity(path: Path) -> dict[str, int]:

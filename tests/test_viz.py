@@ -19,12 +19,7 @@ except (ImportError, OSError) as exc:  # OSError: open3d's libusb-1.0 / GL libra
                 allow_module_level=True)
 from rerun.chunk import RrdReader
 
-from viz import cli
-from viz.geometry import Similarity, gt_object_motion, object_motion_vector
-from viz.pointcloud import preprocess
-from viz.recording import align_run, write_recording
-from viz.runreader import RunDirError, RunDirNotFoundError, read_run
-from viz.synthetic import (
+from tests.viz_fixture import (
     CAMERA_HEIGHT,
     CAR_HALF,
     FAR_Z,
@@ -34,6 +29,11 @@ from viz.synthetic import (
     gt_trajectory,
     make_run_dir,
 )
+from viz import cli
+from viz.geometry import Similarity, gt_object_motion, object_motion_vector
+from viz.pointcloud import preprocess
+from viz.recording import align_run, write_recording
+from viz.runreader import RunDirError, RunDirNotFoundError, read_run
 
 N_FRAMES = 5
 FIRST = 2

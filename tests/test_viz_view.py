@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from eval.align import choose_alignment, fit_alignment, rebase
 from tests.test_viz import read_rrd, rows_at
+from tests.viz_fixture import FAR_Z, make_run_dir
 from viz.recording import write_recording
-from viz.synthetic import FAR_Z, make_run_dir
 
 N = 12
 

@@ -12,9 +12,9 @@ pytest.importorskip("rerun")
 pytest.importorskip("open3d")
 cv2 = pytest.importorskip("cv2")
 
+from tests.viz_fixture import make_run_dir
 from viz.recording import GT_COLOUR, PRED_COLOUR, write_recording
 from viz.screenshot import ViewerUnavailable, screenshot, software_vulkan_present
-from viz.synthetic import make_run_dir
 
 
 def _near(img_rgb: np.ndarray, colour: tuple[int, int, int], tol: int = 40) -> int:

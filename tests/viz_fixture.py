@@ -5,10 +5,11 @@ to each side, a far wall 60 m ahead, seen by a camera driving forward along
 gentle curves; the images, masks and depth are ray-cast from it.
 The "network" sees it up to scale: predicted depth and translations are the
 metric ones divided by ``net_scale``. One car (instance 3) drives across.
-Everything is written in the real file formats (run.json, poses.txt,
-motions.txt, times.txt, depth/*.npy float16, objects.jsonl,
-object_tracks.json, PNG images, instances_2 PNGs + classes.json, KITTI GT
-poses, objects.txt).
+The run directory is written by the real writer (:class:`rundir.RunWriter`:
+run.json, poses.txt, motions.txt, poses_tum.txt, times.txt, depth/*.npy
+float16, objects.jsonl, object_tracks.json); the sequence folder in the real
+file formats (PNG images, instances_2 PNGs + classes.json, KITTI GT poses,
+objects.txt).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from rundir import RunWriter, write_poses
 
 CAMERA_HEIGHT = 1.65
 WALL_X = 10.0  # walls at STREET_CX +- WALL_X
@@ -138,7 +141,7 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
     (root / "data" / "poses").mkdir(parents=True, exist_ok=True)
     gt_world = gt_trajectory(n_seq)  # the sequence's world is its frame 0, as in KITTI
     gt_file = root / "data" / "poses" / f"{sequence}.txt"
-    np.savetxt(gt_file, gt_world[:, :3, :4].reshape(-1, 12), fmt="%.9e")
+    write_poses(gt_file, gt_world)
     (seq_dir / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(n_seq)))
     car_T = [car_pose(i, gt_world[i, 2, 3]) for i in range(n_seq)] if objects else None
     if objects:
@@ -152,8 +155,6 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
             parked[3], parked[11] = f"{STREET_CX - WALL_X - 5:.3f}", "20.0"
             f.writelines(f"{i} {PARKED_ID} car " + " ".join(parked) + "\n" for i in range(n_seq))
 
-    run = root / "run"
-    (run / "depth").mkdir(parents=True, exist_ok=True)
     frames = list(range(first_frame, first_frame + n_frames))
     masks_net = {}
     depth_m = {}
@@ -165,7 +166,6 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
         if i in frames:
             d, _, m = render_street(K, size, gt_world[i], car_T[i] if objects else None)
             depth_m[i], masks_net[i] = d, m
-            np.save(run / "depth" / f"{i:06d}.npy", (d / net_scale).astype(np.float16))
 
     G = np.linalg.inv(gt_world[first_frame]) @ gt_world[frames]  # re-based metric truth
     drift = np.eye(4)
@@ -173,54 +173,71 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
     motions = np.linalg.inv(G[:-1]) @ G[1:]
     motions[:, :3, 3] /= net_scale
     motions = motions @ drift
-    pred = [np.eye(4)]
-    for M in motions:
-        pred.append(pred[-1] @ M)
-    pred = np.array(pred)
-    np.savetxt(run / "poses.txt", pred[:, :3, :4].reshape(-1, 12), fmt="%.9e")
-    np.savetxt(run / "motions.txt", motions[:, :3, :4].reshape(-1, 12), fmt="%.9e")
-    (run / "times.txt").write_text("".join(f"{0.1 * f:.6e}\n" for f in frames))
 
-    if objects:
-        lines, track_frames, track_pos = [], [], []
-        u, v = np.meshgrid(np.arange(W), np.arange(H))
-        for k, f in enumerate(frames[:-1]):  # pairs (k, k+1) inside the run
-            m = masks_net[f] == CAR_ID
-            if not m.any():
-                continue
-            T_w_k = gt_world[f]
-            M_k = np.linalg.inv(T_w_k) @ car_T[f + 1] @ np.linalg.inv(car_T[f]) @ T_w_k
-            d = depth_m[f][m] / net_scale
-            pts = np.stack([(u[m] - K[0, 2]) / K[0, 0] * d, (v[m] - K[1, 2]) / K[1, 1] * d, d], -1)
-            c_cam = pts.mean(0)
-            lines.append(json.dumps({
-                "frame": f, "id": CAR_ID, "class": "car",
-                "t": (M_k[:3, 3] / net_scale).tolist(),
-                "r": Rotation.from_matrix(M_k[:3, :3]).as_rotvec().tolist(),
-                "centroid_px": [float(u[m].mean()), float(v[m].mean())],
-                "centroid_cam": c_cam.tolist(), "pixels": int(m.sum())}))
-            M_net = M_k.copy()
-            M_net[:3, 3] /= net_scale
-            if not track_pos:
-                track_frames.append(f)
-                track_pos.append(pred[k] @ np.append(c_cam, 1.0))
-            if track_frames[-1] == f:  # the track continues while the car stays in view
-                track_frames.append(f + 1)
-                track_pos.append(pred[k] @ M_net @ np.linalg.inv(pred[k]) @ track_pos[-1])
-        (run / "objects.jsonl").write_text("".join(line + "\n" for line in lines))
-        (run / "object_tracks.json").write_text(json.dumps({"tracks": [
-            {"id": CAR_ID, "class": "car", "frames": track_frames,
-             "positions": [p[:3].tolist() for p in track_pos]}] if track_pos else []}))
+    # overwrite: a second call on the same root replaces the run, as writing in place did
+    writer = RunWriter(root / "run", overwrite=True, protect=(root / "data",))
+    try:
+        writer.add_first_pose()
+        pred = [writer.T_w_k.copy()]
+        for M in motions:  # the writer chains T_w_k+1 = T_w_k @ M_k
+            pred.append(writer.add_motion(M).copy())
+        pred = np.array(pred)
+        for f in frames:
+            writer.add_depth(f, depth_m[f] / net_scale)
+        writer.write_times(0.1 * np.asarray(frames, dtype=np.float64))
+        if objects:
+            writer.write_json("object_tracks.json",
+                              _object_records(writer, frames, masks_net, depth_m, gt_world, car_T,
+                                              pred, K, size, net_scale))
+        return writer.finish({
+            "sequence": sequence, "data_root": str(root / "data"), "camera": 2,
+            "image_dir": str(img_dir), "mode": "motion", "first_frame": first_frame,
+            "frame_count": n_frames, "image_size": [W, H], "native_size": [Wn, Hn],
+            "preprocess": {"kind": "resize"}, "intrinsics": K.tolist(),
+            "checkpoint": {"path": "synthetic", "sha256": "0" * 64}, "config": {},
+            "gt_poses": str(gt_file), "has_objects": objects,
+            "timings": {"total_s": 0.0, "frames_per_s": 0.0}, "motion_source": "synthetic",
+        })
+    except BaseException:
+        writer.abort()
+        raise
 
-    manifest = {
-        "format": "vo-run", "version": 1, "sequence": sequence,
-        "data_root": str(root / "data"), "camera": 2, "image_dir": str(img_dir),
-        "mode": "motion", "first_frame": first_frame, "frame_count": n_frames,
-        "image_size": [W, H], "native_size": [Wn, Hn], "preprocess": {"kind": "resize"},
-        "intrinsics": K.tolist(), "checkpoint": {"path": "synthetic", "sha256": "0" * 64},
-        "config": {}, "gt_poses": str(gt_file), "has_objects": objects,
-        "timings": {"total_s": 0.0, "frames_per_s": 0.0},
-        "versions": {"vo": "0.1.0"}, "motion_source": "synthetic",
-    }
-    (run / "run.json").write_text(json.dumps(manifest, indent=1))
-    return run
+
+def _object_records(writer: RunWriter, frames: list[int], masks_net: dict, depth_m: dict,
+                    gt_world: np.ndarray, car_T: list[np.ndarray], pred: np.ndarray,
+                    K: np.ndarray, size: tuple[int, int], net_scale: float) -> dict:
+    """Add the car's ``objects.jsonl`` records to ``writer``; return ``object_tracks.json``.
+
+    Lines follow docs/run-directory.md: ``centroid_cam`` is the mean of the back-projected
+    mask pixels, the track chains ``M_k`` from the first observed centroid.
+    """
+    from scipy.spatial.transform import Rotation
+
+    W, H = size
+    track_frames, track_pos = [], []
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    for k, f in enumerate(frames[:-1]):  # pairs (k, k+1) inside the run
+        m = masks_net[f] == CAR_ID
+        if not m.any():
+            continue
+        T_w_k = gt_world[f]
+        M_k = np.linalg.inv(T_w_k) @ car_T[f + 1] @ np.linalg.inv(car_T[f]) @ T_w_k
+        d = depth_m[f][m] / net_scale
+        pts = np.stack([(u[m] - K[0, 2]) / K[0, 0] * d, (v[m] - K[1, 2]) / K[1, 1] * d, d], -1)
+        c_cam = pts.mean(0)
+        writer.add_object({
+            "frame": f, "id": CAR_ID, "class": "car",
+            "t": (M_k[:3, 3] / net_scale).tolist(),
+            "r": Rotation.from_matrix(M_k[:3, :3]).as_rotvec().tolist(),
+            "centroid_px": [float(u[m].mean()), float(v[m].mean())],
+            "centroid_cam": c_cam.tolist(), "pixels": int(m.sum())})
+        M_net = M_k.copy()
+        M_net[:3, 3] /= net_scale
+        if not track_pos:
+            track_frames.append(f)
+            track_pos.append(pred[k] @ np.append(c_cam, 1.0))
+        if track_frames[-1] == f:  # the track continues while the car stays in view
+            track_frames.append(f + 1)
+            track_pos.append(pred[k] @ M_net @ np.linalg.inv(pred[k]) @ track_pos[-1])
+    return {"tracks": [{"id": CAR_ID, "class": "car", "frames": track_frames,
+                        "positions": [p[:3].tolist() for p in track_pos]}] if track_pos else []}
