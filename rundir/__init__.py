@@ -6,7 +6,13 @@ read them with :func:`read_run`; all three read and write pose, calib, times and
 :class:`FormatError`. The format itself: docs/run-directory.md.
 """
 
-from rundir.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from rundir.atomic import (
+    TEMP_GLOB,
+    atomic_path,
+    publish_atomic,
+    write_bytes_atomic,
+    write_text_atomic,
+)
 from rundir.errors import (
     FormatError,
     FormatFileNotFoundError,
@@ -40,10 +46,11 @@ from rundir.reader import (
 from rundir.writer import RunWriter, check_out_dir, remove_stale_partials
 
 __all__ = [
-    "RIGID_TOL", "RUN_FORMAT", "RUN_FORMAT_VERSION", "FormatError", "FormatFileNotFoundError",
+    "RIGID_TOL", "RUN_FORMAT", "RUN_FORMAT_VERSION", "TEMP_GLOB", "FormatError", "FormatFileNotFoundError",
     "ObjectPose", "ObjectRecord", "ObjectTrack", "Run", "RunDirError", "RunDirNotFoundError",
     "RunWriter", "SequenceError", "atomic_path", "check_out_dir", "check_rigid",
     "find_gt_poses", "format_poses", "is_run_dir", "load_depth", "parse_calib",
+    "publish_atomic",
     "read_kitti_pose_file", "read_manifest", "read_object_tracks", "read_objects_jsonl",
     "read_objects_txt", "read_run", "read_times_file", "remove_stale_partials",
     "select_frames", "write_bytes_atomic", "write_poses", "write_text_atomic",

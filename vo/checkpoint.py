@@ -33,10 +33,10 @@ Tensor names: ``model/<state-dict key>`` (weights and buffers),
 ``int8`` files, ``qscale/<state-dict key>`` (float32 per-output-channel scales:
 weight = int8 value * scale).
 
-Writes go to a temporary file in the same directory, are ``fsync``-ed and
-renamed over the target, then the directory is ``fsync``-ed: a reader sees
-the old file or the new one, never half of one, whatever moment the writer
-is killed at.
+Writes go through rundir's one atomic write (:mod:`rundir.atomic`): a
+temporary file in the same directory, ``fsync``-ed and renamed over the
+target, then the directory ``fsync``-ed: a reader sees the old file or the
+new one, never half of one, whatever moment the writer is killed at.
 """
 
 from __future__ import annotations
@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from rundir.atomic import atomic_path, publish_atomic, write_bytes_atomic, write_text_atomic
 
 FORMAT = "struct2depth-vo-checkpoint"
 VERSION = 1
@@ -84,20 +86,8 @@ def describe_checkpoint(path: str | os.PathLike) -> str:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file + fsync + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    """Write ``data`` to ``path`` atomically (rundir's one atomic write)."""
+    write_bytes_atomic(path, data)
 
 
 def publish_as(src: str | os.PathLike, dst: str | os.PathLike) -> None:
@@ -106,39 +96,12 @@ def publish_as(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     A training checkpoint holds weights and two Adam moments (~210 MB for the
     full model); linking avoids writing it twice for ``step_N`` and ``last``.
     """
-    src, dst = Path(src), Path(dst)
-    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)
-    except OSError:  # file systems without hard links
-        atomic_write_bytes(dst, src.read_bytes())
-        return
-    try:
-        os.replace(tmp, dst)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(dst.parent)
+    publish_atomic(src, dst)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def _fsync_dir(directory: Path) -> None:
-    # The rename is only durable once the directory entry is on disk too.
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    write_text_atomic(path, text)
 
 
 def _flat(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -194,26 +157,14 @@ def atomic_save_tensors(
     from safetensors.torch import save_file
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        flat = _flat(tensors)
-        save_file(flat, str(tmp), metadata=_hashed(flat, metadata))
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        size = tmp.stat().st_size
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            flat = _flat(tensors)
+            save_file(flat, str(tmp), metadata=_hashed(flat, metadata))
+            size = tmp.stat().st_size
     except Exception as exc:  # OSError, or safetensors' own error for ENOSPC
-        tmp.unlink(missing_ok=True)
         raise CheckpointWriteError(f"cannot write checkpoint {path}: {exc} (is the disk "
                                    f"full?); {path.name} was not replaced") from exc
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
     return size
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rundir.atomic import write_bytes_atomic, write_text_atomic
 from vo.data.kitti import SequenceError, read_image_file
 
 MOVABLE_CLASSES = ("car", "truck", "bus", "person", "bicycle", "motorcycle")
@@ -250,14 +251,9 @@ def write_masks(mask_dir: Path, frame_names: list[str], masks: list[np.ndarray],
         ok, buf = cv2.imencode(".png", np.asarray(m, dtype=np.uint16))
         if not ok:
             raise OSError(f"{mask_dir / name}.png: PNG encoding failed")
-        p = mask_dir / f"{name}.png"
-        tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, p)
-    p = mask_dir / "classes.json"
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({str(k): v for k, v in sorted(classes.items())}, indent=1))
-    os.replace(tmp, p)
+        write_bytes_atomic(mask_dir / f"{name}.png", buf.tobytes(), durable=False)
+    write_text_atomic(mask_dir / "classes.json",
+                      json.dumps({str(k): v for k, v in sorted(classes.items())}, indent=1))
 
 
 def _mask_size_ok(sequence, shape: tuple[int, int], where: str) -> None:

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from rundir.atomic import write_bytes_atomic, write_text_atomic
 from vo.data.dataset import augment_triplet, class_index
 from vo.data.instances import align_triplet_ids, renumber
 from vo.data.kitti import SequenceError, read_image_file
@@ -41,18 +42,11 @@ FILE_DIGITS = 10
 
 # --- writing ------------------------------------------------------------------------------
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _write_png(path: Path, array: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", array)
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    _atomic_write_bytes(path, buf.tobytes())
+    write_bytes_atomic(path, buf.tobytes(), durable=False)  # one of many frame files
 
 
 def format_cam(K: np.ndarray) -> str:
@@ -133,7 +127,7 @@ def write_strips(sequence, out_dir: str | os.PathLike, size: tuple[int, int] = (
         number = f"{trip[1]:0{FILE_DIGITS}d}"
         strip = np.concatenate([im for im, _ in loaded], axis=1)
         _write_png(seq_dir / f"{number}.png", cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
-        _atomic_write_bytes(seq_dir / f"{number}_cam.txt", cam_text.encode())
+        write_text_atomic(seq_dir / f"{number}_cam.txt", cam_text, durable=False)
         if sequence.has_masks:
             aligned = align_triplet_ids([m for _, m in loaded])
             ids = sorted(set(np.unique(np.stack(aligned))) - {0})
@@ -147,8 +141,8 @@ def write_strips(sequence, out_dir: str | os.PathLike, size: tuple[int, int] = (
             else:
                 seg = np.concatenate(aligned, axis=1).astype(np.uint16)
             _write_png(seq_dir / f"{number}-fseg.png", seg)
-            _atomic_write_bytes(seq_dir / f"{number}_classes.json",
-                                json.dumps({str(k): v for k, v in classes.items()}).encode())
+            write_text_atomic(seq_dir / f"{number}_classes.json",
+                              json.dumps({str(k): v for k, v in classes.items()}), durable=False)
         lines.append(f"{folder} {number}")
         if progress is not None:
             progress(n, len(frames) - 2)
@@ -165,7 +159,7 @@ def update_train_list(path: Path, folder: str, lines: list[str]) -> None:
         keep = [ln for ln in path.read_text().splitlines()
                 if ln.strip() and ln.split()[0] != folder]
     text = "\n".join(keep + lines) + "\n"
-    _atomic_write_bytes(path, text.encode())
+    write_text_atomic(path, text)
 
 
 # --- reading ------------------------------------------------------------------------------

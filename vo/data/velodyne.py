@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rundir.atomic import atomic_path
 from vo.data.kitti import SequenceError
 from vo.data.kitti_raw import _need, parse_raw_calib, velo_to_cam
 from vo.paths import repository_root
@@ -184,13 +185,8 @@ def write_depth_npz(path: str | os.PathLike, names: list[str], depths: list[np.n
     width = max(4, len(str(len(depths) - 1)))
     for i, d in enumerate(depths):
         arrays[f"depth_{i:0{width}d}"] = np.asarray(d, dtype=np.float32)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    try:
+    with atomic_path(path, suffix=".npz") as tmp:  # np.savez wants .npz
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_depth_npz(path: str | os.PathLike) -> tuple[list[str], list[np.ndarray]]:

@@ -36,6 +36,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rundir.atomic import write_text_atomic
+
 from .render import Renderer
 from .trajectory import BLOCK_PITCH, camera_poses, plan_route, simulate_drive
 from .world import CLASSES, World, build_world
@@ -243,10 +245,7 @@ def generate(
             old = seq_dir.with_name(f".{name}.old-{os.getpid()}")
             os.replace(seq_dir, old)
         os.replace(tmp, seq_dir)
-        fd, tmp_pose = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=root / "poses")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(pose_text)
-        os.replace(tmp_pose, pose_path)
+        write_text_atomic(pose_path, pose_text)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
