@@ -112,6 +112,15 @@ def test_errors_name_the_file(tmp_path):
     (tmp_path / "poses" / "e.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 3)
     with pytest.raises(SequenceError, match=r"e\.txt: 3 poses but 5 frames"):
         open_sequence("e", tmp_path)
+    # malformed pose files name the line (rundir's reader); a frame-index column is refused
+    for text, msg in (("1 0 0 0 0 1 0 0 0 0 1 0\n" * 4 + "1 0 0 0 0 1 0 0 0 0 1 x\n",
+                       r"e\.txt:5: not a number"),
+                      ("1 0 0 0 0 1 0 0 0 0 1 nan\n" * 5, r"e\.txt:1: NaN or inf"),
+                      ("".join(f"{i} 1 0 0 0 0 1 0 0 0 0 1 0\n" for i in range(5)),
+                       r"e\.txt: expected 12 numbers per line, got 13")):
+        (tmp_path / "poses" / "e.txt").write_text(text)
+        with pytest.raises(SequenceError, match=msg):
+            open_sequence("e", tmp_path)
     (tmp_path / "poses" / "e.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 5)
     # malformed calib
     (seq / "calib.txt").write_text("P2: 1 2 3\n")

@@ -28,7 +28,13 @@ import numpy as np
 from rundir import write_poses as write_kitti_poses  # noqa: F401  (vo.data's name)
 from rundir import write_text_atomic as atomic_write_text  # noqa: F401  (vo.data's name)
 from rundir.errors import SequenceError
-from rundir.kitti import ObjectPose, parse_calib, read_text_file, read_times_file
+from rundir.kitti import (
+    ObjectPose,
+    parse_calib,
+    read_kitti_pose_file,
+    read_text_file,
+    read_times_file,
+)
 from rundir.kitti import finite_numbers as _finite_numbers  # noqa: F401
 from rundir.kitti import read_objects_txt as read_objects
 from vo.paths import resolve_data_root
@@ -106,18 +112,18 @@ def read_image_file(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:
-    """Read a KITTI pose file (12 numbers a line, row-major 3x4 ``T_w_c``) -> (N, 4, 4)."""
+    """Read a KITTI pose file (12 numbers a line, row-major 3x4 ``T_w_c``) -> (N, 4, 4).
+
+    rundir's reader (:func:`rundir.read_kitti_pose_file`): blank and ``#`` lines skipped,
+    NaN / inf refused, errors are SequenceError naming ``path:line``; the rotation is not
+    checked for rigidity. Line i is frame i, so the 13-column form (frame index first) is
+    refused.
+    """
     path = Path(path)
-    try:
-        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise SequenceError(f"{path}: malformed pose file ({exc})") from None
-    if data.size == 0:
-        raise SequenceError(f"{path}: empty pose file")
-    if data.shape[1] != 12:
-        raise SequenceError(f"{path}: expected 12 numbers per line, got {data.shape[1]}")
-    poses = np.tile(np.eye(4), (data.shape[0], 1, 1))
-    poses[:, :3, :4] = data.reshape(-1, 3, 4)
+    frames, poses = read_kitti_pose_file(path, rigid_tol=None, error=SequenceError)
+    if frames is not None:
+        raise SequenceError(f"{path}: expected 12 numbers per line, got 13 (a frame index "
+                            f"first); a sequence's pose file has one pose a frame, in order")
     return poses
 
 
