@@ -29,7 +29,8 @@ from eval.errors import EvalFileNotFoundError, EvalInputError
 from eval.geometry import check_rigid, inverse, se3_from_rt
 from eval.io import PathLike, read_run, select_frames
 from eval.trajectory import align_to_gt
-from rundir import read_objects_txt
+from rundir import ObjectRecord, read_objects_jsonl, read_objects_txt
+from rundir.reader import UNKNOWN_CLASS
 
 
 def read_gt_objects(path: PathLike) -> dict[tuple[int, int], tuple[str, np.ndarray]]:
@@ -52,27 +53,16 @@ def read_gt_objects(path: PathLike) -> dict[tuple[int, int], tuple[str, np.ndarr
     return out
 
 
-def read_pred_objects(path: PathLike) -> list[dict]:
-    """Parse ``objects.jsonl`` (one JSON object per line; keys frame, id, class, t, r, ...)."""
+def read_pred_objects(path: PathLike) -> list[ObjectRecord]:
+    """Parse ``objects.jsonl`` with rundir's reader; t and r must be finite."""
     path = Path(path)
     if not path.is_file():
         raise EvalFileNotFoundError(f"{path}: not found (runs without instance masks have no object motions)")
-    records = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-                rec["frame"], rec["id"] = int(rec["frame"]), int(rec["id"])
-                t = np.asarray(rec["t"], dtype=np.float64)
-                r = np.asarray(rec["r"], dtype=np.float64)
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-                raise EvalInputError(f"{path}:{lineno}: expected a JSON object with frame, id, t, r ({exc})") from None
-            if t.shape != (3,) or r.shape != (3,) or not (np.isfinite(t).all() and np.isfinite(r).all()):
-                raise EvalInputError(f"{path}:{lineno}: t and r must be 3 finite numbers")
-            rec["t"], rec["r"] = t, r
-            records.append(rec)
+    records = read_objects_jsonl(path)
+    for i, rec in enumerate(records):
+        if not (np.isfinite(rec.t).all() and np.isfinite(rec.r).all()):
+            raise EvalInputError(f"{path}: record {i + 1} (frame {rec.frame}, id {rec.id}): "
+                                 f"t and r must be 3 finite numbers")
     return records
 
 
@@ -116,25 +106,26 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
     per_class: dict[str, dict[str, list[float]]] = {}
     unmatched = 0
     for rec in records:
-        k, oid = rec["frame"], rec["id"]
+        k, oid = rec.frame, rec.id
         a, b = gt_obj.get((k, oid)), gt_obj.get((k + 1, oid))
         if a is None or b is None or not np.isin([k], gt_frames).all():
             unmatched += 1
             continue
         cam = select_frames(gt_frames, gt_cams, np.array([k]), str(gt_path or run.gt_pose_file))[0]
         m_gt = inverse(cam[None])[0] @ b[1] @ inverse(a[1][None])[0] @ cam
-        m_pred = se3_from_rt(rec["r"], rec["t"] * scale)[0]
+        m_pred = se3_from_rt(rec.r, rec.t * scale)[0]
         t_err = float(np.linalg.norm(m_pred[:3, 3] - m_gt[:3, 3]))
         r_err = _angle_deg(m_gt[:3, :3].T @ m_pred[:3, :3])
         errs["t"].append(t_err)
         errs["r"].append(r_err)
         errs["st"].append(float(np.linalg.norm(m_gt[:3, 3])))
         errs["sr"].append(_angle_deg(m_gt[:3, :3]))
-        cls = per_class.setdefault(rec.get("class") or a[0], {"t": [], "r": []})
+        cls = per_class.setdefault(rec.cls if rec.cls != UNKNOWN_CLASS else a[0],
+                                   {"t": [], "r": []})
         cls["t"].append(t_err)
         cls["r"].append(r_err)
-        if rec.get("centroid_cam") is not None:
-            c = np.asarray(rec["centroid_cam"], dtype=np.float64) * scale
+        if np.isfinite(rec.centroid_cam).all():  # NaN: the line has no centroid_cam
+            c = rec.centroid_cam * scale
             disp_pred = m_pred[:3, :3] @ c + m_pred[:3, 3] - c
             disp_gt = m_gt[:3, :3] @ c + m_gt[:3, 3] - c
             errs["c"].append(float(np.linalg.norm(disp_pred - disp_gt)))

@@ -22,6 +22,9 @@ from rundir.kitti import RIGID_TOL, ObjectPose, read_kitti_pose_file, read_objec
 
 PathLike = str | os.PathLike
 
+#: ``cls`` of an object record or track whose line names no class.
+UNKNOWN_CLASS = "object"
+
 
 @dataclass
 class ObjectRecord:
@@ -184,7 +187,7 @@ def read_objects_jsonl(path: PathLike) -> list[ObjectRecord]:
             rec = ObjectRecord(
                 frame=int(d["frame"]),
                 id=int(d["id"]),
-                cls=str(d.get("class", "object")),
+                cls=str(d.get("class", UNKNOWN_CLASS)),
                 t=np.asarray(d["t"], dtype=float).reshape(3),
                 r=np.asarray(d["r"], dtype=float).reshape(3),
                 centroid_cam=np.asarray(d.get("centroid_cam", [np.nan] * 3), float).reshape(3),
@@ -211,7 +214,7 @@ def read_object_tracks(path: PathLike) -> list[ObjectTrack]:
             frames = np.asarray(t["frames"], dtype=int).reshape(-1)
             if len(frames) != len(pos):
                 raise ValueError(f"track {t['id']}: {len(frames)} frames, {len(pos)} positions")
-            tracks.append(ObjectTrack(int(t["id"]), str(t.get("class", "object")), frames, pos))
+            tracks.append(ObjectTrack(int(t["id"]), str(t.get("class", UNKNOWN_CLASS)), frames, pos))
     except (ValueError, KeyError, TypeError) as exc:
         raise RunDirError(
             f"{path}: expected {{\"tracks\": [{{id, class, frames, positions}}]}} "

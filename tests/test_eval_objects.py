@@ -119,6 +119,9 @@ def test_bad_objects_files(tmp_path):
     (run / "objects.jsonl").write_text('{"frame": 0, "id": 3}\n')
     with pytest.raises(EvalInputError, match="objects.jsonl:1"):
         evaluate_objects(run, gt_objects)
+    (run / "objects.jsonl").write_text('{"frame": 0, "id": 3, "t": [NaN, 0, 0], "r": [0, 0, 0]}\n')
+    with pytest.raises(EvalInputError, match=r"objects\.jsonl: record 1 \(frame 0, id 3\).*finite"):
+        evaluate_objects(run, gt_objects)
 
 
 def test_track_breaks_score_each_piece_from_its_start(tmp_path):
