@@ -76,6 +76,7 @@ class Run:
     objects: list[ObjectRecord] = field(default_factory=list)
     tracks: list[ObjectTrack] = field(default_factory=list)
     image_dir: Path | None = None
+    image_video: Path | None = None  # a video run's source file (frames by source_frame())
     mask_dir: Path | None = None
     class_map: dict[int, str] = field(default_factory=dict)
     gt_poses: np.ndarray | None = None
@@ -96,11 +97,23 @@ class Run:
                 return p
         return None
 
+    def source_frame(self, frame: int) -> int:
+        """The video frame number of run frame ``frame`` (run.json ``source_frames``)."""
+        src = self.manifest.get("source_frames")
+        k = frame - int(self.manifest.get("first_frame", 0))
+        if isinstance(src, list) and 0 <= k < len(src):
+            return int(src[k])
+        return frame
+
     def mask_path(self, frame: int) -> Path | None:
         if self.mask_dir is None:
             return None
         p = self.mask_dir / f"{frame:06d}.png"
         return p if p.is_file() else None
+
+
+#: containers a run's ``image_dir`` may name instead of a folder (vo-run on a video file)
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -243,6 +256,9 @@ def _sequence_side(run: Run, data_root: PathLike | None) -> None:
     seq = str(manifest.get("sequence", ""))
     cam = manifest.get("camera", 2)
     image_dir = Path(manifest["image_dir"]) if manifest.get("image_dir") else None
+    if image_dir is not None and image_dir.is_file() and image_dir.suffix.lower() in VIDEO_SUFFIXES:
+        run.image_video = image_dir
+        return
     if data_root is not None and (image_dir is None or not image_dir.is_dir()):
         image_dir = Path(data_root) / "sequences" / seq / f"image_{cam}"
     if image_dir is None or not image_dir.is_dir():

@@ -167,3 +167,45 @@ def test_vo_train_reads_video_and_folder_configs(tmp_path):
         ds = build_dataset(cfg)
         item = ds[0]
         assert tuple(item["images"].shape) == (3, 3, 32, 64)
+
+
+def test_vo_viz_shows_the_frames_of_a_video_run(tmp_path):
+    """A video run's images come from the video itself, frame by source frame number."""
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError) as exc:
+        pytest.skip(f"open3d cannot load ({exc})")
+    from rerun.chunk import RrdReader
+
+    from rundir import read_run
+    from vo.run import main
+    from viz.recording import write_recording
+
+    clip = write_video(tmp_path / "clip.avi", n=12)
+    out = tmp_path / "run"
+    assert main([str(clip), "--every", "2", "--K", "60,60,32,16", "--out", str(out),
+                 "--no-eval", "--threads", "1"]) == 0
+    m = json.loads((out / "run.json").read_text())
+    assert m["source_frames"] == [0, 2, 4, 6, 8, 10]
+    run = read_run(out)
+    assert run.image_video == clip.resolve() and run.source_frame(3) == 6
+    rrd = write_recording(out)
+    frames, blobs = [], []
+    for ch in RrdReader(rrd).stream():
+        if ch.entity_path == "/world/camera/image" and not ch.is_static:
+            rb = ch.to_record_batch()
+            frames += rb.column("frame").to_pylist()
+            col = [c for c in rb.schema.names if c.endswith("blob")][0]
+            blobs += [bytes(np.asarray(b[0], dtype=np.uint8)) for b in rb.column(col).to_pylist()]
+    assert sorted(frames) == list(range(6))
+    shown = cv2.imdecode(np.frombuffer(blobs[frames.index(3)], np.uint8), cv2.IMREAD_COLOR)
+    size = tuple(m["image_size"])
+    cap = cv2.VideoCapture(str(clip))
+    decoded = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        decoded.append(cv2.resize(f, size, interpolation=cv2.INTER_AREA).astype(float))
+    errors = [np.abs(shown.astype(float) - d).mean() for d in decoded]
+    assert int(np.argmin(errors)) == 6  # run frame 3 is source frame 6

@@ -40,6 +40,47 @@ def read_image_rgb(path: Path, spec: dict | None, size: tuple[int, int]) -> np.n
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise RunDirError(f"{path}: not a readable image")
+    return to_network_rgb(img, spec, size)
+
+
+class VideoFrames:
+    """The frames of a video run's source file, by source frame number (``Run.source_frame``).
+
+    Decodes forward (a replay asks for increasing frames: one pass over the file) and seeks
+    only to go back or far ahead."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._cap = None
+        self._next = 0
+
+    def read(self, index: int) -> np.ndarray:
+        """Source frame ``index`` as OpenCV decodes it (BGR)."""
+        if self._cap is None:
+            self._cap = cv2.VideoCapture(str(self.path))
+            if not self._cap.isOpened():
+                raise RunDirError(f"{self.path}: OpenCV cannot open this video")
+            self._next = 0
+        if not 0 <= index - self._next <= 300:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+            self._next = index
+        while self._next < index and self._cap.grab():
+            self._next += 1
+        ok, img = self._cap.read()
+        if not ok or img is None:
+            raise RunDirError(f"{self.path}: cannot decode frame {index}")
+        self._next = index + 1
+        return img
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+def to_network_rgb(img: np.ndarray, spec: dict | None, size: tuple[int, int]) -> np.ndarray:
+    """A decoded frame (BGR, BGRA or gray, any depth) as (H, W, 3) uint8 RGB at the network
+    size, through the run's preprocessing."""
     if img.dtype != np.uint8:
         img = (img.astype(np.float32) / max(float(img.max()), 1.0) * 255).astype(np.uint8)
     if img.ndim == 2:

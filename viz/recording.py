@@ -66,11 +66,13 @@ from .geometry import (
 from .pointcloud import (
     SKY_FRACTION,
     MapAccumulator,
+    VideoFrames,
     backproject,
     depth_colours,
     far_sky_mask,
     read_image_rgb,
     read_mask,
+    to_network_rgb,
     write_ply,
 )
 from .runreader import Run, load_depth, read_run
@@ -348,7 +350,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     want_map = (ply is not None) if log_map is None else log_map
     spec = run.manifest.get("preprocess")
     size = run.image_size
-    has_images = run.image_dir is not None
+    has_images = run.image_dir is not None or run.image_video is not None
+    video = VideoFrames(run.image_video) if run.image_video is not None else None
     has_masks = run.mask_dir is not None
     if not has_images:
         log.warning("%s: images not found (run.json image_dir %s); clouds coloured by depth",
@@ -435,8 +438,11 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
             depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
             rgb = None
             ipath = run.image_path(frame)
-            if ipath is not None:
+            if video is not None:
+                rgb = to_network_rgb(video.read(run.source_frame(frame)), spec, size)
+            elif ipath is not None:
                 rgb = read_image_rgb(ipath, spec, size)
+            if rgb is not None:
                 ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                        [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
                 if ok:
@@ -488,6 +494,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         rec.disconnect()
         os.replace(tmp, out)
     finally:
+        if video is not None:
+            video.close()
         if tmp.exists():
             tmp.unlink()
     if serve:

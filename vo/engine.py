@@ -473,6 +473,9 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "preprocess": pre.to_dict(),
         "intrinsics": K.cpu().double().tolist(),
         "intrinsics_source": getattr(seq, "K_source", None),
+        # a video's run frame k is source frame source_frames[k - first_frame] (--every, --fps)
+        "source_frames": ([int(i) for i in seq.indices[a:a + n]]
+                          if getattr(seq, "video_path", None) is not None else None),
         "checkpoint": checkpoint_info or {},
         "config": {**(config or {}), "pair_motion": pair_motion,
                    "refine": refiner.cfg.to_dict() if refiner is not None else None},

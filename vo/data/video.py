@@ -21,10 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rundir.reader import VIDEO_SUFFIXES  # one list for the readers and viz
 from vo.data.image_folder import to_rgb
 from vo.data.kitti import SequenceError
 
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 #: Frame rate assumed when the container does not store one.
 FALLBACK_FPS = 30.0
 _MAX_GRAB = 300  # beyond this many frames ahead, seeking is cheaper than decoding through
