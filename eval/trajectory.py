@@ -105,7 +105,25 @@ def trajectory_metrics(aligned: AlignedTrajectory) -> dict:
         "first_frame": int(aligned.frames[0]), "last_frame": int(aligned.frames[-1]),
     }
     out.update(summarise_segments(seg))
+    out.update(alignment_conditioning(aligned))
     return out
+
+
+def alignment_conditioning(aligned: AlignedTrajectory) -> dict:
+    """How well the data pin the alignment's rotation (the same test vo-viz applies).
+
+    ``align_roll_uncertainty_deg``: :func:`eval.align.roll_uncertainty_deg` of the fit (about the
+    path's main direction; ``nan`` for methods that fit no rotation); ``align_determined``:
+    whether it is within :data:`eval.align.MAX_ROLL_UNCERTAINTY_DEG`. The metrics keep the
+    requested alignment (the published protocols'); a recording of the run falls back to
+    ``FALLBACKS[method]`` where this is false, and says so."""
+    from eval.align import FALLBACKS, MAX_ROLL_UNCERTAINTY_DEG, roll_uncertainty_deg
+
+    if aligned.method not in FALLBACKS:
+        return {"align_roll_uncertainty_deg": float("nan"), "align_determined": True}
+    roll = roll_uncertainty_deg(aligned.gt, aligned.pred, np.eye(3), np.zeros(3), 1.0)
+    return {"align_roll_uncertainty_deg": roll,
+            "align_determined": bool(roll <= MAX_ROLL_UNCERTAINTY_DEG)}
 
 
 def evaluate_trajectory(gt_frames_all: np.ndarray | None, gt_poses_all: np.ndarray,
