@@ -142,18 +142,11 @@ def read_poses_indexed(path: PathLike, rigid_tol: float | None = RIGID_TOL
 
 
 def read_times(path: PathLike, expected: int | None = None) -> np.ndarray:
-    """Read a ``times.txt`` (one timestamp in seconds per line) as ``(N,)`` float64."""
-    path = Path(path)
-    if not path.is_file():
-        raise EvalFileNotFoundError(f"{path}: timestamp file not found")
-    try:
-        times = np.loadtxt(path, dtype=np.float64, ndmin=1)
-    except ValueError as exc:
-        raise EvalInputError(f"{path}: expected one number per line ({exc})") from None
-    if times.ndim != 1:
-        raise EvalInputError(f"{path}: expected one number per line, got {times.shape[1]} columns")
-    if not np.isfinite(times).all():
-        raise EvalInputError(f"{path}: NaN or inf in timestamps")
+    """Read a ``times.txt`` (one timestamp in seconds per line) as ``(N,)`` float64
+    (:func:`rundir.reader.read_run_times`), with at least ``expected`` lines if given."""
+    from rundir.reader import read_run_times
+
+    times = read_run_times(path)
     if expected is not None and times.shape[0] < expected:
         raise EvalInputError(f"{path}: {times.shape[0]} timestamps, need at least {expected}")
     return times
