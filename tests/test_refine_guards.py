@@ -104,3 +104,22 @@ def test_small_motion_guard_relative_to_depth():
     out = refiner.refine_and_predict(_batch(), _Scripted(base, small))
     assert out["reason"] == "small motion"
     assert refiner.stats.kept_unrefined_small_motion == 1
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous):
+    """Continuous refinement carries adapted weights from triplet to triplet; after the run the
+    model must be the trained one again (a second run, or an evaluation, would use it)."""
+    from tests.test_run import write_coded_sequence
+    from vo.data import open_sequence
+    from vo.run import run_sequence
+
+    write_coded_sequence(tmp_path, "r", 6, size=(64, 32))
+    torch.manual_seed(0)
+    model = Struct2Depth(ModelConfig(depth_normalisation="mean")).eval()
+    trained = {k: v.clone() for k, v in model.state_dict().items()}
+    run_sequence(open_sequence("r", tmp_path), model, tmp_path / "run", mode="refine",
+                 size=(64, 32), progress=False,
+                 refine_cfg=RefineConfig(steps=2, continuous=continuous, continuous_steps=2,
+                                         lr=1e-2))
+    assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())

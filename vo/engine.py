@@ -567,3 +567,6 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             source.reader.close()
         writer.abort()
         raise
+    finally:
+        if refiner is not None:  # the caller's model leaves as it came (continuous adapts it)
+            refiner.restore()
