@@ -6,6 +6,8 @@ is ~1 whatever the network does, so a guard on it could never fire.
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -121,5 +123,9 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
     run_sequence(open_sequence("r", tmp_path), model, tmp_path / "run", mode="refine",
                  size=(64, 32), progress=False,
                  refine_cfg=RefineConfig(steps=2, continuous=continuous, continuous_steps=2,
-                                         lr=1e-2))
+                                         lr=1e-2, min_translation=0.0,
+                                         collapse_translation_ratio=0.0,
+                                         collapse_disp_fraction=1.1))  # every triplet kept
+    manifest = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert manifest["refinement"]["collapsed"] == 0
     assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
