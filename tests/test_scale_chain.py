@@ -150,3 +150,20 @@ def test_no_overlap_falls_back_to_one_and_is_counted():
     off.start(np.ones((H, W)))
     assert off.step(np.ones((H, W)) * 3, T_fwd=np.eye(4)) == 1.0
     assert math.isclose(ScaleChain(K).start(np.ones((H, W))), 1.0)
+
+
+def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
+    from vo.run import _warn_scale_drift
+
+    run = tmp_path / "r"
+    run.mkdir()
+    for drift, warned in ((7.2, True), (1.3, False)):
+        (run / "run.json").write_text(json.dumps({"scale_chain": {
+            "enabled": True, "pairs": 50, "final_scale": 1 / drift, "scale_range": drift}}))
+        _warn_scale_drift(run)
+        err = capsys.readouterr().err
+        assert ("--scale-chain none" in err) == warned, err
+    chain = ScaleChain(np.eye(3))
+    chain.start(np.ones((4, 4)))
+    chain.ratios, chain.scale = [0.5, 4.0], 2.0
+    assert chain.summary()["scale_range"] == pytest.approx(4.0)

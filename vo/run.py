@@ -156,6 +156,25 @@ def validate_args(args) -> None:
                            f"({torch.__version__}); use --device cpu or auto")
 
 
+#: vo-run warns when the scale chain moved the run's unit by more than this factor
+SCALE_DRIFT_WARN = 2.0
+
+
+def _warn_scale_drift(run_dir: Path) -> None:
+    """Say so when the depth-warp chain moved the unit a lot: on real video the shipped
+    network's depth changes less between frames than its motion implies, and the chained
+    trajectory shrinks (docs/training.md); --scale-chain none keeps per-triplet units."""
+    import json
+
+    chain = json.loads((Path(run_dir) / "run.json").read_text()).get("scale_chain") or {}
+    drift = chain.get("scale_range")
+    if chain.get("enabled") and drift is not None and drift > SCALE_DRIFT_WARN:
+        print(f"vo-run: warning: the scale chain moved the run's unit by {drift:.1f}x over "
+              f"{chain.get('pairs')} pairs (final {chain.get('final_scale'):.3g}); the network's "
+              "depth is not consistent between frames here, so the full trajectory's scale "
+              "drifts; --scale-chain none keeps each triplet's own unit", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -251,6 +270,7 @@ def _main(args) -> int:
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
         scale_chain=args.scale_chain, pipeline=not args.no_pipeline)
     print(f"run directory: {run_dir}")
+    _warn_scale_drift(run_dir)
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown
 

@@ -151,6 +151,8 @@ class ScaleChain:
     def summary(self) -> dict:
         """What run.json records about the chaining."""
         r = np.asarray(self.ratios) if self.ratios else np.ones(1)
+        g = np.concatenate([[1.0], np.cumprod(r)])
         return {"enabled": self.enabled, "pairs": len(self.ratios),
                 "fallbacks": self.fallbacks, "final_scale": self.scale,
-                "ratio_min": float(r.min()), "ratio_max": float(r.max())}
+                "ratio_min": float(r.min()), "ratio_max": float(r.max()),
+                "scale_range": float(g.max() / g.min())}
