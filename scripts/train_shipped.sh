@@ -7,15 +7,17 @@
 #   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_ROOT] [STEPS1] [STEPS2]
 # KITTI_ROOT: a KITTI odometry root holding sequences/04 (default ../shared/data/kitti-odometry-mini);
 # 06, 01, 07 and 09/10 are never trained on. Re-running resumes each stage in OUT_DIR.
-# The generator draws the same streets for the same seeds; thread scheduling makes the bytes of
-# a re-run differ slightly, not the recipe.
+# The generator draws the same streets for the same seeds. The shipped file's own schedule
+# differed in stage 1 (docs/training.md): 1,000 steps on train1-8 with depth_lambda 0.85, then
+# 1,000 steps on train1-12 with lambda 1 from those weights; this script runs the corrected
+# stage 1 in one go, so it reproduces the recipe, not the bytes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-shipped}
 KITTI=${3:-../shared/data/kitti-odometry-mini}
-STEPS1=${4:-2200}
-STEPS2=${5:-1800}
+STEPS1=${4:-2000}
+STEPS2=${5:-2600}
 for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
             train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
             train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do
@@ -29,7 +31,7 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 # stage 1: supervised + self-supervised on synthetic streets
 RESUME=""; [ -f "$OUT/stage1/last.safetensors" ] && RESUME="--resume"
 vo-train --config configs/shipped.json --data-root "$ROOT" \
-  --sequences train1,train2,train3,train4,train5,train6,train7,train8 --out "$OUT/stage1" \
+  --sequences train1,train2,train3,train4,train5,train6,train7,train8,train9,train10,train11,train12 --out "$OUT/stage1" \
   --steps "$STEPS1" $RESUME
 # stage 2: a data root of symlinks (synthetic train1-12 + 20 copies of KITTI 04, ~21% real)
 MIX="$OUT/mix"

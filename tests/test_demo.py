@@ -30,3 +30,20 @@ def test_vo_run_demo_on_a_fresh_root(tmp_path, monkeypatch, capsys):
     poses = np.loadtxt(out / "poses.txt")
     assert poses.shape == (12, 12) and np.isfinite(poses).all()
     assert len(list((out / "depth").glob("*.npy"))) == 12
+
+
+def test_shipped_checkpoint_beats_zero_motion_on_a_real_clip(kitti_mini, tmp_path):
+    """The shipped model on real KITTI 06 (gray, never trained on), 21 frames: its 5-frame ATE
+    is a small fraction of the zero-motion baseline's (the full 51-frame figures, with mean
+    odometry beside them, are bench/bench_model.py's)."""
+    from eval.summary import evaluate_run
+    from eval.table import build_table
+
+    out = tmp_path / "06"
+    assert main(["06", "--data-root", str(kitti_mini), "--frames", "0:21", "--out", str(out),
+                 "--no-eval"]) == 0
+    res = evaluate_run(out)
+    zero = [r for r in build_table([out], baselines="zero")["rows"] if r.get("baseline")][0]
+    assert res["ate5_mean"] < 0.15 * zero["ate5_mean"], (res["ate5_mean"], zero["ate5_mean"])
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["units"]["scale_chain"] == "depth"
