@@ -520,6 +520,16 @@ def _eye(poses: np.ndarray, scene: float) -> tuple[np.ndarray, np.ndarray]:
     return eye, target
 
 
+def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """Terminate a child viewer / server, then kill it if it has not gone after ``grace_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _rerun_cli() -> str:
     """The ``rerun`` viewer binary of rerun-sdk (not a shell shim, so signals reach it)."""
     override = os.environ.get("RERUN_CLI_PATH")
@@ -586,11 +596,6 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876) -> None:
         pass
     finally:
         if proc.poll() is None:  # never leave a server behind
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

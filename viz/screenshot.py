@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .recording import _rerun_cli
+from .recording import _rerun_cli, stop_process
 
 
 class ViewerUnavailable(RuntimeError):
@@ -98,12 +98,7 @@ def _screenshot_with(log, rrd: Path, png: Path, frame: int | None, size: tuple[i
                     raise ViewerUnavailable(f"the viewer took no screenshot: {exc}") from exc
         return png
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -148,3 +148,20 @@ def resolve_intrinsics(width: int, height: int, K=None, calib=None, fov: float |
            f"{width}x{height}); pass --K fx,fy,cx,cy, --calib FILE or --fov DEG for your camera")
     warnings.warn(msg, IntrinsicsWarning, stacklevel=2)
     return K_default, IntrinsicsSource("default", msg)
+
+
+def add_footage_flags(parser) -> None:
+    """The own-footage flags vo-run and vo-train share: ``--K``, ``--calib``, ``--fov``,
+    ``--fps``, ``--every`` (``parser``: an argparse parser or argument group)."""
+    parser.add_argument("--K", help="folder/video: intrinsics fx,fy,cx,cy in pixels of the frames")
+    parser.add_argument("--calib", metavar="FILE", help="folder/video: calibration file (KITTI "
+                        "calib.txt, a 3x3 matrix or 'fx fy cx cy')")
+    parser.add_argument("--fov", type=float, metavar="DEG", help="folder/video: horizontal "
+                        "field of view in degrees when K is unknown (principal point at the "
+                        "centre); with none of --K/--calib/--fov a 60 degree view is assumed, "
+                        "with a warning")
+    parser.add_argument("--fps", type=float, help="folder: frame rate of the frames when there "
+                        "is no times.txt (default 10); video: subsample to this many frames per "
+                        "second")
+    parser.add_argument("--every", type=int, metavar="N",
+                        help="folder/video: keep every N-th frame")

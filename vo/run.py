@@ -37,6 +37,8 @@ def baselines_available() -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vo.intrinsics import add_footage_flags
+
     p = argparse.ArgumentParser(
         prog="vo-run",
         description="Run the struct2depth networks over a sequence: depth for every frame, "
@@ -64,15 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("kitti", "kitti-raw", "cityscapes", "folder", "video"),
                    help="data layout of --data-root (see docs/datasets.md); video: SEQUENCE is "
                         "a video file (or a file under --data-root)")
-    p.add_argument("--K", help="folder/video: intrinsics fx,fy,cx,cy in pixels of the frames")
-    p.add_argument("--calib", metavar="FILE", help="folder/video: calibration file (KITTI "
-                   "calib.txt, a 3x3 matrix or 'fx fy cx cy')")
-    p.add_argument("--fov", type=float, metavar="DEG", help="folder/video: horizontal field of "
-                   "view in degrees when K is unknown (principal point at the centre); with "
-                   "none of --K/--calib/--fov a 60 degree view is assumed, with a warning")
-    p.add_argument("--fps", type=float, help="folder: frame rate of the frames when there is "
-                   "no times.txt (default 10); video: subsample to this many frames per second")
-    p.add_argument("--every", type=int, metavar="N", help="folder/video: keep every N-th frame")
+    add_footage_flags(p)
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")

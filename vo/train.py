@@ -467,6 +467,8 @@ class Trainer:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vo.intrinsics import add_footage_flags
+
     S = argparse.SUPPRESS
     p = argparse.ArgumentParser(
         prog="vo-train",
@@ -484,14 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--allow-test-drives", action="store_true",
                    help="train on odometry 09/10 (raw 2011_09_30_drive_0033/0034) anyway; "
                         "they are the pose test set, so this leaks it (warns loudly)")
-    g.add_argument("--K", help="folder/video: intrinsics fx,fy,cx,cy in pixels of the frames")
-    g.add_argument("--calib", metavar="FILE", help="folder/video: calibration file (KITTI "
-                   "calib.txt, a 3x3 matrix or 'fx fy cx cy')")
-    g.add_argument("--fov", type=float, metavar="DEG", help="folder/video: horizontal field of "
-                   "view when K is unknown (principal point at the centre; default: 60, warned)")
-    g.add_argument("--fps", type=float, help="folder: frame rate when there is no times.txt "
-                   "(default 10); video: subsample to this many frames per second")
-    g.add_argument("--every", type=int, metavar="N", help="folder/video: keep every N-th frame")
+    add_footage_flags(g)
     g.add_argument("--frames", metavar="A:B", help="folder/video: source frame range (B "
                    "exclusive), applied before --every/--fps")
     g.add_argument("--augment", action=argparse.BooleanOptionalAction,
