@@ -21,7 +21,7 @@ Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -48,7 +48,7 @@ class Supervision:
     def from_dict(cls, d: dict | None) -> Supervision:
         if not d:
             return cls()
-        known = {"depth", "ego", "objects", "depth_lambda", "rotation_weight"}
+        known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"supervision: unknown keys {unknown}; known {sorted(known)}")

@@ -81,8 +81,7 @@ def default_config() -> dict[str, Any]:
         },
         # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
         # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
-        "supervision": {"depth": 0.0, "ego": 0.0, "objects": 0.0, "depth_lambda": 1.0,
-                        "rotation_weight": 1.0},
+        "supervision": _default_supervision_dict(),
         "train": {
             "batch": 4,
             "lr": 2e-4,
@@ -105,6 +104,14 @@ def default_config() -> dict[str, Any]:
             "keep_periodic": 5,
         },
     }
+
+
+def _default_supervision_dict() -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from vo.supervision import Supervision
+
+    return asdict(Supervision())
 
 
 def _default_model_dict() -> dict[str, Any]:
