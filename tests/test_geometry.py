@@ -254,3 +254,17 @@ def test_pixel_warp_equals_dense_warp_at_those_pixels():
         vals = g.inverse_warp_pixels(src, depth, b, q, T[b], K, padding=pad)
         assert vals.shape == (6, 3)
         assert torch.allclose(vals, dense.flatten(2)[b, :, q], atol=1e-12)
+
+
+def test_non_finite_coordinates_sample_as_outside_the_image():
+    """A NaN / inf pixel coordinate (from a NaN depth or motion) reads 0 (zeros padding) or the
+    border, never an arbitrary index (it raised 'index -9223372036854775773 is out of bounds')."""
+    from vo.geometry import bilinear_sample
+
+    image = torch.arange(12.0).view(1, 1, 3, 4) + 1
+    u = torch.tensor([[float("nan"), float("inf"), -float("inf"), 1.0]])
+    v = torch.tensor([[1.0, 1.0, 1.0, float("nan")]])
+    out = bilinear_sample(image, u, v)
+    assert torch.isfinite(out).all() and out.abs().sum() == 0
+    border = bilinear_sample(image, u, v, padding="border")
+    assert torch.isfinite(border).all()

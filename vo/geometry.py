@@ -320,7 +320,11 @@ def _zero_bordered(image: torch.Tensor) -> torch.Tensor:
 
 def _bilinear_taps(u: torch.Tensor, v: torch.Tensor, H: int, W: int, padding: str):
     """Pixel coordinates -> (index of the top-left neighbour in a :func:`_zero_bordered` image,
-    the offsets of the four neighbours, their weights)."""
+    the offsets of the four neighbours, their weights). A non-finite coordinate (a NaN depth
+    or motion) reads as outside the image: the clamps below keep NaN, and its integer cast
+    would index anywhere."""
+    u = torch.nan_to_num(u, nan=-1.0)
+    v = torch.nan_to_num(v, nan=-1.0)
     if padding == "border":
         u = u.clamp(0, W - 1)
         v = v.clamp(0, H - 1)
