@@ -19,7 +19,7 @@ import torch
 from eval.align import align_trajectory
 from vo.data import open_sequence, read_kitti_poses
 from vo.data.preprocess import Preprocess
-from vo.scale import ScaleChain, pair_scale_ratio, warped_depth_ratio
+from vo.scale import ScaleChain, pair_scale_ratio, sample_stride, warped_depth_ratio
 
 
 def _synth(tmp_path: Path, frames: int = 24, seed: int = 3):
@@ -167,3 +167,36 @@ def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
     chain.start(np.ones((4, 4)))
     chain.ratios, chain.scale = [0.5, 4.0], 2.0
     assert chain.summary()["scale_range"] == pytest.approx(4.0)
+
+
+def test_subsampled_ratio_is_the_full_images_median():
+    """The chain's median over every 2nd row and column at 416x128 is the all-pixel median
+    (within 0.3 %) on a structured, noisy scene with a real forward-and-turning motion."""
+    from vo.geometry import se3_exp
+    import torch
+
+    H, W = 128, 416
+    assert sample_stride(H, W) == 2 and sample_stride(64, 208) == 1
+    rng = np.random.default_rng(3)
+    K = np.array([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1]])
+    v, u = np.mgrid[0:H, 0:W]
+    road = np.where(v > H / 2, 1.65 * K[1, 1] / np.maximum(v - H / 2, 1), 80.0)
+    walls = 4.0 + 2.0 * np.abs(np.sin(u / 37.0)) + 20.0 * (np.abs(u - W / 2) < W / 6)
+    z0 = np.minimum(road, walls) * np.exp(rng.normal(0, 0.05, (H, W)))
+    T = se3_exp(torch.tensor([[0.02, 0.01, 0.9, 0.0, 0.03, 0.0]], dtype=torch.float64))[0]
+    T = T.numpy()
+    # destination depth: frame 0's geometry warped (forward-map, nearest) plus its own noise
+    ratio_true = 0.7
+    X = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(H * W)]) * z0.ravel()
+    Y = T[:3, :3] @ X + T[:3, 3:4]
+    pj = K @ Y
+    uu, vv = np.rint(pj[0] / pj[2]).astype(int), np.rint(pj[1] / pj[2]).astype(int)
+    z1 = np.full((H, W), 50.0)
+    ok = (Y[2] > 0.1) & (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+    z1[vv[ok], uu[ok]] = Y[2][ok]
+    z1 *= np.exp(rng.normal(0, 0.05, (H, W)))
+    full = warped_depth_ratio(z0, z1 / ratio_true, T, K, stride=1)
+    sub = warped_depth_ratio(z0, z1 / ratio_true, T, K)
+    assert full == pytest.approx(ratio_true, rel=0.03)
+    assert sub == pytest.approx(full, rel=0.003)
+    assert warped_depth_ratio(z0, z1, T, K, stride=1) != warped_depth_ratio(z0, z1, T, K, stride=3)

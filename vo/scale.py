@@ -27,42 +27,58 @@ import numpy as np
 MIN_VALID_FRACTION = 0.02
 
 
+#: the ratio is a median: it is taken over a regular grid of at most about this many source
+#: pixels (every ``s``-th row and column, ``s = ceil(sqrt(H W / MAX_SAMPLES))``; 1 up to
+#: 128x128, 2 at 416x128), which leaves the median where it was (see tests/test_scale_chain.py)
+#: and makes the chain a quarter of its cost at the paper's size
+MAX_SAMPLES = 16384
+
 _RAYS: dict = {}
 
 
-def _rays(K: np.ndarray, H: int, W: int) -> np.ndarray:
-    """``K^-1 [u v 1]^T`` of every pixel (3, H*W), computed once per K and size (a run asks
-    for the same rays twice a frame; the same arithmetic as computing them each time)."""
-    key = (K.tobytes(), H, W)
-    rays = _RAYS.get(key)
-    if rays is None:
-        v, u = np.mgrid[0:H, 0:W]
-        pix = np.stack([u.reshape(-1), v.reshape(-1), np.ones(H * W)])
+def sample_stride(H: int, W: int) -> int:
+    """The grid step of :func:`warped_depth_ratio`'s source pixels for an (H, W) depth map."""
+    return max(1, math.ceil(math.sqrt(H * W / MAX_SAMPLES)))
+
+
+def _rays(K: np.ndarray, H: int, W: int, s: int = 1) -> tuple[np.ndarray, tuple]:
+    """``K^-1 [u v 1]^T`` of every ``s``-th pixel of every ``s``-th row (3, N) and the (rows,
+    cols) index of those pixels, computed once per K, size and step (a run asks for the same
+    rays twice a frame; the same arithmetic as computing them each time)."""
+    key = (K.tobytes(), H, W, s)
+    hit = _RAYS.get(key)
+    if hit is None:
+        v, u = np.mgrid[0:H:s, 0:W:s]
+        pix = np.stack([u.reshape(-1), v.reshape(-1), np.ones(u.size)])
         rays = np.linalg.inv(K) @ pix
         rays.setflags(write=False)
         if len(_RAYS) > 8:
             _RAYS.clear()
-        _RAYS[key] = rays
-    return rays
+        hit = _RAYS[key] = (rays, (slice(0, H, s), slice(0, W, s)))
+    return hit
 
 
 def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: np.ndarray,
-                       K: np.ndarray) -> float | None:
+                       K: np.ndarray, stride: int | None = None) -> float | None:
     """``median(z_warped / depth_dst)`` over the pixels of ``depth_src`` that land in the image.
 
     depth_src, depth_dst (H, W) positive; T_dst_src (4, 4) maps points of the source camera
     (in the *source* depth's unit) into the destination camera; K (3, 3) of that image size.
     The ratio is ``u_dst / u_src`` (the destination's unit over the source's). None when fewer
-    than :data:`MIN_VALID_FRACTION` of the pixels give a valid comparison.
+    than :data:`MIN_VALID_FRACTION` of the pixels give a valid comparison. The source pixels
+    are a grid of step ``stride`` (default :func:`sample_stride`; 1 = every pixel); the
+    destination depth is read at full resolution.
     """
-    depth_src = np.asarray(depth_src, dtype=np.float64)
-    depth_dst = np.asarray(depth_dst, dtype=np.float64)
+    depth_src, depth_dst = np.asarray(depth_src), np.asarray(depth_dst)
     if depth_src.ndim != 2 or depth_src.shape != depth_dst.shape:
         raise ValueError(f"depth maps must be (H, W) of one size, got {depth_src.shape} and "
                          f"{depth_dst.shape}")
     H, W = depth_src.shape
-    z = depth_src.reshape(-1)
-    X = _rays(np.asarray(K, dtype=np.float64), H, W) * z
+    s = sample_stride(H, W) if stride is None else int(stride)
+    rays, grid = _rays(np.asarray(K, dtype=np.float64), H, W, s)
+    z = depth_src[grid].reshape(-1).astype(np.float64)
+    n = z.size
+    X = rays * z
     Y = T_dst_src[:3, :3] @ X + T_dst_src[:3, 3:4]
     zd = Y[2]
     ok = np.isfinite(zd) & (zd > 1e-6) & np.isfinite(z) & (z > 0)
@@ -70,12 +86,12 @@ def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: 
     uu = np.rint(proj[0] / proj[2]).astype(np.int64)
     vv = np.rint(proj[1] / proj[2]).astype(np.int64)
     inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-    if inside.sum() < MIN_VALID_FRACTION * H * W:
+    if inside.sum() < MIN_VALID_FRACTION * n:
         return None
-    d = depth_dst[vv[inside], uu[inside]]
+    d = depth_dst[vv[inside], uu[inside]].astype(np.float64)
     zw = zd[ok][inside]
     good = np.isfinite(d) & (d > 0)
-    if good.sum() < MIN_VALID_FRACTION * H * W:
+    if good.sum() < MIN_VALID_FRACTION * n:
         return None
     ratio = float(np.exp(np.median(np.log(zw[good] / d[good]))))
     return ratio if math.isfinite(ratio) and ratio > 0 else None
