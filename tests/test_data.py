@@ -52,6 +52,13 @@ def test_real_clips(kitti_mini):
     img = s06.read_image(50)
     assert img.shape == (370, 1226, 3) and img.dtype == np.uint8
     assert np.array_equal(img[..., 0], img[..., 2])  # gray repeated
+    gray = s06.read_image(50, keep_gray=True)
+    assert gray.shape == (370, 1226) and np.array_equal(gray, img[..., 0])
+    # resizing the one channel and repeating it gives the bytes of resizing the 3-channel copy
+    for size in ((416, 128), (208, 64), (1300, 400)):
+        pre = Preprocess(size, s06.native_size)
+        assert np.array_equal(pre.image(gray), pre.image(img)), size
+    assert Preprocess((1226, 370), s06.native_size).image(gray).shape == (370, 1226, 3)
     with pytest.warns(UserWarning, match="10 Hz"):
         s01 = open_sequence("01", kitti_mini)
     assert len(s01) == 51 and s01.native_size == (1241, 376)

@@ -177,7 +177,7 @@ class TripletDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         si, k = self.items[index]
         seq, pre = self.sequences[si], self.pre[si]
-        frames = [pre.image(seq.read_image(j)) for j in (k - 1, k, k + 1)]
+        frames = [pre.image(seq.read_image(j, keep_gray=True)) for j in (k - 1, k, k + 1)]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
         K = pre.K(seq.K_native)
         w, h = self.size

@@ -178,8 +178,9 @@ class ImageListSequence:
         x0, y0, x1, y1 = self.box
         return a[y0:y1, x0:x1]
 
-    def read_image(self, i: int) -> np.ndarray:
-        """Frame i as uint8 (H, W, 3) RGB at ``native_size`` (cropped when ``box`` is set)."""
+    def read_image(self, i: int, keep_gray: bool = False) -> np.ndarray:
+        """Frame i as uint8 (H, W, 3) RGB at ``native_size`` (cropped when ``box`` is set;
+        ``keep_gray``: the interface's flag, ignored: gray files come back repeated)."""
         p = self.image_files[self._index(i)]
         img = to_rgb(read_image_file(p, cv2.IMREAD_UNCHANGED), p)
         if (img.shape[1], img.shape[0]) != self.file_size:

@@ -265,8 +265,10 @@ class Sequence:
             raise IndexError(f"frame {i} out of range for sequence {self.name} ({len(self)} frames)")
         return i % len(self)
 
-    def read_image(self, i: int) -> np.ndarray:
-        """Frame i as uint8 (H, W, 3) RGB at the native size; gray is repeated to 3 channels."""
+    def read_image(self, i: int, keep_gray: bool = False) -> np.ndarray:
+        """Frame i as uint8 (H, W, 3) RGB at the native size; gray is repeated to 3 channels,
+        or with ``keep_gray`` comes back (H, W) (:meth:`Preprocess.image` repeats it after
+        resizing, a third of the work)."""
         p = self.image_files[self._index(i)]
         img = read_image_file(p, cv2.IMREAD_UNCHANGED)
         if img.dtype != np.uint8:
@@ -275,7 +277,8 @@ class Sequence:
             else:
                 raise SequenceError(f"{p}: unsupported image type {img.dtype}")
         if img.ndim == 2:
-            img = np.repeat(img[:, :, None], 3, axis=2)
+            if not keep_gray:
+                img = np.repeat(img[:, :, None], 3, axis=2)
         elif img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
         else:

@@ -86,12 +86,16 @@ class Preprocess:
         return w / nw, h / nh
 
     def image(self, img: np.ndarray) -> np.ndarray:
-        """uint8 (H, W, 3) native -> uint8 (h, w, 3) at ``size`` (area interpolation)."""
+        """uint8 (H, W, 3) native -> uint8 (h, w, 3) at ``size`` (area interpolation). A gray
+        (H, W) image is resized once and repeated to 3 channels (the same bytes as resizing
+        its 3-channel copy: the interpolation works channel by channel)."""
         img = self._crop(img)
-        if (img.shape[1], img.shape[0]) == self.size:
-            return np.ascontiguousarray(img)
-        interp = cv2.INTER_AREA if img.shape[1] >= self.size[0] else cv2.INTER_LINEAR
-        return cv2.resize(img, self.size, interpolation=interp)
+        if (img.shape[1], img.shape[0]) != self.size:
+            interp = cv2.INTER_AREA if img.shape[1] >= self.size[0] else cv2.INTER_LINEAR
+            img = cv2.resize(img, self.size, interpolation=interp)
+        if img.ndim == 2:
+            return np.repeat(img[:, :, None], 3, axis=2)
+        return np.ascontiguousarray(img)
 
     def mask(self, mask: np.ndarray) -> np.ndarray:
         """Instance ids -> network size with nearest-neighbour sampling (ids are labels)."""

@@ -189,8 +189,9 @@ class VideoSequence:
     def objects(self):
         return None
 
-    def read_image(self, i: int) -> np.ndarray:
-        """Frame i (of the selection) as uint8 (H, W, 3) RGB."""
+    def read_image(self, i: int, keep_gray: bool = False) -> np.ndarray:
+        """Frame i (of the selection) as uint8 (H, W, 3) RGB (``keep_gray``: the interface's
+        flag; a decoded video frame has 3 channels)."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for sequence {self.name} ({len(self)} frames)")
         src = int(self.indices[i % len(self)])
