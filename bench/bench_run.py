@@ -279,13 +279,17 @@ def main() -> None:
                 old = e2e.get(c, (float("inf"), float("inf"), n))
                 e2e[c] = (min(old[0], loop), min(old[1], wall), n)
         best_c = min(e2e, key=lambda c: e2e[c][0])
-        extra = dict(runs)[best_c] + ["--no-pipeline"]
-        for r in range(args.e2e_rounds):
-            loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
-            old = e2e.get(best_c + " --no-pipeline", (float("inf"), float("inf"), n))
-            e2e[best_c + " --no-pipeline"] = (min(old[0], loop), min(old[1], wall), n)
+        # vo-run's defaults (batch 4, pipeline only with a free core) against the other choices
+        for flags in (["--batch", "1"], ["--pipeline"], ["--no-pipeline"]):
+            extra = dict(runs)[best_c] + flags
+            name = f"{best_c} {' '.join(flags)}"
+            for r in range(args.e2e_rounds):
+                loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
+                old = e2e.get(name, (float("inf"), float("inf"), n))
+                e2e[name] = (min(old[0], loop), min(old[1], wall), n)
     print(f"\nvo-run end to end on {args.sequence} ({e2e[best_c][2]} frames, {W}x{H}, "
-          f"{threads} threads, min of {args.e2e_rounds}): loop = decode + resize + networks + "
+          f"{threads} threads, min of {args.e2e_rounds}; vo-run's defaults: --batch 4, reader/"
+          "writer threads only with a free core): loop = decode + resize + networks + "
           "scale chain + writes; process = with imports, model load, export/calibration")
     for c, (loop, wall, n) in e2e.items():
         ms = 1e3 * loop / n

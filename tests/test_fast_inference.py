@@ -226,3 +226,22 @@ def test_cheaper_refinement_options_adapt_and_restore():
         RefineConfig(adapt_scale=0.0)
     with pytest.raises(ValueError, match="adapt_precision"):
         RefineConfig(adapt_precision="fp16")
+
+
+def test_pipeline_auto_only_with_a_free_core(monkeypatch):
+    import os
+
+    import torch
+
+    from vo.engine import pipeline_helps
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert pipeline_helps("cpu") is False   # the networks' threads take every core
+        assert pipeline_helps("cuda") is True
+        torch.set_num_threads(1)
+        assert pipeline_helps("cpu") is True
+    finally:
+        torch.set_num_threads(threads)

@@ -38,6 +38,7 @@ __all__ = [
     "RunError",
     "TripletPredictor",
     "parse_frames",
+    "pipeline_helps",
     "run_sequence",
     "sha256_file",
 ]
@@ -198,7 +199,8 @@ class FrameSource:
         """Frame ``j`` as (image (3, H, W) float in [0, 1], instance ids or None)."""
         import torch
 
-        img = torch.from_numpy(self.pre.image(self.seq.read_image(j))).permute(2, 0, 1).float()
+        img = torch.from_numpy(self.pre.image(self.seq.read_image(j, keep_gray=True)))
+        img = img.permute(2, 0, 1).float()
         mask = self.pre.mask(self.seq.read_mask(j)) if self.use_masks else None
         return img / 255.0, mask
 
@@ -493,16 +495,36 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
     return manifest
 
 
+def pipeline_helps(device: str = "cpu") -> bool:
+    """Whether the reader and writer threads pay: on a GPU, or where torch's threads leave a
+    CPU core free. Where the networks' threads take every core, the threads only preempt them
+    (each preemption stalls the whole parallel region at its next barrier): on 2 cores with 2
+    torch threads the pipelined loop measured 1.2-1.4x slower than the serial one
+    (bench/bench_run.py), with 1 thread it was up to 5 % faster."""
+    import os
+
+    import torch
+
+    if str(device).startswith("cuda"):
+        return True
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return torch.get_num_threads() < cores
+
+
 def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
                  pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
                  data_root: Path | None = None, scale_chain: str = "auto",
-                 pipeline: bool = True, read_ahead: int = 4) -> Path:
+                 pipeline: bool | str = "auto", read_ahead: int = 4) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
-    written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's."""
+    written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's.
+    ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them."""
     import torch
 
     from vo.data.dataset import class_index
@@ -511,6 +533,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     from vo.scale import ScaleChain
 
     scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model)
+    if pipeline == "auto":
+        pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
     n, use_masks = b - a, mode.startswith("motion")
     refiner = Refiner(model, refine_cfg or RefineConfig()) if "refine" in mode else None

@@ -59,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "numbers, applied before --every/--fps")
     p.add_argument("--size", help="network input WxH (default: the checkpoint's)")
     p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
-    p.add_argument("--batch", type=int, default=1, help="triplets per forward pass")
+    p.add_argument("--batch", type=int, default=4,
+                   help="triplets per forward pass in plain modes (default 4: on 2 CPU cores "
+                        "1.5x the frames/s of 1; refinement runs one triplet at a time)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="where the networks run (default auto: GPU if present)")
     p.add_argument("--format", default="kitti",
@@ -106,8 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
                         "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
                         "calibrated on the run's frames)")
-    p.add_argument("--no-pipeline", action="store_true",
-                   help="read and write in the main loop (no reader/writer threads)")
+    pipe = p.add_mutually_exclusive_group()
+    pipe.add_argument("--pipeline", dest="pipeline", action="store_const", const=True,
+                      default="auto", help="read and write on their own threads (default: "
+                      "only where torch's threads leave a CPU core free, or on a GPU)")
+    pipe.add_argument("--no-pipeline", dest="pipeline", action="store_const", const=False,
+                      help="read and write in the main loop (no reader/writer threads)")
     return p
 
 
@@ -255,14 +261,21 @@ def _main(args) -> int:
         except BackendError as exc:
             raise RunError(str(exc)) from None
         inference = {**run_model.describe(), "wrapped": True}
-    cfg = {**cfg, "inference": inference}
+    batch = 1 if "refine" in args.mode else max(1, args.batch)
+    pipeline = args.pipeline
+    if pipeline == "auto":
+        from vo.engine import pipeline_helps
+
+        pipeline = pipeline_helps(device)
+    cfg = {**cfg, "inference": {**inference, "batch": batch, "pipeline": pipeline,
+                                "threads": torch.get_num_threads()}}
     run_dir = run_sequence(
-        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
+        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=batch,
         device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain, pipeline=not args.no_pipeline)
+        scale_chain=args.scale_chain, pipeline=pipeline)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     if not args.no_eval and seq.poses is not None:
