@@ -129,3 +129,21 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
     manifest = json.loads((tmp_path / "run" / "run.json").read_text())
     assert manifest["refinement"]["collapsed"] == 0
     assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
+
+
+def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights():
+    """One NaN gradient (what a bf16 overflow in one pixel's warp gives) must not reach Adam,
+    which would put NaN into every weight it updates; finite steps still apply."""
+    torch.manual_seed(0)
+    model = Struct2Depth(ModelConfig(depth_normalisation="mean")).eval()
+    refiner = Refiner(model, RefineConfig(steps=2, lr=1e-2))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    param = next(model.ego_net.parameters())
+    handle = param.register_hook(lambda g: torch.full_like(g, float("nan")))
+    losses = refiner.adapt(_batch(), steps=2)
+    handle.remove()
+    assert losses == [] and refiner.stats.skipped_nonfinite == 2
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert len(refiner.adapt(_batch(), steps=1)) == 1 and refiner.stats.skipped_nonfinite == 2
+    assert any(not torch.equal(v, before[k]) for k, v in model.state_dict().items())

@@ -80,6 +80,7 @@ class RefineStats:
     collapsed: int = 0
     resets: int = 0
     steps_taken: int = 0
+    skipped_nonfinite: int = 0  # steps whose loss or gradients held NaN / inf: not applied
     history: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -154,6 +155,15 @@ def finest_scales(model: torch.nn.Module, n: int | None):
     return adaptation_networks(model, loss_scales=n)
 
 
+def _grads_finite(opt: torch.optim.Optimizer) -> bool:
+    """Whether every gradient the optimiser is about to apply is finite (one fused check)."""
+    grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    if not grads:
+        return True
+    return bool(torch.isfinite(torch.stack([g.detach().float().abs().sum() for g in grads]))
+                .all())
+
+
 def _set_bn_eval(module: torch.nn.Module) -> None:
     for m in module.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
@@ -196,8 +206,15 @@ class Refiner:
                 opt.zero_grad(set_to_none=True)
                 loss, _terms = model(batch)
                 if not torch.isfinite(loss):
+                    self.stats.skipped_nonfinite += 1
                     break
                 loss.backward()
+                if not _grads_finite(opt):
+                    # a non-finite gradient (e.g. bf16 overflow in one pixel's warp) would put
+                    # NaN into every weight Adam touches: skip the step, keep the weights
+                    opt.zero_grad(set_to_none=True)
+                    self.stats.skipped_nonfinite += 1
+                    continue
                 opt.step()
                 losses.append(float(loss.detach()))
         model.eval()
