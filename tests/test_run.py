@@ -237,3 +237,31 @@ def test_refinement_changes_weights_and_restores_them(tmp_path):
     assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
     assert refiner.stats.triplets == 3 and refiner.stats.steps_taken == 8
     assert refiner.stats.collapsed == 1 and refiner.stats.kept_unrefined_small_motion == 1
+
+
+def test_motion_mode_matches_instance_ids_as_training_did(tmp_path):
+    """Per-frame instance ids (a segmenter without a tracker: the same car is 3, then 4, ...)
+    are matched by IoU, as the checkpoint's training did (data.id_alignment "iou"); trusting
+    the stored ids finds no instance common to a triplet."""
+    write_coded_sequence(tmp_path, "m", 6, size=(64, 32), masks=True)
+    inst = tmp_path / "sequences" / "m" / "instances_2"
+    for i in range(6):
+        m = np.zeros((32, 64), np.uint16)
+        m[4:12, 4 + i:14 + i] = 3 + i % 3
+        cv2.imwrite(str(inst / f"{i:06d}.png"), m)
+    (inst / "classes.json").write_text(json.dumps({"3": "car", "4": "car", "5": "car"}))
+    ckpt = _tiny_checkpoint(tmp_path / "ck.safetensors")
+    base = ["m", "--data-root", str(tmp_path), "--checkpoint", str(ckpt), "--mode", "motion",
+            "--no-eval"]
+    records = {}
+    for flag in ("auto", "ids"):
+        run = tmp_path / f"run-{flag}"
+        assert main([*base, "--out", str(run), "--id-alignment", flag]) == 0
+        assert json.loads((run / "run.json").read_text())["id_alignment"] == (
+            "iou" if flag == "auto" else "ids")
+        f = run / "objects.jsonl"  # written with the first record
+        text = f.read_text() if f.is_file() else ""
+        records[flag] = [json.loads(line) for line in text.splitlines()]
+    assert {r["frame"] for r in records["auto"]} == {0, 1, 2, 3, 4}
+    assert all(r["class"] == "car" and r["pixels"] > 0 for r in records["auto"])
+    assert records["ids"] == []

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vo.data.instances import ID_ALIGNMENTS
 from vo.data.preprocess import Preprocess
 from vo.progress import Progress, format_duration
 
@@ -192,6 +193,7 @@ class FrameSource:
         self.seq, self.pre, self.use_masks = seq, pre, use_masks
         self.model, self.device = model, device
         self.reader = None  # a vo.pipeline.FrameReader when frames are read ahead
+        self.id_alignment = "ids"  # how a triplet's instance ids are matched (vo.data.instances)
         self.cache: OrderedDict[int, tuple] = OrderedDict()
         self.depth: dict = {}
 
@@ -233,14 +235,14 @@ def _triplet_batch(frames: FrameSource, chunk: list[int], class_of: dict, K, siz
     motion mode, each triplet's original instance ids in column order."""
     import torch
 
-    from vo.data.instances import keep_common_ids, renumber
+    from vo.data.instances import align_triplet, renumber
 
     imgs, masks_l, classes_l, orig_ids = [], [], [], []
     for c in chunk:
         trip = [frames.load(j) for j in (c - 1, c, c + 1)]
         imgs.append(torch.stack([t[0] for t in trip]))
         if frames.use_masks:
-            aligned = keep_common_ids([t[1] for t in trip])
+            aligned = align_triplet([t[1] for t in trip], frames.id_alignment)
             m, cl, order = renumber(aligned, class_of, MAX_INSTANCES)
             masks_l.append(torch.from_numpy(m))
             classes_l.append(torch.from_numpy(cl))
@@ -381,7 +383,8 @@ def _units(scale_chain: str, normalisation: str, first: int) -> dict:
             "metric": False}
 
 
-def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model) -> str:
+def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
+                  id_alignment: str = "ids") -> str:
     """Refuse a bad mode, strategy or scale chain; returns the scale chain ``auto`` means."""
     if mode not in MODES:
         raise RunError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -391,6 +394,9 @@ def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model) -> 
         raise RunError(f"mode {mode} needs instance masks, but {seq.path} has no "
                        f"instances_{seq.camera}/ folder (run vo-prep masks, or use --mode "
                        f"{'refine' if 'refine' in mode else 'baseline'})")
+    if id_alignment not in ID_ALIGNMENTS:
+        raise RunError(f"id_alignment must be one of {', '.join(ID_ALIGNMENTS)}, got "
+                       f"{id_alignment!r}")
     if scale_chain not in ("auto", "depth", "none"):
         raise RunError(f"scale_chain must be auto, depth or none, got {scale_chain!r}")
     if scale_chain == "auto":
@@ -460,7 +466,8 @@ def _gt_poses(seq, writer) -> str | None:
 
 
 def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
-              refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root) -> dict:
+              refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root,
+              id_alignment) -> dict:
     """run.json (docs/run-directory.md)."""
     manifest = {
         "sequence": seq.name,
@@ -484,6 +491,7 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "gt_poses": gt_poses,
         "assumptions": list(getattr(seq, "assumptions", None) or []),
         "has_objects": bool(use_masks),
+        "id_alignment": id_alignment if use_masks else None,
         "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
         "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
         "units": _units(scale_chain, getattr(getattr(model, "config", None),
@@ -519,12 +527,15 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
                  data_root: Path | None = None, scale_chain: str = "auto",
-                 pipeline: bool | str = "auto", read_ahead: int = 4) -> Path:
+                 pipeline: bool | str = "auto", read_ahead: int = 4,
+                 id_alignment: str = "ids") -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
     written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's.
-    ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them."""
+    ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them.
+    ``id_alignment`` (motion modes): how each triplet's instance ids are matched,
+    :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -532,7 +543,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     from vo.rundir import RunWriter
     from vo.scale import ScaleChain
 
-    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model)
+    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment)
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -545,6 +556,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     predictor = TripletPredictor(use_masks)
     chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain == "depth")
     source = FrameSource(seq, pre, use_masks, model, device)
+    source.id_alignment = id_alignment
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
@@ -580,7 +592,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         elapsed = time.perf_counter() - t0
         manifest = _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config,
                              pair_motion, refiner, _gt_poses(seq, writer), use_masks, elapsed,
-                             scale_chain, chain, data_root)
+                             scale_chain, chain, data_root, id_alignment)
         if use_masks:
             writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
         if bar:

@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
                         "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
                         "calibrated on the run's frames)")
+    p.add_argument("--id-alignment", default="auto", choices=("auto", "iou", "ids"),
+                   help="motion modes: match each triplet's instance ids by IoU (struct2depth's "
+                        "greedy matching, for per-frame ids) or trust stored ids (stable "
+                        "across the sequence); default: what the checkpoint was trained with")
     pipe = p.add_mutually_exclusive_group()
     pipe.add_argument("--pipeline", dest="pipeline", action="store_const", const=True,
                       default="auto", help="read and write on their own threads (default: "
@@ -261,6 +265,9 @@ def _main(args) -> int:
         except BackendError as exc:
             raise RunError(str(exc)) from None
         inference = {**run_model.describe(), "wrapped": True}
+    id_alignment = args.id_alignment
+    if id_alignment == "auto":  # what training saw (vo.train_config's default is iou)
+        id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"
     batch = 1 if "refine" in args.mode else max(1, args.batch)
     pipeline = args.pipeline
     if pipeline == "auto":
@@ -275,7 +282,7 @@ def _main(args) -> int:
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain, pipeline=pipeline)
+        scale_chain=args.scale_chain, pipeline=pipeline, id_alignment=id_alignment)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     if not args.no_eval and seq.poses is not None:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vo.data.instances import align_triplet_ids, keep_common_ids, renumber
+from vo.data.instances import ID_ALIGNMENTS, align_triplet, renumber
 from vo.data.kitti import Sequence
 from vo.data.preprocess import Preprocess, flip_intrinsics
 
@@ -143,7 +143,7 @@ class TripletDataset(Dataset):
                  domain_randomisation: bool = False):
         if not sequences:
             raise ValueError("TripletDataset needs at least one sequence")
-        if id_alignment not in ("iou", "ids"):
+        if id_alignment not in ID_ALIGNMENTS:
             raise ValueError(f"id_alignment must be 'iou' or 'ids', got {id_alignment!r}")
         self.sequences = list(sequences)
         self.size = tuple(size)
@@ -183,7 +183,7 @@ class TripletDataset(Dataset):
         w, h = self.size
         if seq.has_masks:
             raw = [pre.mask(seq.read_mask(j)) for j in (k - 1, k, k + 1)]
-            aligned = align_triplet_ids(raw) if self.id_alignment == "iou" else keep_common_ids(raw)
+            aligned = align_triplet(raw, self.id_alignment)
             masks, classes, order = renumber(aligned, self.class_maps[si], self.max_instances)
         else:
             masks = np.zeros((3, h, w), dtype=np.int64)

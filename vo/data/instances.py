@@ -73,6 +73,20 @@ def keep_common_ids(masks: list[np.ndarray]) -> list[np.ndarray]:
     return [np.where(np.isin(m, keep), m, 0).astype(m.dtype) for m in masks]
 
 
+ID_ALIGNMENTS = ("iou", "ids")
+
+
+def align_triplet(masks: list[np.ndarray], id_alignment: str) -> list[np.ndarray]:
+    """A triplet's instance masks aligned as training saw them (and vo-run must see them):
+    ``"iou"`` :func:`align_triplet_ids` (struct2depth's greedy IoU matching, for ids that are
+    per frame), ``"ids"`` :func:`keep_common_ids` (ids stable across the sequence)."""
+    if id_alignment == "iou":
+        return align_triplet_ids(masks)
+    if id_alignment == "ids":
+        return keep_common_ids(masks)
+    raise ValueError(f"id_alignment must be 'iou' or 'ids', got {id_alignment!r}")
+
+
 def renumber(masks: list[np.ndarray], class_of: dict[int, int], max_instances: int
              ) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Renumber aligned ids to 1..M (largest instances in the middle frame first).
