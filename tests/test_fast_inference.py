@@ -218,7 +218,9 @@ def test_cheaper_refinement_options_adapt_and_restore():
         opts["adapt_precision"] = "bf16"
     refiner = Refiner(model, RefineConfig(steps=2, **opts))
     pred = refiner.refine_and_predict(batch, TripletPredictor(use_masks=False))
-    assert refiner.stats.steps_taken == 2
+    # every step applied: no non-finite gradient (bf16 ego-net weight gradients were, at
+    # random, before that net was kept in float32)
+    assert refiner.stats.steps_taken == 2 and refiner.stats.skipped_nonfinite == 0
     assert pred["depth"].shape == (1, 3, 1, H, W)  # predictions at the run's size
     for k, v in model.state_dict().items():  # per-triplet: the trained weights come back
         torch.testing.assert_close(v, before[k])

@@ -54,6 +54,7 @@ import rerun as rr
 from eval.align import AlignmentChoice, choose_alignment, fit_alignment, rebase
 from eval.errors import DegenerateAlignmentError
 from eval.kitti_odom import ate_rmse
+from rundir.atomic import atomic_path
 
 from .blueprint import make_blueprint
 from .geometry import (
@@ -346,7 +347,6 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     units = "m" if al.gt is not None else "units"
     out = Path(out) if out is not None else run.path / "recording.rrd"
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     want_map = (ply is not None) if log_map is None else log_map
     spec = run.manifest.get("preprocess")
     size = run.image_size
@@ -379,125 +379,124 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     blueprint = make_blueprint(has_images, has_masks, al.gt is not None,
                                start_frame=stretch[0], end_frame=stretch[1],
                                fps=1.0 / float(np.median(dt)), eye=_eye(al.poses, scene))
-    rec.save(tmp, default_blueprint=blueprint)
-    # The map needs a grid even when the per-frame clouds are not down-sampled.
-    warned_empty = False
-    accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
-        if (want_map or ply is not None) else None
-    try:
-        _log_static(rec, run, al, has_masks, image_plane=float(np.clip(0.15 * scene, 0.5, 5.0)),
-                    summary=summary)
-        _log_depth_legend(rec, depth_max, units)
-        ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
-        if ok_tracks:
-            rec.log("world/objects/gt_tracks", rr.LineStrips3D(
-                [p for _, p in ok_tracks], colors=[gt_shade(instance_colour(i)) for i, _ in ok_tracks],
-                radii=[-1.0]), static=True)
-        n = len(run.frames)
-        for k, frame in enumerate(run.frames):
-            frame = int(frame)
-            rec.set_time("frame", sequence=frame)
-            if run.times is not None:
-                rec.set_time("time", duration=float(run.times[k]))
-            T_w_k = al.poses[k]
-            rec.log("world/camera", rr.Transform3D(translation=T_w_k[:3, 3], mat3x3=T_w_k[:3, :3]))
-            if errors is not None:
-                for name, values in errors.items():
-                    rec.log(f"errors/{name}", rr.Scalars(float(values[k])))
-                rec.log("world/trajectory/gt_now", rr.Points3D([al.gt[k, :3, 3]], colors=[GT_COLOUR],
-                                                               radii=[-6.0]))
-            to_velocity = ARROW_SECONDS / float(dt[k])
-            objs = by_frame.get(frame, [])
-            if objs:
-                origins, vectors, labels, colours = [], [], [], []
-                for o in objs:
-                    M_k = motion_matrix(o.t * s, o.r)
-                    c = o.centroid_cam * s
-                    v = T_w_k[:3, :3] @ object_motion_vector(M_k, c) * to_velocity
-                    origins.append((T_w_k @ np.append(c, 1.0))[:3])
-                    vectors.append(v)
-                    labels.append(f"{o.cls} {o.id}: {np.linalg.norm(v) / ARROW_SECONDS:.1f} {units}/s")
-                    colours.append(instance_colour(o.id))
-                rec.log("world/objects/pred", rr.Arrows3D(origins=origins, vectors=vectors,
-                                                          labels=labels, colors=colours,
-                                                          radii=[-3.0], show_labels=True))
-            else:  # latest-at would keep showing the last frame's arrows
-                rec.log("world/objects/pred", rr.Clear(recursive=False))
-            if frame in gt_arrows:
-                g = gt_arrows[frame]
-                rec.log("world/objects/gt", rr.Arrows3D(
-                    origins=[a for a, _, _ in g], vectors=[v * to_velocity for _, v, _ in g],
-                    colors=[gt_shade(instance_colour(i)) for _, _, i in g], radii=[-3.0],
-                    show_labels=False))
-            elif gt_arrows:
-                rec.log("world/objects/gt", rr.Clear(recursive=False))
-            if k % every:
-                continue
-            depth = load_depth(run, frame) * np.float32(s)
-            # 0 is rerun's "no depth"; non-finite or float16-overflowing values would poison it.
-            depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
-            rgb = None
-            ipath = run.image_path(frame)
-            if video is not None:
-                rgb = to_network_rgb(video.read(run.source_frame(frame)), spec, size)
-            elif ipath is not None:
-                rgb = read_image_rgb(ipath, spec, size)
-            if rgb is not None:
-                ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                                       [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-                if ok:
-                    rec.log("world/camera/image",
-                            rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-            elif has_images:
-                log.warning("%s: no image for frame %d", run.image_dir, frame)
-            # float16 halves the recording; depth's own precision is float16 on disk.
-            rec.log("world/camera/depth", rr.DepthImage(depth.astype(np.float16), meter=1.0,
-                                                        colormap="turbo",
-                                                        depth_range=(0.0, depth_max)))
-            mpath = run.mask_path(frame)
-            if mpath is not None:
-                rec.log("world/camera/segmentation",
-                        rr.SegmentationImage(read_mask(mpath, spec, size), opacity=0.5))
-            colours_img = rgb if rgb is not None else depth_colours(depth, depth_max)
-            drop = None if keep_sky else far_sky_mask(depth, run.intrinsics)
-            pcd = backproject(depth, run.intrinsics, T_w_k, colours_img, voxel, max_depth, drop)
-            pts = np.asarray(pcd.points, dtype=np.float32)
-            cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
-            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.5]))
-            if not len(pts) and not warned_empty:
-                warned_empty = True
-                valid = depth[depth > 0]
-                log.warning("%s: frame %d gives no points: median depth %.3g after scaling by "
-                            "s=%.4g (%s alignment), --max-depth %.3g; a model whose depth and "
-                            "motion scales disagree needs --max-depth or --align none",
-                            run.depth_path(frame), frame,
-                            float(np.median(valid)) if len(valid) else float("nan"), s,
-                            al.method, max_depth)
+    # the recording appears complete or not at all (rundir.atomic)
+    with atomic_path(out, suffix=".rrd") as tmp:
+        rec.save(tmp, default_blueprint=blueprint)
+        # The map needs a grid even when the per-frame clouds are not down-sampled.
+        warned_empty = False
+        accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
+            if (want_map or ply is not None) else None
+        try:
+            _log_static(rec, run, al, has_masks, image_plane=float(np.clip(0.15 * scene, 0.5, 5.0)),
+                        summary=summary)
+            _log_depth_legend(rec, depth_max, units)
+            ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
+            if ok_tracks:
+                rec.log("world/objects/gt_tracks", rr.LineStrips3D(
+                    [p for _, p in ok_tracks], colors=[gt_shade(instance_colour(i)) for i, _ in ok_tracks],
+                    radii=[-1.0]), static=True)
+            n = len(run.frames)
+            for k, frame in enumerate(run.frames):
+                frame = int(frame)
+                rec.set_time("frame", sequence=frame)
+                if run.times is not None:
+                    rec.set_time("time", duration=float(run.times[k]))
+                T_w_k = al.poses[k]
+                rec.log("world/camera", rr.Transform3D(translation=T_w_k[:3, 3], mat3x3=T_w_k[:3, :3]))
+                if errors is not None:
+                    for name, values in errors.items():
+                        rec.log(f"errors/{name}", rr.Scalars(float(values[k])))
+                    rec.log("world/trajectory/gt_now", rr.Points3D([al.gt[k, :3, 3]], colors=[GT_COLOUR],
+                                                                   radii=[-6.0]))
+                to_velocity = ARROW_SECONDS / float(dt[k])
+                objs = by_frame.get(frame, [])
+                if objs:
+                    origins, vectors, labels, colours = [], [], [], []
+                    for o in objs:
+                        M_k = motion_matrix(o.t * s, o.r)
+                        c = o.centroid_cam * s
+                        v = T_w_k[:3, :3] @ object_motion_vector(M_k, c) * to_velocity
+                        origins.append((T_w_k @ np.append(c, 1.0))[:3])
+                        vectors.append(v)
+                        labels.append(f"{o.cls} {o.id}: {np.linalg.norm(v) / ARROW_SECONDS:.1f} {units}/s")
+                        colours.append(instance_colour(o.id))
+                    rec.log("world/objects/pred", rr.Arrows3D(origins=origins, vectors=vectors,
+                                                              labels=labels, colors=colours,
+                                                              radii=[-3.0], show_labels=True))
+                else:  # latest-at would keep showing the last frame's arrows
+                    rec.log("world/objects/pred", rr.Clear(recursive=False))
+                if frame in gt_arrows:
+                    g = gt_arrows[frame]
+                    rec.log("world/objects/gt", rr.Arrows3D(
+                        origins=[a for a, _, _ in g], vectors=[v * to_velocity for _, v, _ in g],
+                        colors=[gt_shade(instance_colour(i)) for _, _, i in g], radii=[-3.0],
+                        show_labels=False))
+                elif gt_arrows:
+                    rec.log("world/objects/gt", rr.Clear(recursive=False))
+                if k % every:
+                    continue
+                depth = load_depth(run, frame) * np.float32(s)
+                # 0 is rerun's "no depth"; non-finite or float16-overflowing values would poison it.
+                depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
+                rgb = None
+                ipath = run.image_path(frame)
+                if video is not None:
+                    rgb = to_network_rgb(video.read(run.source_frame(frame)), spec, size)
+                elif ipath is not None:
+                    rgb = read_image_rgb(ipath, spec, size)
+                if rgb is not None:
+                    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                                           [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+                    if ok:
+                        rec.log("world/camera/image",
+                                rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+                elif has_images:
+                    log.warning("%s: no image for frame %d", run.image_dir, frame)
+                # float16 halves the recording; depth's own precision is float16 on disk.
+                rec.log("world/camera/depth", rr.DepthImage(depth.astype(np.float16), meter=1.0,
+                                                            colormap="turbo",
+                                                            depth_range=(0.0, depth_max)))
+                mpath = run.mask_path(frame)
+                if mpath is not None:
+                    rec.log("world/camera/segmentation",
+                            rr.SegmentationImage(read_mask(mpath, spec, size), opacity=0.5))
+                colours_img = rgb if rgb is not None else depth_colours(depth, depth_max)
+                drop = None if keep_sky else far_sky_mask(depth, run.intrinsics)
+                pcd = backproject(depth, run.intrinsics, T_w_k, colours_img, voxel, max_depth, drop)
+                pts = np.asarray(pcd.points, dtype=np.float32)
+                cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
+                rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.5]))
+                if not len(pts) and not warned_empty:
+                    warned_empty = True
+                    valid = depth[depth > 0]
+                    log.warning("%s: frame %d gives no points: median depth %.3g after scaling by "
+                                "s=%.4g (%s alignment), --max-depth %.3g; a model whose depth and "
+                                "motion scales disagree needs --max-depth or --align none",
+                                run.depth_path(frame), frame,
+                                float(np.median(valid)) if len(valid) else float("nan"), s,
+                                al.method, max_depth)
+                if accumulator is not None:
+                    accumulator.add(pcd)
+                if progress and (k % 100 == 0 or k == n - 1):
+                    el = time.perf_counter() - t_start
+                    print(f"vo-viz: frame {k + 1}/{n} ({(k + 1) / max(el, 1e-9):.1f} frames/s)",
+                          file=sys.stderr)
             if accumulator is not None:
-                accumulator.add(pcd)
-            if progress and (k % 100 == 0 or k == n - 1):
-                el = time.perf_counter() - t_start
-                print(f"vo-viz: frame {k + 1}/{n} ({(k + 1) / max(el, 1e-9):.1f} frames/s)",
-                      file=sys.stderr)
-        if accumulator is not None:
-            fused = accumulator.result()
-            if want_map:
-                rec.log("world/map", rr.Points3D(
-                    np.asarray(fused.points, dtype=np.float32),
-                    colors=(np.asarray(fused.colors) * 255).astype(np.uint8), radii=[-1.0]),
-                    static=True)
-            if ply is not None and len(fused.points):
-                write_ply(fused, ply)
-            elif ply is not None:
-                log.warning("%s not written: the fused map has no points", ply)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, out)
-    finally:
-        if video is not None:
-            video.close()
-        if tmp.exists():
-            tmp.unlink()
+                fused = accumulator.result()
+                if want_map:
+                    rec.log("world/map", rr.Points3D(
+                        np.asarray(fused.points, dtype=np.float32),
+                        colors=(np.asarray(fused.colors) * 255).astype(np.uint8), radii=[-1.0]),
+                        static=True)
+                if ply is not None and len(fused.points):
+                    write_ply(fused, ply)
+                elif ply is not None:
+                    log.warning("%s not written: the fused map has no points", ply)
+            rec.flush()
+            rec.disconnect()
+        finally:
+            if video is not None:
+                video.close()
     if serve:
         serve_web(out, web_port=web_port, grpc_port=grpc_port)
     elif spawn:

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rundir.atomic import write_bytes_atomic
+
 
 def _load(path: Path) -> dict[str, list]:
     from rerun.chunk import RrdReader
@@ -163,15 +165,10 @@ def render_recording(rrd: str | os.PathLike, out_png: str | os.PathLike,
         a.set_title("aligned position error (m with GT)", fontsize=9)
         a.set_xlabel("frame", fontsize=8)
         a.tick_params(labelsize=7)
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
     bio = io.BytesIO()
     fig.savefig(bio, format="png")
     plt.close(fig)
-    tmp = out_png.with_name(f".{out_png.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(bio.getvalue())
-    os.replace(tmp, out_png)
-    return out_png
+    return write_bytes_atomic(out_png, bio.getvalue())
 
 
 def main(argv: list[str] | None = None) -> int:

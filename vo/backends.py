@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from rundir.atomic import atomic_path
+
 BACKENDS = ("torch", "onnx")
 PRECISIONS = ("fp32", "bf16", "int8")
 
@@ -246,15 +248,12 @@ def export_model_onnx(model, out_dir: Path, size) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     model = copy.deepcopy(model).cpu().eval()
     depth, ego, _ = _wrappers(model)
-    tmp = out_dir / f".tmp-{os.getpid()}"
-    tmp.mkdir(exist_ok=True)
     with torch.no_grad():
-        _export(depth, (torch.rand(2, 3, H, W),), tmp / "depth.onnx", ["images"], ["depth"])
-        _export(ego, (torch.rand(2, 3, 3, H, W),), tmp / "ego_motion.onnx", ["frames"],
-                ["vectors", "transforms"])
-    for name in ("depth.onnx", "ego_motion.onnx"):
-        os.replace(tmp / name, out_dir / name)
-    tmp.rmdir()
+        with atomic_path(out_dir / "depth.onnx", suffix=".onnx") as tmp:
+            _export(depth, (torch.rand(2, 3, H, W),), tmp, ["images"], ["depth"])
+        with atomic_path(out_dir / "ego_motion.onnx", suffix=".onnx") as tmp:
+            _export(ego, (torch.rand(2, 3, 3, H, W),), tmp, ["frames"],
+                    ["vectors", "transforms"])
 
 
 def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None:
@@ -277,18 +276,15 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None
         def get_next(self):
             return next(self.it, None)
 
-    pre = dst.with_name(dst.stem + f".pre-{os.getpid()}.onnx")
-    tmp = dst.with_name(dst.stem + f".tmp-{os.getpid()}.onnx")
+    pre = dst.with_name(dst.stem + f".pre-{os.getpid()}.onnx")  # an intermediate, removed
     try:
         quant_pre_process(str(src), str(pre))
-        quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
-                        per_channel=True, activation_type=QuantType.QUInt8,
-                        weight_type=QuantType.QInt8)
-        os.replace(tmp, dst)
+        with atomic_path(dst, suffix=".onnx") as tmp:
+            quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=QuantType.QUInt8,
+                            weight_type=QuantType.QInt8)
     finally:
-        for p in (pre, tmp):
-            if p.exists():
-                p.unlink()
+        pre.unlink(missing_ok=True)
 
 
 def inference_model(model, backend: str = "torch", precision: str = "fp32",

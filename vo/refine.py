@@ -117,9 +117,9 @@ def adaptation_networks(model: torch.nn.Module, loss_scales: int | None = None,
                         bf16: bool = False):
     """While adapting: the depth net returns only its ``loss_scales`` finest disparities (the
     loss sums over what it returns; the coarser heads still run, they feed the finer levels),
-    and with ``bf16`` the networks (only them: the warps, projections and losses stay float32,
-    bf16 pixel coordinates would be off by a pixel at 416 wide) run under bfloat16 autocast,
-    their outputs cast back to float32."""
+    and with ``bf16`` the depth network (only it: the warps, projections and losses stay
+    float32, bf16 pixel coordinates would be off by a pixel at 416 wide; the motion nets see
+    below) runs under bfloat16 autocast, its outputs cast back to float32."""
     nets = [n for n in (getattr(model, "depth_net", None), getattr(model, "ego_net", None),
                         getattr(model, "object_net", None)) if n is not None]
     if loss_scales is None and not bf16:
@@ -140,9 +140,13 @@ def adaptation_networks(model: torch.nn.Module, loss_scales: int | None = None,
             return out[:truncate] if truncate else out
         return forward
 
-    patchable = nets if bf16 else nets[:1]
+    # bf16: the depth net only. oneDNN's bf16 weight gradient of the ego-motion net's last,
+    # tiny (1-2 pixel) convolutions came back non-finite in about half the runs, with a finite
+    # loss and the same inputs (torch 2.13 CPU; tests/test_fast_inference.py); that net is
+    # ~5 % of the arithmetic, so it (and the object-motion net, built alike) stays float32.
+    patchable = nets[:1]
     for net in patchable:
-        net.forward = patched(net, loss_scales if net is nets[0] else None)
+        net.forward = patched(net, loss_scales)
     try:
         yield
     finally:
