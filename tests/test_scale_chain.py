@@ -172,8 +172,9 @@ def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
 def test_subsampled_ratio_is_the_full_images_median():
     """The chain's median over every 2nd row and column at 416x128 is the all-pixel median
     (within 0.3 %) on a structured, noisy scene with a real forward-and-turning motion."""
-    from vo.geometry import se3_exp
     import torch
+
+    from vo.geometry import se3_exp
 
     H, W = 128, 416
     assert sample_stride(H, W) == 2 and sample_stride(64, 208) == 1
