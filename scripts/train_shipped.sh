@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Reproduce the shipped checkpoint (docs/training.md): generate the synthetic training and
 # held-out sequences, train stage 1 (configs/shipped.json: supervised by the synthetic ground
-# truth + struct2depth's self-supervised losses) and stage 2 (configs/shipped_finetune.json:
+# truth + struct2depth's self-supervised losses), stage 2 (configs/shipped_finetune.json:
 # from stage 1's weights, self-supervised on synthetic streets and the real KITTI colour clip
-# 04, oversampled), then export the weights-only file vo-run uses.
-#   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_ROOT] [STEPS1] [STEPS2]
+# 04, oversampled) and stage 3 (configs/shipped_416.json: stage 2's data and losses at
+# 416x128, from stage 2's weights), then export the weights-only file vo-run uses.
+#   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_ROOT] [STEPS1] [STEPS2] [STEPS3]
 # KITTI_ROOT: a KITTI odometry root holding sequences/04 (default ../shared/data/kitti-odometry-mini);
 # 06, 01, 07 and 09/10 are never trained on. Re-running resumes each stage in OUT_DIR.
 # The generator draws the same streets for the same seeds. The shipped file's own schedule
@@ -18,6 +19,7 @@ OUT=${2:-runs/train-shipped}
 KITTI=${3:-../shared/data/kitti-odometry-mini}
 STEPS1=${4:-2000}
 STEPS2=${5:-2600}
+STEPS3=${6:-1500}
 for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
             train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
             train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do
@@ -50,4 +52,8 @@ done
 RESUME="--init $OUT/stage1/last.safetensors"; [ -f "$OUT/stage2/last.safetensors" ] && RESUME="--resume"
 vo-train --config configs/shipped_finetune.json --data-root "$MIX" --sequences "${SEQS#,}" \
   --out "$OUT/stage2" --steps "$STEPS2" $RESUME
-python3 -m vo.export "$OUT/stage2/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
+# stage 3: the same mix at 416x128 (the size KITTI results are reported at)
+RESUME="--init $OUT/stage2/last.safetensors"; [ -f "$OUT/stage3/last.safetensors" ] && RESUME="--resume"
+vo-train --config configs/shipped_416.json --data-root "$MIX" --sequences "${SEQS#,}" \
+  --out "$OUT/stage3" --steps "$STEPS3" $RESUME
+python3 -m vo.export "$OUT/stage3/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
