@@ -189,11 +189,12 @@ class FrameSource:
     """The preprocessed frames (and, in plain runs, each frame's depth, computed once) of the
     triplets being predicted; older ones are dropped as the run moves on."""
 
-    def __init__(self, seq, pre: Preprocess, use_masks: bool, model, device: str) -> None:
+    def __init__(self, seq, pre: Preprocess, use_masks: bool, model, device: str,
+                 id_alignment: str = "ids") -> None:
         self.seq, self.pre, self.use_masks = seq, pre, use_masks
         self.model, self.device = model, device
         self.reader = None  # a vo.pipeline.FrameReader when frames are read ahead
-        self.id_alignment = "ids"  # how a triplet's instance ids are matched (vo.data.instances)
+        self.id_alignment = id_alignment  # how a triplet's ids are matched (vo.data.instances)
         self.cache: OrderedDict[int, tuple] = OrderedDict()
         self.depth: dict = {}
 
@@ -507,7 +508,7 @@ def pipeline_helps(device: str = "cpu") -> bool:
     """Whether the reader and writer threads pay: on a GPU, or where torch's threads leave a
     CPU core free. Where the networks' threads take every core, the threads only preempt them
     (each preemption stalls the whole parallel region at its next barrier): on 2 cores with 2
-    torch threads the pipelined loop measured 1.2-1.4x slower than the serial one
+    torch threads the pipelined loop measured 1.1-1.4x slower than the serial one
     (bench/bench_run.py), with 1 thread it was up to 5 % faster."""
     import os
 
@@ -550,13 +551,15 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     n, use_masks = b - a, mode.startswith("motion")
     refiner = Refiner(model, refine_cfg or RefineConfig()) if "refine" in mode else None
     batch = 1 if refiner is not None else batch
+    config = dict(config or {})  # run.json records how the loop ran, as decided here
+    config["inference"] = {**config.get("inference", {}), "batch": batch,
+                           "pipeline": bool(pipeline), "threads": torch.get_num_threads()}
     pre = Preprocess(tuple(size), seq.native_size)
     K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
     class_of = {i: class_index(c) for i, c in seq.class_map.items()}
     predictor = TripletPredictor(use_masks)
     chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain == "depth")
-    source = FrameSource(seq, pre, use_masks, model, device)
-    source.id_alignment = id_alignment
+    source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:

@@ -269,21 +269,14 @@ def _main(args) -> int:
     id_alignment = args.id_alignment
     if id_alignment == "auto":  # what training saw (vo.train_config's default is iou)
         id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"
-    batch = 1 if "refine" in args.mode else max(1, args.batch)
-    pipeline = args.pipeline
-    if pipeline == "auto":
-        from vo.engine import pipeline_helps
-
-        pipeline = pipeline_helps(device)
-    cfg = {**cfg, "inference": {**inference, "batch": batch, "pipeline": pipeline,
-                                "threads": torch.get_num_threads()}}
+    cfg = {**cfg, "inference": inference}  # the engine adds batch, pipeline and threads
     run_dir = run_sequence(
-        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=batch,
+        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
         device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain, pipeline=pipeline, id_alignment=id_alignment)
+        scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     if not args.no_eval and seq.poses is not None:
