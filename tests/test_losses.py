@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from vo.losses import (
+    box3,
     l1_error,
     mask_heights,
     min_over_sources,
@@ -43,6 +44,23 @@ def test_ssim_matches_direct_formula_on_one_window():
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = (2 * mx * my + c1) * (2 * cxy + c2) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
     assert ssim_error(x, y).item() == pytest.approx(((1 - s) / 2).item(), rel=1e-9)
+
+
+def test_box3_is_a_valid_3x3_mean_with_its_gradient():
+    """box3 == avg_pool2d(x, 3, 1) (values and gradients, to float rounding), on odd sizes and
+    on a 5-D stack; the gradient of its sum counts how many windows hold each pixel."""
+    x = _img(4, 2, 3, 7, 10).double().requires_grad_(True)
+    ref = torch.nn.functional.avg_pool2d(x, 3, 1)
+    out = box3(x)
+    assert out.shape == (2, 3, 5, 8)
+    assert torch.allclose(out, ref, atol=1e-12)
+    (g,) = torch.autograd.grad(out.sum(), x)
+    (g_ref,) = torch.autograd.grad(ref.sum(), x)
+    assert torch.allclose(g, g_ref, atol=1e-12)
+    assert g[0, 0, 0, 0].item() == pytest.approx(1 / 9) and g[0, 0, 3, 4].item() == pytest.approx(1.0)
+    five = _img(5, 4, 3, 6, 9).view(2, 2, 3, 6, 9)
+    assert torch.allclose(box3(five).flatten(0, 1),
+                          torch.nn.functional.avg_pool2d(five.flatten(0, 1), 3, 1), atol=1e-6)
 
 
 def test_l1_and_min_over_sources():

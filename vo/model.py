@@ -387,13 +387,14 @@ class Struct2Depth(nn.Module):
         ego, T_src_tgt = self._source_transforms(images, motion)
         raw = dict.fromkeys(("l1", "ssim", "smooth", "size"), images.new_zeros(()))
         objects = depth_full = None
+        identity: dict = {}  # auto-mask errors of the unwarped sources, by image size
         for s, disp in enumerate(disps):
             scale = self._scale_inputs(s, disp, images, K, motion)
             if s == 0:
                 depth_full = _resize(scale.depth, (H, W))
             recon, objects = self._reconstruct(scale, T_src_tgt, motion, objects)
             for name, value in self._scale_loss(s, disp, images[:, 1], scale, recon,
-                                                motion).items():
+                                                motion, identity).items():
                 raw[name] = raw[name] + value
         total, terms = self._weighted_terms(raw, objects)
         if supervision is not None and supervision.active:
@@ -497,11 +498,12 @@ class Struct2Depth(nn.Module):
         return recon, objects
 
     def _scale_loss(self, s: int, disp: torch.Tensor, target: torch.Tensor,
-                    scale: _ScaleInputs, recon: torch.Tensor, motion: _MotionInputs | None
-                    ) -> dict[str, torch.Tensor]:
+                    scale: _ScaleInputs, recon: torch.Tensor, motion: _MotionInputs | None,
+                    identity: dict | None = None) -> dict[str, torch.Tensor]:
         """Unweighted terms of scale ``s``: ``l1``, ``ssim`` (per-pixel minimum over the
         sources, auto-masked when configured), ``smooth`` (weighted ``1 / 2**s``) and, in
-        motion mode with a size weight, ``size``."""
+        motion mode with a size weight, ``size``. ``identity``: the auto-mask's errors of the
+        unwarped sources already computed in this forward, by image size (filled here)."""
         cfg = self.config
         B = recon.shape[0]
         tgt = scale.images[:, 1][:, None].expand_as(recon)
@@ -510,7 +512,8 @@ class Struct2Depth(nn.Module):
         ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
         ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
         if cfg.auto_mask:
-            keep = self._auto_mask(scale.images[:, [0, 2]], tgt, l1_maps, ssim_maps)
+            keep = self._auto_mask(scale.images[:, [0, 2]], tgt, l1_maps, ssim_maps,
+                                   {} if identity is None else identity)
             terms = {"l1": masked_mean(min_over_sources(l1_maps),
                                        F.pad(keep, (1, 1, 1, 1), mode="replicate")),
                      "ssim": masked_mean(min_over_sources(ssim_maps), keep)}
@@ -540,20 +543,28 @@ class Struct2Depth(nn.Module):
                  "smoothness_raw": raw["smooth"], "size_raw": raw["size"]}
         return total, terms
 
-    def _auto_mask(self, sources, target, l1_maps, ssim_maps) -> torch.Tensor:
+    def _auto_mask(self, sources, target, l1_maps, ssim_maps, identity: dict) -> torch.Tensor:
         """(B, 1, h-2, w-2) auto-mask (:func:`vo.losses.auto_mask`) on SSIM's valid grid, with
-        the photometric loss's own weights combining L1 and SSIM into one error per pixel."""
+        the photometric loss's own weights combining L1 and SSIM into one error per pixel.
+
+        The unwarped sources' error depends on the images only (no gradient): it is computed
+        once per image size and kept in ``identity`` (with ``depth_upsampling`` every scale's
+        loss is at full resolution, so one computation serves the four scales)."""
         cfg = self.config
         S, B = l1_maps.shape[:2]
-        flat_src, flat_tgt = sources.transpose(0, 1).flatten(0, 1), target.flatten(0, 1)
-        id_l1 = l1_error(flat_src, flat_tgt).view(S, B, *l1_maps.shape[2:])
-        id_ssim = ssim_error(flat_src, flat_tgt).view(S, B, *ssim_maps.shape[2:])
 
         def combined(l1_m, ssim_m):
             return (cfg.l1_weight * l1_m[..., 1:-1, 1:-1].mean(2, keepdim=True)
                     + cfg.ssim_weight * ssim_m.mean(2, keepdim=True))
 
-        return auto_mask(combined(l1_maps, ssim_maps), combined(id_l1, id_ssim))
+        key = tuple(target.shape)
+        if key not in identity:
+            with torch.no_grad():
+                flat_src, flat_tgt = sources.transpose(0, 1).flatten(0, 1), target.flatten(0, 1)
+                id_l1 = l1_error(flat_src, flat_tgt).view(S, B, *l1_maps.shape[2:])
+                id_ssim = ssim_error(flat_src, flat_tgt).view(S, B, *ssim_maps.shape[2:])
+                identity[key] = combined(id_l1, id_ssim)
+        return auto_mask(combined(l1_maps, ssim_maps), identity[key])
 
     @staticmethod
     def _supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:
