@@ -32,7 +32,15 @@ VARIANTS = {
     "loss_scales=1": {"loss_scales": 1},
     "adapt_scale=0.5": {"adapt_scale": 0.5},
     "bf16": {"adapt_precision": "bf16"},
+    "loss_scales=2+bf16": {"loss_scales": 2, "adapt_precision": "bf16"},
+    "loss_scales=1+bf16": {"loss_scales": 1, "adapt_precision": "bf16"},
     "adapt_scale=0.5+bf16": {"adapt_scale": 0.5, "adapt_precision": "bf16"},
+    "loss_scales=2": {"loss_scales": 2},
+    "freeze_encoder": {"freeze_depth_encoder": True},
+    "freeze_encoder+loss_scales=2": {"freeze_depth_encoder": True, "loss_scales": 2},
+    "steps=3": {"continuous_steps": 3},
+    "steps=3+lr=2e-4": {"continuous_steps": 3, "lr": 2e-4},
+    "steps=2+lr=2.5e-4": {"continuous_steps": 2, "lr": 2.5e-4},
     "adapt_scale=0.5+loss_scales=1+bf16": {"adapt_scale": 0.5, "loss_scales": 1,
                                            "adapt_precision": "bf16"},
 }
@@ -55,12 +63,14 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
     batch = {"images": imgs, "K": torch.tensor(pre.K(seq.K_native), dtype=torch.float32)[None],
              "masks": torch.zeros(1, 3, H, W, dtype=torch.int64),
              "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
+    # an interior triplet of vo-run: the refined weights' depth of the middle frame only
     pred = TripletPredictor(use_masks=False)
+    pred = pred.slots((1,)) if hasattr(pred, "slots") else pred
     best = {k: float("inf") for k in variants}
     for _ in range(rounds):
         for name, opts in variants.items():
-            refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
-                                                  continuous_steps=steps, **opts))
+            refiner = Refiner(model, RefineConfig(**{"steps": steps, "continuous": continuous,
+                                                     "continuous_steps": steps, **opts}))
             t = time.perf_counter()
             refiner.refine_and_predict(batch, pred)
             best[name] = min(best[name], time.perf_counter() - t)
@@ -125,8 +135,8 @@ def main() -> int:
             for vname, opts in variants.items():
                 best = None
                 for r in range(args.rounds):
-                    rc = RefineConfig(steps=steps, continuous=continuous, continuous_steps=steps,
-                                      **opts)
+                    rc = RefineConfig(**{"steps": steps, "continuous": continuous,
+                                         "continuous_steps": steps, **opts})
                     out = Path(tmp) / f"{name}-{len(res)}-{r}"
                     run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
                                  refine_cfg=rc, progress=False)

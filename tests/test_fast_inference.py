@@ -224,6 +224,18 @@ def test_cheaper_refinement_options_adapt_and_restore():
     assert pred["depth"].shape == (1, 3, 1, H, W)  # predictions at the run's size
     for k, v in model.state_dict().items():  # per-triplet: the trained weights come back
         torch.testing.assert_close(v, before[k])
+    # the depth encoder held fixed: decoder and motion nets adapt, the encoder does not, and
+    # its parameters are trainable again afterwards
+    refiner = Refiner(model, RefineConfig(steps=2, freeze_depth_encoder=True))
+    refiner.adapt(batch, 2)
+    after = model.state_dict()
+    enc = [k for k in before if k.startswith("depth_net.encoder.") and "running" not in k]
+    assert enc and all(torch.equal(after[k], before[k]) for k in enc)
+    assert any(not torch.equal(after[k], before[k]) for k in before
+               if k.startswith(("depth_net.upconvs", "depth_net.iconvs", "depth_net.heads")))
+    assert any(not torch.equal(after[k], before[k]) for k in before if k.startswith("ego_net"))
+    assert all(p.requires_grad for p in model.depth_net.encoder.parameters())
+    refiner.restore()
     with pytest.raises(ValueError, match="adapt_scale"):
         RefineConfig(adapt_scale=0.0)
     with pytest.raises(ValueError, match="adapt_precision"):
@@ -247,3 +259,89 @@ def test_pipeline_auto_only_with_a_free_core(monkeypatch):
         assert pipeline_helps("cpu") is True
     finally:
         torch.set_num_threads(threads)
+
+
+class _Eager:
+    """TripletPredictor without its ``motion`` hook: Refiner predicts the unrefined triplet
+    eagerly, before adapting (the path of any predictor without the hook)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __call__(self, model, batch):
+        return self.inner(model, batch)
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+@pytest.mark.parametrize("branch", ["refined", "small motion", "collapse"])
+def test_lazy_unrefined_prediction_equals_the_eager_one(continuous, branch):
+    """With the predictor's ``motion`` hook the unrefined triplet is predicted only where a
+    guard keeps it, from the weights the triplet started from: the same prediction, weights
+    and decisions as predicting it before adapting, in every branch, per-triplet and
+    continuous (where the carried-over weights, not the trained ones, are the unrefined)."""
+    from vo.engine import TripletPredictor
+    from vo.refine import RefineConfig, Refiner
+
+    batch = _refine_batch()
+    results = []
+    for wrap in (lambda p: p, _Eager):
+        model = _model()
+        cfg = RefineConfig(steps=2, continuous=continuous, continuous_steps=2, lr=1e-3,
+                           min_translation=1e9 if branch == "small motion" else 0.0)
+        refiner = Refiner(model, cfg)
+        if branch == "collapse":
+            refiner.collapsed = lambda *a: True
+        pred = wrap(TripletPredictor(use_masks=False))
+        refiner.refine_and_predict(batch, pred)  # a first triplet: continuous carries it over
+        out = refiner.refine_and_predict(batch, pred)
+        state = {k: v.clone() for k, v in model.state_dict().items()}
+        results.append((out, state, refiner.stats.to_dict()))
+    (lazy, s_lazy, st_lazy), (eager, s_eager, st_eager) = results
+    assert lazy["reason"] == eager["reason"] == branch
+    assert st_lazy == st_eager
+    for key in ("ego", "depth", "disparity", "inverse_depth"):
+        torch.testing.assert_close(lazy[key], eager[key], equal_nan=True)
+    for k in s_eager:
+        torch.testing.assert_close(s_lazy[k], s_eager[k])
+    trained = _model().state_dict()
+    changed = any(not torch.equal(s_lazy[k], trained[k]) for k in trained)
+    # continuous keeps adapted weights unless a collapse reset them; per-triplet never does
+    assert changed == (continuous and branch != "collapse")
+
+
+def test_predictor_depth_slots():
+    """Only the asked slots' depth is computed (NaN elsewhere); the middle one is the same as
+    from the whole triplet; the middle slot is required."""
+    from vo.engine import TripletPredictor
+
+    batch, model = _refine_batch(), _model()
+    with torch.no_grad():
+        full = TripletPredictor(False)(model, batch)
+        mid = TripletPredictor(False).slots((1,))(model, batch)
+        ends = TripletPredictor(False).slots((2, 1))(model, batch)
+    assert mid["depth"].shape == full["depth"].shape == (1, 3, 1, H, W)
+    assert torch.isnan(mid["depth"][:, [0, 2]]).all() and torch.isfinite(mid["depth"][:, 1]).all()
+    torch.testing.assert_close(mid["depth"][:, 1], full["depth"][:, 1])
+    torch.testing.assert_close(ends["depth"][:, 1:], full["depth"][:, 1:])
+    torch.testing.assert_close(mid["disparity"], full["disparity"])
+    torch.testing.assert_close(mid["ego"], full["ego"])
+    with pytest.raises(ValueError, match="depth_slots"):
+        TripletPredictor(False, (0, 2))
+
+
+@pytest.mark.parametrize("frames", [(0, 5), (1, 7)])
+def test_refined_run_writes_every_frames_depth(tmp_path, frames):
+    """A refined run computes frame c +- 1's depth only at its ends: every frame's depth file
+    is still written, finite, and equal to what the refined triplet predicted."""
+    from tests.test_run import write_coded_sequence
+    from vo.refine import RefineConfig
+
+    write_coded_sequence(tmp_path, "r", 8, size=(W, H))
+    out = run_sequence(open_sequence("r", tmp_path), _model(), tmp_path / "run", mode="refine",
+                       size=(W, H), frames=frames, progress=False,
+                       refine_cfg=RefineConfig(steps=1))
+    depth_files = sorted((Path(out) / "depth").glob("*.npy"))
+    assert len(depth_files) == frames[1] - frames[0]
+    for f in depth_files:
+        d = np.load(f)
+        assert d.shape == (H, W) and np.isfinite(d).all() and (d > 0).all()

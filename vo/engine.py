@@ -153,13 +153,28 @@ class TripletPredictor:
 
     ``depth_mid`` given (plain runs: every frame's depth is computed once, outside): only the
     motions. None (refinement, where the weights change per triplet): the adapted weights'
-    depth of all three frames as well, with the raw middle disparity (``disparity``, what the
-    collapse guard reads) and the middle inverse depth in the translations' unit
-    (``inverse_depth``, what the small-motion test reads).
+    depth of the triplet's frames in ``depth_slots`` as well (the middle one always; the run
+    needs the others only at its ends: ``depth`` is (B, 3, 1, H, W) with NaN in the slots not
+    computed), with the raw middle disparity (``disparity``, what the collapse guard reads)
+    and the middle inverse depth in the translations' unit (``inverse_depth``, what the
+    small-motion test reads). :meth:`motion` is the ego-motion alone (what
+    :meth:`vo.refine.Refiner.refine_and_predict` needs of the unrefined weights).
     """
 
-    def __init__(self, use_masks: bool):
+    def __init__(self, use_masks: bool, depth_slots: tuple[int, ...] = (0, 1, 2)):
+        if 1 not in depth_slots or not set(depth_slots) <= {0, 1, 2}:
+            raise ValueError(f"depth_slots must hold the middle slot 1 and only 0-2, got "
+                             f"{depth_slots!r}")
         self.use_masks = use_masks
+        self.depth_slots = tuple(sorted(set(depth_slots)))
+
+    def slots(self, depth_slots: tuple[int, ...]) -> TripletPredictor:
+        """This predictor computing the depth of ``depth_slots`` only."""
+        return TripletPredictor(self.use_masks, depth_slots)
+
+    def motion(self, model, batch):
+        return model.predict_ego_motion(batch["images"],
+                                        masks=batch["masks"] if self.use_masks else None)
 
     def __call__(self, model, batch, depth_mid=None) -> dict:
         import torch
@@ -168,12 +183,17 @@ class TripletPredictor:
         masks = batch["masks"] if self.use_masks else None
         out = {}
         if depth_mid is None:
-            disp = model.predict_disparities(images.flatten(0, 1))[0]
-            depth_all = model.depth_from_disparity(disp).unflatten(0, images.shape[:2])
-            depth_mid = depth_all[:, 1]
-            out.update(depth=depth_all, disparity=disp.unflatten(0, images.shape[:2])[:, 1],
-                       inverse_depth=1.0 / depth_mid)
-        ego = model.predict_ego_motion(images, masks=masks)
+            slots = list(self.depth_slots)
+            B = images.shape[0]
+            disp = model.predict_disparities(images[:, slots].flatten(0, 1))[0]
+            depth = model.depth_from_disparity(disp).unflatten(0, (B, len(slots)))
+            disp = disp.unflatten(0, (B, len(slots)))
+            mid = slots.index(1)
+            depth_mid = depth[:, mid]
+            depth_all = depth.new_full((B, 3, *depth.shape[2:]), float("nan"))
+            depth_all[:, slots] = depth
+            out.update(depth=depth_all, disparity=disp[:, mid], inverse_depth=1.0 / depth_mid)
+        ego = self.motion(model, batch)
         out["ego"] = ego
         if masks is not None:
             from vo.model import object_motions_in_camera_frames
@@ -260,13 +280,17 @@ def _triplet_batch(frames: FrameSource, chunk: list[int], class_of: dict, K, siz
     return bt, orig_ids
 
 
-def _predict(frames: FrameSource, chunk: list[int], bt: dict, predictor, refiner):
+def _predict(frames: FrameSource, chunk: list[int], bt: dict, predictor, refiner,
+             ends: tuple[int, int]):
     """Predictions of one batch and ``raw_depth(i, j, c)``: frame ``j``'s depth (H, W) as the
-    triplet ``i`` (centred at ``c``) saw it, in the network's unit."""
+    triplet ``i`` (centred at ``c``) saw it, in the network's unit. ``ends``: the run's first
+    and last frame (the only frames besides the centres whose depth a refined run writes)."""
     import torch
 
-    if refiner is not None:
-        pred = refiner.refine_and_predict(bt, predictor)
+    if refiner is not None:  # batch 1; the run needs frame c +- 1's depth at its ends only
+        c = chunk[0]
+        slots = (1,) + ((0,) if c - 1 == ends[0] else ()) + ((2,) if c + 1 == ends[1] else ())
+        pred = refiner.refine_and_predict(bt, predictor.slots(slots))
         depth = pred["depth"].detach().float().cpu()
 
         def raw_depth(i: int, j: int, c: int) -> np.ndarray:
@@ -579,7 +603,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             chunk = centres[start:start + batch]
             source.forget_before(chunk[0] - 1)
             bt, orig_ids = _triplet_batch(source, chunk, class_of, K, size, device)
-            pred, raw_depth = _predict(source, chunk, bt, predictor, refiner)
+            pred, raw_depth = _predict(source, chunk, bt, predictor, refiner, (a, b - 1))
             ego = pred["ego"].detach().double().cpu().numpy()
             for i, c in enumerate(chunk):
                 run.add_triplet(i, c, ego, pred, raw_depth, bt["masks"], orig_ids)

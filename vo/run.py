@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adaptation loss over the finest N disparity scales only (default: all)")
     p.add_argument("--refine-precision", default="fp32", choices=("fp32", "bf16"),
                    help="adaptation forward pass in bf16 autocast (weights and Adam stay fp32)")
+    p.add_argument("--refine-freeze-encoder", action="store_true",
+                   help="adapt the depth decoder and the motion nets only, not the depth "
+                        "encoder (cheaper backward pass)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
     p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
@@ -247,7 +250,8 @@ def _main(args) -> int:
                               small_motion=args.refine_small_motion, min_translation=min_t,
                               adapt_scale=args.refine_adapt_scale,
                               loss_scales=args.refine_loss_scales,
-                              adapt_precision=args.refine_precision)
+                              adapt_precision=args.refine_precision,
+                              freeze_depth_encoder=args.refine_freeze_encoder)
     run_model = model
     inference = {"backend": "torch", "precision": "fp32", "wrapped": False}
     if "refine" in args.mode:
