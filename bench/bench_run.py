@@ -151,7 +151,7 @@ def refine_cost(model, size, steps, continuous, triplets, **opts):
     w, h = size
     refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
                                           continuous_steps=steps, **opts))
-    pred = TripletPredictor(use_masks=False)
+    pred = TripletPredictor(use_masks=False).slots((1,))  # an interior triplet of vo-run
     K = torch.tensor([[0.58 * w, 0, w / 2], [0, 1.92 * h, h / 2], [0, 0, 1.0]])[None]
     best = float("inf")
     for _ in range(triplets):

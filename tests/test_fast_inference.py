@@ -345,3 +345,39 @@ def test_refined_run_writes_every_frames_depth(tmp_path, frames):
     for f in depth_files:
         d = np.load(f)
         assert d.shape == (H, W) and np.isfinite(d).all() and (d > 0).all()
+
+
+@pytest.mark.parametrize("continuous, native, flags, expected", [
+    (True, True, {}, (2, "bf16")),            # continuous: 2 scales, bf16 where native
+    (True, False, {}, (2, "fp32")),
+    (False, True, {}, (None, "fp32")),        # per-triplet: the paper's 4 scales, fp32
+    (True, True, {"refine_loss_scales": 4, "refine_precision": "fp32"}, (4, "fp32")),
+    (False, True, {"refine_precision": "bf16"}, (None, "bf16")),
+])
+def test_refinement_cost_defaults(monkeypatch, continuous, native, flags, expected):
+    import argparse
+
+    import vo.backends
+    from vo.run import refine_cost_options
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: native)
+    args = argparse.Namespace(refine_continuous=continuous, refine_loss_scales=None,
+                              refine_precision="auto")
+    for k, v in flags.items():
+        setattr(args, k, v)
+    assert refine_cost_options(args, "cpu") == expected
+    assert refine_cost_options(args, "cuda")[1] == ("bf16" if flags.get("refine_precision")
+                                                    == "bf16" else "fp32")
+
+
+def test_explicit_bf16_refinement_refused_without_native_bf16(monkeypatch):
+    import argparse
+
+    import vo.backends
+    from vo.run import RunError, refine_cost_options
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    args = argparse.Namespace(refine_continuous=True, refine_loss_scales=None,
+                              refine_precision="bf16")
+    with pytest.raises(RunError, match="--refine-precision bf16"):
+        refine_cost_options(args, "cpu")

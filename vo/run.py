@@ -94,9 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the refinement's adaptation steps on the triplet resized by F "
                         "(0.5: a quarter of the pixels); predictions stay at --size (default 1)")
     p.add_argument("--refine-loss-scales", type=int, metavar="N",
-                   help="adaptation loss over the finest N disparity scales only (default: all)")
-    p.add_argument("--refine-precision", default="fp32", choices=("fp32", "bf16"),
-                   help="adaptation forward pass in bf16 autocast (weights and Adam stay fp32)")
+                   help="adaptation loss over the finest N disparity scales only (default: 2 "
+                        "with --refine-continuous, all of them per triplet, as the paper)")
+    p.add_argument("--refine-precision", default="auto", choices=("auto", "fp32", "bf16"),
+                   help="the depth net of the adaptation steps in bf16 autocast (weights and "
+                        "Adam stay fp32); auto: bf16 with --refine-continuous on a CPU with "
+                        "native bf16, else fp32")
     p.add_argument("--refine-freeze-encoder", action="store_true",
                    help="adapt the depth decoder and the motion nets only, not the depth "
                         "encoder (cheaper backward pass)")
@@ -183,6 +186,30 @@ def _warn_scale_drift(run_dir: Path) -> None:
               "drifts; --scale-chain none keeps each triplet's own unit", file=sys.stderr)
 
 
+def refine_cost_options(args, device: str) -> tuple[int | None, str]:
+    """``(loss_scales, adapt_precision)`` of the refinement from the flags and their defaults.
+
+    Continuous refinement adapts over the 2 finest scales in bf16 where the CPU has it: on the
+    real clips at 416x128 that cost 2.1-2.5x less a triplet than the 4 scales in fp32 at the
+    same 5-frame ATE (06 +4 %, 01 +0.1 %, within the few % that rounding-level changes move
+    it; ``bench/bench_refine.py``, README). Per-triplet refinement keeps the paper's 4 scales
+    and fp32. An explicit ``bf16`` on a CPU without native bf16 is refused (it would be
+    emulated, several times slower)."""
+    from vo.backends import cpu_supports_bf16
+
+    loss_scales = args.refine_loss_scales
+    if loss_scales is None and args.refine_continuous:
+        loss_scales = 2
+    precision = args.refine_precision
+    native = device == "cpu" and cpu_supports_bf16()
+    if precision == "auto":
+        precision = "bf16" if args.refine_continuous and native else "fp32"
+    elif precision == "bf16" and device == "cpu" and not native:
+        raise RunError("--refine-precision bf16: this CPU has no native bfloat16 "
+                       "(avx512_bf16 / amx_bf16); use fp32 (or auto)")
+    return loss_scales, precision
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -244,13 +271,14 @@ def _main(args) -> int:
     min_t = args.refine_min_translation
     if min_t is None:
         min_t = 0.001 if args.refine_small_motion == "relative" else 0.01
+    loss_scales, refine_precision = refine_cost_options(args, device)
     refine_cfg = RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
                               continuous=args.refine_continuous,
                               continuous_steps=args.refine_continuous_steps,
                               small_motion=args.refine_small_motion, min_translation=min_t,
                               adapt_scale=args.refine_adapt_scale,
-                              loss_scales=args.refine_loss_scales,
-                              adapt_precision=args.refine_precision,
+                              loss_scales=loss_scales,
+                              adapt_precision=refine_precision,
                               freeze_depth_encoder=args.refine_freeze_encoder)
     run_model = model
     inference = {"backend": "torch", "precision": "fp32", "wrapped": False}
