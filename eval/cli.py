@@ -153,8 +153,8 @@ def _cmd_traj(a) -> None:
         f"r_err (deg/100 m):        {f('r_err')}",
         f"{res['ate5_length']}-frame ATE (m):        {f('ate5_mean')} ± {f('ate5_std')} ({res['ate5_count']} snippets)",
     ] + ([] if res.get("align_determined", True) else [
-        f"note: the path does not pin the {res['align']} rotation (roll uncertain by "
-        f"{res['align_roll_uncertainty_deg']:.0f} deg); vo-viz falls back to first pose + scale"
+        (f"note: the path does not pin the {res['align']} rotation (roll uncertain by "
+         f"{res['align_roll_uncertainty_deg']:.0f} deg); vo-viz falls back to first pose + scale")
     ]) + ([f"plot: {res['plot']}"] if a.plot else []))
 
 

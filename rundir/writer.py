@@ -117,8 +117,9 @@ class RunWriter:
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         (self.tmp / "depth").mkdir(parents=True)
-        self._poses = open(self.tmp / "poses.txt", "w")
-        self._motions = open(self.tmp / "motions.txt", "w")
+        # streamed over the run, closed by finish() / abort()
+        self._poses = open(self.tmp / "poses.txt", "w")  # noqa: SIM115
+        self._motions = open(self.tmp / "motions.txt", "w")  # noqa: SIM115
         self._objects = None
         self.frames_written = 0
         self.T_w_k = np.eye(4)
@@ -147,7 +148,7 @@ class RunWriter:
 
     def add_object(self, record: dict) -> None:
         if self._objects is None:
-            self._objects = open(self.tmp / "objects.jsonl", "w")
+            self._objects = open(self.tmp / "objects.jsonl", "w")  # noqa: SIM115 (as above)
         self._objects.write(json.dumps(record) + "\n")
 
     def write_json(self, name: str, data: dict) -> None:

@@ -178,8 +178,8 @@ def test_vo_viz_shows_the_frames_of_a_video_run(tmp_path):
     from rerun.chunk import RrdReader
 
     from rundir import read_run
-    from vo.run import main
     from viz.recording import write_recording
+    from vo.run import main
 
     clip = write_video(tmp_path / "clip.avi", n=12)
     out = tmp_path / "run"
@@ -195,7 +195,7 @@ def test_vo_viz_shows_the_frames_of_a_video_run(tmp_path):
         if ch.entity_path == "/world/camera/image" and not ch.is_static:
             rb = ch.to_record_batch()
             frames += rb.column("frame").to_pylist()
-            col = [c for c in rb.schema.names if c.endswith("blob")][0]
+            col = next(c for c in rb.schema.names if c.endswith("blob"))
             blobs += [bytes(np.asarray(b[0], dtype=np.uint8)) for b in rb.column(col).to_pylist()]
     assert sorted(frames) == list(range(6))
     shown = cv2.imdecode(np.frombuffer(blobs[frames.index(3)], np.uint8), cv2.IMREAD_COLOR)

@@ -68,7 +68,7 @@ class GroundTruthModel(torch.nn.Module):
         self.dummy = torch.nn.Parameter(torch.zeros(1))
 
     def _index(self, image: torch.Tensor) -> int:
-        return int(round(float(image.mean()) * 255 / 20))
+        return round(float(image.mean()) * 255 / 20)
 
     def predict_depth(self, images):
         return torch.full_like(images[:, :1], 5.0) + self.dummy

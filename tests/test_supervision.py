@@ -100,8 +100,8 @@ def test_dataset_ground_truth_matches_the_poses(synth_seq):
     ids_mid = [j for j in range(1, 9) if (masks[1] == j).any()]
     assert item["objects_gt_valid"][[j - 1 for j in ids_mid]].any()
     raw = [seq.read_mask(f) for f in (1, 2, 3)]
-    from vo.data.instances import keep_common_ids, renumber
     from vo.data.dataset import class_index
+    from vo.data.instances import keep_common_ids, renumber
 
     _, _, order = renumber(keep_common_ids(raw), {i: class_index(c) for i, c in
                                                   seq.class_map.items()}, 8)

@@ -71,7 +71,7 @@ def randomise_domain(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
         out = (out.clamp_min(0.0) ** gamma) * gain
     if rng.random() < 0.3:
         sigma = rng.uniform(0.4, 1.2)
-        radius = max(1, int(math.ceil(2 * sigma)))
+        radius = max(1, math.ceil(2 * sigma))
         x = torch.arange(-radius, radius + 1, dtype=out.dtype)
         k = torch.exp(-x * x / (2 * sigma * sigma))
         k = k / k.sum()
