@@ -46,4 +46,4 @@ def test_shipped_checkpoint_beats_zero_motion_on_a_real_clip(kitti_mini, tmp_pat
     zero = next(r for r in build_table([out], baselines="zero")["rows"] if r.get("baseline"))
     assert res["ate5_mean"] < 0.15 * zero["ate5_mean"], (res["ate5_mean"], zero["ate5_mean"])
     manifest = json.loads((out / "run.json").read_text())
-    assert manifest["units"]["scale_chain"] == "depth"
+    assert manifest["units"]["scale_chain"] == "ground"

@@ -3,7 +3,8 @@
 The decisive test feeds ground truth through the real run engine: a stand-in model returns
 vo-synth's exact depth multiplied by a different random factor per frame (each frame in its own
 unit, as a mean-normalised network's), with every triplet's translations in its middle frame's
-unit. Without chaining the full-trajectory Sim(3) ATE is large; with it ~0.
+unit. Without chaining the full-trajectory Sim(3) ATE is large; with it ~0, with the ratio
+chain alone and anchored to the camera height.
 """
 
 from __future__ import annotations
@@ -19,7 +20,13 @@ import torch
 from eval.align import align_trajectory
 from vo.data import open_sequence, read_kitti_poses
 from vo.data.preprocess import Preprocess
-from vo.scale import ScaleChain, pair_scale_ratio, sample_stride, warped_depth_ratio
+from vo.scale import (
+    ScaleChain,
+    ground_height,
+    pair_scale_ratio,
+    sample_stride,
+    warped_depth_ratio,
+)
 
 
 def _synth(tmp_path: Path, frames: int = 24, seed: int = 3):
@@ -91,7 +98,7 @@ def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
     path_len = float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
 
     runs = {}
-    for chain in ("depth", "none"):
+    for chain in ("ground", "depth", "none"):
         out = run_sequence(seq, model, tmp_path / f"run-{chain}", size=(208, 64),
                            pair_motion=pair_motion, progress=False, scale_chain=chain)
         runs[chain] = out
@@ -101,6 +108,11 @@ def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
     ate_none = _ate_sim3(gt, unchained)
     assert ate < 0.005 * path_len, (ate, path_len)
     assert ate_none > 20 * ate  # the chaining is what makes it consistent
+    ground = read_kitti_poses(runs["ground"] / "poses.txt")
+    assert _ate_sim3(gt, ground) < 0.005 * path_len
+    g_manifest = json.loads((runs["ground"] / "run.json").read_text())
+    assert g_manifest["units"]["scale_chain"] == "ground"
+    assert g_manifest["scale_chain"]["ground_heights_found"] == n  # the road in every frame
 
     # depth maps in the same unit: frame k's written depth / GT is one constant (1 / f_0 scale)
     manifest = json.loads((runs["depth"] / "run.json").read_text())
@@ -162,7 +174,7 @@ def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
             "enabled": True, "pairs": 50, "final_scale": 1 / drift, "scale_range": drift}}))
         _warn_scale_drift(run)
         err = capsys.readouterr().err
-        assert ("--scale-chain none" in err) == warned, err
+        assert ("--scale-chain ground" in err and "none" in err) == warned, err
     chain = ScaleChain(np.eye(3))
     chain.start(np.ones((4, 4)))
     chain.ratios, chain.scale = [0.5, 4.0], 2.0
@@ -201,3 +213,68 @@ def test_subsampled_ratio_is_the_full_images_median():
     assert full == pytest.approx(ratio_true, rel=0.03)
     assert sub == pytest.approx(full, rel=0.003)
     assert warped_depth_ratio(z0, z1, T, K, stride=1) != warped_depth_ratio(z0, z1, T, K, stride=3)
+
+
+def _road(H=128, W=416, h=1.65, pitch=0.0, noise=0.0, seed=0):
+    """Depth of a flat road ``h`` below the camera (pitched by ``pitch`` rad) under 60 m of
+    far background, and K."""
+    K = np.array([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1]])
+    v, u = np.mgrid[0:H, 0:W]
+    ry = (v - K[1, 2]) / K[1, 1]
+    # ray (x, y, 1) meets the plane y cos(p) - z sin(p) = h (pitched road)
+    denom = ry * np.cos(pitch) - np.sin(pitch)
+    z = np.where(denom > 1e-3, h / np.maximum(denom, 1e-3), 60.0)
+    z = np.minimum(z, 60.0)
+    if noise:
+        z = z * np.exp(np.random.default_rng(seed).normal(0, noise, z.shape))
+    return z, K
+
+
+def test_ground_height_finds_the_road_and_scales_with_depth():
+    z, K = _road()
+    assert ground_height(z, K) == pytest.approx(1.65, rel=0.01)
+    assert ground_height(z * 0.3, K) == pytest.approx(0.3 * 1.65, rel=0.01)  # unit follows depth
+    noisy, _ = _road(noise=0.05, seed=1)
+    assert ground_height(noisy, K) == pytest.approx(1.65, rel=0.05)
+    pitched, _ = _road(pitch=0.1)  # a 6 degree slope is still a road
+    assert ground_height(pitched, K) == pytest.approx(1.65, rel=0.05)
+    assert ground_height(z, K) == ground_height(z, K)  # deterministic
+
+
+def test_ground_height_refuses_what_is_not_a_road():
+    H, W = 128, 416
+    K = np.array([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1]])
+    wall = np.full((H, W), 5.0)  # fronto-parallel: its normal is the optical axis
+    assert ground_height(wall, K) is None
+    clutter = np.exp(np.random.default_rng(2).uniform(0, 4, (H, W)))
+    assert ground_height(clutter, K) is None
+    steep, _ = _road(pitch=0.8)  # 46 degrees: not level
+    assert ground_height(steep, K) is None
+    assert ground_height(np.zeros((H, W)), K) is None
+
+
+def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
+    """A ratio chain low by 1 % a pair (the bias of an inconsistent network) shrinks the unit
+    to 0.37 over 100 frames; anchored to the camera height the scale stays within a few %
+    (the anchor's fixed point: (1 - a) log(0.99) / a per frame, -4 % at a = 0.2), and with no
+    road in view it is the chain again."""
+    import vo.scale
+
+    z, K = _road(H=64, W=208)
+    monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 0.99)
+    plain, anchored = ScaleChain(K), ScaleChain(K, ground_anchor=0.2)
+    for chain in (plain, anchored):
+        chain.start(z)
+        for _ in range(100):
+            g = chain.step(z, T_fwd=np.eye(4))
+    assert plain.scale == pytest.approx(0.99 ** 100, rel=1e-9)
+    assert anchored.scale == pytest.approx(math.exp(0.8 * math.log(0.99) / 0.2), rel=0.02)
+    assert anchored.summary()["ground_heights_found"] == 101
+    assert g == anchored.scale
+    blind = ScaleChain(K, ground_anchor=0.2)
+    blind.start(np.full((64, 208), 5.0))
+    for _ in range(10):
+        blind.step(np.full((64, 208), 5.0), T_fwd=np.eye(4))
+    assert blind.scale == pytest.approx(0.99 ** 10) and blind.summary()["ground_height"] is None
+    with pytest.raises(ValueError, match="ground_anchor"):
+        ScaleChain(K, ground_anchor=1.5)

@@ -45,6 +45,14 @@ __all__ = [
 ]
 
 MODES = ("baseline", "motion", "refine", "motion+refine")
+#: how a run's per-frame units are brought into one (vo.scale); auto: ground for models whose
+#: depth is mean-normalised, none for the others
+SCALE_CHAINS = ("auto", "ground", "depth", "none")
+#: the camera height's weight in each frame's scale with scale_chain="ground" (vo.scale); chosen
+#: on sequences no trajectory figure is scored on (KITTI 04, synthetic test1/test2, shipped
+#: checkpoint): full-trajectory Sim(3) ATE 0.40 / 2.64 / 2.98 m against 2.74 / 3.49 / 4.33 for
+#: the ratio chain alone and 0.54 / 2.62 / 3.02 unchained (anchor 0.1: 0.32 on 04; 0.5: 0.60)
+GROUND_ANCHOR = 0.2
 MAX_INSTANCES = 8
 
 
@@ -400,6 +408,10 @@ def _units(scale_chain: str, normalisation: str, first: int) -> dict:
     if scale_chain == "depth":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
                 "motion brought to it by vo.scale's depth-warp ratio chain")
+    elif scale_chain == "ground":
+        unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
+                "motion brought to it by vo.scale's depth-warp ratio chain, anchored to the "
+                "camera's height above the ground plane")
     elif normalisation == "mean":
         unit = "each triplet's own middle-frame mean depth (not chained: --scale-chain none)"
     else:
@@ -422,11 +434,12 @@ def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
     if id_alignment not in ID_ALIGNMENTS:
         raise RunError(f"id_alignment must be one of {', '.join(ID_ALIGNMENTS)}, got "
                        f"{id_alignment!r}")
-    if scale_chain not in ("auto", "depth", "none"):
-        raise RunError(f"scale_chain must be auto, depth or none, got {scale_chain!r}")
+    if scale_chain not in SCALE_CHAINS:
+        raise RunError(f"scale_chain must be one of {', '.join(SCALE_CHAINS)}, got "
+                       f"{scale_chain!r}")
     if scale_chain == "auto":
         normalised = getattr(getattr(model, "config", None), "depth_normalisation", "none")
-        scale_chain = "depth" if normalised == "mean" else "none"
+        scale_chain = "ground" if normalised == "mean" else "none"
     return scale_chain
 
 
@@ -582,7 +595,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
     class_of = {i: class_index(c) for i, c in seq.class_map.items()}
     predictor = TripletPredictor(use_masks)
-    chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain == "depth")
+    chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain in ("depth", "ground"),
+                       ground_anchor=GROUND_ANCHOR if scale_chain == "ground" else 0.0)
     source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))

@@ -72,10 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
-    p.add_argument("--scale-chain", default="auto", choices=("auto", "depth", "none"),
-                   help="bring every frame's depth and motion into the first frame's unit by "
-                        "the depth-warp ratio chain (vo.scale); auto: when the model's depth "
-                        "is mean-normalised (each frame in its own unit)")
+    p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
+                   help="bring every frame's depth and motion into the first frame's unit: "
+                        "depth: by the depth-warp ratio chain (vo.scale; drifts where the "
+                        "network's depth is inconsistent); ground: that chain anchored to the "
+                        "camera's height above the road (road footage; frames without a ground "
+                        "plane take the chain alone); none: each triplet's own unit; auto: "
+                        "ground when the model's depth is mean-normalised, else none")
     p.add_argument("--refine-steps", type=int, default=20,
                    help="Adam steps of online refinement per triplet (default 20, the paper's)")
     p.add_argument("--refine-lr", type=float, default=1e-4,
@@ -172,9 +175,10 @@ SCALE_DRIFT_WARN = 2.0
 
 
 def _warn_scale_drift(run_dir: Path) -> None:
-    """Say so when the depth-warp chain moved the unit a lot: on real video the shipped
-    network's depth changes less between frames than its motion implies, and the chained
-    trajectory shrinks (docs/training.md); --scale-chain none keeps per-triplet units."""
+    """Say so when the scale chain moved the unit a lot: on real video the shipped network's
+    depth changes less between frames than its motion implies, and the ratio chain's
+    trajectory shrinks (vo.scale, docs/training.md); --scale-chain ground anchors it to the
+    camera height, none keeps per-triplet units."""
     import json
 
     chain = json.loads((Path(run_dir) / "run.json").read_text()).get("scale_chain") or {}
@@ -183,7 +187,8 @@ def _warn_scale_drift(run_dir: Path) -> None:
         print(f"vo-run: warning: the scale chain moved the run's unit by {drift:.1f}x over "
               f"{chain.get('pairs')} pairs (final {chain.get('final_scale'):.3g}); the network's "
               "depth is not consistent between frames here, so the full trajectory's scale "
-              "drifts; --scale-chain none keeps each triplet's own unit", file=sys.stderr)
+              "drifts; --scale-chain ground anchors it to the camera's height on road "
+              "footage, none keeps each triplet's own unit", file=sys.stderr)
 
 
 def refine_cost_options(args, device: str) -> tuple[int | None, str]:

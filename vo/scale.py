@@ -15,6 +15,17 @@ it warps k+1 into k (*backward*); both, when present, are averaged in log. Then
 ``g_k+1 = g_k r_k`` with ``g_first = 1``: multiplying frame k's depth and the translations of
 the triplet centred at k by ``g_k`` puts everything into the first frame's unit (its mean
 depth). Numpy only; the run engine (:mod:`vo.run`) streams frames through :class:`ScaleChain`.
+
+The ratios are unbiased only if the network's depth maps are: measured against the ground
+truth on the held-out synthetic streets, the shipped network's ratio is low by ~0.45 % a pair
+*even with ground-truth motion* (its depth maps compress the depth range), so the product
+drifts (x0.4-0.6 over 150 frames) and the chained trajectory's Sim(3) ATE is worse than not
+chaining at all. ``ground_anchor`` adds a second, drift-free measurement of each frame's unit
+for road footage: the camera's height above the ground plane (a RANSAC plane fit to the bottom
+of the depth map, :func:`ground_height`), which does not change while driving. Each frame's
+log scale is then ``(1 - a) (log g_k-1 + log r_k) + a log(h_ref / h_k)``: the chain for the
+short term, the height as anchor (``h_ref``: the first height found, in the run's unit).
+Frames without a plane (no road in view, a wall, handheld footage) take the chain's step alone.
 """
 
 from __future__ import annotations
@@ -97,6 +108,65 @@ def warped_depth_ratio(depth_src: np.ndarray, depth_dst: np.ndarray, T_dst_src: 
     return ratio if math.isfinite(ratio) and ratio > 0 else None
 
 
+#: ground_height: the bottom fraction of the image searched for the road
+GROUND_FRACTION = 0.35
+#: ... RANSAC hypotheses (a fixed seed: the same depth map gives the same height)
+GROUND_ITERATIONS = 200
+#: ... inlier distance, as a fraction of the plane's distance from the camera (its camera
+#: height: a tiny plane through the nearest points of clutter cannot collect a consensus)
+GROUND_TOLERANCE = 0.2
+#: ... a plane must hold at least this fraction of the searched points
+GROUND_MIN_INLIERS = 0.2
+#: ... and be within ~32 degrees of level (|n_y| >= 0.85, y pointing down in the camera)
+GROUND_MIN_NORMAL_Y = 0.85
+
+
+def ground_height(depth: np.ndarray, K: np.ndarray) -> float | None:
+    """The camera's height above the ground plane, in ``depth``'s unit, or None.
+
+    Back-projects every 2nd pixel of the bottom :data:`GROUND_FRACTION` of the image, fits a
+    plane by RANSAC (3-point hypotheses, nearly level, below the camera; the largest consensus
+    refined by least squares) and returns its distance from the camera centre. None when no
+    plane holds :data:`GROUND_MIN_INLIERS` of the points."""
+    depth = np.asarray(depth)
+    H, W = depth.shape
+    K = np.asarray(K, dtype=np.float64)
+    v, u = np.mgrid[int(H * (1 - GROUND_FRACTION)):H:2, 0:W:2]
+    z = depth[v, u].reshape(-1).astype(np.float64)
+    u, v = u.reshape(-1), v.reshape(-1)
+    ok = np.isfinite(z) & (z > 0)
+    if ok.sum() < 30:
+        return None
+    z, u, v = z[ok], u[ok], v[ok]
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    rng = np.random.default_rng(0)
+    picks = rng.integers(0, len(X), size=(GROUND_ITERATIONS, 3))
+    P0, P1, P2 = X[picks[:, 0]], X[picks[:, 1]], X[picks[:, 2]]
+    n = np.cross(P1 - P0, P2 - P0)
+    norm = np.linalg.norm(n, axis=1)
+    good = norm > 1e-12
+    n[good] /= norm[good, None]
+    n *= np.where(n[:, 1:2] < 0, -1.0, 1.0)  # normals pointing down (+y), towards the road
+    level = good & (n[:, 1] >= GROUND_MIN_NORMAL_Y)
+    offs = -np.einsum("ij,ij->i", n, P0)  # plane: n . x + d = 0
+    level &= offs < 0  # the camera (origin) above the plane: n . 0 + d < 0 with n down
+    if not level.any():
+        return None
+    tol = GROUND_TOLERANCE * np.abs(offs[level])
+    counts = (np.abs(X @ n[level].T + offs[level]) < tol).sum(axis=0)
+    best = int(np.argmax(counts))
+    if counts[best] < GROUND_MIN_INLIERS * len(X):
+        return None
+    nb, db = n[level][best], offs[level][best]
+    Q = X[np.abs(X @ nb + db) < tol[best]]
+    c = Q.mean(axis=0)
+    normal = np.linalg.svd(Q - c, full_matrices=False)[2][-1]
+    if abs(normal[1]) < GROUND_MIN_NORMAL_Y:
+        return None
+    h = abs(float(normal @ c))
+    return h if math.isfinite(h) and h > 0 else None
+
+
 def pair_scale_ratio(depth_k: np.ndarray, depth_k1: np.ndarray, K: np.ndarray,
                      T_k_k1_unit_k: np.ndarray | None = None,
                      T_k_k1_unit_k1: np.ndarray | None = None) -> float | None:
@@ -135,19 +205,42 @@ class ScaleChain:
     previous frame's unit (``T_fwd``) and/or this frame's unit (``T_bwd``), either may be None.
     Multiply frame k's depth and the translations predicted in its unit by ``g_k``.
     ``enabled=False`` returns 1 for every frame (models whose depth is in one unit already).
+    ``ground_anchor`` in (0, 1]: the weight of the camera-height measurement in each frame's
+    log scale (module docstring); 0: the ratio chain alone.
     """
 
-    def __init__(self, K: np.ndarray, enabled: bool = True):
+    def __init__(self, K: np.ndarray, enabled: bool = True, ground_anchor: float = 0.0):
+        if not 0.0 <= ground_anchor <= 1.0:
+            raise ValueError(f"ground_anchor must be in [0, 1], got {ground_anchor!r}")
         self.K = np.asarray(K, dtype=np.float64)
         self.enabled = enabled
+        self.ground_anchor = ground_anchor
         self.scale = 1.0
-        self.ratios: list[float] = []
+        self.ratios: list[float] = []  # each frame's g_k / g_k-1 (the chain's or anchored)
         self.fallbacks = 0
+        self.heights_found = 0
+        self.ref_height: float | None = None  # camera height in the run's unit
         self._depth: np.ndarray | None = None
+
+    def _anchored(self, depth: np.ndarray, scale: float) -> float:
+        """``scale`` pulled towards what the camera height says (ground_anchor > 0)."""
+        if self.ground_anchor <= 0:
+            return scale
+        h = ground_height(depth, self.K)
+        if h is None:
+            return scale
+        self.heights_found += 1
+        if self.ref_height is None:
+            self.ref_height = h * scale
+            return scale
+        a = self.ground_anchor
+        return math.exp((1 - a) * math.log(scale) + a * math.log(self.ref_height / h))
 
     def start(self, depth_first: np.ndarray) -> float:
         self._depth = np.asarray(depth_first)
         self.scale = 1.0
+        if self.enabled:
+            self._anchored(self._depth, 1.0)  # the reference height, if the road is in view
         return self.scale
 
     def step(self, depth: np.ndarray, T_fwd: np.ndarray | None = None,
@@ -159,8 +252,9 @@ class ScaleChain:
             if r is None:
                 r = 1.0
                 self.fallbacks += 1
-            self.ratios.append(r)
-            self.scale *= r
+            new = self._anchored(np.asarray(depth), self.scale * r)
+            self.ratios.append(new / self.scale)
+            self.scale = new
         self._depth = np.asarray(depth)
         return self.scale
 
@@ -171,4 +265,6 @@ class ScaleChain:
         return {"enabled": self.enabled, "pairs": len(self.ratios),
                 "fallbacks": self.fallbacks, "final_scale": self.scale,
                 "ratio_min": float(r.min()), "ratio_max": float(r.max()),
-                "scale_range": float(g.max() / g.min())}
+                "scale_range": float(g.max() / g.min()),
+                "ground_anchor": self.ground_anchor, "ground_heights_found": self.heights_found,
+                "ground_height": self.ref_height}
