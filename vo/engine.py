@@ -50,8 +50,9 @@ MODES = ("baseline", "motion", "refine", "motion+refine")
 SCALE_CHAINS = ("auto", "ground", "depth", "none")
 #: the camera height's weight in each frame's scale with scale_chain="ground" (vo.scale); chosen
 #: on sequences no trajectory figure is scored on (KITTI 04, synthetic test1/test2, shipped
-#: checkpoint): full-trajectory Sim(3) ATE 0.40 / 2.64 / 2.98 m against 2.74 / 3.49 / 4.33 for
-#: the ratio chain alone and 0.54 / 2.62 / 3.02 unchained (anchor 0.1: 0.32 on 04; 0.5: 0.60)
+#: checkpoint; bench/bench_scale_chain.py): full-trajectory Sim(3) ATE 0.40 / 2.69 / 3.04 m
+#: against 2.74 / 3.51 / 4.35 for the ratio chain alone and 0.54 / 2.68 / 3.08 unchained
+#: (anchor 0.1: 0.32 on 04; 0.5: 0.60; 1: 0.64)
 GROUND_ANCHOR = 0.2
 MAX_INSTANCES = 8
 
