@@ -49,6 +49,7 @@ def kitti_clips(model, cfg, shared: Path, sizes, refine_modes, work: Path) -> li
     from eval.table import build_table
     from vo.data import open_sequence
     from vo.refine import RefineConfig
+    from vo.run import refine_cost_options
 
     root = shared / "kitti-odometry-mini"
     rows = []
@@ -57,9 +58,13 @@ def kitti_clips(model, cfg, shared: Path, sizes, refine_modes, work: Path) -> li
         base = None
         for size in sizes:
             variants = [("plain", "baseline", None)]
-            if "continuous" in refine_modes:
+            if "continuous" in refine_modes:  # what vo-run --refine-continuous does
+                scales, precision = refine_cost_options(argparse.Namespace(
+                    refine_continuous=True, refine_loss_scales=None, refine_precision="auto"),
+                    "cpu")
                 variants.append(("refine-continuous", "refine",
-                                 RefineConfig(continuous=True, continuous_steps=5)))
+                                 RefineConfig(continuous=True, continuous_steps=5,
+                                              loss_scales=scales, adapt_precision=precision)))
             if "triplet" in refine_modes:
                 variants.append(("refine-triplet", "refine", RefineConfig()))
             for label, mode, rc in variants:
@@ -101,7 +106,7 @@ def raw_depth(models: dict, shared: Path, sizes, work: Path) -> list[dict]:
     frames = list(range(0, 51, 5))
     split = work / "split_0009.txt"
     split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n" for f in frames))
-    names, gts = eigen_ground_truth(raw, split, vel_depth=True)
+    _names, gts = eigen_ground_truth(raw, split, vel_depth=True)
     import cv2
 
     images = [cv2.imread(str(raw / drive / "image_02" / "data" / f"{f:010d}.png"),
