@@ -19,7 +19,7 @@ OUT=${2:-runs/train-shipped}
 KITTI=${3:-../shared/data/kitti-odometry-mini}
 STEPS1=${4:-2000}
 STEPS2=${5:-2600}
-STEPS3=${6:-1500}
+STEPS3=${6:-3000}
 for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
             train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
             train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do

@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
                         "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
                         "calibrated on the run's frames; approximate: with the shipped 416x128 "
-                        "checkpoint its depth is 1-6%% off fp32's Abs Rel, bf16 0.3%%)")
+                        "checkpoint its depth is ~8-13%% off fp32's Abs Rel, bf16 < 1%%)")
     p.add_argument("--id-alignment", default="auto", choices=("auto", "iou", "ids"),
                    help="motion modes: match each triplet's instance ids by IoU (struct2depth's "
                         "greedy matching, for per-frame ids) or trust stored ids (stable "
