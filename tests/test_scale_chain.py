@@ -219,7 +219,7 @@ def _road(H=128, W=416, h=1.65, pitch=0.0, noise=0.0, seed=0):
     """Depth of a flat road ``h`` below the camera (pitched by ``pitch`` rad) under 60 m of
     far background, and K."""
     K = np.array([[0.58 * W, 0, W / 2], [0, 1.92 * H, H / 2], [0, 0, 1]])
-    v, u = np.mgrid[0:H, 0:W]
+    v, _u = np.mgrid[0:H, 0:W]
     ry = (v - K[1, 2]) / K[1, 1]
     # ray (x, y, 1) meets the plane y cos(p) - z sin(p) = h (pitched road)
     denom = ry * np.cos(pitch) - np.sin(pitch)
