@@ -115,6 +115,9 @@ GROUND_ITERATIONS = 200
 #: ... inlier distance, as a fraction of the plane's distance from the camera (its camera
 #: height: a tiny plane through the nearest points of clutter cannot collect a consensus)
 GROUND_TOLERANCE = 0.2
+#: ... hypotheses are scored on at most about this many of the points (a regular subset; the
+#: winner is refined on all of them): 25 ms -> ~2 ms a frame at 416x128
+GROUND_SCORE_POINTS = 1024
 #: ... a plane must hold at least this fraction of the searched points
 GROUND_MIN_INLIERS = 0.2
 #: ... and be within ~32 degrees of level (|n_y| >= 0.85, y pointing down in the camera)
@@ -126,8 +129,8 @@ def ground_height(depth: np.ndarray, K: np.ndarray) -> float | None:
 
     Back-projects every 2nd pixel of the bottom :data:`GROUND_FRACTION` of the image, fits a
     plane by RANSAC (3-point hypotheses, nearly level, below the camera; the largest consensus
-    refined by least squares) and returns its distance from the camera centre. None when no
-    plane holds :data:`GROUND_MIN_INLIERS` of the points."""
+    refined by least squares on all the points) and returns its distance from the camera
+    centre. None when no plane holds :data:`GROUND_MIN_INLIERS` of the points."""
     depth = np.asarray(depth)
     H, W = depth.shape
     K = np.asarray(K, dtype=np.float64)
@@ -153,14 +156,21 @@ def ground_height(depth: np.ndarray, K: np.ndarray) -> float | None:
     if not level.any():
         return None
     tol = GROUND_TOLERANCE * np.abs(offs[level])
-    counts = (np.abs(X @ n[level].T + offs[level]) < tol).sum(axis=0)
+    S = X[::max(1, len(X) // GROUND_SCORE_POINTS)]
+    nl = n[level]
+    # elementwise, not ``S @ nl.T``: a BLAS matrix product here wakes the BLAS library's own
+    # threads, which then spin against torch's for the cores (vo-run 27 -> 45 ms a frame)
+    res = S[:, 0:1] * nl[:, 0] + S[:, 1:2] * nl[:, 1] + S[:, 2:3] * nl[:, 2] + offs[level]
+    counts = (np.abs(res) < tol).sum(axis=0)
     best = int(np.argmax(counts))
-    if counts[best] < GROUND_MIN_INLIERS * len(X):
+    if counts[best] < GROUND_MIN_INLIERS * len(S):
         return None
-    nb, db = n[level][best], offs[level][best]
-    Q = X[np.abs(X @ nb + db) < tol[best]]
+    nb, db = nl[best], offs[level][best]
+    Q = X[np.abs(X[:, 0] * nb[0] + X[:, 1] * nb[1] + X[:, 2] * nb[2] + db) < tol[best]]
     c = Q.mean(axis=0)
-    normal = np.linalg.svd(Q - c, full_matrices=False)[2][-1]
+    D = Q - c
+    cov = np.array([[float(np.dot(D[:, i], D[:, j])) for j in range(3)] for i in range(3)])
+    normal = np.linalg.eigh(cov)[1][:, 0]  # the least-variance direction
     if abs(normal[1]) < GROUND_MIN_NORMAL_Y:
         return None
     h = abs(float(normal @ c))
