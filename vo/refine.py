@@ -190,8 +190,8 @@ class Refiner:
     def _new_optimizer(self) -> torch.optim.Optimizer:
         """Adam, fused where torch has the kernel (the same update to float rounding; on a
         CPU thread 19 ms a step instead of 62 for the 17.5 M weights, torch 2.13)."""
-        params = [p for p in self.model.parameters()
-                  if p.requires_grad and id(p) not in self._frozen_ids()]
+        frozen = self._frozen_ids()
+        params = [p for p in self.model.parameters() if p.requires_grad and id(p) not in frozen]
         try:
             return torch.optim.Adam(params, lr=self.cfg.lr, betas=(0.9, 0.999), fused=True)
         except (RuntimeError, TypeError, ValueError):  # no fused kernel for this device/dtype
@@ -217,7 +217,8 @@ class Refiner:
         model.train()
         _set_bn_eval(model)
         batch = adaptation_batch(batch, self.cfg.adapt_scale)
-        frozen = [p for p in model.parameters() if id(p) in self._frozen_ids() and p.requires_grad]
+        frozen_ids = self._frozen_ids()
+        frozen = [p for p in model.parameters() if id(p) in frozen_ids and p.requires_grad]
         for p in frozen:  # no gradient is computed for them, nor through the layers below
             p.requires_grad_(False)
         try:
@@ -291,7 +292,7 @@ class Refiner:
             if lazy:
                 base, base_ego = None, predict.motion(self.model, batch)
                 if cfg.continuous:  # the carried-over weights, should a guard need them
-                    before = {k: v.clone() for k, v in self.model.state_dict().items()}
+                    before = self._snapshot()
             else:
                 base = predict(self.model, batch)
                 base_ego = base["ego"]
@@ -328,11 +329,14 @@ class Refiner:
                                    "loss_last": losses[-1] if losses else None})
         return chosen
 
+    def _snapshot(self) -> dict:
+        """A copy of the model's current weights and buffers."""
+        return {k: v.clone() for k, v in self.model.state_dict().items()}
+
     def _unrefined(self, batch, predict, before: dict | None, keep_adapted: bool) -> dict:
         """``predict`` with the weights the triplet started from (``before``, or the trained
         ones when None); the adapted weights are put back when ``keep_adapted``."""
-        adapted = ({k: v.clone() for k, v in self.model.state_dict().items()}
-                   if keep_adapted else None)
+        adapted = self._snapshot() if keep_adapted else None
         self.model.load_state_dict(before if before is not None else self.trained_state)
         with torch.no_grad():
             out = predict(self.model, batch)
