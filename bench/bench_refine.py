@@ -64,8 +64,7 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
              "masks": torch.zeros(1, 3, H, W, dtype=torch.int64),
              "instance_classes": torch.full((1, 8), -1, dtype=torch.int64)}
     # an interior triplet of vo-run: the refined weights' depth of the middle frame only
-    pred = TripletPredictor(use_masks=False)
-    pred = pred.slots((1,)) if hasattr(pred, "slots") else pred
+    pred = TripletPredictor(use_masks=False).slots((1,))
     best = {k: float("inf") for k in variants}
     for _ in range(rounds):
         for name, opts in variants.items():
