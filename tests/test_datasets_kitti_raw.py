@@ -221,8 +221,42 @@ def test_oxts_poses_drive_forward_and_turn_in_camera_coordinates(tmp_path):
     assert np.linalg.norm(seq.poses[3, :3, 3] - [0, 0, 2]) > 0.1  # the camera swung round
 
 
-def test_oxts_record_count_must_match_frames(tmp_path):
+def test_oxts_frames_without_a_record_are_named(tmp_path):
     drive = write_raw_drive(tmp_path, frames=3, cameras=(2,))
     _write_oxts(drive, [(49.0, 8.4, 110.0, 0, 0, 0)] * 2)
-    with pytest.raises(SequenceError, match="2 oxts records for 3 frames"):
+    with pytest.raises(SequenceError, match="2 oxts records, none for frame 2"):
         open_raw_sequences(tmp_path, ["2011_09_26_drive_0001_sync"])
+
+
+def test_oxts_of_a_longer_recording_match_the_images_by_frame_number(tmp_path):
+    # A clip copied out of a drive keeps the whole drive's oxts (and timestamps): each image
+    # takes the record of its own frame number, as the first 51 frames of 0009 in shared data.
+    drive = write_raw_drive(tmp_path, frames=4, cameras=(2,))
+    lat = 49.0
+    metre_deg = np.rad2deg(1.0 / (np.cos(np.deg2rad(lat)) * 6378137.0))
+    _write_oxts(drive, [(lat, 8.4 + k * k * metre_deg, 110.0, 0.0, 0.0, 0.0)
+                        for k in range(9)])  # frame k at k^2 m east
+    ts = drive / "image_02" / "timestamps.txt"
+    ts.write_text(ts.read_text()
+                  + "".join(f"2011-09-26 13:02:{30 + k}.000000003\n" for k in range(5)))
+    (seq,) = open_raw_sequences(tmp_path, ["2011_09_26_drive_0001_sync_02"])
+    np.testing.assert_allclose(seq.poses[:, 2, 3], [0, 1, 4, 9], atol=1e-6)
+    # the same drive without its frame 1: frames 0, 2, 3 keep their own records and times
+    times = seq.times.copy()
+    (drive / "image_02" / "data" / "0000000001.png").unlink()
+    (seq,) = open_raw_sequences(tmp_path, ["2011_09_26_drive_0001_sync_02"])
+    np.testing.assert_allclose(seq.poses[:, 2, 3], [0, 4, 9], atol=1e-6)
+    np.testing.assert_allclose(seq.times, times[[0, 2, 3]])
+
+
+def test_the_shared_raw_clip_reads_with_its_drives_oxts(shared_data):
+    # 51 images of drive 0009 beside the drive's 447 oxts records and timestamps
+    root = shared_data / "kitti-raw-mini"
+    if not (root / "2011_09_26" / "2011_09_26_drive_0009_sync").is_dir():
+        pytest.skip(f"raw drive 0009 not found under {root}")
+    (seq,) = open_raw_sequences(root, ["2011_09_26_drive_0009_sync_02"], check_split=False)
+    assert len(seq) == 51 and seq.poses.shape == (51, 4, 4) and seq.times.shape == (51,)
+    step = np.linalg.norm(np.diff(seq.poses[:, :3, 3], axis=0), axis=1)
+    assert np.all(step > 0.3) and np.all(step < 3.0)  # a car at 3-30 m/s, 10 Hz
+    assert seq.poses[-1, 2, 3] > 10  # forward is camera +z
+    np.testing.assert_allclose(np.diff(seq.times), 0.1, atol=0.01)

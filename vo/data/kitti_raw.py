@@ -170,17 +170,32 @@ def available_drives(root: str | os.PathLike) -> list[str]:
 EARTH_RADIUS_M = 6378137.0
 
 
-def read_oxts(drive_dir: Path, count: int) -> np.ndarray | None:
-    """(N, 6) lat, lon (deg), alt (m), roll, pitch, yaw (rad) of ``oxts/data``; None when the
-    drive has no oxts folder. SequenceError when it has one but not one record per frame."""
+def frame_numbers(files: list[Path]) -> list[int]:
+    """The frame number of each image of a drive: its file name (``0000000007.png`` -> 7), or
+    its position in the list where a name is not a number."""
+    stems = [f.stem for f in files]
+    if all(s.isdigit() for s in stems):
+        return [int(s) for s in stems]
+    return list(range(len(files)))
+
+
+def read_oxts(drive_dir: Path, frames: list[int]) -> np.ndarray | None:
+    """(N, 6) lat, lon (deg), alt (m), roll, pitch, yaw (rad) of ``oxts/data``, the record of
+    each frame number in ``frames`` (records are matched to images by number, so a drive whose
+    images are a part of the recording, as a copied clip is, keeps the recording's oxts); None
+    when the drive has no oxts folder. SequenceError when a frame has no record."""
     d = Path(drive_dir) / "oxts" / "data"
     if not d.is_dir():
         return None
     files = sorted(d.glob("*.txt"))
-    if len(files) != count:
-        raise SequenceError(f"{d}: {len(files)} oxts records for {count} frames")
-    out = np.empty((count, 6))
-    for i, f in enumerate(files):
+    by_number = dict(zip(frame_numbers(files), files))
+    missing = [n for n in frames if n not in by_number]
+    if missing:
+        raise SequenceError(f"{d}: {len(files)} oxts records, none for frame {missing[0]} "
+                            f"({len(missing)} of the {len(frames)} frames have none)")
+    out = np.empty((len(frames), 6))
+    for i, n in enumerate(frames):
+        f = by_number[n]
         try:
             values = [float(v) for v in f.read_text().split()]
         except ValueError:
@@ -237,6 +252,7 @@ class RawSequence(ImageListSequence):
             raise SequenceError(f"camera must be 0..3, got {camera}")
         image_dir = drive_dir / f"image_0{camera}" / "data"
         files = list_images(image_dir)
+        numbers = frame_numbers(files)
         date_dir = drive_dir.parent
         self.P = rect_projection(date_dir, camera)
         self.date_dir = date_dir
@@ -244,16 +260,16 @@ class RawSequence(ImageListSequence):
         ts = drive_dir / f"image_0{camera}" / "timestamps.txt"
         if ts.is_file():
             times = read_timestamps(ts)
-            # Matched by index: more lines than images is the first N frames of a drive.
-            if len(times) < len(files):
-                raise SequenceError(f"{ts}: {len(times)} timestamps but {len(files)} frames "
-                                    f"in {image_dir}")
-            times = times[:len(files)]
+            # Line n is frame n: more lines than images is a part of the drive's frames.
+            if len(times) <= max(numbers):
+                raise SequenceError(f"{ts}: {len(times)} timestamps but frames up to "
+                                    f"{max(numbers)} in {image_dir}")
+            times = times[numbers]
         else:
             warnings.warn(f"{ts} not found: assuming 10 Hz timestamps", stacklevel=2)
             times = np.arange(len(files), dtype=np.float64) / 10.0
         poses = None
-        oxts = read_oxts(drive_dir, len(files))
+        oxts = read_oxts(drive_dir, numbers)
         if oxts is not None and (date_dir / "calib_imu_to_velo.txt").is_file():
             T_c_imu = imu_to_rect_camera(date_dir, camera)
             poses = T_c_imu @ oxts_to_poses(oxts) @ np.linalg.inv(T_c_imu)
