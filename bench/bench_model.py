@@ -8,7 +8,8 @@
    odometry (the mean 5-frame snippet of 00-08 without the clip) from ``vo-eval``'s table.
 2. Real depth: KITTI raw 2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50 against their
    velodyne (Eigen protocol: GT projected into camera 2, median scaling, 80 m cap, Garg crop),
-   beside a constant depth map.
+   beside a constant depth map; with ``--refine ...,triplet`` also after the paper's online
+   refinement on the triplet centred on each test frame (its "M+R" depth row).
 3. Held-out synthetic (test1 mixed traffic seed 101, test2 lead car seed 102 of
    scripts/train_shipped.sh; ``--synth`` root): depth Abs Rel on all pixels and on moving-object
    pixels (the lead car), trained vs the untrained network of the same config; object-motion
@@ -97,7 +98,8 @@ def _baseline_cell(table: dict, key: str, seq: str):
     return None
 
 
-def raw_depth(models: dict, shared: Path, sizes, work: Path) -> list[dict]:
+def raw_depth(models: dict, shared: Path, sizes, work: Path, refine: bool = False
+              ) -> list[dict]:
     from eval.depth import evaluate_image
     from vo.data.velodyne import eigen_ground_truth
 
@@ -132,7 +134,28 @@ def raw_depth(models: dict, shared: Path, sizes, work: Path) -> list[dict]:
                 with torch.no_grad():
                     preds.append(model.predict_depth(t)[0, 0].numpy())
             score(f"{label} {size[0]}x{size[1]}", preds)
+            if refine:
+                score(f"{label} {size[0]}x{size[1]} + online refinement",
+                      _refined_depths(model, raw, frames, size, work / f"refine-{label}"))
     return rows
+
+
+def _refined_depths(model, raw: Path, frames: list[int], size, work: Path) -> list[np.ndarray]:
+    """Each test frame's depth after the paper's online refinement (Sec. 3.4, its defaults:
+    20 steps, lr 1e-4, per triplet) on the triplet centred on it (the drive's first and last
+    frame: the triplet at that end), as ``vo-run --mode refine`` writes it."""
+    from vo.data.formats import open_sequences
+    from vo.refine import RefineConfig
+    from vo.run import run_sequence
+
+    seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync"])[0]
+    depths = []
+    for f in frames:
+        a = min(max(f - 1, 0), len(seq) - 3)
+        run = run_sequence(seq, model, work / f"{f:04d}", mode="refine", size=size,
+                           refine_cfg=RefineConfig(), progress=False, frames=(a, a + 3))
+        depths.append(np.load(run / "depth" / f"{f:06d}.npy").astype(np.float32))
+    return depths
 
 
 def synthetic(model, cfg, synth_root: Path, work: Path) -> list[dict]:
@@ -213,7 +236,8 @@ def main() -> int:
                                                                work / label)
         if "depth" not in skip:
             sizes = list(dict.fromkeys(_size(s, cfg) for s in args.sizes.split(",")))
-            out["depth"] = raw_depth(models, shared, sizes, work)
+            out["depth"] = raw_depth(models, shared, sizes, work,
+                                     refine="triplet" in args.refine.split(","))
     _print_tables(out)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
