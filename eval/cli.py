@@ -223,7 +223,9 @@ def _cmd_depth(a) -> None:
                          scaling=a.scaling, min_depth=a.min_depth)
     head = " | ".join(f"{k:>8}" for k in METRICS)
     vals = " | ".join(f"{res[k]:8.4f}" for k in METRICS)
-    _print(res, a.json, [f"{res['count']} images (skipped {res['skipped']}), cap {res['cap']:g} m, "
+    other = (f", {res['not_paired']} ground-truth maps of other drives not scored"
+             if res["not_paired"] else "")
+    _print(res, a.json, [f"{res['count']} images (skipped {res['skipped']}{other}), cap {res['cap']:g} m, "
                          f"crop {res['crop']}, scaling {res['scaling']}"
                          + (f" (ratio median {res['scale_median']:.4g}, std {res['scale_std']:.4g})"
                             if res["scaling"] == "median" else ""),

@@ -139,8 +139,11 @@ class DepthSet:
     ``names`` keep the order of the source; ``get(i)`` returns ``(H, W)`` float32.
     """
 
-    def __init__(self, names: list[str], loader, source: str, named: bool = True):
+    def __init__(self, names: list[str], loader, source: str, named: bool = True,
+                 drive: tuple[str, str] | None = None):
         self.names, self._loader, self.source, self.named = names, loader, source, named
+        # a run of one KITTI raw drive's camera: (drive, "l" | "r"), names its frame numbers
+        self.drive = drive
 
     def __len__(self) -> int:
         return len(self.names)
@@ -194,7 +197,8 @@ def open_depth_set(path: PathLike) -> DepthSet:
         stack = npz[arrays[0]]
         names = [str(n) for n in npz["names"]] if "names" in keys else [str(i) for i in range(stack.shape[0])]
         return DepthSet(names, lambda i: stack[i], str(path), named="names" in keys)
-    folder = path / "depth" if is_run_dir(path) else path
+    run = is_run_dir(path)
+    folder = path / "depth" if run else path
     if not folder.is_dir():
         raise EvalFileNotFoundError(f"{folder}: no depth folder in the run directory")
     files = sorted(f for f in folder.iterdir() if f.suffix in (".npy", ".png"))
@@ -207,12 +211,52 @@ def open_depth_set(path: PathLike) -> DepthSet:
         f = files[i]
         return read_png_depth(f) if f.suffix == ".png" else _np_load(f)
 
+    if run:
+        return _run_depth_set(path, files, load, str(folder))
     return DepthSet([f.stem for f in files], load, str(folder))
+
+
+_RAW_SEQUENCE = re.compile(r"(\d{4}_\d\d_\d\d_drive_\d{4}_sync)_0([23])")
+
+
+def _run_depth_set(run_dir: Path, files: list[Path], load, source: str) -> DepthSet:
+    """A run directory's depth files named by their source frame (run.json ``source_frames``:
+    a KITTI raw drive's image numbers), with the drive and side of a raw-drive run."""
+    import json
+
+    try:
+        manifest = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise EvalInputError(f"{run_dir / 'run.json'}: not readable JSON ({exc})") from None
+    names = [f.stem for f in files]
+    src = manifest.get("source_frames") if isinstance(manifest, dict) else None
+    first = manifest.get("first_frame", 0) if isinstance(manifest, dict) else 0
+    if isinstance(src, list) and isinstance(first, int) and all(n.isdigit() for n in names):
+        ks = [int(n) - first for n in names]
+        if all(0 <= k < len(src) and isinstance(src[k], int) for k in ks):
+            names = [str(src[k]) for k in ks]
+    drive = None
+    m = _RAW_SEQUENCE.fullmatch(str(manifest.get("sequence", "")) if isinstance(manifest, dict)
+                                else "")
+    if m:
+        drive = (m.group(1), "l" if m.group(2) == "2" else "r")
+    return DepthSet(names, load, source, drive=drive)
+
+
+def _split_line(name: str) -> tuple[str, int, str] | None:
+    """``DATE/DRIVE FRAME l|r`` (an Eigen split line, as vo-prep eigen-gt names its maps) ->
+    (drive, frame, side); None for any other name."""
+    parts = name.split()
+    if len(parts) != 3 or not parts[1].isdigit() or parts[2] not in ("l", "r"):
+        return None
+    return parts[0].rsplit("/", 1)[-1], int(parts[1]), parts[2]
 
 
 def pair_sets(gt: DepthSet, pred: DepthSet) -> list[tuple[int, int]]:
     """Pairs ``(gt_index, pred_index)``: by name (numeric names compare as integers),
-    or by order when either side is unnamed (then the counts must match)."""
+    or by order when either side is unnamed (then the counts must match). A run of one KITTI
+    raw drive against ground truth named by Eigen split lines (``vo-prep eigen-gt``): the
+    lines of the run's drive and side, by frame number; the other drives' are not scored."""
     if not (gt.named and pred.named):
         if len(gt) != len(pred):
             raise EvalInputError(
@@ -220,16 +264,29 @@ def pair_sets(gt: DepthSet, pred: DepthSet) -> list[tuple[int, int]]:
             )
         return [(i, i) for i in range(len(gt))]
     pred_index = {_key(n): j for j, n in enumerate(pred.names)}
+    keys = [_key(n) for n in gt.names]
+    if pred.drive is not None:  # one drive's run: its frames of a split over many drives
+        lines = [_split_line(n) for n in gt.names]
+        if any(line is not None for line in lines):
+            keys = [line[1] if line is not None and (line[0], line[2]) == pred.drive else None
+                    for line in lines]
+            if all(k is None for k in keys):
+                raise EvalInputError(
+                    f"{gt.source}: no ground-truth map of {pred.drive[0]} ({pred.drive[1]}), the "
+                    f"drive and side of the run {pred.source}")
     pairs, missing = [], []
-    for i, n in enumerate(gt.names):
-        j = pred_index.get(_key(n))
+    for i, (n, key) in enumerate(zip(gt.names, keys)):
+        if key is None:
+            continue
+        j = pred_index.get(key)
         if j is None:
             missing.append(n)
         else:
             pairs.append((i, j))
     if missing:
         raise EvalInputError(
-            f"{pred.source}: no prediction for {len(missing)} of {len(gt)} ground-truth maps of "
+            f"{pred.source}: no prediction for {len(missing)} of "
+            f"{sum(k is not None for k in keys)} ground-truth maps of "
             f"{gt.source} (first: {missing[0]!r})"
         )
     return pairs
@@ -240,12 +297,14 @@ def evaluate_depth(gt_source: PathLike, pred_source: PathLike, cap: float = 80.0
     """Mean depth metrics over all ground-truth maps.
 
     Returns the metric keys of :data:`METRICS` plus ``count`` (images scored),
-    ``skipped`` (without valid pixels), ``cap``, ``crop``, ``scaling`` and the
+    ``skipped`` (without valid pixels), ``not_paired`` (ground-truth maps of other drives than
+    a raw-drive run's, see :func:`pair_sets`), ``cap``, ``crop``, ``scaling`` and the
     median-scaling ratio statistics ``scale_median``/``scale_std``.
     """
     gt, pred = open_depth_set(gt_source), open_depth_set(pred_source)
     per_image, ratios, skipped = [], [], 0
-    for i, j in pair_sets(gt, pred):
+    pairs = pair_sets(gt, pred)
+    for i, j in pairs:
         try:
             res = evaluate_image(gt.get(i), pred.get(j), cap=cap, crop=crop, scaling=scaling, min_depth=min_depth)
         except EvalInputError as exc:
@@ -259,6 +318,7 @@ def evaluate_depth(gt_source: PathLike, pred_source: PathLike, cap: float = 80.0
         raise EvalInputError(f"{gt.source}: no ground-truth map has a valid pixel under cap {cap} m")
     mean = np.mean(np.asarray(per_image), axis=0)
     out = {k: float(v) for k, v in zip(METRICS, mean)}
-    out.update(count=len(per_image), skipped=skipped, cap=float(cap), crop=crop or "none", scaling=scaling,
+    out.update(count=len(per_image), skipped=skipped, not_paired=len(gt) - len(pairs),
+               cap=float(cap), crop=crop or "none", scaling=scaling,
                scale_median=float(np.median(ratios)), scale_std=float(np.std(np.asarray(ratios) / np.median(ratios))))
     return out

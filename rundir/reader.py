@@ -98,7 +98,8 @@ class Run:
         return None
 
     def source_frame(self, frame: int) -> int:
-        """The video frame number of run frame ``frame`` (run.json ``source_frames``)."""
+        """The source (video or raw drive) frame number of run frame ``frame`` (run.json
+        ``source_frames``)."""
         src = self.manifest.get("source_frames")
         k = frame - int(self.manifest.get("first_frame", 0))
         if isinstance(src, list) and 0 <= k < len(src):

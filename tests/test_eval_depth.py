@@ -124,3 +124,37 @@ def test_cli_depth_json(tmp_path, capsys):
     exp = np.mean([evaluate_image(g, p, cap=50, crop=None)[0]["rmse"] for g, p in zip(gts, preds)])
     assert out["rmse"] == pytest.approx(exp, rel=1e-6)
     assert {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "count"} <= set(out)
+
+
+def test_a_raw_drive_run_scores_against_its_drives_eigen_split_lines(tmp_path, capsys):
+    # vo-prep eigen-gt names maps by split line; a run of one raw drive names its depth files
+    # by run frame, with the drive's image number of each in run.json source_frames
+    rng = np.random.default_rng(2)
+    gts, preds = _scene(rng)
+    run = tmp_path / "run"
+    (run / "depth").mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({
+        "format": "vo-run", "version": 1, "sequence": "2011_09_26_drive_0009_sync_02",
+        "first_frame": 2, "source_frames": [10, 15, 20, 25]}))
+    for k, p in zip((2, 3, 5), preds):   # run frames 2, 3, 5 = drive frames 10, 15, 25
+        np.save(run / "depth" / f"{k:06d}.npy", p)
+    d9, d2 = "2011_09_26/2011_09_26_drive_0009_sync", "2011_09_26/2011_09_26_drive_0002_sync"
+    names = [f"{d2} 15 l", f"{d9} 10 l", f"{d9} 15 l", f"{d9} 15 r", f"{d9} 25 l"]
+    maps = [gts[0], gts[0], gts[1], gts[1], gts[2]]
+    np.savez(tmp_path / "gt.npz", names=np.array(names),
+             **{f"depth_{i:04d}": g for i, g in enumerate(maps)})
+    res = evaluate_depth(tmp_path / "gt.npz", run, crop="garg")
+    expected = np.mean([evaluate_image(g, p, crop="garg")[0]["abs_rel"]
+                        for g, p in zip(gts, preds)])
+    assert res["count"] == 3 and res["not_paired"] == 2
+    assert res["abs_rel"] == pytest.approx(expected, rel=1e-5)
+    assert main(["depth", "--gt", str(tmp_path / "gt.npz"), "--pred", str(run)]) == 0
+    assert "2 ground-truth maps of other drives not scored" in capsys.readouterr().out
+    # a frame of the run's drive and side without a prediction is still an error
+    (run / "depth" / "000005.npy").unlink()
+    with pytest.raises(EvalInputError, match="no prediction for 1 of 3"):
+        evaluate_depth(tmp_path / "gt.npz", run, crop="garg")
+    # ground truth of other drives only
+    np.savez(tmp_path / "other.npz", names=np.array([f"{d2} 15 l"]), depth_0000=gts[0])
+    with pytest.raises(EvalInputError, match="no ground-truth map of 2011_09_26_drive_0009_sync"):
+        evaluate_depth(tmp_path / "other.npz", run, crop="garg")

@@ -96,3 +96,29 @@ def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp
     res = evaluate_depth(gt, preds)
     assert res["count"] == 3 and 0 < res["abs_rel"] < 1.0
     assert eval_main(["depth", "--gt", str(gt), "--pred", str(preds), "--json"]) == 0
+
+
+def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp_path):
+    """vo-run on the raw drive (51 images beside the drive's 447 oxts records) -> vo-eval depth
+    of the run directory against vo-prep eigen-gt: the run's frames pair by drive frame and
+    score as vo-depth's predictions of the same frames do (the same network, the same size)."""
+    raw = shared_data / "kitti-raw-mini"
+    drive = "2011_09_26/2011_09_26_drive_0009_sync"
+    if not (raw / drive / "velodyne_points" / "data" / "0000000005.bin").is_file():
+        pytest.skip(f"KITTI raw drive {drive} not found under {raw}")
+    from eval.depth import evaluate_depth
+    from vo.prep import main as prep_main
+    from vo.run import main as run_main
+
+    split = tmp_path / "split.txt"
+    split.write_text(f"{drive} 0 l\n{drive} 5 l\n")
+    gt, preds, run = tmp_path / "gt.npz", tmp_path / "preds.npz", tmp_path / "run"
+    assert prep_main(["eigen-gt", "--raw", str(raw), "--split", str(split), "--out", str(gt)]) == 0
+    assert run_main(["2011_09_26_drive_0009_sync_02", "--format", "kitti-raw", "--data-root",
+                     str(raw), "--frames", "0:6", "--out", str(run), "--threads", "1"]) == 0
+    assert json.loads((run / "run.json").read_text())["source_frames"] == list(range(6))
+    assert main(["--split", str(split), "--raw", str(raw), "--out", str(preds),
+                 "--threads", "1"]) == 0
+    from_run, from_split = evaluate_depth(gt, run), evaluate_depth(gt, preds)
+    assert from_run["count"] == 2 and from_run["not_paired"] == 0
+    assert from_run["abs_rel"] == pytest.approx(from_split["abs_rel"], rel=0.02)

@@ -504,6 +504,18 @@ def _gt_poses(seq, writer) -> str | None:
     return None
 
 
+def _source_frames(seq, a: int, n: int) -> list[int] | None:
+    """Run frame k is source frame ``source_frames[k - first_frame]``: a video's frame number
+    (``--every``, ``--fps``), a KITTI raw drive's (its image file's number, what the Eigen split
+    names); None where the two are the same numbering."""
+    if getattr(seq, "video_path", None) is not None:
+        return [int(i) for i in seq.indices[a:a + n]]
+    numbers = getattr(seq, "frame_numbers", None)
+    if numbers is not None:
+        return [int(i) for i in numbers[a:a + n]]
+    return None
+
+
 def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
               refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root,
               id_alignment) -> dict:
@@ -521,9 +533,7 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "preprocess": pre.to_dict(),
         "intrinsics": K.cpu().double().tolist(),
         "intrinsics_source": getattr(seq, "K_source", None),
-        # a video's run frame k is source frame source_frames[k - first_frame] (--every, --fps)
-        "source_frames": ([int(i) for i in seq.indices[a:a + n]]
-                          if getattr(seq, "video_path", None) is not None else None),
+        "source_frames": _source_frames(seq, a, n),
         "checkpoint": checkpoint_info or {},
         "config": {**(config or {}), "pair_motion": pair_motion,
                    "refine": refiner.cfg.to_dict() if refiner is not None else None},

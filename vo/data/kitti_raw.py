@@ -253,6 +253,7 @@ class RawSequence(ImageListSequence):
         image_dir = drive_dir / f"image_0{camera}" / "data"
         files = list_images(image_dir)
         numbers = frame_numbers(files)
+        self.frame_numbers = numbers  # run.json source_frames: the drive's frame of each image
         date_dir = drive_dir.parent
         self.P = rect_projection(date_dir, camera)
         self.date_dir = date_dir
