@@ -278,3 +278,78 @@ def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
     assert blind.scale == pytest.approx(0.99 ** 10) and blind.summary()["ground_height"] is None
     with pytest.raises(ValueError, match="ground_anchor"):
         ScaleChain(K, ground_anchor=1.5)
+
+
+def test_camera_height_makes_the_run_metric(tmp_path):
+    """Ground truth in per-frame units through the real engine with --camera-height 1.65 (the
+    synthetic camera's): depth and trajectory come out in metres, no alignment needed."""
+    from vo.run import run_sequence
+
+    seq = _synth(tmp_path, frames=16)
+    n = len(seq)
+    factors = np.exp(np.random.default_rng(1).uniform(np.log(0.3), np.log(3.0), n))
+    model = PerFrameUnitModel(seq, (208, 64), factors)
+    run = run_sequence(seq, model, tmp_path / "metric", size=(208, 64), progress=False,
+                       camera_height=1.65)
+    manifest = json.loads((run / "run.json").read_text())
+    units = manifest["units"]
+    assert units["metric"] is True and units["camera_height"] == 1.65
+    assert units["metric_from_frame"] == 0 and units["length"].startswith("metres")
+    assert manifest["scale_chain"]["ground_height_median"] == pytest.approx(1.65, rel=0.02)
+    gt = seq.poses
+    pred = read_kitti_poses(run / "poses.txt")
+    path_len = float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+    err = np.linalg.norm(pred[:, :3, 3] - gt[:, :3, 3], axis=1).max()
+    assert err < 0.02 * path_len, (err, path_len)  # metres as they are, no Sim(3)
+    for k in (0, n // 2, n - 1):
+        d = np.load(run / "depth" / f"{k:06d}.npy").astype(np.float64)
+        valid = model.depth[k] < 299
+        assert np.median(d[valid] / model.depth[k][valid]) == pytest.approx(1.0, rel=0.02)
+    # the same run without it is in frame 0's unit (metres * f_0)
+    plain = run_sequence(seq, model, tmp_path / "plain", size=(208, 64), progress=False)
+    assert json.loads((plain / "run.json").read_text())["units"]["metric"] is False
+    scale = (np.linalg.norm(read_kitti_poses(plain / "poses.txt")[-1, :3, 3])
+             / np.linalg.norm(pred[-1, :3, 3]))
+    assert scale == pytest.approx(factors[0], rel=0.03)
+
+
+def test_camera_height_sets_the_first_unit_and_needs_a_road(monkeypatch):
+    import vo.scale
+
+    z, K = _road(H=64, W=208)  # a road 1.65 below the camera, in a unit of 1 / 0.3 m
+    monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 1.0)
+    chain = ScaleChain(K, ground_anchor=0.2, camera_height=1.2)
+    assert chain.start(0.3 * z) == pytest.approx(1.2 / (0.3 * 1.65), rel=0.01)
+    assert chain.step(0.3 * z, T_fwd=np.eye(4)) == pytest.approx(chain.scale)
+    s = chain.summary()
+    assert s["camera_height"] == 1.2 and s["first_plane_index"] == 0
+    assert s["ground_height_median"] == pytest.approx(1.2, rel=0.01)
+    # no road in the first frames: they keep frame 0's unit, then the anchor pulls to metres
+    late = ScaleChain(K, ground_anchor=0.2, camera_height=1.2)
+    assert late.start(np.full((64, 208), 5.0)) == 1.0
+    late.step(np.full((64, 208), 5.0), T_fwd=np.eye(4))
+    for _ in range(60):
+        late.step(0.3 * z, T_fwd=np.eye(4))
+    assert late.summary()["first_plane_index"] == 2
+    assert late.scale == pytest.approx(1.2 / (0.3 * 1.65), rel=0.01)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="camera_height"):
+            ScaleChain(K, ground_anchor=0.2, camera_height=bad)
+    with pytest.raises(ValueError, match="ground-anchored"):
+        ScaleChain(K, ground_anchor=0.0, camera_height=1.65)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--camera-height", "0"], "--camera-height must be"),
+    (["--camera-height", "-1.65"], "--camera-height must be"),
+    (["--camera-height", "nan"], "--camera-height must be"),
+    (["--camera-height", "165"], "--camera-height must be"),
+    (["--camera-height", "1.65", "--scale-chain", "depth"], "needs --scale-chain ground"),
+])
+def test_bad_camera_height_is_refused_with_exit_2(tmp_path, capsys, args, message):
+    from vo.run import main
+
+    out = tmp_path / "never"
+    assert main(["demo", "--data-root", str(tmp_path / "data"), "--out", str(out), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "data").exists()  # refused before anything

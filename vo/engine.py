@@ -21,6 +21,7 @@ Units: every frame's depth and motion are brought into the first frame's unit by
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -404,8 +405,27 @@ class ObjectLog:
 # ------------------------------------------------------------------------------- the run
 
 
-def _units(scale_chain: str, normalisation: str, first: int) -> dict:
+def _units(scale_chain: str, normalisation: str, first: int, chain=None) -> dict:
     """run.json's statement of the unit of depth, translations, objects and tracks."""
+    summary = chain.summary() if chain is not None else {}
+    if summary.get("camera_height") is not None:
+        found = summary["first_plane_index"]
+        if found is not None:
+            unit = (f"metres: the camera's height above the ground plane taken as "
+                    f"{summary['camera_height']:g} m (--camera-height), the depth-warp ratio "
+                    "chain anchored to it (vo.scale)")
+            if found > 0:
+                unit += (f"; frame {first} showed no road, so frames before {first + found} "
+                         "are in a unit converging to metres")
+            return {"length": unit, "depth": unit, "translation": unit,
+                    "scale_chain": scale_chain, "metric": True,
+                    "camera_height": summary["camera_height"],
+                    "metric_from_frame": first + found}
+        unit = (f"mean depth of frame {first} (the run's first frame), chained: no frame showed "
+                "a ground plane, so --camera-height could not make it metres")
+        return {"length": unit, "depth": unit, "translation": unit, "scale_chain": scale_chain,
+                "metric": False, "camera_height": summary["camera_height"],
+                "metric_from_frame": None}
     if scale_chain == "depth":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
                 "motion brought to it by vo.scale's depth-warp ratio chain")
@@ -422,7 +442,7 @@ def _units(scale_chain: str, normalisation: str, first: int) -> dict:
 
 
 def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
-                  id_alignment: str = "ids") -> str:
+                  id_alignment: str = "ids", camera_height: float | None = None) -> str:
     """Refuse a bad mode, strategy or scale chain; returns the scale chain ``auto`` means."""
     if mode not in MODES:
         raise RunError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -438,6 +458,15 @@ def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
     if scale_chain not in SCALE_CHAINS:
         raise RunError(f"scale_chain must be one of {', '.join(SCALE_CHAINS)}, got "
                        f"{scale_chain!r}")
+    if camera_height is not None:
+        if not (isinstance(camera_height, (int, float)) and math.isfinite(camera_height)
+                and 0 < camera_height <= 100):
+            raise RunError(f"--camera-height must be the camera's height above the road in "
+                           f"metres (0 < H <= 100, e.g. 1.65 for KITTI), got {camera_height!r}")
+        if scale_chain not in ("auto", "ground"):
+            raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
+                           f"--scale-chain {scale_chain}: the metre comes from the ground plane")
+        return "ground"
     if scale_chain == "auto":
         normalised = getattr(getattr(model, "config", None), "depth_normalisation", "none")
         scale_chain = "ground" if normalised == "mean" else "none"
@@ -464,7 +493,7 @@ class _Run:
         p, writer, chain = c - self.a, self.writer, self.chain
         if p == 1:
             d_first = raw_depth(i, self.a, c)
-            chain.start(d_first)
+            d_first = (d_first * chain.start(d_first)).astype(np.float32)  # g_0: 1 or metres
             self.prev_scaled_depth = d_first
             writer.add_depth(self.a, d_first)
         d_c = raw_depth(i, c, c)
@@ -544,7 +573,7 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
         "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
         "units": _units(scale_chain, getattr(getattr(model, "config", None),
-                                             "depth_normalisation", "none"), a),
+                                             "depth_normalisation", "none"), a, chain),
         "scale_chain": chain.summary(),
     }
     if refiner is not None:
@@ -577,14 +606,16 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
                  data_root: Path | None = None, scale_chain: str = "auto",
                  pipeline: bool | str = "auto", read_ahead: int = 4,
-                 id_alignment: str = "ids") -> Path:
+                 id_alignment: str = "ids", camera_height: float | None = None) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
     written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's.
     ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them.
     ``id_alignment`` (motion modes): how each triplet's instance ids are matched,
-    :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice)."""
+    :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice).
+    ``camera_height`` (metres above the road, e.g. KITTI's 1.65): the run is written in metres
+    (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -592,7 +623,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     from vo.rundir import RunWriter
     from vo.scale import ScaleChain
 
-    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment)
+    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment,
+                                camera_height)
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -607,7 +639,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     class_of = {i: class_index(c) for i, c in seq.class_map.items()}
     predictor = TripletPredictor(use_masks)
     chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain in ("depth", "ground"),
-                       ground_anchor=GROUND_ANCHOR if scale_chain == "ground" else 0.0)
+                       ground_anchor=GROUND_ANCHOR if scale_chain == "ground" else 0.0,
+                       camera_height=camera_height)
     source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))

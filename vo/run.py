@@ -79,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "camera's height above the road (road footage; frames without a ground "
                         "plane take the chain alone); none: each triplet's own unit; auto: "
                         "ground when the model's depth is mean-normalised, else none")
+    p.add_argument("--camera-height", type=float, metavar="METRES",
+                   help="the camera's height above the road in metres (KITTI: 1.65): write "
+                        "the run in metres, the ground-anchored chain's unit set by it (road "
+                        "footage; run.json units.metric says whether a ground plane was found; "
+                        "score with vo-eval traj --align se3)")
     p.add_argument("--refine-steps", type=int, default=20,
                    help="Adam steps of online refinement per triplet (default 20, the paper's)")
     p.add_argument("--refine-lr", type=float, default=1e-4,
@@ -145,6 +150,7 @@ RUN_FLAG_RULES = {
     "fov": {"above": 0, "maximum": 179},
     "every": {"minimum": 1, "integer": True},
     "camera": {"minimum": 0, "maximum": 3, "integer": True},
+    "camera_height": {"above": 0, "maximum": 100},
 }
 
 
@@ -157,6 +163,10 @@ def validate_args(args) -> None:
         check_args(args, RUN_FLAG_RULES)
     except FlagError as exc:
         raise RunError(str(exc)) from None
+    if (getattr(args, "camera_height", None) is not None
+            and getattr(args, "scale_chain", "auto") not in ("auto", "ground")):
+        raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
+                       f"--scale-chain {args.scale_chain}: the metre comes from the ground plane")
     if getattr(args, "size", None):
         try:
             parse_size(args.size)
@@ -189,6 +199,17 @@ def _warn_scale_drift(run_dir: Path) -> None:
               "depth is not consistent between frames here, so the full trajectory's scale "
               "drifts; --scale-chain ground anchors it to the camera's height on road "
               "footage, none keeps each triplet's own unit", file=sys.stderr)
+
+
+def _warn_not_metric(run_dir: Path) -> None:
+    """--camera-height given, but no frame showed a ground plane: the run is not in metres."""
+    import json
+
+    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
+    if units.get("camera_height") is not None and not units.get("metric"):
+        print("vo-run: warning: --camera-height: no frame showed a level ground plane in its "
+              "depth, so the run is in the first frame's unit, not metres (run.json units)",
+              file=sys.stderr)
 
 
 def refine_cost_options(args, device: str) -> tuple[int | None, str]:
@@ -313,9 +334,11 @@ def _main(args) -> int:
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment)
+        scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
+        camera_height=args.camera_height)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
+    _warn_not_metric(run_dir)
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown
 

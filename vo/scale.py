@@ -217,19 +217,37 @@ class ScaleChain:
     ``enabled=False`` returns 1 for every frame (models whose depth is in one unit already).
     ``ground_anchor`` in (0, 1]: the weight of the camera-height measurement in each frame's
     log scale (module docstring); 0: the ratio chain alone.
+    ``camera_height`` (metres, with ``ground_anchor > 0``): the unit is the metre. The camera's
+    height above the road is ``camera_height`` instead of the first frame's measured height:
+    the first frame's scale is set by it (``g_0 = camera_height / h_0``) where the road is in
+    view, and every frame is pulled towards it by the anchor; footage whose first frame shows
+    no road starts in the first frame's unit and converges to metres as the anchor pulls
+    (``first_plane_index`` in :meth:`summary`: the run index of the first frame with a plane).
     """
 
-    def __init__(self, K: np.ndarray, enabled: bool = True, ground_anchor: float = 0.0):
+    def __init__(self, K: np.ndarray, enabled: bool = True, ground_anchor: float = 0.0,
+                 camera_height: float | None = None):
         if not 0.0 <= ground_anchor <= 1.0:
             raise ValueError(f"ground_anchor must be in [0, 1], got {ground_anchor!r}")
+        if camera_height is not None:
+            if not (math.isfinite(camera_height) and camera_height > 0):
+                raise ValueError(f"camera_height must be a positive number of metres, got "
+                                 f"{camera_height!r}")
+            if not (enabled and ground_anchor > 0):
+                raise ValueError("camera_height needs the ground-anchored chain (enabled, "
+                                 "ground_anchor > 0)")
         self.K = np.asarray(K, dtype=np.float64)
         self.enabled = enabled
         self.ground_anchor = ground_anchor
+        self.camera_height = camera_height
         self.scale = 1.0
         self.ratios: list[float] = []  # each frame's g_k / g_k-1 (the chain's or anchored)
         self.fallbacks = 0
         self.heights_found = 0
-        self.ref_height: float | None = None  # camera height in the run's unit
+        self.ref_height: float | None = camera_height  # camera height in the run's unit
+        self.heights: list[float] = []  # each measured height, in the run's unit (scaled)
+        self.first_height_frame: int | None = None
+        self._frame = -1
         self._depth: np.ndarray | None = None
 
     def _anchored(self, depth: np.ndarray, scale: float) -> float:
@@ -240,23 +258,32 @@ class ScaleChain:
         if h is None:
             return scale
         self.heights_found += 1
+        if self.first_height_frame is None:
+            self.first_height_frame = self._frame
         if self.ref_height is None:
             self.ref_height = h * scale
-            return scale
-        a = self.ground_anchor
-        return math.exp((1 - a) * math.log(scale) + a * math.log(self.ref_height / h))
+            new = scale
+        elif self._frame == 0:  # a given camera height sets the first frame's unit
+            new = self.ref_height / h
+        else:
+            a = self.ground_anchor
+            new = math.exp((1 - a) * math.log(scale) + a * math.log(self.ref_height / h))
+        self.heights.append(h * new)
+        return new
 
     def start(self, depth_first: np.ndarray) -> float:
         self._depth = np.asarray(depth_first)
+        self._frame = 0
         self.scale = 1.0
-        if self.enabled:
-            self._anchored(self._depth, 1.0)  # the reference height, if the road is in view
+        if self.enabled:  # the reference height, if the road is in view (metres: g_0 from it)
+            self.scale = self._anchored(self._depth, 1.0)
         return self.scale
 
     def step(self, depth: np.ndarray, T_fwd: np.ndarray | None = None,
              T_bwd: np.ndarray | None = None) -> float:
         if self._depth is None:
             raise RuntimeError("ScaleChain.step before start")
+        self._frame += 1
         if self.enabled:
             r = pair_scale_ratio(self._depth, depth, self.K, T_fwd, T_bwd)
             if r is None:
@@ -277,4 +304,8 @@ class ScaleChain:
                 "ratio_min": float(r.min()), "ratio_max": float(r.max()),
                 "scale_range": float(g.max() / g.min()),
                 "ground_anchor": self.ground_anchor, "ground_heights_found": self.heights_found,
-                "ground_height": self.ref_height}
+                "ground_height": self.ref_height,
+                "ground_height_median": (float(np.median(self.heights)) if self.heights
+                                         else None),
+                "camera_height": self.camera_height,
+                "first_plane_index": self.first_height_frame}

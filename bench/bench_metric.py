@@ -1,0 +1,108 @@
+"""How metric ``vo-run --camera-height 1.65`` is (KITTI's camera is 1.65 m above the road).
+
+    python bench/bench_metric.py [CKPT] [--shared ../shared/data] [--height 1.65] [--threads N]
+
+1. Real KITTI odometry clips 06, 01 (scored, never trained on) and 04 (the training clip),
+   first 51 frames, plain runs: the written trajectory's length against the ground truth's,
+   the Sim(3) alignment scale vo-eval fits (1 for a metric run), ATE after SE(3) alignment
+   (metres as written) beside the Sim(3) ATE, and the median camera height measured in the
+   written unit.
+2. Real depth: KITTI raw 2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50 against their
+   velodyne (Eigen protocol, 80 m, Garg crop), the run's depth as written (no scaling) beside
+   the per-image median scaling the protocol uses for monocular depth.
+
+Printed, never asserted; nothing here is tuned on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _path_length(poses: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint", nargs="?",
+                   default=str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors"))
+    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
+                                                      str(REPO.parent / "shared" / "data")))
+    p.add_argument("--height", type=float, default=1.65)
+    p.add_argument("--threads", type=int)
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+    from eval.depth import evaluate_depth
+    from eval.summary import evaluate_run
+    from vo.checkpoint import load_model
+    from vo.data import open_sequence, read_kitti_poses
+    from vo.data.formats import open_sequences
+    from vo.data.velodyne import eigen_ground_truth
+    from vo.run import run_sequence
+
+    model, cfg, _info = load_model(args.checkpoint)
+    size = tuple(cfg["data"]["size"])
+    shared = Path(args.shared)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        for name in ("06", "01", "04"):
+            seq = open_sequence(name, shared / "kitti-odometry-mini")
+            run = run_sequence(seq, model, work / name, size=size, progress=False,
+                               frames=(0, min(51, len(seq))), camera_height=args.height)
+            manifest = json.loads((run / "run.json").read_text())
+            gt = seq.poses[:manifest["frame_count"]]
+            sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
+            rows.append({"clip": name, "metric": manifest["units"]["metric"],
+                         "length_ratio": _path_length(read_kitti_poses(run / "poses.txt"))
+                         / _path_length(gt),
+                         "sim3_scale": sim3["align_scale"], "ate_se3": se3["ate"],
+                         "ate_sim3": sim3["ate"],
+                         "height_median": manifest["scale_chain"]["ground_height_median"]})
+            print(json.dumps(rows[-1]), flush=True)
+        raw = shared / "kitti-raw-mini"
+        split = work / "split.txt"
+        split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n"
+                                 for f in range(0, 51, 5)))
+        names, gts = eigen_ground_truth(raw, split, vel_depth=True)
+        gt_file = work / "gt.npz"
+        np.savez(gt_file, names=np.array(names), **{f"depth_{i:04d}": g for i, g in enumerate(gts)})
+        seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync_02"])[0]
+        run = run_sequence(seq, model, work / "raw", size=size, progress=False,
+                           camera_height=args.height)
+        depth = {s: evaluate_depth(gt_file, run, scaling=s) for s in ("none", "median")}
+        rows.append({"drive": "0009", "abs_rel_as_written": depth["none"]["abs_rel"],
+                     "abs_rel_median_scaled": depth["median"]["abs_rel"],
+                     "median_ratio_gt_over_pred": depth["median"]["scale_median"]})
+        print(json.dumps(rows[-1]), flush=True)
+    print(f"\n### vo-run --camera-height {args.height:g}, plain, first 51 frames\n")
+    print("| clip | metric | path length / GT | Sim(3) scale | ATE SE(3) m | ATE Sim(3) m | "
+          "height median m |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows[:-1]:
+        print(f"| {r['clip']} | {r['metric']} | {r['length_ratio']:.3f} | "
+              f"{r['sim3_scale']:.3f} | {r['ate_se3']:.3f} | {r['ate_sim3']:.3f} | "
+              f"{r['height_median']:.3f} |")
+    r = rows[-1]
+    print(f"\nraw drive 0009 depth Abs Rel: as written {r['abs_rel_as_written']:.3f}, "
+          f"median-scaled {r['abs_rel_median_scaled']:.3f} (GT / prediction median ratio "
+          f"{r['median_ratio_gt_over_pred']:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
