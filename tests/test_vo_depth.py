@@ -96,6 +96,14 @@ def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp
     res = evaluate_depth(gt, preds)
     assert res["count"] == 3 and 0 < res["abs_rel"] < 1.0
     assert eval_main(["depth", "--gt", str(gt), "--pred", str(preds), "--json"]) == 0
+    # metres from the camera height (each line's K from the drive's calibration): scored as
+    # they are, the same order of error as median-scaled, the median ratio near 1
+    metric = tmp_path / "metric.npz"
+    assert main(["--split", str(split), "--raw", str(raw), "--out", str(metric),
+                 "--camera-height", "1.65", "--threads", "1"]) == 0
+    as_is = evaluate_depth(gt, metric, scaling="none")
+    assert as_is["abs_rel"] < 2 * res["abs_rel"]
+    assert 0.5 < evaluate_depth(gt, metric)["scale_median"] < 2.0
 
 
 def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp_path):
@@ -122,3 +130,60 @@ def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp
     from_run, from_split = evaluate_depth(gt, run), evaluate_depth(gt, preds)
     assert from_run["count"] == 2 and from_run["not_paired"] == 0
     assert from_run["abs_rel"] == pytest.approx(from_split["abs_rel"], rel=0.02)
+
+
+def _road_depth(unit: float) -> np.ndarray:
+    """A flat road 1.65 m below the camera at the network size 416x128 (K of
+    ``ROAD_K_NATIVE`` scaled from the 64x32 frames), in a unit of ``1 / unit`` metres."""
+    from tests.test_scale_chain import _road
+
+    z, _K = _road(H=128, W=416)
+    return (unit * z).astype(np.float32)
+
+
+ROAD_K_NATIVE = "37.12,61.44,32,16"  # _road's K (0.58 W, 1.92 H, centre) at 64x32
+
+
+def test_camera_height_puts_each_frame_in_metres_by_its_ground_plane(tmp_path, monkeypatch):
+    from vo.depth_cli import DepthPredictor
+
+    folder = write_folder(tmp_path / "frames", n=4)
+    wall = np.full((128, 416), 5.0, np.float32)
+    maps = iter([wall, _road_depth(0.3), wall, _road_depth(2.0)])  # frames 0..3, in order
+    monkeypatch.setattr(DepthPredictor, "__call__",
+                        lambda self, images: np.stack([next(maps) for _ in images]))
+    out = tmp_path / "metric"
+    assert main([str(folder), "--camera-height", "1.65", "--K", ROAD_K_NATIVE, "--batch", "1",
+                 "--no-png", "--out", str(out)]) == 0
+    info = json.loads((out / "depth.json").read_text())
+    assert info["units"].startswith("metres") and info["camera_height"] == 1.65
+    src = {k: v[1] for k, v in info["scales"].items()}
+    assert src == {"000000": "median", "000001": "ground", "000002": "median",
+                   "000003": "ground"}
+    road = _road_depth(1.0)
+    bottom = slice(100, 128)  # road pixels
+    for name in ("000001", "000003"):  # their own plane: metres
+        np.testing.assert_allclose(np.load(out / f"{name}.npy")[bottom], road[bottom],
+                                   rtol=0.02)
+    # no plane: the median of the planes seen so far (frame 0 waited for frame 1's)
+    f1, f3 = info["scales"]["000001"][0], info["scales"]["000003"][0]
+    assert f1 == pytest.approx(1 / 0.3, rel=0.02) and f3 == pytest.approx(0.5, rel=0.02)
+    assert info["scales"]["000000"][0] == pytest.approx(f1)
+    assert info["scales"]["000002"][0] == pytest.approx(f1)
+    np.testing.assert_allclose(np.load(out / "000000.npy"), wall * f1, rtol=1e-5)
+
+
+def test_camera_height_without_any_ground_plane_writes_nothing(tmp_path, monkeypatch, capsys):
+    from vo.depth_cli import DepthPredictor
+
+    folder = write_folder(tmp_path / "frames", n=3)
+    monkeypatch.setattr(DepthPredictor, "__call__",
+                        lambda self, images: np.full((len(images), 128, 416), 5.0, np.float32))
+    out = tmp_path / "never"
+    assert main([str(folder), "--camera-height", "1.65", "--K", ROAD_K_NATIVE,
+                 "--out", str(out)]) == 2
+    assert "no frame of" in capsys.readouterr().err and not out.exists()
+    for bad in ("0", "-2", "nan"):
+        assert main([str(folder), "--camera-height", bad, "--out", str(out)]) == 2
+        assert "--camera-height must be" in capsys.readouterr().err
+    assert not out.exists()

@@ -9,9 +9,11 @@ with ``--full-res``), ``NAME.png`` (the disparity colour-mapped with ``--cmap`` 
 percentiles ``--range``, as monodepth2 shows it) and with ``--ply`` ``NAME.ply`` (the
 back-projected cloud, coloured by the image, with K from ``--K``/``--calib``/``--fov``).
 ``depth.json`` says what the numbers are: the network's units (up to scale: monocular), or
-metres with ``--scale M`` (multiply) or ``--gt-scale RUN_DIR`` (the similarity scale that aligns
+metres with ``--scale M`` (multiply), ``--gt-scale RUN_DIR`` (the similarity scale that aligns
 that run's trajectory to its ground truth, as ``vo-eval traj`` computes it; the run must come
-from the same checkpoint).
+from the same checkpoint) or ``--camera-height H`` (each frame scaled so that the camera is H
+metres above the ground plane fitted to its depth, :func:`vo.scale.ground_height`; a frame
+without a level plane takes the median scale of the input's frames that had one).
 
 ``--split FILE`` (lines ``DATE/DRIVE FRAME l|r``, or ``eigen`` for the 697 Eigen test frames)
 with ``--raw ROOT`` writes one ``.npz`` whose names match ``vo-prep eigen-gt``'s, so
@@ -137,6 +139,52 @@ class DepthPredictor:
         return depth[:, 0].float().cpu().numpy()
 
 
+class GroundScale:
+    """``--camera-height``: each frame's metres per network unit from its ground plane.
+
+    :meth:`add` takes a frame's depth (network size) and K (the same size) and returns the
+    frames that can be written now, each with its factor and where it came from: a frame with
+    a level plane at once (``"ground"``); one without, with the median factor of the planes
+    seen so far (``"median"``), or, before the first plane, held back until one is seen.
+    :meth:`finish` releases the frames still held (none with a plane: DepthCliError).
+    """
+
+    def __init__(self, height: float, what: str):
+        self.height, self.what = float(height), what
+        self.factors: list[float] = []
+        self.held: list = []
+
+    def add(self, item, depth: np.ndarray, K: np.ndarray) -> list[tuple]:
+        from vo.scale import ground_height
+
+        h = ground_height(depth, K)
+        if h is None:
+            if not self.factors:
+                self.held.append(item)
+                return []
+            return [(item, float(np.median(self.factors)), "median")]
+        self.factors.append(self.height / h)
+        out = [(held, float(np.median(self.factors)), "median") for held in self.held]
+        self.held = []
+        return out + [(item, self.factors[-1], "ground")]
+
+    def finish(self) -> list[tuple]:
+        if self.held and not self.factors:
+            raise DepthCliError(f"--camera-height: no frame of {self.what} shows a level ground "
+                                f"plane in its depth ({len(self.held)} frames), so none can be "
+                                "put in metres; nothing was written for it (use --scale M)")
+        out = [(held, float(np.median(self.factors)), "median") for held in self.held]
+        self.held = []
+        return out
+
+
+def _network_K(K_native: np.ndarray, native_wh: tuple[int, int], size: tuple[int, int]):
+    from vo.data.preprocess import scale_intrinsics
+
+    return scale_intrinsics(np.asarray(K_native, dtype=np.float64), size[0] / native_wh[0],
+                            size[1] / native_wh[1])
+
+
 def gt_scale_of_run(run_dir: str) -> float:
     """The Sim(3) scale that aligns a run's trajectory to its ground truth (vo-eval's)."""
     from eval.summary import evaluate_prediction, load_prediction
@@ -189,12 +237,13 @@ def _open_input(path: str, args):
                                                fov=args.fov, what=str(p))
             except IntrinsicsError as exc:
                 raise DepthCliError(str(exc)) from None
-        if args.ply:
+        if args.ply or args.camera_height is not None:
             _report_assumed(caught, "vo-depth")
         seq = ImageListSequence(p.stem, p.parent, [p], K, np.zeros(1))
         seq.K_source = source.to_dict()
         return seq
-    if not args.ply and args.K is None and args.calib is None and args.fov is None:
+    if (not args.ply and args.camera_height is None and args.K is None and args.calib is None
+            and args.fov is None):
         args.fov = 60.0  # K only matters for the cloud; do not warn about an unused default
         seq = open_footage(p, fps=args.fps, frames=args.frames, every=args.every, fov=args.fov,
                            prog="vo-depth")
@@ -214,36 +263,56 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
     written = 0
     for seq in seqs:
         folder = out if len(seqs) == 1 else out / seq.name
-        folder.mkdir(parents=True, exist_ok=True)
         names = list(seq.frame_names)
+        ground = (GroundScale(args.camera_height, str(getattr(seq, "video_path", seq.path)))
+                  if args.camera_height is not None else None)
+        scales: dict[str, list] = {}
+
+        def write(i, img, d, factor, source, folder=folder, names=names, seq=seq,
+                  scales=scales):
+            if source is not None:
+                scales[names[i]] = [factor, source]
+            d = d * np.float32(factor)
+            if args.full_res:
+                d = _resize(d, (img.shape[1], img.shape[0]))
+            d = d.astype(np.float32)
+            folder.mkdir(parents=True, exist_ok=True)
+            stem = folder / names[i]
+            np.save(stem.with_suffix(".npy"), d)
+            if not args.no_png:
+                rgb = colourise(d, args.cmap, percentiles)
+                cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if args.ply:
+                h, w = d.shape
+                K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), (w, h))
+                pts = backproject(d, K).reshape(-1, 3)
+                cols = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+                ok = np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)
+                write_ply(stem.with_suffix(".ply"), pts[ok], cols[ok])
+
         for start in range(0, len(seq), max(1, args.batch)):
             idx = list(range(start, min(len(seq), start + max(1, args.batch))))
             images = [seq.read_image(i) for i in idx]
-            depths = predictor(images) * np.float32(scale)
-            for i, img, d in zip(idx, images, depths):
-                if args.full_res:
-                    d = _resize(d, (img.shape[1], img.shape[0]))
-                d = d.astype(np.float32)
-                stem = folder / names[i]
-                np.save(stem.with_suffix(".npy"), d)
-                if not args.no_png:
-                    rgb = colourise(d, args.cmap, percentiles)
-                    cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-                if args.ply:
-                    from vo.data.preprocess import scale_intrinsics
-
-                    h, w = d.shape
-                    K = scale_intrinsics(seq.K_native, w / img.shape[1], h / img.shape[0])
-                    pts = backproject(d, K).reshape(-1, 3)
-                    cols = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).reshape(-1, 3)
-                    ok = np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)
-                    write_ply(stem.with_suffix(".ply"), pts[ok], cols[ok])
-                written += 1
-        info = {"units": units, "scale": scale, "checkpoint": str(predictor.checkpoint.resolve()),
+            for i, img, d in zip(idx, images, predictor(images)):
+                if ground is None:
+                    write(i, img, d, scale, None)
+                    continue
+                K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), predictor.size)
+                for (j, im, dj), factor, source in ground.add((i, img, d), d, K):
+                    write(j, im, dj, factor, source)
+        if ground is not None:
+            for (j, im, dj), factor, source in ground.finish():
+                write(j, im, dj, factor, source)
+        written += len(names)
+        info = {"units": units, "scale": scale if ground is None else None,
+                "checkpoint": str(predictor.checkpoint.resolve()),
                 "network_size": list(predictor.size), "full_res": bool(args.full_res),
                 "source": str(Path(getattr(seq, "video_path", seq.path)).resolve()),
                 "frames": names, "intrinsics_source": getattr(seq, "K_source", None),
                 "K_native": np.asarray(seq.K_native).tolist()}
+        if ground is not None:  # name -> [metres per network unit, "ground" | "median"]
+            info.update(camera_height=args.camera_height, scales=scales)
+        folder.mkdir(parents=True, exist_ok=True)
         (folder / "depth.json").write_text(json.dumps(info, indent=1) + "\n")
         print(f"vo-depth: {len(names)} frames of {seq.name} -> {folder}", file=sys.stderr)
     return written
@@ -257,6 +326,17 @@ def split_image_path(raw: Path, folder: str, frame: int, side: str) -> Path:
         if base.with_suffix(ext).is_file():
             return base.with_suffix(ext)
     return base.with_suffix(".png")
+
+
+def _raw_K(raw: Path, folder: str, side: str) -> np.ndarray:
+    """K of a split line's rectified colour camera (``P_rect_02`` / ``P_rect_03``)."""
+    from vo.data.kitti_raw import rect_projection
+
+    date_dir = raw / folder.split("/")[0]
+    try:
+        return rect_projection(date_dir, 2 if side == "l" else 3)[:, :3]
+    except (OSError, SequenceError) as exc:
+        raise DepthCliError(f"--camera-height needs the intrinsics of {folder}: {exc}") from None
 
 
 def run_split(args, predictor: DepthPredictor, scale: float) -> int:
@@ -278,7 +358,10 @@ def run_split(args, predictor: DepthPredictor, scale: float) -> int:
                             f"missing under --raw {raw} (first: {missing[0]})")
     if not args.out or Path(args.out).suffix != ".npz":
         raise DepthCliError("--split writes one file: give --out FILE.npz")
-    names, depths = [], []
+    names = [f"{folder} {frame:010d} {side}" for folder, frame, side in split]  # eigen-gt's
+    depths: list = [None] * len(split)
+    ground = (GroundScale(args.camera_height, f"--split {split_file}")
+              if args.camera_height is not None else None)
     step = max(1, args.batch)
     for start in range(0, len(split), step):
         chunk = list(range(start, min(len(split), start + step)))
@@ -288,10 +371,18 @@ def run_split(args, predictor: DepthPredictor, scale: float) -> int:
             if img is None:
                 raise DepthCliError(f"{paths[i]}: cannot read image")
             images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-        for i, d in zip(chunk, predictor(images) * np.float32(scale)):
-            folder, frame, side = split[i]
-            names.append(f"{folder} {frame:010d} {side}")  # vo-prep eigen-gt's names
-            depths.append(d.astype(np.float32))
+        for i, img, d in zip(chunk, images, predictor(images)):
+            if ground is None:
+                depths[i] = (d * np.float32(scale)).astype(np.float32)
+                continue
+            folder, _frame, side = split[i]
+            K = _network_K(_raw_K(raw, folder, side), (img.shape[1], img.shape[0]),
+                           predictor.size)
+            for (j, dj), factor, _source in ground.add((i, d), d, K):
+                depths[j] = (dj * np.float32(factor)).astype(np.float32)
+    if ground is not None:
+        for (j, dj), factor, _source in ground.finish():
+            depths[j] = (dj * np.float32(factor)).astype(np.float32)
     write_depth_npz(args.out, names, depths)
     print(f"vo-depth: {len(names)} predictions of {split_file} -> {args.out}", file=sys.stderr)
     return len(names)
@@ -304,7 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="vo-depth",
         description="Depth of an image, an image folder, a video, or the frames of a split "
                     "list (KITTI raw): .npy float32, a colour-mapped .png, optionally a .ply "
-                    "cloud; network units (up to scale) unless --scale or --gt-scale.")
+                    "cloud; network units (up to scale) unless --scale, --gt-scale or "
+                    "--camera-height.")
     p.add_argument("inputs", nargs="*", metavar="INPUT",
                    help="image file, folder of frames or video file (.mp4/.avi/.mov)")
     p.add_argument("--out", metavar="PATH", help="output folder (default ./depth; one "
@@ -332,6 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--gt-scale", metavar="RUN_DIR",
                    help="scale from a run of the same checkpoint with ground truth: its "
                         "trajectory's Sim(3) alignment scale")
+    m.add_argument("--camera-height", type=float, metavar="METRES",
+                   help="the camera's height above the road (KITTI: 1.65): each frame scaled "
+                        "by the ground plane of its depth (needs K: --K/--calib/--fov, "
+                        "or the dataset's; frames without a plane take the input's median)")
     g = p.add_argument_group("own footage (folders and videos)")
     g.add_argument("--K", help="intrinsics fx,fy,cx,cy in pixels of the input (for --ply)")
     g.add_argument("--calib", metavar="FILE", help="calibration file (KITTI calib.txt, 3x3, "
@@ -365,7 +461,13 @@ def main(argv: list[str] | None = None) -> int:
         size = parse_size(args.size) if args.size else None
         if args.scale is not None and not args.scale > 0:
             raise DepthCliError(f"--scale must be positive, got {args.scale}")
-        if args.gt_scale:
+        if args.camera_height is not None and not (np.isfinite(args.camera_height)
+                                                   and 0 < args.camera_height <= 100):
+            raise DepthCliError(f"--camera-height must be the camera's height above the road in "
+                                f"metres (0 < H <= 100), got {args.camera_height}")
+        if args.camera_height is not None:
+            scale, units = 1.0, f"metres (--camera-height {args.camera_height:g}: ground plane)"
+        elif args.gt_scale:
             scale, units = gt_scale_of_run(args.gt_scale), "metres (--gt-scale)"
         elif args.scale is not None:
             scale, units = float(args.scale), "metres (--scale)"
