@@ -88,9 +88,22 @@ class Run:
     def depth_path(self, frame: int) -> Path:
         return self.path / "depth" / f"{frame:06d}.npy"
 
+    def _file_name(self, frame: int) -> str | None:
+        """run.json ``image_files``' name of run frame ``frame`` (None: ``NNNNNN.ext``)."""
+        names = self.manifest.get("image_files")
+        k = frame - int(self.manifest.get("first_frame", 0))
+        if isinstance(names, list) and 0 <= k < len(names) and isinstance(names[k], str):
+            name = Path(names[k]).name  # a bare file name, never a path out of image_dir
+            return name or None
+        return None
+
     def image_path(self, frame: int) -> Path | None:
         if self.image_dir is None:
             return None
+        name = self._file_name(frame)
+        if name is not None:
+            p = self.image_dir / name
+            return p if p.is_file() else None
         for ext in (".png", ".jpg"):
             p = self.image_dir / f"{frame:06d}{ext}"
             if p.is_file():
@@ -109,7 +122,8 @@ class Run:
     def mask_path(self, frame: int) -> Path | None:
         if self.mask_dir is None:
             return None
-        p = self.mask_dir / f"{frame:06d}.png"
+        name = self._file_name(frame)
+        p = self.mask_dir / (f"{Path(name).stem}.png" if name is not None else f"{frame:06d}.png")
         return p if p.is_file() else None
 
 

@@ -119,6 +119,27 @@ def test_vo_run_folder_with_K_flag(tmp_path, capsys):
     np.testing.assert_allclose(tum[0, 1:], [0, 0, 0, 0, 0, 0, 1], atol=1e-9)
 
 
+def test_a_folder_of_own_names_keeps_each_frames_image_for_the_viewer(tmp_path, capsys):
+    # frames named as a camera names them, not NNNNNN.png: run.json image_files says which
+    # file each run frame is, and the run reader (vo-viz) finds the image of each frame
+    from rundir import read_run
+    from vo.run import main
+
+    root = tmp_path / "myvid"
+    write_folder(root / "clip", n=5)
+    for i in range(5):
+        (root / "clip" / f"{i:06d}.png").rename(root / "clip" / f"IMG_{7 + 2 * i:04d}.png")
+    out = tmp_path / "runs" / "clip"
+    assert main(["clip", "--format", "folder", "--data-root", str(root), "--frames", "1:5",
+                 "--out", str(out), "--no-eval", "--threads", "1"]) == 0, capsys.readouterr().err
+    m = json.loads((out / "run.json").read_text())
+    assert m["image_files"] == [f"IMG_{7 + 2 * i:04d}.png" for i in range(1, 5)]
+    run = read_run(out)
+    assert run.image_path(1) == (root / "clip" / "IMG_0009.png").resolve()
+    assert run.image_path(4) == (root / "clip" / "IMG_0015.png").resolve()
+    assert run.image_path(5) is None
+
+
 def test_vo_run_video_assumes_K_loudly(tmp_path, capsys):
     from vo.run import main
 

@@ -124,7 +124,12 @@ def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp
     assert prep_main(["eigen-gt", "--raw", str(raw), "--split", str(split), "--out", str(gt)]) == 0
     assert run_main(["2011_09_26_drive_0009_sync_02", "--format", "kitti-raw", "--data-root",
                      str(raw), "--frames", "0:6", "--out", str(run), "--threads", "1"]) == 0
-    assert json.loads((run / "run.json").read_text())["source_frames"] == list(range(6))
+    manifest = json.loads((run / "run.json").read_text())
+    assert manifest["source_frames"] == list(range(6))
+    assert manifest["image_files"][5] == "0000000005.png"  # the viewer finds raw images
+    from rundir import read_run
+
+    assert read_run(run).image_path(5).name == "0000000005.png"
     assert main(["--split", str(split), "--raw", str(raw), "--out", str(preds),
                  "--threads", "1"]) == 0
     from_run, from_split = evaluate_depth(gt, run), evaluate_depth(gt, preds)

@@ -545,6 +545,19 @@ def _source_frames(seq, a: int, n: int) -> list[int] | None:
     return None
 
 
+def _image_files(seq, a: int, n: int) -> list[str] | None:
+    """The file names of the run's frames in ``image_dir`` where they are not ``NNNNNN.ext``
+    of the run frame (a KITTI raw drive's ``0000000007.png``, an image folder's own names), so
+    that readers (vo-viz) find each frame's image and mask; None where they are."""
+    files = getattr(seq, "image_files", None)
+    if not files:
+        return None
+    names = [Path(f).name for f in files[a:a + n]]
+    if all(Path(name).stem == f"{a + i:06d}" for i, name in enumerate(names)):
+        return None
+    return names
+
+
 def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
               refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root,
               id_alignment) -> dict:
@@ -563,6 +576,7 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "intrinsics": K.cpu().double().tolist(),
         "intrinsics_source": getattr(seq, "K_source", None),
         "source_frames": _source_frames(seq, a, n),
+        "image_files": _image_files(seq, a, n),
         "checkpoint": checkpoint_info or {},
         "config": {**(config or {}), "pair_motion": pair_motion,
                    "refine": refiner.cfg.to_dict() if refiner is not None else None},
