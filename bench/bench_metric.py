@@ -1,9 +1,11 @@
 """How metric ``vo-run --camera-height 1.65`` is (KITTI's camera is 1.65 m above the road).
 
     python bench/bench_metric.py [CKPT] [--shared ../shared/data] [--height 1.65] [--threads N]
+        [--refine]
 
 1. Real KITTI odometry clips 06, 01 (scored, never trained on) and 04 (the training clip),
-   first 51 frames, plain runs: the written trajectory's length against the ground truth's,
+   first 51 frames, plain runs (and with ``--refine`` the same with vo-run
+   --refine-continuous's defaults): the written trajectory's length against the ground truth's,
    the Sim(3) alignment scale vo-eval fits (1 for a metric run), ATE after SE(3) alignment
    (metres as written) beside the Sim(3) ATE, and the median camera height measured in the
    written unit.
@@ -17,6 +19,7 @@ Printed, never asserted; nothing here is tuned on.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -42,6 +45,7 @@ def main() -> int:
                                                       str(REPO.parent / "shared" / "data")))
     p.add_argument("--height", type=float, default=1.65)
     p.add_argument("--threads", type=int)
+    p.add_argument("--refine", action="store_true", help="also continuous refinement")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -52,7 +56,8 @@ def main() -> int:
     from vo.data import open_sequence, read_kitti_poses
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
-    from vo.run import run_sequence
+    from vo.refine import RefineConfig
+    from vo.run import refine_cost_options, run_sequence
 
     model, cfg, _info = load_model(args.checkpoint)
     size = tuple(cfg["data"]["size"])
@@ -60,14 +65,22 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        for name in ("06", "01", "04"):
+        variants = [("plain", "baseline", None)]
+        if args.refine:
+            scales, precision = refine_cost_options(argparse.Namespace(
+                refine_continuous=True, refine_loss_scales=None, refine_precision="auto"), "cpu")
+            variants.append(("continuous", "refine", RefineConfig(
+                continuous=True, continuous_steps=5, loss_scales=scales,
+                adapt_precision=precision)))
+        for name, (label, mode, rc) in itertools.product(("06", "01", "04"), variants):
             seq = open_sequence(name, shared / "kitti-odometry-mini")
-            run = run_sequence(seq, model, work / name, size=size, progress=False,
-                               frames=(0, min(51, len(seq))), camera_height=args.height)
+            run = run_sequence(seq, model, work / f"{name}-{label}", mode=mode, size=size,
+                               refine_cfg=rc, progress=False, frames=(0, min(51, len(seq))),
+                               camera_height=args.height)
             manifest = json.loads((run / "run.json").read_text())
             gt = seq.poses[:manifest["frame_count"]]
             sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
-            rows.append({"clip": name, "metric": manifest["units"]["metric"],
+            rows.append({"clip": name, "variant": label, "metric": manifest["units"]["metric"],
                          "length_ratio": _path_length(read_kitti_poses(run / "poses.txt"))
                          / _path_length(gt),
                          "sim3_scale": sim3["align_scale"], "ate_se3": se3["ate"],
@@ -89,12 +102,12 @@ def main() -> int:
                      "abs_rel_median_scaled": depth["median"]["abs_rel"],
                      "median_ratio_gt_over_pred": depth["median"]["scale_median"]})
         print(json.dumps(rows[-1]), flush=True)
-    print(f"\n### vo-run --camera-height {args.height:g}, plain, first 51 frames\n")
-    print("| clip | metric | path length / GT | Sim(3) scale | ATE SE(3) m | ATE Sim(3) m | "
-          "height median m |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"\n### vo-run --camera-height {args.height:g}, first 51 frames\n")
+    print("| clip | variant | metric | path length / GT | Sim(3) scale | ATE SE(3) m | "
+          "ATE Sim(3) m | height median m |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows[:-1]:
-        print(f"| {r['clip']} | {r['metric']} | {r['length_ratio']:.3f} | "
+        print(f"| {r['clip']} | {r['variant']} | {r['metric']} | {r['length_ratio']:.3f} | "
               f"{r['sim3_scale']:.3f} | {r['ate_se3']:.3f} | {r['ate_sim3']:.3f} | "
               f"{r['height_median']:.3f} |")
     r = rows[-1]
