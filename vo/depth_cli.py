@@ -293,16 +293,17 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
         for start in range(0, len(seq), max(1, args.batch)):
             idx = list(range(start, min(len(seq), start + max(1, args.batch))))
             images = [seq.read_image(i) for i in idx]
+            batch = dict(zip(idx, images))
             for i, img, d in zip(idx, images, predictor(images)):
                 if ground is None:
                     write(i, img, d, scale, None)
                     continue
                 K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), predictor.size)
-                for (j, im, dj), factor, source in ground.add((i, img, d), d, K):
-                    write(j, im, dj, factor, source)
+                for (j, dj), factor, source in ground.add((i, d), d, K):  # held: no image kept
+                    write(j, batch[j] if j in batch else seq.read_image(j), dj, factor, source)
         if ground is not None:
-            for (j, im, dj), factor, source in ground.finish():
-                write(j, im, dj, factor, source)
+            for (j, dj), factor, source in ground.finish():
+                write(j, seq.read_image(j), dj, factor, source)
         written += len(names)
         info = {"units": units, "scale": scale if ground is None else None,
                 "checkpoint": str(predictor.checkpoint.resolve()),
