@@ -404,3 +404,23 @@ def test_all_points_dropped_warns_and_skips_ply(run_dir, tmp_path, caplog):
         out = write_recording(run_dir, out=tmp_path / "r.rrd", ply=ply, max_depth=0.01)
     assert out.is_file() and not ply.exists()
     assert "gives no points" in caplog.text and "not written" in caplog.text
+
+
+def _summary_text(rrd: Path) -> str:
+    e = read_rrd(rrd)["/run"]
+    for rb in e["batches"]:
+        for name in rb.schema.names:
+            if name.endswith("TextDocument:text"):
+                return str(rb.column(name).to_pylist())
+    raise AssertionError("no run summary text")
+
+
+def test_the_summary_says_when_a_run_is_in_metres(tmp_path):
+    run = make_run_dir(tmp_path, n_frames=N_FRAMES)
+    plain = _summary_text(write_recording(run, out=tmp_path / "plain.rrd"))
+    assert "metres" not in plain.split("Legend")[0]
+    manifest = json.loads((run / "run.json").read_text())
+    manifest["units"] = {"length": "metres: ...", "metric": True, "camera_height": 1.65}
+    (run / "run.json").write_text(json.dumps(manifest))
+    metric = _summary_text(write_recording(run, out=tmp_path / "metric.rrd"))
+    assert "written in metres" in metric and "1.65 m" in metric

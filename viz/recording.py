@@ -178,9 +178,15 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
                + (f", step {ck['step']}" if ck.get("step") is not None else "")
                + (")" if ck.get("sha256") else "")) if isinstance(ck, dict) else f"`{ck}`"
     frames = run.frames
+    run_units = m.get("units") if isinstance(m.get("units"), dict) else {}
+    metric = bool(run_units.get("metric"))
     lines = [f"## {m.get('sequence', '?')} · {m.get('mode', '?')}", "",
              f"- **checkpoint** {ck_text}",
              f"- **frames** {int(frames[0])}..{int(frames[-1])} ({len(frames)})"]
+    if metric:
+        lines.append(f"- **written in metres** (camera {run_units.get('camera_height', '?')} m "
+                     "above the road, `vo-run --camera-height`); `--align se3` shows them as "
+                     "they are")
     if al.gt is not None:
         ate, _ = ate_rmse(al.gt, al.poses)
         lines += [f"- **alignment** {al.describe()}; scale {al.sim3.s:.4g}",
@@ -194,7 +200,8 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
             except DegenerateAlignmentError:
                 pass
     else:
-        lines.append("- **no ground truth**: poses and depth in network units (up to scale)")
+        lines.append("- **no ground truth**: poses and depth in "
+                     + ("metres" if metric else "network units (up to scale)"))
     lines += ["", "### Legend", "",
               "- orange line + frustum: **prediction**; blue line + dot: **ground truth**",
               "- each object its own colour; its ground truth a lighter shade",
