@@ -47,3 +47,24 @@ def test_shipped_checkpoint_beats_zero_motion_on_a_real_clip(kitti_mini, tmp_pat
     assert res["ate5_mean"] < 0.15 * zero["ate5_mean"], (res["ate5_mean"], zero["ate5_mean"])
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["units"]["scale_chain"] == "ground"
+
+
+def test_vo_run_demo_in_metres(tmp_path, monkeypatch, capsys):
+    """--camera-height 1.65 (the synthetic camera's): run.json says metres, the table adds the
+    SE(3)-aligned (metres as written) trajectory metrics, and the written depth is within a
+    factor 2 of the true one (the shipped network's depth is near-metric on synthetic streets)."""
+    monkeypatch.setenv("VO_DATA_ROOT", str(tmp_path / "data"))
+    out = tmp_path / "run"
+    assert main(["demo", "--frames", "0:8", "--out", str(out), "--camera-height", "1.65"]) == 0
+    printed = capsys.readouterr().out
+    assert "Full trajectory (align: sim3)" in printed and "Full trajectory (align: se3)" in printed
+    units = json.loads((out / "run.json").read_text())["units"]
+    assert units["metric"] is True and units["camera_height"] == 1.65
+    from vo.data import open_sequence
+    from vo.data.preprocess import Preprocess
+
+    seq = open_sequence("demo", tmp_path / "data")
+    gt = Preprocess((416, 128), seq.native_size).depth(seq.read_depth(4))
+    pred = np.load(out / "depth" / "000004.npy").astype(np.float64)
+    valid = (gt > 0) & (gt < 80)
+    assert 0.5 < np.median(gt[valid] / pred[valid]) < 2.0

@@ -201,6 +201,13 @@ def _warn_scale_drift(run_dir: Path) -> None:
               "footage, none keeps each triplet's own unit", file=sys.stderr)
 
 
+def _is_metric(run_dir: Path) -> bool:
+    import json
+
+    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
+    return bool(units.get("metric"))
+
+
 def _warn_not_metric(run_dir: Path) -> None:
     """--camera-height given, but no frame showed a ground plane: the run is not in metres."""
     import json
@@ -345,6 +352,9 @@ def _main(args) -> int:
         try:
             print(to_markdown(build_table([run_dir],
                                           baselines=baselines_available() or "zero")))
+            if args.camera_height is not None and _is_metric(run_dir):  # the metres as written
+                se3 = to_markdown(build_table([run_dir], align="se3"))
+                print(se3[se3.index("Full trajectory"):])
         except ValueError as exc:  # the run is written; a degenerate GT only costs the table
             print(f"vo-run: evaluation skipped: {exc}", file=sys.stderr)
     if args.rerun:
