@@ -222,24 +222,17 @@ _RAW_SEQUENCE = re.compile(r"(\d{4}_\d\d_\d\d_drive_\d{4}_sync)_0([23])")
 def _run_depth_set(run_dir: Path, files: list[Path], load, source: str) -> DepthSet:
     """A run directory's depth files named by their source frame (run.json ``source_frames``:
     a KITTI raw drive's image numbers), with the drive and side of a raw-drive run."""
-    import json
+    from rundir.format import read_manifest
 
-    try:
-        manifest = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise EvalInputError(f"{run_dir / 'run.json'}: not readable JSON ({exc})") from None
+    manifest = read_manifest(run_dir)
     names = [f.stem for f in files]
-    src = manifest.get("source_frames") if isinstance(manifest, dict) else None
-    first = manifest.get("first_frame", 0) if isinstance(manifest, dict) else 0
+    src, first = manifest.get("source_frames"), manifest.get("first_frame", 0)
     if isinstance(src, list) and isinstance(first, int) and all(n.isdigit() for n in names):
         ks = [int(n) - first for n in names]
         if all(0 <= k < len(src) and isinstance(src[k], int) for k in ks):
             names = [str(src[k]) for k in ks]
-    drive = None
-    m = _RAW_SEQUENCE.fullmatch(str(manifest.get("sequence", "")) if isinstance(manifest, dict)
-                                else "")
-    if m:
-        drive = (m.group(1), "l" if m.group(2) == "2" else "r")
+    m = _RAW_SEQUENCE.fullmatch(str(manifest.get("sequence", "")))
+    drive = (m.group(1), "l" if m.group(2) == "2" else "r") if m else None
     return DepthSet(names, load, source, drive=drive)
 
 

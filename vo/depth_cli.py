@@ -462,11 +462,10 @@ def main(argv: list[str] | None = None) -> int:
         size = parse_size(args.size) if args.size else None
         if args.scale is not None and not args.scale > 0:
             raise DepthCliError(f"--scale must be positive, got {args.scale}")
-        if args.camera_height is not None and not (np.isfinite(args.camera_height)
-                                                   and 0 < args.camera_height <= 100):
-            raise DepthCliError(f"--camera-height must be the camera's height above the road in "
-                                f"metres (0 < H <= 100), got {args.camera_height}")
         if args.camera_height is not None:
+            from vo.engine import check_camera_height
+
+            check_camera_height(args.camera_height, "ground")  # vo-run's rule (RunError: exit 2)
             scale, units = 1.0, f"metres (--camera-height {args.camera_height:g}: ground plane)"
         elif args.gt_scale:
             scale, units = gt_scale_of_run(args.gt_scale), "metres (--gt-scale)"

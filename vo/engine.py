@@ -405,9 +405,9 @@ class ObjectLog:
 # ------------------------------------------------------------------------------- the run
 
 
-def _units(scale_chain: str, normalisation: str, first: int, chain=None) -> dict:
-    """run.json's statement of the unit of depth, translations, objects and tracks."""
-    summary = chain.summary() if chain is not None else {}
+def _units(scale_chain: str, normalisation: str, first: int, summary: dict) -> dict:
+    """run.json's statement of the unit of depth, translations, objects and tracks
+    (``summary``: the scale chain's, :meth:`vo.scale.ScaleChain.summary`)."""
     if summary.get("camera_height") is not None:
         found = summary["first_plane_index"]
         if found is not None:
@@ -441,6 +441,18 @@ def _units(scale_chain: str, normalisation: str, first: int, chain=None) -> dict
             "metric": False}
 
 
+def check_camera_height(camera_height: float, scale_chain: str) -> None:
+    """Refuse a camera height that is no height in metres, or a scale chain that cannot take
+    one (RunError names ``--camera-height``)."""
+    if not (isinstance(camera_height, (int, float)) and math.isfinite(camera_height)
+            and 0 < camera_height <= 100):
+        raise RunError(f"--camera-height must be the camera's height above the road in "
+                       f"metres (0 < H <= 100, e.g. 1.65 for KITTI), got {camera_height!r}")
+    if scale_chain not in ("auto", "ground"):
+        raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
+                       f"--scale-chain {scale_chain}: the metre comes from the ground plane")
+
+
 def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
                   id_alignment: str = "ids", camera_height: float | None = None) -> str:
     """Refuse a bad mode, strategy or scale chain; returns the scale chain ``auto`` means."""
@@ -459,13 +471,7 @@ def _check_inputs(seq, mode: str, pair_motion: str, scale_chain: str, model,
         raise RunError(f"scale_chain must be one of {', '.join(SCALE_CHAINS)}, got "
                        f"{scale_chain!r}")
     if camera_height is not None:
-        if not (isinstance(camera_height, (int, float)) and math.isfinite(camera_height)
-                and 0 < camera_height <= 100):
-            raise RunError(f"--camera-height must be the camera's height above the road in "
-                           f"metres (0 < H <= 100, e.g. 1.65 for KITTI), got {camera_height!r}")
-        if scale_chain not in ("auto", "ground"):
-            raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
-                           f"--scale-chain {scale_chain}: the metre comes from the ground plane")
+        check_camera_height(camera_height, scale_chain)
         return "ground"
     if scale_chain == "auto":
         normalised = getattr(getattr(model, "config", None), "depth_normalisation", "none")
@@ -561,6 +567,7 @@ def _image_files(seq, a: int, n: int) -> list[str] | None:
 def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
               refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root,
               id_alignment) -> dict:
+    chain_summary = chain.summary()
     """run.json (docs/run-directory.md)."""
     manifest = {
         "sequence": seq.name,
@@ -587,8 +594,8 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
         "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
         "units": _units(scale_chain, getattr(getattr(model, "config", None),
-                                             "depth_normalisation", "none"), a, chain),
-        "scale_chain": chain.summary(),
+                                             "depth_normalisation", "none"), a, chain_summary),
+        "scale_chain": chain_summary,
     }
     if refiner is not None:
         manifest["refinement"] = refiner.stats.to_dict()

@@ -150,7 +150,6 @@ RUN_FLAG_RULES = {
     "fov": {"above": 0, "maximum": 179},
     "every": {"minimum": 1, "integer": True},
     "camera": {"minimum": 0, "maximum": 3, "integer": True},
-    "camera_height": {"above": 0, "maximum": 100},
 }
 
 
@@ -163,10 +162,10 @@ def validate_args(args) -> None:
         check_args(args, RUN_FLAG_RULES)
     except FlagError as exc:
         raise RunError(str(exc)) from None
-    if (getattr(args, "camera_height", None) is not None
-            and getattr(args, "scale_chain", "auto") not in ("auto", "ground")):
-        raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
-                       f"--scale-chain {args.scale_chain}: the metre comes from the ground plane")
+    if getattr(args, "camera_height", None) is not None:
+        from vo.engine import check_camera_height
+
+        check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):
         try:
             parse_size(args.size)
@@ -201,18 +200,8 @@ def _warn_scale_drift(run_dir: Path) -> None:
               "footage, none keeps each triplet's own unit", file=sys.stderr)
 
 
-def _is_metric(run_dir: Path) -> bool:
-    import json
-
-    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
-    return bool(units.get("metric"))
-
-
-def _warn_not_metric(run_dir: Path) -> None:
+def _warn_not_metric(units: dict) -> None:
     """--camera-height given, but no frame showed a ground plane: the run is not in metres."""
-    import json
-
-    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
     if units.get("camera_height") is not None and not units.get("metric"):
         print("vo-run: warning: --camera-height: no frame showed a level ground plane in its "
               "depth, so the run is in the first frame's unit, not metres (run.json units)",
@@ -345,14 +334,17 @@ def _main(args) -> int:
         camera_height=args.camera_height)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
-    _warn_not_metric(run_dir)
+    import json
+
+    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
+    _warn_not_metric(units)
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown
 
         try:
             print(to_markdown(build_table([run_dir],
                                           baselines=baselines_available() or "zero")))
-            if args.camera_height is not None and _is_metric(run_dir):  # the metres as written
+            if units.get("metric"):  # the metres as written
                 se3 = to_markdown(build_table([run_dir], align="se3"))
                 print(se3[se3.index("Full trajectory"):])
         except ValueError as exc:  # the run is written; a degenerate GT only costs the table
