@@ -11,7 +11,9 @@
                                               /instances_02/                 optional masks
 
 Both colour cameras of a drive are separate training sequences, named
-``2011_09_26_drive_0001_sync_02`` and ``..._03`` as the original struct2depth preparation did.
+``2011_09_26_drive_0001_sync_02`` and ``..._03`` as the original struct2depth preparation did;
+a name with the suffix ``_00`` or ``_01`` opens a gray camera (``image_00``/``image_01``, read
+repeated to 3 channels as the odometry gray clips are, with its own ``P_rect_00``/``P_rect_01``).
 Ground-truth poses, when ``oxts/data`` (one GPS/IMU record per frame) and
 ``calib_imu_to_velo.txt`` are present: the KITTI devkit's ``convertOxtsToPose`` (Mercator
 projection with the first frame's latitude scale, ``R = Rz(yaw) Ry(pitch) Rx(roll)``), then
@@ -33,6 +35,9 @@ from vo.data.image_folder import ImageListSequence, list_images
 from vo.data.kitti import SequenceError, read_text_file
 
 COLOUR_CAMERAS = (2, 3)
+GRAY_CAMERAS = (0, 1)
+#: ``DRIVE_sync_0C``: one camera C of a drive (0/1 gray, 2/3 colour).
+CAMERA_SUFFIX_RE = re.compile(r"^(.*_sync)_0([0-3])$")
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
 #: Raw drives that hold KITTI odometry sequences 09 and 10, the standard pose test sequences.
 ODOMETRY_TEST_DRIVES = {
@@ -134,12 +139,13 @@ def find_drive(root: Path, name: str) -> tuple[Path, list[int]]:
     """Resolve a drive name -> (drive folder, cameras).
 
     Accepts ``2011_09_26_drive_0001_sync``, ``2011_09_26/2011_09_26_drive_0001_sync``, and
-    either with a camera suffix ``_02`` / ``_03`` (one camera only).
+    either with a camera suffix ``_00`` / ``_01`` (gray) or ``_02`` / ``_03`` (colour): that
+    camera only. Without a suffix: both colour cameras.
     """
     root = Path(root)
     text = str(name).strip().strip("/")
     cameras = list(COLOUR_CAMERAS)
-    m = re.match(r"^(.*_sync)_0([23])$", text)
+    m = CAMERA_SUFFIX_RE.match(text)
     if m:
         text, cameras = m.group(1), [int(m.group(2))]
     base = text.split("/")[-1]
@@ -244,11 +250,12 @@ def imu_to_rect_camera(date_dir: Path, camera: int) -> np.ndarray:
 
 
 class RawSequence(ImageListSequence):
-    """One colour camera of one KITTI raw drive. ``K_native`` = ``P_rect_0C[:, :3]``."""
+    """One camera of one KITTI raw drive (0/1 gray, 2/3 colour). ``K_native`` =
+    ``P_rect_0C[:, :3]``; gray frames come back repeated to 3 channels."""
 
     def __init__(self, drive_dir: Path, camera: int = 2):
         drive_dir = Path(drive_dir)
-        if camera not in COLOUR_CAMERAS + (0, 1):
+        if camera not in GRAY_CAMERAS + COLOUR_CAMERAS:
             raise SequenceError(f"camera must be 0..3, got {camera}")
         image_dir = drive_dir / f"image_0{camera}" / "data"
         files = list_images(image_dir)
@@ -282,7 +289,8 @@ class RawSequence(ImageListSequence):
 def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
                        allow_test_drives: bool = False,
                        check_split: bool = True) -> list[RawSequence]:
-    """KITTI raw drives as sequences, both colour cameras each (unless a name ends in _02/_03).
+    """KITTI raw drives as sequences, both colour cameras each (unless a name ends in a camera
+    suffix ``_00``..``_03``: that camera only).
 
     ``names=None`` takes every drive under ``root`` except the odometry test drives (skipped
     with a warning unless ``allow_test_drives``). Naming a test drive explicitly raises
@@ -315,7 +323,7 @@ def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
 
 def check_test_drive(drive: str, allow: bool) -> None:
     """Refuse (or, with ``allow``, loudly warn about) an odometry test drive in training."""
-    base = re.sub(r"_0[23]$", "", drive.split("/")[-1])
+    base = re.sub(r"_0[0-3]$", "", drive.split("/")[-1])
     if base not in ODOMETRY_TEST_DRIVES:
         return
     msg = (f"KITTI raw drive {base} is odometry sequence {ODOMETRY_TEST_DRIVES[base]}, a "
