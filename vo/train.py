@@ -277,6 +277,8 @@ class Trainer:
                 "it or choose another --out"
             )
         ds = dataset if dataset is not None else build_dataset(self.cfg)
+        if self.info.is_main and hasattr(ds, "summary"):
+            print(f"vo-train: data: {ds.summary()}", file=sys.stderr)
         if self.info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
             for stale in self.out.glob(".*.tmp-*"):
@@ -486,6 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--allow-test-drives", action="store_true",
                    help="train on odometry 09/10 (raw 2011_09_30_drive_0033/0034) anyway; "
                         "they are the pose test set, so this leaks it (warns loudly)")
+    g.add_argument("--mix-root", action="append", metavar="ROOT",
+                   help="data root of the data.mix sources (a --config's further sources): once "
+                        "for every entry without one, or once per entry in order")
     add_footage_flags(g)
     g.add_argument("--frames", metavar="A:B", help="folder/video: source frame range (B "
                    "exclusive), applied before --every/--fps")

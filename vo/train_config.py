@@ -24,6 +24,7 @@ __all__ = [
     "CONFIG_VERSION",
     "DATASET_BUILDERS",
     "LOSS_FLAGS",
+    "MIX_ENTRY_DEFAULTS",
     "RUN_CONTROL_SECTION",
     "ConfigError",
     "build_dataset",
@@ -32,6 +33,7 @@ __all__ = [
     "default_config",
     "flatten",
     "load_config_file",
+    "normalise_mix",
     "register_format",
     "resolve_config",
     "supervision_of",
@@ -42,6 +44,11 @@ CONFIG_FORMAT = "vo-train-config"
 CONFIG_VERSION = 1
 # Keys that control how a run proceeds, not what it computes: they may change on --resume.
 RUN_CONTROL_SECTION = "run"
+
+# The keys of a data.mix entry and their defaults (format and data_root have none).
+MIX_ENTRY_DEFAULTS: dict[str, Any] = {
+    "format": None, "data_root": None, "sequences": [], "repeat": 1, "camera": None,
+}
 
 # Loss-weight flags and the ModelConfig field each sets.
 LOSS_FLAGS: dict[str, str] = {
@@ -78,6 +85,9 @@ def default_config() -> dict[str, Any]:
             "frames": None,
             "fps": None,
             "domain_randomisation": False,
+            # Further sources in the same run (vo.data.formats.dataset_from_config): a list of
+            # {format, data_root, sequences, repeat, camera}; see normalise_mix.
+            "mix": [],
         },
         # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
         # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
@@ -205,6 +215,74 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def normalise_mix(mix: Any, mix_roots: list[str] | None = None) -> list[dict[str, Any]]:
+    """``data.mix`` with every entry complete (:data:`MIX_ENTRY_DEFAULTS` filled, data roots
+    absolute), so that a resumed run compares equal to its saved config.
+
+    Each entry: ``format`` (one of :data:`vo.data.formats.MIX_FORMATS`), ``data_root`` (null:
+    filled by ``--mix-root``), ``sequences`` (names; empty = all of the root), ``repeat`` (int
+    >= 1: the source is oversampled that many times), ``camera`` (kitti's camera index, as
+    ``--camera``; a kitti-raw entry picks cameras by a ``_00``..``_03`` name suffix).
+    ``mix_roots`` (``--mix-root``, repeatable): one root fills every entry whose ``data_root``
+    is null; several set the entries' roots in order (as many as entries).
+    """
+    from vo.data.formats import MIX_FORMATS
+
+    if not isinstance(mix, list):
+        raise ConfigError(f"data.mix must be a list of sources, got {mix!r}")
+    out = []
+    for j, entry in enumerate(mix):
+        where = f"data.mix[{j}]"
+        if not isinstance(entry, dict):
+            raise ConfigError(f"{where} must be an object {{format, data_root, sequences, "
+                              f"repeat, camera}}, got {entry!r}")
+        unknown = sorted(set(entry) - set(MIX_ENTRY_DEFAULTS))
+        if unknown:
+            raise ConfigError(f"{where}: unknown keys {unknown} (known: "
+                              f"{', '.join(MIX_ENTRY_DEFAULTS)})")
+        e = {**copy.deepcopy(MIX_ENTRY_DEFAULTS), **copy.deepcopy(entry)}
+        if e["format"] not in MIX_FORMATS:
+            raise ConfigError(f"{where}.format must be one of {', '.join(MIX_FORMATS)}, got "
+                              f"{e['format']!r}")
+        seqs = e["sequences"]
+        if isinstance(seqs, str):
+            seqs = [x.strip() for x in seqs.split(",") if x.strip()]
+        if not isinstance(seqs, list) or not all(isinstance(x, str) for x in seqs):
+            raise ConfigError(f"{where}.sequences must be a list of names, got {seqs!r}")
+        if e["format"] == "kitti" and not seqs:
+            raise ConfigError(f"{where}.sequences is empty: a kitti source names its sequences")
+        e["sequences"] = seqs
+        r = e["repeat"]
+        if not isinstance(r, int) or isinstance(r, bool) or r < 1:
+            raise ConfigError(f"{where}.repeat must be an int >= 1, got {r!r}")
+        if e["camera"] is not None and (not isinstance(e["camera"], int) or isinstance(
+                e["camera"], bool) or not 0 <= e["camera"] <= 3):
+            raise ConfigError(f"{where}.camera must be 0-3 or null, got {e['camera']!r}")
+        out.append(e)
+    if mix_roots:
+        if not out:
+            raise ConfigError("--mix-root: data.mix is empty (no source to give a root to)")
+        if len(mix_roots) == 1:
+            for e in out:
+                if e["data_root"] is None:
+                    e["data_root"] = mix_roots[0]
+        elif len(mix_roots) == len(out):
+            for e, root in zip(out, mix_roots):
+                e["data_root"] = root
+        else:
+            raise ConfigError(f"--mix-root given {len(mix_roots)} times for {len(out)} data.mix "
+                              f"entries: give one root (for every entry without one) or one per "
+                              f"entry, in order")
+    for j, e in enumerate(out):
+        if e["data_root"] is None:
+            raise ConfigError(f"data.mix[{j}].data_root is not set: give it in the config or "
+                              f"with --mix-root ROOT")
+        if not isinstance(e["data_root"], str):
+            raise ConfigError(f"data.mix[{j}].data_root must be a path, got {e['data_root']!r}")
+        e["data_root"] = str(Path(e["data_root"]).expanduser().resolve())
+    return out
+
+
 def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """Only the flags the user typed (argparse defaults are SUPPRESSed)."""
     from vo.data import parse_size
@@ -328,6 +406,11 @@ def validate_config(cfg: dict[str, Any]) -> None:
         raise ConfigError(str(exc)) from None
     if t.get("init") is not None and not Path(str(t["init"])).is_file():
         raise ConfigError(f"train.init (--init): no checkpoint file at {t['init']}")
+    if d.get("mix"):
+        normalise_mix(d["mix"])
+        if d["format"] == "struct2depth":
+            raise ConfigError("data.mix: the main source (data.format) must be a sequence "
+                              "format to mix with, not struct2depth")
     if not isinstance(d.get("domain_randomisation", False), bool):
         raise ConfigError(f"data.domain_randomisation must be true or false, got "
                           f"{d['domain_randomisation']!r}")
@@ -366,6 +449,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         from vo.paths import resolve_data_root
 
         cfg["data"]["data_root"] = str(resolve_data_root(None).resolve())
+    cfg["data"]["mix"] = normalise_mix(cfg["data"].get("mix", []), given.get("mix_root"))
     validate_config(cfg)
     if saved is not None:
         diffs = config_differences(saved, cfg)

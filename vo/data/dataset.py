@@ -8,7 +8,7 @@ from collections.abc import Sequence as Seq
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import ConcatDataset, Dataset
 
 from vo.data.instances import ID_ALIGNMENTS, align_triplet, renumber
 from vo.data.kitti import Sequence
@@ -252,3 +252,59 @@ class TripletDataset(Dataset):
             objs = self.sequences[si].objects() or []
             self._object_poses[si] = {(o.frame, o.id): o.T_w_o for o in objs}
         return self._object_poses[si]
+
+
+class RepeatedDataset(Dataset):
+    """``base`` ``repeat`` times over (oversampling one source of a mix): item
+    ``copy * len(base) + j`` is ``base[j]`` read at epoch ``epoch * repeat + copy``, so each
+    copy of a triplet gets its own augmentation draw (``TripletDataset`` seeds it by
+    (seed, epoch, index)) and the draws stay deterministic."""
+
+    def __init__(self, base: Dataset, repeat: int):
+        if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 1:
+            raise ValueError(f"repeat must be an int >= 1, got {repeat!r}")
+        if len(base) == 0:
+            raise ValueError("RepeatedDataset needs a non-empty dataset")
+        self.base, self.repeat, self.epoch = base, repeat, 0
+        self.sequences = list(getattr(base, "sequences", []))
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.base) * self.repeat
+
+    def __getitem__(self, index: int):
+        copy, j = divmod(int(index), len(self.base))
+        if not 0 <= copy < self.repeat:
+            raise IndexError(f"index {index} out of range for {len(self)} items")
+        if hasattr(self.base, "set_epoch"):
+            self.base.set_epoch(self.epoch * self.repeat + copy)
+        return self.base[j]
+
+
+class MixedDataset(ConcatDataset):
+    """Training triplets of several sources (``data`` and ``data.mix`` of a ``vo-train``
+    config), one after the other (torch's ConcatDataset) with :meth:`set_epoch` passed to
+    each. Items must carry the same keys and shapes (one network size, and ``with_gt`` for
+    all or none, so that sources without ground truth collate with ``gt_valid`` false).
+
+    ``names``: one label per source (for messages); ``sequences``: every source's sequences.
+    """
+
+    def __init__(self, parts: list[Dataset], names: list[str] | None = None):
+        super().__init__(parts)
+        self.names = list(names) if names is not None else [f"source {i}" for i in
+                                                             range(len(parts))]
+        self.sequences = [s for p in parts for s in getattr(p, "sequences", [])]
+
+    def set_epoch(self, epoch: int) -> None:
+        for part in self.datasets:
+            if hasattr(part, "set_epoch"):
+                part.set_epoch(epoch)
+
+    def summary(self) -> str:
+        """``name: N triplets (P %)`` per source, for the training log."""
+        total = len(self)
+        return "; ".join(f"{n}: {len(p)} triplets ({100.0 * len(p) / total:.1f} %)"
+                         for n, p in zip(self.names, self.datasets))

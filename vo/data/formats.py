@@ -6,7 +6,8 @@ Formats:
     KITTI odometry layout (``ROOT/sequences/NN``), :func:`vo.data.open_sequence`.
 ``kitti-raw``
     KITTI raw drives (``ROOT/DATE/DATE_drive_NNNN_sync``), both colour cameras of each drive
-    as separate sequences (:mod:`vo.data.kitti_raw`).
+    as separate sequences, or one camera 0-3 with a suffix ``_00``..``_03``
+    (:mod:`vo.data.kitti_raw`).
 ``cityscapes``
     ``leftImg8bit_sequence`` with the seed paper's crop (:mod:`vo.data.cityscapes`).
 ``folder``
@@ -14,6 +15,8 @@ Formats:
     (:mod:`vo.data.image_folder`); intrinsics from ``K``/``calib`` or files in the folder.
 ``struct2depth``
     the original's strip folder (:mod:`vo.data.struct2depth`); a dataset only.
+
+A training run may mix sources of different formats (``data.mix``, :func:`dataset_from_config`).
 
 Split hygiene: odometry sequences 09 and 10 (raw drives 2011_09_30_drive_0033/0034) are the
 standard pose test sequences. Training sets refuse them unless ``allow_test_drives``; with
@@ -172,6 +175,13 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                           domain_randomisation=domain_randomisation)
 
 
+#: Formats a ``data.mix`` entry may name (sequence formats whose intrinsics come with the data).
+MIX_FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder")
+#: Seed offset of mix source j (seed + MIX_SEED_STRIDE * (j + 1)): each source its own
+#: augmentation draws; the main source keeps the run's seed.
+MIX_SEED_STRIDE = 1000
+
+
 def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
     """The training dataset of a ``vo-train`` configuration (``vo.train_config`` registers it
     for every format).
@@ -179,13 +189,64 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
     Reads ``cfg["data"]``: ``format``, ``data_root``, ``sequences`` (empty = all; ignored for
     struct2depth), ``size``, ``augment``, ``max_instances``, ``id_alignment``, optional
     ``allow_test_drives``, ``camera`` (kitti), ``K``, ``calib``, ``fps``, ``fov``, ``every``,
-    ``frames`` (folder, video), ``domain_randomisation``; the seed from
-    ``cfg["train"]["seed"]``; ``with_gt``: the supervised terms' ground truth in every item.
+    ``frames`` (folder, video), ``domain_randomisation``, ``mix``; the seed from
+    ``cfg["train"]["seed"]``; ``with_gt``: the supervised terms' ground truth in every item
+    (of every source: items without it carry ``gt_valid`` false and zero depth, so the
+    supervised terms skip them).
+
+    ``mix``: further sources trained in the same run, each a dict ``{format, data_root,
+    sequences, repeat, camera}`` (formats :data:`MIX_FORMATS`; the network size, augmentation,
+    instance and split settings are the main source's). They are concatenated after the main
+    source (:class:`vo.data.dataset.MixedDataset`), a source with ``repeat`` n > 1 oversampled
+    n times (:class:`vo.data.dataset.RepeatedDataset`); split hygiene applies to each.
+
     In motion mode (``cfg["model"]["mode"] == "motion"``) a set without any instance masks is
     an error (ValueError); sequences without masks in a set that has some are warned about
     (their triplets train as if the whole scene were static).
     """
     d = cfg["data"]
+    fmt = d["format"]
+    seed = int(cfg.get("train", {}).get("seed", 8964))
+    ds = _source_dataset(d, seed, with_gt)
+    mix = list(d.get("mix") or [])
+    if not mix:
+        if cfg.get("model", {}).get("mode") == "motion":
+            _check_motion_masks(getattr(ds, "sequences", None), fmt, d)
+        return ds
+    from vo.data.dataset import MixedDataset, RepeatedDataset
+
+    if fmt == "struct2depth":
+        raise ValueError("data.mix: the main source (data.format) must be a sequence format "
+                         "to mix with, not struct2depth (its strips carry other keys)")
+    parts, names = [ds], [f"{fmt} {d.get('data_root')}"]
+    for j, entry in enumerate(mix):
+        if entry.get("format") not in MIX_FORMATS:
+            raise ValueError(f"data.mix[{j}].format must be one of {', '.join(MIX_FORMATS)}, "
+                             f"got {entry.get('format')!r}")
+        if not entry.get("data_root"):
+            raise ValueError(f"data.mix[{j}].data_root is not set (give it in the config or "
+                             f"with vo-train --mix-root)")
+        sub = {**d, "format": entry["format"], "data_root": entry["data_root"],
+               "sequences": list(entry.get("sequences") or []), "camera": entry.get("camera"),
+               "mix": [], **{k: None for k in ("K", "calib", "fps", "fov", "every", "frames")}}
+        part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt)
+        repeat = int(entry.get("repeat", 1))
+        n = len(part)
+        if repeat > 1:
+            part = RepeatedDataset(part, repeat)
+        parts.append(part)
+        names.append(f"mix[{j}] {entry['format']} {entry['data_root']}"
+                     + (f" ({n} x {repeat})" if repeat > 1 else ""))
+    mixed = MixedDataset(parts, names)
+    if cfg.get("model", {}).get("mode") == "motion":
+        _check_motion_masks(mixed.sequences, "mix", {
+            "data_root": ", ".join(str(p) for p in [d.get("data_root")]
+                                   + [e["data_root"] for e in mix])})
+    return mixed
+
+
+def _source_dataset(d: dict, seed: int, with_gt: bool):
+    """The training dataset of one source (a ``data`` section without its ``mix``)."""
     fmt = d["format"]
     extra = {k: d[k] for k in ("K", "calib", "fps", "fov", "every", "frames")
              if d.get(k) is not None and fmt in ("folder", "video")}
@@ -196,16 +257,12 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
     if fmt != "struct2depth":
         extra.update(with_gt=with_gt,
                      domain_randomisation=bool(d.get("domain_randomisation", False)))
-    ds = build_training_dataset(
+    return build_training_dataset(
         fmt, d.get("data_root"), list(d.get("sequences") or []) or None,
         size=tuple(d.get("size", (416, 128))), augment=bool(d.get("augment", True)),
-        max_instances=int(d.get("max_instances", 8)),
-        seed=int(cfg.get("train", {}).get("seed", 8964)),
+        max_instances=int(d.get("max_instances", 8)), seed=seed,
         allow_test_drives=bool(d.get("allow_test_drives", False)),
         id_alignment=id_alignment, **extra)
-    if cfg.get("model", {}).get("mode") == "motion":
-        _check_motion_masks(getattr(ds, "sequences", None), fmt, d)
-    return ds
 
 
 def _check_motion_masks(seqs, fmt: str, d: dict) -> None:
@@ -213,7 +270,8 @@ def _check_motion_masks(seqs, fmt: str, d: dict) -> None:
     if seqs is None:
         return
     if not any(s.has_masks for s in seqs):
-        names = ", ".join(d.get("sequences") or [s.name for s in seqs])
+        names = ", ".join((d.get("sequences") if fmt != "mix" else None)
+                          or [s.name for s in seqs])
         layout = " (expected sequences/NN/instances_C/NNNNNN.png)" if fmt == "kitti" else ""
         raise ValueError(
             f"mode 'motion' needs instance masks, but none of the sequences {names} under "
