@@ -417,7 +417,11 @@ def test_shipped_configs_resolve(tmp_path):
     files = sorted((REPO / "configs").glob("*.json"))
     assert files
     for f in files:
-        cfg, _ = resolved(["--config", str(f), "--data-root", str(tmp_path), "--sequences", "00"])
+        # a config with further sources (data.mix) leaves their machine-specific root to
+        # --mix-root
+        mix = json.loads(f.read_text()).get("data", {}).get("mix")
+        cfg, _ = resolved(["--config", str(f), "--data-root", str(tmp_path), "--sequences", "00",
+                           *(["--mix-root", str(tmp_path)] if mix else [])])
         assert cfg["train"]["seed"] == 8964, f
 
 

@@ -156,3 +156,23 @@ def test_mix_config_errors_name_the_key(mix_roots, tmp_path):
                         ["/a"])
     assert [e["data_root"] for e in two] == ["/a", "/c"]
 
+
+def test_shipped_real_config_mixes_drive_0005s_four_cameras_at_about_a_quarter(tmp_path):
+    from test_train import REPO
+
+    from vo.train import build_parser, resolve_config
+
+    args = build_parser().parse_args([
+        "--config", str(REPO / "configs" / "shipped_real.json"), "--data-root", str(tmp_path),
+        "--mix-root", str(tmp_path / "raw"), "--out", str(tmp_path / "run")])
+    cfg, _ = resolve_config(args)
+    d = cfg["data"]
+    assert d["size"] == [416, 128] and cfg["run"]["ckpt_every"] == 100
+    assert d["sequences"] == [f"train{i}" for i in range(1, 13)]
+    (e,) = d["mix"]
+    assert e["format"] == "kitti-raw" and e["data_root"] == str((tmp_path / "raw").resolve())
+    assert sorted(s[-3:] for s in e["sequences"]) == ["_00", "_01", "_02", "_03"]
+    assert all("drive_0005_sync" in s for s in e["sequences"])
+    real, synthetic = 4 * 89 * e["repeat"], 12 * 298
+    assert 0.25 <= real / (real + synthetic) <= 0.30
+    assert cfg["model"]["auto_mask"] and cfg["supervision"]["ego"] == 5.0
