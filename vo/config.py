@@ -66,6 +66,9 @@ class ModelConfig:
     mask_threshold: float = 0.5
     # monodepth2's auto-masking of pixels that the unwarped sources explain better (off: paper)
     auto_mask: bool = False
+    # SC-SfMLearner's depth (geometry) consistency between frame k and its sources, weight
+    # (0 = off: the paper); see vo.losses.depth_consistency_loss
+    depth_consistency_weight: float = 0.0
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
     def __post_init__(self) -> None:
@@ -84,7 +87,8 @@ class ModelConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"ModelConfig.{name} must be one of {allowed}, "
                                   f"got {getattr(self, name)!r}")
-        for name in ("l1_weight", "ssim_weight", "smooth_weight", "size_weight"):
+        for name in ("l1_weight", "ssim_weight", "smooth_weight", "size_weight",
+                     "depth_consistency_weight"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"ModelConfig.{name} must be a number >= 0, got {value!r}")

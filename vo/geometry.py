@@ -41,6 +41,7 @@ __all__ = [
     "skew",
     "so3_exp",
     "so3_log",
+    "warp_depth",
 ]
 
 
@@ -499,3 +500,41 @@ def inverse_warp_pixels(
     for o, w in zip(offsets[1:], weights[1:]):
         out = out + torch.gather(flat, 1, base + o) * w
     return out.transpose(0, 1)
+
+
+def warp_depth(
+    depth_target: torch.Tensor,
+    depth_source: torch.Tensor,
+    T_src_tgt: torch.Tensor,
+    K: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The target's depth moved into the source camera, beside the source's own depth there
+    (the two depths of SC-SfMLearner's geometry consistency, Bian et al. 2019, Eq. 5).
+
+    Every target pixel ``p`` is lifted with its depth and moved into the source camera:
+    ``X_s = T_src_tgt D_tgt(p) K^-1 p``; its ``z`` is the *computed* depth ``D_tgt->src(p)``
+    (the third row of ``K`` is ``(0, 0, 1)``, so ``z`` is that of ``K X_s``), and the source's
+    depth is read where ``X_s`` projects, ``D'_src(p) = D_src< pi(K X_s) >`` (bilinear), the
+    same projection :func:`inverse_warp` samples images with.
+
+    depth_target, depth_source (B, 1, H, W) (> 0, one unit); T_src_tgt (B, 4, 4) (maps target
+    points into the source camera); K (B, 3, 3) shared by both views. Returns
+    ``(computed (B, 1, H, W), sampled (B, 1, H, W), valid (B, 1, H, W) float 0/1)``; ``valid``:
+    the pixel lands inside the source image, in front of its camera (as :func:`inverse_warp`).
+    Differentiable in both depths and the motion.
+    """
+    _check(depth_target, "depth_target", (None, 1, None, None), "(B, 1, H, W)")
+    B, _, H, W = depth_target.shape
+    _check(depth_source, "depth_source", (B, 1, H, W), f"({B}, 1, {H}, {W})")
+    _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
+    _check_K(K)
+    if K.shape[0] != B:
+        raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
+    dtype = depth_target.dtype
+    M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
+    pix = pixel_grid(H, W, dtype, depth_target.device).view(1, 3, H * W)
+    d = depth_target.reshape(B, 1, H * W)
+    delta = M @ (pix * d) + Kt
+    sampled, valid = _sample_displaced(depth_source, pix, d, delta, "zeros", True)
+    _uv, z = _displaced_uv(pix[:, :2], d, delta)
+    return z.view(B, 1, H, W), sampled, valid

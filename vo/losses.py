@@ -1,5 +1,6 @@
 """The training losses of struct2depth: photometric (L1 + SSIM, minimum over sources),
-edge-aware disparity smoothness, and the object size constraint.
+edge-aware disparity smoothness, and the object size constraint; options from later work
+(monodepth2's auto-mask, SC-SfMLearner's depth consistency).
 
 Each function computes one term of the paper's objective for a batch; weights are applied by
 the caller (:mod:`vo.model`), so each function here is testable on hand-made cases.
@@ -11,6 +12,7 @@ import torch
 
 __all__ = [
     "box3",
+    "depth_consistency_loss",
     "l1_error",
     "mask_heights",
     "min_over_sources",
@@ -179,3 +181,50 @@ def size_constraint_loss(depth: torch.Tensor, masks: torch.Tensor, heights_prior
     n = ok.sum()
     loss = per_instance.sum() / n.clamp_min(1).to(depth.dtype)
     return loss, per_instance
+
+
+def depth_consistency_loss(computed: torch.Tensor, sampled: torch.Tensor,
+                           valid: torch.Tensor | None = None, align_scale: bool = False,
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Geometry consistency of two views' depths (Bian et al. 2019, SC-SfMLearner, Eq. 5-6).
+
+    ``D_diff(p) = |D_k->s(p) - D'_s(p)| / (D_k->s(p) + D'_s(p))`` and
+    ``L_GC = mean_{valid p} D_diff(p)``, where ``computed`` is ``D_k->s``, frame k's depth
+    moved into view s (the ``z`` of ``T_s_k D_k(p) K^-1 p``) and ``sampled`` is ``D'_s``, view
+    s's predicted depth read where that point projects (:func:`vo.geometry.warp_depth`). The
+    normalised difference lies in [0, 1) and is 0 exactly where the two agree; it is
+    invariant to a common scale of both.
+
+    Mean-normalised depth (``depth_normalisation: mean``): each frame's depth is divided by
+    its own per-image mean, so ``D_k`` (hence ``D_k->s``, whose unit the motion's translation
+    shares) and ``D_s`` are in different units, whose ratio is that of the two frames' true
+    mean depths (it changes as the camera approaches the scene or near objects leave the
+    view). The paper's term would then penalise a correct pair by ``|r - 1| / (r + 1)`` and
+    push the depth net to distort its structure to equalise the means. With ``align_scale``
+    ``D'_s`` is first multiplied by the per-image ratio ``s = sum_valid D_k->s / sum_valid D'_s``
+    (detached): the term then compares the *shape* of the two depths (the structural part of
+    the consistency), not SC-SfMLearner's scale consistency across frames, which a
+    mean-normalised network cannot express through its depth (its per-frame unit is fixed by
+    the normalisation). Without normalisation (``align_scale`` False) it is the paper's term.
+
+    computed, sampled (B, 1, H, W) > 0 where valid; valid (B, 1, H, W) 0/1 or None (all).
+    Returns ``(loss (0-dim; 0 when no pixel is valid, still in the graph), D_diff (B, 1, H, W),
+    0 where invalid)``.
+    """
+    if computed.dim() != 4 or computed.shape[1] != 1 or computed.shape != sampled.shape:
+        raise ValueError(f"depth_consistency_loss: computed and sampled must both be "
+                         f"(B, 1, H, W), got {tuple(computed.shape)} and {tuple(sampled.shape)}")
+    if valid is None:
+        valid = torch.ones_like(computed)
+    elif valid.shape != computed.shape:
+        raise ValueError(f"depth_consistency_loss: valid must be {tuple(computed.shape)}, got "
+                         f"{tuple(valid.shape)}")
+    valid = valid.to(computed.dtype)
+    if align_scale:
+        num = (computed * valid).sum((1, 2, 3), keepdim=True)
+        den = (sampled * valid).sum((1, 2, 3), keepdim=True)
+        scale = torch.where(den > 0, num / den.clamp_min(1e-12), torch.ones_like(den))
+        sampled = sampled * scale.detach()
+    total = (computed + sampled).clamp_min(1e-7)
+    diff = (computed - sampled).abs() / total * valid
+    return diff.sum() / valid.sum().clamp_min(1.0), diff

@@ -38,9 +38,11 @@ from vo.geometry import (
     inverse_warp_pixels,
     invert,
     pyramid_intrinsics,
+    warp_depth,
 )
 from vo.losses import (
     auto_mask,
+    depth_consistency_loss,
     l1_error,
     masked_mean,
     min_over_sources,
@@ -376,6 +378,9 @@ class Struct2Depth(nn.Module):
         ``ssim``, ``smoothness_raw``, ``size_raw`` (all 0-dim tensors; only ``total`` carries
         the graph that matters, the others may be detached by the caller).
 
+        ``depth_consistency_weight`` > 0 (not the paper's; SC-SfMLearner, Bian et al. 2019):
+        adds ``consistency`` (weighted) and ``consistency_raw`` (:meth:`_depth_consistency`).
+
         ``supervision`` (not the paper's; :mod:`vo.supervision`): weights of supervised terms
         against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
         ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
@@ -397,6 +402,11 @@ class Struct2Depth(nn.Module):
                                                 motion, identity).items():
                 raw[name] = raw[name] + value
         total, terms = self._weighted_terms(raw, objects)
+        if self.config.depth_consistency_weight > 0:
+            raw_gc = self._depth_consistency(images, K, depth_full, T_src_tgt, motion)
+            weighted = self.config.depth_consistency_weight * raw_gc
+            total = total + weighted
+            terms.update(consistency=weighted, consistency_raw=raw_gc, total=total)
         if supervision is not None and supervision.active:
             O, idx_b, idx_j = objects[:3] if objects is not None else (None, None, None)
             sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
@@ -527,6 +537,27 @@ class Struct2Depth(nn.Module):
                 scale.depth, scale.inst[:, 1], self._priors_for(motion.classes), scale.K[:, 1, 1],
                 motion.present)[0]
         return terms
+
+    def _depth_consistency(self, images: torch.Tensor, K: torch.Tensor, depth: torch.Tensor,
+                           T_src_tgt: torch.Tensor, motion: _MotionInputs | None
+                           ) -> torch.Tensor:
+        """SC-SfMLearner's depth consistency (:func:`vo.losses.depth_consistency_loss`) of
+        frame k against sources k-1 and k+1, at full resolution on the finest scale's depths
+        (the depth net runs on the sources too, only for this term), averaged over both;
+        scale-aligned per image with ``depth_normalisation="mean"`` (see the loss). In motion
+        mode only the middle frame's background pixels count (objects move between frames).
+        depth (B, 1, H, W) of frame k; T_src_tgt (B, 2, 4, 4) ``[T_k-1_k, T_k+1_k]``."""
+        B, _, C, H, W = images.shape
+        src_disp = self.depth_net(images[:, [0, 2]].reshape(B * 2, C, H, W))[0]
+        src_depth = _resize(self.depth_from_disparity(src_disp), (H, W))  # 2B: (b, s) order
+        computed, sampled, valid = warp_depth(
+            depth.repeat_interleave(2, 0), src_depth, T_src_tgt.reshape(B * 2, 4, 4),
+            K.repeat_interleave(2, 0))
+        if motion is not None:
+            valid = valid * (motion.masks[:, 1:2] == 0).to(valid.dtype).repeat_interleave(2, 0)
+        loss, _ = depth_consistency_loss(
+            computed, sampled, valid, align_scale=self.config.depth_normalisation == "mean")
+        return loss
 
     def _weighted_terms(self, raw: dict, objects: _Objects | None) -> tuple[torch.Tensor, dict]:
         """``total`` and the terms :meth:`forward` returns, from the unweighted sums."""
