@@ -44,3 +44,14 @@ def test_static_triplet_contributes_no_photometric_loss_with_auto_mask():
     assert float(t_plain["photometric"].detach()) > 0.0
     _, t_plain_static = plain(_batch(static=True))
     assert float(t_plain_static["photometric"].detach()) > 0.0
+
+
+def test_each_sample_is_masked_against_its_own_frames():
+    """The unwarped sources' error compares sample b's sources with sample b's target: four
+    different static triplets in one batch (the shipped batch size) are all masked out."""
+    torch.manual_seed(0)
+    a = _batch(static=True)
+    scenes = [a["images"], a["images"].flip(-1), a["images"].flip(-2), a["images"].roll(9, -1)]
+    batch = {"images": torch.cat(scenes), "K": a["K"].expand(4, 3, 3)}
+    _, terms = Struct2Depth(ModelConfig(auto_mask=True))(batch)
+    assert float(terms["photometric"].detach()) == 0.0

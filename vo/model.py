@@ -591,7 +591,9 @@ class Struct2Depth(nn.Module):
         key = tuple(target.shape)
         if key not in identity:
             with torch.no_grad():
-                flat_src, flat_tgt = sources.transpose(0, 1).flatten(0, 1), target.flatten(0, 1)
+                # both (S, B) order: sample b's sources against sample b's target
+                flat_src = sources.transpose(0, 1).flatten(0, 1)
+                flat_tgt = target.transpose(0, 1).flatten(0, 1)
                 id_l1 = l1_error(flat_src, flat_tgt).view(S, B, *l1_maps.shape[2:])
                 id_ssim = ssim_error(flat_src, flat_tgt).view(S, B, *ssim_maps.shape[2:])
                 identity[key] = combined(id_l1, id_ssim)
