@@ -69,6 +69,11 @@ class ModelConfig:
     # SC-SfMLearner's depth (geometry) consistency between frame k and its sources, weight
     # (0 = off: the paper); see vo.losses.depth_consistency_loss
     depth_consistency_weight: float = 0.0
+    # monodepth2's M+S: the other camera of a rectified pair (known baseline, metres) as an
+    # extra source of frame k's photometric loss. Needs depth_normalisation="none": the
+    # baseline's length in a mean-normalised depth's unit is b / (the image's mean depth in
+    # metres), which the normalisation takes away (see Struct2Depth.forward)
+    stereo: bool = False
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
     def __post_init__(self) -> None:
@@ -122,6 +127,14 @@ class ModelConfig:
         if not isinstance(self.auto_mask, bool):
             raise ConfigError(f"ModelConfig.auto_mask must be true or false, got "
                               f"{self.auto_mask!r}")
+        if not isinstance(self.stereo, bool):
+            raise ConfigError(f"ModelConfig.stereo must be true or false, got {self.stereo!r}")
+        if self.stereo and self.depth_normalisation != "none":
+            raise ConfigError(
+                "ModelConfig.stereo needs depth_normalisation='none' (got "
+                f"{self.depth_normalisation!r}): mean-normalised depth is in units of each "
+                "image's mean depth, so the stereo baseline b metres is b / mean depth (m) in "
+                "that unit, and the mean depth in metres is what the normalisation removes")
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"ModelConfig.mask_threshold must be in (0, 1), got "
                               f"{self.mask_threshold!r}")

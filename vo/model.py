@@ -381,6 +381,17 @@ class Struct2Depth(nn.Module):
         ``depth_consistency_weight`` > 0 (not the paper's; SC-SfMLearner, Bian et al. 2019):
         adds ``consistency`` (weighted) and ``consistency_raw`` (:meth:`_depth_consistency`).
 
+        ``stereo`` (not the paper's; monodepth2's M+S, Godard et al. 2019): the other camera of
+        a rectified pair at frame k (``stereo_image``, ``T_stereo`` = ``T_partner_k`` in
+        metres, ``stereo_valid``) is warped into k with frame k's depth at every scale and
+        joins the per-pixel minimum (and the auto-mask) as a third source; samples without a
+        partner never win the minimum. The known baseline ``b`` (metres) is only usable in the
+        depth's unit: with ``depth_normalisation="none"`` the depth ``1 / disparity`` becomes
+        metric through it (and the ego-motion with it); with ``"mean"`` the depth is in units
+        of each image's mean depth, where the baseline is ``b / mean depth (m)``, unknown
+        because the normalisation removes exactly that number, so the option is refused there
+        (:class:`vo.config.ModelConfig`).
+
         ``supervision`` (not the paper's; :mod:`vo.supervision`): weights of supervised terms
         against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
         ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
@@ -390,6 +401,7 @@ class Struct2Depth(nn.Module):
         disps = self.depth_net(images[:, 1])
         motion = self._motion_inputs(batch, images)  # None in baseline mode
         ego, T_src_tgt = self._source_transforms(images, motion)
+        stereo = self._stereo_inputs(batch, images) if self.config.stereo else None
         raw = dict.fromkeys(("l1", "ssim", "smooth", "size"), images.new_zeros(()))
         objects = depth_full = None
         identity: dict = {}  # auto-mask errors of the unwarped sources, by image size
@@ -398,8 +410,16 @@ class Struct2Depth(nn.Module):
             if s == 0:
                 depth_full = _resize(scale.depth, (H, W))
             recon, objects = self._reconstruct(scale, T_src_tgt, motion, objects)
+            stereo_s = None
+            if stereo is not None:
+                # the partner at this scale, warped into k with the known baseline: a third
+                # source (static relative to k: objects need no motion of their own)
+                stereo_s = (_resize(stereo[0], tuple(scale.images.shape[-2:])), stereo[2])
+                warped, _ = inverse_warp(stereo_s[0], scale.depth, stereo[1], scale.K,
+                                         compute_valid=False)
+                recon = torch.cat([recon, warped[:, None]], dim=1)
             for name, value in self._scale_loss(s, disp, images[:, 1], scale, recon,
-                                                motion, identity).items():
+                                                motion, identity, stereo_s).items():
                 raw[name] = raw[name] + value
         total, terms = self._weighted_terms(raw, objects)
         if self.config.depth_consistency_weight > 0:
@@ -507,23 +527,59 @@ class Struct2Depth(nn.Module):
             scale.inst[idx_b, 1, idx_j], idx_b, self.config.object_warp)
         return recon, objects
 
+    def _stereo_inputs(self, batch: dict, images: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``model.stereo``: the batch's ``stereo_image`` (B, 3, H, W), ``T_stereo`` (B, 4, 4)
+        and ``stereo_valid`` (B,), checked (:class:`vo.data.TripletDataset` with ``stereo``)."""
+        B, _, C, H, W = images.shape
+        missing = [k for k in ("stereo_image", "T_stereo", "stereo_valid") if k not in batch]
+        if missing:
+            raise ValueError(f"model.stereo needs batch keys {missing} (TripletDataset with "
+                             f"stereo=True); the batch has {sorted(batch)}")
+        img, T, valid = batch["stereo_image"], batch["T_stereo"], batch["stereo_valid"]
+        if img.shape != (B, C, H, W) or T.shape != (B, 4, 4) or valid.shape != (B,):
+            raise ValueError(f"stereo_image, T_stereo, stereo_valid must be ({B}, {C}, {H}, "
+                             f"{W}), ({B}, 4, 4), ({B},), got {tuple(img.shape)}, "
+                             f"{tuple(T.shape)}, {tuple(valid.shape)}")
+        return img.to(images.dtype), T.to(images.dtype), valid.to(torch.bool)
+
+    @staticmethod
+    def _drop_invalid_stereo(maps: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Error maps (S, B, ...) whose last source is the stereo view: where a sample has no
+        partner (``valid`` (B,) false) its error becomes 2, above any L1 or SSIM error of
+        images in [0, 1], so the per-pixel minimum never picks it."""
+        if valid is None:
+            return maps
+        bad = (~valid).view(1, -1, *([1] * (maps.dim() - 2)))
+        last = torch.where(bad, torch.full_like(maps[-1:], 2.0), maps[-1:])
+        return torch.cat([maps[:-1], last])
+
     def _scale_loss(self, s: int, disp: torch.Tensor, target: torch.Tensor,
                     scale: _ScaleInputs, recon: torch.Tensor, motion: _MotionInputs | None,
-                    identity: dict | None = None) -> dict[str, torch.Tensor]:
+                    identity: dict | None = None, stereo: tuple | None = None
+                    ) -> dict[str, torch.Tensor]:
         """Unweighted terms of scale ``s``: ``l1``, ``ssim`` (per-pixel minimum over the
         sources, auto-masked when configured), ``smooth`` (weighted ``1 / 2**s``) and, in
         motion mode with a size weight, ``size``. ``identity``: the auto-mask's errors of the
-        unwarped sources already computed in this forward, by image size (filled here)."""
+        unwarped sources already computed in this forward, by image size (filled here).
+        ``stereo``: (partner image (B, 3, h, w), valid (B,)) when ``recon``'s last source is
+        the stereo view."""
         cfg = self.config
-        B = recon.shape[0]
+        B, S = recon.shape[:2]
+        valid = stereo[1] if stereo is not None else None
         tgt = scale.images[:, 1][:, None].expand_as(recon)
         l1_maps = l1_error(recon.flatten(0, 1), tgt.flatten(0, 1))
-        l1_maps = l1_maps.view(B, 2, *l1_maps.shape[1:]).transpose(0, 1)
+        l1_maps = l1_maps.view(B, S, *l1_maps.shape[1:]).transpose(0, 1)
         ssim_maps = ssim_error(recon.flatten(0, 1), tgt.flatten(0, 1))
-        ssim_maps = ssim_maps.view(B, 2, *ssim_maps.shape[1:]).transpose(0, 1)
+        ssim_maps = ssim_maps.view(B, S, *ssim_maps.shape[1:]).transpose(0, 1)
+        l1_maps = self._drop_invalid_stereo(l1_maps, valid)
+        ssim_maps = self._drop_invalid_stereo(ssim_maps, valid)
         if cfg.auto_mask:
-            keep = self._auto_mask(scale.images[:, [0, 2]], tgt, l1_maps, ssim_maps,
-                                   {} if identity is None else identity)
+            sources = scale.images[:, [0, 2]]
+            if stereo is not None:
+                sources = torch.cat([sources, stereo[0][:, None]], dim=1)
+            keep = self._auto_mask(sources, tgt, l1_maps, ssim_maps,
+                                   {} if identity is None else identity, valid)
             terms = {"l1": masked_mean(min_over_sources(l1_maps),
                                        F.pad(keep, (1, 1, 1, 1), mode="replicate")),
                      "ssim": masked_mean(min_over_sources(ssim_maps), keep)}
@@ -574,7 +630,8 @@ class Struct2Depth(nn.Module):
                  "smoothness_raw": raw["smooth"], "size_raw": raw["size"]}
         return total, terms
 
-    def _auto_mask(self, sources, target, l1_maps, ssim_maps, identity: dict) -> torch.Tensor:
+    def _auto_mask(self, sources, target, l1_maps, ssim_maps, identity: dict,
+                   stereo_valid: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 1, h-2, w-2) auto-mask (:func:`vo.losses.auto_mask`) on SSIM's valid grid, with
         the photometric loss's own weights combining L1 and SSIM into one error per pixel.
 
@@ -596,7 +653,8 @@ class Struct2Depth(nn.Module):
                 flat_tgt = target.transpose(0, 1).flatten(0, 1)
                 id_l1 = l1_error(flat_src, flat_tgt).view(S, B, *l1_maps.shape[2:])
                 id_ssim = ssim_error(flat_src, flat_tgt).view(S, B, *ssim_maps.shape[2:])
-                identity[key] = combined(id_l1, id_ssim)
+                identity[key] = self._drop_invalid_stereo(combined(id_l1, id_ssim),
+                                                          stereo_valid)
         return auto_mask(combined(l1_maps, ssim_maps), identity[key])
 
     @staticmethod

@@ -132,6 +132,12 @@ class TripletDataset(Dataset):
     ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.model`'s semantics) from ``objects.txt`` and
     ``objects_gt_valid`` bool (max_instances,). Flipped triplets get mirrored motions.
 
+    ``stereo`` adds the other camera of the sequence's rectified pair at frame k (monodepth2's
+    M+S training; ``model.stereo``), with the same keys for every item: ``stereo_image``
+    float32 (3, H, W), ``T_stereo`` float32 (4, 4) ``T_partner_this`` in metres (the
+    sequence's ``stereo_partner()``; identity without one) and ``stereo_valid`` bool ().
+    The partner gets the triplet's augmentation draw; a flip mirrors ``T_stereo`` too.
+
     ``id_alignment``: ``"iou"`` (struct2depth's greedy IoU matching, the default) or ``"ids"``
     (trust ids that are stable across the sequence, e.g. synthetic ground truth).
     """
@@ -140,7 +146,7 @@ class TripletDataset(Dataset):
                  augment: bool = False, max_instances: int = 8, seed: int = 8964,
                  id_alignment: str = "iou", with_depth: bool = False,
                  box: tuple[int, int, int, int] | None = None, with_gt: bool = False,
-                 domain_randomisation: bool = False):
+                 domain_randomisation: bool = False, stereo: bool = False):
         if not sequences:
             raise ValueError("TripletDataset needs at least one sequence")
         if id_alignment not in ID_ALIGNMENTS:
@@ -154,6 +160,9 @@ class TripletDataset(Dataset):
         self.with_depth = with_depth or with_gt
         self.with_gt = with_gt
         self.domain_randomisation = domain_randomisation
+        self.stereo = stereo
+        # (partner sequence, T_partner_this) of each sequence, or None
+        self.partners = [self._partner_of(seq) if stereo else None for seq in sequences]
         self._object_poses: dict[int, dict[tuple[int, int], np.ndarray]] = {}
         self.epoch = 0
         self.pre = []
@@ -166,6 +175,11 @@ class TripletDataset(Dataset):
         self.class_maps = [
             {i: class_index(c) for i, c in seq.class_map.items()} for seq in self.sequences
         ]
+
+    @staticmethod
+    def _partner_of(seq):
+        find = getattr(seq, "stereo_partner", None)
+        return find() if find is not None else None
 
     def set_epoch(self, epoch: int) -> None:
         """Reseed augmentation per epoch (deterministic given seed, epoch and index)."""
@@ -196,11 +210,28 @@ class TripletDataset(Dataset):
 
         if self.with_gt and depth is None:
             depth = torch.zeros(1, h, w)
+        partner = self.partners[si] if self.stereo else None
+        if partner is not None:
+            # the partner rides along as a fourth frame: one augmentation draw for all
+            other = torch.from_numpy(pre.image(partner[0].read_image(k, keep_gray=True)))
+            images = torch.cat([images, other.permute(2, 0, 1).float()[None] / 255.0])
         flipped = False
         if self.augment:
             images, masks_t, K, depth, flipped = augment_triplet(
                 images, masks_t, K, depth, self.seed, self.epoch, index,
                 self.domain_randomisation)
+        stereo = {}
+        if self.stereo:
+            from vo.supervision import mirror_transform
+
+            T = partner[1] if partner is not None else np.eye(4)
+            if flipped:
+                T = mirror_transform(T)
+            stereo = {"stereo_image": (images[3] if partner is not None
+                                       else torch.zeros(3, h, w)).contiguous(),
+                      "T_stereo": torch.from_numpy(np.asarray(T)).float(),
+                      "stereo_valid": torch.tensor(partner is not None)}
+            images = images[:3]
 
         item = {
             "images": images.contiguous(),
@@ -213,6 +244,7 @@ class TripletDataset(Dataset):
             item["depth_gt"] = depth.contiguous()
         if self.with_gt:
             item.update(self._ground_truth(si, k, order, flipped))
+        item.update(stereo)
         return item
 
     def _ground_truth(self, si: int, k: int, order: list[int], flipped: bool) -> dict:

@@ -140,7 +140,7 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                            augment: bool = True, max_instances: int = 8, seed: int = 8964,
                            *, allow_test_drives: bool = False, id_alignment: str | None = None,
                            with_gt: bool = False, domain_randomisation: bool = False,
-                           **kwargs):
+                           stereo: bool = False, **kwargs):
     """A torch Dataset of training triplets for any format (items as TripletDataset's).
 
     ``struct2depth``: :class:`vo.data.struct2depth.Struct2DepthStrips` over ``data_root``
@@ -149,8 +149,8 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
     arguments go to the sequence openers (``K``, ``calib``, ``fps``, ``camera``, ``frame_step``).
     ``id_alignment``: ``"iou"`` (greedy IoU per triplet, the default for sequences) or ``"ids"``
     (trust stored ids; the default for strips, whose ids were aligned when written).
-    ``with_gt`` and ``domain_randomisation`` go to :class:`vo.data.TripletDataset` (sequence
-    formats; strips have neither).
+    ``with_gt``, ``domain_randomisation`` and ``stereo`` go to :class:`vo.data.TripletDataset`
+    (sequence formats; strips have none of them).
     """
     _check_format(fmt)
     if fmt == "struct2depth":
@@ -161,6 +161,9 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
         if names:
             warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
                           "the strips)", stacklevel=2)
+        if stereo:
+            raise ValueError("model.stereo: struct2depth strips hold one camera; train stereo "
+                             "on a sequence format (kitti, kitti-raw)")
         return Struct2DepthStrips(data_root, size=size, augment=augment,
                                   max_instances=max_instances, seed=seed,
                                   id_alignment=id_alignment or "ids")
@@ -172,7 +175,7 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                                    **kwargs)
     return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
                           seed=seed, id_alignment=id_alignment or "iou", with_gt=with_gt,
-                          domain_randomisation=domain_randomisation)
+                          domain_randomisation=domain_randomisation, stereo=stereo)
 
 
 #: Formats a ``data.mix`` entry may name (sequence formats whose intrinsics come with the data).
@@ -207,11 +210,14 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
     d = cfg["data"]
     fmt = d["format"]
     seed = int(cfg.get("train", {}).get("seed", 8964))
-    ds = _source_dataset(d, seed, with_gt)
+    stereo = bool(cfg.get("model", {}).get("stereo", False))
+    ds = _source_dataset(d, seed, with_gt, stereo)
     mix = list(d.get("mix") or [])
     if not mix:
         if cfg.get("model", {}).get("mode") == "motion":
             _check_motion_masks(getattr(ds, "sequences", None), fmt, d)
+        if stereo:
+            _check_stereo([ds])
         return ds
     from vo.data.dataset import MixedDataset, RepeatedDataset
 
@@ -229,7 +235,7 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
         sub = {**d, "format": entry["format"], "data_root": entry["data_root"],
                "sequences": list(entry.get("sequences") or []), "camera": entry.get("camera"),
                "mix": [], **{k: None for k in ("K", "calib", "fps", "fov", "every", "frames")}}
-        part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt)
+        part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt, stereo)
         repeat = int(entry.get("repeat", 1))
         n = len(part)
         if repeat > 1:
@@ -242,10 +248,12 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
         _check_motion_masks(mixed.sequences, "mix", {
             "data_root": ", ".join(str(p) for p in [d.get("data_root")]
                                    + [e["data_root"] for e in mix])})
+    if stereo:
+        _check_stereo([getattr(p, "base", p) for p in parts])
     return mixed
 
 
-def _source_dataset(d: dict, seed: int, with_gt: bool):
+def _source_dataset(d: dict, seed: int, with_gt: bool, stereo: bool = False):
     """The training dataset of one source (a ``data`` section without its ``mix``)."""
     fmt = d["format"]
     extra = {k: d[k] for k in ("K", "calib", "fps", "fov", "every", "frames")
@@ -257,12 +265,29 @@ def _source_dataset(d: dict, seed: int, with_gt: bool):
     if fmt != "struct2depth":
         extra.update(with_gt=with_gt,
                      domain_randomisation=bool(d.get("domain_randomisation", False)))
+    if stereo:
+        extra["stereo"] = True
     return build_training_dataset(
         fmt, d.get("data_root"), list(d.get("sequences") or []) or None,
         size=tuple(d.get("size", (416, 128))), augment=bool(d.get("augment", True)),
         max_instances=int(d.get("max_instances", 8)), seed=seed,
         allow_test_drives=bool(d.get("allow_test_drives", False)),
         id_alignment=id_alignment, **extra)
+
+
+def _check_stereo(parts) -> None:
+    """``model.stereo``: at least one sequence with a stereo partner; warn about those without
+    (their triplets train on the temporal sources only)."""
+    pairs = [(s, p) for ds in parts for s, p in zip(getattr(ds, "sequences", []),
+                                                     getattr(ds, "partners", []))]
+    if not any(p is not None for _, p in pairs):
+        raise ValueError("model.stereo needs rectified stereo pairs, but no training sequence "
+                         "has the other camera of its pair (kitti: image_2 + image_3 and P2/P3 "
+                         "in calib.txt; kitti-raw: image_02 + image_03 or image_00 + image_01)")
+    without = [s.name for s, p in pairs if p is None]
+    if without:
+        warnings.warn(f"model.stereo: sequences {', '.join(without)} have no stereo partner; "
+                      "their triplets train on the temporal sources only", stacklevel=3)
 
 
 def _check_motion_masks(seqs, fmt: str, d: dict) -> None:

@@ -213,6 +213,10 @@ class ImageListSequence:
     def has_depth(self) -> bool:
         return False
 
+    def stereo_partner(self) -> tuple | None:
+        """No stereo partner for these sources (:class:`vo.data.kitti_raw.RawSequence` has)."""
+        return None
+
     def read_depth(self, i: int) -> np.ndarray | None:
         """No per-frame depth for these sources (KITTI raw depth: ``vo-prep eigen-gt``)."""
         return None

@@ -111,6 +111,27 @@ def read_image_file(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray
     return image
 
 
+#: The other camera of each rectified pair (KITTI numbering: 0/1 gray, 2/3 colour).
+STEREO_PARTNER = {0: 1, 1: 0, 2: 3, 3: 2}
+
+
+def stereo_transform(P_this: np.ndarray, P_partner: np.ndarray, where: str) -> np.ndarray:
+    """``T_partner_this`` (4x4, metres) of two rectified cameras from their 3x4 projections
+    ``P_C = K [I | t_C]`` (KITTI's ``P_rect_0C`` / odometry ``PC``: camera-0 points into camera
+    C's image, so ``t_C = K^-1 P_C[:, 3]`` and ``X_C = X_0 + t_C``):
+    ``T_partner_this = [I | t_partner - t_this]``. For KITTI's 2 -> 3 that is about
+    ``(-0.54, 0, 0)``: camera 3 sits 0.54 m right of camera 2. A rectified pair shares its
+    intrinsics; SequenceError (naming ``where``) when the two ``K`` differ."""
+    P_this, P_partner = np.asarray(P_this, np.float64), np.asarray(P_partner, np.float64)
+    K = P_this[:, :3]
+    if not np.allclose(K, P_partner[:, :3], rtol=1e-6, atol=1e-9):
+        raise SequenceError(f"{where}: the two cameras' intrinsics differ, so they are not a "
+                            f"rectified stereo pair")
+    T = np.eye(4)
+    T[:3, 3] = np.linalg.solve(K, P_partner[:, 3]) - np.linalg.solve(K, P_this[:, 3])
+    return T
+
+
 def read_kitti_poses(path: Path) -> np.ndarray:
     """Read a KITTI pose file (12 numbers a line, row-major 3x4 ``T_w_c``) -> (N, 4, 4).
 
@@ -306,6 +327,25 @@ class Sequence:
     @property
     def has_depth(self) -> bool:
         return self.depth_dir.is_dir()
+
+    def stereo_partner(self) -> tuple[Sequence, np.ndarray] | None:
+        """The other camera of this camera's rectified pair (``image_1`` for 0, ``image_3`` for
+        2, ...) as a Sequence, and ``T_partner_this`` (4x4, metres; :func:`stereo_transform`);
+        None when its image folder or ``P`` row is absent. The partner's frame i is taken at
+        the same time as this one's (KITTI's cameras are triggered together)."""
+        other = STEREO_PARTNER.get(self.camera)
+        if other is None or not (self.path / f"image_{other}").is_dir():
+            return None
+        calib = parse_calib(self.path / "calib.txt")
+        if f"P{other}" not in calib:
+            return None
+        partner = Sequence(self.path, camera=other, pose_file=self.pose_file)
+        if len(partner) != len(self) or partner.native_size != self.native_size:
+            raise SequenceError(f"{partner.image_dir}: {len(partner)} frames of "
+                                f"{partner.native_size[0]}x{partner.native_size[1]}, the stereo "
+                                f"partner of {self.image_dir} ({len(self)} of "
+                                f"{self.native_size[0]}x{self.native_size[1]}) must match")
+        return partner, stereo_transform(self.P, partner.P, str(self.path / "calib.txt"))
 
     def read_depth(self, i: int) -> np.ndarray | None:
         """Ground-truth depth of frame i in metres, float32 (H, W), 0 = none; None if absent."""

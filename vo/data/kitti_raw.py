@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from vo.data.image_folder import ImageListSequence, list_images
-from vo.data.kitti import SequenceError, read_text_file
+from vo.data.kitti import STEREO_PARTNER, SequenceError, read_text_file, stereo_transform
 
 COLOUR_CAMERAS = (2, 3)
 GRAY_CAMERAS = (0, 1)
@@ -284,6 +284,21 @@ class RawSequence(ImageListSequence):
         super().__init__(f"{drive_dir.name}_0{camera}", drive_dir, files, self.P[:, :3].copy(),
                          times, camera=camera, poses=poses,
                          mask_dir=drive_dir / f"instances_0{camera}")
+
+    def stereo_partner(self) -> tuple[RawSequence, np.ndarray] | None:
+        """The other camera of the rectified pair (00/01 gray, 02/03 colour) and
+        ``T_partner_this`` (4x4, metres, from the two ``P_rect_0C``; about 0.54 m along x);
+        None when the drive has no images of it. Frames are matched by number: the partner
+        must hold the same frames."""
+        other = STEREO_PARTNER[self.camera]
+        if not (self.path / f"image_0{other}" / "data").is_dir():
+            return None
+        partner = RawSequence(self.path, other)
+        if partner.frame_numbers != self.frame_numbers or partner.file_size != self.file_size:
+            raise SequenceError(f"{partner.image_dir}: the stereo partner of {self.image_dir} "
+                                f"must hold the same frames at the same size")
+        return partner, stereo_transform(self.P, partner.P,
+                                         str(self.date_dir / "calib_cam_to_cam.txt"))
 
 
 def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
