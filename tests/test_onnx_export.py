@@ -1,4 +1,7 @@
-"""python -m vo.export --onnx (issue 13): onnxruntime reproduces torch to 1e-4 at any batch."""
+"""python -m vo.export --onnx (issue 13): onnxruntime reproduces torch to 1e-4 at any batch.
+
+"To 1e-4" is relative to each tensor's magnitude: motion vectors are ~1e-4 in size, so an
+absolute 1e-4 would accept an all-zero output."""
 
 from __future__ import annotations
 
@@ -11,6 +14,17 @@ import torch
 from vo.checkpoint import load_model
 from vo.export import main
 from vo.run import SHIPPED_CHECKPOINT
+
+REL = 1e-4
+
+
+def assert_close_scaled(actual, expected, what: str, rel: float = REL) -> None:
+    """``actual`` within ``rel`` of ``expected``, relative per entry and, for entries near 0,
+    relative to the tensor's largest magnitude (never an absolute floor of its own)."""
+    expected = np.asarray(expected)
+    scale = float(np.abs(expected).max())
+    assert scale > 0, f"{what}: the reference is all zero"
+    np.testing.assert_allclose(actual, expected, rtol=rel, atol=rel * scale, err_msg=what)
 
 
 def test_onnx_matches_torch(tmp_path, capsys):
@@ -37,10 +51,13 @@ def test_onnx_matches_torch(tmp_path, capsys):
         (d_onnx,) = depth.run(None, {"images": images.numpy()})
         v_onnx, T_onnx = ego.run(None, {"frames": frames.numpy()})
         (vo_onnx,) = obj.run(None, {"frames": frames.numpy(), "masks": masks.numpy()})
-        np.testing.assert_allclose(d_onnx, d, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(v_onnx, v.numpy(), rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(T_onnx, T, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(vo_onnx, vo, rtol=1e-4, atol=1e-4)
+        assert_close_scaled(d_onnx, d, "depth")
+        assert_close_scaled(v_onnx, v.numpy(), "ego-motion vectors")
+        # rotation (~1) and translation (~1e-4) apart: each on its own scale
+        assert_close_scaled(T_onnx[..., :3, :3], T[..., :3, :3], "ego rotations")
+        assert_close_scaled(T_onnx[..., :3, 3], T[..., :3, 3], "ego translations")
+        np.testing.assert_array_equal(T_onnx[..., 3, :], T[..., 3, :])
+        assert_close_scaled(vo_onnx, vo, "object-motion vectors")
 
 
 def test_export_usage_errors_exit_2(tmp_path, capsys):
