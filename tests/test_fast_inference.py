@@ -330,21 +330,39 @@ def test_predictor_depth_slots():
 
 
 @pytest.mark.parametrize("frames", [(0, 5), (1, 7)])
-def test_refined_run_writes_every_frames_depth(tmp_path, frames):
+def test_refined_run_writes_every_frames_depth(tmp_path, monkeypatch, frames):
     """A refined run computes frame c +- 1's depth only at its ends: every frame's depth file
-    is still written, finite, and equal to what the refined triplet predicted."""
+    is still written, finite, and equal to what the refined triplet predicted: the first
+    frame from the first triplet's slot 0, each centre from its own triplet's slot 1, the last
+    frame from the last triplet's slot 2 (scale chain off, so the files are the raw depth)."""
     from tests.test_run import write_coded_sequence
-    from vo.refine import RefineConfig
+    from vo.refine import RefineConfig, Refiner
 
+    predicted = []  # each triplet's depth (3, H, W) as the refiner returned it, in run order
+    original = Refiner.refine_and_predict
+
+    def spy(self, batch, predict):
+        out = original(self, batch, predict)
+        assert out["refined"], out["reason"]  # the refined weights, not the kept unrefined
+        predicted.append(out["depth"][0, :, 0].detach().float().cpu().numpy().copy())
+        return out
+
+    monkeypatch.setattr(Refiner, "refine_and_predict", spy)
     write_coded_sequence(tmp_path, "r", 8, size=(W, H))
     out = run_sequence(open_sequence("r", tmp_path), _model(), tmp_path / "run", mode="refine",
-                       size=(W, H), frames=frames, progress=False,
-                       refine_cfg=RefineConfig(steps=1))
+                       size=(W, H), frames=frames, progress=False, scale_chain="none",
+                       refine_cfg=RefineConfig(steps=1, min_translation=0.0))
+    a, b = frames
+    assert len(predicted) == b - a - 2  # one triplet per centre a+1 .. b-2
+    expected = {a: predicted[0][0], b - 1: predicted[-1][2]}
+    expected.update({c: predicted[c - a - 1][1] for c in range(a + 1, b - 1)})
     depth_files = sorted((Path(out) / "depth").glob("*.npy"))
-    assert len(depth_files) == frames[1] - frames[0]
-    for f in depth_files:
+    assert len(depth_files) == b - a
+    for k, f in zip(range(a, b), depth_files):
         d = np.load(f)
         assert d.shape == (H, W) and np.isfinite(d).all() and (d > 0).all()
+        # the same float32 numbers, stored in the file's dtype (float16): equal bit for bit
+        np.testing.assert_array_equal(d, expected[k].astype(d.dtype), err_msg=f.name)
 
 
 @pytest.mark.parametrize("continuous, native, flags, expected", [
