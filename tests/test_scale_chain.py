@@ -238,7 +238,8 @@ def test_ground_height_finds_the_road_and_scales_with_depth():
     assert ground_height(noisy, K) == pytest.approx(1.65, rel=0.05)
     pitched, _ = _road(pitch=0.1)  # a 6 degree slope is still a road
     assert ground_height(pitched, K) == pytest.approx(1.65, rel=0.05)
-    assert ground_height(z, K) == ground_height(z, K)  # deterministic
+    # an exact plane (no noise): its height exactly, up to float64 rounding
+    assert ground_height(z, K) == pytest.approx(1.65, rel=1e-9)
 
 
 def test_ground_height_refuses_what_is_not_a_road():
@@ -263,14 +264,17 @@ def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
     z, K = _road(H=64, W=208)
     monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 0.99)
     plain, anchored = ScaleChain(K), ScaleChain(K, ground_anchor=0.2)
+    last = {}
     for chain in (plain, anchored):
         chain.start(z)
         for _ in range(100):
-            g = chain.step(z, T_fwd=np.eye(4))
+            last[chain] = chain.step(z, T_fwd=np.eye(4))  # what the engine scales frames by
+    fixed_point = math.exp(0.8 * math.log(0.99) / 0.2)
+    assert last[plain] == pytest.approx(0.99 ** 100, rel=1e-9)
     assert plain.scale == pytest.approx(0.99 ** 100, rel=1e-9)
-    assert anchored.scale == pytest.approx(math.exp(0.8 * math.log(0.99) / 0.2), rel=0.02)
+    assert last[anchored] == pytest.approx(fixed_point, rel=0.02)
+    assert anchored.scale == pytest.approx(fixed_point, rel=0.02)
     assert anchored.summary()["ground_heights_found"] == 101
-    assert g == anchored.scale
     blind = ScaleChain(K, ground_anchor=0.2)
     blind.start(np.full((64, 208), 5.0))
     for _ in range(10):
@@ -320,7 +324,9 @@ def test_camera_height_sets_the_first_unit_and_needs_a_road(monkeypatch):
     monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 1.0)
     chain = ScaleChain(K, ground_anchor=0.2, camera_height=1.2)
     assert chain.start(0.3 * z) == pytest.approx(1.2 / (0.3 * 1.65), rel=0.01)
-    assert chain.step(0.3 * z, T_fwd=np.eye(4)) == pytest.approx(chain.scale)
+    # ratio 1 and the road still 1.2 in the run's unit: the unit stays metres
+    assert chain.step(0.3 * z, T_fwd=np.eye(4)) == pytest.approx(1.2 / (0.3 * 1.65),
+                                                                  rel=0.01)
     s = chain.summary()
     assert s["camera_height"] == 1.2 and s["first_plane_index"] == 0
     assert s["ground_height_median"] == pytest.approx(1.2, rel=0.01)
