@@ -126,8 +126,11 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
                                          lr=1e-2, min_translation=0.0,
                                          collapse_translation_ratio=0.0,
                                          collapse_disp_fraction=1.1))  # every triplet kept
-    manifest = json.loads((tmp_path / "run" / "run.json").read_text())
-    assert manifest["refinement"]["collapsed"] == 0
+    stats = json.loads((tmp_path / "run" / "run.json").read_text())["refinement"]
+    # every triplet adapted (so the weights did move during the run) and none kept unrefined:
+    # the restore below is tested, not vacuous (no collapse is possible in this set-up)
+    assert stats["triplets"] == 4 and stats["kept_unrefined_small_motion"] == 0
+    assert stats["steps_taken"] - stats["skipped_nonfinite"] >= stats["triplets"]
     assert all(torch.equal(v, trained[k]) for k, v in model.state_dict().items())
 
 
