@@ -94,7 +94,9 @@ def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp
     from eval.depth import evaluate_depth
 
     res = evaluate_depth(gt, preds)
-    assert res["count"] == 3 and 0 < res["abs_rel"] < 1.0
+    # the shipped checkpoint scores 0.365 on these 3 frames (median-scaled); a constant depth
+    # scores 0.44 and uniform random depth 0.55, so 0.40 tells a network from noise
+    assert res["count"] == 3 and 0 < res["abs_rel"] < 0.40
     assert eval_main(["depth", "--gt", str(gt), "--pred", str(preds), "--json"]) == 0
     # metres from the camera height (each line's K from the drive's calibration): scored as
     # they are, the same order of error as median-scaled, the median ratio near 1
@@ -102,8 +104,8 @@ def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp
     assert main(["--split", str(split), "--raw", str(raw), "--out", str(metric),
                  "--camera-height", "1.65", "--threads", "1"]) == 0
     as_is = evaluate_depth(gt, metric, scaling="none")
-    assert as_is["abs_rel"] < 2 * res["abs_rel"]
-    assert 0.5 < evaluate_depth(gt, metric)["scale_median"] < 2.0
+    assert as_is["abs_rel"] < 0.55  # 0.485 here: metres, not a unit off by 2x
+    assert 0.8 < evaluate_depth(gt, metric)["scale_median"] < 1.25  # 0.98 here
 
 
 def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp_path):
