@@ -158,6 +158,10 @@ def test_cli_table_on_examples_with_baselines(capsys):
     files = [str(EXAMPLES / ex / f"{s}.txt") for ex in ("example_0", "example_1") for s in ("09", "10")]
     assert main(["table", *files, "--gt-dir", str(GT), "--baselines", "--align", "7dof"]) == 0
     md = capsys.readouterr().out
+    # regression snapshot, not a reference: this toolkit's own 5-frame ATE of example_1 (no
+    # reference tool computed it; the snippet code is checked against SfMLearner's above)
     assert "| example_1 | 0.0142 ± 0.0077 | 0.0120 ± 0.0086 |" in md
+    # sequence 09 rounds to Zhou et al. 2017 Table 3's 0.032 ± 0.026 (10: snapshot)
     assert "| Mean odometry | 0.0324 ± 0.0258 | 0.0238 ± 0.0233 |" in md
+    # kitti-odom-eval's figures (KITTI_ODOM_EVAL, example_1 / 10 / sim3), rounded
     assert "| example_1 | 10 | 3.356 | 0.0467 | 0.0426 | 2.221 | 0.369 |" in md
