@@ -120,6 +120,10 @@ def test_identity_warp_is_exact_no_op():
     src = _texture(H, W, B)
     depth = torch.rand(B, 1, H, W) * 20 + 0.5
     T = torch.eye(4).expand(B, 4, 4)
+    # the displacement itself is exactly zero (not a ~1e-15 residual that rounding absorbs
+    # on some CPUs only), so the no-op below holds on every CPU
+    M, Kt = g._motion_in_pixels(_K(B, W, H), T, torch.float32)
+    assert torch.equal(M, torch.zeros_like(M)) and torch.equal(Kt, torch.zeros_like(Kt))
     warped, valid = g.inverse_warp(src, depth, T, _K(B, W, H))
     assert torch.equal(warped, src)
     assert bool((valid == 1).all())

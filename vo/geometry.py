@@ -376,11 +376,12 @@ def _motion_in_pixels(K: torch.Tensor, T_src_tgt: torch.Tensor, dtype: torch.dty
     and (..., 3, 1) in ``dtype``, the two parts of the pixel displacement
     ``K (R D K^-1 p + t) - D p = (K R K^-1 - I)(D p) + K t`` (see :func:`inverse_warp`).
 
-    The 3x3 products are taken in float64, so identity motion gives a displacement of exactly
-    zero, hence an exact no-op warp."""
+    ``K R K^-1 - I`` is formed as ``K (R - I) K^-1`` (float64), so identity motion gives a
+    displacement of exactly zero on any CPU, hence an exact no-op warp (``K K^-1 - I`` leaves
+    a ~1e-15 residual of the inverse that only rounding happens to absorb)."""
     K64 = K.double()
     eye = torch.eye(3, dtype=torch.float64, device=K.device)
-    M = (K64 @ T_src_tgt[..., :3, :3].double() @ torch.linalg.inv(K64) - eye).to(dtype)
+    M = (K64 @ (T_src_tgt[..., :3, :3].double() - eye) @ torch.linalg.inv(K64)).to(dtype)
     Kt = (K64 @ T_src_tgt[..., :3, 3:4].double()).to(dtype)
     return M, Kt
 
