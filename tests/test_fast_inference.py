@@ -99,6 +99,36 @@ def test_onnx_fp32_and_int8_agree_with_torch(tmp_path):
                           calibration=_frames(4, 9))
     assert _rel(int8.predict_depth(x), d32) < 0.05
     torch.testing.assert_close(int8.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+    assert int8.assumptions == [] and int8.describe()["int8_calibration"] == "4 frames"
+    assert onnx32.describe()["torch_parts"] == ["masked ego-motion", "object motion"]
+    # no calibration frames: random tensors, and it says so
+    with pytest.warns(UserWarning, match="random frames"):
+        blind = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H))
+    assert any("random frames" in a for a in blind.assumptions)
+    assert "random" in blind.describe()["int8_calibration"]
+
+
+def test_vo_run_onnx_motion_mode_records_what_runs_on_torch(tmp_path, capsys):
+    """--backend onnx --mode motion: the masked ego-motion and object motion are torch's;
+    vo-run says so on stderr and in run.json (config.inference and assumptions)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import json
+
+    from tests.test_run import write_coded_sequence
+    from vo.run import main
+
+    write_coded_sequence(tmp_path, "m", 5, size=(W, H), masks=True)
+    out = tmp_path / "run"
+    rc = main(["m", "--data-root", str(tmp_path), "--mode", "motion", "--backend", "onnx",
+               "--size", f"{W}x{H}", "--out", str(out), "--no-eval", "--threads", "1"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "vo-run: warning: --backend onnx --mode motion" in err
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["config"]["inference"]["backend"] == "onnx"
+    assert "masked ego-motion" in manifest["config"]["inference"]["torch_parts"]
+    assert any("run on torch" in a for a in manifest["assumptions"])
 
 
 def _write_sequence(root: Path, n: int) -> None:

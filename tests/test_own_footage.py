@@ -96,6 +96,31 @@ def test_video_is_streamed_and_subsampled(tmp_path):
     at5 = VideoSequence(path, fov=70, fps=5)  # 10 fps source -> every 2nd frame
     assert at5.frame_names[:3] == ["000000", "000002", "000004"]
     assert at5.K_source["kind"] == "fov"
+    assert seq.assumptions == [] and at5.assumptions == []  # the clip stores its 10 fps
+
+
+def test_a_video_without_a_frame_rate_is_assumed_30_fps_loudly(tmp_path, monkeypatch):
+    from vo.data.video import FALLBACK_FPS, VideoSequence
+
+    path = write_video(tmp_path / "clip.mp4", n=6)
+    real = cv2.VideoCapture
+
+    class NoRate:  # a container that stores no frame rate
+        def __init__(self, *args):
+            self._cap = real(*args)
+
+        def get(self, prop):
+            return 0.0 if prop == cv2.CAP_PROP_FPS else self._cap.get(prop)
+
+        def __getattr__(self, name):
+            return getattr(self._cap, name)
+
+    monkeypatch.setattr(cv2, "VideoCapture", NoRate)
+    with pytest.warns(UserWarning, match="stores no frame rate"):
+        seq = VideoSequence(path, K="60,60,31.5,15.5")
+    assert FALLBACK_FPS == 30.0
+    np.testing.assert_allclose(seq.times, np.arange(6) / 30.0)
+    assert len(seq.assumptions) == 1 and "assuming 30 fps" in seq.assumptions[0]
 
 
 def test_vo_run_folder_with_K_flag(tmp_path, capsys):
@@ -107,9 +132,13 @@ def test_vo_run_folder_with_K_flag(tmp_path, capsys):
     out = tmp_path / "runs" / "clip"
     rc = main(["clip", "--format", "folder", "--data-root", str(root), "--K", "300,300,208,64",
                "--out", str(out), "--no-eval", "--threads", "1"])
-    assert rc == 0, capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 0, err
     m = json.loads((out / "run.json").read_text())
     assert m["intrinsics_source"]["kind"] == "K"
+    # no times.txt and no --fps: 10 Hz, warned and recorded like KITTI's missing times.txt
+    assert "vo-run: warning:" in err and "assuming 10 Hz" in err
+    assert any("assuming 10 Hz" in a for a in m["assumptions"])
     np.testing.assert_allclose(m["intrinsics_source"]["K_native"],
                                [[300, 0, 208], [0, 300, 64], [0, 0, 1]])
     tum = np.loadtxt(out / "poses_tum.txt")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -119,6 +120,8 @@ class InferenceModel:
         self.backend, self.precision, self.device = backend, precision, dev
         self.ego_fp32 = ego_fp32
         self.config = model.config
+        self.assumptions: list[str] = []  # what was assumed; vo-run records it in run.json
+        self.calibration_source: str | None = None  # int8: what the ranges were calibrated on
         if backend == "torch":
             self._init_torch()
         else:
@@ -128,10 +131,15 @@ class InferenceModel:
         return getattr(self.__dict__["model"], name)
 
     def describe(self) -> dict:
-        return {"backend": self.backend, "precision": self.precision,
-                "device": str(self.device), "threads": torch.get_num_threads(),
-                "ego_fp32": self.ego_fp32 or self.precision != "bf16",
-                "cpu_bf16": cpu_supports_bf16()}
+        d = {"backend": self.backend, "precision": self.precision,
+             "device": str(self.device), "threads": torch.get_num_threads(),
+             "ego_fp32": self.ego_fp32 or self.precision != "bf16",
+             "cpu_bf16": cpu_supports_bf16()}
+        if self.backend == "onnx":  # what the exported graphs do not cover runs on torch
+            d["torch_parts"] = ["masked ego-motion", "object motion"]
+        if self.calibration_source is not None:
+            d["int8_calibration"] = self.calibration_source
+        return d
 
     # ------------------------------------------------------------------------------ torch
     def _init_torch(self) -> None:
@@ -178,6 +186,13 @@ class InferenceModel:
         if self.precision == "int8":
             if calibration is None:
                 calibration = torch.rand(4, 3, H, W)
+                self.calibration_source = "4 random frames (no calibration frames given)"
+                note = ("--precision int8: no calibration frames given, the depth net's "
+                        "activation ranges are calibrated on 4 random frames, not on footage")
+                self.assumptions.append(note)
+                warnings.warn(note, stacklevel=3)
+            else:
+                self.calibration_source = f"{len(calibration)} frames"
             cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
             depth_file = d / f"depth_int8_{cal_key}.onnx"
             if not depth_file.is_file():

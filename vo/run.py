@@ -208,6 +208,14 @@ def _warn_not_metric(units: dict) -> None:
               file=sys.stderr)
 
 
+def _assume(seq, note: str) -> None:
+    """Warn of an assumption as vo-run warns of the sequence's, and record it in run.json."""
+    print(f"vo-run: warning: {note}", file=sys.stderr)
+    if getattr(seq, "assumptions", None) is None:
+        seq.assumptions = []
+    seq.assumptions.append(note)
+
+
 def refine_cost_options(args, device: str) -> tuple[int | None, str]:
     """``(loss_scales, adapt_precision)`` of the refinement from the flags and their defaults.
 
@@ -320,6 +328,12 @@ def _main(args) -> int:
         except BackendError as exc:
             raise RunError(str(exc)) from None
         inference = {**run_model.describe(), "wrapped": True}
+        for note in run_model.assumptions:
+            _assume(seq, note)
+        if args.backend == "onnx" and args.mode == "motion":
+            _assume(seq, "--backend onnx --mode motion: depth runs on ONNX Runtime, but the "
+                         "masked ego-motion and the object motion run on torch (fp32): the "
+                         "exported graphs do not take instance masks")
     id_alignment = args.id_alignment
     if id_alignment == "auto":  # what training saw (vo.train_config's default is iou)
         id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"

@@ -27,6 +27,7 @@ import json
 import os
 import re
 import struct
+import warnings
 from pathlib import Path
 
 import cv2
@@ -150,6 +151,7 @@ class ImageListSequence:
         self.pose_file: Path | None = None  # ground truth from a KITTI pose file, if any
         self.mask_dir = Path(mask_dir) if mask_dir is not None else self.path / "instances"
         self.depth_dir = None
+        self.assumptions: list[str] = []  # recorded in run.json by vo-run
 
     # --- masks live where the writers (vo-prep masks|import-masks) put them ------------------
     @property
@@ -288,4 +290,9 @@ def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None
     seq = ImageListSequence(name or folder.name, folder, files, K_file, times, camera=0,
                             mask_dir=folder / "instances")
     seq.K_source = K_source.to_dict()
+    if not fps and not times_file.is_file():
+        note = (f"{times_file} not found and no --fps given: assuming {DEFAULT_FPS:g} Hz "
+                f"timestamps")
+        seq.assumptions.append(note)
+        warnings.warn(note, stacklevel=2)
     return seq

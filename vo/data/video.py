@@ -16,6 +16,7 @@ frame numbers (``%06d``).
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import cv2
@@ -113,6 +114,12 @@ class VideoSequence:
             raise SequenceError(f"{self.video_path}: OpenCV decoded no frame (unsupported codec "
                                 f"or empty file)")
         self.source_rate = rate if rate > 0 else FALLBACK_FPS
+        self.assumptions: list[str] = []  # recorded in run.json by vo-run
+        if not rate > 0:
+            note = (f"{self.video_path} stores no frame rate: assuming {FALLBACK_FPS:g} fps "
+                    f"for its timestamps (and for --fps subsampling)")
+            self.assumptions.append(note)
+            warnings.warn(note, stacklevel=2)
         self.source_count = count
         if isinstance(frames, str) or frames is None:
             frames = parse_frame_range(frames)
@@ -257,4 +264,5 @@ def subsample(seq, frames=None, every: int | None = None):
                             poses=None if seq.poses is None else seq.poses[idx],
                             mask_dir=seq.mask_dir, box=seq.box)
     out.K_source = getattr(seq, "K_source", None)
+    out.assumptions = list(getattr(seq, "assumptions", None) or [])
     return out
