@@ -1,14 +1,15 @@
 """How metric ``vo-run --camera-height 1.65`` is (KITTI's camera is 1.65 m above the road).
 
     python bench/bench_metric.py [CKPT] [--shared ../shared/data] [--height 1.65] [--threads N]
-        [--refine]
+        [--refine] [--synth /tmp/struct2depth-synth]
 
 1. Real KITTI odometry clips 06, 01 (scored, never trained on) and 04 (the training clip),
    first 51 frames, plain runs (and with ``--refine`` the same with vo-run
    --refine-continuous's defaults): the written trajectory's length against the ground truth's,
    the Sim(3) alignment scale vo-eval fits (1 for a metric run), ATE after SE(3) alignment
    (metres as written) beside the Sim(3) ATE, and the median camera height measured in the
-   written unit.
+   written unit. With ``--synth ROOT`` the same for the held-out synthetic streets test1 and
+   test2 under ROOT (vo-synth'ed by scripts/train_shipped.sh, whose camera is 1.65 m high too).
 2. Real depth: KITTI raw 2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50 against their
    velodyne (Eigen protocol, 80 m, Garg crop), the run's depth as written (no scaling) beside
    the per-image median scaling the protocol uses for monocular depth.
@@ -46,6 +47,9 @@ def main() -> int:
     p.add_argument("--height", type=float, default=1.65)
     p.add_argument("--threads", type=int)
     p.add_argument("--refine", action="store_true", help="also continuous refinement")
+    p.add_argument("--synth", default=None,
+                   help="vo-synth root holding test1/test2 (scripts/train_shipped.sh): score "
+                        "them too")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -72,8 +76,11 @@ def main() -> int:
             variants.append(("continuous", "refine", RefineConfig(
                 continuous=True, continuous_steps=5, loss_scales=scales,
                 adapt_precision=precision)))
-        for name, (label, mode, rc) in itertools.product(("06", "01", "04"), variants):
-            seq = open_sequence(name, shared / "kitti-odometry-mini")
+        clips = [(n, shared / "kitti-odometry-mini") for n in ("06", "01", "04")]
+        if args.synth:
+            clips += [(n, Path(args.synth)) for n in ("test1", "test2")]
+        for (name, root), (label, mode, rc) in itertools.product(clips, variants):
+            seq = open_sequence(name, root)
             run = run_sequence(seq, model, work / f"{name}-{label}", mode=mode, size=size,
                                refine_cfg=rc, progress=False, frames=(0, min(51, len(seq))),
                                camera_height=args.height)

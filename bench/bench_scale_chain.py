@@ -1,7 +1,7 @@
 """One unit per run (issue 11, item 1): how each --scale-chain does on full trajectories.
 
     python bench/bench_scale_chain.py [CKPT] [--sequences 04:kitti,test1:synth,test2:synth]
-                                      [--frames 150] [--threads 2]
+                                      [--frames 150] [--threads 2] [--anchor 0.2]
 
 Runs ``vo-run`` (in process, :func:`vo.run.run_sequence`, plain mode at the checkpoint's size)
 with ``--scale-chain none``, ``depth`` (the depth-warp ratio chain alone) and ``ground`` (that
@@ -13,7 +13,9 @@ motion, which shows whether the drift comes from the motion or from the depth ma
 
 The defaults are the sequences no trajectory figure is scored on (the training clip 04, the
 held-out synthetic test1/test2 of scripts/train_shipped.sh): the anchor's weight was chosen
-there. ``--sequences 06:kitti,01:kitti`` gives the scored clips' figures. Asserts nothing.
+there. ``--sequences 06:kitti,01:kitti`` gives the scored clips' figures. ``--anchor A`` runs
+the ground chain with weight A instead of :data:`vo.engine.GROUND_ANCHOR` (the alternatives in
+its comment). Asserts nothing.
 """
 
 from __future__ import annotations
@@ -83,9 +85,17 @@ def main() -> int:
                    help="vo-synth root holding test1/test2 (scripts/train_shipped.sh)")
     p.add_argument("--frames", type=int, default=150, help="at most this many frames each")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--anchor", type=float, default=None,
+                   help="the ground chain's anchor weight (default vo.engine.GROUND_ANCHOR)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.anchor is not None:
+        if not 0 <= args.anchor <= 1:
+            raise SystemExit("--anchor must be in [0, 1]")
+        import vo.engine
+
+        vo.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
 
     from eval.summary import evaluate_run
     from vo.checkpoint import load_model

@@ -53,7 +53,7 @@ SCALE_CHAINS = ("auto", "ground", "depth", "none")
 #: on sequences no trajectory figure is scored on (KITTI 04, synthetic test1/test2, shipped
 #: checkpoint; bench/bench_scale_chain.py): full-trajectory Sim(3) ATE 0.40 / 2.69 / 3.04 m
 #: against 2.74 / 3.51 / 4.35 for the ratio chain alone and 0.54 / 2.68 / 3.08 unchained
-#: (anchor 0.1: 0.32 on 04; 0.5: 0.60; 1: 0.64)
+#: (anchor 0.1: 0.32 on 04; 0.5: 0.60; 1: 0.64; ``bench/bench_scale_chain.py --anchor A``)
 GROUND_ANCHOR = 0.2
 MAX_INSTANCES = 8
 

@@ -6,8 +6,9 @@ a bounded queue (``ahead`` frames at most: memory stays flat whatever the sequen
 ``add_object``) off the loop into a bounded queue that one thread drains in order. Neither
 changes what is computed or written: the loop calls the same functions, in the same order, on
 the same arrays, and the files are byte-identical to the serial loop's
-(``tests/test_pipeline.py``). PNG decoding (OpenCV) and numpy's file writes release the GIL, so
-they overlap the networks even on two cores.
+(``tests/test_fast_inference.py::test_pipeline_writes_what_the_serial_loop_writes``). PNG
+decoding (OpenCV) and numpy's file writes release the GIL, so they overlap the networks even
+on two cores.
 
 An error in either thread is raised in the loop at its next call, never lost; ``close()`` stops
 the threads (an aborted run leaves no thread behind).
