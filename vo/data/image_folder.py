@@ -291,7 +291,7 @@ def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None
                             mask_dir=folder / "instances")
     seq.K_source = K_source.to_dict()
     if not fps and not times_file.is_file():
-        note = (f"{times_file} not found and no --fps given: assuming {DEFAULT_FPS:g} Hz "
+        note = (f"{times_file} not found and no frame rate given (--fps): assuming {DEFAULT_FPS:g} Hz "
                 f"timestamps")
         seq.assumptions.append(note)
         warnings.warn(note, stacklevel=2)
