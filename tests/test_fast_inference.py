@@ -99,6 +99,36 @@ def test_onnx_fp32_and_int8_agree_with_torch(tmp_path):
                           calibration=_frames(4, 9))
     assert _rel(int8.predict_depth(x), d32) < 0.05
     torch.testing.assert_close(int8.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+    assert int8.assumptions == [] and int8.describe()["int8_calibration"] == "4 frames"
+    assert onnx32.describe()["torch_parts"] == ["masked ego-motion", "object motion"]
+    # no calibration frames: random tensors, and it says so
+    with pytest.warns(UserWarning, match="random frames"):
+        blind = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H))
+    assert any("random frames" in a for a in blind.assumptions)
+    assert "random" in blind.describe()["int8_calibration"]
+
+
+def test_vo_run_onnx_motion_mode_records_what_runs_on_torch(tmp_path, capsys):
+    """--backend onnx --mode motion: the masked ego-motion and object motion are torch's;
+    vo-run says so on stderr and in run.json (config.inference and assumptions)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import json
+
+    from tests.test_run import write_coded_sequence
+    from vo.run import main
+
+    write_coded_sequence(tmp_path, "m", 5, size=(W, H), masks=True)
+    out = tmp_path / "run"
+    rc = main(["m", "--data-root", str(tmp_path), "--mode", "motion", "--backend", "onnx",
+               "--size", f"{W}x{H}", "--out", str(out), "--no-eval", "--threads", "1"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "vo-run: warning: --backend onnx --mode motion" in err
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["config"]["inference"]["backend"] == "onnx"
+    assert "masked ego-motion" in manifest["config"]["inference"]["torch_parts"]
+    assert any("run on torch" in a for a in manifest["assumptions"])
 
 
 def _write_sequence(root: Path, n: int) -> None:
@@ -330,21 +360,39 @@ def test_predictor_depth_slots():
 
 
 @pytest.mark.parametrize("frames", [(0, 5), (1, 7)])
-def test_refined_run_writes_every_frames_depth(tmp_path, frames):
+def test_refined_run_writes_every_frames_depth(tmp_path, monkeypatch, frames):
     """A refined run computes frame c +- 1's depth only at its ends: every frame's depth file
-    is still written, finite, and equal to what the refined triplet predicted."""
+    is still written, finite, and equal to what the refined triplet predicted: the first
+    frame from the first triplet's slot 0, each centre from its own triplet's slot 1, the last
+    frame from the last triplet's slot 2 (scale chain off, so the files are the raw depth)."""
     from tests.test_run import write_coded_sequence
-    from vo.refine import RefineConfig
+    from vo.refine import RefineConfig, Refiner
 
+    predicted = []  # each triplet's depth (3, H, W) as the refiner returned it, in run order
+    original = Refiner.refine_and_predict
+
+    def spy(self, batch, predict):
+        out = original(self, batch, predict)
+        assert out["refined"], out["reason"]  # the refined weights, not the kept unrefined
+        predicted.append(out["depth"][0, :, 0].detach().float().cpu().numpy().copy())
+        return out
+
+    monkeypatch.setattr(Refiner, "refine_and_predict", spy)
     write_coded_sequence(tmp_path, "r", 8, size=(W, H))
     out = run_sequence(open_sequence("r", tmp_path), _model(), tmp_path / "run", mode="refine",
-                       size=(W, H), frames=frames, progress=False,
-                       refine_cfg=RefineConfig(steps=1))
+                       size=(W, H), frames=frames, progress=False, scale_chain="none",
+                       refine_cfg=RefineConfig(steps=1, min_translation=0.0))
+    a, b = frames
+    assert len(predicted) == b - a - 2  # one triplet per centre a+1 .. b-2
+    expected = {a: predicted[0][0], b - 1: predicted[-1][2]}
+    expected.update({c: predicted[c - a - 1][1] for c in range(a + 1, b - 1)})
     depth_files = sorted((Path(out) / "depth").glob("*.npy"))
-    assert len(depth_files) == frames[1] - frames[0]
-    for f in depth_files:
+    assert len(depth_files) == b - a
+    for k, f in zip(range(a, b), depth_files):
         d = np.load(f)
         assert d.shape == (H, W) and np.isfinite(d).all() and (d > 0).all()
+        # the same float32 numbers, stored in the file's dtype (float16): equal bit for bit
+        np.testing.assert_array_equal(d, expected[k].astype(d.dtype), err_msg=f.name)
 
 
 @pytest.mark.parametrize("continuous, native, flags, expected", [
