@@ -424,3 +424,59 @@ def test_the_summary_says_when_a_run_is_in_metres(tmp_path):
     (run / "run.json").write_text(json.dumps(manifest))
     metric = _summary_text(write_recording(run, out=tmp_path / "metric.rrd"))
     assert "written in metres" in metric and "1.65 m" in metric
+    assert "SE(3), the default for a run written in metres" in metric and "Sim(3) ATE" in metric
+    assert "SE(3)" not in plain and "Sim(3) ATE" not in plain  # not metric: vo-eval's sim3
+
+
+def test_metric_runs_align_se3_by_default(tmp_path):
+    from viz.recording import resolve_align
+
+    run = read_run(make_run_dir(tmp_path, n_frames=N_FRAMES))
+    assert resolve_align(run, "auto") == "sim3" and resolve_align(run, None) == "sim3"
+    run.manifest["units"] = {"metric": True, "camera_height": 1.65}
+    assert resolve_align(run, "auto") == "se3" and resolve_align(run, "sim3") == "sim3"
+
+
+def test_chase_frame_follows_the_camera_level(recording):
+    """world/chase: the camera's position and heading per frame, without pitch and roll."""
+    from viz.recording import levelled
+
+    _, _, ents = recording
+    e = ents["/world/chase"]
+    assert sorted(e["frames"]) == FRAMES
+    cam = ents["/world/camera"]
+    for f in FRAMES:
+        t = np.asarray(rows_at(e, "Transform3D:translation", f)[0]).reshape(3)
+        np.testing.assert_allclose(t, np.asarray(rows_at(cam, "Transform3D:translation", f)[0])
+                                   .reshape(3), atol=1e-5)
+        R = np.asarray(rows_at(e, "Transform3D:mat3x3", f)[0]).reshape(3, 3)
+        np.testing.assert_allclose(np.abs(R[1]), [0, 1, 0], atol=1e-6)  # y stays world y (up)
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]]  # pitch
+    np.testing.assert_allclose(levelled(T)[:3, :3], np.eye(3), atol=1e-12)
+
+
+def test_object_arrows_drawn_on_the_image(run_dir, recording):
+    """world/camera/objects: the predicted arrows projected into the image, same labels."""
+    _, _, ents = recording
+    run = read_run(run_dir)
+    img, pred = ents["/world/camera/objects"], ents["/world/objects/pred"]
+    assert "rerun.archetypes.Arrows2D" in img["archetypes"]
+    K = np.asarray(run.intrinsics)
+    for f in FRAMES[:-1]:
+        assert rows_at(img, "Arrows2D:labels", f) == rows_at(pred, "Arrows3D:labels", f)
+        o3 = np.asarray(rows_at(pred, "Arrows3D:origins", f)[0], float)
+        T = run_pose_aligned(ents, f)
+        c = (np.linalg.inv(T) @ np.append(o3[0], 1.0))[:3]
+        uv = (K @ c)[:2] / c[2]
+        np.testing.assert_allclose(np.asarray(rows_at(img, "Arrows2D:origins", f)[0])[0], uv,
+                                   atol=1e-3)
+    assert rows_at(img, "Arrows2D:vectors", FRAMES[-1]) == []  # cleared with the 3D arrows
+
+
+def run_pose_aligned(ents: dict, frame: int) -> np.ndarray:
+    cam = ents["/world/camera"]
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(rows_at(cam, "Transform3D:mat3x3", frame)[0]).reshape(3, 3).T
+    T[:3, 3] = np.asarray(rows_at(cam, "Transform3D:translation", frame)[0]).reshape(3)
+    return T

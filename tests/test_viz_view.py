@@ -85,12 +85,15 @@ def test_labels_only_on_current_objects_and_colours_distinct(run_dir_small):
         c.endswith(":labels") for c in e["components"]) and e["static"] and not e["frames"]
         and "legend" not in p]
     assert static_labels == []  # a static label sits on every frame, on top of the others
+    on_image = "/world/camera/objects"  # the same arrows projected on the image, same labels
     for f in range(5):
-        n_labels = sum(len(v) for p, e in ents.items() if p.startswith("/world")
-                       for c in e["components"] if c.endswith(":labels")
-                       for v in rows_at(e, c, f))
         n_objects = sum(len(v) for v in rows_at(ents["/world/objects/pred"], "Arrows3D:vectors", f))
-        assert n_labels <= n_objects
+        for in_3d in (True, False):
+            n_labels = sum(len(v) for p, e in ents.items()
+                           if p.startswith("/world") and (p != on_image) == in_3d
+                           for c in e["components"] if c.endswith(":labels")
+                           for v in rows_at(e, c, f))
+            assert n_labels <= n_objects
     pred = rows_at(ents["/world/trajectory/pred"], "LineStrips3D:colors")[0][0]
     gt = rows_at(ents["/world/trajectory/gt"], "LineStrips3D:colors")[0][0]
     car = rows_at(ents["/world/objects/pred"], "Arrows3D:colors", 0)[0][0]

@@ -44,9 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "with GT, network units without)")
     p.add_argument("--ply", metavar="FILE.ply",
                    help="fuse the clouds into one map: log it at world/map and write it here")
-    p.add_argument("--align", choices=[*ALIGN_METHODS, *ALIGN_ALIASES], default=DEFAULT_ALIGN,
-                   help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN}); se3/sim3 "
-                        "fall back to first pose + scale where the path does not determine "
+    p.add_argument("--align", choices=["auto", *ALIGN_METHODS, *ALIGN_ALIASES],
+                   default=DEFAULT_ALIGN,
+                   help=f"ground-truth alignment, as vo-eval (default {DEFAULT_ALIGN}: se3 for a "
+                        "run written in metres (vo-run --camera-height), the metres as written, "
+                        "else sim3, vo-eval's default); se3/sim3 fall back to first pose + scale where the path does not determine "
                         "the rotation (eval.align.choose_alignment), said in the recording")
     p.add_argument("--keep-sky", action="store_true",
                    help="keep far pixels above the horizon (sky) in the clouds")

@@ -7,7 +7,7 @@ DEFAULT_EVERY = 1
 DEFAULT_VOXEL = 0.25  # metres with GT, network units otherwise
 DEFAULT_MAX_DEPTH = 50.0  # clouds only; farther monocular depth is mostly clutter
 DEFAULT_JPEG_QUALITY = 85
-DEFAULT_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
+DEFAULT_ALIGN = "auto"  # se3 for a run written in metres (vo-run --camera-height), else sim3
 
 LIBUSB_HINT = ("open3d needs the system library libusb-1.0, which is missing; install it "
                "with `sudo apt-get install libusb-1.0-0` (scripts/setup.sh does)")

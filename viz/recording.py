@@ -56,7 +56,7 @@ from eval.errors import DegenerateAlignmentError
 from eval.kitti_odom import ate_rmse
 from rundir.atomic import atomic_path
 
-from .blueprint import make_blueprint
+from .blueprint import CHASE_ENTITY, Eye, make_blueprint
 from .geometry import (
     Similarity,
     frame_errors,
@@ -84,11 +84,15 @@ DEFAULT_EVERY = 1
 DEFAULT_VOXEL = 0.25  # metres with GT, network units otherwise
 DEFAULT_MAX_DEPTH = 50.0  # clouds only; farther monocular depth is mostly clutter
 DEFAULT_JPEG_QUALITY = 85
-DEFAULT_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
+DEFAULT_ALIGN = "auto"  # se3 for a run written in metres, else vo-eval's sim3 (resolve_align)
+SIM3_ALIGN = "sim3"  # vo-eval's default (kitti-odom-eval 7dof)
 APP_ID = "vo-viz"
 MIN_MOTION = 1e-3  # GT objects moving less than this (m) per frame count as parked
 ARROW_SECONDS = 1.0  # object arrows show the motion over this long (velocity x 1 s)
 FRAMES_PER_SECOND = 10.0  # assumed without times.txt (KITTI's rate)
+# The chase view, in scene depths (the first frame's median depth): behind, above, look ahead.
+CHASE_BACK, CHASE_UP, CHASE_AHEAD = 0.35, 0.22, 0.9
+EYE_FOV_Y_DEG = 45.0  # the viewer's vertical field of view of a 3D eye
 
 PRED_COLOUR = (255, 140, 0)  # orange
 GT_COLOUR = (70, 160, 255)  # blue
@@ -134,7 +138,7 @@ class Alignment:
         return self.choice.describe() if self.choice is not None else "none (no ground truth)"
 
 
-def align_run(run: Run, method: str = DEFAULT_ALIGN) -> Alignment:
+def align_run(run: Run, method: str = SIM3_ALIGN) -> Alignment:
     """Re-base GT to the run's first frame and align the prediction to it.
 
     :func:`eval.align.choose_alignment`: vo-eval's fit, falling back to first
@@ -184,21 +188,15 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
              f"- **checkpoint** {ck_text}",
              f"- **frames** {int(frames[0])}..{int(frames[-1])} ({len(frames)})"]
     if metric:
+        shown_as_written = al.choice is not None and al.choice.requested == "se3"
         lines.append(f"- **written in metres** (camera {run_units.get('camera_height', '?')} m "
-                     "above the road, `vo-run --camera-height`); `--align se3` shows them as "
-                     "they are")
+                     "above the road, `vo-run --camera-height`)"
+                     + ("" if shown_as_written else "; `--align se3` shows them as they are"))
     if al.gt is not None:
         ate, _ = ate_rmse(al.gt, al.poses)
         lines += [f"- **alignment** {al.describe()}; scale {al.sim3.s:.4g}",
                   f"- **ATE** {ate:.3f} m (this alignment)"]
-        requested = al.choice.requested
-        if al.choice.fell_back and requested in ("sim3", "se3"):
-            try:
-                R, t, s = fit_alignment(al.gt, rebase(run.poses), requested)
-                ate_req, _ = ate_rmse(al.gt, Similarity(s, R, t).poses(rebase(run.poses)))
-                lines.append(f"- vo-eval `--align {requested}` fits it anyway: ATE {ate_req:.3f} m")
-            except DegenerateAlignmentError:
-                pass
+        lines += _other_ates(run, al, metric)
     else:
         lines.append("- **no ground truth**: poses and depth in "
                      + ("metres" if metric else "network units (up to scale)"))
@@ -210,6 +208,32 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
               (f"- plots: aligned position error ({units}), error of each frame-to-frame step "
                f"(translation {units}, rotation deg); 0 at the first frame")]
     return "\n".join(lines) + "\n"
+
+
+def _fitted_ate(run: Run, gt: np.ndarray, method: str) -> float | None:
+    """ATE (m) of vo-eval's ``method`` fit, without the fallback; None where it is degenerate."""
+    try:
+        R, t, s = fit_alignment(gt, rebase(run.poses), method)
+    except DegenerateAlignmentError:
+        return None
+    return float(ate_rmse(gt, Similarity(s, R, t).poses(rebase(run.poses)))[0])
+
+
+def _other_ates(run: Run, al: Alignment, metric: bool) -> list[str]:
+    """Summary lines beside the shown alignment: what vo-eval's fits report."""
+    lines, requested = [], al.choice.requested
+    if metric and requested == "se3":
+        lines.append("- SE(3), the default for a run written in metres: the paths as written, "
+                     "no scale fitted (`--align sim3` fits one)")
+    if al.choice.fell_back and requested in ("sim3", "se3"):
+        ate = _fitted_ate(run, al.gt, requested)
+        if ate is not None:
+            lines.append(f"- vo-eval `--align {requested}` fits it anyway: ATE {ate:.3f} m")
+    if requested != SIM3_ALIGN:
+        ate = _fitted_ate(run, al.gt, SIM3_ALIGN)
+        if ate is not None:
+            lines.append(f"- **Sim(3) ATE** {ate:.3f} m (vo-eval's default `--align sim3`)")
+    return lines
 
 
 def _log_depth_legend(rec: rr.RecordingStream, depth_max: float, units: str) -> None:
@@ -321,11 +345,259 @@ def _object_stretch(run: Run, by_frame: dict[int, list]) -> tuple[int, int] | No
     return best
 
 
+def resolve_align(run: Run, align: str | None) -> str:
+    """The alignment to show: ``align`` if given; for a run written in metres
+    (``vo-run --camera-height``) ``se3``, the metres as written; else vo-eval's default."""
+    if align not in (None, "auto"):
+        return align
+    units = run.manifest.get("units") if isinstance(run.manifest.get("units"), dict) else {}
+    return "se3" if units.get("metric") else SIM3_ALIGN
+
+
+def levelled(T_w_k: np.ndarray) -> np.ndarray:
+    """The camera's position and heading without its pitch and roll (world up is -y):
+    the frame the chase view follows, so it does not rock with the camera."""
+    f = T_w_k[:3, 2]
+    yaw = float(np.arctan2(f[0], f[2]))
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]]
+    T[:3, 3] = T_w_k[:3, 3]
+    return T
+
+
+def chase_eye(scene: float) -> Eye:
+    """Behind and above the camera looking ahead along its heading (in the levelled camera
+    frame), sized to the scene's median depth: about 4 m back and 2.5 m up on a street."""
+    return Eye(position=np.array([0.0, -CHASE_UP * scene, -CHASE_BACK * scene]),
+               target=np.array([0.0, 0.1 * scene, CHASE_AHEAD * scene]))
+
+
+def overview_eye(al: Alignment, scene: float, aspect: float = 0.5) -> Eye:
+    """High above the middle of both paths, slightly behind, so the whole run fits a view
+    ``aspect`` (width / height) wide; the first camera's forward points up the screen."""
+    xyz = al.poses[:, :3, 3] if al.gt is None else np.vstack([al.poses[:, :3, 3], al.gt[:, :3, 3]])
+    lo, hi = xyz.min(0), xyz.max(0)
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2 + 0.25 * scene, 1e-3)  # margin: the cloud around the path
+    tan_half_fov = np.tan(np.radians(EYE_FOV_Y_DEG / 2))
+    h = max(half[2] / tan_half_fov, half[0] / (tan_half_fov * aspect))
+    return Eye(position=centre + np.array([0.0, -h, -0.12 * h]), target=centre)
+
+
+@dataclass
+class _Scene:
+    """What every frame of a recording needs (the steps of :func:`write_recording`)."""
+
+    run: Run
+    al: Alignment
+    units: str
+    by_frame: dict
+    gt_arrows: dict
+    errors: dict | None
+    dt: np.ndarray
+    scene: float
+    depth_max: float
+    video: VideoFrames | None
+
+
+def _prepare(run: Run, al: Alignment, max_depth: float) -> _Scene:
+    by_frame: dict[int, list] = {}
+    for o in run.objects:
+        by_frame.setdefault(o.frame, []).append(o)
+    gt_arrows, _ = _gt_object_data(run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
+    depth_max = float(np.ceil(max(max_depth, 1e-6) / 10.0) * 10.0) if max_depth >= 10 else max_depth
+    return _Scene(run, al, "m" if al.gt is not None else "units", by_frame, gt_arrows,
+                  frame_errors(al.gt, al.poses) if al.gt is not None else None,
+                  _frame_seconds(run), _scene_depth(run, al.sim3.s), depth_max,
+                  VideoFrames(run.image_video) if run.image_video is not None else None)
+
+
+def _notes(sc: _Scene, max_depth: float, keep_sky: bool) -> tuple[str, str]:
+    per_second = ("per second" if sc.run.times is not None
+                  else f"per second at {FRAMES_PER_SECOND:g} fps")
+    arrow_note = (f"object velocity, drawn as the motion over {ARROW_SECONDS:g} s "
+                  f"(length = {sc.units}/s {per_second}), in 3D and on the image; labels on the "
+                  "current frame's objects only")
+    cloud_note = (f"points up to {max_depth:g} {sc.units}" + ("" if keep_sky else
+                  ", sky and far background dropped (above the horizon and beyond "
+                  f"{SKY_FRACTION:.0%} of the frame's largest depth; --keep-sky keeps them)"))
+    return arrow_note, cloud_note
+
+
+def _blueprint(sc: _Scene, has_masks: bool):
+    run = sc.run
+    stretch = _object_stretch(run, sc.by_frame) or (None, None)
+    has_images = run.image_dir is not None or run.image_video is not None
+    return make_blueprint(has_images, has_masks, sc.al.gt is not None,
+                          start_frame=stretch[0], end_frame=stretch[1],
+                          fps=1.0 / float(np.median(sc.dt)), chase=chase_eye(sc.scene),
+                          overview=overview_eye(sc.al, sc.scene))
+
+
+def _log_pose(rec: rr.RecordingStream, sc: _Scene, k: int) -> None:
+    """The camera, the frame the chase view follows, the errors and the GT camera of frame k."""
+    T_w_k = sc.al.poses[k]
+    rec.log("world/camera", rr.Transform3D(translation=T_w_k[:3, 3], mat3x3=T_w_k[:3, :3]))
+    L = levelled(T_w_k)
+    rec.log(CHASE_ENTITY, rr.Transform3D(translation=L[:3, 3], mat3x3=L[:3, :3]))
+    if sc.errors is not None:
+        for name, values in sc.errors.items():
+            rec.log(f"errors/{name}", rr.Scalars(float(values[k])))
+        rec.log("world/trajectory/gt_now", rr.Points3D([sc.al.gt[k, :3, 3]], colors=[GT_COLOUR],
+                                                       radii=[-6.0]))
+
+
+def _project(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray | None:
+    return None if p_cam[2] <= 0.1 else (K @ p_cam)[:2] / p_cam[2]
+
+
+def _log_objects(rec: rr.RecordingStream, sc: _Scene, k: int, frame: int) -> None:
+    """Frame k's predicted object arrows, in 3D and on the image, and the GT arrows (3D)."""
+    T_w_k, s = sc.al.poses[k], sc.al.sim3.s
+    to_velocity = ARROW_SECONDS / float(sc.dt[k])
+    objs = sc.by_frame.get(frame, [])
+    K = np.asarray(sc.run.intrinsics, float)
+    a3, a2 = {"origins": [], "vectors": [], "labels": [], "colors": []}, \
+        {"origins": [], "vectors": [], "labels": [], "colors": []}
+    for o in objs:
+        c = o.centroid_cam * s
+        v_cam = object_motion_vector(motion_matrix(o.t * s, o.r), c) * to_velocity
+        label = f"{o.cls} {o.id}: {np.linalg.norm(v_cam) / ARROW_SECONDS:.1f} {sc.units}/s"
+        uv0, uv1 = _project(K, c), _project(K, c + v_cam)
+        ends = [(a3, (T_w_k @ np.append(c, 1.0))[:3], T_w_k[:3, :3] @ v_cam)]
+        if uv0 is not None and uv1 is not None:
+            ends.append((a2, uv0, uv1 - uv0))
+        for d, origin, vector in ends:
+            d["origins"].append(origin)
+            d["vectors"].append(vector)
+            d["labels"].append(label)
+            d["colors"].append(instance_colour(o.id))
+    for ent, d, arch, radius in (("world/objects/pred", a3, rr.Arrows3D, -3.0),
+                                 ("world/camera/objects", a2, rr.Arrows2D, 2.0)):
+        if d["origins"]:
+            rec.log(ent, arch(**d, radii=[radius], show_labels=True))
+        elif sc.by_frame:  # latest-at would keep showing the last frame's arrows
+            rec.log(ent, rr.Clear(recursive=False))
+    if frame in sc.gt_arrows:
+        g = sc.gt_arrows[frame]
+        rec.log("world/objects/gt", rr.Arrows3D(
+            origins=[a for a, _, _ in g], vectors=[v * to_velocity for _, v, _ in g],
+            colors=[gt_shade(instance_colour(i)) for _, _, i in g], radii=[-3.0],
+            show_labels=False))
+    elif sc.gt_arrows:
+        rec.log("world/objects/gt", rr.Clear(recursive=False))
+
+
+def _frame_rgb(sc: _Scene, frame: int, spec, size) -> np.ndarray | None:
+    run = sc.run
+    if sc.video is not None:
+        return to_network_rgb(sc.video.read(run.source_frame(frame)), spec, size)
+    ipath = run.image_path(frame)
+    if ipath is not None:
+        return read_image_rgb(ipath, spec, size)
+    if run.image_dir is not None:
+        log.warning("%s: no image for frame %d", run.image_dir, frame)
+    return None
+
+
+def _log_images(rec: rr.RecordingStream, sc: _Scene, frame: int,
+                jpeg_quality: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Frame's image, depth and masks; returns (scaled depth, RGB or None)."""
+    run = sc.run
+    spec, size = run.manifest.get("preprocess"), run.image_size
+    depth = load_depth(run, frame) * np.float32(sc.al.sim3.s)
+    # 0 is rerun's "no depth"; non-finite or float16-overflowing values would poison it.
+    depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
+    rgb = _frame_rgb(sc, frame, spec, size)
+    if rgb is not None:
+        ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if ok:
+            rec.log("world/camera/image", rr.EncodedImage(contents=jpg.tobytes(),
+                                                          media_type="image/jpeg"))
+    # float16 halves the recording; depth's own precision is float16 on disk.
+    rec.log("world/camera/depth", rr.DepthImage(depth.astype(np.float16), meter=1.0,
+                                                colormap="turbo", depth_range=(0.0, sc.depth_max)))
+    mpath = run.mask_path(frame)
+    if mpath is not None:
+        rec.log("world/camera/segmentation",
+                rr.SegmentationImage(read_mask(mpath, spec, size), opacity=0.5))
+    return depth, rgb
+
+
+def _log_cloud(rec: rr.RecordingStream, sc: _Scene, k: int, frame: int, depth: np.ndarray,
+               rgb: np.ndarray | None, voxel: float, max_depth: float, keep_sky: bool,
+               warned: bool):
+    """Frame k's back-projected cloud; returns (open3d cloud, whether an empty one was warned)."""
+    colours_img = rgb if rgb is not None else depth_colours(depth, sc.depth_max)
+    drop = None if keep_sky else far_sky_mask(depth, sc.run.intrinsics)
+    pcd = backproject(depth, sc.run.intrinsics, sc.al.poses[k], colours_img, voxel, max_depth, drop)
+    pts = np.asarray(pcd.points, dtype=np.float32)
+    cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
+    # Voxel-sized points (scene units) make the down-sampled cloud a surface, not dots.
+    radius = 0.6 * voxel if voxel > 0 else -1.5
+    rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[radius]))
+    if not len(pts) and not warned:
+        valid = depth[depth > 0]
+        log.warning("%s: frame %d gives no points: median depth %.3g after scaling by "
+                    "s=%.4g (%s alignment), --max-depth %.3g; a model whose depth and "
+                    "motion scales disagree needs --max-depth or --align none",
+                    sc.run.depth_path(frame), frame,
+                    float(np.median(valid)) if len(valid) else float("nan"), sc.al.sim3.s,
+                    sc.al.method, max_depth)
+        warned = True
+    return pcd, warned
+
+
+def _log_map(rec: rr.RecordingStream, accumulator: MapAccumulator, want_map: bool, ply) -> None:
+    fused = accumulator.result()
+    if want_map:
+        rec.log("world/map", rr.Points3D(np.asarray(fused.points, dtype=np.float32),
+                                         colors=(np.asarray(fused.colors) * 255).astype(np.uint8),
+                                         radii=[-1.0]), static=True)
+    if ply is not None and len(fused.points):
+        write_ply(fused, ply)
+    elif ply is not None:
+        log.warning("%s not written: the fused map has no points", ply)
+
+
+def _log_gt_tracks(rec: rr.RecordingStream, run: Run, al: Alignment) -> None:
+    _, gt_tracks = _gt_object_data(run, al, {})
+    ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
+    if ok_tracks:
+        rec.log("world/objects/gt_tracks", rr.LineStrips3D(
+            [p for _, p in ok_tracks], colors=[gt_shade(instance_colour(i)) for i, _ in ok_tracks],
+            radii=[-1.0]), static=True)
+
+
+def _log_frames(rec: rr.RecordingStream, sc: _Scene, *, every: int, voxel: float,
+                max_depth: float, keep_sky: bool, jpeg_quality: int,
+                accumulator: MapAccumulator | None, progress: bool) -> None:
+    t_start, warned, n = time.perf_counter(), False, len(sc.run.frames)
+    for k, frame in enumerate(int(f) for f in sc.run.frames):
+        rec.set_time("frame", sequence=frame)
+        if sc.run.times is not None:
+            rec.set_time("time", duration=float(sc.run.times[k]))
+        _log_pose(rec, sc, k)
+        _log_objects(rec, sc, k, frame)
+        if k % every:
+            continue
+        depth, rgb = _log_images(rec, sc, frame, jpeg_quality)
+        pcd, warned = _log_cloud(rec, sc, k, frame, depth, rgb, voxel, max_depth, keep_sky, warned)
+        if accumulator is not None:
+            accumulator.add(pcd)
+        if progress and (k % 100 == 0 or k == n - 1):
+            el = time.perf_counter() - t_start
+            print(f"vo-viz: frame {k + 1}/{n} ({(k + 1) / max(el, 1e-9):.1f} frames/s)",
+                  file=sys.stderr)
+
+
 def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
                     data_root: str | os.PathLike | None = None, every: int = DEFAULT_EVERY,
                     voxel: float = DEFAULT_VOXEL, ply: str | os.PathLike | None = None,
                     spawn: bool = False, serve: bool = False,
-                    max_depth: float = DEFAULT_MAX_DEPTH, *, align: str = DEFAULT_ALIGN,
+                    max_depth: float = DEFAULT_MAX_DEPTH, *, align: str | None = DEFAULT_ALIGN,
                     keep_sky: bool = False, log_map: bool | None = None,
                     jpeg_quality: int = DEFAULT_JPEG_QUALITY, web_port: int = 9090,
                     grpc_port: int = 9876, progress: bool = False) -> Path | None:
@@ -334,7 +606,9 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     ``every``: log images, depth and clouds of every N-th frame (poses, errors
     and object arrows of all frames). ``voxel`` / ``max_depth``: cloud
     down-sampling size and far cut, in metres when GT exists (depth scaled by
-    the alignment scale), network units otherwise. ``keep_sky``: keep the
+    the alignment scale), network units otherwise. ``align``: as vo-eval;
+    ``auto`` (default): ``se3`` for a run written in metres, ``sim3`` otherwise
+    (:func:`resolve_align`). ``keep_sky``: keep the
     pixels :func:`viz.pointcloud.far_sky_mask` drops from the clouds. ``ply``:
     also fuse the per-frame clouds into one map, log it once at ``world/map``
     and write it as .ply (``log_map`` overrides whether it is logged).
@@ -347,183 +621,43 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         raise ValueError(f"every must be >= 1, got {every}")
     if voxel < 0 or max_depth <= 0:
         raise ValueError(f"voxel must be >= 0 and max_depth > 0, got {voxel}, {max_depth}")
-    t_start = time.perf_counter()
     run = read_run(run_dir, data_root=data_root)
-    al = align_run(run, align)
-    s = al.sim3.s
-    units = "m" if al.gt is not None else "units"
+    al = align_run(run, resolve_align(run, align))
     out = Path(out) if out is not None else run.path / "recording.rrd"
     out.parent.mkdir(parents=True, exist_ok=True)
     want_map = (ply is not None) if log_map is None else log_map
-    spec = run.manifest.get("preprocess")
-    size = run.image_size
-    has_images = run.image_dir is not None or run.image_video is not None
-    video = VideoFrames(run.image_video) if run.image_video is not None else None
     has_masks = run.mask_dir is not None
-    if not has_images:
+    if run.image_dir is None and run.image_video is None:
         log.warning("%s: images not found (run.json image_dir %s); clouds coloured by depth",
                     run.path, run.manifest.get("image_dir"))
-
-    by_frame: dict[int, list] = {}
-    for o in run.objects:
-        by_frame.setdefault(o.frame, []).append(o)
-    gt_arrows, gt_tracks = _gt_object_data(
-        run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
-    errors = frame_errors(al.gt, al.poses) if al.gt is not None else None
-    dt = _frame_seconds(run)
-    per_second = "per second" if run.times is not None else f"per second at {FRAMES_PER_SECOND:g} fps"
-    arrow_note = (f"object velocity, drawn as the motion over {ARROW_SECONDS:g} s "
-                  f"(length = {units}/s {per_second}); labels on the current frame's objects only")
-    scene = _scene_depth(run, s)
-    depth_max = float(np.ceil(max(max_depth, 1e-6) / 10.0) * 10.0) if max_depth >= 10 else max_depth
-    cloud_note = (f"points up to {max_depth:g} {units}" + ("" if keep_sky else
-                  ", sky and far background dropped (above the horizon and beyond "
-                  f"{SKY_FRACTION:.0%} of the frame's largest depth; --keep-sky keeps them)"))
-    summary = _summary_markdown(run, al, units, arrow_note, cloud_note)
-
+    sc = _prepare(run, al, max_depth)
+    summary = _summary_markdown(run, al, sc.units, *_notes(sc, max_depth, keep_sky))
     rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge
-    stretch = _object_stretch(run, by_frame) or (None, None)
-    blueprint = make_blueprint(has_images, has_masks, al.gt is not None,
-                               start_frame=stretch[0], end_frame=stretch[1],
-                               fps=1.0 / float(np.median(dt)), eye=_eye(al.poses, scene))
     # the recording appears complete or not at all (rundir.atomic)
     with atomic_path(out, suffix=".rrd") as tmp:
-        rec.save(tmp, default_blueprint=blueprint)
+        rec.save(tmp, default_blueprint=_blueprint(sc, has_masks))
         # The map needs a grid even when the per-frame clouds are not down-sampled.
-        warned_empty = False
         accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
             if (want_map or ply is not None) else None
         try:
-            _log_static(rec, run, al, has_masks, image_plane=float(np.clip(0.15 * scene, 0.5, 5.0)),
-                        summary=summary)
-            _log_depth_legend(rec, depth_max, units)
-            ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
-            if ok_tracks:
-                rec.log("world/objects/gt_tracks", rr.LineStrips3D(
-                    [p for _, p in ok_tracks], colors=[gt_shade(instance_colour(i)) for i, _ in ok_tracks],
-                    radii=[-1.0]), static=True)
-            n = len(run.frames)
-            for k, frame in enumerate(run.frames):
-                frame = int(frame)
-                rec.set_time("frame", sequence=frame)
-                if run.times is not None:
-                    rec.set_time("time", duration=float(run.times[k]))
-                T_w_k = al.poses[k]
-                rec.log("world/camera", rr.Transform3D(translation=T_w_k[:3, 3], mat3x3=T_w_k[:3, :3]))
-                if errors is not None:
-                    for name, values in errors.items():
-                        rec.log(f"errors/{name}", rr.Scalars(float(values[k])))
-                    rec.log("world/trajectory/gt_now", rr.Points3D([al.gt[k, :3, 3]], colors=[GT_COLOUR],
-                                                                   radii=[-6.0]))
-                to_velocity = ARROW_SECONDS / float(dt[k])
-                objs = by_frame.get(frame, [])
-                if objs:
-                    origins, vectors, labels, colours = [], [], [], []
-                    for o in objs:
-                        M_k = motion_matrix(o.t * s, o.r)
-                        c = o.centroid_cam * s
-                        v = T_w_k[:3, :3] @ object_motion_vector(M_k, c) * to_velocity
-                        origins.append((T_w_k @ np.append(c, 1.0))[:3])
-                        vectors.append(v)
-                        labels.append(f"{o.cls} {o.id}: {np.linalg.norm(v) / ARROW_SECONDS:.1f} {units}/s")
-                        colours.append(instance_colour(o.id))
-                    rec.log("world/objects/pred", rr.Arrows3D(origins=origins, vectors=vectors,
-                                                              labels=labels, colors=colours,
-                                                              radii=[-3.0], show_labels=True))
-                else:  # latest-at would keep showing the last frame's arrows
-                    rec.log("world/objects/pred", rr.Clear(recursive=False))
-                if frame in gt_arrows:
-                    g = gt_arrows[frame]
-                    rec.log("world/objects/gt", rr.Arrows3D(
-                        origins=[a for a, _, _ in g], vectors=[v * to_velocity for _, v, _ in g],
-                        colors=[gt_shade(instance_colour(i)) for _, _, i in g], radii=[-3.0],
-                        show_labels=False))
-                elif gt_arrows:
-                    rec.log("world/objects/gt", rr.Clear(recursive=False))
-                if k % every:
-                    continue
-                depth = load_depth(run, frame) * np.float32(s)
-                # 0 is rerun's "no depth"; non-finite or float16-overflowing values would poison it.
-                depth[~(np.isfinite(depth) & (depth > 0) & (depth < 6e4))] = 0.0
-                rgb = None
-                ipath = run.image_path(frame)
-                if video is not None:
-                    rgb = to_network_rgb(video.read(run.source_frame(frame)), spec, size)
-                elif ipath is not None:
-                    rgb = read_image_rgb(ipath, spec, size)
-                if rgb is not None:
-                    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                                           [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-                    if ok:
-                        rec.log("world/camera/image",
-                                rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-                elif has_images:
-                    log.warning("%s: no image for frame %d", run.image_dir, frame)
-                # float16 halves the recording; depth's own precision is float16 on disk.
-                rec.log("world/camera/depth", rr.DepthImage(depth.astype(np.float16), meter=1.0,
-                                                            colormap="turbo",
-                                                            depth_range=(0.0, depth_max)))
-                mpath = run.mask_path(frame)
-                if mpath is not None:
-                    rec.log("world/camera/segmentation",
-                            rr.SegmentationImage(read_mask(mpath, spec, size), opacity=0.5))
-                colours_img = rgb if rgb is not None else depth_colours(depth, depth_max)
-                drop = None if keep_sky else far_sky_mask(depth, run.intrinsics)
-                pcd = backproject(depth, run.intrinsics, T_w_k, colours_img, voxel, max_depth, drop)
-                pts = np.asarray(pcd.points, dtype=np.float32)
-                cols = (np.asarray(pcd.colors) * 255).astype(np.uint8)
-                rec.log("world/points", rr.Points3D(pts, colors=cols, radii=[-1.5]))
-                if not len(pts) and not warned_empty:
-                    warned_empty = True
-                    valid = depth[depth > 0]
-                    log.warning("%s: frame %d gives no points: median depth %.3g after scaling by "
-                                "s=%.4g (%s alignment), --max-depth %.3g; a model whose depth and "
-                                "motion scales disagree needs --max-depth or --align none",
-                                run.depth_path(frame), frame,
-                                float(np.median(valid)) if len(valid) else float("nan"), s,
-                                al.method, max_depth)
-                if accumulator is not None:
-                    accumulator.add(pcd)
-                if progress and (k % 100 == 0 or k == n - 1):
-                    el = time.perf_counter() - t_start
-                    print(f"vo-viz: frame {k + 1}/{n} ({(k + 1) / max(el, 1e-9):.1f} frames/s)",
-                          file=sys.stderr)
+            _log_static(rec, run, al, has_masks,
+                        image_plane=float(np.clip(0.15 * sc.scene, 0.5, 5.0)), summary=summary)
+            _log_depth_legend(rec, sc.depth_max, sc.units)
+            _log_gt_tracks(rec, run, al)
+            _log_frames(rec, sc, every=every, voxel=voxel, max_depth=max_depth, keep_sky=keep_sky,
+                        jpeg_quality=jpeg_quality, accumulator=accumulator, progress=progress)
             if accumulator is not None:
-                fused = accumulator.result()
-                if want_map:
-                    rec.log("world/map", rr.Points3D(
-                        np.asarray(fused.points, dtype=np.float32),
-                        colors=(np.asarray(fused.colors) * 255).astype(np.uint8), radii=[-1.0]),
-                        static=True)
-                if ply is not None and len(fused.points):
-                    write_ply(fused, ply)
-                elif ply is not None:
-                    log.warning("%s not written: the fused map has no points", ply)
+                _log_map(rec, accumulator, want_map, ply)
             rec.flush()
             rec.disconnect()
         finally:
-            if video is not None:
-                video.close()
+            if sc.video is not None:
+                sc.video.close()
     if serve:
         serve_web(out, web_port=web_port, grpc_port=grpc_port)
     elif spawn:
         open_native_viewer(out)
     return out
-
-
-def _eye(poses: np.ndarray, scene: float) -> tuple[np.ndarray, np.ndarray]:
-    """A chase view of the whole drive: (eye position, look target) in the display world.
-
-    Behind and above the first camera (RDF: up is -y), looking at a point
-    ahead of the path's middle, so the trajectory, the frustum and the cloud
-    in front of it are all in view (``span``: the drive's length or the scene's depth).
-    """
-    xyz = poses[:, :3, 3]
-    forward = poses[0, :3, 2]
-    span = max(float(np.linalg.norm(xyz[-1] - xyz[0])), scene, 1e-3)
-    target = xyz[0] + 0.55 * span * forward
-    eye = xyz[0] - 0.15 * span * forward + np.array([0.0, -0.4 * span, 0.0])
-    return eye, target
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:

@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .recording import _rerun_cli, stop_process
 
 
@@ -99,6 +101,40 @@ def _screenshot_with(log, rrd: Path, png: Path, frame: int | None, size: tuple[i
         return png
     finally:
         stop_process(proc)
+
+
+#: The viewer's chrome at 1600x900 (points): menu bar above the layout, collapsed time panel
+#: below it, and a view's title bar.
+TOP_BAR_PX, TIME_PANEL_PX, TITLE_BAR_PX = 36, 32, 26
+
+
+def panel_pixels(img: np.ndarray, box: tuple[float, float, float, float],
+                 margin: int = 6) -> np.ndarray:
+    """The drawing area of the view at ``box`` (fractions of the layout, as
+    :func:`viz.blueprint.chase_panel_box` gives) in a screenshot (H, W, 3), title bar left out."""
+    h, w = img.shape[:2]
+    top, height = TOP_BAR_PX, h - TOP_BAR_PX - TIME_PANEL_PX
+    x0, y0, x1, y1 = box
+    return img[int(top + y0 * height) + TITLE_BAR_PX + margin: int(top + y1 * height) - margin,
+               int(x0 * w) + margin: int(x1 * w) - margin]
+
+
+def drawn_share(panel: np.ndarray, background: tuple[int, int, int], grid: tuple[int, int, int],
+                tol: float = 14.0) -> float:
+    """Share of a 3D view's pixels that are neither its background nor its grid: pixels
+    farther than ``tol`` (RGB) from the segment background..grid (grid lines are blended
+    into the background, so every mix of the two counts as empty)."""
+    p = panel.reshape(-1, 3).astype(float)
+    b, g = np.asarray(background, float), np.asarray(grid, float)
+    d = g - b
+    t = np.clip((p - b) @ d / float(d @ d), 0.0, 1.0)
+    dist = np.linalg.norm(p - (b + t[:, None] * d), axis=1)
+    return float((dist > tol).mean())
+
+
+def colour_pixels(panel: np.ndarray, colour: tuple[int, int, int], tol: int = 40) -> int:
+    """How many pixels of ``panel`` (H, W, 3 RGB) are within ``tol`` of ``colour`` per channel."""
+    return int((np.abs(panel.astype(int) - np.array(colour)).max(axis=2) < tol).sum())
 
 
 def main(argv: list[str] | None = None) -> int:
