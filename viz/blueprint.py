@@ -57,6 +57,12 @@ def chase_panel_box(has_gt: bool) -> tuple[float, float, float, float]:
     return 0.0, 0.0, x1, y1
 
 
+def views3d_box(has_gt: bool) -> tuple[float, float, float, float]:
+    """Both 3D views together (chase and top-down), as :func:`chase_panel_box` gives one."""
+    y1 = LEFT_ROW_SHARES[0] / sum(LEFT_ROW_SHARES) if has_gt else 1.0
+    return 0.0, 0.0, COLUMN_SHARES[0] / sum(COLUMN_SHARES), y1
+
+
 def _views_3d(chase: Eye | None, overview: Eye | None) -> rrb.Horizontal:
     contents = ["+ /world/**", *(f"- {p}" for p in _IMAGE_ONLY), f"- /{CHASE_ENTITY}"]
     style = {"background": rrb.Background(kind=rrb.components.BackgroundKind.SolidColor,
