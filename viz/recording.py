@@ -394,6 +394,7 @@ class _Scene:
     units: str
     by_frame: dict
     gt_arrows: dict
+    gt_tracks: list
     errors: dict | None
     dt: np.ndarray
     scene: float
@@ -405,10 +406,11 @@ def _prepare(run: Run, al: Alignment, max_depth: float) -> _Scene:
     by_frame: dict[int, list] = {}
     for o in run.objects:
         by_frame.setdefault(o.frame, []).append(o)
-    gt_arrows, _ = _gt_object_data(run, al, {f: {o.id for o in objs} for f, objs in by_frame.items()})
+    gt_arrows, gt_tracks = _gt_object_data(run, al, {f: {o.id for o in objs}
+                                                     for f, objs in by_frame.items()})
     depth_max = float(np.ceil(max(max_depth, 1e-6) / 10.0) * 10.0) if max_depth >= 10 else max_depth
     return _Scene(run, al, "m" if al.gt is not None else "units", by_frame, gt_arrows,
-                  frame_errors(al.gt, al.poses) if al.gt is not None else None,
+                  gt_tracks, frame_errors(al.gt, al.poses) if al.gt is not None else None,
                   _frame_seconds(run), _scene_depth(run, al.sim3.s), depth_max,
                   VideoFrames(run.image_video) if run.image_video is not None else None)
 
@@ -562,8 +564,7 @@ def _log_map(rec: rr.RecordingStream, accumulator: MapAccumulator, want_map: boo
         log.warning("%s not written: the fused map has no points", ply)
 
 
-def _log_gt_tracks(rec: rr.RecordingStream, run: Run, al: Alignment) -> None:
-    _, gt_tracks = _gt_object_data(run, al, {})
+def _log_gt_tracks(rec: rr.RecordingStream, gt_tracks: list) -> None:
     ok_tracks = [(i, p) for i, _, p in gt_tracks if _strip_ok(p)]
     if ok_tracks:
         rec.log("world/objects/gt_tracks", rr.LineStrips3D(
@@ -593,6 +594,18 @@ def _log_frames(rec: rr.RecordingStream, sc: _Scene, *, every: int, voxel: float
                   file=sys.stderr)
 
 
+def _read_checked(run_dir, data_root, every: int, voxel: float, max_depth: float) -> Run:
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    if voxel < 0 or max_depth <= 0:
+        raise ValueError(f"voxel must be >= 0 and max_depth > 0, got {voxel}, {max_depth}")
+    run = read_run(run_dir, data_root=data_root)
+    if run.image_dir is None and run.image_video is None:
+        log.warning("%s: images not found (run.json image_dir %s); clouds coloured by depth",
+                    run.path, run.manifest.get("image_dir"))
+    return run
+
+
 def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = None,
                     data_root: str | os.PathLike | None = None, every: int = DEFAULT_EVERY,
                     voxel: float = DEFAULT_VOXEL, ply: str | os.PathLike | None = None,
@@ -617,19 +630,12 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     ``RUN_DIR/recording.rrd``; written atomically. Raises RunDirError /
     RunDirNotFoundError naming the offending file.
     """
-    if every < 1:
-        raise ValueError(f"every must be >= 1, got {every}")
-    if voxel < 0 or max_depth <= 0:
-        raise ValueError(f"voxel must be >= 0 and max_depth > 0, got {voxel}, {max_depth}")
-    run = read_run(run_dir, data_root=data_root)
+    run = _read_checked(run_dir, data_root, every, voxel, max_depth)
     al = align_run(run, resolve_align(run, align))
     out = Path(out) if out is not None else run.path / "recording.rrd"
     out.parent.mkdir(parents=True, exist_ok=True)
     want_map = (ply is not None) if log_map is None else log_map
     has_masks = run.mask_dir is not None
-    if run.image_dir is None and run.image_video is None:
-        log.warning("%s: images not found (run.json image_dir %s); clouds coloured by depth",
-                    run.path, run.manifest.get("image_dir"))
     sc = _prepare(run, al, max_depth)
     summary = _summary_markdown(run, al, sc.units, *_notes(sc, max_depth, keep_sky))
     rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge
@@ -643,7 +649,7 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
             _log_static(rec, run, al, has_masks,
                         image_plane=float(np.clip(0.15 * sc.scene, 0.5, 5.0)), summary=summary)
             _log_depth_legend(rec, sc.depth_max, sc.units)
-            _log_gt_tracks(rec, run, al)
+            _log_gt_tracks(rec, sc.gt_tracks)
             _log_frames(rec, sc, every=every, voxel=voxel, max_depth=max_depth, keep_sky=keep_sky,
                         jpeg_quality=jpeg_quality, accumulator=accumulator, progress=progress)
             if accumulator is not None:
