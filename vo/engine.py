@@ -35,6 +35,7 @@ from vo.progress import Progress, format_duration
 __all__ = [
     "MODES",
     "PAIR_MOTIONS",
+    "POSES",
     "FrameProgress",
     "ObjectLog",
     "RunError",
@@ -46,6 +47,8 @@ __all__ = [
 ]
 
 MODES = ("baseline", "motion", "refine", "motion+refine")
+#: where each pair's ego-motion comes from: the paper's network, or geometry on its depth
+POSES = ("net", "geometric")
 #: how a run's per-frame units are brought into one (vo.scale); auto: ground for models whose
 #: depth is mean-normalised, none for the others
 SCALE_CHAINS = ("auto", "ground", "depth", "none")
@@ -227,14 +230,22 @@ class FrameSource:
         self.id_alignment = id_alignment  # how a triplet's ids are matched (vo.data.instances)
         self.cache: OrderedDict[int, tuple] = OrderedDict()
         self.depth: dict = {}
+        #: native frames (image, instance ids or None) kept for the geometric pose back-end,
+        #: which pops each once its pair is done; None: not kept
+        self.native: dict[int, tuple] | None = None
 
     def read(self, j: int):
         """Frame ``j`` as (image (3, H, W) float in [0, 1], instance ids or None)."""
         import torch
 
-        img = torch.from_numpy(self.pre.image(self.seq.read_image(j, keep_gray=True)))
+        native = self.seq.read_image(j, keep_gray=True)
+        img = torch.from_numpy(self.pre.image(native))
         img = img.permute(2, 0, 1).float()
-        mask = self.pre.mask(self.seq.read_mask(j)) if self.use_masks else None
+        native_mask = self.seq.read_mask(j) if (self.use_masks or (
+            self.native is not None and self.seq.has_masks)) else None
+        mask = self.pre.mask(native_mask) if self.use_masks else None
+        if self.native is not None:
+            self.native[j] = (native, native_mask)
         return img / 255.0, mask
 
     def load(self, j: int):
@@ -483,10 +494,12 @@ class _Run:
     """The state of one run between batches: the scale chain, the pair estimates, the
     trajectory in memory and the object log, written to ``writer`` as they complete."""
 
-    def __init__(self, writer, chain, a: int, b: int, pair_motion: str, objects) -> None:
+    def __init__(self, writer, chain, a: int, b: int, pair_motion: str, objects,
+                 geometric=None) -> None:
         self.writer, self.chain, self.a, self.b = writer, chain, a, b
         self.pairs = PairMotions(b - a, pair_motion)
         self.objects = objects  # an ObjectLog in motion mode, else None
+        self.geometric = geometric  # a GeometricPairs with --pose geometric, else None
         self.fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
         self.prev_scaled_depth = None
         self.poses = [np.eye(4)]  # T_w_k, chained as the writer chains them
@@ -502,10 +515,14 @@ class _Run:
             d_first = (d_first * chain.start(d_first)).astype(np.float32)  # g_0: 1 or metres
             self.prev_scaled_depth = d_first
             writer.add_depth(self.a, d_first)
+            if self.geometric is not None:
+                self.geometric.depth[self.a] = d_first
         d_c = raw_depth(i, c, c)
         g_c = chain.step(d_c, T_fwd=self.fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
         scaled_c = (d_c * g_c).astype(np.float32)
         writer.add_depth(c, scaled_c)
+        if self.geometric is not None:
+            self.geometric.depth[c] = scaled_c
         self.pairs.add(p, scaled_translation(ego[i, 0], g_c), scaled_translation(ego[i, 1], g_c))
         self.fwd_raw[c] = ego[i, 1]
         if self.objects is not None and "objects" in pred:
@@ -522,8 +539,34 @@ class _Run:
     def emit_pairs(self, last_centre: int) -> None:
         for T in self.pairs.ready(last_centre):
             T = np.asarray(T)
+            if self.geometric is not None:  # frame k = the pair about to be written
+                T = self.geometric.pair(self.a + len(self.poses) - 1, T)
             self.writer.add_motion(T)
             self.poses.append(self.poses[-1] @ np.asarray(T, dtype=np.float64))
+
+
+class GeometricPairs:
+    """``--pose geometric``'s glue: each pair's motion from :mod:`vo.geometric` on the native
+    frames (kept by :class:`FrameSource`) and frame k's depth in the run's unit, with the
+    network's pair motion as the initial guess and the fallback."""
+
+    def __init__(self, backend, source: FrameSource, K_native: np.ndarray) -> None:
+        self.backend, self.source = backend, source
+        self.K = np.asarray(K_native, dtype=np.float64)
+        self.depth: dict[int, np.ndarray] = {}  # frame -> depth in the run's unit
+
+    def pair(self, k: int, T_net: np.ndarray) -> np.ndarray:
+        """``T_k_k+1`` of frames k, k+1 (both read, frame k's depth written)."""
+        image_k, ids_k = self.source.native.pop(k)
+        image_k1 = self.source.native[k + 1][0]
+        exclude = ids_k > 0 if ids_k is not None else None
+        T, _info = self.backend.estimate(image_k, image_k1, self.depth.pop(k), self.K,
+                                         T_net, exclude)
+        return T
+
+    def summary(self) -> dict:
+        return {"backend": "geometric", "config": self.backend.cfg.to_dict(),
+                **self.backend.stats.to_dict()}
 
 
 def _gt_poses(seq, writer) -> str | None:
@@ -627,7 +670,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  config: dict | None = None, overwrite: bool = False, progress: bool = True,
                  data_root: Path | None = None, scale_chain: str = "auto",
                  pipeline: bool | str = "auto", read_ahead: int = 4,
-                 id_alignment: str = "ids", camera_height: float | None = None) -> Path:
+                 id_alignment: str = "ids", camera_height: float | None = None,
+                 pose: str = "net", geometric_cfg=None) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
@@ -636,7 +680,10 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     ``id_alignment`` (motion modes): how each triplet's instance ids are matched,
     :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice).
     ``camera_height`` (metres above the road, e.g. KITTI's 1.65): the run is written in metres
-    (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is)."""
+    (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
+    ``pose``: ``"net"`` (the paper's ego-motion network) or ``"geometric"`` (each pair's motion
+    from correspondences and the depth, :mod:`vo.geometric`, configured by ``geometric_cfg``, a
+    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -646,6 +693,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
 
     scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment,
                                 camera_height)
+    if pose not in POSES:
+        raise RunError(f"--pose must be one of {', '.join(POSES)}, got {pose!r}")
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -663,6 +712,12 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                        ground_anchor=GROUND_ANCHOR if scale_chain == "ground" else 0.0,
                        camera_height=camera_height)
     source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
+    geometric = None
+    if pose == "geometric":
+        from vo.geometric import GeometricPose
+
+        source.native = {}
+        geometric = GeometricPairs(GeometricPose(geometric_cfg), source, seq.K_native)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
@@ -676,7 +731,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     try:
         writer.write_times(seq.times[a:b])
         writer.add_first_pose()
-        run = _Run(writer, chain, a, b, pair_motion, ObjectLog(seq, K) if use_masks else None)
+        run = _Run(writer, chain, a, b, pair_motion, ObjectLog(seq, K) if use_masks else None,
+                   geometric)
         centres = list(range(a + 1, b - 1))
         for start in range(0, len(centres), batch):
             chunk = centres[start:start + batch]
@@ -699,6 +755,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         manifest = _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config,
                              pair_motion, refiner, _gt_poses(seq, writer), use_masks, elapsed,
                              scale_chain, chain, data_root, id_alignment)
+        manifest["pose"] = (geometric.summary() if geometric is not None
+                            else {"backend": "net"})
         if use_masks:
             writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
         if bar:

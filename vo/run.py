@@ -72,6 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
+    p.add_argument("--pose", default="net", choices=("net", "geometric"),
+                   help="where each pair's ego-motion comes from: net, the paper's ego-motion "
+                        "network (default); geometric, tracked corners at the native resolution "
+                        "and the network's depth (essential matrix scaled by depth and tracks, "
+                        "PnP where parallax is small, moving objects' masks left out; the "
+                        "network's motion where geometry fails: vo.geometric)")
+    p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
+                   help="--pose geometric's solver (default auto: essential matrix where the "
+                        "parallax allows, else PnP)")
     p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
                    help="bring every frame's depth and motion into the first frame's unit: "
                         "depth: by the depth-warp ratio chain (vo.scale; drifts where the "
@@ -240,6 +249,15 @@ def refine_cost_options(args, device: str) -> tuple[int | None, str]:
     return loss_scales, precision
 
 
+def _geometric_config(args):
+    """--pose geometric's configuration from the flags (None for --pose net)."""
+    if args.pose != "geometric":
+        return None
+    from vo.geometric import GeometricConfig
+
+    return GeometricConfig(method=args.pose_method)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -345,7 +363,8 @@ def _main(args) -> int:
                          "step": info.get("step")},
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
         scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
-        camera_height=args.camera_height)
+        camera_height=args.camera_height, pose=args.pose,
+        geometric_cfg=_geometric_config(args))
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     import json

@@ -1,0 +1,433 @@
+"""Geometry on learned depth: each pair's ego-motion from correspondences (``vo-run --pose
+geometric``), in the depth's unit by construction.
+
+The paper's pose network is the weak link of the learned chain on real video; its depth is not.
+The strongest learned monocular VO systems (DF-VO, Zhan et al. ICRA 2020 / 2021; D3VO, Yang et
+al. CVPR 2020) keep the network for per-pixel depth and recover the pose by multi-view geometry.
+This module does that with OpenCV, torch-free (numpy arrays in, 4x4 ``T_k_k+1`` out):
+
+1. :func:`track_corners`: Shi-Tomasi corners of frame k tracked into frame k+1 by pyramidal
+   Lucas-Kanade at the image's native resolution, kept where the backward track returns within
+   ``fb_max_px`` (forward-backward check); corners on the (dilated) instance masks of
+   possibly-moving objects are never detected (the paper's semantics, used for geometry).
+2. :func:`sample_depth`: the network's depth of frame k at each corner (bilinear, the network
+   image's pixel grid; pixel centres on integers as :mod:`vo.geometry`).
+3. Pose, by one of two solvers on the same correspondences:
+
+   - :func:`pose_pnp`: the corners back-projected with the depth of frame k are 3D points of
+     camera k; PnP + RANSAC on their projections in k+1 gives ``T_k+1_k``, the network's motion
+     its initial guess, then Levenberg-Marquardt on the inliers. Its translation is in the
+     depth's unit directly, and it stays well posed when the car stops or turns on the spot.
+   - :func:`pose_essential`: the 5-point essential matrix + RANSAC (Nister 2004) gives rotation
+     and the translation's direction from the correspondences alone (depth-noise free); the
+     scale is the median ratio of the network's depth to the depth triangulated with a unit
+     translation (DF-VO's scale recovery). Ill posed without parallax.
+
+   ``method="auto"`` (the default) takes the essential matrix where the tracked corners show
+   enough parallax for it (median displacement after removing the rotation above
+   ``min_parallax_px``) and it keeps enough inliers, else PnP; where PnP fails too (fewer than
+   ``min_inliers``) the network's motion is used and the pair is counted as a fallback.
+
+:class:`PoseInfo` says how each pair was obtained; :class:`PoseStats` sums them for ``run.json``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "GeometricConfig",
+    "GeometricPose",
+    "PoseInfo",
+    "PoseStats",
+    "essential_motion",
+    "pose_pnp",
+    "sample_depth",
+    "track_corners",
+]
+
+METHODS = ("auto", "pnp", "essential")
+
+
+@dataclass(frozen=True)
+class GeometricConfig:
+    """Knobs of the geometric back-end; every default chosen on KITTI 04, raw drive 0005 and
+    synthetic sequences (bench/bench_pose.py), never on a scored or held-out clip."""
+
+    method: str = "auto"
+    max_corners: int = 2000       # Shi-Tomasi corners of frame k
+    quality: float = 0.005        # corner quality relative to the strongest
+    min_distance: int = 8         # native pixels between corners
+    lk_window: int = 21           # Lucas-Kanade window (native pixels)
+    lk_levels: int = 3            # pyramid levels above the native image
+    fb_max_px: float = 1.0        # forward-backward track disagreement kept
+    ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
+    min_inliers: int = 30         # fewer: the solver failed
+    min_parallax_px: float = 2.0  # median de-rotated displacement the essential matrix needs
+    mask_dilate_px: int = 7       # margin around possibly-moving objects' masks
+    min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
+    robust: str = "magsac"        # essential matrix estimator: magsac (OpenCV USAC) or ransac
+    depth_scale_weight: float = 0.05 # the depth's weight in each pair's log scale
+    min_carried: int = 20         # tracks carried from the previous pair that s_track needs
+    max_carried: int = 500        # tracks carried at most (an even subset)
+    min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class PoseInfo:
+    """How one pair's motion was obtained."""
+
+    source: str          # "essential", "pnp" or "network" (the fallback)
+    tracked: int = 0     # correspondences after the forward-backward check
+    inliers: int = 0     # RANSAC inliers of the solver used
+    parallax_px: float = 0.0
+    reason: str = ""     # why the network's motion was used, where it was
+    scale_depth: float | None = None  # translation length from the network's depth
+    scale_track: float | None = None  # from the previous pair's triangulated tracks
+
+
+@dataclass
+class PoseStats:
+    """Counts for run.json: how many pairs each source gave, the fallbacks and why."""
+
+    pairs: int = 0
+    sources: dict = field(default_factory=dict)
+    fallbacks: int = 0
+    fallback_reasons: dict = field(default_factory=dict)
+    tracked_median: float | None = None
+    inliers_median: float | None = None
+    _tracked: list = field(default_factory=list, repr=False)
+    _inliers: list = field(default_factory=list, repr=False)
+
+    def add(self, info: PoseInfo) -> None:
+        self.pairs += 1
+        self.sources[info.source] = self.sources.get(info.source, 0) + 1
+        if info.source == "network":
+            self.fallbacks += 1
+            self.fallback_reasons[info.reason] = self.fallback_reasons.get(info.reason, 0) + 1
+        self._tracked.append(info.tracked)
+        self._inliers.append(info.inliers)
+
+    def to_dict(self) -> dict:
+        out = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        if self._tracked:
+            out["tracked_median"] = float(np.median(self._tracked))
+            out["inliers_median"] = float(np.median(self._inliers))
+        return out
+
+
+# ------------------------------------------------------------------------- correspondences
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) from a gray or RGB uint8 image."""
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got shape {image.shape}")
+
+
+def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfig,
+                  exclude: np.ndarray | None = None, seeds: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corners of ``image_k`` tracked into ``image_k1`` (both (H, W) or (H, W, 3) uint8, the
+    same size): ``(pts_k, pts_k1, seed_index)``, the points (N, 2) float64 pixel coordinates.
+    ``exclude`` (H, W) bool: where no corner may be detected and no seed is kept
+    (possibly-moving objects), grown by ``cfg.mask_dilate_px``. ``seeds`` (M, 2): points of
+    frame k tracked too (the previous pair's tracks), before the new corners; ``seed_index``
+    (N,) is each output's row in ``seeds``, -1 for a new corner."""
+    g0, g1 = _gray(image_k), _gray(image_k1)
+    if g0.shape != g1.shape:
+        raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
+    detect = None
+    if exclude is not None:
+        if exclude.shape != g0.shape:
+            raise ValueError(f"exclude mask must be {g0.shape}, got {exclude.shape}")
+        bad = exclude.astype(np.uint8)
+        if cfg.mask_dilate_px > 0 and bad.any():
+            k = 2 * cfg.mask_dilate_px + 1
+            bad = cv2.dilate(bad, np.ones((k, k), np.uint8))
+        detect = np.where(bad > 0, 0, 255).astype(np.uint8)
+    corners = cv2.goodFeaturesToTrack(g0, cfg.max_corners, cfg.quality, cfg.min_distance,
+                                      mask=detect, blockSize=7)
+    corners = np.zeros((0, 2)) if corners is None else corners.reshape(-1, 2)
+    seed_pts = np.zeros((0, 2)) if seeds is None else np.asarray(seeds, float).reshape(-1, 2)
+    seed_idx = np.arange(len(seed_pts))
+    if len(seed_pts) and detect is not None:
+        iu = np.clip(np.rint(seed_pts[:, 0]).astype(int), 0, g0.shape[1] - 1)
+        iv = np.clip(np.rint(seed_pts[:, 1]).astype(int), 0, g0.shape[0] - 1)
+        keep = detect[iv, iu] > 0
+        seed_pts, seed_idx = seed_pts[keep], seed_idx[keep]
+    empty = np.zeros((0, 2))
+    if len(corners) + len(seed_pts) == 0:
+        return empty, empty, np.zeros(0, int)
+    p0 = np.concatenate([seed_pts, corners]).astype(np.float32).reshape(-1, 1, 2)
+    index = np.concatenate([seed_idx, np.full(len(corners), -1)])
+    lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
+          "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
+    p0b, st0, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
+    fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
+    h, w = g0.shape
+    q = p1.reshape(-1, 2)
+    ok = ((st1.ravel() == 1) & (st0.ravel() == 1) & (fb < cfg.fb_max_px)
+          & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1))
+    return p0.reshape(-1, 2)[ok].astype(np.float64), q[ok].astype(np.float64), index[ok]
+
+
+def sample_depth(depth: np.ndarray, pts: np.ndarray, native_size: tuple[int, int]) -> np.ndarray:
+    """The depth map (h, w) of the network image at native pixels ``pts`` (N, 2) of an image
+    of ``native_size`` (W, H) squeezed to (w, h) (vo.data.preprocess's resize; pixel centres on
+    integers, so ``u_net = (u + 0.5) w / W - 0.5``), bilinear; (N,) float64."""
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (h, w), got shape {depth.shape}")
+    h, w = depth.shape
+    W, H = native_size
+    u = (pts[:, 0] + 0.5) * (w / W) - 0.5
+    v = (pts[:, 1] + 0.5) * (h / H) - 0.5
+    u = np.clip(u, 0, w - 1)
+    v = np.clip(v, 0, h - 1)
+    u0 = np.minimum(np.floor(u).astype(int), w - 2)
+    v0 = np.minimum(np.floor(v).astype(int), h - 2)
+    a, b = u - u0, v - v0
+    d = depth.astype(np.float64)
+    return ((1 - a) * (1 - b) * d[v0, u0] + a * (1 - b) * d[v0, u0 + 1]
+            + (1 - a) * b * d[v0 + 1, u0] + a * b * d[v0 + 1, u0 + 1])
+
+
+def backproject_points(pts: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) at depths (N,) -> camera points (N, 3) (``K`` the pixels' 3x3)."""
+    x = (pts[:, 0] - K[0, 2]) / K[0, 0]
+    y = (pts[:, 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x * z, y * z, z], axis=1)
+
+
+# ---------------------------------------------------------------------------------- solvers
+
+
+def _to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.ravel(t)
+    return T
+
+
+def _invert(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return _to_T(R.T, -R.T @ t)
+
+
+def pose_pnp(points_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
+             T_init_k_k1: np.ndarray | None, cfg: GeometricConfig
+             ) -> tuple[np.ndarray | None, np.ndarray]:
+    """``T_k_k+1`` from 3D points of camera k (N, 3) and their pixels in k+1 (N, 2): PnP +
+    RANSAC (reprojection threshold ``cfg.ransac_px``), started from ``T_init_k_k1`` where given,
+    then Levenberg-Marquardt on the inliers. Returns ``(T or None, inlier mask (N,))``."""
+    n = len(points_k)
+    none = np.zeros(n, bool)
+    if n < max(cfg.min_inliers, 6):
+        return None, none
+    obj = np.ascontiguousarray(points_k, dtype=np.float64)
+    img = np.ascontiguousarray(pts_k1, dtype=np.float64)
+    guess = T_init_k_k1 is not None
+    rvec = tvec = None
+    if guess:
+        T_k1_k = _invert(np.asarray(T_init_k_k1, dtype=np.float64))
+        rvec = cv2.Rodrigues(T_k1_k[:3, :3])[0]
+        tvec = T_k1_k[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec, idx = cv2.solvePnPRansac(
+        obj, img, K, None, rvec=rvec, tvec=tvec, useExtrinsicGuess=guess,
+        iterationsCount=200, reprojectionError=cfg.ransac_px, confidence=0.999,
+        flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or idx is None or len(idx) < cfg.min_inliers:
+        return None, none
+    inl = np.zeros(n, bool)
+    inl[idx.ravel()] = True
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    T_k1_k = _to_T(cv2.Rodrigues(rvec)[0], tvec)
+    if not np.all(np.isfinite(T_k1_k)):
+        return None, none
+    return _invert(T_k1_k), inl
+
+
+def derotated_parallax(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
+                       R_k1_k: np.ndarray) -> float:
+    """Median pixel displacement of the correspondences once the rotation ``R_k1_k`` is taken
+    out (the parallax that carries the translation's direction)."""
+    rays = np.linalg.solve(K, np.c_[pts_k, np.ones(len(pts_k))].T)
+    rot = K @ (R_k1_k @ rays)
+    uv = (rot[:2] / rot[2:]).T
+    return float(np.median(np.linalg.norm(uv - pts_k1, axis=1))) if len(uv) else 0.0
+
+
+def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
+                     cfg: GeometricConfig):
+    """Rotation and translation direction of ``T_k+1_k`` from correspondences (N, 2) each: the
+    5-point essential matrix (Nister 2004) in a robust estimator (``cfg.robust``: OpenCV's
+    RANSAC, or MAGSAC++ with local optimisation, Barath et al. 2020), decomposed with the
+    cheirality check. Returns ``(R_k1_k, t_unit, inliers (N,) bool, z_unit (N,))`` with
+    ``z_unit`` each inlier's depth in camera k triangulated at unit baseline (NaN elsewhere),
+    or None where the estimate fails."""
+    n = len(pts_k)
+    if n < max(cfg.min_inliers, 8):
+        return None
+    robust = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}[cfg.robust]
+    E, emask = cv2.findEssentialMat(pts_k, pts_k1, K, method=robust, prob=0.999,
+                                    threshold=cfg.ransac_px)
+    if E is None or E.shape != (3, 3) or emask is None:
+        return None
+    inl = emask.ravel().astype(bool)
+    if inl.sum() < cfg.min_inliers:
+        return None
+    _, R, t, pmask = cv2.recoverPose(E, pts_k[inl], pts_k1[inl], K)
+    good = np.zeros(n, bool)
+    good[np.flatnonzero(inl)[pmask.ravel() > 0]] = True
+    if good.sum() < cfg.min_inliers:
+        return None
+    z_unit = np.full(n, np.nan)
+    X = cv2.triangulatePoints(K @ np.c_[np.eye(3), np.zeros(3)], K @ np.c_[R, t],
+                              pts_k[good].T, pts_k1[good].T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = X[2] / X[3]
+    z_unit[good] = np.where(np.isfinite(z) & (z > 0), z, np.nan)
+    if cfg.min_triangulation_deg > 0:  # near the epipole depth is ill conditioned: no scale
+        rays_k = np.linalg.solve(K, np.c_[pts_k[good], np.ones(good.sum())].T)
+        rays_k1 = R.T @ np.linalg.solve(K, np.c_[pts_k1[good], np.ones(good.sum())].T)
+        cos = (rays_k * rays_k1).sum(0) / np.linalg.norm(rays_k, axis=0) / np.linalg.norm(
+            rays_k1, axis=0)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        z_good = z_unit[good]
+        z_good[angle < cfg.min_triangulation_deg] = np.nan
+        z_unit[good] = z_good
+    return R, t.ravel(), good, z_unit
+
+
+def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | None:
+    """Median of ``num / den`` over the entries where both are finite and positive."""
+    ok = np.isfinite(num) & np.isfinite(den) & (num > 0) & (den > 0)
+    if ok.sum() < min_count:
+        return None
+    r = float(np.median(num[ok] / den[ok]))
+    return r if np.isfinite(r) and r > 0 else None
+
+
+# ------------------------------------------------------------------------------ the back-end
+
+
+class GeometricPose:
+    """The geometric pose back-end, streamed over a run's pairs in order.
+
+    ``estimate(...)`` -> ``(T_k_k+1, PoseInfo)``, the pair's motion in the unit of the depth it
+    is given. The translation's length is the product of two estimates, in log space
+    ``(1 - a) log s_track + a log s_depth`` with ``a = cfg.depth_scale_weight``:
+
+    - ``s_depth``: the network's depth of frame k against the depth triangulated at unit
+      baseline (median ratio over the inliers): absolute, but as noisy as the network's
+      per-frame unit (about 2 % a pair on KITTI 04);
+    - ``s_track``: the depths the previous pair triangulated for the corners it tracked into
+      frame k, against the unit-baseline depths of the same corners tracked on into k+1: the
+      3-view relative scale of classical monocular VO, precise from pair to pair but drifting
+      over many; the depth term pulls the drift back.
+
+    Where the previous pair left no tracks (the first pair, after a fallback) ``s_depth``
+    alone; where the essential matrix is ill posed (too little parallax: a stopped car, a turn
+    on the spot) PnP on the depth-back-projected corners; where both fail, the network's
+    motion (a counted fallback).
+    """
+
+    def __init__(self, cfg: GeometricConfig | None = None) -> None:
+        self.cfg = cfg or GeometricConfig()
+        self.stats = PoseStats()
+        self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
+
+    def reset(self) -> None:
+        """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
+        self._carry = None
+
+    def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
+                 K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, PoseInfo]:
+        """``image_k``, ``image_k1``: native uint8 frames (gray or RGB); ``depth_k`` (h, w):
+        frame k's depth at the network's size, in the run's unit; ``K``: the native 3x3;
+        ``T_net_k_k1``: the network's motion (PnP's initial guess and the fallback, same unit);
+        ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out."""
+        cfg = self.cfg
+        K = np.asarray(K, dtype=np.float64)
+        T_net = np.asarray(T_net_k_k1, dtype=np.float64)
+        carry, self._carry = self._carry, None
+        seeds = carry[0] if carry is not None else None
+        if seeds is not None and len(seeds) > cfg.max_carried:  # an even subset, in order
+            keep = np.linspace(0, len(seeds) - 1, cfg.max_carried).round().astype(int)
+            seeds, carry = seeds[keep], (seeds[keep], carry[1][keep])
+        pts_k, pts_k1, seed_idx = track_corners(image_k, image_k1, cfg, exclude_k, seeds)
+        native = (image_k.shape[1], image_k.shape[0])
+        z_net = sample_depth(depth_k, pts_k, native) if len(pts_k) else np.zeros(0)
+        z_prev = np.full(len(pts_k), np.nan)
+        if carry is not None and len(seed_idx):
+            z_prev[seed_idx >= 0] = carry[1][seed_idx[seed_idx >= 0]]
+        info = PoseInfo(source="network", tracked=len(pts_k))
+        T = None
+        if len(pts_k) >= cfg.min_inliers:
+            T = self._solve(pts_k, pts_k1, z_net, z_prev, K, T_net, info)
+        else:
+            info.reason = "too few tracked corners"
+        if T is None:
+            T, info.source = T_net.copy(), "network"
+            info.reason = info.reason or "too few inliers"
+        self.stats.add(info)
+        return T, info
+
+    def _solve(self, pts_k, pts_k1, z_net, z_prev, K, T_net, info: PoseInfo):
+        cfg = self.cfg
+        if cfg.method != "pnp":
+            est = essential_motion(pts_k, pts_k1, K, cfg)
+            if est is not None:
+                R, t, good, z_unit = est
+                info.parallax_px = derotated_parallax(pts_k[good], pts_k1[good], K, R)
+                if cfg.method == "essential" or info.parallax_px >= cfg.min_parallax_px:
+                    scale = self._scale(z_net, z_prev, z_unit, info)
+                    if scale is not None:
+                        info.source, info.inliers = "essential", int(good.sum())
+                        self._carry_forward(pts_k1[good], z_unit[good] * scale, R, t * scale,
+                                            K, pts_k[good])
+                        return _invert(_to_T(R, scale * t))
+        if cfg.method == "essential":
+            return None
+        ok = np.isfinite(z_net) & (z_net > cfg.min_depth)
+        T_pnp, inl = pose_pnp(backproject_points(pts_k[ok], z_net[ok], K), pts_k1[ok], K,
+                              T_net, cfg)
+        if T_pnp is None:
+            return None
+        info.source, info.inliers = "pnp", int(inl.sum())
+        return T_pnp
+
+    def _scale(self, z_net, z_prev, z_unit, info: PoseInfo) -> float | None:
+        cfg = self.cfg
+        s_depth = _median_ratio(z_net, z_unit, cfg.min_inliers)
+        s_track = _median_ratio(z_prev, z_unit, cfg.min_carried)
+        info.scale_depth, info.scale_track = s_depth, s_track
+        if s_depth is None:
+            return s_track
+        if s_track is None:
+            return s_depth
+        a = cfg.depth_scale_weight
+        return math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
+
+    def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k) -> None:
+        """The inliers' depth in camera k+1 (``R X_k + t``), for the next pair's ``s_track``."""
+        X_k = backproject_points(pts_k, z_k_scaled, K)
+        z_k1 = (X_k @ R.T + t_scaled)[:, 2]
+        ok = np.isfinite(z_k1) & (z_k1 > 0)
+        self._carry = (pts_k1[ok], z_k1[ok])
