@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from rundir.atomic import write_text_atomic
-from rundir.format import RUN_FORMAT, RUN_FORMAT_VERSION, is_run_dir
+from rundir.format import RUN_FORMAT, RUN_FORMAT_VERSION
 from rundir.kitti import format_times, pose_line
+from rundir.outputs import OutputPathError, check_run_overwrite
 
 
 def package_versions() -> dict[str, str]:
@@ -51,7 +52,9 @@ def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
 
     ``out`` may not be, or contain, any path of ``protect`` (the data root, the sequence
     folder); an existing ``out`` may only be replaced with ``overwrite`` and only when its
-    ``run.json`` says it is a run. Raises FileExistsError naming the directory.
+    ``run.json`` says it is a run and it holds only what a run writes
+    (:func:`rundir.outputs.check_run_overwrite`); an empty folder is used as it is. Raises
+    FileExistsError naming the directory.
     """
     out = Path(out).resolve()
     for p in protect:
@@ -62,13 +65,15 @@ def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
             what = "is" if p == out else "contains"
             raise FileExistsError(f"--out {out} {what} the input data {p}; choose another "
                                   f"run directory")
+    if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
+        return  # an empty folder holds nothing to lose: the run goes into it
     if out.exists() or out.is_symlink():
+        try:
+            check_run_overwrite(out)  # a run must prove it is one; only its files go
+        except OutputPathError as exc:
+            raise FileExistsError(str(exc)) from None
         if not overwrite:
             raise FileExistsError(f"{out}: run directory exists (use --overwrite)")
-        if not out.is_dir() or out.is_symlink() or not is_run_dir(out):
-            raise FileExistsError(f"{out} exists and is not a run directory (no run.json with "
-                                  f"\"format\": \"{RUN_FORMAT}\"); --overwrite replaces only "
-                                  f"runs, so remove or rename it yourself")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -189,11 +194,14 @@ class RunWriter:
             kept = self.out.with_name(f"{self.out.name}.new-{os.getpid()}")
             os.replace(self.tmp, kept)
             raise FileExistsError(f"{exc}; the finished run is kept in {kept}") from None
-        if self.out.exists():
+        if self.out.is_dir() and not any(self.out.iterdir()):
+            os.rmdir(self.out)  # the empty folder --out named
+            os.replace(self.tmp, self.out)
+        elif self.out.exists():
             old = self.out.with_name(f"{self.out.name}.old-{os.getpid()}")
             os.replace(self.out, old)
             os.replace(self.tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)
+            shutil.rmtree(old, ignore_errors=True)  # check_run_overwrite: only run files
         else:
             os.replace(self.tmp, self.out)
         return self.out

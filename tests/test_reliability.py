@@ -48,9 +48,9 @@ def test_overwrite_replaces_a_previous_run(tmp_path):
     seq = open_sequence("c", tmp_path)
     out = tmp_path / "run"
     run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), progress=False)
-    (out / "marker").write_text("old run")
+    (out / "poses.txt").write_text("old run\n")  # a run file: replaced
     run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False)
-    assert not (out / "marker").exists() and (out / "run.json").is_file()
+    assert (out / "poses.txt").read_text() != "old run\n" and (out / "run.json").is_file()
 
 
 @pytest.mark.parametrize("where", ["sequence", "data_root", "above"])

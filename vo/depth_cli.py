@@ -86,9 +86,9 @@ def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
               f"element vertex {n}\n"
               "property float x\nproperty float y\nproperty float z\n"
               "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(rec.tobytes())
+    from rundir.atomic import write_bytes_atomic
+
+    write_bytes_atomic(path, header.encode("ascii") + rec.tobytes(), durable=False)
 
 
 def read_ply_vertices(path: Path) -> np.ndarray:
@@ -99,6 +99,36 @@ def read_ply_vertices(path: Path) -> np.ndarray:
     dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     return np.frombuffer(data[end:end + n * dt.itemsize], dtype=dt)
+
+
+#: ``depth.json`` of a folder vo-depth wrote says so: only such a folder (or a new or empty
+#: one) is written into (rundir.outputs.check_output_dir).
+DEPTH_FORMAT = "vo-depth"
+
+
+def _owned_depth_folder(folder: Path) -> bool:
+    from rundir.outputs import json_marker
+
+    return json_marker("depth.json", lambda d: d.get("format") == DEPTH_FORMAT or (
+        "frames" in d and "units" in d and "checkpoint" in d))(folder)
+
+
+def _save_npy(path: Path, d: np.ndarray) -> None:
+    from rundir.atomic import atomic_path
+
+    with atomic_path(path, suffix=".npy", durable=False) as tmp:
+        np.save(tmp, d)
+
+
+def _save_png(path: Path, bgr: np.ndarray) -> None:
+    import cv2
+
+    from rundir.atomic import write_bytes_atomic
+
+    ok, buf = cv2.imencode(".png", bgr)
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    write_bytes_atomic(path, buf.tobytes(), durable=False)
 
 
 # --------------------------------------------------------------------------- the model
@@ -185,10 +215,32 @@ def _network_K(K_native: np.ndarray, native_wh: tuple[int, int], size: tuple[int
                             size[1] / native_wh[1])
 
 
-def gt_scale_of_run(run_dir: str) -> float:
-    """The Sim(3) scale that aligns a run's trajectory to its ground truth (vo-eval's)."""
+def gt_scale_of_run(run_dir: str, checkpoint: str | Path | None = None) -> float:
+    """The Sim(3) scale that aligns a run's trajectory to its ground truth (vo-eval's).
+
+    ``checkpoint``: the checkpoint vo-depth predicts with; the run must have been made with
+    the same file (run.json ``checkpoint.sha256``), or its scale means nothing for it."""
     from eval.summary import evaluate_prediction, load_prediction
 
+    if checkpoint is not None:
+        from rundir.format import read_manifest
+        from vo.engine import sha256_file
+
+        try:
+            made_with = (read_manifest(run_dir).get("checkpoint") or {})
+        except ValueError as exc:
+            raise DepthCliError(f"--gt-scale {run_dir}: {exc}") from None
+        if not Path(checkpoint).is_file():
+            raise DepthCliError(f"--checkpoint {checkpoint}: file not found")
+        want = made_with.get("sha256") if isinstance(made_with, dict) else None
+        if not want:
+            raise DepthCliError(f"--gt-scale {run_dir}: run.json does not record the checkpoint "
+                                f"it was made with (checkpoint.sha256), so its scale cannot be "
+                                f"trusted for --checkpoint {checkpoint}")
+        if want != sha256_file(Path(checkpoint)):
+            raise DepthCliError(f"--gt-scale {run_dir}: the run was made with another checkpoint "
+                                f"({made_with.get('path')}, sha256 {str(want)[:12]}...) than "
+                                f"--checkpoint {checkpoint}; its scale is not this model's")
     try:
         pred = load_prediction(run_dir)
         res = evaluate_prediction(pred, align="sim3")
@@ -258,11 +310,26 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
 
     percentiles = _parse_range(args.range)
     colourise(np.ones((1, 1), np.float32), args.cmap, percentiles)  # check --cmap up front
+    from rundir.atomic import write_text_atomic
+    from rundir.outputs import check_output_dir
+
     seqs = [_open_input(i, args) for i in args.inputs]
     out = Path(args.out) if args.out else Path("depth")
+    inputs = [Path(i).expanduser() for i in args.inputs]
+    folders = [out] if len(seqs) == 1 else [out / seq.name for seq in seqs]
+    if len(seqs) > 1:
+        check_output_dir(out, "--out", lambda _f: True, "", inputs=inputs)
+        if len(set(folders)) != len(folders):
+            raise DepthCliError(f"--out {out}: two INPUTs have the same name; give one "
+                                f"--out per INPUT")
+    for folder in folders:  # before any work: never into the input or a user's folder
+        check_output_dir(folder, "--out", _owned_depth_folder,
+                         f"depth.json with \"format\": \"{DEPTH_FORMAT}\"", inputs=inputs)
     written = 0
-    for seq in seqs:
-        folder = out if len(seqs) == 1 else out / seq.name
+    for seq, folder in zip(seqs, folders):
+        if not _owned_depth_folder(folder):  # claimed at once: an interrupted run stays ours
+            write_text_atomic(folder / "depth.json", json.dumps(
+                {"format": DEPTH_FORMAT, "complete": False}) + "\n")
         names = list(seq.frame_names)
         ground = (GroundScale(args.camera_height, str(getattr(seq, "video_path", seq.path)))
                   if args.camera_height is not None else None)
@@ -278,10 +345,10 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
             d = d.astype(np.float32)
             folder.mkdir(parents=True, exist_ok=True)
             stem = folder / names[i]
-            np.save(stem.with_suffix(".npy"), d)
+            _save_npy(stem.with_suffix(".npy"), d)  # all or nothing (a full disk: OSError)
             if not args.no_png:
                 rgb = colourise(d, args.cmap, percentiles)
-                cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                _save_png(stem.with_suffix(".png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if args.ply:
                 h, w = d.shape
                 K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), (w, h))
@@ -305,7 +372,7 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
             for (j, dj), factor, source in ground.finish():
                 write(j, seq.read_image(j), dj, factor, source)
         written += len(names)
-        info = {"units": units, "scale": scale if ground is None else None,
+        info = {"format": DEPTH_FORMAT, "units": units, "scale": scale if ground is None else None,
                 "checkpoint": str(predictor.checkpoint.resolve()),
                 "network_size": list(predictor.size), "full_res": bool(args.full_res),
                 "source": str(Path(getattr(seq, "video_path", seq.path)).resolve()),
@@ -313,8 +380,7 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
                 "K_native": np.asarray(seq.K_native).tolist()}
         if ground is not None:  # name -> [metres per network unit, "ground" | "median"]
             info.update(camera_height=args.camera_height, scales=scales)
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "depth.json").write_text(json.dumps(info, indent=1) + "\n")
+        write_text_atomic(folder / "depth.json", json.dumps(info, indent=1) + "\n")
         print(f"vo-depth: {len(names)} frames of {seq.name} -> {folder}", file=sys.stderr)
     return written
 
@@ -359,6 +425,9 @@ def run_split(args, predictor: DepthPredictor, scale: float) -> int:
                             f"missing under --raw {raw} (first: {missing[0]})")
     if not args.out or Path(args.out).suffix != ".npz":
         raise DepthCliError("--split writes one file: give --out FILE.npz")
+    from rundir.outputs import check_output_file
+
+    check_output_file(args.out, "--out", inputs=(split_file,), input_dirs=(raw,))
     names = [f"{folder} {frame:010d} {side}" for folder, frame, side in split]  # eigen-gt's
     depths: list = [None] * len(split)
     ground = (GroundScale(args.camera_height, f"--split {split_file}")
@@ -468,7 +537,8 @@ def main(argv: list[str] | None = None) -> int:
             check_camera_height(args.camera_height, "ground")  # vo-run's rule (RunError: exit 2)
             scale, units = 1.0, f"metres (--camera-height {args.camera_height:g}: ground plane)"
         elif args.gt_scale:
-            scale, units = gt_scale_of_run(args.gt_scale), "metres (--gt-scale)"
+            scale, units = (gt_scale_of_run(args.gt_scale, args.checkpoint),
+                            "metres (--gt-scale)")
         elif args.scale is not None:
             scale, units = float(args.scale), "metres (--scale)"
         else:
@@ -480,6 +550,10 @@ def main(argv: list[str] | None = None) -> int:
             run_inputs(args, predictor, scale, units)
     except (DepthCliError, SequenceError, FileNotFoundError, ValueError) as exc:
         print(f"vo-depth: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: the file being written is not left
+        print(f"vo-depth: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     return 0
 

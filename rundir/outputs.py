@@ -1,0 +1,208 @@
+"""The one output-path guard: every command asks it before it writes a path it was given.
+
+The toolkit never overwrites or deletes what it did not write (docs/reliability.md). A path
+named on the command line may be a user's file, an input of the same command, a file of a
+run directory or a folder of someone's files; each command that writes asks here first:
+
+- :func:`check_output_file` for one output file (``--csv``, ``--ply``, ``--out FILE.rrd``,
+  ``vo.export``'s DST, ...): refused when it is a folder, one of the command's inputs (the
+  same file, also through a symlink), inside an input folder, or a file of a run directory.
+- :func:`check_output_dir` for an output folder (``vo-depth --out``, ``vo-eval snippets
+  --out``, ``vo-train --out``, ...): refused when it is a file, is or contains an input, or
+  holds files without the marker that proves this command wrote the folder.
+- :func:`check_run_overwrite` for ``vo-run --overwrite``: only a directory that proves it is
+  a run (its manifest and its files) and holds nothing but what a run writes is replaced.
+
+Every refusal is an :class:`OutputPathError` (a :class:`rundir.errors.FormatError`, so a
+ValueError: the command lines print it as one line and exit 2) naming the flag and path.
+Torch-free.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from rundir.errors import FormatError
+
+PathLike = str | os.PathLike
+
+#: What vo-run writes into a run directory (docs/run-directory.md), and ``recording.rrd``,
+#: vo-viz's default output there: the only entries ``vo-run --overwrite`` may remove.
+RUN_FILES = frozenset({"run.json", "poses.txt", "poses_tum.txt", "motions.txt", "times.txt",
+                       "depth", "objects.jsonl", "object_tracks.json", "gt_poses.txt"})
+RUN_REMOVABLE = RUN_FILES | {"recording.rrd"}
+_DEPTH_NAME = re.compile(r"^\d{6}\.npy$")
+
+
+class OutputPathError(FormatError):
+    """An output path would overwrite or delete something the toolkit did not write."""
+
+
+def _resolve(p: PathLike) -> Path:
+    return Path(os.path.abspath(os.path.expanduser(os.fspath(p)))).resolve()
+
+
+def _within(inner: Path, outer: Path) -> bool:
+    try:
+        inner.relative_to(outer)
+        return True
+    except ValueError:
+        return False
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _check_parent(path: Path, flag: str) -> None:
+    """The nearest existing ancestor of ``path`` must be a folder we may write in."""
+    anc = path.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise OutputPathError(f"{flag} {path}: {anc} is a file, not a folder")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{flag} {path}: cannot write in {anc} (permission denied or "
+                              f"read-only)")
+
+
+def enclosing_run(path: PathLike) -> Path | None:
+    """The run directory ``path`` lies in (its parent or a folder above), or None."""
+    from rundir.format import is_run_dir
+
+    p = _resolve(path)
+    for anc in p.parents:
+        if is_run_dir(anc):
+            return anc
+    return None
+
+
+def check_output_file(path: PathLike, flag: str, inputs: Iterable = (),
+                      input_dirs: Iterable = ()) -> Path:
+    """Refuse writing the file ``path`` (given as ``flag``) when it would destroy something.
+
+    ``inputs``: files the command reads (refused when ``path`` is one of them, by identity,
+    so a symlink or ``./x`` is caught too); ``input_dirs``: folders it reads (an image
+    folder, a sequence: nothing may be written inside). A file of a run directory
+    (:data:`RUN_FILES`) is refused too. Returns ``path`` as a Path.
+    """
+    p = Path(os.path.expanduser(os.fspath(path)))
+    if p.is_dir():
+        raise OutputPathError(f"{flag} {path} is a directory; expected a file name "
+                              f"({flag} DIR/name)")
+    _check_parent(p, flag)
+    rp = _resolve(p)
+    for i in inputs:
+        if i is None:
+            continue
+        i = Path(i)
+        if (p.exists() and _same_file(p, i)) or rp == _resolve(i):
+            raise OutputPathError(f"{flag} {path} is the input {i}; writing it would destroy "
+                                  f"it: choose another file")
+    for d in input_dirs:
+        if d is None:
+            continue
+        if _within(rp, _resolve(d)):
+            raise OutputPathError(f"{flag} {path} is inside the input folder {d}; write "
+                                  f"somewhere else")
+    run = enclosing_run(rp)
+    if run is not None and rp.relative_to(run).parts[0] in RUN_FILES:
+        raise OutputPathError(f"{flag} {path} is a file of the run directory {run}; writing "
+                              f"it would destroy the run: choose another file")
+    return p
+
+
+def check_output_dir(path: PathLike, flag: str, owned: Callable[[Path], bool], what: str,
+                     inputs: Iterable = ()) -> Path:
+    """Refuse writing into the folder ``path`` (given as ``flag``) unless it is new, empty or
+    one ``owned(path)`` proves this command wrote (``what`` names the proof in the message).
+
+    ``inputs``: files and folders the command reads; the folder may not be or contain one.
+    Returns ``path`` as a Path.
+    """
+    p = Path(os.path.expanduser(os.fspath(path)))
+    if p.exists() and not p.is_dir():
+        raise OutputPathError(f"{flag} {path} is a file; expected a folder")
+    _check_parent(p / "x", flag)
+    rp = _resolve(p)
+    for i in inputs:
+        if i is None:
+            continue
+        ri = _resolve(i)
+        if _within(ri, rp):
+            how = "is" if ri == rp else "contains"
+            raise OutputPathError(f"{flag} {path} {how} the input {i}; choose another folder")
+    if p.is_dir():
+        try:
+            entries = [e for e in p.iterdir() if not e.name.startswith(".")]
+        except OSError as exc:
+            raise OutputPathError(f"{flag} {path}: cannot list the folder ({exc})") from None
+        if entries and not owned(p):
+            raise OutputPathError(f"{flag} {path} holds files this command did not write "
+                                  f"(no {what}); give a new or empty folder")
+    return p
+
+
+def json_marker(name: str, check: Callable[[dict], bool]) -> Callable[[Path], bool]:
+    """An ``owned`` test for :func:`check_output_dir`: ``DIR/name`` is a JSON object that
+    ``check`` accepts."""
+    def owned(folder: Path) -> bool:
+        try:
+            data = json.loads((folder / name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(data, dict) and bool(check(data))
+    return owned
+
+
+def run_dir_proof(path: PathLike) -> str | None:
+    """Why ``path`` is not a complete run directory vo-run wrote, or None when it is one:
+    ``run.json`` with the format and version, ``poses.txt`` a file, ``depth/`` (if there)
+    a folder of ``NNNNNN.npy``."""
+    from rundir.format import RUN_FORMAT, RUN_FORMAT_VERSION
+
+    p = Path(path)
+    try:
+        manifest = json.loads((p / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "no readable run.json"
+    if (not isinstance(manifest, dict) or manifest.get("format") != RUN_FORMAT
+            or manifest.get("version") != RUN_FORMAT_VERSION):
+        return f"run.json is not a vo-run manifest of version {RUN_FORMAT_VERSION}"
+    if not (p / "poses.txt").is_file() or (p / "poses.txt").is_symlink():
+        return "no poses.txt"
+    depth = p / "depth"
+    if depth.exists():
+        if not depth.is_dir() or depth.is_symlink():
+            return "depth is not a folder"
+        odd = [e.name for e in depth.iterdir() if not _DEPTH_NAME.match(e.name)]
+        if odd:
+            return f"depth/ holds files a run does not write ({', '.join(sorted(odd)[:3])})"
+    return None
+
+
+def check_run_overwrite(out: PathLike) -> None:
+    """``vo-run --overwrite OUT``: OUT must prove it is a run and hold only run files."""
+    from rundir.format import RUN_FORMAT
+
+    out = Path(out)
+    if not out.is_dir() or out.is_symlink():
+        raise OutputPathError(f"{out} exists and is not a run directory; --overwrite replaces "
+                              f"only runs, so remove or rename it yourself")
+    why = run_dir_proof(out)
+    if why is not None:
+        raise OutputPathError(f"{out} exists and is not a run directory ({why}; a run has a "
+                              f"run.json with \"format\": \"{RUN_FORMAT}\" and its files); "
+                              f"--overwrite replaces only runs, so remove or rename it yourself")
+    foreign = sorted(e.name for e in out.iterdir() if e.name not in RUN_REMOVABLE)
+    if foreign:
+        raise OutputPathError(f"{out} holds files a run does not write ({', '.join(foreign[:5])}"
+                              f"{', ...' if len(foreign) > 5 else ''}); --overwrite would delete "
+                              f"them: move them out first")

@@ -1,0 +1,149 @@
+"""Nothing lost, round three (issue 24): every command that writes protects what it did not
+write. Each test is a row of docs/reliability.md; each failed before its fix.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_own_footage import write_folder
+from test_run import GroundTruthModel, write_coded_sequence
+
+from vo.data import open_sequence
+from vo.run import run_sequence
+
+
+def _tree(root: Path) -> dict:
+    """Every file under ``root`` with its SHA-256: what must not change."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and not p.is_symlink()}
+
+
+def _user_folder(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "thesis.tex").write_text("months of work")
+    return path
+
+
+def _ok_error(capsys, rc: int, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+# ---------------------------------------------------------------- vo-depth
+
+@pytest.mark.parametrize("how", ["same", "dot", "symlink"])
+def test_vo_depth_out_that_is_the_input_folder_is_refused(tmp_path, capsys, monkeypatch, how):
+    from vo.depth_cli import main
+
+    frames = write_folder(tmp_path / "frames", n=2)
+    before = _tree(tmp_path)
+    if how == "dot":
+        monkeypatch.chdir(frames)
+        out = "."
+    elif how == "symlink":
+        (tmp_path / "link").symlink_to(frames)
+        out = str(tmp_path / "link")
+    else:
+        out = str(frames)
+    rc = main([str(frames), "--out", out, "--threads", "1"])
+    _ok_error(capsys, rc, "--out", "input")
+    assert _tree(tmp_path) == before
+
+
+def test_vo_depth_out_a_folder_of_user_files_is_refused(tmp_path, capsys):
+    from vo.depth_cli import main
+
+    frames = write_folder(tmp_path / "frames", n=2)
+    mine = _user_folder(tmp_path / "mine")
+    (mine / "000000.png").write_bytes(b"my own picture")
+    before = _tree(mine)
+    rc = main([str(frames), "--out", str(mine), "--threads", "1"])
+    _ok_error(capsys, rc, "--out", "did not write")
+    assert _tree(mine) == before
+    # a folder vo-depth wrote is written again
+    out = tmp_path / "depth"
+    assert main([str(frames), "--out", str(out), "--threads", "1", "--no-png"]) == 0
+    assert main([str(frames), "--out", str(out), "--threads", "1", "--no-png"]) == 0
+    assert json.loads((out / "depth.json").read_text())["format"] == "vo-depth"
+
+
+def test_vo_depth_full_disk_leaves_no_truncated_npy(tmp_path, capsys, monkeypatch):
+    from vo.depth_cli import main
+
+    frames = write_folder(tmp_path / "frames", n=2)
+    real_save = np.save
+
+    def full_disk(file, arr, *a, **k):
+        with open(file, "wb") as fh:
+            fh.write(b"\x93NUMPY")  # the first bytes land, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device", str(file))
+
+    monkeypatch.setattr(np, "save", full_disk)
+    out = tmp_path / "depth"
+    rc = main([str(frames), "--out", str(out), "--threads", "1"])
+    monkeypatch.setattr(np, "save", real_save)
+    _ok_error(capsys, rc, "No space left")
+    assert not [p for p in out.rglob("*") if p.suffix == ".npy" or ".tmp-" in p.name]
+
+
+def test_vo_depth_gt_scale_of_a_run_of_another_checkpoint_is_refused(tmp_path, capsys):
+    from vo.depth_cli import main
+
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    run = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
+                       progress=False, data_root=tmp_path,
+                       checkpoint_info={"path": "/elsewhere/other.safetensors",
+                                        "sha256": "0" * 64})
+    out = tmp_path / "depth"
+    rc = main([str(seq.path / "image_2"), "--gt-scale", str(run), "--out", str(out),
+               "--threads", "1"])
+    _ok_error(capsys, rc, "--gt-scale", "another checkpoint")
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- vo-run --overwrite
+
+def test_vo_run_overwrite_needs_a_run_that_proves_it_is_one(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    fake = _user_folder(tmp_path / "fake")
+    (fake / "run.json").write_text('{"format": "vo-run"}\n')
+    before = _tree(fake)
+    with pytest.raises(FileExistsError, match="not a run directory"):
+        run_sequence(seq, GroundTruthModel(gt), fake, size=(32, 16), overwrite=True,
+                     progress=False)
+    assert _tree(fake) == before
+
+
+def test_vo_run_overwrite_keeps_files_a_run_does_not_write(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
+                       progress=False)
+    (out / "notes.txt").write_text("what I saw")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
+                     progress=False)
+    assert (out / "notes.txt").read_text() == "what I saw" and (out / "poses.txt").is_file()
+
+
+def test_vo_run_into_an_empty_folder_needs_no_overwrite(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    (tmp_path / "empty").mkdir()
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "empty", size=(32, 16),
+                       progress=False)
+    assert (out / "run.json").is_file()
+    assert os.path.samefile(out, tmp_path / "empty")
