@@ -327,9 +327,6 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
                          f"depth.json with \"format\": \"{DEPTH_FORMAT}\"", inputs=inputs)
     written = 0
     for seq, folder in zip(seqs, folders):
-        if not _owned_depth_folder(folder):  # claimed at once: an interrupted run stays ours
-            write_text_atomic(folder / "depth.json", json.dumps(
-                {"format": DEPTH_FORMAT, "complete": False}) + "\n")
         names = list(seq.frame_names)
         ground = (GroundScale(args.camera_height, str(getattr(seq, "video_path", seq.path)))
                   if args.camera_height is not None else None)
@@ -343,7 +340,9 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
             if args.full_res:
                 d = _resize(d, (img.shape[1], img.shape[0]))
             d = d.astype(np.float32)
-            folder.mkdir(parents=True, exist_ok=True)
+            if not _owned_depth_folder(folder):  # claimed first: an interrupted run stays ours
+                write_text_atomic(folder / "depth.json", json.dumps(
+                    {"format": DEPTH_FORMAT, "complete": False}) + "\n")
             stem = folder / names[i]
             _save_npy(stem.with_suffix(".npy"), d)  # all or nothing (a full disk: OSError)
             if not args.no_png:
