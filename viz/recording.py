@@ -353,6 +353,16 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     s = al.sim3.s
     units = "m" if al.gt is not None else "units"
     out = Path(out) if out is not None else run.path / "recording.rrd"
+    # before any work: never over a file of the run, an input image or the ground truth
+    from rundir.outputs import OutputPathError, check_output_file
+
+    reads = (run.image_video, run.gt_pose_file)
+    folders = (run.image_dir, run.mask_dir)
+    check_output_file(out, "--out", inputs=reads, input_dirs=folders)
+    if ply is not None:
+        check_output_file(ply, "--ply", inputs=reads, input_dirs=folders)
+        if Path(os.path.abspath(ply)) == Path(os.path.abspath(out)):
+            raise OutputPathError(f"--ply {ply} is the recording's --out; give two files")
     out.parent.mkdir(parents=True, exist_ok=True)
     want_map = (ply is not None) if log_map is None else log_map
     spec = run.manifest.get("preprocess")
