@@ -16,6 +16,8 @@ RMSE (which would be ``sqrt(sum / L)``); it is what the published tables use.
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -225,9 +227,60 @@ def write_snippets(poses: np.ndarray, times: np.ndarray, length: int, out_dir: P
     quats = matrix_to_quaternion_xyzw(rel.reshape(-1, 4, 4)).reshape(-1, length, 4)
     names = starts if frames is None else np.asarray(frames)[starts]
     out_dir = Path(out_dir)
+    if out_dir.is_dir() and any(e for e in out_dir.iterdir() if not e.name.startswith(".")) \
+            and not owned_snippet_folder(out_dir):
+        raise EvalInputError(f"{out_dir} holds files vo-eval snippets did not write (no "
+                             f"{SNIPPET_MARKER}); give a new or empty folder")
+    previous = set(_snippet_names(out_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for m, k in enumerate(starts):
         text = format_snippet(times[k:k + length], rel[m, :, :3, 3], quats[m])
         written.append(write_text_atomic(out_dir / f"{int(names[m]):06d}.txt", text))
+    # the folder holds this cut only: the snippets of an earlier cut that this one did not
+    # rewrite are removed (only snippet files, which vo-eval wrote: owned_snippet_folder)
+    for stale in sorted(previous - {p.name for p in written}):
+        (out_dir / stale).unlink(missing_ok=True)
+    write_text_atomic(out_dir / SNIPPET_MARKER, json.dumps(
+        {"format": SNIPPET_FORMAT, "length": int(length),
+         "files": [p.name for p in written]}, indent=1) + "\n")
     return written
+
+
+#: ``snippets.json`` marks a folder ``vo-eval snippets`` wrote (the files it holds).
+SNIPPET_MARKER = "snippets.json"
+SNIPPET_FORMAT = "vo-eval-snippets"
+_SNIPPET_NAME = re.compile(r"^\d{6}\.txt$")
+
+
+def _snippet_names(folder: Path) -> list[str]:
+    """The snippet files of an earlier cut: those its snippets.json lists, else (a folder
+    from before the marker) every ``NNNNNN.txt``."""
+    try:
+        marker = json.loads((folder / SNIPPET_MARKER).read_text(encoding="utf-8"))
+        listed = marker.get("files") if isinstance(marker, dict) else None
+        if isinstance(listed, list):
+            return [n for n in listed if isinstance(n, str) and _SNIPPET_NAME.match(n)]
+    except (OSError, ValueError):
+        pass
+    try:
+        return [e.name for e in folder.iterdir() if _SNIPPET_NAME.match(e.name) and e.is_file()]
+    except OSError:
+        return []
+
+
+def owned_snippet_folder(folder: Path) -> bool:
+    """A folder ``vo-eval snippets`` wrote: its ``snippets.json``, or (written before the
+    marker existed) nothing but ``NNNNNN.txt`` snippet files."""
+    folder = Path(folder)
+    try:
+        marker = json.loads((folder / SNIPPET_MARKER).read_text(encoding="utf-8"))
+        if isinstance(marker, dict) and marker.get("format") == SNIPPET_FORMAT:
+            return True
+    except (OSError, ValueError):
+        pass
+    try:
+        entries = [e for e in folder.iterdir() if not e.name.startswith(".")]
+    except OSError:
+        return False
+    return bool(entries) and all(_SNIPPET_NAME.match(e.name) and e.is_file() for e in entries)

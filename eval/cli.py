@@ -11,10 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
 from eval.align import ALIASES, METHODS
+from eval.errors import EvalInputError
 
 _ALIGN_CHOICES = list(METHODS) + sorted(k for k in ALIASES if k != "None")
 
@@ -269,6 +271,52 @@ _COMMANDS = {"ate5": _cmd_ate5, "traj": _cmd_traj, "snippets": _cmd_snippets, "d
              "table": _cmd_table, "objects": _cmd_objects}
 
 
+def _check_numbers(a) -> None:
+    """Every numeric flag in range before any work (``--rigid-tol nan`` turned the check off)."""
+    for flag, key, ok, expected in (
+            ("--rigid-tol", "rigid_tol", lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+            ("--cap", "cap", lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+            ("--min-depth", "min_depth", lambda v: math.isfinite(v) and v >= 0,
+             "a finite number >= 0")):
+        value = getattr(a, key, None)
+        if value is not None and not ok(value):
+            raise EvalInputError(f"{flag} must be {expected}, got {value!r}")
+    if getattr(a, "cap", None) is not None and a.min_depth >= a.cap:
+        raise EvalInputError(f"--min-depth {a.min_depth:g} must be below --cap {a.cap:g}")
+
+
+def _check_outputs(a) -> None:
+    """Before any work: no output file may be an input, a file of a run or inside an input
+    folder (``--csv POSES`` overwrote the pose file it scores); rundir.outputs decides."""
+    from rundir.outputs import check_output_dir, check_output_file
+
+    reads = [Path(p) for p in [*(getattr(a, "runs", None) or []), getattr(a, "pred", None),
+                               getattr(a, "gt", None), getattr(a, "times", None),
+                               getattr(a, "gt_objects", None)] if p]
+    files = [p for p in reads if not p.is_dir()]
+    dirs = [p for p in reads if p.is_dir()]
+    outs = [("--csv", getattr(a, "csv", None)), ("--latex", getattr(a, "latex", None)),
+            ("--save-results", getattr(a, "save_results", None))]
+    if isinstance(getattr(a, "json", None), str):
+        outs.append(("--json", a.json))
+    named = {}
+    for flag, path in outs:
+        if path:
+            check_output_file(path, flag, inputs=files, input_dirs=dirs)
+            key = os.path.abspath(path)
+            if key in named:
+                raise EvalInputError(f"{flag} {path} is also {named[key]}; give two files")
+            named[key] = flag
+    plot = getattr(a, "plot", None)
+    if plot and Path(plot).exists() and not Path(plot).is_dir():
+        raise EvalInputError(f"--plot {plot} is a file; expected a folder")
+    if a.command == "snippets":
+        from eval.ate5 import owned_snippet_folder
+
+        check_output_dir(a.out, "--out", owned_snippet_folder,
+                         "snippets.json, or only NNNNNN.txt snippets", inputs=reads)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vo-eval`` (and ``python -m eval``); returns the exit status."""
     parser = build_parser()
@@ -276,9 +324,15 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "length", 5) is not None and getattr(args, "length", 5) < 2:
         parser.error("--length must be at least 2")
     try:
+        _check_numbers(args)
+        _check_outputs(args)
         _COMMANDS[args.command](args)
     except (ValueError, FileNotFoundError) as exc:
         print(f"vo-eval: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: the file being written is not left
+        print(f"vo-eval: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     return 0
 

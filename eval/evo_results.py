@@ -56,6 +56,9 @@ def save_results(path: str | Path, result) -> Path:
     path = Path(path)
     if path.suffix != ".zip":
         raise EvalInputError(f"--save-results {path}: evo result files end in .zip")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    file_interface.save_res_file(str(path), result, confirm_overwrite=False)
+    from rundir.atomic import atomic_path
+
+    # all or nothing: a full disk left a 4 kB file that is not a zip
+    with atomic_path(path, suffix=".zip") as tmp:
+        file_interface.save_res_file(str(tmp), result, confirm_overwrite=False)
     return path

@@ -166,3 +166,83 @@ def test_vo_viz_never_writes_over_the_run_or_its_images(tmp_path, capsys, flag, 
     rc = main([str(run), flag, str(path), "-q"])
     _ok_error(capsys, rc, flag)
     assert _tree(tmp_path) == before
+
+
+# ---------------------------------------------------------------- vo-eval
+
+def _eval_layout(root: Path) -> Path:
+    from test_eval_cli import kitti_layout
+
+    return kitti_layout(root / "kitti", seqs=("77",), n=12)
+
+
+def test_vo_eval_table_csv_onto_the_pose_file_it_scores_is_refused(tmp_path, capsys):
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    poses = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    before = _tree(tmp_path)
+    for flag in ("--csv", "--json", "--latex"):
+        rc = main(["table", str(poses), "--data-root", str(root), flag, str(poses)])
+        _ok_error(capsys, rc, flag, "input")
+    assert _tree(tmp_path) == before
+
+
+def test_vo_eval_snippets_out_a_user_folder_is_refused_and_old_snippets_go(tmp_path, capsys):
+    from eval.cli import main
+
+    root = _eval_layout(tmp_path)
+    gt = root / "poses" / "77.txt"
+    mine = _user_folder(tmp_path / "mine")
+    (mine / "000000.txt").write_text("my own notes")
+    before = _tree(mine)
+    rc = main(["snippets", "--gt", str(gt), "--length", "5", "--out", str(mine)])
+    _ok_error(capsys, rc, "--out", "did not write")
+    assert _tree(mine) == before
+    out = tmp_path / "snip"
+    assert main(["snippets", "--gt", str(gt), "--length", "3", "--out", str(out)]) == 0
+    assert main(["snippets", "--gt", str(gt), "--length", "5", "--out", str(out)]) == 0
+    left = sorted(p.name for p in out.glob("*.txt"))
+    assert left == [f"{k:06d}.txt" for k in range(8)]  # not the 3-frame cut's 000008, 000009
+    assert all(len(np.loadtxt(out / n)) == 5 for n in left)
+
+
+def test_vo_eval_save_results_on_a_full_disk_leaves_nothing(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("evo")
+    from evo.tools import file_interface
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    pred = write_poses(tmp_path / "pred.txt", noisy(drive(12)))
+
+    def full_disk(path, *a, **k):
+        Path(path).write_bytes(b"PK" + b"\0" * 4094)
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(file_interface, "save_res_file", full_disk)
+    rc = main(["traj", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred),
+               "--save-results", str(tmp_path / "r.zip")])
+    _ok_error(capsys, rc, "No space left")
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".zip") or ".tmp-" in p.name]
+
+
+@pytest.mark.parametrize("flag, value", [("--rigid-tol", "nan"), ("--rigid-tol", "-1"),
+                                         ("--rigid-tol", "inf")])
+def test_vo_eval_numeric_flags_are_validated(tmp_path, capsys, flag, value):
+    from test_eval_cli import drive
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    bent = drive(12)
+    bent[:, :3, :3] *= 1.1  # not a rotation: the rigidity check must refuse it
+    pred = write_poses(tmp_path / "pred.txt", bent)
+    rc = main(["ate5", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred), flag, value])
+    _ok_error(capsys, rc, flag)
