@@ -246,3 +246,93 @@ def test_vo_eval_numeric_flags_are_validated(tmp_path, capsys, flag, value):
     pred = write_poses(tmp_path / "pred.txt", bent)
     rc = main(["ate5", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred), flag, value])
     _ok_error(capsys, rc, flag)
+
+
+# ---------------------------------------------------------------- vo.export
+
+def _training_checkpoint(path: Path) -> Path:
+    import torch
+
+    from vo.checkpoint import save_training_checkpoint
+    from vo.config import ModelConfig
+    from vo.model import Struct2Depth
+
+    cfg = ModelConfig(mode="baseline")
+    model = Struct2Depth(cfg)
+    save_training_checkpoint(path, model, torch.optim.Adam(model.parameters()), 3,
+                             {"model": cfg.to_dict()})
+    return path
+
+
+def test_vo_export_never_replaces_a_training_checkpoint(tmp_path, capsys):
+    from vo.export import main
+
+    src = _training_checkpoint(tmp_path / "last.safetensors")
+    other = _training_checkpoint(tmp_path / "b" / "last.safetensors")
+    (tmp_path / "link.safetensors").symlink_to(src)
+    before = _tree(tmp_path)
+    for dst in (src, tmp_path / "link.safetensors", other):
+        rc = main([str(src), str(dst)])
+        _ok_error(capsys, rc, str(dst))
+    assert _tree(tmp_path) == before
+    assert main([str(src), str(tmp_path / "ship.safetensors")]) == 0
+
+
+# ---------------------------------------------------------------- vo-train --out
+
+@pytest.mark.parametrize("kind", ["user", "vo-run"])
+def test_vo_train_out_a_folder_it_did_not_write_is_refused(tmp_path, capsys, kind):
+    from test_train import tiny_args, write_sequence
+
+    from vo.train import main
+
+    write_sequence(tmp_path, "00", n=6)
+    out = _user_folder(tmp_path / "mine")
+    if kind == "user":
+        (out / "config.json").write_text('{"my": "settings"}')
+        (out / "metrics.jsonl").write_text('{"my": 1}\n')
+    else:
+        (out / "run.json").write_text('{"format": "vo-run", "version": 1}')
+        (out / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    before = _tree(out)
+    rc = main(tiny_args(tmp_path, out, "--steps", "1", "--no-augment"))
+    _ok_error(capsys, rc, "--out", "did not write")
+    assert _tree(out) == before
+
+
+# ---------------------------------------------------------------- vo-prep, vo-synth
+
+def test_vo_prep_import_masks_keeps_existing_masks_without_force(tmp_path, capsys):
+    import cv2
+
+    from vo.prep import main
+    from vo.synth.writer import generate
+
+    seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
+    src = tmp_path / "pngs"
+    src.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(src / f"{k:06d}.png"), np.full((16, 32), 7, np.uint16))
+    (src / "classes.json").write_text(json.dumps({"7": "bus"}))
+    before = _tree(seq / "instances_2")
+    argv = ["import-masks", str(src), "--data-root", str(tmp_path), "--sequence", "s"]
+    _ok_error(capsys, main(argv), "--force", "instances_2")
+    assert _tree(seq / "instances_2") == before
+    assert main([*argv, "--force"]) == 0
+    assert _tree(seq / "instances_2") != before
+
+
+def test_vo_synth_force_keeps_a_users_files(tmp_path):
+    from vo.synth.writer import SequenceExistsError, generate
+
+    seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
+    (seq / "my_notes.txt").write_text("keep me")
+    with pytest.raises(SequenceExistsError, match="my_notes.txt"):
+        generate("s", tmp_path, frames=3, seed=1, size=(32, 16), force=True)
+    assert (seq / "my_notes.txt").read_text() == "keep me"
+    mine = _user_folder(tmp_path / "sequences" / "real")
+    with pytest.raises(SequenceExistsError, match="not a sequence vo-synth wrote"):
+        generate("real", tmp_path, frames=3, seed=1, size=(32, 16), force=True)
+    assert (mine / "thesis.tex").is_file()
+    (seq / "my_notes.txt").unlink()
+    generate("s", tmp_path, frames=3, seed=1, size=(32, 16), force=True)  # its own: replaced

@@ -38,20 +38,59 @@ def main(argv: list[str] | None = None) -> int:
 
     from vo.checkpoint import CheckpointError, load_model, save_model_only
 
+    try:
+        _check_outputs(args)
+    except ValueError as exc:
+        print(f"vo.export: error: {exc}", file=sys.stderr)
+        return 2
     if args.onnx is not None:
         rc = _onnx(args)
         if rc or args.dst is None:
             return rc
     try:
         model, cfg, info = load_model(args.src)
-    except CheckpointError as exc:
+        meta = {"source": Path(args.src).name, "step": info.get("step")}
+        size = save_model_only(model, cfg, args.dst, dtype=args.dtype, info=meta)
+    except (CheckpointError, ValueError) as exc:
         print(f"vo.export: error: {exc}", file=sys.stderr)
         return 2
-    Path(args.dst).parent.mkdir(parents=True, exist_ok=True)
-    meta = {"source": Path(args.src).name, "step": info.get("step")}
-    size = save_model_only(model, cfg, args.dst, dtype=args.dtype, info=meta)
+    except OSError as exc:  # a full or read-only disk: DST is written atomically, not left
+        print(f"vo.export: error: {exc.filename or args.dst}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
     print(json.dumps({"dst": args.dst, "bytes": size, "step": info.get("step")}))
     return 0
+
+
+def _is_training_checkpoint(path: Path) -> bool:
+    """True when ``path`` is a resumable training checkpoint (its header says so)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+    except Exception:  # noqa: BLE001 - not a checkpoint at all: the guard decides
+        return False
+    return meta.get("kind") == "training"
+
+
+def _check_outputs(args) -> None:
+    """Before any work (rundir.outputs): DST may not be SRC, a folder, or a training
+    checkpoint (``SRC SRC`` replaced a resumable checkpoint with a weights-only one)."""
+    from rundir.outputs import OutputPathError, check_output_dir, check_output_file
+    from vo.run import SHIPPED_CHECKPOINT
+
+    src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
+    if args.dst is not None:
+        dst = check_output_file(args.dst, "DST", inputs=(src,))
+        if dst.is_file() and _is_training_checkpoint(dst):
+            raise OutputPathError(f"DST {args.dst} is a training checkpoint (resumable); a "
+                                  f"weights-only export would replace it: choose another file")
+    if args.onnx is not None:
+        from rundir.outputs import json_marker
+
+        check_output_dir(args.onnx, "--onnx", json_marker("onnx.json", lambda d: "opset" in d),
+                         "onnx.json of an earlier export", inputs=(src,))
 
 
 def _onnx(args) -> int:

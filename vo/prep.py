@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from vo.data.formats import SEQUENCE_FORMATS, open_sequences
 from vo.data.kitti import SequenceError
@@ -91,6 +92,13 @@ def cmd_import_masks(args) -> int:
     if len(seqs) != 1:
         raise SequenceError(f"{args.sequence!r} names {len(seqs)} sequences "
                             f"({', '.join(s.name for s in seqs)}); name one (e.g. a camera)")
+    from vo.data.masks_import import mask_dir_of
+
+    existing = mask_dir_of(seqs[0])
+    held = sorted(existing.glob("*.png")) if existing.is_dir() else []
+    if held and not args.force and Path(args.src).exists():  # (a bad SRC is named first)  # e.g. vo-synth's ground-truth masks: never replaced unasked
+        raise SequenceError(f"{existing} already holds {len(held)} masks; pass --force to "
+                            f"replace them")
     summary = import_masks(args.src, seqs[0], link=args.link)
     print(f"{seqs[0].name}: {summary['instances']} instances "
           f"({', '.join(summary['classes']) or 'none'}) over {summary['frames']} frames "
@@ -145,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link", choices=("auto", "keep", "iou"), default="auto",
                    help="keep source ids (stable) or link per-frame ids by IoU (auto: keep for "
                         "PNGs with one classes.json, iou otherwise)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the masks the sequence already has")
     p.set_defaults(func=cmd_import_masks)
     return parser
 

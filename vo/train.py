@@ -231,6 +231,16 @@ def _init_weights(model: torch.nn.Module, path: str) -> None:
     model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
 
 
+def _owned_train_folder(folder: Path) -> bool:
+    """A folder vo-train wrote: its config.json holds the sections of a resolved config."""
+    try:
+        cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and all(isinstance(cfg.get(k), dict)
+                                         for k in ("model", "train", "run"))
+
+
 class Trainer:
     """One training run (or its continuation): :meth:`run` loops :meth:`step`, :meth:`log`
     and :meth:`save` over the step-numbered batches of this rank."""
@@ -276,9 +286,17 @@ class Trainer:
                 f"{self.out} already holds a run ({self.last_path}); pass --resume to continue "
                 "it or choose another --out"
             )
+        # rundir.outputs: only a new, empty or vo-train folder (never a user's or a vo-run's)
+        from rundir.outputs import check_output_dir
+
+        check_output_dir(self.out, "--out", _owned_train_folder,
+                         "config.json with the model, train and run sections vo-train writes")
         ds = dataset if dataset is not None else build_dataset(self.cfg)
         if self.info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            if not resume and (self.out / "metrics.jsonl").is_file():
+                # left by a run of this folder that never wrote a checkpoint: start it over
+                (self.out / "metrics.jsonl").unlink()
             for stale in self.out.glob(".*.tmp-*"):
                 stale.unlink(missing_ok=True)  # left by a process killed mid-write
             ckpt.atomic_write_text(self.out / "config.json",

@@ -185,6 +185,8 @@ def generate(
         for existing in (seq_dir, pose_path):
             if existing.exists():
                 raise SequenceExistsError(f"{existing} already exists; pass --force (force=True) to overwrite it")
+    else:
+        _check_replaceable(seq_dir, pose_path)
     scene = plan_scene(int(frames), int(seed), (width, height), scenario)
     world = scene.world
     renderer = Renderer(world, scene.K, width, height)
@@ -252,6 +254,35 @@ def generate(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return seq_dir
+
+
+#: What :func:`generate` writes into a sequence folder: ``--force`` replaces only these.
+SYNTH_ENTRIES = frozenset({"image_2", "depth_2", "instances_2", "calib.txt", "times.txt",
+                           "objects.txt", "meta.json"})
+
+
+def _check_replaceable(seq_dir: Path, pose_path: Path) -> None:
+    """``force``: replace only a sequence vo-synth wrote (its meta.json) holding nothing but
+    its files, and its pose file; a user's file there is never deleted."""
+    if not seq_dir.exists() and not seq_dir.is_symlink():
+        if pose_path.exists():
+            raise SequenceExistsError(f"{pose_path} exists but {seq_dir} does not: it is not a "
+                                      f"vo-synth sequence's, so --force does not replace it")
+        return
+    try:
+        meta = json.loads((seq_dir / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        meta = None
+    if seq_dir.is_symlink() or not isinstance(meta, dict) or "generator" not in meta:
+        raise SequenceExistsError(f"{seq_dir} is not a sequence vo-synth wrote (no meta.json "
+                                  f"with its generator); --force replaces only those, so "
+                                  f"remove or rename it yourself")
+    foreign = sorted(e.name for e in seq_dir.iterdir()
+                     if e.name not in SYNTH_ENTRIES and not e.name.startswith("."))
+    if foreign:
+        raise SequenceExistsError(f"{seq_dir} holds files vo-synth did not write "
+                                  f"({', '.join(foreign[:5])}); --force would delete them: "
+                                  f"move them out first")
 
 
 def ensure_demo(data_root: str | os.PathLike | None = None) -> Path:
