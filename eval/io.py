@@ -52,6 +52,40 @@ def pose_file_format(path: PathLike) -> str:
     return "kitti"
 
 
+def check_stamped_lines(path: PathLike, fmt: str) -> None:
+    """Refuse, naming ``path:line``, what evo's readers drop or score without a word: a
+    timestamp or value that is not a finite number, a timestamp not after the previous one
+    (unsorted or duplicate), a quaternion of (near) zero norm. ``fmt``: ``tum`` (``t tx ty tz
+    qx qy qz qw``) or ``euroc`` (``t_ns,px,py,pz,qw,qx,qy,qz[,...]``)."""
+    path = Path(path)
+    previous = None
+    try:
+        with open(path, encoding="utf-8-sig") as fh:
+            for n, line in enumerate(fh, 1):
+                text = line.strip()
+                if not text or text.startswith("#"):
+                    continue
+                fields = text.split(",") if fmt == "euroc" else text.split()
+                if len(fields) < 8 or (fmt == "tum" and len(fields) != 8):
+                    raise EvalInputError(f"{path}:{n}: expected {'8' if fmt == 'tum' else '8 or more'} "
+                                         f"numbers, got {len(fields)}")
+                try:
+                    values = np.array([float(v) for v in fields[:8]])
+                except ValueError:
+                    raise EvalInputError(f"{path}:{n}: not a number in {text[:60]!r}") from None
+                if not np.isfinite(values).all():
+                    raise EvalInputError(f"{path}:{n}: NaN or inf")
+                if previous is not None and values[0] <= previous:
+                    what = "the same timestamp as" if values[0] == previous else "a timestamp before"
+                    raise EvalInputError(f"{path}:{n}: {what} the line above ({values[0]!r} after "
+                                         f"{previous!r}); timestamps must increase")
+                previous = values[0]
+                if np.linalg.norm(values[4:8]) < 1e-6:
+                    raise EvalInputError(f"{path}:{n}: the quaternion has zero norm (not a rotation)")
+    except UnicodeDecodeError:
+        raise EvalInputError(f"{path}: not UTF-8 text") from None
+
+
 def read_evo_trajectory(path: PathLike, fmt: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A TUM or EuRoC trajectory through evo's ``file_interface``: ``(stamps (N,) s, poses
     (N, 4, 4) T_w_k)``."""
@@ -63,6 +97,7 @@ def read_evo_trajectory(path: PathLike, fmt: str | None = None) -> tuple[np.ndar
                "euroc": file_interface.read_euroc_csv_trajectory}
     if fmt not in readers:
         raise EvalInputError(f"{path}: not a TUM or EuRoC trajectory")
+    check_stamped_lines(path, fmt)
     try:
         traj = readers[fmt](str(path))
     except (file_interface.FileInterfaceException, ValueError) as exc:

@@ -336,3 +336,33 @@ def test_vo_synth_force_keeps_a_users_files(tmp_path):
     assert (mine / "thesis.tex").is_file()
     (seq / "my_notes.txt").unlink()
     generate("s", tmp_path, frames=3, seed=1, size=(32, 16), force=True)  # its own: replaced
+
+
+# ---------------------------------------------------------------- TUM files
+
+def _tum_lines(n: int = 12) -> list[str]:
+    return [f"{0.1 * k:.3f} {0.5 * k:.3f} 0 {1.0 * k:.3f} 0 0 0 1\n" for k in range(n)]
+
+
+@pytest.mark.parametrize("fault, line", [("unsorted", 5), ("duplicate", 5), ("nan", 4),
+                                         ("zero_quaternion", 7)])
+def test_vo_eval_tum_file_with_bad_stamps_or_quaternion_is_refused_by_line(tmp_path, capsys,
+                                                                            fault, line):
+    pytest.importorskip("evo")
+    from eval.cli import main
+
+    gt = tmp_path / "gt.txt"
+    gt.write_text("".join(_tum_lines()))
+    lines = _tum_lines()
+    if fault == "unsorted":
+        lines[3], lines[4] = lines[4], lines[3]
+    elif fault == "duplicate":
+        lines[4] = "0.300" + lines[4][lines[4].index(" "):]  # line 4 is at 0.300 too
+    elif fault == "nan":
+        lines[3] = "nan" + lines[3][lines[3].index(" "):]
+    else:
+        lines[6] = lines[6].replace(" 0 0 0 1", " 0 0 0 0")
+    pred = tmp_path / "pred.txt"
+    pred.write_text("".join(lines))
+    rc = main(["traj", "--gt", str(gt), "--pred", str(pred)])
+    _ok_error(capsys, rc, f"{pred}:{line}")
