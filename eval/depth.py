@@ -24,6 +24,7 @@ import numpy as np
 
 from eval.errors import EvalFileNotFoundError, EvalInputError
 from eval.io import PathLike, is_run_dir
+from rundir.format import natural_key
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 MIN_DEPTH = 1e-3
@@ -201,7 +202,7 @@ def open_depth_set(path: PathLike) -> DepthSet:
     folder = path / "depth" if run else path
     if not folder.is_dir():
         raise EvalFileNotFoundError(f"{folder}: no depth folder in the run directory")
-    files = sorted(f for f in folder.iterdir() if f.suffix in (".npy", ".png"))
+    files = sorted((f for f in folder.iterdir() if f.suffix in (".npy", ".png")), key=natural_key)
     if not files:
         raise EvalInputError(f"{folder}: no .npy or .png depth files")
     if len({f.suffix for f in files}) > 1:

@@ -27,6 +27,7 @@ from rundir import (  # noqa: F401  (re-exported: eval.io's names before rundir)
     write_text_atomic,
 )
 from rundir import read_run as _read_run
+from rundir.format import natural_key
 
 PathLike = str | os.PathLike
 
@@ -237,7 +238,8 @@ def read_snippet_dir(path: PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray
     path = Path(path)
     if not path.is_dir():
         raise EvalFileNotFoundError(f"{path}: snippet folder not found")
-    files = sorted(f for f in path.iterdir() if f.suffix == ".txt" and f.stem.isdigit())
+    files = sorted((f for f in path.iterdir() if f.suffix == ".txt" and f.stem.isdigit()),
+                   key=natural_key)
     if not files:
         raise EvalInputError(f"{path}: no NNNNNN.txt snippet files")
     starts, pos, quat = [], [], []

@@ -45,3 +45,14 @@ def read_manifest(run_dir: str | os.PathLike) -> dict:
         raise RunDirError(f"{path}: run-directory version {manifest.get('version')!r}, this "
                           f"toolkit reads version {RUN_FORMAT_VERSION}")
     return manifest
+
+
+def natural_key(path: str | os.PathLike) -> tuple:
+    """Sort key of a frame file's name with its numbers by value: ``img2`` before ``img10``
+    (plain sorting read ``img0, img1, img10, img11, img2``). Used wherever a folder of
+    frames is listed."""
+    import re
+
+    name = os.path.basename(os.fspath(path))
+    return tuple((0, int(part), part) if part.isdigit() else (1, 0, part.lower() + part)
+                 for part in re.split(r"(\d+)", name) if part != "")

@@ -366,3 +366,25 @@ def test_vo_eval_tum_file_with_bad_stamps_or_quaternion_is_refused_by_line(tmp_p
     pred.write_text("".join(lines))
     rc = main(["traj", "--gt", str(gt), "--pred", str(pred)])
     _ok_error(capsys, rc, f"{pred}:{line}")
+
+
+# ---------------------------------------------------------------- natural frame order
+
+def test_frames_img0_to_img11_are_read_in_numeric_order(tmp_path):
+    import cv2
+
+    from eval.io import read_snippet_dir
+    from vo.footage import open_footage
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(12):
+        cv2.imwrite(str(folder / f"img{k}.png"), np.full((16, 32, 3), 20 * k, np.uint8))
+    seq = open_footage(folder, fov=60.0, prog="test")
+    assert list(seq.frame_names) == [f"img{k}" for k in range(12)]
+    assert [int(seq.read_image(k).mean()) for k in (2, 10)] == [40, 200]
+    snips = tmp_path / "snips"
+    snips.mkdir()
+    for k in (2, 10):  # unpadded snippet names too
+        (snips / f"{k}.txt").write_text("".join(f"{0.1 * j} 0 0 {j} 0 0 0 1\n" for j in range(3)))
+    assert list(read_snippet_dir(snips)[0]) == [2, 10]

@@ -28,6 +28,7 @@ import numpy as np
 from rundir import write_poses as write_kitti_poses  # noqa: F401  (vo.data's name)
 from rundir import write_text_atomic as atomic_write_text  # noqa: F401  (vo.data's name)
 from rundir.errors import SequenceError
+from rundir.format import natural_key
 from rundir.kitti import (
     ObjectPose,
     parse_calib,
@@ -69,7 +70,8 @@ def list_frame_files(folder: Path, suffixes=IMAGE_SUFFIXES) -> list[Path]:
     FIFO would block) or silently skipped (the frame numbering would shift)."""
     folder = Path(folder)
     try:
-        entries = sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes)
+        entries = sorted((p for p in folder.iterdir() if p.suffix.lower() in suffixes),
+                         key=natural_key)  # img2 before img10
     except OSError as exc:
         raise SequenceError(f"{folder}: cannot list ({exc.strerror or exc})") from None
     for p in entries:

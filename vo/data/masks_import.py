@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from rundir.atomic import write_bytes_atomic, write_text_atomic
+from rundir.format import natural_key
 from vo.data.kitti import SequenceError, read_image_file
 
 MOVABLE_CLASSES = ("car", "truck", "bus", "person", "bicycle", "motorcycle")
@@ -319,7 +320,7 @@ def read_id_png(path: Path) -> np.ndarray:
 def import_png_folder(src: Path, sequence, link: str = "auto") -> tuple[list, dict]:
     """PNG id images (+ class maps) -> (masks at the served size, {id: class})."""
     src = Path(src)
-    pngs = sorted(p for p in src.glob("*.png") if not p.name.startswith("."))
+    pngs = sorted((p for p in src.glob("*.png") if not p.name.startswith(".")), key=natural_key)
     if not pngs:
         raise SequenceError(f"{src}: no instance PNGs")
     lookup = _frame_lookup(sequence)
