@@ -23,4 +23,5 @@ PY=${PYTHON:-python3}
 if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install -q "torch==2.13.0"
 fi
-"$PY" -m pip install -q -e ".[dev]"
+# the onnx extra too: vo.export --onnx and vo-run --backend onnx ship, so their tests must run
+"$PY" -m pip install -q -e ".[dev,onnx]"

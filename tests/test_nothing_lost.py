@@ -388,3 +388,20 @@ def test_frames_img0_to_img11_are_read_in_numeric_order(tmp_path):
     for k in (2, 10):  # unpadded snippet names too
         (snips / f"{k}.txt").write_text("".join(f"{0.1 * j} 0 0 {j} 0 0 0 1\n" for j in range(3)))
     assert list(read_snippet_dir(snips)[0]) == [2, 10]
+
+
+# ---------------------------------------------------------------- the test set-up
+
+def test_setup_installs_the_extras_of_every_shipped_feature():
+    """scripts/setup.sh (what CI runs) installs every optional extra but the benchmark's, so
+    the ONNX export and backend tests run instead of skipping."""
+    import re
+    import tomllib
+
+    repo = Path(__file__).resolve().parents[1]
+    extras = tomllib.loads((repo / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    m = re.search(r'pip install -q -e "\.\[([^\]]*)\]"', (repo / "scripts" / "setup.sh").read_text())
+    assert m, "setup.sh no longer installs the package"
+    installed = {e.strip() for e in m.group(1).split(",")}
+    assert set(extras) - {"bench"} <= installed
