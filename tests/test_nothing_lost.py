@@ -405,3 +405,44 @@ def test_setup_installs_the_extras_of_every_shipped_feature():
     assert m, "setup.sh no longer installs the package"
     installed = {e.strip() for e in m.group(1).split(",")}
     assert set(extras) - {"bench"} <= installed
+
+
+# ---------------------------------------------------------------- weak: one line, not a traceback
+
+def test_vo_run_full_or_read_only_disk_is_one_line(tmp_path, capsys, monkeypatch):
+    import vo.run
+
+    def full_disk(args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "x.npy"))
+
+    monkeypatch.setattr(vo.run, "_main", full_disk)
+    rc = vo.run.main(["demo", "--data-root", str(tmp_path)])
+    _ok_error(capsys, rc, "No space left", "x.npy")
+
+
+def test_vo_run_negative_frame_range_is_named_not_an_argparse_puzzle(tmp_path, capsys):
+    from vo.run import main
+
+    write_coded_sequence(tmp_path, "c", 5)
+    rc = main(["c", "--data-root", str(tmp_path), "--frames", "-3:8",
+               "--out", str(tmp_path / "run")])
+    _ok_error(capsys, rc, "--frames -3:8")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("case", ["step0", "out_file", "eigen_out_dir"])
+def test_vo_prep_bad_outputs_and_steps_are_named(tmp_path, capsys, case):
+    from vo.prep import main
+
+    write_coded_sequence(tmp_path, "c", 5)
+    (tmp_path / "afile").write_text("mine")
+    (tmp_path / "adir").mkdir()
+    argv = {"step0": ["strips", "c", "--data-root", str(tmp_path), "--out",
+                      str(tmp_path / "s"), "--step", "0"],
+            "out_file": ["strips", "c", "--data-root", str(tmp_path), "--out",
+                         str(tmp_path / "afile")],
+            "eigen_out_dir": ["eigen-gt", "--raw", str(tmp_path), "--out",
+                              str(tmp_path / "adir")]}[case]
+    flag = "--step" if case == "step0" else "--out"
+    _ok_error(capsys, main(argv), flag)
+    assert (tmp_path / "afile").read_text() == "mine" and not (tmp_path / "s").exists()

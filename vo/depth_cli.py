@@ -516,8 +516,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vo-depth`` (also ``python -m vo.depth_cli``)."""
+    from vo.validate import glue_dash_values
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(glue_dash_values(argv, ("--frames",)))
     if bool(args.split) == bool(args.inputs):
         parser.error("give INPUT (image, folder or video) or --split FILE --raw ROOT")
     try:

@@ -47,9 +47,15 @@ def _open(args, names, size=None):
 
 
 def cmd_strips(args) -> int:
+    from rundir.outputs import check_output_dir
     from vo.data.struct2depth import write_strips
 
     size = parse_size(args.size)
+    if args.step < 1:
+        raise ValueError(f"--step must be an integer >= 1, got {args.step}")
+    check_output_dir(args.out, "--out", lambda d: (d / "train.txt").is_file(),
+                     "train.txt of earlier strips", inputs=[args.data_root] if args.data_root
+                     else [])
     seqs = _open(args, args.sequences or None, size)
     total = 0
     for seq in seqs:
@@ -62,8 +68,11 @@ def cmd_strips(args) -> int:
 
 
 def cmd_eigen_gt(args) -> int:
+    from rundir.outputs import check_output_file
     from vo.data.velodyne import eigen_ground_truth, write_depth_npz
 
+    check_output_file(args.out, "--out", inputs=[args.split] if args.split else [],
+                      input_dirs=[args.raw])
     names, depths = eigen_ground_truth(args.raw, args.split, vel_depth=not args.projected_depth,
                                        progress=_progress("eigen-gt"))
     write_depth_npz(args.out, names, depths)
@@ -168,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (SequenceError, FileNotFoundError, ValueError, SegmenterUnavailable) as exc:
         print(f"vo-prep {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: files are written atomically
+        print(f"vo-prep {args.command}: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
 
 

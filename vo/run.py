@@ -233,7 +233,9 @@ def refine_cost_options(args, device: str) -> tuple[int | None, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from vo.validate import glue_dash_values
+
+    args = build_parser().parse_args(glue_dash_values(argv, ("--frames",)))
     try:
         validate_args(args)
         return _main(args)
@@ -242,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ValueError as exc:  # bad values met past the checks (--K abc, a checkpoint, ...)
         print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: the partial run directory is removed
+        print(f"vo-run: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vo-run: interrupted; no run directory was written (the partial one is removed)",

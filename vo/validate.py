@@ -47,3 +47,23 @@ def check_args(args, rules: dict[str, dict]) -> None:
     for dest, rule in rules.items():
         if hasattr(args, dest):
             check_number("--" + dest.replace("_", "-"), getattr(args, dest), **rule)
+
+
+def glue_dash_values(argv: list[str] | None, flags: tuple[str, ...]) -> list[str]:
+    """``--frames -3:8`` -> ``--frames=-3:8``: argparse takes a value that starts with a dash
+    for an option and says only "expected one argument"; glued, the value reaches the
+    flag's own check, which names what is wrong with it."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if (argv[i] in flags and i + 1 < len(argv) and argv[i + 1].startswith("-")
+                and argv[i + 1][1:2].isdigit()):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
