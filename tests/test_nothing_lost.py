@@ -446,3 +446,41 @@ def test_vo_prep_bad_outputs_and_steps_are_named(tmp_path, capsys, case):
     flag = "--step" if case == "step0" else "--out"
     _ok_error(capsys, main(argv), flag)
     assert (tmp_path / "afile").read_text() == "mine" and not (tmp_path / "s").exists()
+
+
+def _frames(folder: Path, n: int = 4, size=(64, 32)) -> Path:
+    import cv2
+
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for k in range(n):
+        cv2.imwrite(str(folder / f"{k:06d}.png"),
+                    rng.integers(0, 255, (size[1], size[0], 3)).astype(np.uint8))
+    return folder
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("size_7x3", "--size"), ("size_huge", "GiB"), ("tiny_frames", "1x1 pixels"),
+    ("pp_far", "principal point"), ("f_tiny", "field of view"), ("calib_binary", "calib.bin")])
+def test_vo_run_implausible_sizes_and_intrinsics_are_refused(tmp_path, capsys, case, needle):
+    from vo.run import main
+
+    frames = _frames(tmp_path / "f", size=(1, 1) if case == "tiny_frames" else (64, 32))
+    (tmp_path / "calib.bin").write_bytes(bytes(range(256)))
+    extra = {"size_7x3": ["--size", "7x3"], "size_huge": ["--size", "2000000x200000"],
+             "tiny_frames": ["--fov", "60"], "pp_far": ["--K", "50,50,5000,16"],
+             "f_tiny": ["--K", "1e-30,1e-30,32,16"],
+             "calib_binary": ["--calib", str(tmp_path / "calib.bin")]}[case]
+    rc = main([str(frames), "--format", "folder", "--out", str(tmp_path / "run"), "--no-eval",
+               *extra])
+    _ok_error(capsys, rc, needle)
+    assert not (tmp_path / "run").exists()
+
+
+def test_calib_and_times_with_a_utf8_bom_are_read(tmp_path):
+    write_coded_sequence(tmp_path, "c", 5)
+    for name in ("calib.txt", "times.txt"):
+        f = tmp_path / "sequences" / "c" / name
+        f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())
+    seq = open_sequence("c", tmp_path)
+    assert seq.K_native[0, 0] > 0 and len(seq.times) == 5

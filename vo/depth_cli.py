@@ -529,7 +529,14 @@ def main(argv: list[str] | None = None) -> int:
 
         if args.threads:
             torch.set_num_threads(args.threads)
-        size = parse_size(args.size) if args.size else None
+        try:
+            size = parse_size(args.size) if args.size else None
+            if size is not None:
+                from vo.data.preprocess import check_size_memory
+
+                check_size_memory(size, args.batch)
+        except ValueError as exc:
+            raise DepthCliError(str(exc) if str(exc).startswith("--size") else f"--size: {exc}") from None
         if args.scale is not None and not args.scale > 0:
             raise DepthCliError(f"--scale must be positive, got {args.scale}")
         if args.camera_height is not None:

@@ -84,6 +84,24 @@ def check_K(K: np.ndarray, what: str) -> None:
         raise IntrinsicsError(f"{what}: the last row of K must be 0 0 1, got {K[2].tolist()}")
 
 
+def check_K_fits(K: np.ndarray, width: int, height: int, what: str) -> None:
+    """Refuse a K that cannot be this ``width`` x ``height`` camera's: a principal point more
+    than a frame away from the image, or a focal length giving a field of view outside
+    0.1..179 degrees (``--K 1e-30,...`` was accepted without a word)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
+        raise IntrinsicsError(f"{what}: principal point ({cx:g}, {cy:g}) lies far outside the "
+                              f"{width}x{height} frames (expected near the image, e.g. "
+                              f"{(width - 1) / 2:g}, {(height - 1) / 2:g}); is K for another "
+                              f"image size?")
+    for name, f, side in (("fx", fx, width), ("fy", fy, height)):
+        fov = math.degrees(2 * math.atan(side / (2 * f)))
+        if not 0.1 <= fov <= 179.0:
+            raise IntrinsicsError(f"{what}: {name} = {f:g} gives a {fov:.3g} degree field of "
+                                  f"view over {side} pixels; expected 0.1..179 degrees (is K "
+                                  f"in pixels of these frames?)")
+
+
 def K_from_fov(fov_deg: float, width: int, height: int) -> np.ndarray:
     """K of a ``width`` x ``height`` image with horizontal field of view ``fov_deg``, square
     pixels and the principal point at the centre: ``fx = fy = (W / 2) / tan(fov / 2)``."""
@@ -101,7 +119,12 @@ def read_K_file(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise IntrinsicsError(f"{path}: calibration file not found")
-    text = path.read_text()
+    try:
+        from rundir.kitti import read_text_file
+
+        text = read_text_file(path, "calibration file")
+    except ValueError as exc:  # binary bytes: named, not a bare codec error
+        raise IntrinsicsError(str(exc)) from None
     if ":" in text:
         from vo.data.kitti import SequenceError, parse_calib
 
@@ -129,12 +152,19 @@ def resolve_intrinsics(width: int, height: int, K=None, calib=None, fov: float |
     given = [n for n, v in (("--K", K), ("--calib", calib), ("--fov", fov)) if v is not None]
     if len(given) > 1:
         raise IntrinsicsError(f"give one of --K, --calib, --fov, not {' and '.join(given)}")
+    if width < 2 or height < 2:
+        raise IntrinsicsError(f"{what}: frames of {width}x{height} pixels hold no image to "
+                              f"estimate depth or motion from")
     if K is not None:
-        return as_K(K), IntrinsicsSource("K", "--K " + (K if isinstance(K, str) else
+        K_given = as_K(K)
+        check_K_fits(K_given, width, height, "--K")
+        return K_given, IntrinsicsSource("K", "--K " + (K if isinstance(K, str) else
                                                          ",".join(f"{float(v):g}" for v in
                                                                   np.ravel(K))))
     if calib is not None:
-        return read_K_file(Path(calib)), IntrinsicsSource("calib", str(Path(calib).resolve()))
+        K_file = read_K_file(Path(calib))
+        check_K_fits(K_file, width, height, f"--calib {calib}")
+        return K_file, IntrinsicsSource("calib", str(Path(calib).resolve()))
     if fov is not None:
         return K_from_fov(fov, width, height), IntrinsicsSource(
             "fov", f"--fov {float(fov):g} (horizontal), principal point at the centre")

@@ -168,9 +168,11 @@ def validate_args(args) -> None:
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):
         try:
-            parse_size(args.size)
+            from vo.data.preprocess import check_size_memory
+
+            check_size_memory(parse_size(args.size), getattr(args, "batch", 1) or 1)
         except ValueError as exc:
-            raise RunError(f"--size: {exc}") from None
+            raise RunError(str(exc) if str(exc).startswith("--size") else f"--size: {exc}") from None
     if getattr(args, "device", None) == "cuda":
         import torch
 

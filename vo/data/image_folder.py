@@ -243,7 +243,9 @@ def read_K_file(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise SequenceError(f"{path}: calibration file not found")
-    text = path.read_text()
+    from rundir.kitti import read_text_file
+
+    text = read_text_file(path, "calibration file")  # named on binary bytes; BOM dropped
     if ":" in text:
         calib = parse_calib(path)
         keys = sorted(k for k in calib if k.startswith("P"))

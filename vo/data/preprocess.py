@@ -52,7 +52,33 @@ def parse_size(text: str) -> tuple[int, int]:
         raise ValueError(f"size must look like WIDTHxHEIGHT (e.g. 416x128), got {text!r}") from None
     if w <= 0 or h <= 0:
         raise ValueError(f"size must be positive, got {text!r}")
+    if w < MIN_SIDE or h < MIN_SIDE:
+        raise ValueError(f"size {w}x{h} is too small: at least {MIN_SIDE}x{MIN_SIDE} pixels (the "
+                         f"networks reduce a frame 32-fold)")
     return w, h
+
+
+#: The smallest network side :func:`parse_size` accepts (7x3 gave depth of nothing).
+MIN_SIDE = 8
+#: Peak CPU memory of a depth forward pass per input pixel and frame (measured: ~385 B at
+#: 1024x512 with the shipped networks); what :func:`check_size_memory` budgets.
+BYTES_PER_PIXEL = 400
+
+
+def check_size_memory(size: tuple[int, int], batch: int = 1, flag: str = "--size") -> None:
+    """Refuse up front a network size whose forward pass cannot fit this machine's memory
+    (``--size 20000x20000`` ran 3 minutes into an out-of-memory traceback)."""
+    import os
+
+    need = int(size[0]) * int(size[1]) * BYTES_PER_PIXEL * max(1, int(batch))
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+        return
+    if need > have:
+        raise ValueError(f"{flag} {size[0]}x{size[1]}: a forward pass of {max(1, int(batch))} "
+                         f"frame(s) needs about {need / 2**30:.0f} GiB, this machine has "
+                         f"{have / 2**30:.0f} GiB; choose a smaller size or batch")
 
 
 @dataclass(frozen=True)
