@@ -484,3 +484,47 @@ def test_calib_and_times_with_a_utf8_bom_are_read(tmp_path):
         f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())
     seq = open_sequence("c", tmp_path)
     assert seq.K_native[0, 0] > 0 and len(seq.times) == 5
+
+
+# ---------------------------------------------------------------- vo-train numbers and --init
+
+@pytest.mark.parametrize("config, needle", [
+    ('{"model": {"ssim_weight": NaN}}', "ssim_weight"),
+    ('{"supervision": {"depth": NaN}}', "supervision.depth"),
+    ('{"train": {"batch": true}}', "train.batch"),
+    ('{"run": {"steps": 0}}', "run.steps")])
+def test_vo_train_refuses_nan_weights_boolean_counts_and_zero_steps(tmp_path, capsys, config,
+                                                                     needle):
+    from test_train import tiny_args, write_sequence
+
+    from vo.train import main
+
+    write_sequence(tmp_path, "00", n=6)
+    (tmp_path / "c.json").write_text(config)
+    argv = tiny_args(tmp_path, tmp_path / "out", "--config", str(tmp_path / "c.json"))
+    i = argv.index("--batch")
+    del argv[i:i + 2]  # the config's batch, not the flag's
+    if "steps" not in config:
+        argv += ["--steps", "1"]
+    rc = main(argv)
+    _ok_error(capsys, rc, needle)
+    assert not (tmp_path / "out").exists()
+
+
+def test_vo_train_init_from_another_activation_says_so(tmp_path, capsys):
+    import torch
+
+    from vo.checkpoint import save_training_checkpoint
+    from vo.config import ModelConfig
+    from vo.model import Struct2Depth
+    from vo.train import _init_weights
+
+    theirs = ModelConfig(mode="baseline", activation="elu")
+    model = Struct2Depth(theirs)
+    src = tmp_path / "elu.safetensors"
+    save_training_checkpoint(src, model, torch.optim.Adam(model.parameters()), 1,
+                             {"model": theirs.to_dict()})
+    ours = ModelConfig(mode="baseline", activation="relu")
+    _init_weights(Struct2Depth(ours), str(src), ours.to_dict())
+    err = capsys.readouterr().err
+    assert "model.activation='elu'" in err and "'relu'" in err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -86,9 +87,12 @@ class ModelConfig:
                                   f"got {getattr(self, name)!r}")
         for name in ("l1_weight", "ssim_weight", "smooth_weight", "size_weight"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
-                raise ConfigError(f"ModelConfig.{name} must be a number >= 0, got {value!r}")
-        if not isinstance(self.size_prior_init, (int, float)) or self.size_prior_init <= 0:
+            if (not isinstance(value, (int, float)) or isinstance(value, bool)
+                    or not math.isfinite(value) or value < 0):  # NaN skipped every step
+                raise ConfigError(f"ModelConfig.{name} must be a finite number >= 0, got "
+                                  f"{value!r}")
+        if (not isinstance(self.size_prior_init, (int, float))
+                or not math.isfinite(self.size_prior_init) or self.size_prior_init <= 0):
             raise ConfigError(f"ModelConfig.size_prior_init must be > 0, got "
                               f"{self.size_prior_init!r}")
         if not isinstance(self.scales, int) or not 1 <= self.scales <= 4:
@@ -103,7 +107,8 @@ class ModelConfig:
                               f"num_classes is {self.num_classes}")
         if self.motion_scaling == "custom":
             for name in ("translation_scale", "rotation_scale"):
-                if not isinstance(getattr(self, name), (int, float)):
+                if (not isinstance(getattr(self, name), (int, float))
+                        or not math.isfinite(getattr(self, name)) or getattr(self, name) <= 0):
                     raise ConfigError(f"ModelConfig.{name} must be set (a number) when "
                                       f"motion_scaling='custom'")
         elif self.translation_scale is not None or self.rotation_scale is not None:

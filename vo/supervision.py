@@ -21,6 +21,7 @@ Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -54,8 +55,9 @@ class Supervision:
             raise ValueError(f"supervision: unknown keys {unknown}; known {sorted(known)}")
         values = {}
         for key, value in d.items():
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"supervision.{key} must be a number >= 0, got {value!r}")
+            if (not isinstance(value, (int, float)) or isinstance(value, bool)
+                    or not math.isfinite(value) or value < 0):
+                raise ValueError(f"supervision.{key} must be a finite number >= 0, got {value!r}")
             values[key] = float(value)
         if values.get("depth_lambda", 1.0) > 1:
             raise ValueError(f"supervision.depth_lambda must be in [0, 1], got "

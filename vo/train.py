@@ -220,11 +220,25 @@ def train(
         vdist.cleanup()
 
 
-def _init_weights(model: torch.nn.Module, path: str) -> None:
+#: Model settings that change what the same weights compute (an --init across them warns).
+_INIT_SENSITIVE = frozenset({"activation", "rotation", "motion_scaling", "translation_scale",
+                             "rotation_scale", "mode", "auto_mask"})
+
+
+def _init_weights(model: torch.nn.Module, path: str, model_cfg: dict | None = None) -> None:
     """Start from another run's weights (a training or weights-only checkpoint of the same
     architecture): a second training stage with another recipe, e.g. self-supervised
     fine-tuning after supervised pre-training. The optimiser starts fresh."""
-    tensors, _meta = ckpt.read_checkpoint(path)
+    tensors, meta = ckpt.read_checkpoint(path)
+    if model_cfg is not None:
+        theirs = (meta.get("config") or {}).get("model") or {}
+        differ = sorted(k for k in set(theirs) & set(model_cfg)
+                        if theirs[k] != model_cfg[k] and k in _INIT_SENSITIVE)
+        if differ:  # same tensor shapes, another function: say so (it said nothing)
+            print("vo-train: warning: --init " + str(path) + " was trained with " + ", ".join(
+                f"model.{k}={theirs[k]!r}" for k in differ) + "; this run uses " + ", ".join(
+                f"{model_cfg[k]!r}" for k in differ) + ": its weights start from another "
+                "model", file=sys.stderr)
     state = ckpt.dequantized_state(tensors)
     ckpt.check_state_dict(path, model, state)
     expected = model.state_dict()
@@ -256,7 +270,7 @@ class Trainer:
         self._build_model(model_factory)
         self.start, self.elapsed_before, self.skipped_total = 0, 0.0, 0
         if self.t.get("init") and not resume:
-            _init_weights(self.model, self.t["init"])
+            _init_weights(self.model, self.t["init"], self.cfg.get("model"))
         self.supervision = supervision_of(cfg)
         if resume:
             self._restore()

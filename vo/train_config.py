@@ -281,6 +281,11 @@ def _check_numbers(t: dict[str, Any], d: dict[str, Any]) -> None:
             raise ConfigError(str(exc)) from None
 
 
+def _is_int(value) -> bool:
+    """An integer, not a boolean (``true`` is an int in Python, and was taken for 1)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def validate_config(cfg: dict[str, Any]) -> None:
     """Check types and ranges; raise :class:`ConfigError` with the offending key."""
     d, t, r = cfg["data"], cfg["train"], cfg["run"]
@@ -293,25 +298,27 @@ def validate_config(cfg: dict[str, Any]) -> None:
             f"data.format {d['format']!r} is not supported (known: {', '.join(sorted(DATASET_BUILDERS))})"
         )
     size = d["size"]
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-        raise ConfigError(f"data.size must be [W, H] positive ints, got {size!r}")
+    if not (isinstance(size, list) and len(size) == 2
+            and all(_is_int(v) and v >= 8 for v in size)):
+        raise ConfigError(f"data.size must be [W, H] integers >= 8, got {size!r}")
     _check_numbers(t, d)
     for key, lo in (("batch", 1),):
-        if not isinstance(t[key], int) or t[key] < lo:
+        if not _is_int(t[key]) or t[key] < lo:  # "batch": true was taken for 1
             raise ConfigError(f"train.{key} must be an int >= {lo}, got {t[key]!r}")
     if not (isinstance(t["lr"], (int, float)) and t["lr"] > 0):
         raise ConfigError(f"train.lr must be > 0, got {t['lr']!r}")
-    if not isinstance(t["max_nonfinite"], int) or t["max_nonfinite"] < 1:
+    if not _is_int(t["max_nonfinite"]) or t["max_nonfinite"] < 1:
         raise ConfigError(f"train.max_nonfinite must be an int >= 1, got {t['max_nonfinite']!r}")
     for key in ("steps", "ckpt_every", "log_every"):
-        if not isinstance(r[key], int) or r[key] < (0 if key == "steps" else 1):
-            raise ConfigError(f"run.{key} must be a positive int, got {r[key]!r}")
-    if not isinstance(r["workers"], int) or r["workers"] < 0:
+        if not _is_int(r[key]) or r[key] < 1:  # --steps 0 trained nothing, wrote nothing
+            raise ConfigError(f"run.{key} (--{key.replace('_', '-')}) must be an integer >= 1, "
+                              f"got {r[key]!r}")
+    if not _is_int(r["workers"]) or r["workers"] < 0:
         raise ConfigError(f"run.workers must be an int >= 0, got {r['workers']!r}")
     if r["time_limit_s"] is not None and not (
             isinstance(r["time_limit_s"], (int, float)) and r["time_limit_s"] > 0):
         raise ConfigError(f"run.time_limit_s must be > 0 seconds or null, got {r['time_limit_s']!r}")
-    if not isinstance(r["keep_periodic"], int) or r["keep_periodic"] < 0:
+    if not _is_int(r["keep_periodic"]) or r["keep_periodic"] < 0:
         raise ConfigError(f"run.keep_periodic must be an int >= 0, got {r['keep_periodic']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
