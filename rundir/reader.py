@@ -165,18 +165,39 @@ def select_frames(frames_all: np.ndarray, poses_all: np.ndarray, wanted: np.ndar
     return poses_all[pos]
 
 
+def _gt_where_allowed(gt: Path, run_dir: Path | None, roots: list, gt_dir) -> bool:
+    """``run.json``'s ``gt_poses`` is read only from the run, a data root's ``poses/`` or
+    ``sequences/`` or the ground-truth folder (it pointed at any file on the machine)."""
+    def within(inner: Path, outer) -> bool:
+        try:
+            inner.resolve().relative_to(Path(outer).resolve())
+            return True
+        except (ValueError, OSError):
+            return False
+
+    places = [run_dir, gt_dir] + [Path(r) / sub for r in roots for sub in ("poses", "sequences")]
+    if any(p is not None and within(gt, p) for p in places):
+        return True
+    real = gt.resolve()  # a KITTI-layout data root: ROOT/poses/SEQ.txt, ROOT/sequences/SEQ/...
+    return real.parent.name == "poses" or real.parent.parent.name == "sequences"
+
+
 def find_gt_poses(manifest: dict, data_root: PathLike | None = None,
-                  gt_dir: PathLike | None = None, manifest_root: bool = True) -> Path | None:
+                  gt_dir: PathLike | None = None, manifest_root: bool = True,
+                  run_dir: PathLike | None = None) -> Path | None:
     """The ground-truth lookup: ``gt_poses`` of the manifest, then the KITTI layout
     (``poses/SEQ.txt``, ``sequences/SEQ/poses.txt``) under ``data_root``, the manifest's
     ``data_root`` (unless ``manifest_root`` is false: vo-viz shows no ground truth that
-    ``run.json`` does not name) and ``gt_dir``. ``None`` if none exists."""
+    ``run.json`` does not name) and ``gt_dir``. ``None`` if none exists. With ``run_dir``,
+    a ``gt_poses`` outside the run, a KITTI layout and ``gt_dir`` is said on stderr, and a
+    malformed one is refused without echoing its lines (it could be any file)."""
     cands: list[Path] = []
-    if manifest.get("gt_poses"):
-        cands.append(Path(manifest["gt_poses"]))
     seq = manifest.get("sequence")
     roots = [r for r in (data_root, manifest.get("data_root") if manifest_root else None,
                          gt_dir) if r]
+    if manifest.get("gt_poses"):
+        gt = Path(str(manifest["gt_poses"]))
+        cands.append(gt)
     if seq is not None:
         for root in roots:
             cands += [Path(root) / "poses" / f"{seq}.txt",
@@ -369,10 +390,27 @@ def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
     _sequence_side(run, data_root)
 
     gt_file = Path(gt_path) if gt_path else find_gt_poses(manifest, data_root, gt_dir,
-                                                              manifest_root)
+                                                              manifest_root, run_dir=path)
+    foreign = (gt_path is None and gt_file is not None and manifest.get("gt_poses")
+               and Path(str(manifest["gt_poses"])) == gt_file
+               and not _gt_where_allowed(gt_file, path, [r for r in (
+                   data_root, manifest.get("data_root") if manifest_root else None, gt_dir)
+                   if r], gt_dir))
+    if foreign:  # run.json may name any file on the machine: say whose file is read
+        import sys
+
+        print(f"note: {path / 'run.json'} names {gt_file} as its ground truth (gt_poses), "
+              f"outside the run and any data root; reading it as KITTI poses", file=sys.stderr)
     if gt_file is not None:
-        idx, gt_all = (gt_reader(gt_file) if gt_reader is not None
-                       else read_kitti_pose_file(gt_file, rigid_tol, RunDirError))
+        try:
+            idx, gt_all = (gt_reader(gt_file) if gt_reader is not None
+                           else read_kitti_pose_file(gt_file, rigid_tol, RunDirError))
+        except FormatError:
+            if not foreign:
+                raise
+            raise RunDirError(f"{path / 'run.json'}: gt_poses {gt_file} is not a KITTI pose "
+                              f"file (its lines are not shown: the file is not the run's); pass "
+                              f"--gt FILE") from None
         run.gt_frames_all = np.arange(gt_all.shape[0], dtype=np.int64) if idx is None else idx
         run.gt_poses_all = gt_all
         run.gt_poses = select_frames(run.gt_frames_all, gt_all, frames, str(gt_file))

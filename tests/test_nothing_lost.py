@@ -528,3 +528,18 @@ def test_vo_train_init_from_another_activation_says_so(tmp_path, capsys):
     _init_weights(Struct2Depth(ours), str(src), ours.to_dict())
     err = capsys.readouterr().err
     assert "model.activation='elu'" in err and "'relu'" in err
+
+
+def test_run_json_gt_poses_outside_any_data_root_is_named_and_never_echoed(tmp_path, capsys):
+    from test_eval_cli import drive, make_run
+
+    from eval.cli import main
+
+    private = tmp_path / "private" / "secret.txt"
+    private.parent.mkdir()
+    private.write_text("password: hunter2\n")
+    run = make_run(tmp_path / "run", private, drive(12))
+    rc = main(["traj", "--pred", str(run)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "hunter2" not in err
+    assert f"names {private} as its ground truth" in err and "gt_poses" in err
