@@ -543,3 +543,29 @@ def test_run_json_gt_poses_outside_any_data_root_is_named_and_never_echoed(tmp_p
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and "hunter2" not in err
     assert f"names {private} as its ground truth" in err and "gt_poses" in err
+
+
+def test_coco_unknown_category_is_refused_and_other_classes_are_counted(tmp_path, capsys):
+    from test_datasets_trees import write_kitti_odometry
+
+    from vo.data.kitti import SequenceError
+    from vo.data.masks_import import import_masks
+
+    write_kitti_odometry(tmp_path / "kitti", "03", frames=3, size=(40, 16))
+    seq = open_sequence("03", tmp_path / "kitti")
+    images = [{"id": k, "file_name": f"image_2/{k:06d}.png", "height": 16, "width": 40}
+              for k in range(3)]
+
+    def coco(cat_of_first):
+        anns = [{"id": k, "image_id": k, "category_id": cat_of_first if k == 0 else 3,
+                 "track_id": 2, "segmentation": [[3, 2, 13, 2, 13, 9, 3, 9]]} for k in range(3)]
+        src = tmp_path / "coco.json"
+        src.write_text(json.dumps({"images": images, "annotations": anns, "categories": [
+            {"id": 3, "name": "car"}, {"id": 50, "name": "potted plant"}]}))
+        return src
+
+    with pytest.raises(SequenceError, match=r"annotations\[0\]: category_id 99 is not among"):
+        import_masks(coco(99), seq, link="keep")
+    assert not seq.has_masks
+    import_masks(coco(50), seq, link="keep")
+    assert "skipped 1 annotations" in capsys.readouterr().err

@@ -381,15 +381,23 @@ def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
                                 f"{sequence.name}")
         image_frame[im_id] = i
         frames.setdefault(i, [])
+    skipped: dict[str, int] = {}
     for n, ann in enumerate(anns):
         where = f"{path}: annotations[{n}]"
         try:
             im = images[int(ann["image_id"])]
-            name = cats.get(int(ann["category_id"]), str(ann.get("category_name", "")))
+            cat = int(ann["category_id"])
+            name = cats.get(cat, str(ann.get("category_name", "")))
         except (KeyError, TypeError, ValueError):
             raise SequenceError(f"{where}: needs image_id and category_id of the file") from None
+        if not name:  # it was dropped without a word
+            raise SequenceError(f"{where}: category_id {cat} is not among the file's categories "
+                                f"({', '.join(str(k) for k in sorted(cats)) or 'none'})")
         cls = canonical_class(name)
-        if cls is None or ann.get("iscrowd", 0):
+        if cls is None:
+            skipped[name] = skipped.get(name, 0) + 1
+            continue
+        if ann.get("iscrowd", 0):
             continue
         h, w = int(im["height"]), int(im["width"])
         try:
@@ -408,6 +416,12 @@ def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
             track = int(track)
         frames[image_frame[int(ann["image_id"])]].append(
             (_served(sequence, m), cls, float(ann.get("score", 1.0)), track))
+    if skipped:
+        import sys
+
+        print(f"warning: {path}: skipped {sum(skipped.values())} annotations of categories that "
+              f"are not movable-object classes: " + ", ".join(
+                  f"{k} ({v})" for k, v in sorted(skipped.items())), file=sys.stderr)
     if link == "keep":
         by_frame = {}
         classes_src: dict[int, str] = {}
