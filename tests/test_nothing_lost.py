@@ -569,3 +569,30 @@ def test_coco_unknown_category_is_refused_and_other_classes_are_counted(tmp_path
     assert not seq.has_masks
     import_masks(coco(50), seq, link="keep")
     assert "skipped 1 annotations" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, outcome", [("09", "refused"),
+                                           ("2011_09_26_drive_0002_sync_02", "warned")])
+def test_training_on_strips_of_a_test_drive_is_refused_or_warned(tmp_path, name, outcome):
+    from vo.data.formats import build_training_dataset
+    from vo.data.kitti_raw import TestDriveError
+    from vo.data.struct2depth import write_strips
+
+    write_coded_sequence(tmp_path / "data", name, 5)
+    write_strips(open_sequence(name, tmp_path / "data"), tmp_path / "s", size=(24, 8))
+    if outcome == "refused":
+        with pytest.raises(TestDriveError, match="09"):
+            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8))
+        with pytest.warns(UserWarning, match="pose test sequence"):
+            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8),
+                                   allow_test_drives=True)
+    else:
+        with pytest.warns(UserWarning, match="Eigen depth test split"):
+            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8))
+
+
+def test_training_on_a_raw_eigen_test_drive_is_warned():
+    from vo.data.kitti_raw import check_test_drive
+
+    with pytest.warns(UserWarning, match="Eigen depth test split"):
+        check_test_drive("2011_09_26/2011_09_26_drive_0009_sync_02", False)

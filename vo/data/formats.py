@@ -132,6 +132,31 @@ def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
     return open_sequences(fmt, data_root, names, **kwargs)
 
 
+def _warn_test_strips(folders: list[str], allow_test_drives: bool) -> None:
+    """Strips cut from a test drive (vo-prep strips names its folders after the sequence):
+    the odometry test sequences 09/10 and the Eigen depth test drives; trained on silently
+    before. Refused like the sequences themselves unless ``allow_test_drives``."""
+    import re
+
+    from vo.data.kitti_raw import (
+        EIGEN_TEST_DRIVES,
+        ODOMETRY_TEST_DRIVES,
+        TestDriveError,
+        eigen_test_drive_warning,
+    )
+
+    for folder in folders:
+        base = re.sub(r"_0[23]$", "", Path(folder).name)
+        if base in ODOMETRY_TEST_SEQUENCES or base in ODOMETRY_TEST_DRIVES:
+            msg = (f"struct2depth strips {folder} come from a standard pose test sequence "
+                   f"(odometry 09/10); training on them leaks the test set into pose evaluation")
+            if not allow_test_drives:
+                raise TestDriveError(msg + " (pass --allow-test-drives to train on them anyway)")
+            warnings.warn("WARNING: " + msg, stacklevel=3)
+        elif base in EIGEN_TEST_DRIVES:
+            eigen_test_drive_warning(f"struct2depth strips {folder}", base)
+
+
 def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                            names: list[str] | None = None, size: tuple[int, int] = (416, 128),
                            augment: bool = True, max_instances: int = 8, seed: int = 8964,
@@ -158,9 +183,11 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
         if names:
             warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
                           "the strips)", stacklevel=2)
-        return Struct2DepthStrips(data_root, size=size, augment=augment,
-                                  max_instances=max_instances, seed=seed,
-                                  id_alignment=id_alignment or "ids")
+        ds = Struct2DepthStrips(data_root, size=size, augment=augment,
+                                max_instances=max_instances, seed=seed,
+                                id_alignment=id_alignment or "ids")
+        _warn_test_strips(sorted({folder for folder, _ in ds.entries}), allow_test_drives)
+        return ds
     from vo.data.dataset import TripletDataset
 
     if fmt == "cityscapes":

@@ -41,6 +41,47 @@ ODOMETRY_TEST_DRIVES = {
 }
 
 
+#: Raw drives of the Eigen depth test split (monodepth2_eigen_test_files.txt, 697 frames);
+#: training on one is warned about: depth scored on the Eigen split would have seen it.
+EIGEN_TEST_DRIVES = frozenset({
+    "2011_09_26_drive_0002_sync",
+    "2011_09_26_drive_0009_sync",
+    "2011_09_26_drive_0013_sync",
+    "2011_09_26_drive_0020_sync",
+    "2011_09_26_drive_0023_sync",
+    "2011_09_26_drive_0027_sync",
+    "2011_09_26_drive_0029_sync",
+    "2011_09_26_drive_0036_sync",
+    "2011_09_26_drive_0046_sync",
+    "2011_09_26_drive_0048_sync",
+    "2011_09_26_drive_0052_sync",
+    "2011_09_26_drive_0056_sync",
+    "2011_09_26_drive_0059_sync",
+    "2011_09_26_drive_0064_sync",
+    "2011_09_26_drive_0084_sync",
+    "2011_09_26_drive_0086_sync",
+    "2011_09_26_drive_0093_sync",
+    "2011_09_26_drive_0096_sync",
+    "2011_09_26_drive_0101_sync",
+    "2011_09_26_drive_0106_sync",
+    "2011_09_26_drive_0117_sync",
+    "2011_09_28_drive_0002_sync",
+    "2011_09_29_drive_0071_sync",
+    "2011_09_30_drive_0016_sync",
+    "2011_09_30_drive_0018_sync",
+    "2011_09_30_drive_0027_sync",
+    "2011_10_03_drive_0027_sync",
+    "2011_10_03_drive_0047_sync",
+})
+
+
+def eigen_test_drive_warning(what: str, drive: str) -> None:
+    """Warn that training on ``drive`` (``what`` names it) leaks the Eigen depth test split."""
+    warnings.warn(f"WARNING: {what} is (on) raw drive {drive}, which holds frames of the "
+                  f"Eigen depth test split; depth evaluated on that split (vo-eval depth, "
+                  f"vo-prep eigen-gt) will have been trained on", stacklevel=3)
+
+
 class TestDriveError(SequenceError):
     """A training set would contain the odometry test drives (09 = 2011_09_30_drive_0033,
     10 = 2011_09_30_drive_0034)."""
@@ -316,6 +357,8 @@ def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
 def check_test_drive(drive: str, allow: bool) -> None:
     """Refuse (or, with ``allow``, loudly warn about) an odometry test drive in training."""
     base = re.sub(r"_0[23]$", "", drive.split("/")[-1])
+    if base in EIGEN_TEST_DRIVES:
+        eigen_test_drive_warning(f"KITTI raw drive {base}", base)
     if base not in ODOMETRY_TEST_DRIVES:
         return
     msg = (f"KITTI raw drive {base} is odometry sequence {ODOMETRY_TEST_DRIVES[base]}, a "
