@@ -596,3 +596,30 @@ def test_training_on_a_raw_eigen_test_drive_is_warned():
 
     with pytest.warns(UserWarning, match="Eigen depth test split"):
         check_test_drive("2011_09_26/2011_09_26_drive_0009_sync_02", False)
+
+
+def test_vo_run_out_a_user_folder_says_it_is_not_a_run_without_suggesting_overwrite(tmp_path):
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    mine = _user_folder(tmp_path / "mine")
+    with pytest.raises(FileExistsError) as err:
+        run_sequence(seq, GroundTruthModel(gt), mine, size=(32, 16), progress=False)
+    assert "not a run directory" in str(err.value) and "use --overwrite" not in str(err.value)
+    assert (mine / "thesis.tex").read_text() == "months of work"
+
+
+@pytest.mark.parametrize("flag", ["--csv", "--json", "--latex"])
+def test_vo_eval_table_output_that_is_a_folder_is_refused_before_any_work(tmp_path, capsys,
+                                                                          flag):
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    poses = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    (tmp_path / "adir").mkdir()
+    rc = main(["table", str(poses), "--data-root", str(root), flag, str(tmp_path / "adir")])
+    out, err = capsys.readouterr()
+    assert rc == 2 and f"{flag} {tmp_path / 'adir'} is a directory" in err
+    assert "Traceback" not in err and out == ""  # refused before the table was printed
