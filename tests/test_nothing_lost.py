@@ -623,3 +623,15 @@ def test_vo_eval_table_output_that_is_a_folder_is_refused_before_any_work(tmp_pa
     out, err = capsys.readouterr()
     assert rc == 2 and f"{flag} {tmp_path / 'adir'} is a directory" in err
     assert "Traceback" not in err and out == ""  # refused before the table was printed
+
+
+def test_binary_split_and_strip_list_files_are_named(tmp_path):
+    from vo.data.kitti import SequenceError
+    from vo.data.struct2depth import read_train_list
+    from vo.data.velodyne import parse_split
+
+    (tmp_path / "train.txt").write_bytes(bytes(range(256)))
+    with pytest.raises(SequenceError, match="train.txt:.*not UTF-8"):
+        parse_split(tmp_path / "train.txt")
+    with pytest.raises(SequenceError, match="train.txt:.*not UTF-8"):
+        read_train_list(tmp_path)

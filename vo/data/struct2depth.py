@@ -59,7 +59,9 @@ def parse_cam(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise SequenceError(f"{path}: intrinsics file not found")
-    text = path.read_text().replace(",", " ").split()
+    from rundir.kitti import read_text_file
+
+    text = read_text_file(path, "camera file").replace(",", " ").split()
     try:
         values = [float(v) for v in text]
     except ValueError:
@@ -190,7 +192,9 @@ def read_train_list(root: Path, split: str = "train") -> list[tuple[str, str]]:
         raise SequenceError(f"{path}: list file not found (a struct2depth folder has "
                             f"{split}.txt with 'FOLDER NNNNNNNNNN' lines)")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    from rundir.kitti import read_text_file
+
+    for lineno, line in enumerate(read_text_file(path, "list file").splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue

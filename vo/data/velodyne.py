@@ -105,7 +105,9 @@ def parse_split(path: Path) -> list[tuple[str, int, str]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: split file not found")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    from rundir.kitti import read_text_file
+
+    for lineno, line in enumerate(read_text_file(path, "split file").splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
