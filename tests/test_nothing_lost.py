@@ -155,13 +155,12 @@ def test_vo_run_into_an_empty_folder_needs_no_overwrite(tmp_path):
                                           ("--out", "depth/000000.npy"), ("--ply", "IMAGE")])
 def test_vo_viz_never_writes_over_the_run_or_its_images(tmp_path, capsys, flag, target):
     pytest.importorskip("rerun")
-    from viz.cli import main
-
     from tests.viz_fixture import make_run_dir
+    from viz.cli import main
 
     run = make_run_dir(tmp_path, n_frames=3)
     image_dir = Path(json.loads((run / "run.json").read_text())["image_dir"])
-    path = sorted(image_dir.iterdir())[0] if target == "IMAGE" else run / target
+    path = min(image_dir.iterdir()) if target == "IMAGE" else run / target
     before = _tree(tmp_path)
     rc = main([str(run), flag, str(path), "-q"])
     _ok_error(capsys, rc, flag)
