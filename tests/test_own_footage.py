@@ -105,13 +105,14 @@ def test_vo_run_folder_with_K_flag(tmp_path, capsys):
     root = tmp_path / "myvid"
     write_folder(root / "clip", n=5)
     out = tmp_path / "runs" / "clip"
-    rc = main(["clip", "--format", "folder", "--data-root", str(root), "--K", "300,300,208,64",
+    # a K of these 64x32 frames (208,64 was a 416x128 principal point: now refused, issue 24)
+    rc = main(["clip", "--format", "folder", "--data-root", str(root), "--K", "300,300,32,16",
                "--out", str(out), "--no-eval", "--threads", "1"])
     assert rc == 0, capsys.readouterr().err
     m = json.loads((out / "run.json").read_text())
     assert m["intrinsics_source"]["kind"] == "K"
     np.testing.assert_allclose(m["intrinsics_source"]["K_native"],
-                               [[300, 0, 208], [0, 300, 64], [0, 0, 1]])
+                               [[300, 0, 32], [0, 300, 16], [0, 0, 1]])
     tum = np.loadtxt(out / "poses_tum.txt")
     times = np.loadtxt(out / "times.txt")
     assert tum.shape == (5, 8)
