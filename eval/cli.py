@@ -293,8 +293,11 @@ def _check_outputs(a) -> None:
     reads = [Path(p) for p in [*(getattr(a, "runs", None) or []), getattr(a, "pred", None),
                                getattr(a, "gt", None), getattr(a, "times", None),
                                getattr(a, "gt_objects", None)] if p]
+    from eval.io import is_run_dir
+
     files = [p for p in reads if not p.is_dir()]
-    dirs = [p for p in reads if p.is_dir()]
+    # input folders (depth maps, snippets) take no outputs; a run takes any but its own files
+    dirs = [p for p in reads if p.is_dir() and not is_run_dir(p)]
     outs = [("--csv", getattr(a, "csv", None)), ("--latex", getattr(a, "latex", None)),
             ("--save-results", getattr(a, "save_results", None))]
     if isinstance(getattr(a, "json", None), str):

@@ -634,3 +634,17 @@ def test_binary_split_and_strip_list_files_are_named(tmp_path):
         parse_split(tmp_path / "train.txt")
     with pytest.raises(SequenceError, match="train.txt:.*not UTF-8"):
         read_train_list(tmp_path)
+
+
+def test_vo_eval_may_write_its_results_into_a_run_but_not_over_its_files(tmp_path, capsys):
+    from test_eval_cli import drive, make_run
+
+    from eval.cli import main
+
+    root = _eval_layout(tmp_path)
+    run = make_run(tmp_path / "run", root / "poses" / "77.txt", drive(12))
+    assert main(["table", str(run), "--csv", str(run / "table.csv")]) == 0
+    assert (run / "table.csv").is_file()
+    capsys.readouterr()
+    rc = main(["table", str(run), "--csv", str(run / "poses.txt")])
+    _ok_error(capsys, rc, "--csv", "file of the run directory")
