@@ -648,3 +648,18 @@ def test_vo_eval_may_write_its_results_into_a_run_but_not_over_its_files(tmp_pat
     capsys.readouterr()
     rc = main(["table", str(run), "--csv", str(run / "poses.txt")])
     _ok_error(capsys, rc, "--csv", "file of the run directory")
+
+
+def test_vo_train_read_only_out_is_one_line(tmp_path, capsys, monkeypatch):
+    from test_train import tiny_args, write_sequence
+
+    import vo.train
+
+    write_sequence(tmp_path, "00", n=6)
+
+    def read_only(*a, **k):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "out"))
+
+    monkeypatch.setattr(vo.train, "train", read_only)
+    rc = vo.train.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
+    _ok_error(capsys, rc, "Permission denied", str(tmp_path / "out"))

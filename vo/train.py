@@ -575,6 +575,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ckpt.CheckpointError, TrainingError, ValueError, FileNotFoundError) as exc:
         print(f"vo-train: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only or full disk outside a checkpoint write
+        print(f"vo-train: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("vo-train: interrupted; resume with --resume from the last checkpoint",
               file=sys.stderr)
