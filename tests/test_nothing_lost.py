@@ -663,3 +663,14 @@ def test_vo_train_read_only_out_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(vo.train, "train", read_only)
     rc = vo.train.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
     _ok_error(capsys, rc, "Permission denied", str(tmp_path / "out"))
+
+
+@pytest.mark.parametrize("flag, value", [("--batch", "0"), ("--threads", "-1"), ("--every", "0"),
+                                         ("--fps", "nan"), ("--fov", "0")])
+def test_vo_depth_numeric_flags_are_refused_not_clamped(tmp_path, capsys, flag, value):
+    from vo.depth_cli import main
+
+    frames = write_folder(tmp_path / "frames", n=2)
+    rc = main([str(frames), "--out", str(tmp_path / "o"), flag, value])
+    _ok_error(capsys, rc, flag)
+    assert not (tmp_path / "o").exists()

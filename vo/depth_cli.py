@@ -526,7 +526,14 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         from vo.data.preprocess import parse_size
+        from vo.validate import check_number
 
+        for flag, value, rule in (("--batch", args.batch, {"minimum": 1, "integer": True}),
+                                  ("--threads", args.threads, {"minimum": 1, "integer": True}),
+                                  ("--every", args.every, {"minimum": 1, "integer": True}),
+                                  ("--fps", args.fps, {"above": 0}),
+                                  ("--fov", args.fov, {"above": 0, "maximum": 179.9})):
+            check_number(flag, value, **rule)  # never clamped (--batch 0 became 1)
         if args.threads:
             torch.set_num_threads(args.threads)
         try:
