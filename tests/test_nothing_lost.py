@@ -674,3 +674,17 @@ def test_vo_depth_numeric_flags_are_refused_not_clamped(tmp_path, capsys, flag, 
     rc = main([str(frames), "--out", str(tmp_path / "o"), flag, value])
     _ok_error(capsys, rc, flag)
     assert not (tmp_path / "o").exists()
+
+
+def test_vo_synth_full_disk_is_one_line_and_leaves_no_sequence(tmp_path, capsys, monkeypatch):
+    import vo.synth.writer
+    from vo.synth.cli import main
+
+    def full_disk(path, array):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(vo.synth.writer, "_write_png", full_disk)
+    rc = main(["s", "--data-root", str(tmp_path), "--frames", "3", "--size", "32x16", "--quiet"])
+    _ok_error(capsys, rc, "No space left")
+    assert not (tmp_path / "sequences" / "s").exists()
+    assert not [p for p in (tmp_path / "sequences").iterdir() if ".tmp-" in p.name]

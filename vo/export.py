@@ -108,6 +108,10 @@ def _onnx(args) -> int:
     except (CheckpointError, ImportError, ValueError) as exc:
         print(f"vo.export: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only or full disk
+        print(f"vo.export: error: {exc.filename or args.onnx}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
     print(json.dumps({"onnx": args.onnx, "opset": meta["opset"], "size": meta["size"],
                       "files": sorted(meta["files"])}))
     return 0

@@ -75,3 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     except SynthError as exc:
         print(f"vo-synth: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only or full disk: the half-written sequence is removed
+        print(f"vo-synth: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 2
