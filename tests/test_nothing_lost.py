@@ -590,11 +590,14 @@ def test_training_on_strips_of_a_test_drive_is_refused_or_warned(tmp_path, name,
             build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8))
 
 
-def test_training_on_a_raw_eigen_test_drive_is_warned():
-    from vo.data.kitti_raw import check_test_drive
+def test_training_on_a_raw_eigen_test_drive_is_warned(shared_data):
+    from vo.data.kitti_raw import open_raw_sequences
 
+    raw = shared_data / "kitti-raw-mini"
+    if not (raw / "2011_09_26" / "2011_09_26_drive_0009_sync").is_dir():
+        pytest.skip(f"{raw}: the Eigen test drive 2011_09_26_drive_0009 is not there")
     with pytest.warns(UserWarning, match="Eigen depth test split"):
-        check_test_drive("2011_09_26/2011_09_26_drive_0009_sync_02", False)
+        open_raw_sequences(raw, ["2011_09_26_drive_0009_sync_02"])
 
 
 def test_vo_run_out_a_user_folder_says_it_is_not_a_run_without_suggesting_overwrite(tmp_path):

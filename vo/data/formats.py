@@ -132,7 +132,7 @@ def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
     return open_sequences(fmt, data_root, names, **kwargs)
 
 
-def _warn_test_strips(folders: list[str], allow_test_drives: bool) -> None:
+def _warn_test_strips(data_root, allow_test_drives: bool) -> None:
     """Strips cut from a test drive (vo-prep strips names its folders after the sequence):
     the odometry test sequences 09/10 and the Eigen depth test drives; trained on silently
     before. Refused like the sequences themselves unless ``allow_test_drives``."""
@@ -144,8 +144,12 @@ def _warn_test_strips(folders: list[str], allow_test_drives: bool) -> None:
         TestDriveError,
         eigen_test_drive_warning,
     )
+    from vo.data.struct2depth import read_train_list
 
-    for folder in folders:
+    root = Path(data_root).expanduser()
+    if not (root / "train.txt").is_file():
+        return  # Struct2DepthStrips says what is missing
+    for folder in sorted({folder for folder, _ in read_train_list(root)}):
         base = re.sub(r"_0[23]$", "", Path(folder).name)
         if base in ODOMETRY_TEST_SEQUENCES or base in ODOMETRY_TEST_DRIVES:
             msg = (f"struct2depth strips {folder} come from a standard pose test sequence "
@@ -180,14 +184,13 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
 
         if data_root is None:
             raise ValueError("format 'struct2depth' needs --data-root (the strip folder)")
+        _warn_test_strips(data_root, allow_test_drives)
         if names:
             warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
                           "the strips)", stacklevel=2)
-        ds = Struct2DepthStrips(data_root, size=size, augment=augment,
-                                max_instances=max_instances, seed=seed,
-                                id_alignment=id_alignment or "ids")
-        _warn_test_strips(sorted({folder for folder, _ in ds.entries}), allow_test_drives)
-        return ds
+        return Struct2DepthStrips(data_root, size=size, augment=augment,
+                                  max_instances=max_instances, seed=seed,
+                                  id_alignment=id_alignment or "ids")
     from vo.data.dataset import TripletDataset
 
     if fmt == "cityscapes":

@@ -347,6 +347,8 @@ def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
         path, cameras = find_drive(root, name)
         if check_split:
             check_test_drive(path.name, allow_test_drives)
+            if path.name in EIGEN_TEST_DRIVES:
+                eigen_test_drive_warning(f"KITTI raw drive {path.name}", path.name)
         if len(cameras) > 1:  # a drive downloaded with one colour camera only still opens
             present = [c for c in cameras if (path / f"image_0{c}" / "data").is_dir()]
             cameras = present or cameras
@@ -357,8 +359,6 @@ def open_raw_sequences(root: str | os.PathLike, names: list[str] | None = None,
 def check_test_drive(drive: str, allow: bool) -> None:
     """Refuse (or, with ``allow``, loudly warn about) an odometry test drive in training."""
     base = re.sub(r"_0[23]$", "", drive.split("/")[-1])
-    if base in EIGEN_TEST_DRIVES:
-        eigen_test_drive_warning(f"KITTI raw drive {base}", base)
     if base not in ODOMETRY_TEST_DRIVES:
         return
     msg = (f"KITTI raw drive {base} is odometry sequence {ODOMETRY_TEST_DRIVES[base]}, a "
