@@ -633,6 +633,16 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     run = _read_checked(run_dir, data_root, every, voxel, max_depth)
     al = align_run(run, resolve_align(run, align))
     out = Path(out) if out is not None else run.path / "recording.rrd"
+    # before any work: never over a file of the run, an input image or the ground truth
+    from rundir.outputs import OutputPathError, check_output_file
+
+    reads = (run.image_video, run.gt_pose_file)
+    folders = (run.image_dir, run.mask_dir)
+    check_output_file(out, "--out", inputs=reads, input_dirs=folders)
+    if ply is not None:
+        check_output_file(ply, "--ply", inputs=reads, input_dirs=folders)
+        if Path(os.path.abspath(ply)) == Path(os.path.abspath(out)):
+            raise OutputPathError(f"--ply {ply} is the recording's --out; give two files")
     out.parent.mkdir(parents=True, exist_ok=True)
     want_map = (ply is not None) if log_map is None else log_map
     has_masks = run.mask_dir is not None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from vo.data.formats import SEQUENCE_FORMATS, open_sequences
 from vo.data.kitti import SequenceError
@@ -46,9 +47,15 @@ def _open(args, names, size=None):
 
 
 def cmd_strips(args) -> int:
+    from rundir.outputs import check_output_dir
     from vo.data.struct2depth import write_strips
 
     size = parse_size(args.size)
+    if args.step < 1:
+        raise ValueError(f"--step must be an integer >= 1, got {args.step}")
+    check_output_dir(args.out, "--out", lambda d: (d / "train.txt").is_file(),
+                     "train.txt of earlier strips", inputs=[args.data_root] if args.data_root
+                     else [])
     seqs = _open(args, args.sequences or None, size)
     total = 0
     for seq in seqs:
@@ -61,8 +68,11 @@ def cmd_strips(args) -> int:
 
 
 def cmd_eigen_gt(args) -> int:
+    from rundir.outputs import check_output_file
     from vo.data.velodyne import eigen_ground_truth, write_depth_npz
 
+    check_output_file(args.out, "--out", inputs=[args.split] if args.split else [],
+                      input_dirs=[args.raw])
     names, depths = eigen_ground_truth(args.raw, args.split, vel_depth=not args.projected_depth,
                                        progress=_progress("eigen-gt"))
     write_depth_npz(args.out, names, depths)
@@ -91,6 +101,13 @@ def cmd_import_masks(args) -> int:
     if len(seqs) != 1:
         raise SequenceError(f"{args.sequence!r} names {len(seqs)} sequences "
                             f"({', '.join(s.name for s in seqs)}); name one (e.g. a camera)")
+    from vo.data.masks_import import mask_dir_of
+
+    existing = mask_dir_of(seqs[0])
+    held = sorted(existing.glob("*.png")) if existing.is_dir() else []
+    if held and not args.force and Path(args.src).exists():  # (a bad SRC is named first)  # e.g. vo-synth's ground-truth masks: never replaced unasked
+        raise SequenceError(f"{existing} already holds {len(held)} masks; pass --force to "
+                            f"replace them")
     summary = import_masks(args.src, seqs[0], link=args.link)
     print(f"{seqs[0].name}: {summary['instances']} instances "
           f"({', '.join(summary['classes']) or 'none'}) over {summary['frames']} frames "
@@ -145,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link", choices=("auto", "keep", "iou"), default="auto",
                    help="keep source ids (stable) or link per-frame ids by IoU (auto: keep for "
                         "PNGs with one classes.json, iou otherwise)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the masks the sequence already has")
     p.set_defaults(func=cmd_import_masks)
     return parser
 
@@ -158,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (SequenceError, FileNotFoundError, ValueError, SegmenterUnavailable) as exc:
         print(f"vo-prep {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: files are written atomically
+        print(f"vo-prep {args.command}: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
 
 

@@ -177,9 +177,11 @@ def validate_args(args) -> None:
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):
         try:
-            parse_size(args.size)
+            from vo.data.preprocess import check_size_memory
+
+            check_size_memory(parse_size(args.size), getattr(args, "batch", 1) or 1)
         except ValueError as exc:
-            raise RunError(f"--size: {exc}") from None
+            raise RunError(str(exc) if str(exc).startswith("--size") else f"--size: {exc}") from None
     if getattr(args, "device", None) == "cuda":
         import torch
 
@@ -259,7 +261,9 @@ def _geometric_config(args):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from vo.validate import glue_dash_values
+
+    args = build_parser().parse_args(glue_dash_values(argv, ("--frames",)))
     try:
         validate_args(args)
         return _main(args)
@@ -268,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except ValueError as exc:  # bad values met past the checks (--K abc, a checkpoint, ...)
         print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: the partial run directory is removed
+        print(f"vo-run: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vo-run: interrupted; no run directory was written (the partial one is removed)",

@@ -220,15 +220,39 @@ def train(
         vdist.cleanup()
 
 
-def _init_weights(model: torch.nn.Module, path: str) -> None:
+#: Model settings that change what the same weights compute (an --init across them warns).
+_INIT_SENSITIVE = frozenset({"activation", "rotation", "motion_scaling", "translation_scale",
+                             "rotation_scale", "mode", "auto_mask"})
+
+
+def _init_weights(model: torch.nn.Module, path: str, model_cfg: dict | None = None) -> None:
     """Start from another run's weights (a training or weights-only checkpoint of the same
     architecture): a second training stage with another recipe, e.g. self-supervised
     fine-tuning after supervised pre-training. The optimiser starts fresh."""
-    tensors, _meta = ckpt.read_checkpoint(path)
+    tensors, meta = ckpt.read_checkpoint(path)
+    if model_cfg is not None:
+        theirs = (meta.get("config") or {}).get("model") or {}
+        differ = sorted(k for k in set(theirs) & set(model_cfg)
+                        if theirs[k] != model_cfg[k] and k in _INIT_SENSITIVE)
+        if differ:  # same tensor shapes, another function: say so (it said nothing)
+            print("vo-train: warning: --init " + str(path) + " was trained with " + ", ".join(
+                f"model.{k}={theirs[k]!r}" for k in differ) + "; this run uses " + ", ".join(
+                f"{model_cfg[k]!r}" for k in differ) + ": its weights start from another "
+                "model", file=sys.stderr)
     state = ckpt.dequantized_state(tensors)
     ckpt.check_state_dict(path, model, state)
     expected = model.state_dict()
     model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
+
+
+def _owned_train_folder(folder: Path) -> bool:
+    """A folder vo-train wrote: its config.json holds the sections of a resolved config."""
+    try:
+        cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and all(isinstance(cfg.get(k), dict)
+                                         for k in ("model", "train", "run"))
 
 
 class Trainer:
@@ -246,7 +270,7 @@ class Trainer:
         self._build_model(model_factory)
         self.start, self.elapsed_before, self.skipped_total = 0, 0.0, 0
         if self.t.get("init") and not resume:
-            _init_weights(self.model, self.t["init"])
+            _init_weights(self.model, self.t["init"], self.cfg.get("model"))
         self.supervision = supervision_of(cfg)
         if resume:
             self._restore()
@@ -276,11 +300,19 @@ class Trainer:
                 f"{self.out} already holds a run ({self.last_path}); pass --resume to continue "
                 "it or choose another --out"
             )
+        # rundir.outputs: only a new, empty or vo-train folder (never a user's or a vo-run's)
+        from rundir.outputs import check_output_dir
+
+        check_output_dir(self.out, "--out", _owned_train_folder,
+                         "config.json with the model, train and run sections vo-train writes")
         ds = dataset if dataset is not None else build_dataset(self.cfg)
         if self.info.is_main and hasattr(ds, "summary"):
             print(f"vo-train: data: {ds.summary()}", file=sys.stderr)
         if self.info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            if not resume and (self.out / "metrics.jsonl").is_file():
+                # left by a run of this folder that never wrote a checkpoint: start it over
+                (self.out / "metrics.jsonl").unlink()
             for stale in self.out.glob(".*.tmp-*"):
                 stale.unlink(missing_ok=True)  # left by a process killed mid-write
             ckpt.atomic_write_text(self.out / "config.json",
@@ -547,6 +579,10 @@ def main(argv: list[str] | None = None) -> int:
         summary = train(cfg, resume=bool(vars(args).get("resume")))
     except (ConfigError, ckpt.CheckpointError, TrainingError, ValueError, FileNotFoundError) as exc:
         print(f"vo-train: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a read-only or full disk outside a checkpoint write
+        print(f"vo-train: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vo-train: interrupted; resume with --resume from the last checkpoint",

@@ -135,6 +135,35 @@ def open_training_sequences(fmt: str, data_root: str | os.PathLike | None,
     return open_sequences(fmt, data_root, names, **kwargs)
 
 
+def _warn_test_strips(data_root, allow_test_drives: bool) -> None:
+    """Strips cut from a test drive (vo-prep strips names its folders after the sequence):
+    the odometry test sequences 09/10 and the Eigen depth test drives; trained on silently
+    before. Refused like the sequences themselves unless ``allow_test_drives``."""
+    import re
+
+    from vo.data.kitti_raw import (
+        EIGEN_TEST_DRIVES,
+        ODOMETRY_TEST_DRIVES,
+        TestDriveError,
+        eigen_test_drive_warning,
+    )
+    from vo.data.struct2depth import read_train_list
+
+    root = Path(data_root).expanduser()
+    if not (root / "train.txt").is_file():
+        return  # Struct2DepthStrips says what is missing
+    for folder in sorted({folder for folder, _ in read_train_list(root)}):
+        base = re.sub(r"_0[23]$", "", Path(folder).name)
+        if base in ODOMETRY_TEST_SEQUENCES or base in ODOMETRY_TEST_DRIVES:
+            msg = (f"struct2depth strips {folder} come from a standard pose test sequence "
+                   f"(odometry 09/10); training on them leaks the test set into pose evaluation")
+            if not allow_test_drives:
+                raise TestDriveError(msg + " (pass --allow-test-drives to train on them anyway)")
+            warnings.warn("WARNING: " + msg, stacklevel=3)
+        elif base in EIGEN_TEST_DRIVES:
+            eigen_test_drive_warning(f"struct2depth strips {folder}", base)
+
+
 def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                            names: list[str] | None = None, size: tuple[int, int] = (416, 128),
                            augment: bool = True, max_instances: int = 8, seed: int = 8964,
@@ -158,6 +187,7 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
 
         if data_root is None:
             raise ValueError("format 'struct2depth' needs --data-root (the strip folder)")
+        _warn_test_strips(data_root, allow_test_drives)
         if names:
             warnings.warn("struct2depth format: sequence names are ignored (train.txt lists "
                           "the strips)", stacklevel=2)
