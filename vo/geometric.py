@@ -75,6 +75,7 @@ class GeometricConfig:
     min_carried: int = 20         # tracks carried from the previous pair that s_track needs
     max_carried: int = 500        # tracks carried at most (an even subset)
     min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
+    refine_essential: bool = True  # polish R, t on the inliers (Sampson distance)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -296,6 +297,8 @@ def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
     good[np.flatnonzero(inl)[pmask.ravel() > 0]] = True
     if good.sum() < cfg.min_inliers:
         return None
+    if cfg.refine_essential:
+        R, t = refine_essential(R, t.ravel(), pts_k[good], pts_k1[good], K)
     z_unit = np.full(n, np.nan)
     X = cv2.triangulatePoints(K @ np.c_[np.eye(3), np.zeros(3)], K @ np.c_[R, t],
                               pts_k[good].T, pts_k1[good].T)
@@ -312,6 +315,51 @@ def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
         z_good[angle < cfg.min_triangulation_deg] = np.nan
         z_unit[good] = z_good
     return R, t.ravel(), good, z_unit
+
+
+def _sampson(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarray) -> np.ndarray:
+    """Sampson distances (N,) of normalised correspondences (N, 3) under ``E = [t]x R``."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    Ex = x_k @ E.T       # E x_k
+    Etx = x_k1 @ E       # E^T x_k1
+    num = (x_k1 * Ex).sum(1)
+    den = Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2
+    return num / np.sqrt(np.maximum(den, 1e-300))
+
+
+def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np.ndarray,
+                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` polished on the inliers: least squares of their Sampson distances (Hartley &
+    Zisserman eq. 11.9) over the rotation and the unit translation's direction (5 dof), with a
+    Huber loss at about one pixel; the robust estimator's model is fitted to a minimal sample
+    and only locally optimised."""
+    from scipy.optimize import least_squares
+
+    Kinv = np.linalg.inv(K)
+    x_k = np.c_[pts_k, np.ones(len(pts_k))] @ Kinv.T
+    x_k1 = np.c_[pts_k1, np.ones(len(pts_k1))] @ Kinv.T
+    t = t / np.linalg.norm(t)
+    # the direction as a rotation of t by a 2-vector in the plane orthogonal to it
+    a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(t, a)
+    r0 = cv2.Rodrigues(R)[0].ravel()
+
+    def unpack(p):
+        d = t + p[3] * a + p[4] * b
+        return cv2.Rodrigues(r0 + p[:3])[0], d / np.linalg.norm(d)
+
+    def residuals(p):
+        Rp, tp = unpack(p)
+        return _sampson(Rp, tp, x_k, x_k1)
+
+    f_scale = 1.0 / K[0, 0]  # about a pixel, in normalised coordinates
+    res = least_squares(residuals, np.zeros(5), loss="huber", f_scale=f_scale, x_scale=1e-3,
+                        max_nfev=50)
+    if not res.success and res.status < 0:
+        return R, t
+    return unpack(res.x)
 
 
 def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | None:
@@ -364,8 +412,6 @@ class GeometricPose:
         ``T_net_k_k1``: the network's motion (PnP's initial guess and the fallback, same unit);
         ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out."""
         cfg = self.cfg
-        K = np.asarray(K, dtype=np.float64)
-        T_net = np.asarray(T_net_k_k1, dtype=np.float64)
         carry, self._carry = self._carry, None
         seeds = carry[0] if carry is not None else None
         if seeds is not None and len(seeds) > cfg.max_carried:  # an even subset, in order
@@ -377,10 +423,23 @@ class GeometricPose:
         z_prev = np.full(len(pts_k), np.nan)
         if carry is not None and len(seed_idx):
             z_prev[seed_idx >= 0] = carry[1][seed_idx[seed_idx >= 0]]
+        return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev)
+
+    def solve(self, pts_k: np.ndarray, pts_k1: np.ndarray, z_k: np.ndarray, K: np.ndarray,
+              T_net_k_k1: np.ndarray, z_prev: np.ndarray | None = None
+              ) -> tuple[np.ndarray, PoseInfo]:
+        """The pose of correspondences ``pts_k`` -> ``pts_k1`` (N, 2) with frame k's depth at
+        them ``z_k`` (N,) (and, where known, their depth from the previous pair ``z_prev``,
+        NaN elsewhere): what :meth:`estimate` does after tracking."""
+        cfg = self.cfg
+        K = np.asarray(K, dtype=np.float64)
+        T_net = np.asarray(T_net_k_k1, dtype=np.float64)
+        if z_prev is None:
+            z_prev = np.full(len(pts_k), np.nan)
         info = PoseInfo(source="network", tracked=len(pts_k))
         T = None
         if len(pts_k) >= cfg.min_inliers:
-            T = self._solve(pts_k, pts_k1, z_net, z_prev, K, T_net, info)
+            T = self._solve(pts_k, pts_k1, z_k, z_prev, K, T_net, info)
         else:
             info.reason = "too few tracked corners"
         if T is None:
