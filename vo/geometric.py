@@ -6,29 +6,28 @@ The strongest learned monocular VO systems (DF-VO, Zhan et al. ICRA 2020 / 2021;
 al. CVPR 2020) keep the network for per-pixel depth and recover the pose by multi-view geometry.
 This module does that with OpenCV, torch-free (numpy arrays in, 4x4 ``T_k_k+1`` out):
 
-1. :func:`track_corners`: Shi-Tomasi corners of frame k tracked into frame k+1 by pyramidal
-   Lucas-Kanade at the image's native resolution, kept where the backward track returns within
-   ``fb_max_px`` (forward-backward check); corners on the (dilated) instance masks of
-   possibly-moving objects are never detected (the paper's semantics, used for geometry).
-2. :func:`sample_depth`: the network's depth of frame k at each corner (bilinear, the network
+1. :func:`track_corners`: corners of frame k (:func:`detect_corners`: FAST bucketed over a grid,
+   or Shi-Tomasi) tracked into frame k+1 by pyramidal Lucas-Kanade at the image's native
+   resolution, plus the previous pair's inliers carried on; no corner on the (dilated) instance
+   masks of possibly-moving objects (the paper's semantics, used for geometry).
+2. :func:`sample_depth`: the network's depth of frame k at each corner (bilinear on the network
    image's pixel grid; pixel centres on integers as :mod:`vo.geometry`).
-3. Pose, by one of two solvers on the same correspondences:
+3. :func:`essential_motion`: the 5-point essential matrix (Nister 2004) in MAGSAC++ (Barath et
+   al. CVPR 2020), cheirality-checked, polished on its inliers by least squares of their Sampson
+   distances (:func:`refine_essential`): rotation and the translation's direction from the
+   correspondences alone, free of depth noise; each inlier triangulated at unit baseline.
+4. The translation's length (:class:`GeometricPose`): the network's depth against the
+   unit-baseline depths (DF-VO's scale recovery), fused with the 3-view relative scale of the
+   corners the previous pair triangulated (classical monocular VO's scale propagation), so the
+   depth fixes the unit and the tracks keep it steady from pair to pair.
+5. :func:`pose_pnp`: where the parallax is too small for the essential matrix (a stopped car, a
+   turn on the spot), PnP + RANSAC on the depth-back-projected corners, the network's motion its
+   initial guess; where that fails too, the network's motion itself, counted as a fallback.
 
-   - :func:`pose_pnp`: the corners back-projected with the depth of frame k are 3D points of
-     camera k; PnP + RANSAC on their projections in k+1 gives ``T_k+1_k``, the network's motion
-     its initial guess, then Levenberg-Marquardt on the inliers. Its translation is in the
-     depth's unit directly, and it stays well posed when the car stops or turns on the spot.
-   - :func:`pose_essential`: the 5-point essential matrix + RANSAC (Nister 2004) gives rotation
-     and the translation's direction from the correspondences alone (depth-noise free); the
-     scale is the median ratio of the network's depth to the depth triangulated with a unit
-     translation (DF-VO's scale recovery). Ill posed without parallax.
-
-   ``method="auto"`` (the default) takes the essential matrix where the tracked corners show
-   enough parallax for it (median displacement after removing the rotation above
-   ``min_parallax_px``) and it keeps enough inliers, else PnP; where PnP fails too (fewer than
-   ``min_inliers``) the network's motion is used and the pair is counted as a fallback.
-
-:class:`PoseInfo` says how each pair was obtained; :class:`PoseStats` sums them for ``run.json``.
+:class:`PoseInfo` says how each pair was obtained; :class:`PoseStats` sums them for
+``run.json``'s ``pose`` section. Every default was chosen on KITTI 04 and raw drive 0005 (and
+synthetic frames), never on a scored or held-out clip (``bench/bench_pose.py``,
+docs/pose.md).
 """
 
 from __future__ import annotations
@@ -44,8 +43,11 @@ __all__ = [
     "GeometricPose",
     "PoseInfo",
     "PoseStats",
+    "backproject_points",
+    "detect_corners",
     "essential_motion",
     "pose_pnp",
+    "refine_essential",
     "sample_depth",
     "track_corners",
 ]
@@ -59,12 +61,15 @@ class GeometricConfig:
     synthetic sequences (bench/bench_pose.py), never on a scored or held-out clip."""
 
     method: str = "auto"
-    max_corners: int = 2000       # Shi-Tomasi corners of frame k
+    detector: str = "fast"        # corners of frame k: fast (bucketed) or gftt (Shi-Tomasi)
+    fast_threshold: int = 20      # FAST's intensity threshold
+    max_corners: int = 1000       # corners of frame k at most
     quality: float = 0.005        # corner quality relative to the strongest
     min_distance: int = 8         # native pixels between corners
-    lk_window: int = 21           # Lucas-Kanade window (native pixels)
+    lk_window: int = 15           # Lucas-Kanade window (native pixels)
     lk_levels: int = 3            # pyramid levels above the native image
-    fb_max_px: float = 1.0        # forward-backward track disagreement kept
+    fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
+    #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
     min_inliers: int = 30         # fewer: the solver failed
     min_parallax_px: float = 2.0  # median de-rotated displacement the essential matrix needs
@@ -140,6 +145,33 @@ def _gray(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got shape {image.shape}")
 
 
+def detect_corners(gray: np.ndarray, cfg: GeometricConfig,
+                   allowed: np.ndarray | None = None) -> np.ndarray:
+    """Corners (N, 2) of a gray uint8 image where ``allowed`` (uint8, 0 = no) permits:
+    Shi-Tomasi (``cfg.detector="gftt"``), or FAST corners bucketed over a grid of
+    ``cfg.min_distance * 4`` pixel cells, the strongest ``max_corners / cells`` of each, so
+    that the whole image contributes (``"fast"``: several times cheaper at native size)."""
+    if cfg.detector == "gftt":
+        c = cv2.goodFeaturesToTrack(gray, cfg.max_corners, cfg.quality, cfg.min_distance,
+                                    mask=allowed, blockSize=7)
+        return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
+    kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(gray, allowed)
+    if not kps:
+        return np.zeros((0, 2))
+    xy = np.array([k.pt for k in kps], dtype=np.float64)
+    response = np.array([k.response for k in kps])
+    cell = cfg.min_distance * 4
+    h, w = gray.shape
+    cols = -(-w // cell)
+    cell_id = (xy[:, 1] // cell).astype(int) * cols + (xy[:, 0] // cell).astype(int)
+    order = np.lexsort((-response, cell_id))  # by cell, strongest first
+    cid = cell_id[order]
+    first = np.r_[0, np.flatnonzero(np.diff(cid)) + 1]
+    rank = np.arange(len(cid)) - np.repeat(first, np.diff(np.r_[first, len(cid)]))
+    per_cell = max(1, cfg.max_corners // (cols * -(-h // cell)))
+    return xy[order[rank < per_cell]]
+
+
 def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfig,
                   exclude: np.ndarray | None = None, seeds: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -161,9 +193,7 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
             k = 2 * cfg.mask_dilate_px + 1
             bad = cv2.dilate(bad, np.ones((k, k), np.uint8))
         detect = np.where(bad > 0, 0, 255).astype(np.uint8)
-    corners = cv2.goodFeaturesToTrack(g0, cfg.max_corners, cfg.quality, cfg.min_distance,
-                                      mask=detect, blockSize=7)
-    corners = np.zeros((0, 2)) if corners is None else corners.reshape(-1, 2)
+    corners = detect_corners(g0, cfg, detect)
     seed_pts = np.zeros((0, 2)) if seeds is None else np.asarray(seeds, float).reshape(-1, 2)
     seed_idx = np.arange(len(seed_pts))
     if len(seed_pts) and detect is not None:
@@ -179,12 +209,14 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
           "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
-    p0b, st0, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
-    fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
     h, w = g0.shape
     q = p1.reshape(-1, 2)
-    ok = ((st1.ravel() == 1) & (st0.ravel() == 1) & (fb < cfg.fb_max_px)
-          & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1))
+    ok = ((st1.ravel() == 1) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0)
+          & (q[:, 1] <= h - 1))
+    if cfg.fb_max_px > 0:  # the backward track must come home
+        p0b, st0, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
+        ok &= (st0.ravel() == 1) & (np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
+                                    < cfg.fb_max_px)
     return p0.reshape(-1, 2)[ok].astype(np.float64), q[ok].astype(np.float64), index[ok]
 
 
@@ -329,7 +361,7 @@ def _sampson(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarray) ->
 
 
 def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np.ndarray,
-                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     K: np.ndarray, max_nfev: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """``(R, t)`` polished on the inliers: least squares of their Sampson distances (Hartley &
     Zisserman eq. 11.9) over the rotation and the unit translation's direction (5 dof), with a
     Huber loss at about one pixel; the robust estimator's model is fitted to a minimal sample
@@ -356,7 +388,7 @@ def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np
 
     f_scale = 1.0 / K[0, 0]  # about a pixel, in normalised coordinates
     res = least_squares(residuals, np.zeros(5), loss="huber", f_scale=f_scale, x_scale=1e-3,
-                        max_nfev=50)
+                        max_nfev=max_nfev)
     if not res.success and res.status < 0:
         return R, t
     return unpack(res.x)
