@@ -287,3 +287,20 @@ def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_pat
     assert manifest["pose"]["pairs"] == n - 1 and manifest["pose"]["fallbacks"] == 0
     assert manifest["pose"]["sources"] == {"essential": n - 1}
     assert json.loads((runs["net"] / "run.json").read_text())["pose"] == {"backend": "net"}
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5])
+def test_tracks_are_in_the_frames_pixels_whatever_size_they_are_tracked_at(scale):
+    img, _, _ = _render(np.eye(4))
+    shifted = np.zeros_like(img)
+    shifted[2:, 3:] = img[:-2, :-3]  # the scene moved 3 px right, 2 px down
+    cfg = GeometricConfig(track_scale=scale)
+    p0, p1, _ = track_corners(img, shifted, cfg)
+    inside = (p0[:, 0] > 10) & (p0[:, 1] > 10)
+    assert inside.sum() > 50
+    np.testing.assert_allclose(np.median(p1[inside] - p0[inside], axis=0), [3.0, 2.0],
+                               atol=0.1)
+    seeds = p0[inside][:20]  # carried points are tracked at the same scale and come back
+    q0, _q1, idx = track_corners(img, shifted, cfg, seeds=seeds)
+    kept = idx >= 0
+    np.testing.assert_allclose(q0[kept], seeds[idx[kept]], atol=1e-3)

@@ -33,7 +33,7 @@ docs/pose.md).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -65,9 +65,12 @@ class GeometricConfig:
     fast_threshold: int = 20      # FAST's intensity threshold
     max_corners: int = 1000       # corners of frame k at most
     quality: float = 0.005        # corner quality relative to the strongest
-    min_distance: int = 8         # native pixels between corners
-    lk_window: int = 15           # Lucas-Kanade window (native pixels)
-    lk_levels: int = 3            # pyramid levels above the native image
+    min_distance: int = 4         # pixels between corners (of the tracked size)
+    lk_window: int = 11           # Lucas-Kanade window (pixels of the tracked size)
+    lk_levels: int = 2            # pyramid levels above the tracked size
+    track_scale: float = 0.5      # detect and track on the frames resized by this factor
+    #                               (KITTI 04 / raw 0005: the same 5-frame ATE as at native
+    #                               size for a third of the tracking cost)
     fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
@@ -184,6 +187,18 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     g0, g1 = _gray(image_k), _gray(image_k1)
     if g0.shape != g1.shape:
         raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
+    if cfg.track_scale != 1.0:  # track on a resized pair, answer in the frames' pixels
+        s = cfg.track_scale
+        size = (max(8, round(g0.shape[1] * s)), max(8, round(g0.shape[0] * s)))
+        sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
+        small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (g0, g1)]
+        ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
+                                                     interpolation=cv2.INTER_NEAREST) > 0
+        sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
+            sx, sy] - 0.5
+        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_scale=1.0), ex, sd)
+        back = np.array([1 / sx, 1 / sy])
+        return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
     detect = None
     if exclude is not None:
         if exclude.shape != g0.shape:
