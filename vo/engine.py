@@ -34,6 +34,7 @@ from vo.progress import Progress, format_duration
 
 __all__ = [
     "MODES",
+    "OBJECT_MOTIONS",
     "PAIR_MOTIONS",
     "POSES",
     "FrameProgress",
@@ -339,20 +340,71 @@ def _mask_centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray):
     return [float(u.mean()), float(v.mean())], [float(x.mean()), float(y.mean()), float(z.mean())]
 
 
-class ObjectLog:
-    """The run's ``objects.jsonl`` records, kept to chain them into ``object_tracks.json``."""
+#: where each object's motion comes from: the object-motion network, or geometry on its mask
+OBJECT_MOTIONS = ("net", "geometric")
 
-    def __init__(self, seq, K) -> None:
+
+class GeometricObjects:
+    """``--object-motion geometric``'s glue: each object's point transform ``P`` (X_k ->
+    X_k+1, camera k -> camera k+1) from :mod:`vo.geometric_objects` on the native frames kept
+    by :class:`FrameSource`, while they are there (the triplet centred at k holds k and k+1);
+    :class:`ObjectLog` makes ``M_k = T_k_k+1 @ P`` once the run's pair k is written."""
+
+    def __init__(self, source: FrameSource, K_native: np.ndarray, cfg=None,
+                 exact_ids: bool = True, prune: bool = False) -> None:
+        from vo.geometric_objects import ObjectMotionConfig, ObjectStats
+
+        self.source, self.K = source, np.asarray(K_native, dtype=np.float64)
+        self.cfg = cfg or ObjectMotionConfig()
+        self.exact_ids = exact_ids  # native ids == the run's ids (--id-alignment ids)
+        self.prune = prune  # no geometric pose back-end pops the native frames: we do
+        self.stats = ObjectStats()
+
+    def point_motion(self, frame: int, oid: int, mask_net: np.ndarray, depth: np.ndarray,
+                     T_net: np.ndarray, M_net: np.ndarray):
+        """``P`` (4, 4) of object ``oid`` over (frame, frame+1), or None (the fallback)."""
+        from vo.geometric import _invert
+        from vo.geometric_objects import native_mask, object_point_motion
+
+        image_k, ids_k = self.source.native[frame]
+        image_k1 = self.source.native[frame + 1][0]
+        size = (image_k.shape[1], image_k.shape[0])
+        mask = ids_k == oid if (self.exact_ids and ids_k is not None) else native_mask(
+            mask_net, size)
+        P, info = object_point_motion(image_k, image_k1, depth, mask, self.K,
+                                      _invert(T_net) @ M_net, self.cfg)
+        self.stats.add(info)
+        return P
+
+    def done_before(self, frame: int) -> None:
+        if self.prune:
+            for k in [k for k in list(self.source.native) if k < frame]:
+                del self.source.native[k]
+
+    def summary(self) -> dict:
+        return {"source": "geometric", "config": self.cfg.to_dict(), **self.stats.to_dict()}
+
+
+class ObjectLog:
+    """The run's ``objects.jsonl`` records, kept to chain them into ``object_tracks.json``.
+    With ``geometric`` (a :class:`GeometricObjects`) each record waits in ``pending`` until the
+    run's ego-motion of its pair is known (:meth:`flush`)."""
+
+    def __init__(self, seq, K, geometric: GeometricObjects | None = None) -> None:
         self.class_map = seq.class_map
         self.K = K.cpu().double().numpy()
         self.records: list[dict] = []
         self.started = False
+        self.geometric = geometric
+        self.pending: list[tuple[dict, np.ndarray | None, np.ndarray]] = []  # (rec, P, M_net)
 
     def add(self, writer, motions: np.ndarray, centre: int, orig_ids: list[int], masks,
-            depths: list[np.ndarray]) -> None:
+            depths: list[np.ndarray], ego: np.ndarray | None = None) -> None:
         """Records of the pair (centre, centre+1) and, at the run's start, (centre-1, centre).
         ``motions``: (M, 2, 4, 4) of this triplet in the run directory's convention and unit;
-        ``masks`` (3, H, W) ids; ``depths`` the run-unit depth of frames centre-1 and centre."""
+        ``masks`` (3, H, W) ids; ``depths`` the run-unit depth of frames centre-1 and centre;
+        ``ego`` (2, 4, 4): the network's ``[T_c-1_c, T_c_c+1]`` in the run's unit (the
+        geometric solver's initial guess, with ``motions``)."""
         import torch
 
         from vo.geometry import so3_log
@@ -375,8 +427,31 @@ class ObjectLog:
                        "class": self.class_map.get(int(oid), "other"),
                        "t": [float(v) for v in M[:3, 3]], "r": [float(v) for v in r],
                        "centroid_px": px, "centroid_cam": cam, "pixels": int(m.sum())}
+                if self.geometric is not None:
+                    P = self.geometric.point_motion(frame, int(oid), m, d, ego[which], M)
+                    self.pending.append((rec, P, M))
+                    continue
                 writer.add_object(rec)
                 self.records.append(rec)
+        if self.geometric is not None:
+            self.geometric.done_before(centre)
+
+    def flush(self, writer, poses: list[np.ndarray], first_frame: int) -> None:
+        """Write the pending records whose pair's ego-motion is in ``poses`` (T_w_k of the
+        run's frames so far): ``M_k = T_k_k+1 @ P``, or the network's where P is None."""
+        import torch
+
+        from vo.geometry import so3_log
+
+        while self.pending and self.pending[0][0]["frame"] - first_frame + 1 < len(poses):
+            rec, P, M = self.pending.pop(0)
+            if P is not None:
+                k = rec["frame"] - first_frame
+                M = np.linalg.inv(poses[k]) @ poses[k + 1] @ P
+                r = so3_log(torch.from_numpy(np.ascontiguousarray(M[:3, :3]))[None])[0]
+                rec["t"], rec["r"] = [float(v) for v in M[:3, 3]], [float(v) for v in r]
+            writer.add_object(rec)
+            self.records.append(rec)
 
     def tracks(self, poses: list[np.ndarray], first_frame: int) -> list[dict]:
         """Chain each instance's per-frame motions (with the ego trajectory ``poses``, T_w_k
@@ -523,13 +598,15 @@ class _Run:
         writer.add_depth(c, scaled_c)
         if self.geometric is not None:
             self.geometric.depth[c] = scaled_c
-        self.pairs.add(p, scaled_translation(ego[i, 0], g_c), scaled_translation(ego[i, 1], g_c))
+        ego_c = scaled_translation(ego[i], g_c)  # [T_c-1_c, T_c_c+1] in the run's unit
+        self.pairs.add(p, ego_c[0], ego_c[1])
         self.fwd_raw[c] = ego[i, 1]
         if self.objects is not None and "objects" in pred:
             objects_c = scaled_translation(pred["objects"][i].detach().double().cpu().numpy(),
                                            g_c)
+            self.objects.flush(writer, self.poses, self.a)  # pairs written since
             self.objects.add(writer, objects_c, c, orig_ids[i], masks[i],
-                             [self.prev_scaled_depth, scaled_c])
+                             [self.prev_scaled_depth, scaled_c], ego=ego_c)
         self.prev_scaled_depth = scaled_c
         if p == self.b - self.a - 2:
             d_last = raw_depth(i, self.b - 1, c)
@@ -671,7 +748,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  data_root: Path | None = None, scale_chain: str = "auto",
                  pipeline: bool | str = "auto", read_ahead: int = 4,
                  id_alignment: str = "ids", camera_height: float | None = None,
-                 pose: str = "net", geometric_cfg=None) -> Path:
+                 pose: str = "net", geometric_cfg=None, object_motion: str = "net",
+                 object_cfg=None) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
@@ -683,7 +761,11 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
     ``pose``: ``"net"`` (the paper's ego-motion network) or ``"geometric"`` (each pair's motion
     from correspondences and the depth, :mod:`vo.geometric`, configured by ``geometric_cfg``, a
-    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback)."""
+    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback).
+    ``object_motion`` (motion modes): ``"net"`` (the object-motion network) or ``"geometric"``
+    (each object's motion from its masked corners and the depth, :mod:`vo.geometric_objects`,
+    configured by ``object_cfg``, composed with the run's ego-motion; the network's as guess
+    and counted fallback)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -695,6 +777,12 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                                 camera_height)
     if pose not in POSES:
         raise RunError(f"--pose must be one of {', '.join(POSES)}, got {pose!r}")
+    if object_motion not in OBJECT_MOTIONS:
+        raise RunError(f"--object-motion must be one of {', '.join(OBJECT_MOTIONS)}, got "
+                       f"{object_motion!r}")
+    if object_motion == "geometric" and not mode.startswith("motion"):
+        raise RunError(f"--object-motion geometric needs a motion mode (--mode motion or "
+                       f"motion+refine: instance masks), got --mode {mode}")
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -718,6 +806,12 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
 
         source.native = {}
         geometric = GeometricPairs(GeometricPose(geometric_cfg), source, seq.K_native)
+    geo_objects = None
+    if object_motion == "geometric":
+        if source.native is None:
+            source.native = {}
+        geo_objects = GeometricObjects(source, seq.K_native, object_cfg,
+                                       exact_ids=id_alignment == "ids", prune=geometric is None)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
@@ -731,8 +825,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     try:
         writer.write_times(seq.times[a:b])
         writer.add_first_pose()
-        run = _Run(writer, chain, a, b, pair_motion, ObjectLog(seq, K) if use_masks else None,
-                   geometric)
+        run = _Run(writer, chain, a, b, pair_motion,
+                   ObjectLog(seq, K, geo_objects) if use_masks else None, geometric)
         centres = list(range(a + 1, b - 1))
         for start in range(0, len(centres), batch):
             chunk = centres[start:start + batch]
@@ -758,6 +852,9 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         manifest["pose"] = (geometric.summary() if geometric is not None
                             else {"backend": "net"})
         if use_masks:
+            run.objects.flush(writer, run.poses, a)
+            manifest["object_motion"] = (geo_objects.summary() if geo_objects is not None
+                                         else {"source": "net"})
             writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
         if bar:
             bar.close()

@@ -81,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
                    help="--pose geometric's solver (default auto: essential matrix where the "
                         "parallax allows, else PnP)")
+    p.add_argument("--object-motion", default="net", choices=("net", "geometric"),
+                   help="motion modes: where each object's motion comes from: net, the "
+                        "object-motion network (default); geometric, corners tracked inside "
+                        "the object's mask and the network's depth (PnP), composed with the "
+                        "run's ego-motion, the network's motion where too few corners or "
+                        "inliers (vo.geometric_objects)")
     p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
                    help="bring every frame's depth and motion into the first frame's unit: "
                         "depth: by the depth-warp ratio chain (vo.scale; drifts where the "
@@ -372,7 +378,7 @@ def _main(args) -> int:
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
         scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
         camera_height=args.camera_height, pose=args.pose,
-        geometric_cfg=_geometric_config(args))
+        geometric_cfg=_geometric_config(args), object_motion=args.object_motion)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     import json
