@@ -64,7 +64,7 @@ class ObjectMotionConfig:
     fb_max_px: float = 1.0        # forward-backward track disagreement kept
     ransac_px: float = 1.0        # PnP RANSAC inlier threshold, native pixels
     min_inliers: int = 12         # fewer: the network's motion (a counted fallback)
-    min_inlier_ratio: float = 0.5  # inliers / tracked below this: the fallback
+    min_inlier_ratio: float = 0.8  # inliers / tracked below this: the fallback
     min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
 
     def tracking(self) -> GeometricConfig:
