@@ -145,6 +145,20 @@ def test_too_few_corners_falls_back_to_the_network_and_is_counted(frames):
     assert sum(out["fallback_reasons"].values()) == 3
 
 
+def test_a_network_motion_that_fits_the_corners_is_kept(frames):
+    """Where the network's motion reprojects the tracked corners within ``agree_px`` it is kept
+    (counted as a fallback with its reason); a wrong one is replaced."""
+    (im0, d0, m0), (im1, _, _) = frames
+    T = _invert(CAM[0]) @ CAM[1]
+    M_true = _true_motion()
+    M, info = object_motion(im0, im1, d0, m0, K, T, M_true)
+    assert info.source == "network" and info.reason == "network's motion fits the corners"
+    assert info.init_px < 0.5
+    np.testing.assert_array_equal(M, M_true)
+    M, info = object_motion(im0, im1, d0, m0, K, T, np.eye(4))
+    assert info.source == "geometric" and info.init_px > 5
+
+
 def test_ego_motion_is_unaffected_by_the_moving_object(frames):
     """With the object's mask left out, the ego-motion is that of the static scene (the same
     as with the object not there at all), though the object fills a good part of the image.

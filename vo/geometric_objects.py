@@ -66,6 +66,9 @@ class ObjectMotionConfig:
     min_inliers: int = 12         # fewer: the network's motion (a counted fallback)
     min_inlier_ratio: float = 0.8  # inliers / tracked below this: the fallback
     min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
+    agree_px: float = 0.5         # the network's motion kept where it reprojects the inliers
+    #                               this well (median, native px): geometry cannot tell it
+    #                               wrong, and the network is the more precise on static objects
 
     def tracking(self) -> GeometricConfig:
         """The :class:`vo.geometric.GeometricConfig` that :func:`track_corners` and
@@ -89,6 +92,7 @@ class ObjectInfo:
     tracked: int = 0       # corners tracked (forward-backward check passed)
     inliers: int = 0       # PnP RANSAC inliers
     reason: str = ""       # why the network's motion was used, where it was
+    init_px: float | None = None  # median reprojection of the network's motion (inliers)
 
 
 @dataclass
@@ -162,8 +166,26 @@ def object_point_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.n
     if info.inliers < cfg.min_inlier_ratio * info.tracked:
         info.reason = "inlier ratio too low"
         return None, info
+    P = _invert(T)
+    if P_init is not None and cfg.agree_px > 0:
+        X = backproject_points(pts_k[ok][inl], z[ok][inl], K)
+        info.init_px = _median_reprojection(np.asarray(P_init, dtype=np.float64), X,
+                                            pts_k1[ok][inl], K)
+        if info.init_px <= cfg.agree_px:
+            info.reason = "network's motion fits the corners"
+            return None, info
     info.source = "geometric"
-    return _invert(T), info
+    return P, info
+
+
+def _median_reprojection(P: np.ndarray, X: np.ndarray, pts: np.ndarray, K: np.ndarray) -> float:
+    """Median pixel distance between the projections of ``P X`` (X (N, 3)) and ``pts`` (N, 2)."""
+    Y = X @ P[:3, :3].T + P[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (Y @ K.T)[:, :2] / Y[:, 2:]
+    d = np.linalg.norm(uv - pts, axis=1)
+    d[~np.isfinite(d) | (Y[:, 2] <= 0)] = np.inf
+    return float(np.median(d))
 
 
 def object_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
