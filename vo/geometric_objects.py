@@ -18,7 +18,9 @@ gets the ego-motion:
 
 The network's object motion is the initial guess (``P_init = inv(T_net_k_k+1) @ M_net``, the
 network's own ego-motion ``T_net``) and the fallback where geometry cannot tell (too few
-corners or inliers: small or far objects), counted in :class:`ObjectStats`.
+corners or inliers: small, far or untextured objects; or the network's motion reprojects the
+fit's inliers within ``cfg.agree_px`` already, as it does for most static objects, where it is
+the more precise), counted in :class:`ObjectStats`.
 
 All poses are 4x4 float64 arrays in the depth's unit.
 """

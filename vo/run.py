@@ -85,8 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motion modes: where each object's motion comes from: net, the "
                         "object-motion network (default); geometric, corners tracked inside "
                         "the object's mask and the network's depth (PnP), composed with the "
-                        "run's ego-motion, the network's motion where too few corners or "
-                        "inliers (vo.geometric_objects)")
+                        "run's ego-motion; the network's motion where too few corners or "
+                        "inliers, or where it fits the corners already (vo.geometric_objects)")
     p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
                    help="bring every frame's depth and motion into the first frame's unit: "
                         "depth: by the depth-warp ratio chain (vo.scale; drifts where the "
