@@ -202,9 +202,11 @@ def _write_sequence(root: Path, n: int = 6) -> None:
         "".join(" ".join(f"{v:.12e}" for v in c[:3].ravel()) + "\n" for c in cams))
 
 
-def test_vo_run_object_motion_geometric(tmp_path):
+@pytest.mark.parametrize("alignment", ["iou", "ids"])
+def test_vo_run_object_motion_geometric(tmp_path, alignment):
     """The hook: every record written once its pair's ego-motion is, the same frames and ids
-    as the network's records, the counts in run.json, and the ego-motion untouched."""
+    as the network's records, the counts in run.json, and the ego-motion untouched (ids: the
+    native masks' own ids; iou: the aligned masks of the network's size)."""
     from test_run import _tiny_checkpoint
 
     from vo.run import main
@@ -216,7 +218,7 @@ def test_vo_run_object_motion_geometric(tmp_path):
         out = tmp_path / objects
         assert main(["obj", "--data-root", str(tmp_path), "--checkpoint", str(ckpt), "--mode",
                      "motion", "--pose", "geometric", "--object-motion", objects, "--batch",
-                     "2", "--out", str(out), "--no-eval"]) == 0
+                     "2", "--id-alignment", alignment, "--out", str(out), "--no-eval"]) == 0
         recs = [json.loads(line) for line in (out / "objects.jsonl").read_text().splitlines()]
         runs[objects] = (recs, (out / "poses.txt").read_text(),
                          json.loads((out / "run.json").read_text())["object_motion"])
@@ -227,6 +229,8 @@ def test_vo_run_object_motion_geometric(tmp_path):
     assert om_net == {"source": "net"}
     assert om_geo["source"] == "geometric" and om_geo["records"] == len(geo)
     assert om_geo["geometric"] + om_geo["fallbacks"] == len(geo)
+    assert om_geo["geometric"] > 0  # measured 5 of 5: the composition M = T_k_k+1 @ P ran
+    assert any(g["t"] != n["t"] for g, n in zip(geo, net))
     assert all(np.isfinite(r["t"]).all() and np.isfinite(r["r"]).all() for r in geo)
 
 
