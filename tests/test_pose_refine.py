@@ -3,6 +3,9 @@ vo-run hook (--pose-refine)."""
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -172,3 +175,24 @@ def test_adam_gradients_reach_the_pose():
     warped, valid = inverse_warp(image_k1, depth[None, None], T_k1_k.float(), K[None])
     pair_photometric_loss(image_k, warped, valid).backward()
     assert xi.grad is not None and torch.isfinite(xi.grad).all() and xi.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_vo_run_hook_records_the_refinement(tmp_path, batch):
+    """--pose-refine in the engine: frames k, k+1 and k's depth are at hand when each pair is
+    emitted (any batch), run.json counts the pairs; on flat frames every pair keeps the
+    network's motion, so the trajectory stays the ground truth."""
+    from test_run import GroundTruthModel, write_coded_sequence
+
+    from vo.data import open_sequence, read_kitti_poses
+    from vo.run import run_sequence
+
+    gt = write_coded_sequence(tmp_path, "c", 8)
+    run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
+                       size=(32, 16), frames=(1, 8), batch=batch, progress=False,
+                       pose_refine=2)
+    refine = json.loads((run / "run.json").read_text())["pose"]["refine"]
+    assert refine["steps"] == 2 and refine["pairs"] == 6
+    assert refine["improved"] + refine["kept"] == 6 and refine["kept"] == 6
+    np.testing.assert_allclose(read_kitti_poses(run / "poses.txt"),
+                               np.linalg.inv(gt[1]) @ gt[1:8], atol=2e-5)

@@ -495,11 +495,12 @@ class _Run:
     trajectory in memory and the object log, written to ``writer`` as they complete."""
 
     def __init__(self, writer, chain, a: int, b: int, pair_motion: str, objects,
-                 geometric=None) -> None:
+                 geometric=None, pose_refine=None) -> None:
         self.writer, self.chain, self.a, self.b = writer, chain, a, b
         self.pairs = PairMotions(b - a, pair_motion)
         self.objects = objects  # an ObjectLog in motion mode, else None
         self.geometric = geometric  # a GeometricPairs with --pose geometric, else None
+        self.pose_refine = pose_refine  # a vo.pose_refine.PairPoseRefiner, else None
         self.fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
         self.prev_scaled_depth = None
         self.poses = [np.eye(4)]  # T_w_k, chained as the writer chains them
@@ -517,12 +518,16 @@ class _Run:
             writer.add_depth(self.a, d_first)
             if self.geometric is not None:
                 self.geometric.depth[self.a] = d_first
+            if self.pose_refine is not None:
+                self.pose_refine.depth[self.a] = d_first
         d_c = raw_depth(i, c, c)
         g_c = chain.step(d_c, T_fwd=self.fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
         scaled_c = (d_c * g_c).astype(np.float32)
         writer.add_depth(c, scaled_c)
         if self.geometric is not None:
             self.geometric.depth[c] = scaled_c
+        if self.pose_refine is not None:
+            self.pose_refine.depth[c] = scaled_c
         self.pairs.add(p, scaled_translation(ego[i, 0], g_c), scaled_translation(ego[i, 1], g_c))
         self.fwd_raw[c] = ego[i, 1]
         if self.objects is not None and "objects" in pred:
@@ -541,6 +546,8 @@ class _Run:
             T = np.asarray(T)
             if self.geometric is not None:  # frame k = the pair about to be written
                 T = self.geometric.pair(self.a + len(self.poses) - 1, T)
+            if self.pose_refine is not None:  # after the motion is chosen, net or geometric
+                T = self.pose_refine.pair(self.a + len(self.poses) - 1, T)
             self.writer.add_motion(T)
             self.poses.append(self.poses[-1] @ np.asarray(T, dtype=np.float64))
 
@@ -671,7 +678,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  data_root: Path | None = None, scale_chain: str = "auto",
                  pipeline: bool | str = "auto", read_ahead: int = 4,
                  id_alignment: str = "ids", camera_height: float | None = None,
-                 pose: str = "net", geometric_cfg=None) -> Path:
+                 pose: str = "net", geometric_cfg=None, pose_refine: int = 0) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
@@ -683,7 +690,9 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
     ``pose``: ``"net"`` (the paper's ego-motion network) or ``"geometric"`` (each pair's motion
     from correspondences and the depth, :mod:`vo.geometric`, configured by ``geometric_cfg``, a
-    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback)."""
+    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback).
+    ``pose_refine``: Gauss-Newton steps of direct photometric refinement of each pair's motion
+    on the network's depth (:mod:`vo.pose_refine`; 0: off)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -695,6 +704,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                                 camera_height)
     if pose not in POSES:
         raise RunError(f"--pose must be one of {', '.join(POSES)}, got {pose!r}")
+    if not isinstance(pose_refine, int) or pose_refine < 0:
+        raise RunError(f"--pose-refine must be an integer >= 0, got {pose_refine!r}")
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -718,6 +729,11 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
 
         source.native = {}
         geometric = GeometricPairs(GeometricPose(geometric_cfg), source, seq.K_native)
+    refine_pose = None
+    if pose_refine:
+        from vo.pose_refine import PairPoseRefiner
+
+        refine_pose = PairPoseRefiner(source, K, pose_refine)
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
@@ -732,7 +748,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         writer.write_times(seq.times[a:b])
         writer.add_first_pose()
         run = _Run(writer, chain, a, b, pair_motion, ObjectLog(seq, K) if use_masks else None,
-                   geometric)
+                   geometric, refine_pose)
         centres = list(range(a + 1, b - 1))
         for start in range(0, len(centres), batch):
             chunk = centres[start:start + batch]
@@ -757,6 +773,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                              scale_chain, chain, data_root, id_alignment)
         manifest["pose"] = (geometric.summary() if geometric is not None
                             else {"backend": "net"})
+        manifest["pose"]["refine"] = refine_pose.summary() if refine_pose is not None else None
         if use_masks:
             writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
         if bar:

@@ -78,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "and the network's depth (essential matrix scaled by depth and tracks, "
                         "PnP where parallax is small, moving objects' masks left out; the "
                         "network's motion where geometry fails: vo.geometric)")
+    p.add_argument("--pose-refine", type=int, default=0, metavar="STEPS",
+                   help="refine each pair's motion (after --pose) by STEPS Gauss-Newton steps "
+                        "of direct photometric alignment on the network's depth, the network "
+                        "untouched; a pair whose loss does not decrease keeps its motion "
+                        "(default 0: off; vo.pose_refine)")
     p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
                    help="--pose geometric's solver (default auto: essential matrix where the "
                         "parallax allows, else PnP)")
@@ -150,6 +155,7 @@ RUN_FLAG_RULES = {
     "batch": {"minimum": 1, "integer": True},
     "threads": {"minimum": 1, "integer": True},
     "refine_steps": {"minimum": 1, "integer": True},
+    "pose_refine": {"minimum": 0, "integer": True},
     "refine_lr": {"above": 0},
     "refine_continuous_steps": {"minimum": 1, "integer": True},
     "refine_min_translation": {"minimum": 0},
@@ -372,7 +378,7 @@ def _main(args) -> int:
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
         scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
         camera_height=args.camera_height, pose=args.pose,
-        geometric_cfg=_geometric_config(args))
+        geometric_cfg=_geometric_config(args), pose_refine=args.pose_refine)
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     import json
