@@ -96,6 +96,16 @@ def test_recovers_the_true_pose_from_a_perturbed_one(method, steps, levels, tol_
     assert t1 < tol_t < t0 and r1 < tol_r < r0, (t0, r0, t1, r1)
 
 
+def test_rotation_only_keeps_the_translation():
+    """dof="so3": the rotation is refined, camera k+1's position in camera k is kept exactly."""
+    image_k, image_k1, depth, K, T_true = _pair()
+    T0 = T_true @ se3_exp(torch.tensor([[0, 0, 0, 0.003, -0.004, 0.002]], dtype=torch.float64))[0]
+    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, steps=5, dof="so3")
+    assert info.improved
+    torch.testing.assert_close(T[:3, 3], T0[:3, 3], rtol=0, atol=1e-12)
+    assert _errors(T, T_true)[1] < 0.2 * _errors(T0, T_true)[1]
+
+
 def test_never_returns_a_pose_of_higher_loss():
     """Unrelated images (no motion explains them): whatever it returns has no higher loss
     than the initial pose; where it finds nothing better it returns the initial pose itself."""
@@ -164,6 +174,8 @@ def test_shape_errors_are_named(arg, value, message):
         refine_pair_pose(image_k[0], image_k1, depth, K, T)
     with pytest.raises(ValueError, match="method must be one of gn, adam"):
         refine_pair_pose(image_k, image_k1, depth, K, T, method="lbfgs")
+    with pytest.raises(ValueError, match="dof must be one of se3, so3"):
+        refine_pair_pose(image_k, image_k1, depth, K, T, dof="xyz")
 
 
 def test_adam_gradients_reach_the_pose():
@@ -196,3 +208,10 @@ def test_vo_run_hook_records_the_refinement(tmp_path, batch):
     assert refine["improved"] + refine["kept"] == 6 and refine["kept"] == 6
     np.testing.assert_allclose(read_kitti_poses(run / "poses.txt"),
                                np.linalg.inv(gt[1]) @ gt[1:8], atol=2e-5)
+
+
+def test_vo_run_refuses_negative_steps(capsys):
+    from vo.run import main
+
+    assert main(["04", "--pose-refine", "-1"]) == 2
+    assert "--pose-refine" in capsys.readouterr().err

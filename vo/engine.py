@@ -678,7 +678,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  data_root: Path | None = None, scale_chain: str = "auto",
                  pipeline: bool | str = "auto", read_ahead: int = 4,
                  id_alignment: str = "ids", camera_height: float | None = None,
-                 pose: str = "net", geometric_cfg=None, pose_refine: int = 0) -> Path:
+                 pose: str = "net", geometric_cfg=None, pose_refine: int = 0,
+                 pose_refine_options: dict | None = None) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
@@ -692,7 +693,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     from correspondences and the depth, :mod:`vo.geometric`, configured by ``geometric_cfg``, a
     :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback).
     ``pose_refine``: Gauss-Newton steps of direct photometric refinement of each pair's motion
-    on the network's depth (:mod:`vo.pose_refine`; 0: off)."""
+    on the network's depth (:mod:`vo.pose_refine`; 0: off), ``pose_refine_options`` further
+    keywords of :class:`vo.pose_refine.PairPoseRefiner` (method, levels, ...)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -733,7 +735,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     if pose_refine:
         from vo.pose_refine import PairPoseRefiner
 
-        refine_pose = PairPoseRefiner(source, K, pose_refine)
+        refine_pose = PairPoseRefiner(source, K, pose_refine, **(pose_refine_options or {}))
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:

@@ -61,6 +61,7 @@ __all__ = [
 ]
 
 METHODS = ("gn", "adam")
+DOFS = ("se3", "so3")
 
 #: fewer valid pixels than this fraction of the image: the pair is not refined
 MIN_VALID_FRACTION = 0.2
@@ -194,7 +195,7 @@ def _gradients(image: torch.Tensor) -> torch.Tensor:
 class _Level:
     """One pyramid level of the problem: what the loss and the GN step need."""
 
-    def __init__(self, image_k, image_k1, depth, mask, K, l1_weight, ssim_weight):
+    def __init__(self, image_k, image_k1, depth, mask, K, l1_weight, ssim_weight, stride=1):
         self.image_k, self.image_k1, self.depth, self.mask, self.K = (
             image_k, image_k1, depth, mask, K)
         self.l1_weight, self.ssim_weight = l1_weight, ssim_weight
@@ -202,7 +203,13 @@ class _Level:
         self.C, self.H, self.W = C, H, W
         # points of camera k (3, N) at the usable pixels, and their target values (C, N)
         pix = pixel_grid(H, W, torch.float64, image_k.device).view(3, H * W)
-        use = mask.view(-1) > 0
+        use = mask[0, 0] > 0
+        if stride > 1:
+            use = use.clone()
+            keep = torch.zeros_like(use)
+            keep[::stride, ::stride] = True
+            use &= keep
+        use = use.reshape(-1)
         self.index = use.nonzero()[:, 0]
         Kd = K[0].double()
         self.X = (torch.linalg.inv(Kd) @ pix[:, self.index]) * depth.view(-1)[self.index].double()
@@ -293,8 +300,8 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
                      K: torch.Tensor, T_k_k1_init: torch.Tensor, steps: int = 10,
                      method: str = "gn", levels: int = 1, mask: torch.Tensor | None = None,
                      l1_weight: float = 0.85, ssim_weight: float = 0.15, huber: float = 0.05,
-                     damping: float = 1e-3, lr: float = 1e-3
-                     ) -> tuple[torch.Tensor, PoseRefineInfo]:
+                     damping: float = 1e-3, lr: float = 1e-3, stride: int = 1,
+                     dof: str = "se3") -> tuple[torch.Tensor, PoseRefineInfo]:
     """Refine ``T_k_k+1`` by direct photometric alignment of frame k+1 to frame k (see the
     module docstring): returns ``(T_k_k1 (4, 4) float64, info)``.
 
@@ -308,13 +315,19 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
     (1: the given resolution only); ``method``: ``"gn"`` (Levenberg-Marquardt on Huber-weighted
     residuals, ``huber`` in intensity units, initial ``damping`` relative to the diagonal) or
     ``"adam"`` (learning rate ``lr`` in radians and median-depth units per step).
+    ``stride``: GN's normal equations from every ``stride``-th pixel of every ``stride``-th row
+    (the loss that accepts a step always uses every pixel). ``dof``: ``"se3"`` all six
+    parameters, ``"so3"`` the rotation only (the translation kept as given).
     ``l1_weight``, ``ssim_weight``: the photometric mix of training (struct2depth's defaults).
     The pose returned never has a higher loss (at the given resolution) than the initial one.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if steps < 0 or levels < 1:
-        raise ValueError(f"steps must be >= 0 and levels >= 1, got {steps} and {levels}")
+    if dof not in DOFS:
+        raise ValueError(f"dof must be one of {', '.join(DOFS)}, got {dof!r}")
+    if steps < 0 or levels < 1 or stride < 1:
+        raise ValueError(f"steps must be >= 0, levels and stride >= 1, got {steps}, {levels} "
+                         f"and {stride}")
     depth, K, T_init = _check_inputs(image_k, image_k1, depth_k, K, T_k_k1_init, mask)
     dtype = image_k.dtype if image_k.is_floating_point() else torch.float32
     image_k, image_k1 = image_k.to(dtype), image_k1.to(dtype)
@@ -327,7 +340,7 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
     T_k1_k = invert(T_init)
     info = PoseRefineInfo(method=method, steps=0)
     with torch.no_grad():
-        fine = _Level(image_k, image_k1, depth, usable, K, l1_weight, ssim_weight)
+        fine = _Level(image_k, image_k1, depth, usable, K, l1_weight, ssim_weight, stride)
         e0, frac0 = fine.loss(T_k1_k)
     info.loss_initial = info.loss_final = float(e0)
     info.valid_fraction = frac0
@@ -340,13 +353,14 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
     best = T_k1_k
     for level in reversed(range(levels)):
         lv = fine if level == 0 else _Level(
-            *_pyramid(image_k, image_k1, depth, usable, K, level), l1_weight, ssim_weight)
+            *_pyramid(image_k, image_k1, depth, usable, K, level), l1_weight, ssim_weight,
+            stride)
         if lv.index.numel() < 6:
             continue
         if method == "gn":
-            best, run, acc = _gauss_newton(lv, best, steps, huber, damping)
+            best, run, acc = _gauss_newton(lv, best, steps, huber, damping, dof)
         else:
-            best, run, acc = _adam(lv, best, steps, lr, depth, usable)
+            best, run, acc = _adam(lv, best, steps, lr, depth, usable, dof)
         info.steps += run
         info.accepted += acc
     with torch.no_grad():
@@ -367,7 +381,8 @@ def _pyramid(image_k, image_k1, depth, usable, K, level):
     return img_k, img_k1, d, m, Kl
 
 
-def _gauss_newton(lv: _Level, T_k1_k: torch.Tensor, steps: int, huber: float, damping: float):
+def _gauss_newton(lv: _Level, T_k1_k: torch.Tensor, steps: int, huber: float, damping: float,
+                  dof: str = "se3"):
     """Levenberg-Marquardt on one level: (best T_k1_k, iterations run, accepted)."""
     with torch.no_grad():
         e_best, _ = lv.loss(T_k1_k)
@@ -378,11 +393,15 @@ def _gauss_newton(lv: _Level, T_k1_k: torch.Tensor, steps: int, huber: float, da
             if system is None:
                 break
             Hm, g = system
+            if dof == "so3":  # the rotation's block alone: translation held
+                Hm, g = Hm[3:, 3:], g[3:]
             A = Hm + lam * torch.diag(torch.diagonal(Hm).clamp_min(1e-12))
             try:
                 xi = -torch.linalg.solve(A, g)
             except RuntimeError:  # singular (a textureless overlap)
                 break
+            if dof == "so3":
+                xi = torch.cat([xi.new_zeros(3), xi])
             cand = se3_exp(xi[None]) @ T_k1_k
             e, _ = lv.loss(cand)
             if float(e) < float(e_best):
@@ -394,11 +413,13 @@ def _gauss_newton(lv: _Level, T_k1_k: torch.Tensor, steps: int, huber: float, da
     return T_k1_k, run, accepted
 
 
-def _adam(lv: _Level, T_k1_k: torch.Tensor, steps: int, lr: float, depth, usable):
+def _adam(lv: _Level, T_k1_k: torch.Tensor, steps: int, lr: float, depth, usable,
+          dof: str = "se3"):
     """Adam on the loss itself: (best T_k1_k, iterations run, improvements of the best)."""
     d = depth[usable > 0]
     scale = float(d.median()) if d.numel() else 1.0
     xi = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
+    scale = 0.0 if dof == "so3" else scale
     unit = torch.tensor([scale] * 3 + [1.0] * 3, dtype=torch.float64)
     opt = torch.optim.Adam([xi], lr=lr)
     with torch.no_grad():
@@ -433,10 +454,13 @@ class PairPoseRefiner:
     """
 
     def __init__(self, source, K: torch.Tensor, steps: int, method: str = "gn",
-                 levels: int = 1) -> None:
+                 levels: int = 1, stride: int = 2, **options) -> None:
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         self.source, self.steps, self.method, self.levels = source, steps, method, levels
+        # further keywords of refine_pair_pose; GN's system from every other pixel and row:
+        # on 04 and raw 0005 the same 5-frame ATE as every pixel at 0.65x the time
+        self.options = {"stride": stride, **options}
         self.K = K.detach().float().cpu().reshape(3, 3)
         self.depth: dict[int, object] = {}  # frame -> depth (H, W) in the run's unit
         self.stats = PoseRefineStats(steps=steps, method=method, levels=levels)
@@ -458,9 +482,9 @@ class PairPoseRefiner:
         T, info = refine_pair_pose(image_k[None].float().cpu(), image_k1[None].float().cpu(),
                                    depth, self.K, torch.as_tensor(np.asarray(T_k_k1)),
                                    steps=self.steps, method=self.method, levels=self.levels,
-                                   mask=mask)
+                                   mask=mask, **self.options)
         self.stats.add(info, time.perf_counter() - t0)
         return T.numpy() if info.improved else np.asarray(T_k_k1)
 
     def summary(self) -> dict:
-        return self.stats.to_dict()
+        return {**self.stats.to_dict(), "options": dict(self.options)}

@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "of direct photometric alignment on the network's depth, the network "
                         "untouched; a pair whose loss does not decrease keeps its motion "
                         "(default 0: off; vo.pose_refine)")
+    p.add_argument("--pose-refine-dof", default="se3", choices=("se3", "so3"),
+                   help="what --pose-refine adjusts: se3, rotation and translation (default); "
+                        "so3, the rotation only (the translation kept as --pose gave it)")
     p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
                    help="--pose geometric's solver (default auto: essential matrix where the "
                         "parallax allows, else PnP)")
@@ -378,7 +381,8 @@ def _main(args) -> int:
         config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
         scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
         camera_height=args.camera_height, pose=args.pose,
-        geometric_cfg=_geometric_config(args), pose_refine=args.pose_refine)
+        geometric_cfg=_geometric_config(args), pose_refine=args.pose_refine,
+        pose_refine_options={"dof": args.pose_refine_dof})
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
     import json
