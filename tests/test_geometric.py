@@ -286,7 +286,7 @@ def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_pat
     assert manifest["pose"]["backend"] == "geometric"
     assert manifest["pose"]["pairs"] == n - 1 and manifest["pose"]["fallbacks"] == 0
     assert manifest["pose"]["sources"] == {"essential": n - 1}
-    assert json.loads((runs["net"] / "run.json").read_text())["pose"] == {"backend": "net"}
+    assert json.loads((runs["net"] / "run.json").read_text())["pose"]["backend"] == "net"
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.5])

@@ -168,11 +168,14 @@ def test_ego_motion_is_unaffected_by_the_moving_object(frames):
     T = _invert(CAM[0]) @ CAM[1]
     T_net = T.copy()
     T_net[:3, 3] *= 0.9
-    T_geo, info = GeometricPose(GeometricConfig(method="pnp")).estimate(im0, im1, d0.astype(np.float32), K, T_net, m0)
+    # native-size Shi-Tomasi tracking: what is tested is the mask, not the tracker's resolution
+    cfg = GeometricConfig(method="pnp", detector="gftt", track_scale=1.0, max_corners=2000,
+                          min_distance=8, lk_window=21, lk_levels=3)
+    T_geo, info = GeometricPose(cfg).estimate(im0, im1, d0.astype(np.float32), K, T_net, m0)
     assert info.source != "network"
     (e0, de0, _), (e1, _, _) = render(CAM[0], None), render(CAM[1], None)
-    T_empty, _ = GeometricPose(GeometricConfig(method="pnp")).estimate(e0, e1, de0.astype(np.float32), K, T_net, None)
-    T_all, _ = GeometricPose(GeometricConfig(method="pnp")).estimate(
+    T_empty, _ = GeometricPose(cfg).estimate(e0, e1, de0.astype(np.float32), K, T_net, None)
+    T_all, _ = GeometricPose(cfg).estimate(
         im0, im1, d0.astype(np.float32), K, T_net, None)  # the object's corners kept
     err = {name: float(np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
            for name, T_est in (("left out", T_geo), ("no object", T_empty), ("kept", T_all))}

@@ -570,11 +570,12 @@ class _Run:
     trajectory in memory and the object log, written to ``writer`` as they complete."""
 
     def __init__(self, writer, chain, a: int, b: int, pair_motion: str, objects,
-                 geometric=None) -> None:
+                 geometric=None, pose_refine=None) -> None:
         self.writer, self.chain, self.a, self.b = writer, chain, a, b
         self.pairs = PairMotions(b - a, pair_motion)
         self.objects = objects  # an ObjectLog in motion mode, else None
         self.geometric = geometric  # a GeometricPairs with --pose geometric, else None
+        self.pose_refine = pose_refine  # a vo.pose_refine.PairPoseRefiner, else None
         self.fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
         self.prev_scaled_depth = None
         self.poses = [np.eye(4)]  # T_w_k, chained as the writer chains them
@@ -592,12 +593,16 @@ class _Run:
             writer.add_depth(self.a, d_first)
             if self.geometric is not None:
                 self.geometric.depth[self.a] = d_first
+            if self.pose_refine is not None:
+                self.pose_refine.depth[self.a] = d_first
         d_c = raw_depth(i, c, c)
         g_c = chain.step(d_c, T_fwd=self.fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
         scaled_c = (d_c * g_c).astype(np.float32)
         writer.add_depth(c, scaled_c)
         if self.geometric is not None:
             self.geometric.depth[c] = scaled_c
+        if self.pose_refine is not None:
+            self.pose_refine.depth[c] = scaled_c
         ego_c = scaled_translation(ego[i], g_c)  # [T_c-1_c, T_c_c+1] in the run's unit
         self.pairs.add(p, ego_c[0], ego_c[1])
         self.fwd_raw[c] = ego[i, 1]
@@ -618,6 +623,8 @@ class _Run:
             T = np.asarray(T)
             if self.geometric is not None:  # frame k = the pair about to be written
                 T = self.geometric.pair(self.a + len(self.poses) - 1, T)
+            if self.pose_refine is not None:  # after the motion is chosen, net or geometric
+                T = self.pose_refine.pair(self.a + len(self.poses) - 1, T)
             self.writer.add_motion(T)
             self.poses.append(self.poses[-1] @ np.asarray(T, dtype=np.float64))
 
@@ -749,7 +756,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                  pipeline: bool | str = "auto", read_ahead: int = 4,
                  id_alignment: str = "ids", camera_height: float | None = None,
                  pose: str = "net", geometric_cfg=None, object_motion: str = "net",
-                 object_cfg=None) -> Path:
+                 object_cfg=None, pose_refine: int = 0,
+                 pose_refine_options: dict | None = None) -> Path:
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
@@ -765,7 +773,11 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     ``object_motion`` (motion modes): ``"net"`` (the object-motion network) or ``"geometric"``
     (each object's motion from its masked corners and the depth, :mod:`vo.geometric_objects`,
     configured by ``object_cfg``, composed with the run's ego-motion; the network's as guess
-    and counted fallback)."""
+    and counted fallback).
+
+    ``pose_refine``: Gauss-Newton steps of direct photometric refinement of each pair's motion
+    on the network's depth (:mod:`vo.pose_refine`; 0: off), ``pose_refine_options`` further
+    keywords of :class:`vo.pose_refine.PairPoseRefiner` (method, levels, ...)."""
     import torch
 
     from vo.data.dataset import class_index
@@ -783,6 +795,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     if object_motion == "geometric" and not mode.startswith("motion"):
         raise RunError(f"--object-motion geometric needs a motion mode (--mode motion or "
                        f"motion+refine: instance masks), got --mode {mode}")
+    if not isinstance(pose_refine, int) or pose_refine < 0:
+        raise RunError(f"--pose-refine must be an integer >= 0, got {pose_refine!r}")
     if pipeline == "auto":
         pipeline = pipeline_helps(device)
     a, b = frames if frames else parse_frames(None, len(seq), seq.name)
@@ -812,6 +826,11 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
             source.native = {}
         geo_objects = GeometricObjects(source, seq.K_native, object_cfg,
                                        exact_ids=id_alignment == "ids", prune=geometric is None)
+    refine_pose = None
+    if pose_refine:
+        from vo.pose_refine import PairPoseRefiner
+
+        refine_pose = PairPoseRefiner(source, K, pose_refine, **(pose_refine_options or {}))
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
@@ -826,7 +845,8 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
         writer.write_times(seq.times[a:b])
         writer.add_first_pose()
         run = _Run(writer, chain, a, b, pair_motion,
-                   ObjectLog(seq, K, geo_objects) if use_masks else None, geometric)
+                   ObjectLog(seq, K, geo_objects) if use_masks else None, geometric,
+                   refine_pose)
         centres = list(range(a + 1, b - 1))
         for start in range(0, len(centres), batch):
             chunk = centres[start:start + batch]
@@ -851,6 +871,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                              scale_chain, chain, data_root, id_alignment)
         manifest["pose"] = (geometric.summary() if geometric is not None
                             else {"backend": "net"})
+        manifest["pose"]["refine"] = refine_pose.summary() if refine_pose is not None else None
         if use_masks:
             run.objects.flush(writer, run.poses, a)
             manifest["object_motion"] = (geo_objects.summary() if geo_objects is not None

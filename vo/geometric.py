@@ -84,6 +84,8 @@ class GeometricConfig:
     max_carried: int = 500        # tracks carried at most (an even subset)
     min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
     refine_essential: bool = True  # polish R, t on the inliers (Sampson distance)
+    speed_gain: float = 0.3       # each pair's length pulled towards the previous one's
+    #                               (1: not at all; a constant-velocity prior, in log space)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -446,10 +448,11 @@ class GeometricPose:
         self.cfg = cfg or GeometricConfig()
         self.stats = PoseStats()
         self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
+        self._length: float | None = None  # the previous pair's translation length
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
-        self._carry = None
+        self._carry = self._length = None
 
     def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
                  K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None
@@ -460,6 +463,8 @@ class GeometricPose:
         ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out."""
         cfg = self.cfg
         carry, self._carry = self._carry, None
+        if carry is None:
+            self._length = None
         seeds = carry[0] if carry is not None else None
         if seeds is not None and len(seeds) > cfg.max_carried:  # an even subset, in order
             keep = np.linspace(0, len(seeds) - 1, cfg.max_carried).round().astype(int)
@@ -506,6 +511,7 @@ class GeometricPose:
                     scale = self._scale(z_net, z_prev, z_unit, info)
                     if scale is not None:
                         info.source, info.inliers = "essential", int(good.sum())
+                        self._length = scale
                         self._carry_forward(pts_k1[good], z_unit[good] * scale, R, t * scale,
                                             K, pts_k[good])
                         return _invert(_to_T(R, scale * t))
@@ -524,12 +530,15 @@ class GeometricPose:
         s_depth = _median_ratio(z_net, z_unit, cfg.min_inliers)
         s_track = _median_ratio(z_prev, z_unit, cfg.min_carried)
         info.scale_depth, info.scale_track = s_depth, s_track
-        if s_depth is None:
-            return s_track
-        if s_track is None:
-            return s_depth
-        a = cfg.depth_scale_weight
-        return math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
+        if s_depth is None or s_track is None:
+            scale = s_depth if s_track is None else s_track
+        else:
+            a = cfg.depth_scale_weight
+            scale = math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
+        if scale is not None and s_track is not None and self._length is not None:
+            g = cfg.speed_gain  # only along unbroken tracks: a fallback resets the prior
+            scale = math.exp((1 - g) * math.log(self._length) + g * math.log(scale))
+        return scale
 
     def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k) -> None:
         """The inliers' depth in camera k+1 (``R X_k + t``), for the next pair's ``s_track``."""

@@ -75,7 +75,8 @@ class ObjectMotionConfig:
     def tracking(self) -> GeometricConfig:
         """The :class:`vo.geometric.GeometricConfig` that :func:`track_corners` and
         :func:`pose_pnp` read (the exclusion's dilation is the mask's erosion)."""
-        return replace(GeometricConfig(method="pnp"), max_corners=self.max_corners,
+        return replace(GeometricConfig(method="pnp"), detector="gftt", track_scale=1.0,
+                       max_corners=self.max_corners,
                        quality=self.quality, min_distance=self.min_distance,
                        lk_window=self.lk_window, lk_levels=self.lk_levels,
                        fb_max_px=self.fb_max_px, ransac_px=self.ransac_px,
