@@ -15,7 +15,8 @@ tuned on), every variant is one ``vo-run`` of the checkpoint at its size with
 - ``geometric + pose refine``: ``--pose geometric --pose-refine N`` where this checkout has it;
 - ``classical``: this script's own textbook monocular VO, scale from nothing: Shi-Tomasi
   corners tracked by pyramidal Lucas-Kanade (forward-backward checked) at native resolution,
-  the 5-point essential matrix in OpenCV's RANSAC, every translation of unit length;
+  the 5-point essential matrix in OpenCV's RANSAC, every translation of unit length; and the
+  same with ``--pose geometric``'s own tracker and solver (what the depth's scale adds);
 - ``zero motion`` and ``mean odometry`` (the mean 5-frame snippet of odometry 00-08 without the
   clip), from vo-eval's table.
 
@@ -71,19 +72,28 @@ def _variants(skip: set[str]) -> list[tuple[str, dict]]:
     if "pose_refine" in inspect.signature(run_sequence).parameters:
         out.append(("geometric + pose refine", {"mode": "baseline", "pose": "geometric",
                                                 "geometric_cfg": GeometricConfig(),
-                                                "pose_refine": 10}))
+                                                "pose_refine": 3}))
     return out
 
 
-def classical(seq, n: int, work: Path) -> tuple[Path, float]:
-    """The textbook baseline's pose file (unit translations) and its ms per frame."""
+#: the scale-free baselines: the textbook one (Shi-Tomasi + forward-backward-checked KLT at
+#: native size, OpenCV's RANSAC 5-point) and --pose geometric's own tracker and solver with
+#: every translation of unit length (what the depth's scale adds, measured)
+CLASSICAL = {
+    "classical (KLT + 5-point RANSAC, unit steps)": {
+        "method": "essential", "detector": "gftt", "max_corners": 2000, "lk_window": 21,
+        "lk_levels": 3, "min_distance": 8, "track_scale": 1.0, "fb_max_px": 1.0,
+        "robust": "ransac", "refine_essential": False},
+    "geometric's tracker and solver, unit steps": {"method": "essential"},
+}
+
+
+def classical(seq, n: int, work: Path, options: dict) -> tuple[Path, float]:
+    """A scale-free baseline's pose file (unit translations) and its ms per frame."""
     from vo.data.kitti import write_kitti_poses
     from vo.geometric import GeometricConfig, GeometricPose
 
-    cfg = GeometricConfig(method="essential", detector="gftt", max_corners=2000, lk_window=21,
-                          fb_max_px=1.0, robust="ransac", refine_essential=False,
-                          depth_scale_weight=1.0)
-    be = GeometricPose(cfg)
+    be = GeometricPose(GeometricConfig(depth_scale_weight=1.0, **options))
     forward = np.eye(4)
     forward[2, 3] = 1.0  # where tracking fails: drive on (it never did on these clips)
     t0 = time.perf_counter()
@@ -140,13 +150,14 @@ def bench_clip(model, size, shared: Path, name: str, height: float, variants, wo
                      "pose": manifest.get("pose")})
         print(json.dumps(rows[-1]), flush=True)
         first_run = first_run or run
-    pose_file, ms = classical(seq, n, work)
     gt_file = shared / "kitti-odometry-mini" / "poses" / f"{name}.txt"
-    res = evaluate_run(pose_file, gt_path=gt_file)
-    rows.append({"clip": name, "variant": "classical (KLT + 5-point, unit steps)",
-                 "ate5": res["ate5_mean"], "ate_sim3": res["ate"], "ate_se3": None,
-                 "length_ratio": None, "ms_per_frame": ms})
-    print(json.dumps(rows[-1]), flush=True)
+    for label, options in CLASSICAL.items():
+        pose_file, ms = classical(seq, n, work, options)
+        res = evaluate_run(pose_file, gt_path=gt_file)
+        rows.append({"clip": name, "variant": label, "ate5": res["ate5_mean"],
+                     "ate_sim3": res["ate"], "ate_se3": None, "length_ratio": None,
+                     "ms_per_frame": ms})
+        print(json.dumps(rows[-1]), flush=True)
     for key, value in _baselines(first_run, shared, name).items():
         rows.append({"clip": name, "variant": key, "ate5": value, "ate_sim3": None,
                      "ate_se3": None, "length_ratio": None, "ms_per_frame": None})
