@@ -6,10 +6,11 @@
 1. Real KITTI odometry clips 06 and 01 (first 51 frames, gray, never trained on): 5-frame ATE
    and full-trajectory Sim(3) ATE of ``vo-run`` (plain and refined), beside zero motion, mean
    odometry (the mean 5-frame snippet of 00-08 without the clip) from ``vo-eval``'s table.
-2. Real depth: KITTI raw 2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50 against their
-   velodyne (Eigen protocol: GT projected into camera 2, median scaling, 80 m cap, Garg crop),
-   beside a constant depth map; with ``--refine ...,triplet`` also after the paper's online
-   refinement on the triplet centred on each test frame (its "M+R" depth row).
+2. Real depth: KITTI raw 2011_09_26_drive_0005 frames 0-4 (validation: tune on it) and
+   2011_09_26_drive_0009 (held out), frames 0, 5, ..., 50, against their velodyne (Eigen
+   protocol: GT projected into camera 2, median scaling, 80 m cap, Garg crop), beside a
+   constant depth map; with ``--refine ...,triplet`` also after the paper's online refinement
+   on the triplet centred on each test frame of 0009 (its "M+R" depth row).
 3. Held-out synthetic (test1 mixed traffic seed 101, test2 lead car seed 102 of
    scripts/train_shipped.sh; ``--synth`` root): depth Abs Rel on all pixels and on moving-object
    pixels (the lead car), trained vs the untrained network of the same config; object-motion
@@ -98,21 +99,41 @@ def _baseline_cell(table: dict, key: str, seq: str):
     return None
 
 
+#: real depth: (label, data folder under --shared, drive, frames with velodyne, refine too)
+RAW_DRIVES = (
+    ("0005 (validation)", "kitti-raw-train", "2011_09_26_drive_0005_sync", range(5), False),
+    ("0009 (held out)", "kitti-raw-mini", "2011_09_26_drive_0009_sync", range(0, 51, 5), True),
+)
+
+
 def raw_depth(models: dict, shared: Path, sizes, work: Path, refine: bool = False
               ) -> list[dict]:
+    rows = []
+    for drive_label, folder, drive, frames, refinable in RAW_DRIVES:
+        if (shared / folder / "2011_09_26" / drive).is_dir():
+            rows += _drive_depth(models, shared / folder, drive, list(frames), sizes,
+                                 work / drive, drive_label, refine and refinable)
+    return rows
+
+
+def _drive_depth(models: dict, raw: Path, drive: str, frames: list[int], sizes, work: Path,
+                 drive_label: str, refine: bool) -> list[dict]:
     from eval.depth import evaluate_image
     from vo.data.velodyne import eigen_ground_truth
 
-    raw = shared / "kitti-raw-mini"
-    drive = "2011_09_26/2011_09_26_drive_0009_sync"
-    frames = list(range(0, 51, 5))
-    split = work / "split_0009.txt"
-    split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n" for f in frames))
+    work.mkdir(parents=True, exist_ok=True)
+    split = work / "split.txt"
+    split.write_text("".join(f"2011_09_26/{drive} {f} l\n" for f in frames))
     _names, gts = eigen_ground_truth(raw, split, vel_depth=True)
     import cv2
 
-    images = [cv2.imread(str(raw / drive / "image_02" / "data" / f"{f:010d}.png"),
-                         cv2.IMREAD_COLOR)[..., ::-1] for f in frames]
+    images = []
+    for f in frames:
+        path = next(raw / "2011_09_26" / drive / "image_02" / "data" / f"{f:010d}{ext}"
+                    for ext in (".png", ".jpg")
+                    if (raw / "2011_09_26" / drive / "image_02" / "data" / f"{f:010d}{ext}"
+                        ).is_file())
+        images.append(cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1])
     rows = []
 
     def score(label, preds):
@@ -121,7 +142,8 @@ def raw_depth(models: dict, shared: Path, sizes, work: Path, refine: bool = Fals
             res = evaluate_image(gt, pred, cap=80.0, crop="garg", scaling="median")
             if res is not None:
                 rels.append(res[0]["abs_rel"])
-        rows.append({"what": label, "abs_rel": float(np.mean(rels)), "images": len(rels)})
+        rows.append({"drive": drive_label, "what": label, "abs_rel": float(np.mean(rels)),
+                     "images": len(rels)})
         print(json.dumps(rows[-1]), flush=True)
 
     score("constant depth", [np.ones_like(g) for g in gts])
@@ -136,11 +158,12 @@ def raw_depth(models: dict, shared: Path, sizes, work: Path, refine: bool = Fals
             score(f"{label} {size[0]}x{size[1]}", preds)
             if refine:
                 score(f"{label} {size[0]}x{size[1]} + online refinement",
-                      _refined_depths(model, raw, frames, size, work / f"refine-{label}"))
+                      _refined_depths(model, raw, drive, frames, size, work / f"refine-{label}"))
     return rows
 
 
-def _refined_depths(model, raw: Path, frames: list[int], size, work: Path) -> list[np.ndarray]:
+def _refined_depths(model, raw: Path, drive: str, frames: list[int], size, work: Path
+                    ) -> list[np.ndarray]:
     """Each test frame's depth after the paper's online refinement (Sec. 3.4, its defaults:
     20 steps, lr 1e-4, per triplet) on the triplet centred on it (the drive's first and last
     frame: the triplet at that end), as ``vo-run --mode refine`` writes it."""
@@ -148,7 +171,7 @@ def _refined_depths(model, raw: Path, frames: list[int], size, work: Path) -> li
     from vo.refine import RefineConfig
     from vo.run import run_sequence
 
-    seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync"])[0]
+    seq = open_sequences("kitti-raw", raw, [drive])[0]
     depths = []
     for f in frames:
         a = min(max(f - 1, 0), len(seq) - 3)
@@ -254,11 +277,12 @@ def _print_tables(out: dict) -> None:
             print(f"| {r['clip']} | {r['size']} | {r['variant']} | {f(r['ate5'])} | "
                   f"{f(r['ate5_std'])} | {f(r['ate_sim3'])} | {r['s']:.0f} |")
     if "depth" in out:
-        print("\n### Raw drive 0009, frames 0,5..50 vs velodyne (Eigen: median, 80 m, Garg)\n")
-        print("| prediction | Abs Rel | images |")
-        print("|---|---|---|")
+        print("\n### Raw drives vs velodyne (Eigen: median, 80 m, Garg): 0005 frames 0-4 "
+              "(validation), 0009 frames 0,5..50 (held out)\n")
+        print("| drive | prediction | Abs Rel | images |")
+        print("|---|---|---|---|")
         for r in out["depth"]:
-            print(f"| {r['what']} | {r['abs_rel']:.3f} | {r['images']} |")
+            print(f"| {r['drive']} | {r['what']} | {r['abs_rel']:.3f} | {r['images']} |")
     for label, rows in out.get("synth", {}).items():
         print(f"\n### Held-out synthetic, {label}\n")
         print("| seq | Abs Rel untrained | trained | moving untrained | moving trained | "
