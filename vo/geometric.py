@@ -43,6 +43,7 @@ __all__ = [
     "GeometricPose",
     "PoseInfo",
     "PoseStats",
+    "SolverCounts",
     "backproject_points",
     "detect_corners",
     "essential_motion",
@@ -109,11 +110,11 @@ class PoseInfo:
 
 
 @dataclass
-class PoseStats:
-    """Counts for run.json: how many pairs each source gave, the fallbacks and why."""
+class SolverCounts:
+    """What a geometric solver's run.json section counts: the fallbacks and why, and the
+    median correspondences tracked and kept (:class:`PoseStats`, and the objects' stats of
+    :mod:`vo.geometric_objects`)."""
 
-    pairs: int = 0
-    sources: dict = field(default_factory=dict)
     fallbacks: int = 0
     fallback_reasons: dict = field(default_factory=dict)
     tracked_median: float | None = None
@@ -121,10 +122,8 @@ class PoseStats:
     _tracked: list = field(default_factory=list, repr=False)
     _inliers: list = field(default_factory=list, repr=False)
 
-    def add(self, info: PoseInfo) -> None:
-        self.pairs += 1
-        self.sources[info.source] = self.sources.get(info.source, 0) + 1
-        if info.source == "network":
+    def _count(self, info, fallback: bool) -> None:
+        if fallback:
             self.fallbacks += 1
             self.fallback_reasons[info.reason] = self.fallback_reasons.get(info.reason, 0) + 1
         self._tracked.append(info.tracked)
@@ -136,6 +135,19 @@ class PoseStats:
             out["tracked_median"] = float(np.median(self._tracked))
             out["inliers_median"] = float(np.median(self._inliers))
         return out
+
+
+@dataclass
+class PoseStats(SolverCounts):
+    """Counts for run.json's ``pose``: how many pairs each source gave, the fallbacks and why."""
+
+    pairs: int = 0
+    sources: dict = field(default_factory=dict)
+
+    def add(self, info: PoseInfo) -> None:
+        self.pairs += 1
+        self.sources[info.source] = self.sources.get(info.source, 0) + 1
+        self._count(info, info.source == "network")
 
 
 # ------------------------------------------------------------------------- correspondences

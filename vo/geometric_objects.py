@@ -27,13 +27,14 @@ All poses are 4x4 float64 arrays in the depth's unit.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 import cv2
 import numpy as np
 
 from vo.geometric import (
     GeometricConfig,
+    SolverCounts,
     _invert,
     backproject_points,
     pose_pnp,
@@ -99,34 +100,17 @@ class ObjectInfo:
 
 
 @dataclass
-class ObjectStats:
+class ObjectStats(SolverCounts):
     """run.json's ``object_motion`` counts: records from geometry and fallbacks, and why."""
 
     records: int = 0
     geometric: int = 0
-    fallbacks: int = 0
-    fallback_reasons: dict = field(default_factory=dict)
-    tracked_median: float | None = None
-    inliers_median: float | None = None
-    _tracked: list = field(default_factory=list, repr=False)
-    _inliers: list = field(default_factory=list, repr=False)
 
     def add(self, info: ObjectInfo) -> None:
         self.records += 1
         if info.source == "geometric":
             self.geometric += 1
-        else:
-            self.fallbacks += 1
-            self.fallback_reasons[info.reason] = self.fallback_reasons.get(info.reason, 0) + 1
-        self._tracked.append(info.tracked)
-        self._inliers.append(info.inliers)
-
-    def to_dict(self) -> dict:
-        out = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
-        if self._tracked:
-            out["tracked_median"] = float(np.median(self._tracked))
-            out["inliers_median"] = float(np.median(self._inliers))
-        return out
+        self._count(info, info.source != "geometric")
 
 
 def object_point_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
