@@ -82,7 +82,7 @@ def _variants(skip: set[str]) -> list[tuple[str, dict]]:
 CLASSICAL = {
     "classical (KLT + 5-point RANSAC, unit steps)": {
         "method": "essential", "detector": "gftt", "max_corners": 2000, "lk_window": 21,
-        "lk_levels": 3, "min_distance": 8, "track_scale": 1.0, "fb_max_px": 1.0,
+        "lk_levels": 3, "min_distance": 8, "track_width": 0, "fb_max_px": 1.0,
         "robust": "ransac", "refine_essential": False},
     "geometric's tracker and solver, unit steps": {"method": "essential"},
 }

@@ -289,12 +289,12 @@ def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_pat
     assert json.loads((runs["net"] / "run.json").read_text())["pose"]["backend"] == "net"
 
 
-@pytest.mark.parametrize("scale", [1.0, 0.5])
-def test_tracks_are_in_the_frames_pixels_whatever_size_they_are_tracked_at(scale):
+@pytest.mark.parametrize("track_width", [0, W // 2])
+def test_tracks_are_in_the_frames_pixels_whatever_size_they_are_tracked_at(track_width):
     img, _, _ = _render(np.eye(4))
     shifted = np.zeros_like(img)
     shifted[2:, 3:] = img[:-2, :-3]  # the scene moved 3 px right, 2 px down
-    cfg = GeometricConfig(track_scale=scale)
+    cfg = GeometricConfig(track_width=track_width)
     p0, p1, _ = track_corners(img, shifted, cfg)
     inside = (p0[:, 0] > 10) & (p0[:, 1] > 10)
     assert inside.sum() > 50

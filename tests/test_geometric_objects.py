@@ -169,7 +169,7 @@ def test_ego_motion_is_unaffected_by_the_moving_object(frames):
     T_net = T.copy()
     T_net[:3, 3] *= 0.9
     # native-size Shi-Tomasi tracking: what is tested is the mask, not the tracker's resolution
-    cfg = GeometricConfig(method="pnp", detector="gftt", track_scale=1.0, max_corners=2000,
+    cfg = GeometricConfig(method="pnp", detector="gftt", track_width=0, max_corners=2000,
                           min_distance=8, lk_window=21, lk_levels=3)
     T_geo, info = GeometricPose(cfg).estimate(im0, im1, d0.astype(np.float32), K, T_net, m0)
     assert info.source != "network"

@@ -69,9 +69,10 @@ class GeometricConfig:
     min_distance: int = 4         # pixels between corners (of the tracked size)
     lk_window: int = 11           # Lucas-Kanade window (pixels of the tracked size)
     lk_levels: int = 2            # pyramid levels above the tracked size
-    track_scale: float = 0.5      # detect and track on the frames resized by this factor
-    #                               (KITTI 04 / raw 0005: the same 5-frame ATE as at native
-    #                               size for a third of the tracking cost)
+    track_width: int = 640        # frames wider than this are tracked resized to this width
+    #                               (0: at native size). KITTI's 1226-1242 px at about half
+    #                               size: on 04 / raw 0005 the same 5-frame ATE as native for a
+    #                               third of the tracking cost; smaller frames stay as they are
     fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
@@ -85,6 +86,8 @@ class GeometricConfig:
     max_carried: int = 500        # tracks carried at most (an even subset)
     min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
     refine_essential: bool = True  # polish R, t on the inliers (Sampson distance)
+    max_rotation_gap_deg: float = 2.0  # an essential matrix's rotation further than this
+    #                                    from the network's and PnP's is not used (0: off)
     speed_gain: float = 0.3       # each pair's length pulled towards the previous one's
     #                               (1: not at all; a constant-velocity prior, in log space)
 
@@ -201,16 +204,16 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     g0, g1 = _gray(image_k), _gray(image_k1)
     if g0.shape != g1.shape:
         raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
-    if cfg.track_scale != 1.0:  # track on a resized pair, answer in the frames' pixels
-        s = cfg.track_scale
-        size = (max(8, round(g0.shape[1] * s)), max(8, round(g0.shape[0] * s)))
+    if 0 < cfg.track_width < g0.shape[1]:  # track a resized pair, answer in the frames' pixels
+        s = cfg.track_width / g0.shape[1]
+        size = (cfg.track_width, max(8, round(g0.shape[0] * s)))
         sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
         small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (g0, g1)]
         ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
                                                      interpolation=cv2.INTER_NEAREST) > 0
         sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
             sx, sy] - 0.5
-        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_scale=1.0), ex, sd)
+        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd)
         back = np.array([1 / sx, 1 / sy])
         return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
     detect = None
@@ -435,6 +438,25 @@ def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | N
 # ------------------------------------------------------------------------------ the back-end
 
 
+class _Lazy:
+    """A value computed on first use (PnP, needed only where the essential matrix is not)."""
+
+    def __init__(self, compute) -> None:
+        self._compute, self._done, self._value = compute, False, None
+
+    @property
+    def value(self):
+        if not self._done:
+            self._value, self._done = self._compute(), True
+        return self._value
+
+
+def _rotation_gap_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle of ``R_a^T R_b`` in degrees."""
+    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
 class GeometricPose:
     """The geometric pose back-end, streamed over a run's pairs in order.
 
@@ -514,8 +536,12 @@ class GeometricPose:
 
     def _solve(self, pts_k, pts_k1, z_net, z_prev, K, T_net, info: PoseInfo):
         cfg = self.cfg
+        pnp = _Lazy(lambda: self._pnp(pts_k, pts_k1, z_net, K, T_net))
         if cfg.method != "pnp":
             est = essential_motion(pts_k, pts_k1, K, cfg)
+            if est is not None and self._implausible(est[0], T_net, pnp):
+                info.reason = "essential matrix disagreed with the network and PnP"
+                est = None
             if est is not None:
                 R, t, good, z_unit = est
                 info.parallax_px = derotated_parallax(pts_k[good], pts_k1[good], K, R)
@@ -527,15 +553,25 @@ class GeometricPose:
                         self._carry_forward(pts_k1[good], z_unit[good] * scale, R, t * scale,
                                             K, pts_k[good])
                         return _invert(_to_T(R, scale * t))
-        if cfg.method == "essential":
+        if cfg.method == "essential" or pnp.value is None:
             return None
-        ok = np.isfinite(z_net) & (z_net > cfg.min_depth)
-        T_pnp, inl = pose_pnp(backproject_points(pts_k[ok], z_net[ok], K), pts_k1[ok], K,
-                              T_net, cfg)
-        if T_pnp is None:
-            return None
-        info.source, info.inliers = "pnp", int(inl.sum())
-        return T_pnp
+        info.source, info.inliers = "pnp", int(pnp.value[1].sum())
+        return pnp.value[0]
+
+    def _pnp(self, pts_k, pts_k1, z_net, K, T_net):
+        ok = np.isfinite(z_net) & (z_net > self.cfg.min_depth)
+        T, inl = pose_pnp(backproject_points(pts_k[ok], z_net[ok], K), pts_k1[ok], K, T_net,
+                          self.cfg)
+        return None if T is None else (T, inl)
+
+    def _implausible(self, R_k1_k: np.ndarray, T_net: np.ndarray, pnp: _Lazy) -> bool:
+        """An essential matrix whose rotation is further than ``cfg.max_rotation_gap_deg``
+        from both the network's and PnP's (a wrong decomposition, or the corners of an
+        unmasked moving object winning the consensus): PnP is used instead."""
+        gap = self.cfg.max_rotation_gap_deg
+        if gap <= 0 or _rotation_gap_deg(R_k1_k.T, T_net[:3, :3]) <= gap:
+            return False
+        return pnp.value is not None and _rotation_gap_deg(R_k1_k.T, pnp.value[0][:3, :3]) > gap
 
     def _scale(self, z_net, z_prev, z_unit, info: PoseInfo) -> float | None:
         cfg = self.cfg

@@ -76,7 +76,7 @@ class ObjectMotionConfig:
     def tracking(self) -> GeometricConfig:
         """The :class:`vo.geometric.GeometricConfig` that :func:`track_corners` and
         :func:`pose_pnp` read (the exclusion's dilation is the mask's erosion)."""
-        return replace(GeometricConfig(method="pnp"), detector="gftt", track_scale=1.0,
+        return replace(GeometricConfig(method="pnp"), detector="gftt", track_width=0,
                        max_corners=self.max_corners,
                        quality=self.quality, min_distance=self.min_distance,
                        lk_window=self.lk_window, lk_levels=self.lk_levels,
