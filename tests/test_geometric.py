@@ -304,3 +304,30 @@ def test_tracks_are_in_the_frames_pixels_whatever_size_they_are_tracked_at(track
     q0, _q1, idx = track_corners(img, shifted, cfg, seeds=seeds)
     kept = idx >= 0
     np.testing.assert_allclose(q0[kept], seeds[idx[kept]], atol=1e-3)
+
+
+def test_an_essential_matrix_far_from_the_network_and_pnp_is_not_used(monkeypatch):
+    """A wrong decomposition (or an unmasked moving object winning the consensus) gives a
+    rotation degrees away from both the network's and PnP's: PnP's pose is used instead."""
+    from vo import geometric
+
+    rng = np.random.default_rng(3)
+    X_k = _scene_points(300, rng)
+    T_k_k1 = _T([0.0, 0.01, 0.0], [0.0, 0.0, 1.0])
+    T_k1_k = np.linalg.inv(T_k_k1)
+    pts_k, pts_k1 = _project(X_k), _project(X_k @ T_k1_k[:3, :3].T + T_k1_k[:3, 3])
+    real = geometric.essential_motion
+
+    def wrong_rotation(*args, **kwargs):
+        R, t, good, z_unit = real(*args, **kwargs)
+        return cv2.Rodrigues(np.array([0.0, 0.08, 0.0]))[0] @ R, t, good, z_unit  # 4.6 deg
+
+    monkeypatch.setattr(geometric, "essential_motion", wrong_rotation)
+    T_net = _T([0.0, 0.012, 0.0], [0.0, 0.0, 0.9])  # the network: about right
+    T, info = GeometricPose().solve(pts_k, pts_k1, X_k[:, 2], K, T_net)
+    assert info.source == "pnp" and "disagreed" in info.reason
+    np.testing.assert_allclose(T, T_k_k1, atol=1e-5)
+    # with the guard off, the wrong rotation is used
+    T_off, info_off = GeometricPose(GeometricConfig(max_rotation_gap_deg=0)).solve(
+        pts_k, pts_k1, X_k[:, 2], K, T_net)
+    assert info_off.source == "essential" and _rot_err_deg(T_off, T_k_k1) > 4
