@@ -77,6 +77,8 @@ class GeometricConfig:
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
     min_inliers: int = 30         # fewer: the solver failed
+    seed: int = 0                 # OpenCV's RNG for each RANSAC (else a pair's pose would
+    #                               depend on every RANSAC the process ran before it)
     min_parallax_px: float = 2.0  # median de-rotated displacement the essential matrix needs
     mask_dilate_px: int = 7       # margin around possibly-moving objects' masks
     min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
@@ -312,6 +314,7 @@ def pose_pnp(points_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
         T_k1_k = _invert(np.asarray(T_init_k_k1, dtype=np.float64))
         rvec = cv2.Rodrigues(T_k1_k[:3, :3])[0]
         tvec = T_k1_k[:3, 3].reshape(3, 1).copy()
+    cv2.setRNGSeed(cfg.seed)
     ok, rvec, tvec, idx = cv2.solvePnPRansac(
         obj, img, K, None, rvec=rvec, tvec=tvec, useExtrinsicGuess=guess,
         iterationsCount=200, reprojectionError=cfg.ransac_px, confidence=0.999,
@@ -349,6 +352,7 @@ def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
     if n < max(cfg.min_inliers, 8):
         return None
     robust = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}[cfg.robust]
+    cv2.setRNGSeed(cfg.seed)  # RANSAC's samples: the same pair gives the same pose, always
     E, emask = cv2.findEssentialMat(pts_k, pts_k1, K, method=robust, prob=0.999,
                                     threshold=cfg.ransac_px)
     if E is None or E.shape != (3, 3) or emask is None:
