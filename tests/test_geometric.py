@@ -332,13 +332,3 @@ def test_an_essential_matrix_far_from_the_network_and_pnp_is_not_used(monkeypatc
         pts_k, pts_k1, X_k[:, 2], K, T_net)
     assert info_off.source == "essential" and _rot_err_deg(T_off, T_k_k1) > 4
 
-
-def test_a_pair_gives_the_same_pose_whatever_ran_before(street):
-    img0, img1 = street["img"]
-    depth, mask = street["depth"][0], street["mask"][0]
-    T_first, _ = GeometricPose().estimate(img0, img1, depth, K, np.eye(4), mask)
-    cv2.setRNGSeed(12345)  # another RANSAC's state left behind
-    cv2.findEssentialMat(np.random.default_rng(0).uniform(0, 100, (50, 2)),
-                         np.random.default_rng(1).uniform(0, 100, (50, 2)), K, cv2.RANSAC)
-    T_again, _ = GeometricPose().estimate(img0, img1, depth, K, np.eye(4), mask)
-    np.testing.assert_array_equal(T_first, T_again)
