@@ -331,4 +331,3 @@ def test_an_essential_matrix_far_from_the_network_and_pnp_is_not_used(monkeypatc
     T_off, info_off = GeometricPose(GeometricConfig(max_rotation_gap_deg=0)).solve(
         pts_k, pts_k1, X_k[:, 2], K, T_net)
     assert info_off.source == "essential" and _rot_err_deg(T_off, T_k_k1) > 4
-
