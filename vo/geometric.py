@@ -77,6 +77,8 @@ class GeometricConfig:
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
     min_inliers: int = 30         # fewer: the solver failed
+    predict_tracks: bool = True   # Lucas-Kanade starts where the network's motion and depth
+    #                               put each corner (else where it was)
     seed: int = 0                 # OpenCV's RNG for each RANSAC (else a pair's pose would
     #                               depend on every RANSAC the process ran before it)
     min_parallax_px: float = 2.0  # median de-rotated displacement the essential matrix needs
@@ -195,14 +197,16 @@ def detect_corners(gray: np.ndarray, cfg: GeometricConfig,
 
 
 def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfig,
-                  exclude: np.ndarray | None = None, seeds: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  exclude: np.ndarray | None = None, seeds: np.ndarray | None = None,
+                  predict=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corners of ``image_k`` tracked into ``image_k1`` (both (H, W) or (H, W, 3) uint8, the
     same size): ``(pts_k, pts_k1, seed_index)``, the points (N, 2) float64 pixel coordinates.
     ``exclude`` (H, W) bool: where no corner may be detected and no seed is kept
     (possibly-moving objects), grown by ``cfg.mask_dilate_px``. ``seeds`` (M, 2): points of
     frame k tracked too (the previous pair's tracks), before the new corners; ``seed_index``
-    (N,) is each output's row in ``seeds``, -1 for a new corner."""
+    (N,) is each output's row in ``seeds``, -1 for a new corner. ``predict``: a function of
+    points of frame k (N, 2) -> where they should be in frame k+1 (N, 2), Lucas-Kanade's
+    starting guess (the network's motion and depth: fast motion stays in the pyramid's reach)."""
     g0, g1 = _gray(image_k), _gray(image_k1)
     if g0.shape != g1.shape:
         raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
@@ -215,8 +219,11 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
                                                      interpolation=cv2.INTER_NEAREST) > 0
         sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
             sx, sy] - 0.5
-        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd)
-        back = np.array([1 / sx, 1 / sy])
+        back, fwd = np.array([1 / sx, 1 / sy]), np.array([sx, sy])
+        small_predict = None if predict is None else (
+            lambda p: (predict((p + 0.5) * back - 0.5) + 0.5) * fwd - 0.5)
+        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd,
+                                    small_predict)
         return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
     detect = None
     if exclude is not None:
@@ -242,8 +249,18 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     index = np.concatenate([seed_idx, np.full(len(corners), -1)])
     lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
           "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
     h, w = g0.shape
+    guess = None
+    if predict is not None:
+        guess = np.asarray(predict(p0.reshape(-1, 2).astype(np.float64)), dtype=np.float64)
+        bad = ~np.all(np.isfinite(guess), axis=1)
+        guess[bad] = p0.reshape(-1, 2)[bad]  # no prediction: start where it was
+        guess = np.clip(guess, 0, [w - 1, h - 1]).astype(np.float32).reshape(-1, 1, 2)
+    if guess is not None:
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, guess.copy(),
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    else:
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
     q = p1.reshape(-1, 2)
     ok = ((st1.ravel() == 1) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0)
           & (q[:, 1] <= h - 1))
@@ -442,6 +459,22 @@ def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | N
 # ------------------------------------------------------------------------------ the back-end
 
 
+def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarray,
+                       T_k_k1: np.ndarray):
+    """Where points of frame k land in k+1 under the motion ``T_k_k1`` and frame k's depth."""
+    T_k1_k = _invert(T_k_k1)
+
+    def predict(pts: np.ndarray) -> np.ndarray:
+        X = backproject_points(pts, sample_depth(depth_k, pts, native), K)
+        X = X @ T_k1_k[:3, :3].T + T_k1_k[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = X @ K.T
+            out = uv[:, :2] / uv[:, 2:]
+        out[X[:, 2] <= 1e-6] = np.nan
+        return out
+    return predict
+
+
 class _Lazy:
     """A value computed on first use (PnP, needed only where the essential matrix is not)."""
 
@@ -507,8 +540,13 @@ class GeometricPose:
         if seeds is not None and len(seeds) > cfg.max_carried:  # an even subset, in order
             keep = np.linspace(0, len(seeds) - 1, cfg.max_carried).round().astype(int)
             seeds, carry = seeds[keep], (seeds[keep], carry[1][keep])
-        pts_k, pts_k1, seed_idx = track_corners(image_k, image_k1, cfg, exclude_k, seeds)
         native = (image_k.shape[1], image_k.shape[0])
+        predict = None
+        if cfg.predict_tracks:
+            predict = _motion_prediction(np.asarray(depth_k), native, np.asarray(K, float),
+                                         np.asarray(T_net_k_k1, float))
+        pts_k, pts_k1, seed_idx = track_corners(image_k, image_k1, cfg, exclude_k, seeds,
+                                                predict)
         z_net = sample_depth(depth_k, pts_k, native) if len(pts_k) else np.zeros(0)
         z_prev = np.full(len(pts_k), np.nan)
         if carry is not None and len(seed_idx):
