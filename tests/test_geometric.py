@@ -331,3 +331,16 @@ def test_an_essential_matrix_far_from_the_network_and_pnp_is_not_used(monkeypatc
     T_off, info_off = GeometricPose(GeometricConfig(max_rotation_gap_deg=0)).solve(
         pts_k, pts_k1, X_k[:, 2], K, T_net)
     assert info_off.source == "essential" and _rot_err_deg(T_off, T_k_k1) > 4
+
+
+def test_a_predicted_position_lets_lucas_kanade_follow_fast_motion():
+    img, _, _ = _render(np.eye(4))
+    shift = 60  # px: beyond 2 pyramid levels of an 11 px window
+    moved = np.zeros_like(img)
+    moved[:, shift:] = img[:, :-shift]
+    cfg = GeometricConfig(track_width=0)
+    p0, p1, _ = track_corners(img, moved, cfg)
+    plain = np.mean(np.abs(p1[:, 0] - p0[:, 0] - shift) < 0.5) if len(p0) else 0.0
+    p0, p1, _ = track_corners(img, moved, cfg, predict=lambda p: p + [shift - 3.0, 1.0])
+    guided = np.mean(np.abs(p1[:, 0] - p0[:, 0] - shift) < 0.5)
+    assert plain < 0.5 < guided, (plain, guided)
