@@ -133,11 +133,16 @@ def _cmd_traj(a) -> None:
                            rigid_tol=a.rigid_tol)
     if pred["kind"] == "snippets":
         raise ValueError(f"{a.pred}: a snippet folder has no full trajectory; use 'vo-eval ate5'")
+    if a.plot:  # before any work: never over a PNG of the user's (rundir.outputs ledger)
+        from rundir.outputs import check_output_file, check_replaceable
+
+        plot_path = Path(a.plot) / f"{pred['name']}_{pred['sequence'] or 'traj'}.png"
+        check_output_file(plot_path, "--plot", inputs=[p for p in (a.pred, a.gt) if p])
+        check_replaceable(plot_path, "--plot")
     res = evaluate_prediction(pred, align=a.align, length=a.length,
                               keep_arrays=bool(a.plot or a.save_results))
     if a.plot:
-        name = f"{pred['name']}_{pred['sequence'] or 'traj'}.png"
-        res["plot"] = str(plot_top_view(res["_aligned"], Path(a.plot) / name, title=f"{pred['name']}"))
+        res["plot"] = str(plot_top_view(res["_aligned"], plot_path, title=f"{pred['name']}"))
     if a.save_results:
         res["save_results"] = str(_save_evo_results(a.save_results, pred, res, a.align))
 

@@ -9,18 +9,24 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.io import PathLike, write_bytes_atomic
+from eval.io import PathLike
 from eval.trajectory import AlignedTrajectory
 
 
-def plot_top_view(aligned: AlignedTrajectory, path: PathLike, title: str = "") -> Path:
+def plot_top_view(aligned: AlignedTrajectory, path: PathLike, title: str = "",
+                  flag: str = "--plot") -> Path:
     """Write a PNG top view of an aligned trajectory.
 
     Ground truth (over the predicted frames) in grey, prediction as a line
     coloured by the per-frame position error ``||t_gt - t_pred||`` (m) after
     the alignment, start marked by a circle. x to the right, z (forward of the
-    first camera) up. Written atomically.
+    first camera) up. Written atomically and recorded in the folder's ledger
+    (:func:`rundir.outputs.write_owned`); a file at ``path`` that the toolkit cannot prove
+    it wrote (a PNG of the user's) is refused, naming ``flag``.
     """
+    from rundir.outputs import check_replaceable, write_owned
+
+    check_replaceable(path, flag)
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -54,4 +60,4 @@ def plot_top_view(aligned: AlignedTrajectory, path: PathLike, title: str = "") -
         fig.savefig(buf, format="png", bbox_inches="tight")
     finally:
         plt.close(fig)
-    return write_bytes_atomic(path, buf.getvalue())
+    return write_owned(path, buf.getvalue(), f"vo-eval {flag}")

@@ -16,7 +16,7 @@ import numpy as np
 
 from eval.ate5 import ate_constant_snippet, mean_snippet
 from eval.errors import EvalInputError
-from eval.io import PathLike, read_poses_indexed, write_text_atomic
+from eval.io import PathLike, read_poses_indexed
 from eval.summary import default_gt_dir, evaluate_prediction, jsonable, load_prediction
 
 TRAIN_SEQUENCES = tuple(f"{i:02d}" for i in range(9))
@@ -178,23 +178,30 @@ def write_plots(table: dict, out_dir: PathLike) -> list[Path]:
     """Top-view PNG per run and sequence (rows built with ``keep_arrays=True``)."""
     from eval.plot import plot_top_view
 
-    written = []
+    from rundir.outputs import check_replaceable
+
+    todo = []
     for r in table["rows"]:
         aligned = r.get("_aligned")
         if aligned is None:
             continue
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in r["method"])
-        written.append(plot_top_view(aligned, Path(out_dir) / f"{safe}_{r['sequence']}.png",
-                                     title=f"{r['method']} seq {r['sequence']}"))
-    return written
+        todo.append((aligned, Path(out_dir) / f"{safe}_{r['sequence']}.png", r))
+    for _, path, _ in todo:  # all refused before the first is written: a PNG of the user's
+        check_replaceable(path, "--plot")
+    return [plot_top_view(aligned, path, title=f"{r['method']} seq {r['sequence']}")
+            for aligned, path, r in todo]
 
 
 def write_outputs(table: dict, csv_path: PathLike | None = None, json_path: PathLike | None = None,
                   latex_path: PathLike | None = None) -> None:
-    """Write the requested renderings atomically."""
+    """Write the requested renderings atomically (into a run directory: recorded in its ledger,
+    so ``vo-run --overwrite`` may remove them with the run while they are unchanged)."""
+    from eval.io import write_output
+
     if csv_path:
-        write_text_atomic(csv_path, to_csv(table))
+        write_output(csv_path, to_csv(table).encode("utf-8"), "vo-eval table --csv")
     if json_path:
-        write_text_atomic(json_path, to_json(table))
+        write_output(json_path, to_json(table).encode("utf-8"), "vo-eval table --json")
     if latex_path:
-        write_text_atomic(latex_path, to_latex(table))
+        write_output(latex_path, to_latex(table).encode("utf-8"), "vo-eval table --latex")

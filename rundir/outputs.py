@@ -11,7 +11,14 @@ run directory or a folder of someone's files; each command that writes asks here
   --out``, ``vo-train --out``, ...): refused when it is a file, is or contains an input, or
   holds files without the marker that proves this command wrote the folder.
 - :func:`check_run_overwrite` for ``vo-run --overwrite``: only a directory that proves it is
-  a run (its manifest and its files) and holds nothing but what a run writes is replaced.
+  a run (its manifest and its files) and holds nothing but what a run writes, or files the
+  ledger below proves the toolkit wrote, is replaced.
+- :func:`write_owned` / :func:`written_by_toolkit` / :func:`check_replaceable`: the ledger
+  ``.vo-written.json`` of a folder records the SHA-256 of each file a command wrote there
+  whose name the user did not choose one by one (``vo-eval --plot`` PNGs) or that lands in a
+  run directory (``vo-eval`` tables, ``ape.zip``). A file is the toolkit's only while its
+  bytes are still the recorded ones: one the user edited or made is never overwritten or
+  removed.
 
 Every refusal is an :class:`OutputPathError` (a :class:`rundir.errors.FormatError`, so a
 ValueError: the command lines print it as one line and exit 2) naming the flag and path.
@@ -35,6 +42,9 @@ PathLike = str | os.PathLike
 RUN_FILES = frozenset({"run.json", "poses.txt", "poses_tum.txt", "motions.txt", "times.txt",
                        "depth", "objects.jsonl", "object_tracks.json", "gt_poses.txt"})
 RUN_REMOVABLE = RUN_FILES | {"recording.rrd"}
+#: The ledger of the files the toolkit wrote into a folder (name -> sha256).
+LEDGER = ".vo-written.json"
+LEDGER_FORMAT = "vo-written"
 _DEPTH_NAME = re.compile(r"^\d{6}\.npy$")
 
 
@@ -201,8 +211,99 @@ def check_run_overwrite(out: PathLike) -> None:
         raise OutputPathError(f"{out} exists and is not a run directory ({why}; a run has a "
                               f"run.json with \"format\": \"{RUN_FORMAT}\" and its files); "
                               f"--overwrite replaces only runs, so remove or rename it yourself")
-    foreign = sorted(e.name for e in out.iterdir() if e.name not in RUN_REMOVABLE)
+    ledger_ok = _read_ledger(out) is not None
+
+    def removable(e: Path) -> bool:
+        if e.name in RUN_REMOVABLE:
+            return True
+        if e.name == LEDGER:
+            return ledger_ok
+        return written_by_toolkit(e)  # vo-eval's tables, zips, plots with unchanged bytes
+
+    foreign = sorted(e.name for e in out.iterdir() if not removable(e))
     if foreign:
         raise OutputPathError(f"{out} holds files a run does not write ({', '.join(foreign[:5])}"
                               f"{', ...' if len(foreign) > 5 else ''}); --overwrite would delete "
-                              f"them: move them out first")
+                              f"them: move them out first (files vo-eval wrote there go with "
+                              f"the run while unchanged)")
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_ledger(folder: Path) -> dict | None:
+    """The ledger's ``files`` (name -> {"sha256", "by"}), {} when there is none, None when a
+    file of that name is not a ledger the toolkit wrote."""
+    led = Path(folder) / LEDGER
+    if not led.exists() and not led.is_symlink():
+        return {}
+    if led.is_symlink() or not led.is_file():
+        return None
+    try:
+        data = json.loads(led.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if (not isinstance(data, dict) or data.get("format") != LEDGER_FORMAT
+            or not isinstance(data.get("files"), dict)):
+        return None
+    return data["files"]
+
+
+def written_by_toolkit(path: PathLike) -> bool:
+    """True when the ledger of ``path``'s folder records ``path`` with its present bytes."""
+    p = Path(path)
+    if p.is_symlink() or not p.is_file():
+        return False
+    files = _read_ledger(p.parent)
+    entry = (files or {}).get(p.name)
+    if not isinstance(entry, dict):
+        return False
+    try:
+        return entry.get("sha256") == _sha256(p)
+    except OSError:
+        return False
+
+
+def check_replaceable(path: PathLike, flag: str) -> Path:
+    """Refuse ``path`` when a file is there that the toolkit cannot prove it wrote."""
+    p = Path(path)
+    if p.is_dir():
+        raise OutputPathError(f"{flag}: {p} is a directory; it would be replaced")
+    if (p.exists() or p.is_symlink()) and not written_by_toolkit(p):
+        raise OutputPathError(f"{flag}: {p} exists and was not written by the toolkit (or was "
+                              f"changed since); move it away or choose another folder")
+    return p
+
+
+def write_owned(path: PathLike, data: bytes, by: str) -> Path:
+    """Write ``data`` to ``path`` atomically and record it in its folder's ledger (``by``:
+    the command that wrote it). A folder whose ``.vo-written.json`` is not a ledger is left
+    without a record (the file is then not provably the toolkit's: refused later, never
+    lost)."""
+    from rundir.atomic import write_bytes_atomic
+
+    p = Path(path)
+    write_bytes_atomic(p, data)
+    record_written(p, by)
+    return p
+
+
+def record_written(path: PathLike, by: str) -> None:
+    """Add ``path`` (a file just written atomically) with its SHA-256 to the ledger."""
+    from rundir.atomic import write_text_atomic
+
+    p = Path(path)
+    files = _read_ledger(p.parent)
+    if files is None:
+        return
+    files = dict(files)
+    files[p.name] = {"sha256": _sha256(p), "by": by}
+    write_text_atomic(p.parent / LEDGER, json.dumps(
+        {"format": LEDGER_FORMAT, "version": 1, "files": files}, indent=1, sort_keys=True) + "\n")

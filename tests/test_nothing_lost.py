@@ -691,3 +691,91 @@ def test_vo_synth_full_disk_is_one_line_and_leaves_no_sequence(tmp_path, capsys,
     _ok_error(capsys, rc, "No space left")
     assert not (tmp_path / "sequences" / "s").exists()
     assert not [p for p in (tmp_path / "sequences").iterdir() if ".tmp-" in p.name]
+
+
+# ---------------------------------------------------------------- issue 24b: leftovers
+
+def _png(path: Path, data: bytes = b"\x89PNG\r\n\x1a\n my own figure") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("command", ["traj", "table"])
+def test_vo_eval_plot_never_overwrites_a_png_it_did_not_write(tmp_path, capsys, command):
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    pred = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    plots = tmp_path / "figs"
+    argv = (["traj", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred)]
+            if command == "traj" else ["table", str(pred), "--data-root", str(root)])
+    argv += ["--plot", str(plots)]
+    assert main(argv) == 0  # the toolkit's own PNG: written, then written again
+    assert main(argv) == 0
+    (png,) = plots.glob("*.png")
+    capsys.readouterr()
+    _png(png)  # now the user's figure under the same name
+    before = _tree(plots)
+    _ok_error(capsys, main(argv), "--plot", "not written by the toolkit")
+    assert _tree(plots) == before
+
+
+def _run_with_eval_outputs(tmp_path: Path):
+    from test_eval_cli import drive, make_run
+
+    from eval.cli import main
+
+    root = _eval_layout(tmp_path)
+    run = make_run(tmp_path / "run", root / "poses" / "77.txt", drive(12))
+    assert main(["table", str(run), "--csv", str(run / "table.csv"),
+                 "--json", str(run / "table.json"), "--plot", str(run)]) == 0
+    pytest.importorskip("evo")
+    assert main(["traj", "--pred", str(run), "--save-results", str(run / "ape.zip"),
+                 "--plot", str(run)]) == 0
+    return run
+
+
+def test_vo_run_overwrite_removes_vo_eval_outputs_it_can_prove_and_keeps_the_rest(tmp_path):
+    """vo-eval's tables, ape.zip and plots in a run are recorded (name + SHA-256) in the run's
+    ledger: --overwrite replaces the run with them; a file edited since, or a user's file of
+    the same kind, is refused by name (both were refused as foreign before)."""
+    from rundir.outputs import check_run_overwrite, written_by_toolkit
+
+    run = _run_with_eval_outputs(tmp_path)
+    names = {p.name for p in run.iterdir()}
+    assert {"table.csv", "table.json", "ape.zip", ".vo-written.json"} <= names
+    assert all(written_by_toolkit(run / n) for n in ("table.csv", "ape.zip"))
+    check_run_overwrite(run)  # all of it may go with the run
+    (run / "table.csv").write_text((run / "table.csv").read_text() + "my note\n")
+    with pytest.raises(ValueError, match="table.csv"):
+        check_run_overwrite(run)
+    (run / "table.csv").unlink()
+    (run / "my.csv").write_text("a,b\n")
+    with pytest.raises(ValueError, match="my.csv"):
+        check_run_overwrite(run)
+
+
+def test_vo_run_overwrite_of_a_run_with_vo_eval_outputs_replaces_it(tmp_path):
+    from eval.cli import main
+
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
+                       progress=False, data_root=tmp_path)
+    assert main(["table", str(out), "--data-root", str(tmp_path), "--csv",
+                 str(out / "table.csv")]) == 0
+    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False,
+                 data_root=tmp_path)
+    assert not (out / "table.csv").exists() and (out / "poses.txt").is_file()
+    # a forged ledger proves nothing: the recorded hash must be the file's
+    (out / "mine.csv").write_text("mine")
+    (out / ".vo-written.json").write_text(json.dumps(
+        {"format": "vo-written", "version": 1, "files": {"mine.csv": {"sha256": "0" * 64}}}))
+    with pytest.raises(FileExistsError, match="mine.csv"):
+        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
+                     progress=False, data_root=tmp_path)
+    assert (out / "mine.csv").read_text() == "mine"
