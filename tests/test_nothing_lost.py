@@ -695,6 +695,51 @@ def test_vo_synth_full_disk_is_one_line_and_leaves_no_sequence(tmp_path, capsys,
 
 # ---------------------------------------------------------------- issue 24b: leftovers
 
+def test_onnx_export_on_a_full_disk_leaves_no_truncated_onnx(tmp_path, capsys, monkeypatch):
+    """A disk that fills after 64 bytes of any file under the output folder: the export is one
+    line, exit 2, and leaves no .onnx (nor a temp file); it left a 64-byte depth.onnx."""
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (pip install '.[onnx]')")
+    import builtins
+
+    from vo.export import main
+
+    out = tmp_path / "onnx"
+    real_open = builtins.open
+
+    class FullDisk:
+        def __init__(self, fh):
+            self.fh, self.n = fh, 0
+
+        def write(self, data):
+            room = max(0, 64 - self.n)
+            self.fh.write(bytes(data[:room]))
+            self.n += min(room, len(data))
+            if len(data) > room:
+                raise OSError(errno.ENOSPC, "No space left on device", self.fh.name)
+            return len(data)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def __getattr__(self, name):
+            return getattr(self.fh, name)
+
+    def full_open(file, mode="r", *a, **k):
+        fh = real_open(file, mode, *a, **k)
+        if "w" in mode and str(out) in os.path.abspath(os.fspath(file)):
+            return FullDisk(fh)
+        return fh
+
+    monkeypatch.setattr(builtins, "open", full_open)
+    rc = main(["--onnx", str(out), "--size", "64x32"])
+    monkeypatch.setattr(builtins, "open", real_open)
+    _ok_error(capsys, rc, "No space left")
+    assert not [p.name for p in out.iterdir()], "a truncated file was left"
+
+
 def _png(path: Path, data: bytes = b"\x89PNG\r\n\x1a\n my own figure") -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)

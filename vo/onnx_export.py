@@ -58,7 +58,12 @@ def _wrappers(model):
 
 
 def _export(module, args, path: Path, inputs: list[str], outputs: list[str]) -> None:
+    """Export into memory, then one atomic write (rundir.atomic): a full disk or a kill leaves
+    the complete file or none, never a truncated .onnx."""
+    import io
     import warnings
+
+    from rundir.atomic import write_bytes_atomic
 
     import torch
 
@@ -69,10 +74,13 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str]) -> 
         # the shape checks in forward() are constants of the trace; batch stays dynamic
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
+        buf = io.BytesIO()
         try:  # torch >= 2.5 defaults to dynamo; the TorchScript exporter needs no onnxscript
-            torch.onnx.export(module, args, str(path), dynamo=False, **kwargs)
+            torch.onnx.export(module, args, buf, dynamo=False, **kwargs)
         except TypeError:
-            torch.onnx.export(module, args, str(path), **kwargs)
+            buf = io.BytesIO()
+            torch.onnx.export(module, args, buf, **kwargs)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def export_onnx(checkpoint: str | Path, out_dir: str | Path,
@@ -116,5 +124,7 @@ def export_onnx(checkpoint: str | Path, out_dir: str | Path,
                                    "outputs": {"vectors": ["B", 2, 6]}},
         },
     }
-    (out / "onnx.json").write_text(json.dumps(meta, indent=1) + "\n")
+    from rundir.atomic import write_text_atomic
+
+    write_text_atomic(out / "onnx.json", json.dumps(meta, indent=1) + "\n")
     return meta
