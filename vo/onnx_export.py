@@ -63,9 +63,9 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str]) -> 
     import io
     import warnings
 
-    from rundir.atomic import write_bytes_atomic
-
     import torch
+
+    from rundir.atomic import write_bytes_atomic
 
     axes = {n: {0: "batch"} for n in inputs + outputs}
     kwargs = {"input_names": inputs, "output_names": outputs, "dynamic_axes": axes,
