@@ -61,7 +61,7 @@ def save_results(path: str | Path, result) -> Path:
     # all or nothing: a full disk left a 4 kB file that is not a zip
     with atomic_path(path, suffix=".zip") as tmp:
         file_interface.save_res_file(str(tmp), result, confirm_overwrite=False)
-    from eval.io import record_if_in_run
+    from rundir.outputs import record_written
 
-    record_if_in_run(path, "vo-eval traj --save-results")
+    record_written(path, "vo-eval traj --save-results")  # the ledger: a rerun may replace it
     return path

@@ -32,23 +32,13 @@ from rundir.format import natural_key
 PathLike = str | os.PathLike
 
 
-def record_if_in_run(path: PathLike, by: str) -> None:
-    """A file vo-eval just wrote into a run directory goes into the run's ledger
-    (:func:`rundir.outputs.record_written`), so ``vo-run --overwrite`` may remove it with
-    the run while its bytes are unchanged; elsewhere nothing is recorded."""
-    from rundir.format import is_run_dir
-    from rundir.outputs import record_written
-
-    if is_run_dir(Path(path).parent):
-        record_written(path, by)
-
-
 def write_output(path: PathLike, data: bytes, by: str) -> Path:
-    """Write an output file atomically (``by``: the flag that named it), recorded when it
-    lands in a run directory."""
-    p = write_bytes_atomic(path, data)
-    record_if_in_run(p, by)
-    return p
+    """Write an output file atomically (``by``: the flag that named it) and record it in its
+    folder's ledger (:func:`rundir.outputs.write_owned`): a later run may replace it, and
+    ``vo-run --overwrite`` may remove it with a run, while its bytes are unchanged."""
+    from rundir.outputs import write_owned
+
+    return write_owned(path, data, by)
 
 
 # ---------------------------------------------------------------------------

@@ -177,7 +177,6 @@ def to_latex(table: dict) -> str:
 def write_plots(table: dict, out_dir: PathLike) -> list[Path]:
     """Top-view PNG per run and sequence (rows built with ``keep_arrays=True``)."""
     from eval.plot import plot_top_view
-
     from rundir.outputs import check_replaceable
 
     todo = []
@@ -195,8 +194,8 @@ def write_plots(table: dict, out_dir: PathLike) -> list[Path]:
 
 def write_outputs(table: dict, csv_path: PathLike | None = None, json_path: PathLike | None = None,
                   latex_path: PathLike | None = None) -> None:
-    """Write the requested renderings atomically (into a run directory: recorded in its ledger,
-    so ``vo-run --overwrite`` may remove them with the run while they are unchanged)."""
+    """Write the requested renderings atomically, recorded in their folders' ledgers (a rerun
+    may replace them, ``vo-run --overwrite`` remove them with a run, while unchanged)."""
     from eval.io import write_output
 
     if csv_path:

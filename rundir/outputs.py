@@ -95,13 +95,18 @@ def enclosing_run(path: PathLike) -> Path | None:
 
 
 def check_output_file(path: PathLike, flag: str, inputs: Iterable = (),
-                      input_dirs: Iterable = ()) -> Path:
+                      input_dirs: Iterable = (),
+                      own: Callable[[Path], bool] | None = None) -> Path:
     """Refuse writing the file ``path`` (given as ``flag``) when it would destroy something.
 
     ``inputs``: files the command reads (refused when ``path`` is one of them, by identity,
     so a symlink or ``./x`` is caught too); ``input_dirs``: folders it reads (an image
     folder, a sequence: nothing may be written inside). A file of a run directory
-    (:data:`RUN_FILES`) is refused too. Returns ``path`` as a Path.
+    (:data:`RUN_FILES`) is refused too. A file already at ``path`` is replaced only when the
+    toolkit can prove it wrote it: its folder's ledger records its present bytes
+    (:func:`written_by_toolkit`) or ``own(path)`` recognises one of the toolkit's formats;
+    a file of the user's under that name is refused (it was overwritten). Returns ``path``
+    as a Path.
     """
     p = Path(os.path.expanduser(os.fspath(path)))
     if p.is_dir():
@@ -126,6 +131,9 @@ def check_output_file(path: PathLike, flag: str, inputs: Iterable = (),
     if run is not None and rp.relative_to(run).parts[0] in RUN_FILES:
         raise OutputPathError(f"{flag} {path} is a file of the run directory {run}; writing "
                               f"it would destroy the run: choose another file")
+    if (p.exists() or p.is_symlink()) and not (written_by_toolkit(p) or (own and own(p))):
+        raise OutputPathError(f"{flag} {path} exists and the toolkit did not write it (or it "
+                              f"was changed since); choose a new name or remove it yourself")
     return p
 
 
@@ -275,9 +283,9 @@ def check_replaceable(path: PathLike, flag: str) -> Path:
     """Refuse ``path`` when a file is there that the toolkit cannot prove it wrote."""
     p = Path(path)
     if p.is_dir():
-        raise OutputPathError(f"{flag}: {p} is a directory; it would be replaced")
+        raise OutputPathError(f"{flag} {p} is a directory; expected a file name")
     if (p.exists() or p.is_symlink()) and not written_by_toolkit(p):
-        raise OutputPathError(f"{flag}: {p} exists and was not written by the toolkit (or was "
+        raise OutputPathError(f"{flag} {p} exists and the toolkit did not write it (or it was "
                               f"changed since); move it away or choose another folder")
     return p
 

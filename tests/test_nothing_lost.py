@@ -765,7 +765,7 @@ def test_vo_eval_plot_never_overwrites_a_png_it_did_not_write(tmp_path, capsys, 
     capsys.readouterr()
     _png(png)  # now the user's figure under the same name
     before = _tree(plots)
-    _ok_error(capsys, main(argv), "--plot", "not written by the toolkit")
+    _ok_error(capsys, main(argv), "--plot", "the toolkit did not write it")
     assert _tree(plots) == before
 
 
@@ -824,3 +824,82 @@ def test_vo_run_overwrite_of_a_run_with_vo_eval_outputs_replaces_it(tmp_path):
         run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
                      progress=False, data_root=tmp_path)
     assert (out / "mine.csv").read_text() == "mine"
+
+
+@pytest.mark.parametrize("flag, name", [("--csv", "notes.csv"), ("--json", "table.json"),
+                                        ("--latex", "paper.tex"), ("--save-results", "ape.zip"),
+                                        ("--csv", "TIMES")])
+def test_vo_eval_output_flags_never_overwrite_a_users_file(tmp_path, capsys, flag, name):
+    """An existing file at an output flag is replaced only when the toolkit wrote it (the
+    folder's ledger proves its bytes); a user's file of that name was overwritten, exit 0
+    (also the sequence's times.txt under --data-root)."""
+    if flag == "--save-results":
+        pytest.importorskip("evo")
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    pred = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    if name == "TIMES":
+        target = root / "sequences" / "77" / "times.txt"
+    else:
+        target = tmp_path / "mine" / name
+        target.parent.mkdir()
+        target.write_bytes(b"PK\x05\x06" + b"\0" * 18 if name.endswith(".zip") else b"mine\n")
+    if flag == "--save-results":
+        argv = ["traj", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred)]
+    else:
+        argv = ["table", str(pred), "--data-root", str(root)]
+    before = _tree(tmp_path)
+    _ok_error(capsys, main([*argv, flag, str(target)]), flag, "the toolkit did not write it")
+    assert _tree(tmp_path) == before
+    # its own file is written again, a second time too
+    own = tmp_path / "out" / (name if name != "TIMES" else "t.csv")
+    assert main([*argv, flag, str(own)]) == 0
+    assert main([*argv, flag, str(own)]) == 0
+
+
+def test_vo_export_dst_never_overwrites_a_users_file(tmp_path, capsys):
+    from vo.export import main
+
+    src = _training_checkpoint(tmp_path / "last.safetensors")
+    mine = tmp_path / "model.safetensors"
+    mine.write_bytes(b"my weights")
+    _ok_error(capsys, main([str(src), str(mine)]), "DST", "the toolkit did not write it")
+    assert mine.read_bytes() == b"my weights"
+    ship = tmp_path / "ship.safetensors"
+    assert main([str(src), str(ship)]) == 0
+    assert main([str(src), str(ship)]) == 0  # a weights-only export is replaced
+
+
+@pytest.mark.parametrize("flag, name", [("--out", "scene.rrd"), ("--ply", "cloud.ply")])
+def test_vo_viz_never_overwrites_a_users_recording_or_cloud(tmp_path, capsys, flag, name):
+    pytest.importorskip("rerun")
+    from tests.viz_fixture import make_run_dir
+    from viz.cli import main
+
+    run = make_run_dir(tmp_path, n_frames=3)
+    mine = tmp_path / "mine" / name
+    mine.parent.mkdir()
+    mine.write_bytes(b"my own " + name.encode())
+    rc = main([str(run), flag, str(mine), "-q"])
+    _ok_error(capsys, rc, flag, "the toolkit did not write it")
+    assert mine.read_bytes() == b"my own " + name.encode()
+    own = tmp_path / "out" / name
+    assert main([str(run), flag, str(own), "-q"]) == 0
+    assert main([str(run), flag, str(own), "-q"]) == 0  # its own file: written again
+    assert main([str(run), "-q"]) == 0 and main([str(run), "-q"]) == 0  # RUN/recording.rrd
+
+
+def test_vo_prep_import_masks_from_the_sequences_own_mask_folder_is_refused(tmp_path, capsys):
+    from vo.prep import main
+    from vo.synth.writer import generate
+
+    seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
+    before = _tree(seq)
+    rc = main(["import-masks", str(seq / "instances_2"), "--data-root", str(tmp_path),
+               "--sequence", "s", "--force"])
+    _ok_error(capsys, rc, "SRC", "own mask folder")
+    assert _tree(seq) == before

@@ -638,7 +638,11 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
 
     reads = (run.image_video, run.gt_pose_file)
     folders = (run.image_dir, run.mask_dir)
-    check_output_file(out, "--out", inputs=reads, input_dirs=folders)
+    # a file already there is replaced only when vo-viz wrote it (its ledger; the run's own
+    # recording.rrd): a user's scene.rrd or cloud.ply was overwritten
+    default = out == run.path / "recording.rrd"
+    check_output_file(out, "--out", inputs=reads, input_dirs=folders,
+                      own=lambda p: default)
     if ply is not None:
         check_output_file(ply, "--ply", inputs=reads, input_dirs=folders)
         if Path(os.path.abspath(ply)) == Path(os.path.abspath(out)):
@@ -669,6 +673,11 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         finally:
             if sc.video is not None:
                 sc.video.close()
+    from rundir.outputs import record_written
+
+    record_written(out, "vo-viz --out")
+    if ply is not None and Path(ply).is_file():
+        record_written(ply, "vo-viz --ply")
     if serve:
         serve_web(out, web_port=web_port, grpc_port=grpc_port)
     elif spawn:

@@ -74,6 +74,20 @@ def _is_training_checkpoint(path: Path) -> bool:
     return meta.get("kind") == "training"
 
 
+def _is_weights_only(path: Path) -> bool:
+    """True when ``path`` is a weights-only checkpoint the toolkit wrote (header kind)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+    except Exception:  # noqa: BLE001 - not a checkpoint: not the toolkit's to replace
+        return False
+    from vo.checkpoint import FORMAT
+
+    return meta.get("format") == FORMAT and meta.get("kind") == "model"
+
+
 def _check_outputs(args) -> None:
     """Before any work (rundir.outputs): DST may not be SRC, a folder, or a training
     checkpoint (``SRC SRC`` replaced a resumable checkpoint with a weights-only one)."""
@@ -82,7 +96,8 @@ def _check_outputs(args) -> None:
 
     src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
     if args.dst is not None:
-        dst = check_output_file(args.dst, "DST", inputs=(src,))
+        # an existing DST is replaced only when it is a weights-only export (its header)
+        dst = check_output_file(args.dst, "DST", inputs=(src,), own=_is_weights_only)
         if dst.is_file() and _is_training_checkpoint(dst):
             raise OutputPathError(f"DST {args.dst} is a training checkpoint (resumable); a "
                                   f"weights-only export would replace it: choose another file")

@@ -104,6 +104,11 @@ def cmd_import_masks(args) -> int:
     from vo.data.masks_import import mask_dir_of
 
     existing = mask_dir_of(seqs[0])
+    src, dest = Path(args.src).resolve(), existing.resolve()
+    if src == dest or dest in src.parents:
+        # the import rewrote the masks (and classes.json) it was reading, even with --force
+        raise SequenceError(f"SRC {args.src} is the sequence's own mask folder {existing}; "
+                            f"import from a copy elsewhere")
     held = sorted(existing.glob("*.png")) if existing.is_dir() else []
     if held and not args.force and Path(args.src).exists():  # (a bad SRC is named first)  # e.g. vo-synth's ground-truth masks: never replaced unasked
         raise SequenceError(f"{existing} already holds {len(held)} masks; pass --force to "

@@ -189,6 +189,9 @@ def write_depth_npz(path: str | os.PathLike, names: list[str], depths: list[np.n
         arrays[f"depth_{i:0{width}d}"] = np.asarray(d, dtype=np.float32)
     with atomic_path(path, suffix=".npz") as tmp:  # np.savez wants .npz
         np.savez_compressed(tmp, **arrays)
+    from rundir.outputs import record_written
+
+    record_written(path, "depth npz")  # the ledger: a rerun may replace it (rundir.outputs)
 
 
 def read_depth_npz(path: str | os.PathLike) -> tuple[list[str], list[np.ndarray]]:
