@@ -208,6 +208,9 @@ def _cmd_snippets(a) -> None:
     else:
         frames, poses = read_poses(a.pred)
         source = Path(a.pred)
+    if a.length > poses.shape[0]:  # --length 1e9 looped a billion times to write nothing
+        raise EvalInputError(f"--length {a.length} is longer than the {poses.shape[0]} poses of "
+                             f"{source}")
     idx = frames if frames is not None else np.arange(poses.shape[0])
     if a.times:
         all_times = read_times(a.times, expected=int(idx[-1]) + 1)
@@ -279,7 +282,9 @@ _COMMANDS = {"ate5": _cmd_ate5, "traj": _cmd_traj, "snippets": _cmd_snippets, "d
 def _check_numbers(a) -> None:
     """Every numeric flag in range before any work (``--rigid-tol nan`` turned the check off)."""
     for flag, key, ok, expected in (
-            ("--rigid-tol", "rigid_tol", lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+            # 1e300 accepted any matrix as a rotation: a tolerance is small
+            ("--rigid-tol", "rigid_tol", lambda v: math.isfinite(v) and 0 < v <= 0.1,
+             "a number in (0, 0.1]"),
             ("--cap", "cap", lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
             ("--min-depth", "min_depth", lambda v: math.isfinite(v) and v >= 0,
              "a finite number >= 0")):

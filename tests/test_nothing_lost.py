@@ -903,3 +903,40 @@ def test_vo_prep_import_masks_from_the_sequences_own_mask_folder_is_refused(tmp_
                "--sequence", "s", "--force"])
     _ok_error(capsys, rc, "SRC", "own mask folder")
     assert _tree(seq) == before
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("snippets_length_huge", "--length 1000000000"), ("rigid_tol_huge", "--rigid-tol"),
+    ("prep_size", "--size"), ("prep_score_nan", "--score"), ("synth_size_huge", "--size"),
+    ("synth_frames_huge", "--frames"), ("export_size", "--size"), ("export_size_huge", "GiB")])
+def test_sweep_weak_numbers_are_refused_by_flag(tmp_path, capsys, case, needle):
+    """bench/sweep_outputs.py's weak cases: --length 1e9 looped a billion times, --rigid-tol
+    1e300 accepted any matrix, vo-synth --size 100000x100000 and vo.export --size
+    100000x100000 were allocator tracebacks, --frames 1e9 rendered until the disk filled,
+    --score nan was named only after the segmenter, --size 0x16 did not name the flag."""
+    from test_eval_cli import drive
+
+    from eval.cli import main as vo_eval
+    from eval.io import write_poses
+    from vo.export import main as vo_export
+    from vo.prep import main as vo_prep
+    from vo.synth.cli import main as vo_synth
+
+    gt = write_poses(tmp_path / "gt.txt", drive(6))
+    write_coded_sequence(tmp_path, "c", 5)
+    synth = ["x", "--data-root", str(tmp_path), "--quiet"]
+    rc = {"snippets_length_huge": lambda: vo_eval(["snippets", "--gt", str(gt), "--length",
+                                                   "1000000000", "--out", str(tmp_path / "sn")]),
+          "rigid_tol_huge": lambda: vo_eval(["ate5", "--pred", str(gt), "--gt", str(gt),
+                                             "--rigid-tol", "1e300"]),
+          "prep_size": lambda: vo_prep(["strips", "c", "--data-root", str(tmp_path), "--out",
+                                        str(tmp_path / "st"), "--size", "0x16"]),
+          "prep_score_nan": lambda: vo_prep(["masks", "c", "--data-root", str(tmp_path),
+                                             "--score", "nan"]),
+          "synth_size_huge": lambda: vo_synth([*synth, "--size", "100000x100000"]),
+          "synth_frames_huge": lambda: vo_synth([*synth, "--frames", "1000000000"]),
+          "export_size": lambda: vo_export(["--onnx", str(tmp_path / "on"), "--size", "0x0"]),
+          "export_size_huge": lambda: vo_export(["--onnx", str(tmp_path / "on"), "--size",
+                                                 "100000x100000"])}[case]()
+    _ok_error(capsys, rc, needle)
+    assert not (tmp_path / "sn").exists() and not (tmp_path / "sequences" / "x").exists()

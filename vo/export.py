@@ -118,8 +118,19 @@ def _onnx(args) -> int:
     if not src.is_file():
         print(f"vo.export: error: checkpoint {src} not found", file=sys.stderr)
         return 2
+    from vo.data.preprocess import check_size_memory
+
     try:
-        meta = export_onnx(src, args.onnx, size=parse_size(args.size) if args.size else None)
+        size = None
+        if args.size:
+            try:
+                size = parse_size(args.size)
+            except ValueError as exc:
+                raise ValueError(f"--size: {exc}") from None
+            # the trace runs the ego network on 2 x 3 frames: --size 100000x100000 was an
+            # allocator traceback
+            check_size_memory(size, batch=6, flag="--size")
+        meta = export_onnx(src, args.onnx, size=size)
     except (CheckpointError, ImportError, ValueError) as exc:
         print(f"vo.export: error: {exc}", file=sys.stderr)
         return 2

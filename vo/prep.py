@@ -50,7 +50,10 @@ def cmd_strips(args) -> int:
     from rundir.outputs import check_output_dir
     from vo.data.struct2depth import write_strips
 
-    size = parse_size(args.size)
+    try:
+        size = parse_size(args.size)
+    except ValueError as exc:
+        raise ValueError(f"--size: {exc}") from None
     if args.step < 1:
         raise ValueError(f"--step must be an integer >= 1, got {args.step}")
     check_output_dir(args.out, "--out", lambda d: (d / "train.txt").is_file(),
@@ -82,8 +85,13 @@ def cmd_eigen_gt(args) -> int:
 
 
 def cmd_masks(args) -> int:
+    import math
+
     from vo.data.segmenter import load_segmenter, segment_sequence
 
+    if not (math.isfinite(args.score) and 0 <= args.score <= 1):
+        # nan kept no detection at all; it was named only after the segmenter was found
+        raise ValueError(f"--score must be a number in [0, 1], got {args.score}")
     segmenter = load_segmenter(args.model, device=args.device)
     for seq in _open(args, [args.sequence]):
         summary = segment_sequence(seq, segmenter, score_threshold=args.score,

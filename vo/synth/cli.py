@@ -42,7 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # numpy would reject seed -1 with a traceback; refuse it here, by name
         check_number("--seed", args.seed, minimum=0, maximum=2**32 - 1, integer=True)
-        check_number("--frames", args.frames, minimum=3, integer=True)
+        from .writer import MAX_FRAMES
+
+        check_number("--frames", args.frames, minimum=3, maximum=MAX_FRAMES, integer=True)
     except FlagError as exc:
         print(f"vo-synth: error: {exc}", file=sys.stderr)
         return 2

@@ -83,7 +83,16 @@ def parse_size(text: str) -> tuple[int, int]:
     w, h = int(parts[0]), int(parts[1])
     if w < 16 or h < 16:
         raise SynthError(f"--size: width and height must be at least 16 pixels, got {text!r}")
+    if w > MAX_SIDE or h > MAX_SIDE:  # 100000x100000 was a MemoryError traceback
+        raise SynthError(f"--size: width and height must be at most {MAX_SIDE} pixels, got "
+                         f"{text!r}")
     return w, h
+
+
+#: The largest side vo-synth renders (KITTI's frames are 1242x375).
+MAX_SIDE = 8192
+#: The most frames vo-synth renders (1e9 rendered until the disk filled).
+MAX_FRAMES = 100_000
 
 
 @dataclass
