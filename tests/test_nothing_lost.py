@@ -940,3 +940,19 @@ def test_sweep_weak_numbers_are_refused_by_flag(tmp_path, capsys, case, needle):
                                                  "100000x100000"])}[case]()
     _ok_error(capsys, rc, needle)
     assert not (tmp_path / "sn").exists() and not (tmp_path / "sequences" / "x").exists()
+
+
+@pytest.mark.parametrize("flag, value", [("--max-nonfinite", "-1"), ("--workers", "-1"),
+                                         ("--keep-periodic", "-1"), ("--time-limit-s", "nan"),
+                                         ("--w-l1", "-1"), ("--w-ssim", "nan"),
+                                         ("--w-smooth", "inf")])
+def test_vo_train_number_errors_name_the_flag(tmp_path, capsys, flag, value):
+    """They named only the config key (run.workers, ModelConfig.l1_weight)."""
+    from test_train import tiny_args, write_sequence
+
+    from vo.train import main
+
+    write_sequence(tmp_path, "00", n=6)
+    rc = main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1", flag, value))
+    _ok_error(capsys, rc, flag)
+    assert not (tmp_path / "out").exists()

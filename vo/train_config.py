@@ -386,18 +386,18 @@ def validate_config(cfg: dict[str, Any]) -> None:
     if not (isinstance(t["lr"], (int, float)) and t["lr"] > 0):
         raise ConfigError(f"train.lr must be > 0, got {t['lr']!r}")
     if not _is_int(t["max_nonfinite"]) or t["max_nonfinite"] < 1:
-        raise ConfigError(f"train.max_nonfinite must be an int >= 1, got {t['max_nonfinite']!r}")
+        raise ConfigError(f"train.max_nonfinite (--max-nonfinite) must be an int >= 1, got {t['max_nonfinite']!r}")
     for key in ("steps", "ckpt_every", "log_every"):
         if not _is_int(r[key]) or r[key] < 1:  # --steps 0 trained nothing, wrote nothing
             raise ConfigError(f"run.{key} (--{key.replace('_', '-')}) must be an integer >= 1, "
                               f"got {r[key]!r}")
     if not _is_int(r["workers"]) or r["workers"] < 0:
-        raise ConfigError(f"run.workers must be an int >= 0, got {r['workers']!r}")
+        raise ConfigError(f"run.workers (--workers) must be an int >= 0, got {r['workers']!r}")
     if r["time_limit_s"] is not None and not (
             isinstance(r["time_limit_s"], (int, float)) and r["time_limit_s"] > 0):
-        raise ConfigError(f"run.time_limit_s must be > 0 seconds or null, got {r['time_limit_s']!r}")
+        raise ConfigError(f"run.time_limit_s (--time-limit-s) must be > 0 seconds or null, got {r['time_limit_s']!r}")
     if not _is_int(r["keep_periodic"]) or r["keep_periodic"] < 0:
-        raise ConfigError(f"run.keep_periodic must be an int >= 0, got {r['keep_periodic']!r}")
+        raise ConfigError(f"run.keep_periodic (--keep-periodic) must be an int >= 0, got {r['keep_periodic']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
     from vo.config import ModelConfig
@@ -406,7 +406,11 @@ def validate_config(cfg: dict[str, Any]) -> None:
     try:
         ModelConfig.from_dict(cfg["model"])
     except (TypeError, ValueError, KeyError) as exc:
-        raise ConfigError(f"model config invalid: {exc}") from exc
+        # name the flag too: "ModelConfig.l1_weight" did not say --w-l1
+        flags = [f"--{f.replace('_', '-')}" for f, field in LOSS_FLAGS.items()
+                 if f"ModelConfig.{field} " in str(exc)]
+        raise ConfigError(f"model config invalid: {exc}"
+                          + (f" ({', '.join(flags)})" if flags else "")) from exc
     try:
         Supervision.from_dict(cfg.get("supervision"))
     except ValueError as exc:
