@@ -15,10 +15,10 @@ run directory or a folder of someone's files; each command that writes asks here
   ledger below proves the toolkit wrote, is replaced.
 - :func:`write_owned` / :func:`written_by_toolkit` / :func:`check_replaceable`: the ledger
   ``.vo-written.json`` of a folder records the SHA-256 of each file a command wrote there
-  whose name the user did not choose one by one (``vo-eval --plot`` PNGs) or that lands in a
-  run directory (``vo-eval`` tables, ``ape.zip``). A file is the toolkit's only while its
-  bytes are still the recorded ones: one the user edited or made is never overwritten or
-  removed.
+  under a name it was given (vo-eval's tables, ``ape.zip`` and ``--plot`` PNGs, vo-viz's
+  ``--out`` / ``--ply``, the depth ``.npz``). A file is the toolkit's only while its bytes
+  are still the recorded ones: one the user edited or made is never overwritten (by
+  :func:`check_output_file`) or removed (by :func:`check_run_overwrite`).
 
 Every refusal is an :class:`OutputPathError` (a :class:`rundir.errors.FormatError`, so a
 ValueError: the command lines print it as one line and exit 2) naming the flag and path.
