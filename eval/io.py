@@ -32,6 +32,15 @@ from rundir.format import natural_key
 PathLike = str | os.PathLike
 
 
+def write_output(path: PathLike, data: bytes, by: str) -> Path:
+    """Write an output file atomically (``by``: the flag that named it) and record it in its
+    folder's ledger (:func:`rundir.outputs.write_owned`): a later run may replace it, and
+    ``vo-run --overwrite`` may remove it with a run, while its bytes are unchanged."""
+    from rundir.outputs import write_owned
+
+    return write_owned(path, data, by)
+
+
 # ---------------------------------------------------------------------------
 # pose files
 # ---------------------------------------------------------------------------

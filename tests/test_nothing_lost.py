@@ -691,3 +691,268 @@ def test_vo_synth_full_disk_is_one_line_and_leaves_no_sequence(tmp_path, capsys,
     _ok_error(capsys, rc, "No space left")
     assert not (tmp_path / "sequences" / "s").exists()
     assert not [p for p in (tmp_path / "sequences").iterdir() if ".tmp-" in p.name]
+
+
+# ---------------------------------------------------------------- issue 24b: leftovers
+
+def test_onnx_export_on_a_full_disk_leaves_no_truncated_onnx(tmp_path, capsys, monkeypatch):
+    """A disk that fills after 64 bytes of any file under the output folder: the export is one
+    line, exit 2, and leaves no .onnx (nor a temp file); it left a 64-byte depth.onnx."""
+    pytest.importorskip("onnx", reason="ONNX export needs onnx (pip install '.[onnx]')")
+    import builtins
+
+    from vo.export import main
+
+    out = tmp_path / "onnx"
+    real_open = builtins.open
+
+    class FullDisk:
+        def __init__(self, fh):
+            self.fh, self.n = fh, 0
+
+        def write(self, data):
+            room = max(0, 64 - self.n)
+            self.fh.write(bytes(data[:room]))
+            self.n += min(room, len(data))
+            if len(data) > room:
+                raise OSError(errno.ENOSPC, "No space left on device", self.fh.name)
+            return len(data)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def __getattr__(self, name):
+            return getattr(self.fh, name)
+
+    def full_open(file, mode="r", *a, **k):
+        fh = real_open(file, mode, *a, **k)
+        if "w" in mode and str(out) in os.path.abspath(os.fspath(file)):
+            return FullDisk(fh)
+        return fh
+
+    monkeypatch.setattr(builtins, "open", full_open)
+    rc = main(["--onnx", str(out), "--size", "64x32"])
+    monkeypatch.setattr(builtins, "open", real_open)
+    _ok_error(capsys, rc, "No space left")
+    assert not [p.name for p in out.iterdir()], "a truncated file was left"
+
+
+def _png(path: Path, data: bytes = b"\x89PNG\r\n\x1a\n my own figure") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("command", ["traj", "table"])
+def test_vo_eval_plot_never_overwrites_a_png_it_did_not_write(tmp_path, capsys, command):
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    pred = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    plots = tmp_path / "figs"
+    argv = (["traj", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred)]
+            if command == "traj" else ["table", str(pred), "--data-root", str(root)])
+    argv += ["--plot", str(plots)]
+    assert main(argv) == 0  # the toolkit's own PNG: written, then written again
+    assert main(argv) == 0
+    (png,) = plots.glob("*.png")
+    capsys.readouterr()
+    _png(png)  # now the user's figure under the same name
+    before = _tree(plots)
+    _ok_error(capsys, main(argv), "--plot", "the toolkit did not write it")
+    assert _tree(plots) == before
+
+
+def _run_with_eval_outputs(tmp_path: Path):
+    from test_eval_cli import drive, make_run
+
+    from eval.cli import main
+
+    root = _eval_layout(tmp_path)
+    run = make_run(tmp_path / "run", root / "poses" / "77.txt", drive(12))
+    assert main(["table", str(run), "--csv", str(run / "table.csv"),
+                 "--json", str(run / "table.json"), "--plot", str(run)]) == 0
+    pytest.importorskip("evo")
+    assert main(["traj", "--pred", str(run), "--save-results", str(run / "ape.zip"),
+                 "--plot", str(run)]) == 0
+    return run
+
+
+def test_vo_run_overwrite_removes_vo_eval_outputs_it_can_prove_and_keeps_the_rest(tmp_path):
+    """vo-eval's tables, ape.zip and plots in a run are recorded (name + SHA-256) in the run's
+    ledger: --overwrite replaces the run with them; a file edited since, or a user's file of
+    the same kind, is refused by name (both were refused as foreign before)."""
+    from rundir.outputs import check_run_overwrite, written_by_toolkit
+
+    run = _run_with_eval_outputs(tmp_path)
+    names = {p.name for p in run.iterdir()}
+    assert {"table.csv", "table.json", "ape.zip", ".vo-written.json"} <= names
+    assert all(written_by_toolkit(run / n) for n in ("table.csv", "ape.zip"))
+    check_run_overwrite(run)  # all of it may go with the run
+    (run / "table.csv").write_text((run / "table.csv").read_text() + "my note\n")
+    with pytest.raises(ValueError, match="table.csv"):
+        check_run_overwrite(run)
+    (run / "table.csv").unlink()
+    (run / "my.csv").write_text("a,b\n")
+    with pytest.raises(ValueError, match="my.csv"):
+        check_run_overwrite(run)
+
+
+def test_vo_run_overwrite_of_a_run_with_vo_eval_outputs_replaces_it(tmp_path):
+    from eval.cli import main
+
+    gt = write_coded_sequence(tmp_path, "c", 5)
+    seq = open_sequence("c", tmp_path)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
+                       progress=False, data_root=tmp_path)
+    assert main(["table", str(out), "--data-root", str(tmp_path), "--csv",
+                 str(out / "table.csv")]) == 0
+    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False,
+                 data_root=tmp_path)
+    assert not (out / "table.csv").exists() and (out / "poses.txt").is_file()
+    # a forged ledger proves nothing: the recorded hash must be the file's
+    (out / "mine.csv").write_text("mine")
+    (out / ".vo-written.json").write_text(json.dumps(
+        {"format": "vo-written", "version": 1, "files": {"mine.csv": {"sha256": "0" * 64}}}))
+    with pytest.raises(FileExistsError, match="mine.csv"):
+        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
+                     progress=False, data_root=tmp_path)
+    assert (out / "mine.csv").read_text() == "mine"
+
+
+@pytest.mark.parametrize("flag, name", [("--csv", "notes.csv"), ("--json", "table.json"),
+                                        ("--latex", "paper.tex"), ("--save-results", "ape.zip"),
+                                        ("--csv", "TIMES")])
+def test_vo_eval_output_flags_never_overwrite_a_users_file(tmp_path, capsys, flag, name):
+    """An existing file at an output flag is replaced only when the toolkit wrote it (the
+    folder's ledger proves its bytes); a user's file of that name was overwritten, exit 0
+    (also the sequence's times.txt under --data-root)."""
+    if flag == "--save-results":
+        pytest.importorskip("evo")
+    from test_eval_cli import drive, noisy
+
+    from eval.cli import main
+    from eval.io import write_poses
+
+    root = _eval_layout(tmp_path)
+    pred = write_poses(tmp_path / "77.txt", noisy(drive(12)))
+    if name == "TIMES":
+        target = root / "sequences" / "77" / "times.txt"
+    else:
+        target = tmp_path / "mine" / name
+        target.parent.mkdir()
+        target.write_bytes(b"PK\x05\x06" + b"\0" * 18 if name.endswith(".zip") else b"mine\n")
+    if flag == "--save-results":
+        argv = ["traj", "--gt", str(root / "poses" / "77.txt"), "--pred", str(pred)]
+    else:
+        argv = ["table", str(pred), "--data-root", str(root)]
+    before = _tree(tmp_path)
+    _ok_error(capsys, main([*argv, flag, str(target)]), flag, "the toolkit did not write it")
+    assert _tree(tmp_path) == before
+    # its own file is written again, a second time too
+    own = tmp_path / "out" / (name if name != "TIMES" else "t.csv")
+    assert main([*argv, flag, str(own)]) == 0
+    assert main([*argv, flag, str(own)]) == 0
+
+
+def test_vo_export_dst_never_overwrites_a_users_file(tmp_path, capsys):
+    from vo.export import main
+
+    src = _training_checkpoint(tmp_path / "last.safetensors")
+    mine = tmp_path / "model.safetensors"
+    mine.write_bytes(b"my weights")
+    _ok_error(capsys, main([str(src), str(mine)]), "DST", "the toolkit did not write it")
+    assert mine.read_bytes() == b"my weights"
+    ship = tmp_path / "ship.safetensors"
+    assert main([str(src), str(ship)]) == 0
+    assert main([str(src), str(ship)]) == 0  # a weights-only export is replaced
+
+
+@pytest.mark.parametrize("flag, name", [("--out", "scene.rrd"), ("--ply", "cloud.ply")])
+def test_vo_viz_never_overwrites_a_users_recording_or_cloud(tmp_path, capsys, flag, name):
+    pytest.importorskip("rerun")
+    from tests.viz_fixture import make_run_dir
+    from viz.cli import main
+
+    run = make_run_dir(tmp_path, n_frames=3)
+    mine = tmp_path / "mine" / name
+    mine.parent.mkdir()
+    mine.write_bytes(b"my own " + name.encode())
+    rc = main([str(run), flag, str(mine), "-q"])
+    _ok_error(capsys, rc, flag, "the toolkit did not write it")
+    assert mine.read_bytes() == b"my own " + name.encode()
+    own = tmp_path / "out" / name
+    assert main([str(run), flag, str(own), "-q"]) == 0
+    assert main([str(run), flag, str(own), "-q"]) == 0  # its own file: written again
+    assert main([str(run), "-q"]) == 0 and main([str(run), "-q"]) == 0  # RUN/recording.rrd
+
+
+def test_vo_prep_import_masks_from_the_sequences_own_mask_folder_is_refused(tmp_path, capsys):
+    from vo.prep import main
+    from vo.synth.writer import generate
+
+    seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
+    before = _tree(seq)
+    rc = main(["import-masks", str(seq / "instances_2"), "--data-root", str(tmp_path),
+               "--sequence", "s", "--force"])
+    _ok_error(capsys, rc, "SRC", "own mask folder")
+    assert _tree(seq) == before
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("snippets_length_huge", "--length 1000000000"), ("rigid_tol_huge", "--rigid-tol"),
+    ("prep_size", "--size"), ("prep_score_nan", "--score"), ("synth_size_huge", "--size"),
+    ("synth_frames_huge", "--frames"), ("export_size", "--size"), ("export_size_huge", "GiB")])
+def test_sweep_weak_numbers_are_refused_by_flag(tmp_path, capsys, case, needle):
+    """bench/sweep_outputs.py's weak cases: --length 1e9 looped a billion times, --rigid-tol
+    1e300 accepted any matrix, vo-synth --size 100000x100000 and vo.export --size
+    100000x100000 were allocator tracebacks, --frames 1e9 rendered until the disk filled,
+    --score nan was named only after the segmenter, --size 0x16 did not name the flag."""
+    from test_eval_cli import drive
+
+    from eval.cli import main as vo_eval
+    from eval.io import write_poses
+    from vo.export import main as vo_export
+    from vo.prep import main as vo_prep
+    from vo.synth.cli import main as vo_synth
+
+    gt = write_poses(tmp_path / "gt.txt", drive(6))
+    write_coded_sequence(tmp_path, "c", 5)
+    synth = ["x", "--data-root", str(tmp_path), "--quiet"]
+    rc = {"snippets_length_huge": lambda: vo_eval(["snippets", "--gt", str(gt), "--length",
+                                                   "1000000000", "--out", str(tmp_path / "sn")]),
+          "rigid_tol_huge": lambda: vo_eval(["ate5", "--pred", str(gt), "--gt", str(gt),
+                                             "--rigid-tol", "1e300"]),
+          "prep_size": lambda: vo_prep(["strips", "c", "--data-root", str(tmp_path), "--out",
+                                        str(tmp_path / "st"), "--size", "0x16"]),
+          "prep_score_nan": lambda: vo_prep(["masks", "c", "--data-root", str(tmp_path),
+                                             "--score", "nan"]),
+          "synth_size_huge": lambda: vo_synth([*synth, "--size", "100000x100000"]),
+          "synth_frames_huge": lambda: vo_synth([*synth, "--frames", "1000000000"]),
+          "export_size": lambda: vo_export(["--onnx", str(tmp_path / "on"), "--size", "0x0"]),
+          "export_size_huge": lambda: vo_export(["--onnx", str(tmp_path / "on"), "--size",
+                                                 "100000x100000"])}[case]()
+    _ok_error(capsys, rc, needle)
+    assert not (tmp_path / "sn").exists() and not (tmp_path / "sequences" / "x").exists()
+
+
+@pytest.mark.parametrize("flag, value", [("--max-nonfinite", "-1"), ("--workers", "-1"),
+                                         ("--keep-periodic", "-1"), ("--time-limit-s", "nan"),
+                                         ("--w-l1", "-1"), ("--w-ssim", "nan"),
+                                         ("--w-smooth", "inf")])
+def test_vo_train_number_errors_name_the_flag(tmp_path, capsys, flag, value):
+    """They named only the config key (run.workers, ModelConfig.l1_weight)."""
+    from test_train import tiny_args, write_sequence
+
+    from vo.train import main
+
+    write_sequence(tmp_path, "00", n=6)
+    rc = main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1", flag, value))
+    _ok_error(capsys, rc, flag)
+    assert not (tmp_path / "out").exists()

@@ -74,6 +74,20 @@ def _is_training_checkpoint(path: Path) -> bool:
     return meta.get("kind") == "training"
 
 
+def _is_weights_only(path: Path) -> bool:
+    """True when ``path`` is a weights-only checkpoint the toolkit wrote (header kind)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+    except Exception:  # noqa: BLE001 - not a checkpoint: not the toolkit's to replace
+        return False
+    from vo.checkpoint import FORMAT
+
+    return meta.get("format") == FORMAT and meta.get("kind") == "model"
+
+
 def _check_outputs(args) -> None:
     """Before any work (rundir.outputs): DST may not be SRC, a folder, or a training
     checkpoint (``SRC SRC`` replaced a resumable checkpoint with a weights-only one)."""
@@ -82,7 +96,8 @@ def _check_outputs(args) -> None:
 
     src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
     if args.dst is not None:
-        dst = check_output_file(args.dst, "DST", inputs=(src,))
+        # an existing DST is replaced only when it is a weights-only export (its header)
+        dst = check_output_file(args.dst, "DST", inputs=(src,), own=_is_weights_only)
         if dst.is_file() and _is_training_checkpoint(dst):
             raise OutputPathError(f"DST {args.dst} is a training checkpoint (resumable); a "
                                   f"weights-only export would replace it: choose another file")
@@ -103,8 +118,19 @@ def _onnx(args) -> int:
     if not src.is_file():
         print(f"vo.export: error: checkpoint {src} not found", file=sys.stderr)
         return 2
+    from vo.data.preprocess import check_size_memory
+
     try:
-        meta = export_onnx(src, args.onnx, size=parse_size(args.size) if args.size else None)
+        size = None
+        if args.size:
+            try:
+                size = parse_size(args.size)
+            except ValueError as exc:
+                raise ValueError(f"--size: {exc}") from None
+            # the trace runs the ego network on 2 x 3 frames: --size 100000x100000 was an
+            # allocator traceback
+            check_size_memory(size, batch=6, flag="--size")
+        meta = export_onnx(src, args.onnx, size=size)
     except (CheckpointError, ImportError, ValueError) as exc:
         print(f"vo.export: error: {exc}", file=sys.stderr)
         return 2
