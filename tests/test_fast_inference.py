@@ -429,3 +429,62 @@ def test_explicit_bf16_refinement_refused_without_native_bf16(monkeypatch):
                               refine_precision="bf16")
     with pytest.raises(RunError, match="--refine-precision bf16"):
         refine_cost_options(args, "cpu")
+
+
+@pytest.mark.parametrize("native, mode, flags, want", [
+    (False, "baseline", [], ("onnx", "fp32")),
+    (True, "baseline", [], ("torch", "fp32")),
+    (False, "motion", [], ("torch", "fp32")),
+    (False, "refine", [], ("torch", "fp32")),
+    (False, "baseline", ["--backend", "torch"], ("torch", "fp32")),
+    (False, "baseline", ["--precision", "fp32"], ("torch", "fp32")),
+    (False, "baseline", ["--backend", "onnx", "--precision", "int8"], ("onnx", "int8")),
+])
+def test_default_backend_is_onnx_fp32_only_on_a_cpu_without_native_bf16(monkeypatch, native,
+                                                                         mode, flags, want):
+    """Issue 25: with neither flag, baseline mode on a CPU without native bf16 runs ONNX
+    Runtime fp32 (faster there, fp32's outputs); explicit flags win as before."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import vo.backends
+    from vo.run import build_parser, resolve_inference
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: native)
+    args = build_parser().parse_args(["s", "--mode", mode, *flags])
+    backend, precision, why = resolve_inference(args, "cpu")
+    assert (backend, precision) == want
+    assert why == "flags" if flags else why.startswith("default")
+    if not flags:  # CUDA keeps torch
+        assert resolve_inference(args, "cuda")[:2] == ("torch", "fp32")
+
+
+def test_vo_run_default_without_native_bf16_records_onnx_and_matches_fp32(tmp_path, monkeypatch):
+    """The default on a CPU without native bf16 is recorded in run.json (config.inference:
+    backend, precision, chosen) and its depth and poses match an explicit torch fp32 run:
+    depth within 1e-3 relative, poses within 1e-4 (shipped checkpoint, 64x32, 5 frames)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import json
+
+    import vo.backends
+    from vo.run import main
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    _write_sequence(tmp_path, 5)
+    common = ["p", "--data-root", str(tmp_path), "--size", f"{W}x{H}", "--no-eval",
+              "--threads", "1"]
+    assert main([*common, "--out", str(tmp_path / "auto")]) == 0
+    assert main([*common, "--out", str(tmp_path / "torch"), "--backend", "torch"]) == 0
+    runs = {k: json.loads((tmp_path / k / "run.json").read_text())["config"]["inference"]
+            for k in ("auto", "torch")}
+    assert (runs["auto"]["backend"], runs["auto"]["precision"]) == ("onnx", "fp32")
+    assert runs["auto"]["chosen"].startswith("default: ONNX Runtime fp32")
+    assert runs["auto"]["cpu_bf16"] is False
+    assert (runs["torch"]["backend"], runs["torch"]["chosen"]) == ("torch", "flags")
+    depth_files = sorted((tmp_path / "torch" / "depth").glob("*.npy"))
+    assert len(depth_files) == 5
+    for f in depth_files:
+        a, b = np.load(tmp_path / "auto" / "depth" / f.name), np.load(f)
+        assert np.abs(a.astype(np.float64) / b - 1).max() < 1e-3, f.name
+    pa, pb = (np.loadtxt(tmp_path / k / "poses.txt") for k in ("auto", "torch"))
+    np.testing.assert_allclose(pa, pb, atol=1e-4)

@@ -138,10 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
     p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
     p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnx"),
+    p.add_argument("--backend", choices=("torch", "onnx"),
                    help="plain modes: run the networks with torch (batch norm folded) or ONNX "
-                        "Runtime (default torch; see vo.backends)")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "int8"),
+                        "Runtime (see vo.backends). Default, with neither --backend nor "
+                        "--precision: onnx fp32 in baseline mode on a CPU without native "
+                        "bfloat16 where onnxruntime is installed (faster, same depth within "
+                        "~1e-4), else torch fp32; run.json config.inference says which and why")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8"),
                    help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
                         "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
                         "calibrated on the run's frames; approximate: with the shipped 416x128 "
@@ -298,6 +301,37 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def resolve_inference(args, device: str) -> tuple[str, str, str]:
+    """``(backend, precision, why)`` of the run's networks: the flags where either is given
+    (the other then defaults to torch / fp32, as before), else the fastest path that keeps
+    fp32's outputs for this CPU (issue 25; ``bench/bench_fp32_paths.py``): ONNX Runtime fp32
+    in baseline mode on a CPU without native bf16 (its NCHWc convolutions beat torch's oneDNN
+    fp32 there, depth within ~1e-4 relative), torch fp32 otherwise."""
+    if args.backend is not None or args.precision is not None:
+        return args.backend or "torch", args.precision or "fp32", "flags"
+    if "refine" in args.mode:
+        return "torch", "fp32", "default: refinement adapts the float32 torch weights"
+    if args.mode != "baseline":
+        return "torch", "fp32", ("default: the exported ONNX graphs take no instance masks "
+                                 "(--mode motion)")
+    if device != "cpu":
+        return "torch", "fp32", f"default: torch on {device}"
+    from vo.backends import cpu_supports_bf16
+
+    if cpu_supports_bf16():
+        return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
+                                 "bf16 is faster, approximate)")
+    try:
+        import onnx  # noqa: F401  (the export needs it)
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
+                                 "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
+    return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "
+                            "than torch fp32 there, the same depth within ~1e-4 relative; "
+                            "--backend torch for torch)")
+
+
 def _main(args) -> int:
     import torch
 
@@ -352,26 +386,27 @@ def _main(args) -> int:
                               adapt_precision=refine_precision,
                               freeze_depth_encoder=args.refine_freeze_encoder)
     run_model = model
-    inference = {"backend": "torch", "precision": "fp32", "wrapped": False}
+    backend, precision, chosen = resolve_inference(args, device)
+    inference = {"backend": "torch", "precision": "fp32", "wrapped": False, "chosen": chosen}
     if "refine" in args.mode:
-        if args.backend != "torch" or args.precision != "fp32":
+        if backend != "torch" or precision != "fp32":
             raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
                            "torch --precision fp32 only (see the --refine-* options)")
     else:
         from vo.backends import BackendError, calibration_frames, inference_model
 
         calib = None
-        if args.backend == "onnx" and args.precision == "int8":
+        if backend == "onnx" and precision == "int8":
             calib = calibration_frames(seq, size, frames)
         try:
-            run_model = inference_model(model, args.backend, args.precision, device=device,
+            run_model = inference_model(model, backend, precision, device=device,
                                         calibration=calib, size=tuple(size))
         except BackendError as exc:
             raise RunError(str(exc)) from None
-        inference = {**run_model.describe(), "wrapped": True}
+        inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
         for note in run_model.assumptions:
             _assume(seq, note)
-        if args.backend == "onnx" and args.mode == "motion":
+        if backend == "onnx" and args.mode == "motion":
             _assume(seq, "--backend onnx --mode motion: depth runs on ONNX Runtime, but the "
                          "masked ego-motion and the object motion run on torch (fp32): the "
                          "exported graphs do not take instance masks")
