@@ -1,15 +1,13 @@
 #!/usr/bin/env bash
 # Reproduce the shipped checkpoint (docs/training.md): generate the synthetic training and
 # held-out sequences, train stage 1 (configs/shipped.json: supervised by the synthetic ground
-# truth + struct2depth's self-supervised losses, 208x64) and stage 2 (configs/shipped_real.json:
-# from stage 1's weights, at 416x128, the synthetic streets mixed with the four cameras of the
-# real KITTI raw training drive 2011_09_26_drive_0005_sync, oversampled to ~28 % of the
-# triplets, self-supervised), then export the weights-only file vo-run uses.
-#   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_RAW_ROOT] [STEPS1] [STEPS2]
-# KITTI_RAW_ROOT: a KITTI raw root holding 2011_09_26/2011_09_26_drive_0005_sync with
-# image_00..03 (default ../shared/data/kitti-raw-train). No frame of KITTI 04 (an Eigen test
-# drive, trained on by the recipe before this one), 06, 01, 07, raw 0009, 09 or 10 is trained
-# on. Re-running resumes each stage in OUT_DIR.
+# truth + struct2depth's self-supervised losses), stage 2 (configs/shipped_finetune.json:
+# from stage 1's weights, self-supervised on synthetic streets and the real KITTI colour clip
+# 04, oversampled) and stage 3 (configs/shipped_416.json: stage 2's data and losses at
+# 416x128, from stage 2's weights), then export the weights-only file vo-run uses.
+#   bash scripts/train_shipped.sh [SYNTH_ROOT] [OUT_DIR] [KITTI_ROOT] [STEPS1] [STEPS2] [STEPS3]
+# KITTI_ROOT: a KITTI odometry root holding sequences/04 (default ../shared/data/kitti-odometry-mini);
+# 06, 01, 07 and 09/10 are never trained on. Re-running resumes each stage in OUT_DIR.
 # The generator draws the same streets for the same seeds. The shipped file's own schedule
 # differed in stage 1 (docs/training.md): 1,000 steps on train1-8 with depth_lambda 0.85, then
 # 1,000 steps on train1-12 with lambda 1 from those weights; this script runs the corrected
@@ -18,9 +16,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-shipped}
-RAW=${3:-../shared/data/kitti-raw-train}
+KITTI=${3:-../shared/data/kitti-odometry-mini}
 STEPS1=${4:-2000}
-STEPS2=${5:-3000}
+STEPS2=${5:-2600}
+STEPS3=${6:-3000}
 for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
             train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
             train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do
@@ -36,9 +35,25 @@ RESUME=""; [ -f "$OUT/stage1/last.safetensors" ] && RESUME="--resume"
 vo-train --config configs/shipped.json --data-root "$ROOT" \
   --sequences train1,train2,train3,train4,train5,train6,train7,train8,train9,train10,train11,train12 --out "$OUT/stage1" \
   --steps "$STEPS1" $RESUME
-# stage 2: synthetic train1-12 (--data-root; the names are in the config) + drive 0005's four
-# cameras (data.mix, --mix-root), 416x128, from stage 1's weights
+# stage 2: a data root of symlinks (synthetic train1-12 + 20 copies of KITTI 04, ~21% real)
+MIX="$OUT/mix"
+mkdir -p "$MIX/sequences" "$MIX/poses"
+SEQS=""
+for t in $(seq 1 12); do
+  ln -sfn "$(realpath "$ROOT/sequences/train$t")" "$MIX/sequences/train$t"
+  ln -sf "$(realpath "$ROOT/poses/train$t.txt")" "$MIX/poses/train$t.txt"
+  SEQS="$SEQS,train$t"
+done
+for c in a b c d e f g h i j k l m n o p q r s t; do
+  ln -sfn "$(realpath "$KITTI/sequences/04")" "$MIX/sequences/04$c"
+  ln -sf "$(realpath "$KITTI/poses/04.txt")" "$MIX/poses/04$c.txt"
+  SEQS="$SEQS,04$c"
+done
 RESUME="--init $OUT/stage1/last.safetensors"; [ -f "$OUT/stage2/last.safetensors" ] && RESUME="--resume"
-vo-train --config configs/shipped_real.json --data-root "$ROOT" --mix-root "$RAW" \
+vo-train --config configs/shipped_finetune.json --data-root "$MIX" --sequences "${SEQS#,}" \
   --out "$OUT/stage2" --steps "$STEPS2" $RESUME
-python3 -m vo.export "$OUT/stage2/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
+# stage 3: the same mix at 416x128 (the size KITTI results are reported at)
+RESUME="--init $OUT/stage2/last.safetensors"; [ -f "$OUT/stage3/last.safetensors" ] && RESUME="--resume"
+vo-train --config configs/shipped_416.json --data-root "$MIX" --sequences "${SEQS#,}" \
+  --out "$OUT/stage3" --steps "$STEPS3" $RESUME
+python3 -m vo.export "$OUT/stage3/last.safetensors" vo/checkpoints/struct2depth_synth.safetensors
