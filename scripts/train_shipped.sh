@@ -20,15 +20,7 @@ KITTI=${3:-../shared/data/kitti-odometry-mini}
 STEPS1=${4:-2000}
 STEPS2=${5:-2600}
 STEPS3=${6:-3000}
-for spec in test1:101:mixed test2:102:lead train1:1:mixed train2:2:traffic train3:3:lead \
-            train4:4:static train5:5:mixed train6:6:traffic train7:7:mixed train8:8:lead \
-            train9:9:traffic train10:10:mixed train11:11:static train12:12:mixed; do
-  IFS=: read -r name seed scenario <<<"$spec"
-  frames=300; case $name in test*) frames=150;; esac
-  if [ ! -f "$ROOT/poses/$name.txt" ]; then
-    vo-synth "$name" --data-root "$ROOT" --frames "$frames" --seed "$seed" --scenario "$scenario" --size 416x128 --quiet
-  fi
-done
+bash scripts/synth_streets.sh "$ROOT"
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 # stage 1: supervised + self-supervised on synthetic streets
 RESUME=""; [ -f "$OUT/stage1/last.safetensors" ] && RESUME="--resume"
