@@ -236,7 +236,8 @@ def check_run_overwrite(out: PathLike) -> None:
                               f"the run while unchanged)")
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The SHA-256 of a file's bytes, hex (the ledger's, and run.json's checkpoint hash)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -274,7 +275,7 @@ def written_by_toolkit(path: PathLike) -> bool:
     if not isinstance(entry, dict):
         return False
     try:
-        return entry.get("sha256") == _sha256(p)
+        return entry.get("sha256") == sha256_file(p)
     except OSError:
         return False
 
@@ -312,6 +313,6 @@ def record_written(path: PathLike, by: str) -> None:
     if files is None:
         return
     files = dict(files)
-    files[p.name] = {"sha256": _sha256(p), "by": by}
+    files[p.name] = {"sha256": sha256_file(p), "by": by}
     write_text_atomic(p.parent / LEDGER, json.dumps(
         {"format": LEDGER_FORMAT, "version": 1, "files": files}, indent=1, sort_keys=True) + "\n")

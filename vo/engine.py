@@ -20,7 +20,6 @@ Units: every frame's depth and motion are brought into the first frame's unit by
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections import OrderedDict
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rundir.outputs import sha256_file
 from vo.data.instances import ID_ALIGNMENTS
 from vo.data.preprocess import Preprocess
 from vo.progress import Progress, format_duration
@@ -64,14 +64,6 @@ MAX_INSTANCES = 8
 
 class RunError(ValueError):
     """Bad input to vo-run, with a message that says what was expected."""
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def parse_frames(text: str | None, n: int, name: str) -> tuple[int, int]:
@@ -576,6 +568,10 @@ class _Run:
         self.objects = objects  # an ObjectLog in motion mode, else None
         self.geometric = geometric  # a GeometricPairs with --pose geometric, else None
         self.pose_refine = pose_refine  # a vo.pose_refine.PairPoseRefiner, else None
+        #: run-unit depth of each frame whose outgoing pair is not written yet (what the
+        #: geometric back-end and the pose refinement read); None: neither runs
+        self.pair_depth: dict[int, np.ndarray] | None = (
+            {} if geometric is not None or pose_refine is not None else None)
         self.fwd_raw: dict[int, np.ndarray] = {}  # T_c_c+1 of centre c in frame c's own unit
         self.prev_scaled_depth = None
         self.poses = [np.eye(4)]  # T_w_k, chained as the writer chains them
@@ -591,18 +587,14 @@ class _Run:
             d_first = (d_first * chain.start(d_first)).astype(np.float32)  # g_0: 1 or metres
             self.prev_scaled_depth = d_first
             writer.add_depth(self.a, d_first)
-            if self.geometric is not None:
-                self.geometric.depth[self.a] = d_first
-            if self.pose_refine is not None:
-                self.pose_refine.depth[self.a] = d_first
+            if self.pair_depth is not None:
+                self.pair_depth[self.a] = d_first
         d_c = raw_depth(i, c, c)
         g_c = chain.step(d_c, T_fwd=self.fwd_raw.pop(c - 1, None), T_bwd=ego[i, 0])
         scaled_c = (d_c * g_c).astype(np.float32)
         writer.add_depth(c, scaled_c)
-        if self.geometric is not None:
-            self.geometric.depth[c] = scaled_c
-        if self.pose_refine is not None:
-            self.pose_refine.depth[c] = scaled_c
+        if self.pair_depth is not None:
+            self.pair_depth[c] = scaled_c
         ego_c = scaled_translation(ego[i], g_c)  # [T_c-1_c, T_c_c+1] in the run's unit
         self.pairs.add(p, ego_c[0], ego_c[1])
         self.fwd_raw[c] = ego[i, 1]
@@ -621,10 +613,13 @@ class _Run:
     def emit_pairs(self, last_centre: int) -> None:
         for T in self.pairs.ready(last_centre):
             T = np.asarray(T)
-            if self.geometric is not None:  # frame k = the pair about to be written
-                T = self.geometric.pair(self.a + len(self.poses) - 1, T)
-            if self.pose_refine is not None:  # after the motion is chosen, net or geometric
-                T = self.pose_refine.pair(self.a + len(self.poses) - 1, T)
+            if self.pair_depth is not None:  # frame k = the pair about to be written
+                k = self.a + len(self.poses) - 1
+                depth_k = self.pair_depth.pop(k)
+                if self.geometric is not None:
+                    T = self.geometric.pair(k, T, depth_k)
+                if self.pose_refine is not None:  # after the motion is chosen
+                    T = self.pose_refine.pair(k, T, depth_k)
             self.writer.add_motion(T)
             self.poses.append(self.poses[-1] @ np.asarray(T, dtype=np.float64))
 
@@ -637,15 +632,13 @@ class GeometricPairs:
     def __init__(self, backend, source: FrameSource, K_native: np.ndarray) -> None:
         self.backend, self.source = backend, source
         self.K = np.asarray(K_native, dtype=np.float64)
-        self.depth: dict[int, np.ndarray] = {}  # frame -> depth in the run's unit
 
-    def pair(self, k: int, T_net: np.ndarray) -> np.ndarray:
-        """``T_k_k+1`` of frames k, k+1 (both read, frame k's depth written)."""
+    def pair(self, k: int, T_net: np.ndarray, depth_k: np.ndarray) -> np.ndarray:
+        """``T_k_k+1`` of frames k, k+1 (both read) from frame k's depth in the run's unit."""
         image_k, ids_k = self.source.native.pop(k)
         image_k1 = self.source.native[k + 1][0]
         exclude = ids_k > 0 if ids_k is not None else None
-        T, _info = self.backend.estimate(image_k, image_k1, self.depth.pop(k), self.K,
-                                         T_net, exclude)
+        T, _info = self.backend.estimate(image_k, image_k1, depth_k, self.K, T_net, exclude)
         return T
 
     def summary(self) -> dict:

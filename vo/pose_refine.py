@@ -449,7 +449,7 @@ class PairPoseRefiner:
     geometric back-end's) refined on the network-resolution frames the run holds (a
     :class:`vo.engine.FrameSource`'s ``cache``: frames k and k+1 are both still there when
     pair k is emitted, which is right after the triplet centred at k+1) and frame k's depth in
-    the run's unit (given by the engine as it writes it, kept here until the pair is done).
+    the run's unit (the engine's, as it wrote it).
     Pixels on instance masks (possibly-moving objects), where the run has them, are not used.
     """
 
@@ -462,10 +462,9 @@ class PairPoseRefiner:
         # on 04 and raw 0005 the same 5-frame ATE as every pixel at 0.65x the time
         self.options = {"stride": stride, **options}
         self.K = K.detach().float().cpu().reshape(3, 3)
-        self.depth: dict[int, object] = {}  # frame -> depth (H, W) in the run's unit
         self.stats = PoseRefineStats(steps=steps, method=method, levels=levels)
 
-    def pair(self, k: int, T_k_k1):
+    def pair(self, k: int, T_k_k1, depth_k):
         """``T_k_k+1`` (4, 4) numpy refined, or as given where the loss did not decrease."""
         import time
 
@@ -476,7 +475,7 @@ class PairPoseRefiner:
                                f"the run holds {sorted(self.source.cache)}")
         image_k, ids_k = self.source.cache[k]
         image_k1 = self.source.cache[k + 1][0]
-        depth = torch.as_tensor(np.asarray(self.depth.pop(k)), dtype=torch.float32)
+        depth = torch.as_tensor(np.asarray(depth_k), dtype=torch.float32)
         mask = torch.from_numpy(np.asarray(ids_k) == 0) if ids_k is not None else None
         t0 = time.perf_counter()
         T, info = refine_pair_pose(image_k[None].float().cpu(), image_k1[None].float().cpu(),
