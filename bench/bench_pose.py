@@ -42,13 +42,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
 CLIPS = ("04", "06", "01", "07")  # 07 held out: last, untuned
 FIRST_FRAMES = {"04": 51, "06": 51, "01": 51, "07": 160}
-
-
-def _path_length(poses: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
 
 def _variants(skip: set[str]) -> list[tuple[str, dict]]:
@@ -130,6 +127,8 @@ def _baselines(run_dir: Path, shared: Path, name: str) -> dict:
 
 
 def bench_clip(model, size, shared: Path, name: str, height: float, variants, work: Path):
+    from bench_metric import _path_length
+
     from eval.summary import evaluate_run
     from vo.data import open_sequence, read_kitti_poses
     from vo.engine import run_sequence
