@@ -75,6 +75,11 @@ class ModelConfig:
     # baseline's length in a mean-normalised depth's unit is b / (the image's mean depth in
     # metres), which the normalisation takes away (see Struct2Depth.forward)
     stereo: bool = False
+    # the depth net's channel multiplier (vo.networks.DepthNet width): 1 = the paper's
+    # ResNet-18 U-Net; below 1 a slimmer net of the same topology, e.g. 0.5 for the student
+    # distilled from the shipped model (vo.distill). Stored in a checkpoint's config only when
+    # not 1, so every older checkpoint and training run reads as width 1, as it was trained.
+    depth_width: float = 1.0
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
     def __post_init__(self) -> None:
@@ -140,6 +145,11 @@ class ModelConfig:
                 f"{self.depth_normalisation!r}): mean-normalised depth is in units of each "
                 "image's mean depth, so the stereo baseline b metres is b / mean depth (m) in "
                 "that unit, and the mean depth in metres is what the normalisation removes")
+        if (not isinstance(self.depth_width, (int, float)) or isinstance(self.depth_width, bool)
+                or not 0.0 < self.depth_width <= 1.0):
+            raise ConfigError(f"ModelConfig.depth_width must be a number in (0, 1], got "
+                              f"{self.depth_width!r}")
+        self.depth_width = float(self.depth_width)
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"ModelConfig.mask_threshold must be in (0, 1), got "
                               f"{self.mask_threshold!r}")
@@ -163,6 +173,8 @@ class ModelConfig:
         """Plain JSON-serialisable dict (tuples become lists)."""
         d = asdict(self)
         d["class_names"] = list(self.class_names)
+        if d["depth_width"] == 1.0:  # the full-width net: configs as before the field existed
+            del d["depth_width"]
         return d
 
     @classmethod

@@ -31,7 +31,16 @@ __all__ = [
     "PretrainedWeightsError",
     "ResNet18Encoder",
     "load_pretrained_encoder",
+    "scaled_channels",
 ]
+
+
+def scaled_channels(channels: int, width: float) -> int:
+    """``channels`` times the width multiplier ``width``, a multiple of 8 (at least 8) below
+    full width: the vector width of the CPU kernels. ``width=1`` keeps ``channels``."""
+    if width == 1.0:
+        return channels
+    return max(8, round(channels * width / 8.0) * 8)
 
 
 class PretrainedWeightsError(ValueError):
@@ -82,21 +91,24 @@ class ResNet18Encoder(nn.Module):
     """ResNet-18 (He et al. 2016) feature pyramid, parameter names as torchvision's.
 
     Input: normalised images (B, 3, H, W). Output: five feature maps, channels 64, 64, 128, 256,
-    512 at strides 2, 4, 8, 16, 32.
+    512 at strides 2, 4, 8, 16, 32 (times ``width``, see :func:`scaled_channels`: a slimmer
+    encoder of the same topology for a distilled depth net, :mod:`vo.distill`).
     """
 
     channels = (64, 64, 128, 256, 512)
 
-    def __init__(self) -> None:
+    def __init__(self, width: float = 1.0) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        c = tuple(scaled_channels(ch, width) for ch in ResNet18Encoder.channels)
+        self.channels = c  # this instance's; the class attribute is the full-width ResNet-18's
+        self.conv1 = nn.Conv2d(3, c[0], 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(c[0])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.layer1 = nn.Sequential(BasicBlock(64, 64), BasicBlock(64, 64))
-        self.layer2 = nn.Sequential(BasicBlock(64, 128, 2), BasicBlock(128, 128))
-        self.layer3 = nn.Sequential(BasicBlock(128, 256, 2), BasicBlock(256, 256))
-        self.layer4 = nn.Sequential(BasicBlock(256, 512, 2), BasicBlock(512, 512))
+        self.layer1 = nn.Sequential(BasicBlock(c[0], c[1]), BasicBlock(c[1], c[1]))
+        self.layer2 = nn.Sequential(BasicBlock(c[1], c[2], 2), BasicBlock(c[2], c[2]))
+        self.layer3 = nn.Sequential(BasicBlock(c[2], c[3], 2), BasicBlock(c[3], c[3]))
+        self.layer4 = nn.Sequential(BasicBlock(c[3], c[4], 2), BasicBlock(c[4], c[4]))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -174,27 +186,33 @@ class DepthNet(nn.Module):
     ``disp[s]`` has shape (B, 1, ceil(H / 2**s), ceil(W / 2**s)). H and W must be multiples of
     32 for the skips to line up without resizing (other sizes work, with resizing).
     ``initial_disparity``: None (PyTorch's default init of the heads: disparity about 5 at
-    the start), or the disparity the heads' bias starts at.
+    the start), or the disparity the heads' bias starts at. ``width``: every encoder and
+    decoder channel count times it (:func:`scaled_channels`; 1 = the paper's network, 0.5 =
+    the distilled student of :mod:`vo.distill`, a quarter of the arithmetic).
     """
 
     filters = (16, 32, 64, 128, 256)
 
     def __init__(self, scales: int = 4, activation: str = "relu",
-                 initial_disparity: float | None = None) -> None:
+                 initial_disparity: float | None = None, width: float = 1.0) -> None:
         super().__init__()
         if not 1 <= scales <= 4:
             raise ValueError(f"DepthNet supports 1..4 disparity scales, got {scales}")
+        if not 0.0 < width <= 1.0:
+            raise ValueError(f"DepthNet width must be in (0, 1], got {width!r}")
         if activation not in ("relu", "elu"):
             raise ValueError(f"activation must be 'relu' or 'elu', got {activation!r}")
         self.scales = scales
+        self.width = width
         self.normalise = _Normalise()
-        self.encoder = ResNet18Encoder()
+        self.encoder = ResNet18Encoder(width)
         act = nn.ReLU if activation == "relu" else nn.ELU
-        skip_ch = (0,) + ResNet18Encoder.channels[:4]  # skips at strides 1, 2, 4, 8, 16
+        skip_ch = (0,) + self.encoder.channels[:4]  # skips at strides 1, 2, 4, 8, 16
+        self.filters = tuple(scaled_channels(f, width) for f in DepthNet.filters)
         self.upconvs = nn.ModuleList()
         self.iconvs = nn.ModuleList()
         self.heads = nn.ModuleDict()
-        in_ch = ResNet18Encoder.channels[4]
+        in_ch = self.encoder.channels[4]
         for level in range(4, -1, -1):  # output stride 2**level
             out_ch = self.filters[level]
             self.upconvs.append(nn.Sequential(

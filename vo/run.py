@@ -23,9 +23,8 @@ from vo.engine import (  # noqa: F401  (re-exported: vo.run's engine API)
     run_sequence,
     sha256_file,
 )
+from vo.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
 from vo.paths import resolve_data_root
-
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "struct2depth_synth.safetensors"
 
 
 def baselines_available() -> bool:
@@ -51,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
                    "repository's sequences/ folder)")
     p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
-                   f"{SHIPPED_CHECKPOINT.name})")
+                   f"{SHIPPED_CHECKPOINT.name}; in baseline mode on a CPU without native bf16 "
+                   f"its distilled student {LITE_CHECKPOINT.name} where that passed its "
+                   "validation gate: vo.lite)")
     p.add_argument("--mode", default="baseline", choices=MODES,
                    help="baseline: depth + ego-motion; motion: + object motion (needs masks); "
                         "refine: online refinement; motion+refine: both (default baseline)")
@@ -351,12 +352,17 @@ def _main(args) -> int:
     for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
         print(f"vo-run: warning: {note}", file=sys.stderr)
     frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)
-    ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
-    if not ckpt.is_file():
-        raise RunError(f"checkpoint {ckpt} not found")
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    from vo.lite import choose_checkpoint  # the shipped model or its distilled student
+
+    ckpt, model_why = choose_checkpoint(
+        args.checkpoint, mode=args.mode, device=device,
+        size=parse_size(args.size) if args.size else None,
+        inference_flags=args.backend is not None or args.precision is not None)
+    if not ckpt.is_file():
+        raise RunError(f"checkpoint {ckpt} not found")
     try:
         model, cfg, info = load_model(ckpt, device=device)
     except CheckpointError as exc:
@@ -387,7 +393,8 @@ def _main(args) -> int:
                               freeze_depth_encoder=args.refine_freeze_encoder)
     run_model = model
     backend, precision, chosen = resolve_inference(args, device)
-    inference = {"backend": "torch", "precision": "fp32", "wrapped": False, "chosen": chosen}
+    inference = {"backend": "torch", "precision": "fp32", "wrapped": False, "chosen": chosen,
+                 "model": model_why}
     if "refine" in args.mode:
         if backend != "torch" or precision != "fp32":
             raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
@@ -403,7 +410,8 @@ def _main(args) -> int:
                                         calibration=calib, size=tuple(size))
         except BackendError as exc:
             raise RunError(str(exc)) from None
-        inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
+        inference = {**run_model.describe(), "wrapped": True, "chosen": chosen,
+                     "model": model_why}
         for note in run_model.assumptions:
             _assume(seq, note)
         if backend == "onnx" and args.mode == "motion":

@@ -1,0 +1,280 @@
+"""The distilled depth net (issue 25): speed beside monodepth2 and the teacher, with and without
+native bf16, and its accuracy against the teacher's on the validation sets.
+
+    python bench/bench_lite.py [--student CKPT] [--teacher CKPT] [--rounds 7] [--e2e-rounds 2]
+                               [--sequence 04] [--isa AVX2,native] [--skip speed,accuracy]
+                               [--held-out] [--json OUT]
+
+Speed (a child process per oneDNN ISA, ``ONEDNN_MAX_CPU_ISA=AVX2`` emulating a CPU without
+native bf16, and ``native``; torch's default threads; ONNX Runtime's own kernels ignore the
+cap): per frame at the checkpoints' 416x128, batch 1, the minimum over ``--rounds`` interleaved
+rounds of monodepth2's networks (depth net on a frame plus its pose net on a pair,
+``monodepth2_standin``), the teacher's and the student's depth net plus the ego-motion net once
+(torch fp32 with batch norm folded, ONNX Runtime fp32); then ``vo-run`` end to end on
+``--sequence`` (the loop of run.json's ``timings``: decode, resize, networks, scale chain,
+writes) with its defaults and no ``--checkpoint`` (what it chooses for that CPU, printed from
+run.json's ``config.inference``), and with the teacher given explicitly.
+
+Accuracy (in this process, torch fp32): validation sets only unless ``--held-out``: depth Abs
+Rel on the held-out synthetic test1 / test2 (every 3rd frame, ``bench_learning.evaluate``), the
+5-frame ATE of a baseline run on KITTI 04 (51 frames), drive 0005's velodyne Abs Rel (frames
+0-4, Eigen protocol, ``bench_model``); the gate: student within +1 % (Abs Rel) and +2 % (ATE)
+of the teacher's. ``--held-out`` adds 07's 5-frame ATE and drive 0009's Abs Rel: scored once,
+at the end, never tuned on.
+
+Printed (and ``--json``); asserts nothing. The machine may be shared: the load average is
+printed with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+CKPTS = REPO / "vo" / "checkpoints"
+GATE = {"abs_rel": 0.01, "ate5": 0.02}  # relative tolerance of the student against the teacher
+
+
+def _timed(cands: dict, rounds: int) -> dict:
+    import torch
+
+    best = {k: float("inf") for k in cands}
+    with torch.no_grad():
+        for fn in cands.values():
+            fn()
+        for _ in range(rounds):
+            for k, fn in cands.items():
+                t = time.perf_counter()
+                fn()
+                best[k] = min(best[k], time.perf_counter() - t)
+    return best
+
+
+def _vo_run(args_list: list[str], out: Path) -> dict:
+    cmd = [sys.executable, "-m", "vo.run", *args_list, "--no-eval", "--out", str(out),
+           "--overwrite"]
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    man = json.loads((out / "run.json").read_text())
+    inf = man.get("config", {}).get("inference", {})
+    return {"loop_s": man["timings"]["total_s"], "frames": man["frame_count"],
+            "backend": inf.get("backend"), "precision": inf.get("precision"),
+            "chosen": inf.get("chosen"), "model": inf.get("model"),
+            "checkpoint": Path(man.get("checkpoint", {}).get("path", "?")).name}
+
+
+def child(args) -> dict:
+    """The speed figures of one ISA setting (run in its own process: the cap is read at
+    oneDNN's start)."""
+    import torch
+
+    from vo.backends import InferenceModel, cpu_supports_bf16
+    from vo.checkpoint import load_model
+
+    res = {"isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"), "threads":
+           torch.get_num_threads(), "cpu_bf16": cpu_supports_bf16(),
+           "load_average_start": os.getloadavg()}
+    models = {"teacher": load_model(args.teacher)[0], "student": load_model(args.student)[0]}
+    W, H = 416, 128
+    frame, trip = torch.rand(1, 3, H, W), torch.rand(1, 3, 3, H, W)
+    cands = {}
+    for name, model in models.items():
+        for backend in ("torch", "onnx"):
+            m = InferenceModel(model, backend, "fp32", size=(W, H))
+            cands[f"{name} {backend} fp32|depth"] = lambda m=m: m.predict_depth(frame)
+            cands[f"{name} {backend} fp32|ego"] = lambda m=m: m.predict_ego_motion(trip)
+    from monodepth2_standin import monodepth2_nets
+
+    (enc, dec, penc, pdec), _ = monodepth2_nets()
+    pair = torch.rand(1, 6, H, W)
+    cands["monodepth2|depth"] = lambda: dec(enc(frame))
+    cands["monodepth2|ego"] = lambda: pdec([penc(pair)])
+    best = _timed(cands, args.rounds)
+    res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
+    seq = [args.sequence, "--data-root", args.data_root]
+    e2e: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(args.e2e_rounds):
+            for label, extra in (("vo-run default", []),
+                                 ("vo-run --checkpoint teacher", ["--checkpoint",
+                                                                  args.teacher])):
+                r = _vo_run(seq + extra, Path(tmp) / "run")
+                if label not in e2e or r["loop_s"] < e2e[label]["loop_s"]:
+                    e2e[label] = r
+    res["e2e"] = e2e
+    res["load_average_end"] = os.getloadavg()
+    return res
+
+
+def speed(args) -> list[dict]:
+    out = []
+    for isa in args.isa.split(","):
+        env = {k: v for k, v in os.environ.items() if k != "ONEDNN_MAX_CPU_ISA"}
+        if isa != "native":
+            env["ONEDNN_MAX_CPU_ISA"] = isa
+        cmd = [sys.executable, __file__, "--child", "--student", args.student, "--teacher",
+               args.teacher, "--rounds", str(args.rounds), "--e2e-rounds", str(args.e2e_rounds),
+               "--sequence", args.sequence, "--data-root", args.data_root]
+        p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
+                           env={**env, "PYTHONPATH": str(REPO)})
+        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("CHILD ")]
+        if p.returncode != 0 or not lines:
+            raise RuntimeError(f"speed child ({isa}) failed:\n{p.stderr[-3000:]}")
+        out.append(json.loads(lines[-1][len("CHILD "):]))
+    _print_speed(out)
+    return out
+
+
+def _print_speed(results: list[dict]) -> None:
+    heads = [f"{r['isa']} ({'native bf16' if r['cpu_bf16'] else 'no native bf16'})"
+             for r in results]
+    print(f"\n### Speed per frame at 416x128, {results[0]['threads']} threads (ms/frame, "
+          "frames/s; networks: depth + one ego-motion, min of interleaved rounds)\n")
+    print("| | " + " | ".join(heads) + " |")
+    print("|---|" + "---|" * len(results))
+    names = list(dict.fromkeys(k.split("|")[0] for k in results[0]["networks_ms"]))
+    md2 = []
+    for r in results:
+        n = r["networks_ms"]
+        md2.append(n["monodepth2|depth"] + n["monodepth2|ego"])
+    for name in names:
+        cells = []
+        for r, m in zip(results, md2, strict=True):
+            n = r["networks_ms"]
+            d, e = n[f"{name}|depth"], n[f"{name}|ego"]
+            cells.append(f"{d + e:.1f} ms ({d:.1f} + {e:.1f}), {1e3 / (d + e):.1f}/s, "
+                         f"{m / (d + e):.2f}x md2")
+        print(f"| {name} networks | " + " | ".join(cells) + " |")
+    for label in results[0]["e2e"]:
+        cells = []
+        for r, m in zip(results, md2, strict=True):
+            e = r["e2e"][label]
+            ms = 1e3 * e["loop_s"] / e["frames"]
+            cells.append(f"{ms:.1f} ms, {1e3 / ms:.1f}/s, {m / ms:.2f}x md2 "
+                         f"[{e['checkpoint']}, {e['backend']} {e['precision']}]")
+        print(f"| {label} (end to end) | " + " | ".join(cells) + " |")
+    print("| load average (start, end) | " + " | ".join(
+        f"{r['load_average_start'][0]:.1f}, {r['load_average_end'][0]:.1f}" for r in results)
+        + " |")
+    for r in results:
+        e = r["e2e"]["vo-run default"]
+        print(f"\n{r['isa']}: vo-run default chose {e['checkpoint']}: model: {e['model']}; "
+              f"inference: {e['chosen']}")
+        ms = 1e3 * e["loop_s"] / e["frames"]
+        m = r["networks_ms"]["monodepth2|depth"] + r["networks_ms"]["monodepth2|ego"]
+        print(f"  targets: {m / ms:.2f}x monodepth2 (>= 2: {'met' if m / ms >= 2 else 'short'}),"
+              f" {1e3 / ms:.1f} frames/s (>= 15: {'met' if 1e3 / ms >= 15 else 'short'})")
+
+
+def accuracy(args) -> dict:
+    import torch
+    from bench_learning import evaluate
+    from bench_model import _drive_depth
+
+    from eval.summary import evaluate_run
+    from vo.checkpoint import load_model
+    from vo.data import open_sequence
+    from vo.run import run_sequence
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    shared = Path(args.shared)
+    models = {"teacher": load_model(args.teacher)[0], "student": load_model(args.student)[0]}
+    rows: dict = {k: {} for k in models}
+    size = (416, 128)
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        for name in ("test1", "test2"):
+            seq = open_sequence(name, args.synth)
+            for label, model in models.items():
+                rows[label][f"synth {name} abs_rel"] = evaluate(model, seq, size,
+                                                                every=3)["abs_rel"]
+        clips = [("04", 51)] + ([("07", None)] if args.held_out else [])
+        for clip, n in clips:
+            seq = open_sequence(clip, shared / "kitti-odometry-mini")
+            for label, model in models.items():
+                run = run_sequence(seq, model, work / f"{clip}-{label}", mode="baseline",
+                                   size=size, progress=False, frames=(0, n or len(seq)))
+                rows[label][f"kitti {clip} ate5"] = evaluate_run(run)["ate5_mean"]
+        drives = [("0005", "kitti-raw-train", "2011_09_26_drive_0005_sync", range(5))]
+        if args.held_out:
+            drives.append(("0009", "kitti-raw-mini", "2011_09_26_drive_0009_sync",
+                           range(0, 51, 5)))
+        for label_d, folder, drive, frames in drives:
+            got = _drive_depth(models, shared / folder, drive, list(frames), [size],
+                               work / drive, label_d, False)
+            for r in got:
+                for label in models:
+                    if r["what"].startswith(label + " "):
+                        rows[label][f"raw {label_d} abs_rel"] = r["abs_rel"]
+    held = ("kitti 07", "raw 0009")
+    print("\n### Accuracy, torch fp32 at 416x128 (student gate: Abs Rel within +1 %, 5-frame "
+          "ATE within +2 % of the teacher's; held-out rows are not gated)\n")
+    print("| | teacher | student | student / teacher | gate |")
+    print("|---|---|---|---|---|")
+    passed = True
+    for key, t in rows["teacher"].items():
+        s = rows["student"][key]
+        tol = GATE["ate5"] if key.endswith("ate5") else GATE["abs_rel"]
+        ok = s <= t * (1 + tol)
+        gated = not key.startswith(held)
+        passed &= ok or not gated
+        print(f"| {key} | {t:.4f} | {s:.4f} | {s / t - 1:+.1%} | "
+              f"{('pass' if ok else 'FAIL') if gated else 'held out'} |")
+    print(f"\nstudent gate: {'PASS' if passed else 'FAIL'}")
+    return {"rows": rows, "passed": passed}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--student", default=str(CKPTS / "struct2depth_synth_lite.safetensors"))
+    p.add_argument("--teacher", default=str(CKPTS / "struct2depth_synth.safetensors"))
+    p.add_argument("--shared", default=str(REPO.parent / "shared" / "data"))
+    p.add_argument("--data-root", default=None, help="KITTI root of --sequence (default: "
+                   "SHARED/kitti-odometry-mini)")
+    p.add_argument("--synth", default="/work/synth", help="root of synthetic test1 / test2")
+    p.add_argument("--sequence", default="04", help="clip of the end-to-end runs (never 07)")
+    p.add_argument("--rounds", type=int, default=7)
+    p.add_argument("--e2e-rounds", type=int, default=2)
+    p.add_argument("--isa", default="AVX2,native")
+    p.add_argument("--threads", type=int, help="accuracy part only (speed: torch's default)")
+    p.add_argument("--skip", default="", help="speed and/or accuracy")
+    p.add_argument("--held-out", action="store_true", help="also score 07 and drive 0009")
+    p.add_argument("--json")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.data_root is None:
+        args.data_root = str(Path(args.shared) / "kitti-odometry-mini")
+    if args.child:
+        print("CHILD " + json.dumps(child(args)), flush=True)
+        return 0
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+    skip = set(args.skip.split(",")) - {""}
+    out = {}
+    print(f"load average {' '.join(f'{v:.1f}' for v in os.getloadavg())} on "
+          f"{os.cpu_count()} cores", flush=True)
+    if "speed" not in skip:
+        out["speed"] = speed(args)
+    if "accuracy" not in skip:
+        out["accuracy"] = accuracy(args)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

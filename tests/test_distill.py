@@ -1,0 +1,223 @@
+"""Issue 25: the slim depth net, its distillation from the shipped one, and vo-run's choice."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from vo.config import ConfigError, ModelConfig
+from vo.distill import distillation_loss, main, prune_depth_net, student_model
+from vo.lite import LITE_SIZE, SHIPPED_CHECKPOINT, choose_checkpoint
+from vo.model import Struct2Depth
+from vo.networks import DepthNet
+
+
+@pytest.mark.parametrize("width, enc, dec", [
+    (1.0, (64, 64, 128, 256, 512), (16, 32, 64, 128, 256)),
+    (0.5, (32, 32, 64, 128, 256), (8, 16, 32, 64, 128)),
+    (0.25, (16, 16, 32, 64, 128), (8, 8, 16, 32, 64)),
+])
+def test_student_architecture_shapes(width, enc, dec):
+    net = DepthNet(scales=4, activation="elu", width=width).eval()
+    assert net.encoder.channels == enc and net.filters == dec
+    with torch.no_grad():
+        disps = net(torch.rand(2, 3, 64, 96))
+    assert [tuple(d.shape) for d in disps] == [(2, 1, 64, 96), (2, 1, 32, 48), (2, 1, 16, 24),
+                                               (2, 1, 8, 12)]
+    assert all(bool(((d > 0.01) & (d < 10.01)).all()) for d in disps)
+    full = sum(p.numel() for p in DepthNet(width=1.0).parameters())
+    if width < 1:  # a slimmer net: far fewer parameters
+        assert sum(p.numel() for p in net.parameters()) < 0.3 * full
+
+
+def test_depth_width_is_validated_and_absent_at_full_width():
+    with pytest.raises(ConfigError, match="depth_width"):
+        ModelConfig(depth_width=0.0)
+    with pytest.raises(ConfigError, match="depth_width"):
+        ModelConfig(depth_width=1.5)
+    assert "depth_width" not in ModelConfig().to_dict()  # configs as before the field
+    assert ModelConfig(depth_width=0.5).to_dict()["depth_width"] == 0.5
+    assert ModelConfig.from_dict(ModelConfig().to_dict()).depth_width == 1.0
+
+
+def _zero_outside(teacher: DepthNet, width: float, seed: int = 0) -> None:
+    """Zero every channel of ``teacher`` that a ``width`` student would not keep under a
+    random choice: the dropped channels then carry exact zeros through the whole net."""
+    g = torch.Generator().manual_seed(seed)
+    student = DepthNet(width=width)
+
+    def keep(n, k):
+        mask = torch.zeros(n, dtype=torch.bool)
+        mask[torch.randperm(n, generator=g)[:k]] = True
+        return mask
+
+    te, c = teacher.encoder, student.encoder.channels
+    streams = [keep(64, c[0]), keep(128, c[2]), keep(256, c[3]), keep(512, c[4])]
+
+    def zero_bn(bn, mask):
+        bn.weight.data[~mask] = 0
+        bn.bias.data[~mask] = 0
+
+    zero_bn(te.bn1, streams[0])
+    for li, name in enumerate(("layer1", "layer2", "layer3", "layer4")):
+        for tb, sb in zip(getattr(te, name), getattr(student.encoder, name), strict=True):
+            zero_bn(tb.bn1, keep(tb.conv1.out_channels, sb.conv1.out_channels))
+            zero_bn(tb.bn2, streams[li])
+            if tb.downsample is not None:
+                zero_bn(tb.downsample[1], streams[li])
+    for tu, su in zip(teacher.upconvs, student.upconvs, strict=True):
+        m = keep(tu[0].out_channels, su[0].out_channels)
+        tu[0].weight.data[:, ~m] = 0
+        tu[0].bias.data[~m] = 0
+    for ti, si in zip(teacher.iconvs, student.iconvs, strict=True):
+        m = keep(ti[0].out_channels, si[0].out_channels)
+        ti[0].weight.data[~m] = 0
+        ti[0].bias.data[~m] = 0
+
+
+@pytest.mark.parametrize("activation", ["elu", "relu"])
+def test_pruning_keeps_the_teachers_channels_exactly(activation):
+    """A teacher whose dropped channels are zero computes exactly what its pruned student
+    computes: the pruning takes the right channels of every layer, inputs and outputs."""
+    torch.manual_seed(0)
+    teacher = DepthNet(scales=4, activation=activation, initial_disparity=0.1)
+    with torch.no_grad():  # non-trivial batch-norm statistics
+        for m in teacher.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+        _zero_outside(teacher, 0.5)
+    teacher.eval()
+    student = prune_depth_net(teacher, 0.5).eval()
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        for t, s in zip(teacher(x), student(x), strict=True):
+            torch.testing.assert_close(s, t, rtol=1e-4, atol=1e-5)
+    full = torch.nn.utils.parameters_to_vector(teacher.parameters()).numel()
+    assert torch.nn.utils.parameters_to_vector(student.parameters()).numel() < 0.3 * full
+
+
+def test_distillation_loss_zero_on_the_teacher_and_falls_on_a_tiny_batch():
+    torch.manual_seed(0)
+    teacher = DepthNet(scales=4, activation="elu").eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        target = teacher(x)
+    zero, terms = distillation_loss(target, target)
+    assert float(zero) == 0.0 and terms == {"log_l1": 0.0, "grad_l1": 0.0}
+    student = DepthNet(scales=4, activation="elu", width=0.25).train()
+    opt = torch.optim.Adam(student.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(40):
+        loss, _ = distillation_loss(student(x), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0], losses[::10]
+    with pytest.raises(ValueError, match="scales"):
+        distillation_loss(target[:2], target)
+
+
+def test_student_checkpoint_round_trip_reads_the_architecture(tmp_path):
+    """The student is saved and loaded by the ordinary checkpoint format; load_model builds
+    the width the file's config says (not guessed), and an old config (no depth_width) loads
+    as the full-width net."""
+    from vo.checkpoint import load_model, save_model_only
+
+    torch.manual_seed(0)
+    teacher = Struct2Depth(ModelConfig(activation="elu", depth_normalisation="mean")).eval()
+    student = student_model(teacher, 0.5).eval()
+    assert student.config.depth_width == 0.5
+    # the motion nets are the teacher's
+    for k, v in teacher.ego_net.state_dict().items():
+        torch.testing.assert_close(student.ego_net.state_dict()[k], v)
+    cfg = {"model": student.config.to_dict(), "data": {"size": [96, 64]}}
+    path = tmp_path / "student.safetensors"
+    save_model_only(student, cfg, path, dtype="float32")
+    loaded, _, _ = load_model(path)
+    assert loaded.config.depth_width == 0.5 and loaded.depth_net.encoder.channels[4] == 256
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.predict_depth(x), student.predict_depth(x))
+    shipped, scfg, _ = load_model(SHIPPED_CHECKPOINT)
+    assert "depth_width" not in scfg["model"] and shipped.config.depth_width == 1.0
+    assert shipped.depth_net.encoder.channels == (64, 64, 128, 256, 512)
+
+
+def _gate_for(path):
+    from rundir.outputs import sha256_file
+
+    return {"passed": True, "sha256": sha256_file(path), "figures": {"04 ate5": 0.01}}
+
+
+def test_default_checkpoint_selection(tmp_path, monkeypatch):
+    """The student is vo-run's default only on a CPU without native bf16, in baseline mode,
+    on the CPU, at its size, without --checkpoint / --backend / --precision, and only if the
+    very file that passed the gate is there."""
+    lite = tmp_path / "lite.safetensors"
+    lite.write_bytes(b"weights")
+    gate = _gate_for(lite)
+    base = {"mode": "baseline", "device": "cpu", "size": None, "inference_flags": False,
+            "native_bf16": False, "lite": lite, "gate": gate}
+
+    def pick(**kw):
+        return choose_checkpoint(kw.pop("checkpoint", None), **{**base, **kw})
+
+    path, why = pick()
+    assert path == lite and why.startswith("default: the distilled student")
+    assert pick(size=LITE_SIZE)[0] == lite
+    for kw, reason in (({"native_bf16": True}, "native bf16"),
+                       ({"mode": "motion"}, "--mode motion"),
+                       ({"device": "cuda"}, "cuda"),
+                       ({"size": (208, 64)}, "--size 208x64"),
+                       ({"inference_flags": True}, "--backend"),
+                       ({"gate": {**gate, "passed": False}}, "did not pass"),
+                       ({"gate": {**gate, "sha256": "0" * 64}}, "SHA-256 differs"),
+                       ({"lite": tmp_path / "absent.safetensors"}, "no distilled student")):
+        path, why = pick(**kw)
+        assert path == SHIPPED_CHECKPOINT and reason in why, (kw, why)
+    path, why = pick(checkpoint="mine.safetensors")
+    assert str(path) == "mine.safetensors" and why == "--checkpoint"
+    # native_bf16=None asks the CPU (mocked here)
+    import vo.backends
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: True)
+    assert pick(native_bf16=None)[0] == SHIPPED_CHECKPOINT
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    assert pick(native_bf16=None)[0] == lite
+
+
+def test_vo_run_records_the_model_choice(tmp_path, monkeypatch):
+    """run.json's config.inference.model says which checkpoint the default chose and why."""
+    import numpy as np
+
+    import vo.backends
+    from vo.run import main as vo_run
+    from vo.synth import generate
+
+    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: True)
+    generate("s", tmp_path, frames=4, size=(64, 32), seed=3)
+    rc = vo_run(["s", "--data-root", str(tmp_path), "--size", "64x32", "--no-eval",
+                 "--threads", "1", "--out", str(tmp_path / "run")])
+    assert rc == 0
+    inf = json.loads((tmp_path / "run" / "run.json").read_text())["config"]["inference"]
+    assert inf["model"] == "default: the shipped model (a CPU with native bf16)"
+    assert np.load(min((tmp_path / "run" / "depth").glob("*.npy"))).shape == (32, 64)
+
+
+def test_vo_distill_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    assert main(["--teacher", str(tmp_path / "none.safetensors"), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--teacher" in err and "no such file" in err
+    assert main(["--teacher", str(SHIPPED_CHECKPOINT), "--out", str(tmp_path / "o"),
+                 "--width", "1.0"]) == 2
+    assert "--width" in capsys.readouterr().err
+    assert main(["--teacher", str(SHIPPED_CHECKPOINT), "--out", str(tmp_path / "o"),
+                 "--synth-root", str(tmp_path)]) == 2
+    assert "--synth-root" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

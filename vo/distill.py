@@ -1,0 +1,418 @@
+"""A slimmer depth net distilled from a trained one (issue 25): ``vo-distill``.
+
+The student is :class:`vo.networks.DepthNet` at a channel width below 1 (``ModelConfig.
+depth_width``; 0.5: a quarter of the arithmetic). It starts from the teacher itself: every
+layer keeps the teacher's most important channels (:func:`prune_depth_net`: batch-norm scale
+magnitudes in the encoder, weight norms in the decoder, one choice per residual stream so the
+skips still add up), and is then trained to reproduce the teacher's multi-scale disparities on
+training frames (:func:`distillation_loss`: L1 on log-disparity plus L1 on its x/y gradients,
+scale ``s`` weighted ``2**-s``). The teacher runs on the same augmented frames (flips,
+gray, brightness), so any frame is a valid target; no ground truth is used.
+
+Training frames only: synthetic streets (``--synth-root``, its ``train*`` sequences) and KITTI
+raw drive 2011_09_26_drive_0005's four cameras (``--raw-root``), without the drive's frames
+that have velodyne scans (0-4: its depth validation). The student's checkpoint is a whole
+``Struct2Depth`` (the teacher's ego- and object-motion nets, the student's depth net, the
+teacher's config with ``depth_width`` set), so ``vo-run --checkpoint`` takes it as it takes any
+other: the architecture is read from the file.
+
+    vo-distill --teacher vo/checkpoints/struct2depth_synth.safetensors --out runs/distill \\
+        --width 0.5 --steps 3000 --time-limit-s 3600 --export vo/checkpoints/NAME.safetensors
+
+Resumable: ``--out`` holds ``last.safetensors`` (weights, Adam state, step, RNG); running the
+same command again continues from it. ``scripts/distill.sh`` is the shipped student's recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from vo.networks import BasicBlock, DepthNet
+
+#: drive 0005's frames with velodyne scans: its depth validation, never trained on
+RAW_DRIVE = "2011_09_26_drive_0005_sync"
+RAW_VALIDATION_FRAMES = frozenset(range(5))
+RAW_CAMERAS = ("00", "01", "02", "03")
+
+
+class DistillError(ValueError):
+    """A bad flag or input of vo-distill (one line, exit 2)."""
+
+
+# ----------------------------------------------------------------------------- pruning
+
+
+def _top(score: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the ``k`` largest entries of ``score``, in increasing index order."""
+    return torch.sort(torch.topk(score, k).indices).values
+
+
+def _copy_conv(dst: nn.Module, src: nn.Module, out_idx, in_idx, transposed: bool = False):
+    w = src.weight.detach()
+    w = w[in_idx][:, out_idx] if transposed else w[out_idx][:, in_idx]
+    dst.weight.data.copy_(w)
+    if src.bias is not None:
+        dst.bias.data.copy_(src.bias.detach()[out_idx])
+
+
+def _copy_bn(dst: nn.BatchNorm2d, src: nn.BatchNorm2d, idx) -> None:
+    for name in ("weight", "bias", "running_mean", "running_var"):
+        getattr(dst, name).data.copy_(getattr(src, name).detach()[idx])
+    dst.num_batches_tracked.data.copy_(src.num_batches_tracked)
+
+
+def _gamma(bn: nn.BatchNorm2d) -> torch.Tensor:
+    return bn.weight.detach().abs()
+
+
+def prune_depth_net(teacher: DepthNet, width: float) -> DepthNet:
+    """A :class:`DepthNet` of ``width`` whose every layer is a sub-layer of ``teacher``'s.
+
+    Each residual stream (the stem with layer1, and layers 2, 3, 4) keeps the channels with the
+    largest summed ``|gamma|`` of the batch norms that write into it; a block's inner channels
+    the largest ``|gamma|`` of its first norm; each decoder conv the output channels of largest
+    weight L2 norm. The inputs of every layer follow the choice of what feeds them (the
+    decoder's skips take the encoder's streams, the upsampled-disparity channel is kept)."""
+    if not 0.0 < width < 1.0:
+        raise ValueError(f"prune_depth_net: width must be in (0, 1), got {width!r}")
+    act = "elu" if isinstance(teacher.upconvs[0][1], nn.ELU) else "relu"
+    student = DepthNet(scales=teacher.scales, activation=act, width=width)
+    te, se = teacher.encoder, student.encoder
+    c = se.channels
+    streams = []
+    score = _gamma(te.bn1) + sum(_gamma(b.bn2) for b in te.layer1)
+    streams.append(_top(score, c[0]))  # stem and layer1 share one stream (identity shortcuts)
+    for name, k in (("layer2", c[2]), ("layer3", c[3]), ("layer4", c[4])):
+        layer = getattr(te, name)
+        score = sum(_gamma(b.bn2) for b in layer) + _gamma(layer[0].downsample[1])
+        streams.append(_top(score, k))
+    rgb = torch.arange(3)
+    _copy_conv(se.conv1, te.conv1, streams[0], rgb)
+    _copy_bn(se.bn1, te.bn1, streams[0])
+    stream_in = streams[0]
+    for li, name in enumerate(("layer1", "layer2", "layer3", "layer4")):
+        out = streams[li]
+        for tb, sb in zip(getattr(te, name), getattr(se, name), strict=True):
+            tb: BasicBlock
+            inner = _top(_gamma(tb.bn1), sb.conv1.out_channels)
+            _copy_conv(sb.conv1, tb.conv1, inner, stream_in)
+            _copy_bn(sb.bn1, tb.bn1, inner)
+            _copy_conv(sb.conv2, tb.conv2, out, inner)
+            _copy_bn(sb.bn2, tb.bn2, out)
+            if tb.downsample is not None:
+                _copy_conv(sb.downsample[0], tb.downsample[0], out, stream_in)
+                _copy_bn(sb.downsample[1], tb.downsample[1], out)
+            stream_in = out
+    # the encoder's outputs: f1 (stem), f2 (layer1) share streams[0]; f3..f5 streams 1..3
+    feat_idx = [streams[0], streams[0], streams[1], streams[2], streams[3]]
+    skip_idx = {4: feat_idx[3], 3: feat_idx[2], 2: feat_idx[1], 1: feat_idx[0], 0: None}
+    skip_ch_t = {lvl: (0 if lvl == 0 else te.channels[lvl - 1]) for lvl in range(5)}
+    prev = feat_idx[4]
+    for i, level in enumerate(range(4, -1, -1)):
+        tu, su = teacher.upconvs[i][0], student.upconvs[i][0]
+        up = _top(tu.weight.detach().pow(2).sum(dim=(0, 2, 3)), su.out_channels)
+        _copy_conv(su, tu, up, prev, transposed=True)
+        ti, si = teacher.iconvs[i][0], student.iconvs[i][0]
+        parts = [up]
+        offset = tu.out_channels
+        if skip_idx[level] is not None:
+            parts.append(offset + skip_idx[level])
+            offset += skip_ch_t[level]
+        if ti.in_channels > offset:  # the upsampled coarser disparity
+            parts.append(torch.arange(offset, ti.in_channels))
+        inp = torch.cat(parts)
+        out = _top(ti.weight.detach().pow(2).sum(dim=(1, 2, 3)), si.out_channels)
+        _copy_conv(si, ti, out, inp)
+        if str(level) in teacher.heads:
+            _copy_conv(student.heads[str(level)], teacher.heads[str(level)], torch.arange(1), out)
+        prev = out
+    return student
+
+
+# ------------------------------------------------------------------------------ the loss
+
+
+def _grad(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return x[..., :, 1:] - x[..., :, :-1], x[..., 1:, :] - x[..., :-1, :]
+
+
+def distillation_loss(student: list[torch.Tensor], teacher: list[torch.Tensor],
+                      grad_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Sum over scales ``s`` of ``2**-s * (mean |log d_s - log t_s| + grad_weight * mean |grad
+    log d_s - grad log t_s|)`` (x and y forward differences): the teacher's disparities as
+    targets, in log space (depth's ratios, what the mean-normalised depth keeps) and with
+    their edges (gradient matching)."""
+    if len(student) != len(teacher):
+        raise ValueError(f"distillation_loss: {len(student)} student scales vs "
+                         f"{len(teacher)} teacher scales")
+    total = student[0].new_zeros(())
+    l1_sum = grad_sum = 0.0
+    for s, (d, t) in enumerate(zip(student, teacher, strict=True)):
+        if d.shape != t.shape:
+            raise ValueError(f"distillation_loss: scale {s}: student {tuple(d.shape)} vs "
+                             f"teacher {tuple(t.shape)}")
+        diff = d.log() - t.detach().log()
+        l1 = diff.abs().mean()
+        gx, gy = _grad(diff)
+        g = gx.abs().mean() + gy.abs().mean()
+        total = total + 2.0 ** -s * (l1 + grad_weight * g)
+        l1_sum += float(l1.detach())
+        grad_sum += float(g.detach())
+    return total, {"log_l1": l1_sum, "grad_l1": grad_sum}
+
+
+# ------------------------------------------------------------------------------ frames
+
+
+class TrainingFrames:
+    """Training frames preprocessed as vo-run does: synthetic ``train*`` sequences and drive
+    0005's four cameras without its velodyne frames; ``sample(rng, n)`` draws a batch (a
+    frame from the real pool with probability ``real_fraction``) with flips, gray and
+    brightness augmentation."""
+
+    def __init__(self, size: tuple[int, int], synth_root: str | Path | None,
+                 raw_root: str | Path | None, real_fraction: float = 0.4):
+        from vo.data import open_sequence
+        from vo.data.formats import open_sequences
+        from vo.data.preprocess import Preprocess
+
+        self.size = tuple(size)
+        self.pools: dict[str, list[tuple[object, int]]] = {"synth": [], "real": []}
+        self.pre: dict[int, Preprocess] = {}
+        if synth_root is not None:
+            root = Path(synth_root)
+            names = sorted(p.name for p in (root / "sequences").glob("train*") if p.is_dir())
+            if not names:
+                raise DistillError(f"--synth-root {root}: no sequences/train* folders")
+            for name in names:
+                seq = open_sequence(name, root)
+                self.pools["synth"] += [(seq, j) for j in range(len(seq))]
+        if raw_root is not None:
+            root = Path(raw_root)
+            if not (root / "2011_09_26" / RAW_DRIVE).is_dir():
+                raise DistillError(f"--raw-root {root}: no 2011_09_26/{RAW_DRIVE} folder")
+            seqs = open_sequences("kitti-raw", root, [f"{RAW_DRIVE}_{c}" for c in RAW_CAMERAS])
+            for seq in seqs:
+                self.pools["real"] += [(seq, j) for j in range(len(seq))
+                                       if j not in RAW_VALIDATION_FRAMES]
+        if not self.pools["synth"] and not self.pools["real"]:
+            raise DistillError("vo-distill: no training frames (give --synth-root and/or "
+                               "--raw-root)")
+        self.real_fraction = real_fraction if self.pools["real"] and self.pools["synth"] else (
+            1.0 if self.pools["real"] else 0.0)
+
+    def counts(self) -> dict[str, int]:
+        return {k: len(v) for k, v in self.pools.items()}
+
+    def _image(self, seq, j: int) -> np.ndarray:
+        from vo.data.preprocess import Preprocess
+
+        pre = self.pre.get(id(seq))
+        if pre is None:
+            pre = self.pre[id(seq)] = Preprocess(self.size, seq.native_size)
+        return pre.image(seq.read_image(j))
+
+    def sample(self, rng: random.Random, n: int) -> torch.Tensor:
+        imgs = []
+        for _ in range(n):
+            pool = self.pools["real" if rng.random() < self.real_fraction else "synth"]
+            seq, j = pool[rng.randrange(len(pool))]
+            img = self._image(seq, j).astype(np.float32) / 255.0
+            if rng.random() < 0.5:
+                img = img[:, ::-1]
+            if rng.random() < 0.25:  # the scored clips are gray: show gray frames too
+                img = np.repeat(img.mean(axis=2, keepdims=True), 3, axis=2)
+            img = np.clip(img * rng.uniform(0.8, 1.2), 0.0, 1.0)
+            imgs.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
+        return torch.stack(imgs)
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def student_model(teacher_model, width: float):
+    """A ``Struct2Depth`` like ``teacher_model`` (its config with ``depth_width=width``, its
+    motion nets and priors) whose depth net is :func:`prune_depth_net` of the teacher's."""
+    from dataclasses import replace
+
+    from vo.model import Struct2Depth
+
+    cfg = replace(teacher_model.config, depth_width=width)
+    student = Struct2Depth(cfg)
+    state = {k: v for k, v in teacher_model.state_dict().items()
+             if not k.startswith("depth_net.")}
+    student.load_state_dict({**student.state_dict(), **state})
+    student.depth_net = prune_depth_net(teacher_model.depth_net, width)
+    return student
+
+
+def _lr(step: int, steps: int, lr: float, warmup: int = 50) -> float:
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, steps - warmup))
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def distill(args) -> Path:
+    """The training loop of vo-distill (see the module docstring); returns ``--out``."""
+    from rundir.atomic import write_text_atomic
+    from vo.backends import fold_batchnorm
+    from vo.checkpoint import (
+        CheckpointError,
+        load_model,
+        load_training_state,
+        publish_as,
+        save_model_only,
+        save_training_checkpoint,
+    )
+
+    out = Path(args.out)
+    teacher, tcfg, _ = load_model(args.teacher)
+    if teacher.config.depth_width != 1.0:
+        raise DistillError(f"--teacher {args.teacher}: its depth net has width "
+                           f"{teacher.config.depth_width}; distil from a full-width model")
+    size = tuple(tcfg.get("data", {}).get("size", (416, 128)))
+    frames = TrainingFrames(size, args.synth_root, args.raw_root, args.real_fraction)
+    torch.manual_seed(args.seed)
+    rng = random.Random(args.seed)
+    student = student_model(teacher, args.width)
+    net = student.depth_net
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    cfg = {**tcfg, "model": student.config.to_dict(),
+           "distill": {"teacher": str(Path(args.teacher).name),
+                       "teacher_sha256": _sha256(args.teacher), "width": args.width,
+                       "steps": args.steps, "batch": args.batch, "lr": args.lr,
+                       "grad_weight": args.grad_weight, "real_fraction": args.real_fraction,
+                       "seed": args.seed, "frames": frames.counts(),
+                       "raw_excluded_frames": sorted(RAW_VALIDATION_FRAMES)}}
+    last = out / "last.safetensors"
+    step = 0
+    if last.is_file():
+        try:
+            meta = load_training_state(last, student, opt)
+        except CheckpointError as exc:
+            raise DistillError(str(exc)) from None
+        saved = meta["config"].get("distill", {})
+        for key in ("teacher_sha256", "width", "batch", "grad_weight", "seed"):
+            if saved.get(key) != cfg["distill"][key]:
+                raise DistillError(f"{last}: saved with distill.{key}={saved.get(key)!r}, "
+                                   f"this command has {cfg['distill'][key]!r}; use a new --out")
+        step = meta["step"]
+        rng.seed(args.seed + step)
+        print(f"vo-distill: resumed from {last} at step {step}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    tnet = fold_batchnorm(teacher.depth_net).eval()
+    for p in tnet.parameters():
+        p.requires_grad_(False)
+    t0 = time.monotonic()
+    log = out / "log.jsonl"
+    net.train()
+    sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
+    while step < args.steps:
+        if args.time_limit_s and time.monotonic() - t0 > args.time_limit_s:
+            print(f"vo-distill: time limit reached at step {step}", flush=True)
+            break
+        x = frames.sample(rng, args.batch)
+        with torch.no_grad():
+            target = tnet(x)
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, args.steps, args.lr)
+        loss, terms = distillation_loss(net(x), target, args.grad_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        sums["loss"] += float(loss.detach())
+        sums["log_l1"] += terms["log_l1"]
+        sums["grad_l1"] += terms["grad_l1"]
+        count += 1
+        if step % args.log_every == 0:
+            rec = {"step": step, **{k: v / count for k, v in sums.items()},
+                   "lr": opt.param_groups[0]["lr"], "elapsed_s": time.monotonic() - t0}
+            with open(log, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+            print(json.dumps(rec), flush=True)
+            sums, count = dict.fromkeys(sums, 0.0), 0
+        if step % args.ckpt_every == 0 or step == args.steps:
+            save_training_checkpoint(last, student, opt, step, cfg)
+    if step % args.ckpt_every != 0 and step != args.steps:
+        save_training_checkpoint(last, student, opt, step, cfg)
+    student.eval()
+    export = Path(args.export) if args.export else out / "student.safetensors"
+    size_b = save_model_only(student, cfg, export, dtype="float16",
+                             info={"step": step, "distilled_from": cfg["distill"]["teacher"]})
+    publish_as(last, out / f"step_{step}.safetensors") if args.keep_steps else None
+    write_text_atomic(out / "export.json", json.dumps(
+        {"export": str(export), "bytes": size_b, "step": step}, indent=1) + "\n")
+    print(f"vo-distill: step {step}; exported {export} ({size_b / 1e6:.1f} MB)", flush=True)
+    return out
+
+
+def _sha256(path) -> str:
+    from rundir.outputs import sha256_file
+
+    return sha256_file(path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vo-distill", description=__doc__.splitlines()[0])
+    p.add_argument("--teacher", required=True, help="the full-width checkpoint to distil")
+    p.add_argument("--out", required=True, help="training folder (last.safetensors, log)")
+    p.add_argument("--width", type=float, default=0.5, help="student channel width (0, 1)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--grad-weight", type=float, default=1.0)
+    p.add_argument("--real-fraction", type=float, default=0.4,
+                   help="share of each batch drawn from the real drive's frames")
+    p.add_argument("--synth-root", help="root of the synthetic streets (sequences/train*)")
+    p.add_argument("--raw-root", help="KITTI raw root holding 2011_09_26/" + RAW_DRIVE)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--keep-steps", action="store_true", help="also keep step_N.safetensors")
+    p.add_argument("--export", help="weights-only file to write at the end (default "
+                                    "OUT/student.safetensors)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if not 0.0 < args.width < 1.0:
+            raise DistillError(f"--width must be in (0, 1), got {args.width}")
+        for flag in ("steps", "batch", "ckpt_every", "log_every"):
+            if getattr(args, flag) < 1:
+                raise DistillError(f"--{flag.replace('_', '-')} must be >= 1, got "
+                                   f"{getattr(args, flag)}")
+        if not 0.0 <= args.real_fraction <= 1.0:
+            raise DistillError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
+        if not Path(args.teacher).is_file():
+            raise DistillError(f"--teacher {args.teacher}: no such file")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        distill(args)
+    except (DistillError, ValueError) as exc:
+        print(f"vo-distill: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["DistillError", "TrainingFrames", "distill", "distillation_loss", "prune_depth_net",
+           "student_model"]
