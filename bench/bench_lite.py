@@ -109,7 +109,9 @@ def child(args) -> dict:
         for _ in range(args.e2e_rounds):
             for label, extra in (("vo-run default", []),
                                  ("vo-run --checkpoint teacher", ["--checkpoint",
-                                                                  args.teacher])):
+                                                                  args.teacher]),
+                                 ("vo-run --checkpoint student", ["--checkpoint",
+                                                                  args.student])):
                 r = _vo_run(seq + extra, Path(tmp) / "run")
                 if label not in e2e or r["loop_s"] < e2e[label]["loop_s"]:
                     e2e[label] = r

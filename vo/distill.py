@@ -310,6 +310,11 @@ def distill(args) -> Path:
         step = meta["step"]
         rng.seed(args.seed + step)
         print(f"vo-distill: resumed from {last} at step {step}", flush=True)
+    elif args.export_only:
+        raise DistillError(f"--export-only: {last} does not exist")
+    if args.export_only:  # the weights of last.safetensors, written while a run goes on
+        return _export(student, cfg, step, args.export or out / "student.safetensors", out,
+                       save_model_only, write_text_atomic)
     out.mkdir(parents=True, exist_ok=True)
     tnet = fold_batchnorm(teacher.depth_net).eval()
     for p in tnet.parameters():
@@ -347,13 +352,20 @@ def distill(args) -> Path:
             save_training_checkpoint(last, student, opt, step, cfg)
     if step % args.ckpt_every != 0 and step != args.steps:
         save_training_checkpoint(last, student, opt, step, cfg)
+    if args.keep_steps:
+        publish_as(last, out / f"step_{step}.safetensors")
+    return _export(student, cfg, step, args.export or out / "student.safetensors", out,
+                   save_model_only, write_text_atomic)
+
+
+def _export(student, cfg, step, export, out, save_model_only, write_text_atomic) -> Path:
     student.eval()
-    export = Path(args.export) if args.export else out / "student.safetensors"
+    export = Path(export)
     size_b = save_model_only(student, cfg, export, dtype="float16",
                              info={"step": step, "distilled_from": cfg["distill"]["teacher"]})
-    publish_as(last, out / f"step_{step}.safetensors") if args.keep_steps else None
-    write_text_atomic(out / "export.json", json.dumps(
-        {"export": str(export), "bytes": size_b, "step": step}, indent=1) + "\n")
+    if out.is_dir():
+        write_text_atomic(out / "export.json", json.dumps(
+            {"export": str(export), "bytes": size_b, "step": step}, indent=1) + "\n")
     print(f"vo-distill: step {step}; exported {export} ({size_b / 1e6:.1f} MB)", flush=True)
     return out
 
@@ -381,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--export-only", action="store_true",
+                   help="only write --export from OUT/last.safetensors (no training)")
     p.add_argument("--keep-steps", action="store_true", help="also keep step_N.safetensors")
     p.add_argument("--export", help="weights-only file to write at the end (default "
                                     "OUT/student.safetensors)")

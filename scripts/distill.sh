@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Reproduce the distilled student (vo/checkpoints/struct2depth_synth_lite.safetensors, issue 25):
+# the shipped model's depth net at half width (vo.distill: pruned from the teacher's channels,
+# then trained on the teacher's multi-scale disparities), on training frames only: the
+# synthetic train1-12 and KITTI raw drive 0005's four cameras without its velodyne frames 0-4.
+#   bash scripts/distill.sh [SYNTH_ROOT] [OUT_DIR] [RAW_ROOT] [STEPS] [TIME_LIMIT_S] [EXPORT]
+# Re-running resumes from OUT_DIR/last.safetensors. One thread (OMP_NUM_THREADS=1), so a core
+# stays free; the shipped student's run: see docs/training.md (distilled student).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=${1:-/tmp/struct2depth-synth}
+OUT=${2:-runs/distill-w050}
+RAW=${3:-../shared/data/kitti-raw-train}
+STEPS=${4:-2800}
+LIMIT=${5:-0}
+EXPORT=${6:-$OUT/student.safetensors}
+bash scripts/synth_streets.sh "$ROOT"
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+python -m vo.distill --teacher vo/checkpoints/struct2depth_synth.safetensors --out "$OUT" \
+  --synth-root "$ROOT" --raw-root "$RAW" --width 0.5 --steps "$STEPS" --batch 4 --lr 5e-4 \
+  --grad-weight 1 --real-fraction 0.4 --seed 0 --time-limit-s "$LIMIT" --threads 1 \
+  --export "$EXPORT"
