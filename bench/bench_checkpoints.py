@@ -32,10 +32,10 @@ def main() -> int:
 
     from bench_learning import evaluate
 
-    from vo.checkpoint import load_model
-    from vo.config import ModelConfig
     from vo.data import open_sequence
-    from vo.model import Struct2Depth
+    from vo.method.checkpoint import load_model
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     seqs = {n: open_sequence(n, args.data_root) for n in args.sequences.split(",")}
     rows = []

@@ -85,15 +85,15 @@ def child(args) -> dict:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
 
     torch.set_num_threads(args.threads)
-    from vo.backends import (
+    from vo.data.preprocess import parse_size
+    from vo.inference.backends import (
         InferenceModel,
         cpu_supports_bf16,
         export_model_onnx,
         fold_batchnorm,
         quantize_depth_int8,
     )
-    from vo.checkpoint import load_model
-    from vo.data.preprocess import parse_size
+    from vo.method.checkpoint import load_model
 
     W, H = parse_size(args.size)
     model, _, _ = load_model(args.checkpoint)

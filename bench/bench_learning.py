@@ -128,10 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="also write the results to this file")
     a = p.parse_args(argv)
 
-    from vo import train as T
-    from vo.checkpoint import load_model
     from vo.data import open_sequence, parse_size
+    from vo.method.checkpoint import load_model
     from vo.synth import generate
+    from vo.training import trainer as T
 
     torch.set_num_threads(a.threads)
     size = parse_size(a.size)

@@ -56,12 +56,12 @@ def main() -> int:
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     from eval.depth import evaluate_depth
     from eval.summary import evaluate_run
-    from vo.checkpoint import load_model
+    from vo.cli.run import refine_cost_options, run_sequence
     from vo.data import open_sequence, read_kitti_poses
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
-    from vo.refine import RefineConfig
-    from vo.run import refine_cost_options, run_sequence
+    from vo.inference.refine import RefineConfig
+    from vo.method.checkpoint import load_model
 
     model, cfg, _info = load_model(args.checkpoint)
     size = tuple(cfg["data"]["size"])

@@ -40,7 +40,7 @@ CLIPS = ("06", "01")
 
 
 def _run(seq, model, out: Path, mode: str, size, refine_cfg=None) -> Path:
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
 
     return run_sequence(seq, model, out, mode=mode, size=size, refine_cfg=refine_cfg,
                         progress=False, frames=(0, len(seq)))
@@ -49,9 +49,9 @@ def _run(seq, model, out: Path, mode: str, size, refine_cfg=None) -> Path:
 def kitti_clips(model, cfg, shared: Path, sizes, refine_modes, work: Path) -> list[dict]:
     from eval.summary import evaluate_run
     from eval.table import build_table
+    from vo.cli.run import refine_cost_options
     from vo.data import open_sequence
-    from vo.refine import RefineConfig
-    from vo.run import refine_cost_options
+    from vo.inference.refine import RefineConfig
 
     root = shared / "kitti-odometry-mini"
     rows = []
@@ -167,9 +167,9 @@ def _refined_depths(model, raw: Path, drive: str, frames: list[int], size, work:
     """Each test frame's depth after the paper's online refinement (Sec. 3.4, its defaults:
     20 steps, lr 1e-4, per triplet) on the triplet centred on it (the drive's first and last
     frame: the triplet at that end), as ``vo-run --mode refine`` writes it."""
+    from vo.cli.run import run_sequence
     from vo.data.formats import open_sequences
-    from vo.refine import RefineConfig
-    from vo.run import run_sequence
+    from vo.inference.refine import RefineConfig
 
     seq = open_sequences("kitti-raw", raw, [drive])[0]
     depths = []
@@ -185,9 +185,9 @@ def synthetic(model, cfg, synth_root: Path, work: Path) -> list[dict]:
     from bench_learning import evaluate
 
     from eval.objects import evaluate_objects
-    from vo.config import ModelConfig
     from vo.data import open_sequence
-    from vo.model import Struct2Depth
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     size = tuple(cfg["data"]["size"])
     torch.manual_seed(int(cfg["train"]["seed"]))
@@ -235,7 +235,7 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
 
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     shared = Path(args.shared)
     skip = set(args.skip.split(",")) - {""}

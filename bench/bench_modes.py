@@ -49,7 +49,7 @@ def depth_errors(run_dir: Path, seq, cap: float = 80.0) -> dict:
 
 
 def run_mode(seq_name, root, mode, ckpt, out, frames, extra=()):
-    from vo.run import main as run_main
+    from vo.cli.run import main as run_main
 
     args = [seq_name, "--data-root", str(root), "--checkpoint", str(ckpt), "--mode", mode,
             "--out", str(out), "--overwrite", "--no-eval", *extra]

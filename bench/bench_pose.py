@@ -11,7 +11,7 @@ tuned on), every variant is one ``vo-run`` of the checkpoint at its size with
 - ``net``: the paper's ego-motion network (vo-run's default);
 - ``net + refine``: with online refinement, ``--mode refine --refine-continuous`` (vo-run's
   defaults for it);
-- ``geometric``: ``--pose geometric`` (vo.geometric);
+- ``geometric``: ``--pose geometric`` (vo.inference.geometric);
 - ``geometric + pose refine``: ``--pose geometric --pose-refine N`` where this checkout has it;
 - ``classical``: this script's own textbook monocular VO, scale from nothing: Shi-Tomasi
   corners tracked by pyramidal Lucas-Kanade (forward-backward checked) at native resolution,
@@ -51,13 +51,13 @@ FIRST_FRAMES = {"04": 51, "06": 51, "01": 51, "07": 160}
 def _variants(skip: set[str]) -> list[tuple[str, dict]]:
     import inspect
 
-    from vo.engine import run_sequence
-    from vo.geometric import GeometricConfig
+    from vo.inference.engine import run_sequence
+    from vo.inference.geometric import GeometricConfig
 
     out = [("net", {"mode": "baseline"})]
     if "refine" not in skip:
-        from vo.refine import RefineConfig
-        from vo.run import refine_cost_options
+        from vo.cli.run import refine_cost_options
+        from vo.inference.refine import RefineConfig
 
         scales, precision = refine_cost_options(argparse.Namespace(
             refine_continuous=True, refine_loss_scales=None, refine_precision="auto"), "cpu")
@@ -88,7 +88,7 @@ CLASSICAL = {
 def classical(seq, n: int, work: Path, options: dict) -> tuple[Path, float]:
     """A scale-free baseline's pose file (unit translations) and its ms per frame."""
     from vo.data.kitti import write_kitti_poses
-    from vo.geometric import GeometricConfig, GeometricPose
+    from vo.inference.geometric import GeometricConfig, GeometricPose
 
     be = GeometricPose(GeometricConfig(depth_scale_weight=1.0, **options))
     forward = np.eye(4)
@@ -131,7 +131,7 @@ def bench_clip(model, size, shared: Path, name: str, height: float, variants, wo
 
     from eval.summary import evaluate_run
     from vo.data import open_sequence, read_kitti_poses
-    from vo.engine import run_sequence
+    from vo.inference.engine import run_sequence
 
     seq = open_sequence(name, shared / "kitti-odometry-mini")
     n = min(FIRST_FRAMES.get(name, 51), len(seq))
@@ -182,7 +182,7 @@ def main() -> int:
     import cv2
     import torch
 
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     cv2.setNumThreads(1)
     model, cfg, _info = load_model(args.checkpoint)

@@ -4,7 +4,7 @@
                                       [--rounds 1] [--online-frames 0:8] [--threads 1]
 
 For each clip, in one process and interleaved round by round (the machine is shared: its
-load moves from minute to minute), ``vo-run`` (in process, :func:`vo.run.run_sequence`, the
+load moves from minute to minute), ``vo-run`` (in process, :func:`vo.cli.run.run_sequence`, the
 networks wrapped as vo-run wraps them) with ``--pose net``, ``--pose net --pose-refine N``,
 ``--pose geometric``, ``--pose geometric --pose-refine N``. Prints the 5-frame ATE
 (``ate5_mean``) and the full-trajectory Sim(3) ATE (``ate``) of
@@ -61,10 +61,10 @@ def main() -> int:
     torch.set_num_threads(args.threads)
 
     from eval.summary import evaluate_run
-    from vo.backends import inference_model
-    from vo.checkpoint import load_model
-    from vo.refine import RefineConfig
-    from vo.run import SHIPPED_CHECKPOINT, run_sequence
+    from vo.cli.run import SHIPPED_CHECKPOINT, run_sequence
+    from vo.inference.backends import inference_model
+    from vo.inference.refine import RefineConfig
+    from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(SHIPPED_CHECKPOINT)
     model.eval()

@@ -9,7 +9,7 @@ vo-run's choice), torch bf16 with the ego-motion net in bf16 too, onnx fp32, onn
 * depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
   frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
   (relative) of the fp32 model's Abs Rel;
-* 5-frame ATE of a full ``vo-run`` (:func:`vo.run.run_sequence`, baseline mode) on the real
+* 5-frame ATE of a full ``vo-run`` (:func:`vo.cli.run.run_sequence`, baseline mode) on the real
   clips (KITTI odometry 06 and 01 of ``shared/data/kitti-odometry-mini``; never 07), gate:
   within 2% (relative) of the fp32 run's; also the largest per-pixel relative depth difference
   against the fp32 run's written depth (median over frames).
@@ -63,11 +63,11 @@ def main() -> int:
     from bench_learning import evaluate
 
     from eval.summary import evaluate_run
-    from vo.backends import InferenceModel, calibration_frames, cpu_supports_bf16
-    from vo.checkpoint import load_model
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
-    from vo.run import run_sequence
+    from vo.inference.backends import InferenceModel, calibration_frames, cpu_supports_bf16
+    from vo.method.checkpoint import load_model
     from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
 
     size = tuple(parse_size(args.size))

@@ -3,8 +3,8 @@
     python bench/bench_refine.py [--data-root ROOT] [--sequences 06,01] [--size 208x64]
                                  [--frames 0:51] [--continuous | --per-triplet] [--threads 1]
 
-Runs ``vo-run --mode refine`` (in process, :func:`vo.run.run_sequence`) on the real clips with
-the :class:`vo.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
+Runs ``vo-run --mode refine`` (in process, :func:`vo.cli.run.run_sequence`) on the real clips with
+the :class:`vo.inference.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
 adaptation steps on a downscaled triplet), ``loss_scales`` (fewer disparity scales in the
 adaptation loss), ``adapt_precision="bf16"`` (bf16 autocast forward). Prints the cost per frame
 (the run's own loop time over its frames) and, for the ratio to the default's, the cost of one
@@ -52,9 +52,9 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
     minute to minute, so the runs' own times are not comparable across variants."""
     import time
 
+    from vo.cli.run import TripletPredictor
     from vo.data.preprocess import Preprocess
-    from vo.refine import RefineConfig, Refiner
-    from vo.run import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner
 
     pre = Preprocess(tuple(size), seq.native_size)
     imgs = torch.stack([torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float()
@@ -97,12 +97,12 @@ def main() -> int:
     torch.set_num_threads(args.threads)
 
     from eval.summary import evaluate_run
-    from vo.backends import cpu_supports_bf16
-    from vo.checkpoint import load_model
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
-    from vo.refine import RefineConfig
-    from vo.run import run_sequence
+    from vo.inference.backends import cpu_supports_bf16
+    from vo.inference.refine import RefineConfig
+    from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(args.checkpoint)
     model.eval()

@@ -125,7 +125,7 @@ def write_noise_sequence(root: Path, name: str, n: int, size=(416, 128)):
 def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float, float]:
     code = (
         "import resource, sys, time; sys.argv=['vo-run'];"
-        "from vo.run import main; t=time.perf_counter();"
+        "from vo.cli.run import main; t=time.perf_counter();"
         f"rc=main([{name!r}, '--data-root', {str(root)!r}, '--checkpoint', {ckpt!r},"
         f" '--size', {size!r}, '--out', {str(root / ('run-' + name))!r}, '--no-eval',"
         " '--batch', '4']);"
@@ -145,8 +145,8 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
 def refine_cost(model, size, steps, continuous, triplets, **opts):
     import torch
 
-    from vo.refine import RefineConfig, Refiner
-    from vo.run import TripletPredictor
+    from vo.cli.run import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner
 
     w, h = size
     refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
@@ -187,9 +187,9 @@ def main() -> None:
     threads = torch.get_num_threads()
     if args.quick:
         args.rounds, args.e2e_rounds = 2, 1
-    from vo.backends import BackendError, InferenceModel, cpu_flags, cpu_supports_bf16
-    from vo.checkpoint import load_model
     from vo.data.preprocess import parse_size
+    from vo.inference.backends import BackendError, InferenceModel, cpu_flags, cpu_supports_bf16
+    from vo.method.checkpoint import load_model
 
     W, H = parse_size(args.size)
     flags = cpu_flags()

@@ -3,7 +3,7 @@
     python bench/bench_scale_chain.py [CKPT] [--sequences 04:kitti,test1:synth,test2:synth]
                                       [--frames 150] [--threads 2] [--anchor 0.2]
 
-Runs ``vo-run`` (in process, :func:`vo.run.run_sequence`, plain mode at the checkpoint's size)
+Runs ``vo-run`` (in process, :func:`vo.cli.run.run_sequence`, plain mode at the checkpoint's size)
 with ``--scale-chain none``, ``depth`` (the depth-warp ratio chain alone) and ``ground`` (that
 chain anchored to the camera height) and prints each run's full-trajectory Sim(3) ATE, RPE and
 how far the chain moved the unit; on synthetic sequences (exact depth) also the chain's bias:
@@ -14,7 +14,7 @@ motion, which shows whether the drift comes from the motion or from the depth ma
 The defaults are the sequences no trajectory figure is scored on (the training clip 04, the
 held-out synthetic test1/test2 of scripts/train_shipped.sh): the anchor's weight was chosen
 there. ``--sequences 06:kitti,01:kitti`` gives the scored clips' figures. ``--anchor A`` runs
-the ground chain with weight A instead of :data:`vo.engine.GROUND_ANCHOR` (the alternatives in
+the ground chain with weight A instead of :data:`vo.inference.engine.GROUND_ANCHOR` (the alternatives in
 its comment). Asserts nothing.
 """
 
@@ -45,7 +45,7 @@ def chain_bias(run_dir: Path, seq, size) -> dict:
 
     from vo.data import read_kitti_poses
     from vo.data.preprocess import Preprocess
-    from vo.scale import pair_scale_ratio
+    from vo.inference.scale import pair_scale_ratio
 
     pre = Preprocess(tuple(size), seq.native_size)
     K = np.asarray(pre.K(seq.K_native), dtype=np.float64)
@@ -86,21 +86,21 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=150, help="at most this many frames each")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--anchor", type=float, default=None,
-                   help="the ground chain's anchor weight (default vo.engine.GROUND_ANCHOR)")
+                   help="the ground chain's anchor weight (default vo.inference.engine.GROUND_ANCHOR)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.anchor is not None:
         if not 0 <= args.anchor <= 1:
             raise SystemExit("--anchor must be in [0, 1]")
-        import vo.engine
+        import vo.inference.engine
 
-        vo.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
+        vo.inference.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
 
     from eval.summary import evaluate_run
-    from vo.checkpoint import load_model
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence
-    from vo.run import run_sequence
+    from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(args.checkpoint)
     model.eval()

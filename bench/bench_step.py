@@ -43,8 +43,8 @@ def make_batch(batch: int, width: int, height: int, instances: int, device: str,
 
 def make_stepper(mode: str, batch: dict, device: str):
     """A closure taking one full training step of a fresh model in ``mode``."""
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     torch.manual_seed(8964)
     model = Struct2Depth(ModelConfig(mode=mode)).to(device).train()

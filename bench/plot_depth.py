@@ -42,9 +42,9 @@ def main() -> int:
                                                       str(REPO.parent / "shared" / "data")))
     args = p.parse_args()
 
-    from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.data.velodyne import eigen_ground_truth
+    from vo.method.checkpoint import load_model
 
     model, cfg, info = load_model(args.checkpoint)
     size = tuple(cfg["data"]["size"])

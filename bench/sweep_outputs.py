@@ -55,17 +55,17 @@ class Case:
 
 def _entry(command: str):
     if command == "vo-run":
-        from vo.run import main
+        from vo.cli.run import main
     elif command == "vo-depth":
-        from vo.depth_cli import main
+        from vo.cli.depth_cli import main
     elif command == "vo-train":
-        from vo.train import main
+        from vo.training.trainer import main
     elif command == "vo-prep":
-        from vo.prep import main
+        from vo.cli.prep import main
     elif command == "vo-synth":
         from vo.synth.cli import main
     elif command == "vo.export":
-        from vo.export import main
+        from vo.cli.export import main
     elif command == "vo-eval":
         from eval.cli import main
     elif command == "vo-viz":
@@ -79,7 +79,7 @@ def _entry(command: str):
 
 def build_template(root: Path) -> Path:
     """Sequence, run, frames, pose files and the user's files once; copied for each case."""
-    from vo.run import main as vo_run
+    from vo.cli.run import main as vo_run
     from vo.synth.writer import generate
 
     data = root / "data"
@@ -507,9 +507,9 @@ def cases() -> list[Case]:
 def _training_checkpoint(t: Path) -> None:
     import torch
 
-    from vo.checkpoint import save_training_checkpoint
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.checkpoint import save_training_checkpoint
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     cfg = ModelConfig(mode="baseline")
     model = Struct2Depth(cfg)

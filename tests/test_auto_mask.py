@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from vo.config import ModelConfig
-from vo.losses import auto_mask, masked_mean
-from vo.model import Struct2Depth
+from vo.method.config import ModelConfig
+from vo.method.losses import auto_mask, masked_mean
+from vo.method.model import Struct2Depth
 
 H, W = 32, 64
 

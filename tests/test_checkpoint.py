@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from vo import checkpoint as ckpt
-from vo.checkpoint import CheckpointError
+from vo.method import checkpoint as ckpt
+from vo.method.checkpoint import CheckpointError
 
 
 class Net(torch.nn.Module):
@@ -152,9 +152,9 @@ def test_model_only_file_is_small_and_cannot_resume(tmp_path):
 
 
 def test_load_model_builds_struct2depth_in_eval_mode(tmp_path):
-    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    import vo.method.model  # noqa: F401 - part of the package: a broken import fails, never skips
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     torch.manual_seed(0)
     mc = ModelConfig()

@@ -11,7 +11,8 @@ import sys
 
 import pytest
 
-PARSERS = ["vo.run", "vo.train", "vo.synth.cli", "vo.prep", "vo.depth_cli", "vo.export",
+PARSERS = ["vo.cli.run", "vo.training.trainer", "vo.synth.cli", "vo.cli.prep", "vo.cli.depth_cli",
+           "vo.cli.export",
            "eval.cli", "viz.cli"]
 
 

@@ -17,8 +17,7 @@ DRIVER = '''
 import os, sys
 import torch
 from safetensors.torch import save_file
-from vo import train as T
-
+from vo.training import trainer as T
 holder = {}
 
 def factory(cfg):
@@ -41,7 +40,7 @@ print("RANK", rank, "WORLD", summary["world_size"], "STEP", summary["step"])
 def test_torchrun_two_cpu_processes(tmp_path):
     from safetensors.torch import load_file
 
-    import vo.model  # noqa: F401 - part of the package: a broken import fails, never skips
+    import vo.method.model  # noqa: F401 - part of the package: a broken import fails, never skips
 
     write_sequence(tmp_path, "00", n=12)
     driver = tmp_path / "driver.py"
@@ -75,7 +74,7 @@ def test_torchrun_two_cpu_processes(tmp_path):
         "step_0000003.safetensors"]
     log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in log] == [1, 2, 3]  # one writer
-    from vo.checkpoint import model_state_from, read_checkpoint
+    from vo.method.checkpoint import model_state_from, read_checkpoint
 
     tensors, meta = read_checkpoint(out / "last.safetensors")
     assert meta["info"]["world_size"] == 2 and meta["step"] == 3

@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 
-from vo.run import SHIPPED_CHECKPOINT, main
+from vo.cli.run import SHIPPED_CHECKPOINT, main
 
 
 def test_shipped_checkpoint_is_small_and_loads():
     assert SHIPPED_CHECKPOINT.is_file(), "the shipped checkpoint is part of the package"
     assert SHIPPED_CHECKPOINT.stat().st_size <= 30 * 1024 * 1024
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     model, cfg, _info = load_model(SHIPPED_CHECKPOINT)
     assert cfg["model"]["mode"] == "motion" and not model.training

@@ -1,4 +1,4 @@
-"""SC-SfMLearner's depth consistency (vo.losses.depth_consistency_loss, vo.geometry.warp_depth)
+"""SC-SfMLearner's depth consistency (vo.method.losses.depth_consistency_loss, vo.method.geometry.warp_depth)
 and its option in the model (model.depth_consistency_weight)."""
 
 from __future__ import annotations
@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vo.config import ModelConfig
-from vo.geometry import se3_exp, warp_depth
-from vo.losses import depth_consistency_loss
-from vo.model import Struct2Depth
+from vo.method.config import ModelConfig
+from vo.method.geometry import se3_exp, warp_depth
+from vo.method.losses import depth_consistency_loss
+from vo.method.model import Struct2Depth
 
 H, W = 24, 40
 

@@ -75,7 +75,7 @@ def test_timestamped_prediction_is_matched_by_time(tmp_path, capsys):
 
 
 def test_run_directory_tum_and_evo_results_read_by_evo(tmp_path, capsys):
-    from vo.rundir import RunWriter
+    from rundir import RunWriter
 
     t, gt = _trajectory(20)
     write_poses(tmp_path / "gt.txt", gt)

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from vo.backends import BackendError, InferenceModel, cpu_supports_bf16, fold_batchnorm
-from vo.config import ModelConfig
+from vo.cli.run import run_sequence
 from vo.data import open_sequence
-from vo.model import Struct2Depth
-from vo.pipeline import FrameReader, ThreadedWriter
-from vo.run import run_sequence
+from vo.inference.backends import BackendError, InferenceModel, cpu_supports_bf16, fold_batchnorm
+from vo.inference.pipeline import FrameReader, ThreadedWriter
+from vo.method.config import ModelConfig
+from vo.method.model import Struct2Depth
 
 W, H = 64, 32
 
@@ -116,7 +116,7 @@ def test_vo_run_onnx_motion_mode_records_what_runs_on_torch(tmp_path, capsys):
     import json
 
     from tests.test_run import write_coded_sequence
-    from vo.run import main
+    from vo.cli.run import main
 
     write_coded_sequence(tmp_path, "m", 5, size=(W, H), masks=True)
     out = tmp_path / "run"
@@ -218,8 +218,8 @@ def _refine_batch():
 
 
 def test_cheaper_refinement_options_adapt_and_restore():
-    from vo.refine import RefineConfig, Refiner, adaptation_batch, finest_scales
-    from vo.run import TripletPredictor
+    from vo.cli.run import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner, adaptation_batch, finest_scales
 
     batch = _refine_batch()
     half = adaptation_batch(batch, 0.5)
@@ -232,7 +232,7 @@ def test_cheaper_refinement_options_adapt_and_restore():
 
     model = _model()
     if cpu_supports_bf16():  # bf16 only inside the networks: geometry and losses see fp32
-        from vo.refine import adaptation_networks
+        from vo.inference.refine import adaptation_networks
 
         with adaptation_networks(model, 2, bf16=True):
             disps = model.depth_net(batch["images"][:, 1])
@@ -277,7 +277,7 @@ def test_pipeline_auto_only_with_a_free_core(monkeypatch):
 
     import torch
 
-    from vo.engine import pipeline_helps
+    from vo.inference.engine import pipeline_helps
 
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     threads = torch.get_num_threads()
@@ -309,8 +309,8 @@ def test_lazy_unrefined_prediction_equals_the_eager_one(continuous, branch):
     guard keeps it, from the weights the triplet started from: the same prediction, weights
     and decisions as predicting it before adapting, in every branch, per-triplet and
     continuous (where the carried-over weights, not the trained ones, are the unrefined)."""
-    from vo.engine import TripletPredictor
-    from vo.refine import RefineConfig, Refiner
+    from vo.inference.engine import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner
 
     batch = _refine_batch()
     results = []
@@ -342,7 +342,7 @@ def test_lazy_unrefined_prediction_equals_the_eager_one(continuous, branch):
 def test_predictor_depth_slots():
     """Only the asked slots' depth is computed (NaN elsewhere); the middle one is the same as
     from the whole triplet; the middle slot is required."""
-    from vo.engine import TripletPredictor
+    from vo.inference.engine import TripletPredictor
 
     batch, model = _refine_batch(), _model()
     with torch.no_grad():
@@ -366,7 +366,7 @@ def test_refined_run_writes_every_frames_depth(tmp_path, monkeypatch, frames):
     frame from the first triplet's slot 0, each centre from its own triplet's slot 1, the last
     frame from the last triplet's slot 2 (scale chain off, so the files are the raw depth)."""
     from tests.test_run import write_coded_sequence
-    from vo.refine import RefineConfig, Refiner
+    from vo.inference.refine import RefineConfig, Refiner
 
     predicted = []  # each triplet's depth (3, H, W) as the refiner returned it, in run order
     original = Refiner.refine_and_predict
@@ -405,10 +405,10 @@ def test_refined_run_writes_every_frames_depth(tmp_path, monkeypatch, frames):
 def test_refinement_cost_defaults(monkeypatch, continuous, native, flags, expected):
     import argparse
 
-    import vo.backends
-    from vo.run import refine_cost_options
+    import vo.inference.backends
+    from vo.cli.run import refine_cost_options
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: native)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: native)
     args = argparse.Namespace(refine_continuous=continuous, refine_loss_scales=None,
                               refine_precision="auto")
     for k, v in flags.items():
@@ -421,10 +421,10 @@ def test_refinement_cost_defaults(monkeypatch, continuous, native, flags, expect
 def test_explicit_bf16_refinement_refused_without_native_bf16(monkeypatch):
     import argparse
 
-    import vo.backends
-    from vo.run import RunError, refine_cost_options
+    import vo.inference.backends
+    from vo.cli.run import RunError, refine_cost_options
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: False)
     args = argparse.Namespace(refine_continuous=True, refine_loss_scales=None,
                               refine_precision="bf16")
     with pytest.raises(RunError, match="--refine-precision bf16"):
@@ -446,10 +446,10 @@ def test_default_backend_is_onnx_fp32_only_on_a_cpu_without_native_bf16(monkeypa
     Runtime fp32 (faster there, fp32's outputs); explicit flags win as before."""
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
-    import vo.backends
-    from vo.run import build_parser, resolve_inference
+    import vo.inference.backends
+    from vo.cli.run import build_parser, resolve_inference
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: native)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: native)
     args = build_parser().parse_args(["s", "--mode", mode, *flags])
     backend, precision, why = resolve_inference(args, "cpu")
     assert (backend, precision) == want
@@ -466,10 +466,10 @@ def test_vo_run_default_without_native_bf16_records_onnx_and_matches_fp32(tmp_pa
     pytest.importorskip("onnx")
     import json
 
-    import vo.backends
-    from vo.run import main
+    import vo.inference.backends
+    from vo.cli.run import main
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: False)
     _write_sequence(tmp_path, 5)
     common = ["p", "--data-root", str(tmp_path), "--size", f"{W}x{H}", "--no-eval",
               "--threads", "1"]

@@ -1,4 +1,4 @@
-"""The geometric pose back-end (vo.geometric, vo-run --pose geometric): solvers exact on exact
+"""The geometric pose back-end (vo.inference.geometric, vo-run --pose geometric): solvers exact on exact
 correspondences, robust to depth noise and outliers, moving objects left out, fallbacks
 counted, the run's unit carried by the depth."""
 
@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vo.geometric import (
+from vo.inference.geometric import (
     GeometricConfig,
     GeometricPose,
     backproject_points,
@@ -252,7 +252,7 @@ class _RenderedModel:
 
 def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_path):
     from vo.data import open_sequence, read_kitti_poses
-    from vo.engine import run_sequence
+    from vo.inference.engine import run_sequence
 
     n = 6
     step = _T([0.0, 0.02, 0.0], [0.05, 0.0, 1.0])
@@ -309,8 +309,7 @@ def test_tracks_are_in_the_frames_pixels_whatever_size_they_are_tracked_at(track
 def test_an_essential_matrix_far_from_the_network_and_pnp_is_not_used(monkeypatch):
     """A wrong decomposition (or an unmasked moving object winning the consensus) gives a
     rotation degrees away from both the network's and PnP's: PnP's pose is used instead."""
-    from vo import geometric
-
+    from vo.inference import geometric
     rng = np.random.default_rng(3)
     X_k = _scene_points(300, rng)
     T_k_k1 = _T([0.0, 0.01, 0.0], [0.0, 0.0, 1.0])

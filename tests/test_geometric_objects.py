@@ -1,4 +1,4 @@
-"""vo.geometric_objects: an object's motion from its own masked corners and depth, on frames
+"""vo.inference.geometric_objects: an object's motion from its own masked corners and depth, on frames
 ray-cast here (a textured background plane and a textured planar object, exact depth)."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vo.geometric import GeometricConfig, GeometricPose, _invert
-from vo.geometric_objects import (
+from vo.inference.geometric import GeometricConfig, GeometricPose, _invert
+from vo.inference.geometric_objects import (
     ObjectInfo,
     ObjectMotionConfig,
     ObjectStats,
@@ -212,7 +212,7 @@ def test_vo_run_object_motion_geometric(tmp_path, alignment):
     native masks' own ids; iou: the aligned masks of the network's size)."""
     from test_run import _tiny_checkpoint
 
-    from vo.run import main
+    from vo.cli.run import main
 
     _write_sequence(tmp_path)
     ckpt = _tiny_checkpoint(tmp_path / "ck.safetensors")
@@ -238,7 +238,7 @@ def test_vo_run_object_motion_geometric(tmp_path, alignment):
 
 
 def test_object_motion_geometric_needs_a_motion_mode(tmp_path, capsys):
-    from vo.run import main
+    from vo.cli.run import main
 
     _write_sequence(tmp_path, n=3)
     assert main(["obj", "--data-root", str(tmp_path), "--mode", "baseline", "--object-motion",

@@ -1,11 +1,11 @@
-"""Tests of vo.geometry: SE(3) algebra, intrinsics, projection and the inverse warp."""
+"""Tests of vo.method.geometry: SE(3) algebra, intrinsics, projection and the inverse warp."""
 
 import math
 
 import pytest
 import torch
 
-from vo import geometry as g
+from vo.method import geometry as g
 
 
 def _random_rotvec(n, max_angle=3.0, seed=0):
@@ -263,7 +263,7 @@ def test_pixel_warp_equals_dense_warp_at_those_pixels():
 def test_non_finite_coordinates_sample_as_outside_the_image():
     """A NaN / inf pixel coordinate (from a NaN depth or motion) reads 0 (zeros padding) or the
     border, never an arbitrary index (it raised 'index -9223372036854775773 is out of bounds')."""
-    from vo.geometry import bilinear_sample
+    from vo.method.geometry import bilinear_sample
 
     image = torch.arange(12.0).view(1, 1, 3, 4) + 1
     u = torch.tensor([[float("nan"), float("inf"), -float("inf"), 1.0]])

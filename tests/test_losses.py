@@ -1,9 +1,9 @@
-"""Tests of vo.losses on hand-made cases."""
+"""Tests of vo.method.losses on hand-made cases."""
 
 import pytest
 import torch
 
-from vo.losses import (
+from vo.method.losses import (
     box3,
     l1_error,
     mask_heights,

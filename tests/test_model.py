@@ -1,12 +1,12 @@
-"""Tests of vo.model and vo.config: the triplet pipeline, object-motion composition, gradients."""
+"""Tests of vo.method.model and vo.method.config: the triplet pipeline, object-motion composition, gradients."""
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from vo import geometry as g
-from vo.config import ConfigError, ModelConfig
-from vo.model import Struct2Depth, object_motions_in_camera_frames, reconstruct_middle
+from vo.method import geometry as g
+from vo.method.config import ConfigError, ModelConfig
+from vo.method.model import Struct2Depth, object_motions_in_camera_frames, reconstruct_middle
 
 H, W = 32, 64
 
@@ -432,7 +432,7 @@ def test_ground_truth_of_synthetic_street_explains_the_moving_car(tmp_path):
                 return self.out
 
         model.object_net = _Objects(obj)
-        import vo.model as vm
+        import vo.method.model as vm
 
         original = vm.min_over_sources
         vm.min_over_sources = lambda e: captured.append(original(e)) or captured[-1]

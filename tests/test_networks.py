@@ -1,9 +1,9 @@
-"""Tests of vo.networks: shapes, output ranges, batch-norm eval invariance, pretrained loading."""
+"""Tests of vo.method.networks: shapes, output ranges, batch-norm eval invariance, pretrained loading."""
 
 import pytest
 import torch
 
-from vo.networks import DepthNet, MotionNet, PretrainedWeightsError, ResNet18Encoder
+from vo.method.networks import DepthNet, MotionNet, PretrainedWeightsError, ResNet18Encoder
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,8 @@ import pytest
 from test_own_footage import write_folder
 from test_run import GroundTruthModel, write_coded_sequence
 
+from vo.cli.run import run_sequence
 from vo.data import open_sequence
-from vo.run import run_sequence
 
 
 def _tree(root: Path) -> dict:
@@ -44,7 +44,7 @@ def _ok_error(capsys, rc: int, *needles: str) -> str:
 
 @pytest.mark.parametrize("how", ["same", "dot", "symlink"])
 def test_vo_depth_out_that_is_the_input_folder_is_refused(tmp_path, capsys, monkeypatch, how):
-    from vo.depth_cli import main
+    from vo.cli.depth_cli import main
 
     frames = write_folder(tmp_path / "frames", n=2)
     before = _tree(tmp_path)
@@ -62,7 +62,7 @@ def test_vo_depth_out_that_is_the_input_folder_is_refused(tmp_path, capsys, monk
 
 
 def test_vo_depth_out_a_folder_of_user_files_is_refused(tmp_path, capsys):
-    from vo.depth_cli import main
+    from vo.cli.depth_cli import main
 
     frames = write_folder(tmp_path / "frames", n=2)
     mine = _user_folder(tmp_path / "mine")
@@ -79,7 +79,7 @@ def test_vo_depth_out_a_folder_of_user_files_is_refused(tmp_path, capsys):
 
 
 def test_vo_depth_full_disk_leaves_no_truncated_npy(tmp_path, capsys, monkeypatch):
-    from vo.depth_cli import main
+    from vo.cli.depth_cli import main
 
     frames = write_folder(tmp_path / "frames", n=2)
     real_save = np.save
@@ -98,7 +98,7 @@ def test_vo_depth_full_disk_leaves_no_truncated_npy(tmp_path, capsys, monkeypatc
 
 
 def test_vo_depth_gt_scale_of_a_run_of_another_checkpoint_is_refused(tmp_path, capsys):
-    from vo.depth_cli import main
+    from vo.cli.depth_cli import main
 
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
@@ -252,9 +252,9 @@ def test_vo_eval_numeric_flags_are_validated(tmp_path, capsys, flag, value):
 def _training_checkpoint(path: Path) -> Path:
     import torch
 
-    from vo.checkpoint import save_training_checkpoint
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.checkpoint import save_training_checkpoint
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     cfg = ModelConfig(mode="baseline")
     model = Struct2Depth(cfg)
@@ -264,7 +264,7 @@ def _training_checkpoint(path: Path) -> Path:
 
 
 def test_vo_export_never_replaces_a_training_checkpoint(tmp_path, capsys):
-    from vo.export import main
+    from vo.cli.export import main
 
     src = _training_checkpoint(tmp_path / "last.safetensors")
     other = _training_checkpoint(tmp_path / "b" / "last.safetensors")
@@ -283,7 +283,7 @@ def test_vo_export_never_replaces_a_training_checkpoint(tmp_path, capsys):
 def test_vo_train_out_a_folder_it_did_not_write_is_refused(tmp_path, capsys, kind):
     from test_train import tiny_args, write_sequence
 
-    from vo.train import main
+    from vo.training.trainer import main
 
     write_sequence(tmp_path, "00", n=6)
     out = _user_folder(tmp_path / "mine")
@@ -304,7 +304,7 @@ def test_vo_train_out_a_folder_it_did_not_write_is_refused(tmp_path, capsys, kin
 def test_vo_prep_import_masks_keeps_existing_masks_without_force(tmp_path, capsys):
     import cv2
 
-    from vo.prep import main
+    from vo.cli.prep import main
     from vo.synth.writer import generate
 
     seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
@@ -373,7 +373,7 @@ def test_frames_img0_to_img11_are_read_in_numeric_order(tmp_path):
     import cv2
 
     from eval.io import read_snippet_dir
-    from vo.footage import open_footage
+    from vo.inference.footage import open_footage
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -409,18 +409,18 @@ def test_setup_installs_the_extras_of_every_shipped_feature():
 # ---------------------------------------------------------------- weak: one line, not a traceback
 
 def test_vo_run_full_or_read_only_disk_is_one_line(tmp_path, capsys, monkeypatch):
-    import vo.run
+    import vo.cli.run
 
     def full_disk(args):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "x.npy"))
 
-    monkeypatch.setattr(vo.run, "_main", full_disk)
-    rc = vo.run.main(["demo", "--data-root", str(tmp_path)])
+    monkeypatch.setattr(vo.cli.run, "_main", full_disk)
+    rc = vo.cli.run.main(["demo", "--data-root", str(tmp_path)])
     _ok_error(capsys, rc, "No space left", "x.npy")
 
 
 def test_vo_run_negative_frame_range_is_named_not_an_argparse_puzzle(tmp_path, capsys):
-    from vo.run import main
+    from vo.cli.run import main
 
     write_coded_sequence(tmp_path, "c", 5)
     rc = main(["c", "--data-root", str(tmp_path), "--frames", "-3:8",
@@ -431,7 +431,7 @@ def test_vo_run_negative_frame_range_is_named_not_an_argparse_puzzle(tmp_path, c
 
 @pytest.mark.parametrize("case", ["step0", "out_file", "eigen_out_dir"])
 def test_vo_prep_bad_outputs_and_steps_are_named(tmp_path, capsys, case):
-    from vo.prep import main
+    from vo.cli.prep import main
 
     write_coded_sequence(tmp_path, "c", 5)
     (tmp_path / "afile").write_text("mine")
@@ -462,7 +462,7 @@ def _frames(folder: Path, n: int = 4, size=(64, 32)) -> Path:
     ("size_7x3", "--size"), ("size_huge", "GiB"), ("tiny_frames", "1x1 pixels"),
     ("pp_far", "principal point"), ("f_tiny", "field of view"), ("calib_binary", "calib.bin")])
 def test_vo_run_implausible_sizes_and_intrinsics_are_refused(tmp_path, capsys, case, needle):
-    from vo.run import main
+    from vo.cli.run import main
 
     frames = _frames(tmp_path / "f", size=(1, 1) if case == "tiny_frames" else (64, 32))
     (tmp_path / "calib.bin").write_bytes(bytes(range(256)))
@@ -496,7 +496,7 @@ def test_vo_train_refuses_nan_weights_boolean_counts_and_zero_steps(tmp_path, ca
                                                                      needle):
     from test_train import tiny_args, write_sequence
 
-    from vo.train import main
+    from vo.training.trainer import main
 
     write_sequence(tmp_path, "00", n=6)
     (tmp_path / "c.json").write_text(config)
@@ -513,10 +513,10 @@ def test_vo_train_refuses_nan_weights_boolean_counts_and_zero_steps(tmp_path, ca
 def test_vo_train_init_from_another_activation_says_so(tmp_path, capsys):
     import torch
 
-    from vo.checkpoint import save_training_checkpoint
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
-    from vo.train import _init_weights
+    from vo.method.checkpoint import save_training_checkpoint
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
+    from vo.training.trainer import _init_weights
 
     theirs = ModelConfig(mode="baseline", activation="elu")
     model = Struct2Depth(theirs)
@@ -656,22 +656,22 @@ def test_vo_eval_may_write_its_results_into_a_run_but_not_over_its_files(tmp_pat
 def test_vo_train_read_only_out_is_one_line(tmp_path, capsys, monkeypatch):
     from test_train import tiny_args, write_sequence
 
-    import vo.train
+    import vo.training.trainer
 
     write_sequence(tmp_path, "00", n=6)
 
     def read_only(*a, **k):
         raise PermissionError(13, "Permission denied", str(tmp_path / "out"))
 
-    monkeypatch.setattr(vo.train, "train", read_only)
-    rc = vo.train.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
+    monkeypatch.setattr(vo.training.trainer, "train", read_only)
+    rc = vo.training.trainer.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
     _ok_error(capsys, rc, "Permission denied", str(tmp_path / "out"))
 
 
 @pytest.mark.parametrize("flag, value", [("--batch", "0"), ("--threads", "-1"), ("--every", "0"),
                                          ("--fps", "nan"), ("--fov", "0")])
 def test_vo_depth_numeric_flags_are_refused_not_clamped(tmp_path, capsys, flag, value):
-    from vo.depth_cli import main
+    from vo.cli.depth_cli import main
 
     frames = write_folder(tmp_path / "frames", n=2)
     rc = main([str(frames), "--out", str(tmp_path / "o"), flag, value])
@@ -701,7 +701,7 @@ def test_onnx_export_on_a_full_disk_leaves_no_truncated_onnx(tmp_path, capsys, m
     pytest.importorskip("onnx", reason="ONNX export needs onnx (pip install '.[onnx]')")
     import builtins
 
-    from vo.export import main
+    from vo.cli.export import main
 
     out = tmp_path / "onnx"
     real_open = builtins.open
@@ -862,7 +862,7 @@ def test_vo_eval_output_flags_never_overwrite_a_users_file(tmp_path, capsys, fla
 
 
 def test_vo_export_dst_never_overwrites_a_users_file(tmp_path, capsys):
-    from vo.export import main
+    from vo.cli.export import main
 
     src = _training_checkpoint(tmp_path / "last.safetensors")
     mine = tmp_path / "model.safetensors"
@@ -894,7 +894,7 @@ def test_vo_viz_never_overwrites_a_users_recording_or_cloud(tmp_path, capsys, fl
 
 
 def test_vo_prep_import_masks_from_the_sequences_own_mask_folder_is_refused(tmp_path, capsys):
-    from vo.prep import main
+    from vo.cli.prep import main
     from vo.synth.writer import generate
 
     seq = generate("s", tmp_path, frames=3, seed=0, size=(32, 16))
@@ -918,8 +918,8 @@ def test_sweep_weak_numbers_are_refused_by_flag(tmp_path, capsys, case, needle):
 
     from eval.cli import main as vo_eval
     from eval.io import write_poses
-    from vo.export import main as vo_export
-    from vo.prep import main as vo_prep
+    from vo.cli.export import main as vo_export
+    from vo.cli.prep import main as vo_prep
     from vo.synth.cli import main as vo_synth
 
     gt = write_poses(tmp_path / "gt.txt", drive(6))
@@ -950,7 +950,7 @@ def test_vo_train_number_errors_name_the_flag(tmp_path, capsys, flag, value):
     """They named only the config key (run.workers, ModelConfig.l1_weight)."""
     from test_train import tiny_args, write_sequence
 
-    from vo.train import main
+    from vo.training.trainer import main
 
     write_sequence(tmp_path, "00", n=6)
     rc = main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1", flag, value))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from vo.checkpoint import load_model
-from vo.export import main
-from vo.run import SHIPPED_CHECKPOINT
+from vo.cli.export import main
+from vo.cli.run import SHIPPED_CHECKPOINT
+from vo.method.checkpoint import load_model
 
 REL = 1e-4
 

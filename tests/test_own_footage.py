@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vo.intrinsics import (
+from vo.data.intrinsics import (
     IntrinsicsError,
     IntrinsicsWarning,
     K_from_fov,
@@ -125,7 +125,7 @@ def test_a_video_without_a_frame_rate_is_assumed_30_fps_loudly(tmp_path, monkeyp
 
 def test_vo_run_folder_with_K_flag(tmp_path, capsys):
     """The bug of the issue: vo-run's --K reached the folder reader as a (4,) list."""
-    from vo.run import main
+    from vo.cli.run import main
 
     root = tmp_path / "myvid"
     write_folder(root / "clip", n=5)
@@ -153,7 +153,7 @@ def test_a_folder_of_own_names_keeps_each_frames_image_for_the_viewer(tmp_path, 
     # frames named as a camera names them, not NNNNNN.png: run.json image_files says which
     # file each run frame is, and the run reader (vo-viz) finds the image of each frame
     from rundir import read_run
-    from vo.run import main
+    from vo.cli.run import main
 
     root = tmp_path / "myvid"
     write_folder(root / "clip", n=5)
@@ -171,7 +171,7 @@ def test_a_folder_of_own_names_keeps_each_frames_image_for_the_viewer(tmp_path, 
 
 
 def test_vo_run_video_assumes_K_loudly(tmp_path, capsys):
-    from vo.run import main
+    from vo.cli.run import main
 
     clip = write_video(tmp_path / "clip.mp4", n=10)
     out = tmp_path / "run"
@@ -192,7 +192,7 @@ def test_vo_run_video_assumes_K_loudly(tmp_path, capsys):
     (["clip.mp4", "--frames", "5:3"], "--frames"),
 ])
 def test_vo_run_bad_footage_flags_exit_2(tmp_path, capsys, argv, needle):
-    from vo.run import main
+    from vo.cli.run import main
 
     write_folder(tmp_path / "clip", n=4)
     write_video(tmp_path / "clip.mp4", n=6)
@@ -204,7 +204,7 @@ def test_vo_run_bad_footage_flags_exit_2(tmp_path, capsys, argv, needle):
 
 def test_vo_train_reads_video_and_folder_configs(tmp_path):
     """vo-train's flags land in data.* and build a triplet dataset (K as a 4-list)."""
-    from vo.train import build_dataset, build_parser, resolve_config
+    from vo.training.trainer import build_dataset, build_parser, resolve_config
 
     clip = write_video(tmp_path / "clip.mp4", n=9)
     write_folder(tmp_path / "frames" / "a", n=5)
@@ -230,7 +230,7 @@ def test_vo_viz_shows_the_frames_of_a_video_run(tmp_path):
 
     from rundir import read_run
     from viz.recording import write_recording
-    from vo.run import main
+    from vo.cli.run import main
 
     clip = write_video(tmp_path / "clip.avi", n=12)
     out = tmp_path / "run"

@@ -1,4 +1,4 @@
-"""vo.pose_refine: direct photometric refinement of a pair's motion on known depth, and its
+"""vo.inference.pose_refine: direct photometric refinement of a pair's motion on known depth, and its
 vo-run hook (--pose-refine)."""
 
 from __future__ import annotations
@@ -10,8 +10,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vo.geometry import GeometryShapeError, inverse_warp, invert, pixel_grid, se3_exp, se3_log
-from vo.pose_refine import pair_photometric_loss, refine_pair_pose
+from vo.inference.pose_refine import pair_photometric_loss, refine_pair_pose
+from vo.method.geometry import (
+    GeometryShapeError,
+    inverse_warp,
+    invert,
+    pixel_grid,
+    se3_exp,
+    se3_log,
+)
 
 H, W = 48, 144
 
@@ -196,8 +203,8 @@ def test_vo_run_hook_records_the_refinement(tmp_path, batch):
     network's motion, so the trajectory stays the ground truth."""
     from test_run import GroundTruthModel, write_coded_sequence
 
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence, read_kitti_poses
-    from vo.run import run_sequence
 
     gt = write_coded_sequence(tmp_path, "c", 8)
     run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
@@ -211,7 +218,7 @@ def test_vo_run_hook_records_the_refinement(tmp_path, batch):
 
 
 def test_vo_run_refuses_negative_steps(capsys):
-    from vo.run import main
+    from vo.cli.run import main
 
     assert main(["04", "--pose-refine", "-1"]) == 2
     assert "--pose-refine" in capsys.readouterr().err

@@ -17,9 +17,9 @@ from test_datasets_trees import (
     write_raw_drive,
 )
 
+from vo.cli.prep import main
 from vo.data import open_sequence
 from vo.data.struct2depth import Struct2DepthStrips
-from vo.prep import main
 
 
 def test_module_and_subcommand_help(capsys):

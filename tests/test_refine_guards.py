@@ -1,4 +1,4 @@
-"""The refinement guards fire where they must and only there (vo.refine).
+"""The refinement guards fire where they must and only there (vo.inference.refine).
 
 The collapse guard reads the depth net's *raw* disparity: with mean-normalised depth, 1 / depth
 is ~1 whatever the network does, so a guard on it could never fire.
@@ -11,10 +11,10 @@ import json
 import pytest
 import torch
 
-from vo.config import ModelConfig
-from vo.model import Struct2Depth
-from vo.refine import DISPARITY_CEILING, RefineConfig, Refiner
-from vo.run import TripletPredictor
+from vo.cli.run import TripletPredictor
+from vo.inference.refine import DISPARITY_CEILING, RefineConfig, Refiner
+from vo.method.config import ModelConfig
+from vo.method.model import Struct2Depth
 
 H, W = 32, 64
 
@@ -113,8 +113,8 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
     """Continuous refinement carries adapted weights from triplet to triplet; after the run the
     model must be the trained one again (a second run, or an evaluation, would use it)."""
     from tests.test_run import write_coded_sequence
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence
-    from vo.run import run_sequence
 
     write_coded_sequence(tmp_path, "r", 6, size=(64, 32))
     torch.manual_seed(0)

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from test_run import GroundTruthModel, write_coded_sequence
 
+from rundir import RunWriter
+from vo.cli.run import run_sequence
 from vo.data import open_sequence
-from vo.run import run_sequence
-from vo.rundir import RunWriter
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -137,9 +137,9 @@ def _rewrite_header(src: Path, dst: Path, edit) -> None:
 def _model_file(tmp_path: Path) -> Path:
     import torch
 
-    from vo.checkpoint import save_model_only
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.checkpoint import save_model_only
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     torch.manual_seed(0)
     cfg = ModelConfig(mode="baseline", activation="elu")
@@ -149,7 +149,7 @@ def _model_file(tmp_path: Path) -> Path:
 
 
 def test_checkpoint_with_an_edited_header_is_refused(tmp_path):
-    from vo.checkpoint import HASH_KEY, CheckpointError, load_model
+    from vo.method.checkpoint import HASH_KEY, CheckpointError, load_model
 
     good = _model_file(tmp_path)
     _, cfg, info = load_model(good)  # the untouched file loads and is verified
@@ -175,7 +175,7 @@ def test_checkpoint_with_an_edited_header_is_refused(tmp_path):
 
 
 def test_checkpoint_written_before_the_hash_still_loads(tmp_path):
-    from vo.checkpoint import HASH_KEY, load_model, read_checkpoint
+    from vo.method.checkpoint import HASH_KEY, load_model, read_checkpoint
 
     old = tmp_path / "old.safetensors"
     _rewrite_header(_model_file(tmp_path), old, lambda meta, t: meta.pop(HASH_KEY))
@@ -186,10 +186,10 @@ def test_checkpoint_written_before_the_hash_still_loads(tmp_path):
 def test_export_writes_the_content_hash(tmp_path):
     import torch
 
-    from vo.checkpoint import HASH_KEY, read_checkpoint, save_training_checkpoint
-    from vo.config import ModelConfig
-    from vo.export import main as export_main
-    from vo.model import Struct2Depth
+    from vo.cli.export import main as export_main
+    from vo.method.checkpoint import HASH_KEY, read_checkpoint, save_training_checkpoint
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     cfg = ModelConfig(mode="baseline")
     model = Struct2Depth(cfg)
@@ -212,8 +212,8 @@ def test_vo_train_full_disk_names_the_file_and_the_last_good_checkpoint(tmp_path
     from safetensors import SafetensorError
     from test_train import resolved, standin_factory, tiny_args, write_sequence
 
-    from vo.checkpoint import read_checkpoint
-    from vo.train import TrainingError, train
+    from vo.method.checkpoint import read_checkpoint
+    from vo.training.trainer import TrainingError, train
 
     write_sequence(tmp_path, "00", n=6)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "out", "--steps", "4", "--ckpt-every", "2",
@@ -250,7 +250,7 @@ def test_vo_train_full_disk_names_the_file_and_the_last_good_checkpoint(tmp_path
     (["--size", "0x0"], "--size"), (["--size", "abc"], "--size"),
 ])
 def test_vo_run_refuses_out_of_range_flags(tmp_path, capsys, flags, name):
-    from vo.run import main
+    from vo.cli.run import main
 
     rc = main(["demo", "--data-root", str(tmp_path), *flags])
     err = capsys.readouterr().err
@@ -261,7 +261,7 @@ def test_vo_run_refuses_out_of_range_flags(tmp_path, capsys, flags, name):
 def test_vo_run_without_cuda_says_so(tmp_path, capsys):
     import torch
 
-    from vo.run import main
+    from vo.cli.run import main
 
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
@@ -271,29 +271,29 @@ def test_vo_run_without_cuda_says_so(tmp_path, capsys):
 
 
 def test_vo_run_ctrl_c_exits_130_without_a_traceback(tmp_path, capsys, monkeypatch):
-    import vo.run
+    import vo.cli.run
 
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(vo.run, "_main", interrupted)
-    assert vo.run.main(["demo", "--data-root", str(tmp_path)]) == 130
+    monkeypatch.setattr(vo.cli.run, "_main", interrupted)
+    assert vo.cli.run.main(["demo", "--data-root", str(tmp_path)]) == 130
     assert "interrupted" in capsys.readouterr().err
 
 
 def test_vo_run_value_error_is_a_message(tmp_path, capsys, monkeypatch):
-    import vo.run
+    import vo.cli.run
 
     def bad(args):
         raise ValueError("--K must be fx,fy,cx,cy, got 'abc'")
 
-    monkeypatch.setattr(vo.run, "_main", bad)
-    assert vo.run.main(["demo", "--data-root", str(tmp_path)]) == 2
+    monkeypatch.setattr(vo.cli.run, "_main", bad)
+    assert vo.cli.run.main(["demo", "--data-root", str(tmp_path)]) == 2
     assert "vo-run: error: --K must be" in capsys.readouterr().err
 
 
 def test_missing_times_is_warned_and_recorded_in_run_json(tmp_path, capsys):
-    from vo.run import SHIPPED_CHECKPOINT, main
+    from vo.cli.run import SHIPPED_CHECKPOINT, main
 
     write_coded_sequence(tmp_path, "c", 5, size=(64, 32))
     (tmp_path / "sequences" / "c" / "times.txt").unlink()
@@ -306,7 +306,7 @@ def test_missing_times_is_warned_and_recorded_in_run_json(tmp_path, capsys):
 
 
 def test_vo_run_out_is_the_data_root_refused_up_front(tmp_path, capsys):
-    from vo.run import SHIPPED_CHECKPOINT, main
+    from vo.cli.run import SHIPPED_CHECKPOINT, main
 
     write_coded_sequence(tmp_path, "c", 5, size=(64, 32))
     before = sorted(tmp_path.rglob("*"))
@@ -425,7 +425,7 @@ def test_gray_png_in_a_colour_sequence_is_converted_with_a_warning(tmp_path):
 def test_vo_train_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
     from test_train import tiny_args, write_sequence
 
-    from vo.train import main
+    from vo.training.trainer import main
 
     write_sequence(tmp_path, "00", n=4)
     rc = main(tiny_args(tmp_path, tmp_path / "out", *flags))
@@ -446,7 +446,7 @@ def test_vo_synth_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
 
 
 def test_vo_train_resume_from_a_weights_only_file_says_so(tmp_path, capsys):
-    from vo.train import main
+    from vo.training.trainer import main
 
     out = tmp_path / "out"
     out.mkdir()
@@ -646,7 +646,7 @@ def test_viz_tests_skip_with_the_reason_when_open3d_cannot_load(tmp_path):
 
 
 def test_a_broken_vo_model_import_fails_the_model_tests_instead_of_skipping(tmp_path):
-    code = ("import sys, pytest; sys.modules['vo.model'] = None; "  # import vo.model now raises
+    code = ("import sys, pytest; sys.modules['vo.method.model'] = None; "  # import vo.method.model now raises
             "sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', sys.argv[1], '-k', "
             "'load_model_builds or torchrun or loss_decreases']))")
     for name in ("test_checkpoint.py", "test_ddp.py", "test_train.py"):

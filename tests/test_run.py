@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from vo.cli.run import RunError, main, parse_frames, run_sequence
 from vo.data import open_sequence, read_kitti_poses
-from vo.refine import RefineConfig, Refiner
-from vo.run import RunError, main, parse_frames, run_sequence
+from vo.inference.refine import RefineConfig, Refiner
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -128,9 +128,9 @@ def test_interrupted_run_leaves_nothing(tmp_path):
 
 
 def _tiny_checkpoint(path: Path, mode: str = "motion", size=(64, 32)) -> Path:
-    from vo.checkpoint import save_model_only
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.checkpoint import save_model_only
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     torch.manual_seed(0)
     cfg = ModelConfig(mode=mode)
@@ -192,9 +192,9 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
 
 
 def test_refinement_changes_weights_and_restores_them(tmp_path):
-    from vo.config import ModelConfig
     from vo.data import TripletDataset
-    from vo.model import Struct2Depth
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     write_coded_sequence(tmp_path, "r", 4, size=(64, 32))
     ds = TripletDataset([open_sequence("r", tmp_path)], size=(64, 32))

@@ -1,4 +1,4 @@
-"""One unit per run (vo.scale): per-frame depth units chained into one trajectory.
+"""One unit per run (vo.inference.scale): per-frame depth units chained into one trajectory.
 
 The decisive test feeds ground truth through the real run engine: a stand-in model returns
 vo-synth's exact depth multiplied by a different random factor per frame (each frame in its own
@@ -20,7 +20,7 @@ import torch
 from eval.align import align_trajectory
 from vo.data import open_sequence, read_kitti_poses
 from vo.data.preprocess import Preprocess
-from vo.scale import (
+from vo.inference.scale import (
     ScaleChain,
     ground_height,
     pair_scale_ratio,
@@ -87,7 +87,7 @@ def _ate_sim3(gt: np.ndarray, pred: np.ndarray) -> float:
 
 @pytest.mark.parametrize("pair_motion", ["mean", "forward"])
 def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
 
     seq = _synth(tmp_path)
     n = len(seq)
@@ -165,7 +165,7 @@ def test_no_overlap_falls_back_to_one_and_is_counted():
 
 
 def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
-    from vo.run import _warn_scale_drift
+    from vo.cli.run import _warn_scale_drift
 
     run = tmp_path / "r"
     run.mkdir()
@@ -186,7 +186,7 @@ def test_subsampled_ratio_is_the_full_images_median():
     (within 0.3 %) on a structured, noisy scene with a real forward-and-turning motion."""
     import torch
 
-    from vo.geometry import se3_exp
+    from vo.method.geometry import se3_exp
 
     H, W = 128, 416
     assert sample_stride(H, W) == 2 and sample_stride(64, 208) == 1
@@ -259,10 +259,10 @@ def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
     to 0.37 over 100 frames; anchored to the camera height the scale stays within a few %
     (the anchor's fixed point: (1 - a) log(0.99) / a per frame, -4 % at a = 0.2), and with no
     road in view it is the chain again."""
-    import vo.scale
+    import vo.inference.scale
 
     z, K = _road(H=64, W=208)
-    monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 0.99)
+    monkeypatch.setattr(vo.inference.scale, "pair_scale_ratio", lambda *a, **k: 0.99)
     plain, anchored = ScaleChain(K), ScaleChain(K, ground_anchor=0.2)
     last = {}
     for chain in (plain, anchored):
@@ -287,7 +287,7 @@ def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
 def test_camera_height_makes_the_run_metric(tmp_path):
     """Ground truth in per-frame units through the real engine with --camera-height 1.65 (the
     synthetic camera's): depth and trajectory come out in metres, no alignment needed."""
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
 
     seq = _synth(tmp_path, frames=16)
     n = len(seq)
@@ -318,10 +318,10 @@ def test_camera_height_makes_the_run_metric(tmp_path):
 
 
 def test_camera_height_sets_the_first_unit_and_needs_a_road(monkeypatch):
-    import vo.scale
+    import vo.inference.scale
 
     z, K = _road(H=64, W=208)  # a road 1.65 below the camera, in a unit of 1 / 0.3 m
-    monkeypatch.setattr(vo.scale, "pair_scale_ratio", lambda *a, **k: 1.0)
+    monkeypatch.setattr(vo.inference.scale, "pair_scale_ratio", lambda *a, **k: 1.0)
     chain = ScaleChain(K, ground_anchor=0.2, camera_height=1.2)
     assert chain.start(0.3 * z) == pytest.approx(1.2 / (0.3 * 1.65), rel=0.01)
     # ratio 1 and the road still 1.2 in the run's unit: the unit stays metres
@@ -353,7 +353,7 @@ def test_camera_height_sets_the_first_unit_and_needs_a_road(monkeypatch):
     (["--camera-height", "1.65", "--scale-chain", "depth"], "needs --scale-chain ground"),
 ])
 def test_bad_camera_height_is_refused_with_exit_2(tmp_path, capsys, args, message):
-    from vo.run import main
+    from vo.cli.run import main
 
     out = tmp_path / "never"
     assert main(["demo", "--data-root", str(tmp_path / "data"), "--out", str(out), *args]) == 2

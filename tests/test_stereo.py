@@ -12,11 +12,11 @@ import pytest
 import torch
 from test_datasets_trees import RAW_C, RAW_F, RAW_SIZE, P_rect, write_raw_calib
 
-from vo.config import ConfigError, ModelConfig
 from vo.data.dataset import TripletDataset
 from vo.data.kitti_raw import open_raw_sequences
-from vo.geometry import inverse_warp
-from vo.model import Struct2Depth
+from vo.method.config import ConfigError, ModelConfig
+from vo.method.geometry import inverse_warp
+from vo.method.model import Struct2Depth
 
 DRIVE = "2011_09_26_drive_0001_sync"
 PLANE_Z = 4.0  # metres: a fronto-parallel textured wall
@@ -163,7 +163,7 @@ def test_stereo_is_refused_with_mean_normalised_depth_and_without_its_batch_keys
 
 
 def test_vo_train_steps_with_stereo(tmp_path):
-    from vo.train import build_parser, resolve_config, train
+    from vo.training.trainer import build_parser, resolve_config, train
 
     write_stereo_drive(tmp_path / "raw")
     out = tmp_path / "run"

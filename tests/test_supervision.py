@@ -1,4 +1,4 @@
-"""Supervised terms against synthetic ground truth (vo.supervision) and their data (with_gt)."""
+"""Supervised terms against synthetic ground truth (vo.method.supervision) and their data (with_gt)."""
 
 from __future__ import annotations
 
@@ -6,14 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from vo.config import ModelConfig
 from vo.data import TripletDataset, open_sequence
-from vo.model import Struct2Depth
-from vo.supervision import Supervision, mirror_transform, pose_loss, scale_invariant_depth_loss
+from vo.method.config import ModelConfig
+from vo.method.model import Struct2Depth
+from vo.method.supervision import (
+    Supervision,
+    mirror_transform,
+    pose_loss,
+    scale_invariant_depth_loss,
+)
 
 
 def _transforms(n: int, seed: int = 0) -> torch.Tensor:
-    from vo.geometry import se3_exp
+    from vo.method.geometry import se3_exp
 
     gen = torch.Generator().manual_seed(seed)
     return se3_exp(0.1 * torch.randn(n * 2, 6, generator=gen, dtype=torch.float64)).view(n, 2, 4, 4)
@@ -171,7 +176,7 @@ def test_supervised_training_step_reduces_the_supervised_terms(synth_seq):
 
 
 def _resolved(argv):
-    from vo.train import build_parser, resolve_config
+    from vo.training.trainer import build_parser, resolve_config
 
     return resolve_config(build_parser().parse_args(argv))[0]
 
@@ -182,8 +187,8 @@ def test_vo_train_supervised_stage_then_init_stage(synth_seq, tmp_path):
     import io
     import json as _json
 
-    from vo.checkpoint import model_state_from, read_checkpoint
-    from vo.train import ConfigError, train
+    from vo.method.checkpoint import model_state_from, read_checkpoint
+    from vo.training.trainer import ConfigError, train
 
     root = str(synth_seq.path.parent.parent)
     common = ["--data-root", root, "--sequences", "sup", "--size", "64x32", "--batch", "2",

@@ -99,13 +99,13 @@ def tiny_args(root: Path, out: Path, *extra: str) -> list[str]:
 
 
 def resolved(argv: list[str]):
-    from vo.train import build_parser, resolve_config
+    from vo.training.trainer import build_parser, resolve_config
 
     return resolve_config(build_parser().parse_args(argv))
 
 
 def state_of(path: Path) -> dict[str, torch.Tensor]:
-    from vo.checkpoint import model_state_from, read_checkpoint
+    from vo.method.checkpoint import model_state_from, read_checkpoint
 
     tensors, meta = read_checkpoint(path)
     return model_state_from(tensors), meta
@@ -116,12 +116,12 @@ def metrics(out: Path) -> list[dict]:
 
 
 def needs_model(test):
-    """Marks a test that uses the real networks. vo.model is part of the package, so a broken
+    """Marks a test that uses the real networks. vo.method.model is part of the package, so a broken
     import must fail these tests, never skip them: the import is the test's first step."""
 
     @functools.wraps(test)
     def run(*args, **kwargs):
-        import vo.model  # noqa: F401
+        import vo.method.model  # noqa: F401
 
         return test(*args, **kwargs)
 
@@ -156,7 +156,7 @@ def test_config_precedence_defaults_file_flags(tmp_path):
     cfg2, _ = resolved(["--data-root", str(tmp_path), "--sequences", "00", "--config",
                         str(cfg_file), "--w-smooth", "0.1", "--set", "train.lr=0.01"])
     assert cfg2["model"]["smooth_weight"] == 0.1 and cfg2["train"]["lr"] == 0.01
-    from vo.train import ConfigError
+    from vo.training.trainer import ConfigError
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"train": {"learning_rate": 1}}))
@@ -167,7 +167,7 @@ def test_config_precedence_defaults_file_flags(tmp_path):
 
 
 def test_data_order_is_seeded_and_sharded():
-    from vo.distributed import batch_indices, steps_per_epoch
+    from vo.training.distributed import batch_indices, steps_per_epoch
 
     n, b = 11, 2
     assert steps_per_epoch(n, b, 2) == 2
@@ -184,7 +184,7 @@ def test_data_order_is_seeded_and_sharded():
 
 
 def _run(cfg, resume=False, factory=standin_factory):
-    from vo.train import train
+    from vo.training.trainer import train
 
     return train(cfg, resume=resume, model_factory=factory, stream=io.StringIO())
 
@@ -193,7 +193,7 @@ def _run(cfg, resume=False, factory=standin_factory):
 def test_resume_reproduces_uninterrupted_run(tmp_path):
     # The real model in motion mode, with augmentation and a worker process: 2 + 2 steps
     # must give what 4 uninterrupted steps give.
-    from vo.train import build_model
+    from vo.training.trainer import build_model
 
     write_sequence(tmp_path, "00", n=9, masks=True)
     extra = ("--mode", "motion", "--workers", "1")
@@ -223,7 +223,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
 
 @needs_model
 def test_resume_refuses_a_different_config(tmp_path):
-    from vo.train import ConfigError
+    from vo.training.trainer import ConfigError
 
     write_sequence(tmp_path, "00", n=6)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "1"))
@@ -243,7 +243,7 @@ def test_resume_refuses_a_different_config(tmp_path):
 
 @needs_model
 def test_nonfinite_steps_are_skipped_then_stop(tmp_path):
-    from vo.train import TrainingError
+    from vo.training.trainer import TrainingError
 
     write_sequence(tmp_path, "00", n=8)
 
@@ -281,7 +281,7 @@ def test_nonfinite_steps_are_skipped_then_stop(tmp_path):
 
 @needs_model
 def test_motion_mode_needs_masks(tmp_path):
-    from vo.train import ConfigError, build_dataset
+    from vo.training.trainer import ConfigError, build_dataset
 
     write_sequence(tmp_path, "00", n=5)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--mode", "motion"))
@@ -295,7 +295,7 @@ def test_motion_mode_needs_masks(tmp_path):
 
 
 def test_progress_bar_quiet_off_tty():
-    from vo.progress import Progress, format_duration
+    from vo.common.progress import Progress, format_duration
 
     buf = io.StringIO()
     bar = Progress(10, start=2, stream=buf, every_s=3600)
@@ -374,7 +374,7 @@ def test_loss_decreases_with_the_real_model(tmp_path):
     write_sequence(tmp_path, "00", n=10, speed=3.0)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "20", "--ckpt-every", "20",
                                 "--no-augment", "--lr", "1e-3"))
-    from vo.train import train
+    from vo.training.trainer import train
 
     torch.set_num_threads(1)
     train(cfg, stream=io.StringIO())
@@ -388,11 +388,11 @@ def test_loss_decreases_with_the_real_model(tmp_path):
 
 @needs_model
 def test_trained_checkpoint_loads_for_vo_run(tmp_path):
-    from vo.checkpoint import load_model, save_model_only
+    from vo.method.checkpoint import load_model, save_model_only
 
     write_sequence(tmp_path, "00", n=5)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "1"))
-    from vo.train import train
+    from vo.training.trainer import train
 
     train(cfg, stream=io.StringIO())
     model, cfg_back, info = load_model(tmp_path / "o" / "last.safetensors")

@@ -12,8 +12,8 @@ import pytest
 import torch
 from test_datasets_trees import RAW_SIZE, P_rect, frame_image, write_raw_drive
 
-from vo.config import ConfigError
 from vo.data.kitti_raw import TestDriveError, open_raw_sequences
+from vo.method.config import ConfigError
 
 DRIVE = "2011_09_26_drive_0001_sync"
 RAW_FRAMES = 5
@@ -67,7 +67,7 @@ def test_test_drives_are_refused_in_every_mix_source(tmp_path):
     with pytest.raises(TestDriveError, match="09"):
         open_raw_sequences(tmp_path, ["2011_09_30_drive_0033_sync_00"])
     from vo.data.formats import dataset_from_config
-    from vo.train_config import default_config, normalise_mix
+    from vo.training.train_config import default_config, normalise_mix
 
     cfg = default_config()
     cfg["data"].update(format="kitti-raw", data_root=str(tmp_path), size=[32, 12],
@@ -79,7 +79,7 @@ def test_test_drives_are_refused_in_every_mix_source(tmp_path):
 
 
 def _mix_cfg(synth, raw, *extra):
-    from vo.train import build_parser, resolve_config
+    from vo.training.trainer import build_parser, resolve_config
 
     argv = ["--data-root", str(synth), "--sequences", "s1", "--size", "64x32", "--batch", "4",
             "--device", "cpu", "--log-every", "1", "--mode", "motion",
@@ -92,7 +92,7 @@ def _mix_cfg(synth, raw, *extra):
 
 def test_mix_of_kitti_and_kitti_raw_builds_with_repeat_and_common_keys(mix_roots, tmp_path):
     from vo.data.dataset import MixedDataset
-    from vo.train import build_dataset
+    from vo.training.trainer import build_dataset
 
     synth, raw = mix_roots
     cfg = _mix_cfg(synth, raw, "--out", str(tmp_path / "run"))
@@ -118,7 +118,7 @@ def test_mix_of_kitti_and_kitti_raw_builds_with_repeat_and_common_keys(mix_roots
 
 
 def test_training_steps_on_the_mix_and_resume(mix_roots, tmp_path):
-    from vo.train import train
+    from vo.training.trainer import train
 
     synth, raw = mix_roots
     out = tmp_path / "run"
@@ -140,7 +140,7 @@ def test_training_steps_on_the_mix_and_resume(mix_roots, tmp_path):
 
 
 def test_mix_config_errors_name_the_key(mix_roots, tmp_path):
-    from vo.train_config import normalise_mix
+    from vo.training.train_config import normalise_mix
 
     with pytest.raises(ConfigError, match=r"data.mix\[0\].repeat"):
         normalise_mix([{"format": "kitti-raw", "data_root": "/x", "repeat": 0}])
@@ -160,7 +160,7 @@ def test_mix_config_errors_name_the_key(mix_roots, tmp_path):
 def test_shipped_real_config_mixes_drive_0005s_four_cameras_at_about_a_quarter(tmp_path):
     from test_train import REPO
 
-    from vo.train import build_parser, resolve_config
+    from vo.training.trainer import build_parser, resolve_config
 
     args = build_parser().parse_args([
         "--config", str(REPO / "configs" / "shipped_real.json"), "--data-root", str(tmp_path),

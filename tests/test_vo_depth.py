@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.test_own_footage import write_folder, write_video
-from vo.depth_cli import colourise, main, read_ply_vertices
+from vo.cli.depth_cli import colourise, main, read_ply_vertices
 
 
 def test_colour_map_uses_a_robust_range():
@@ -85,7 +85,7 @@ def test_split_predictions_pair_with_eigen_gt_on_real_kitti_raw(shared_data, tmp
     split = tmp_path / "split.txt"
     split.write_text("".join(f"{drive} {int(p.stem)} l\n" for p in velo[:3]))
     from eval.cli import main as eval_main
-    from vo.prep import main as prep_main
+    from vo.cli.prep import main as prep_main
 
     gt, preds = tmp_path / "eigen_gt.npz", tmp_path / "preds.npz"
     assert prep_main(["eigen-gt", "--raw", str(raw), "--split", str(split), "--out", str(gt)]) == 0
@@ -117,8 +117,8 @@ def test_a_vo_run_of_the_real_raw_drive_scores_against_eigen_gt(shared_data, tmp
     if not (raw / drive / "velodyne_points" / "data" / "0000000005.bin").is_file():
         pytest.skip(f"KITTI raw drive {drive} not found under {raw}")
     from eval.depth import evaluate_depth
-    from vo.prep import main as prep_main
-    from vo.run import main as run_main
+    from vo.cli.prep import main as prep_main
+    from vo.cli.run import main as run_main
 
     split = tmp_path / "split.txt"
     split.write_text(f"{drive} 0 l\n{drive} 5 l\n")
@@ -152,7 +152,7 @@ ROAD_K_NATIVE = "37.12,61.44,32,16"  # _road's K (0.58 W, 1.92 H, centre) at 64x
 
 
 def test_camera_height_puts_each_frame_in_metres_by_its_ground_plane(tmp_path, monkeypatch):
-    from vo.depth_cli import DepthPredictor
+    from vo.cli.depth_cli import DepthPredictor
 
     folder = write_folder(tmp_path / "frames", n=4)
     wall = np.full((128, 416), 5.0, np.float32)
@@ -181,7 +181,7 @@ def test_camera_height_puts_each_frame_in_metres_by_its_ground_plane(tmp_path, m
 
 
 def test_camera_height_without_any_ground_plane_writes_nothing(tmp_path, monkeypatch, capsys):
-    from vo.depth_cli import DepthPredictor
+    from vo.cli.depth_cli import DepthPredictor
 
     folder = write_folder(tmp_path / "frames", n=3)
     monkeypatch.setattr(DepthPredictor, "__call__",

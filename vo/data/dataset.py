@@ -123,13 +123,13 @@ class TripletDataset(Dataset):
       ``index`` int64 (); ``depth_gt`` float32 (1, H, W) of the middle frame when the sequence
       has ``depth_2`` (metres, 0 = none), when ``with_depth``.
 
-    ``with_gt`` adds the ground truth the supervised losses use (:mod:`vo.supervision`), with
+    ``with_gt`` adds the ground truth the supervised losses use (:mod:`vo.method.supervision`), with
     the same keys for every item so that batches of sequences with and without it collate:
     ``depth_gt`` (1, H, W, zeros where unknown), ``ego_gt`` float32 (2, 4, 4)
     ``[T_k-1_k, T_k_k+1]`` from the poses, ``gt_valid`` bool (): the sequence has both dense
     depth and poses (synthetic data: without depth the metric translation has no unit the
     network's can be matched to), ``objects_gt`` float32 (max_instances, 2, 4, 4)
-    ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.model`'s semantics) from ``objects.txt`` and
+    ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.method.model`'s semantics) from ``objects.txt`` and
     ``objects_gt_valid`` bool (max_instances,). Flipped triplets get mirrored motions.
 
     ``stereo`` adds the other camera of the sequence's rectified pair at frame k (monodepth2's
@@ -222,7 +222,7 @@ class TripletDataset(Dataset):
                 self.domain_randomisation)
         stereo = {}
         if self.stereo:
-            from vo.supervision import mirror_transform
+            from vo.method.supervision import mirror_transform
 
             T = partner[1] if partner is not None else np.eye(4)
             if flipped:
@@ -249,7 +249,7 @@ class TripletDataset(Dataset):
 
     def _ground_truth(self, si: int, k: int, order: list[int], flipped: bool) -> dict:
         """Ego and object motions of triplet ``k`` of sequence ``si`` (see the class docstring)."""
-        from vo.supervision import mirror_transform
+        from vo.method.supervision import mirror_transform
 
         seq = self.sequences[si]
         eye = np.eye(4)

@@ -29,9 +29,9 @@ import os
 import warnings
 from pathlib import Path
 
+from vo.common.paths import resolve_data_root
 from vo.data.kitti import SequenceError, available_sequences, open_sequence
 from vo.data.kitti_raw import TestDriveError, open_raw_sequences
-from vo.paths import resolve_data_root
 
 FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder", "video", "struct2depth")
 SEQUENCE_FORMATS = FORMATS[:-1]
@@ -216,7 +216,7 @@ MIX_SEED_STRIDE = 1000
 
 
 def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
-    """The training dataset of a ``vo-train`` configuration (``vo.train_config`` registers it
+    """The training dataset of a ``vo-train`` configuration (``vo.training.train_config`` registers it
     for every format).
 
     Reads ``cfg["data"]``: ``format``, ``data_root``, ``sequences`` (empty = all; ignored for

@@ -268,12 +268,12 @@ def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None
                       name: str | None = None, fov: float | None = None) -> ImageListSequence:
     """A folder of frames of one video as a sequence.
 
-    Intrinsics (:func:`vo.intrinsics.resolve_intrinsics`), first found: ``K`` (3x3, 4 or 9
+    Intrinsics (:func:`vo.data.intrinsics.resolve_intrinsics`), first found: ``K`` (3x3, 4 or 9
     numbers, or 'fx,fy,cx,cy'), ``calib`` file, ``fov`` (degrees, horizontal),
     ``FOLDER/calib.txt``, ``FOLDER/K.txt``, else an assumed field of view with a warning;
     ``seq.K_source`` says which. Times: ``FOLDER/times.txt`` or ``arange(N) / fps`` (10 Hz).
     """
-    from vo.intrinsics import resolve_intrinsics
+    from vo.data.intrinsics import resolve_intrinsics
 
     folder = Path(path).expanduser()
     files = list_images(folder)

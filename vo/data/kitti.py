@@ -38,7 +38,7 @@ from rundir.kitti import (
 )
 from rundir.kitti import finite_numbers as _finite_numbers  # noqa: F401
 from rundir.kitti import read_objects_txt as read_objects
-from vo.paths import resolve_data_root
+from vo.common.paths import resolve_data_root
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEFAULT_RATE_HZ = 10.0
@@ -369,7 +369,7 @@ class Sequence:
 
 def open_sequence(name: str, data_root: str | os.PathLike | None = None,
                   camera: int | None = None) -> Sequence:
-    """Open sequence ``name`` under ``data_root`` (default: :func:`vo.paths.default_data_root`).
+    """Open sequence ``name`` under ``data_root`` (default: :func:`vo.common.paths.default_data_root`).
 
     Raises SequenceError naming the path and listing the sequences that do exist.
     """

@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from rundir.atomic import atomic_path
+from vo.common.paths import repository_root
 from vo.data.kitti import SequenceError
 from vo.data.kitti_raw import _need, parse_raw_calib, velo_to_cam
-from vo.paths import repository_root
 
 EIGEN_TEST_SPLIT = "monodepth2_eigen_test_files.txt"
 ENV_SPLITS = "VO_SPLITS_DIR"

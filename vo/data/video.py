@@ -83,7 +83,7 @@ class VideoSequence:
 
     Args:
         path: the video file.
-        K, calib, fov: intrinsics (:func:`vo.intrinsics.resolve_intrinsics`; beside the video,
+        K, calib, fov: intrinsics (:func:`vo.data.intrinsics.resolve_intrinsics`; beside the video,
             ``NAME.calib.txt`` / ``NAME.K.txt`` / ``calib.txt`` are looked for too).
         fps: subsample to this rate (frames per second of video time).
         frames: ``'A:B'`` or ``(A, B)`` source frame range.
@@ -94,7 +94,7 @@ class VideoSequence:
     def __init__(self, path: str | os.PathLike, K=None, calib=None, fov: float | None = None,
                  fps: float | None = None, frames=None, every: int | None = None,
                  name: str | None = None):
-        from vo.intrinsics import resolve_intrinsics
+        from vo.data.intrinsics import resolve_intrinsics
 
         self.video_path = Path(path).expanduser()
         if not self.video_path.is_file():

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from vo.paths import resolve_data_root
+from vo.common.paths import resolve_data_root
 
 from .writer import DEMO_NAME, DEMO_RECIPE, SCENARIOS, SynthError, ensure_demo, generate, parse_size
 
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vo-synth`` and ``python -m vo.synth``."""
     args = build_parser().parse_args(argv)
-    from vo.validate import FlagError, check_number
+    from vo.common.validate import FlagError, check_number
 
     try:
         # numpy would reject seed -1 with a traceback; refuse it here, by name

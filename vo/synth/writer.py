@@ -180,7 +180,7 @@ def generate(
     ``force`` is false; :class:`SynthError` on bad options.
     ``progress``: optional callable ``(done, total)``.
     """
-    from vo.paths import resolve_data_root
+    from vo.common.paths import resolve_data_root
 
     if not name or "/" in name or name.startswith(".") or os.sep in name:
         raise SynthError(f"sequence name must be a plain folder name, got {name!r}")
@@ -300,7 +300,7 @@ def ensure_demo(data_root: str | os.PathLike | None = None) -> Path:
     Idempotent: returns the existing folder if it is complete and from this
     generator version, else (re)generates it.
     """
-    from vo.paths import resolve_data_root
+    from vo.common.paths import resolve_data_root
 
     root = resolve_data_root(data_root)
     if sequence_complete(root, DEMO_NAME):

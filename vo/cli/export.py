@@ -5,7 +5,7 @@
     python -m vo.export runs/m/last.safetensors --onnx onnx/
 
 ``--onnx DIR`` writes ``depth.onnx``, ``ego_motion.onnx``, ``object_motion.onnx`` and
-``onnx.json`` (:mod:`vo.onnx_export`; needs the ``onnx`` extra).
+``onnx.json`` (:mod:`vo.inference.onnx_export`; needs the ``onnx`` extra).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.onnx is None and (args.src is None or args.dst is None):
         p.error("give SRC DST (weights-only export) and/or --onnx DIR")
 
-    from vo.checkpoint import CheckpointError, load_model, save_model_only
+    from vo.method.checkpoint import CheckpointError, load_model, save_model_only
 
     try:
         _check_outputs(args)
@@ -83,7 +83,7 @@ def _is_weights_only(path: Path) -> bool:
             meta = fh.metadata() or {}
     except Exception:  # noqa: BLE001 - not a checkpoint: not the toolkit's to replace
         return False
-    from vo.checkpoint import FORMAT
+    from vo.method.checkpoint import FORMAT
 
     return meta.get("format") == FORMAT and meta.get("kind") == "model"
 
@@ -92,7 +92,7 @@ def _check_outputs(args) -> None:
     """Before any work (rundir.outputs): DST may not be SRC, a folder, or a training
     checkpoint (``SRC SRC`` replaced a resumable checkpoint with a weights-only one)."""
     from rundir.outputs import OutputPathError, check_output_dir, check_output_file
-    from vo.run import SHIPPED_CHECKPOINT
+    from vo.cli.run import SHIPPED_CHECKPOINT
 
     src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
     if args.dst is not None:
@@ -109,10 +109,10 @@ def _check_outputs(args) -> None:
 
 
 def _onnx(args) -> int:
-    from vo.checkpoint import CheckpointError
+    from vo.cli.run import SHIPPED_CHECKPOINT
     from vo.data.preprocess import parse_size
-    from vo.onnx_export import export_onnx
-    from vo.run import SHIPPED_CHECKPOINT
+    from vo.inference.onnx_export import export_onnx
+    from vo.method.checkpoint import CheckpointError
 
     src = Path(args.src) if args.src else SHIPPED_CHECKPOINT
     if not src.is_file():

@@ -12,8 +12,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from vo.data.intrinsics import IntrinsicsError, IntrinsicsWarning
 from vo.data.kitti import SequenceError
-from vo.intrinsics import IntrinsicsError, IntrinsicsWarning
 
 OWN_FORMATS = ("folder", "video")
 

@@ -1,6 +1,6 @@
 """Inference backends for ``vo-run``: the same depth and ego-motion, cheaper (issue 12).
 
-:func:`inference_model` wraps a trained :class:`vo.model.Struct2Depth` in an object with the
+:func:`inference_model` wraps a trained :class:`vo.method.model.Struct2Depth` in an object with the
 two methods the plain ``vo-run`` loop calls, ``predict_depth`` and ``predict_ego_motion``;
 everything else (object motion, the config, refinement's training forward) goes to the wrapped
 model unchanged, in float32.
@@ -14,7 +14,7 @@ model unchanged, in float32.
     ~1 ms a frame and cost +0.17% 5-frame ATE on clip 01 (bench/bench_precision.py). On CUDA,
     ``bf16`` is autocast mixed precision instead (unmeasured here: no GPU in this session).
 ``backend="onnx"``
-    ONNX Runtime sessions of :mod:`vo.onnx_export`'s files; ``precision="int8"`` quantises the
+    ONNX Runtime sessions of :mod:`vo.inference.onnx_export`'s files; ``precision="int8"`` quantises the
     depth net statically (QDQ, per-channel int8 weights, uint8 activations calibrated on frames
     of the sequence being run); the ego-motion net stays float32 (it is ~5% of the arithmetic
     and the trajectory's only input).
@@ -73,7 +73,7 @@ def fold_batchnorm(net: nn.Module) -> nn.Module:
     folded into the conv (the BN becomes ``Identity``)."""
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-    from vo.networks import BasicBlock, ResNet18Encoder
+    from vo.method.networks import BasicBlock, ResNet18Encoder
 
     net = copy.deepcopy(net).eval()
     for m in net.modules():
@@ -207,7 +207,7 @@ class InferenceModel:
 
     # ------------------------------------------------------------------------------ API
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
-        """As :meth:`vo.model.Struct2Depth.predict_depth`; float32 out."""
+        """As :meth:`vo.method.model.Struct2Depth.predict_depth`; float32 out."""
         if self.backend == "onnx":
             x = np.ascontiguousarray(images.detach().cpu().float().numpy())
             d = self._depth_sess.run(["depth"], {"images": x})[0]
@@ -221,7 +221,7 @@ class InferenceModel:
         return self.model.depth_from_disparity(disp)
 
     def predict_ego_motion(self, images: torch.Tensor, masks: torch.Tensor | None = None):
-        """As :meth:`vo.model.Struct2Depth.predict_ego_motion`; float32 out."""
+        """As :meth:`vo.method.model.Struct2Depth.predict_ego_motion`; float32 out."""
         if self.backend == "onnx" and masks is None:
             x = np.ascontiguousarray(images.detach().cpu().float().numpy())
             T = self._ego_sess.run(["transforms"], {"frames": x})[0]
@@ -255,9 +255,9 @@ def _state_key(model, size) -> str:
 
 
 def export_model_onnx(model, out_dir: Path, size) -> None:
-    """depth.onnx and ego_motion.onnx of an in-memory model, with vo.onnx_export's wrappers
+    """depth.onnx and ego_motion.onnx of an in-memory model, with vo.inference.onnx_export's wrappers
     (the same graphs as ``python -m vo.export --onnx``)."""
-    from vo.onnx_export import _export, _wrappers
+    from vo.inference.onnx_export import _export, _wrappers
 
     W, H = size
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 
 This module holds the loop (:class:`Trainer`, :func:`train`) and the command line; the
 configuration (defaults, files, flags, resume checks, the dataset of each ``data.format``) is
-:mod:`vo.train_config`, whose names are importable from here as well.
+:mod:`vo.training.train_config`, whose names are importable from here as well.
 
 One command from a laptop to a GPU node::
 
@@ -25,7 +25,7 @@ is written to ``DIR/config.json`` and into every checkpoint. ``DIR`` holds:
   steps so far);
 - ``last.safetensors`` and the newest ``run.keep_periodic`` ``step_NNNNNNN.safetensors``
   (``last`` is a hard link to the newest): checkpoints (see
-  :mod:`vo.checkpoint`), written atomically;
+  :mod:`vo.method.checkpoint`), written atomically;
 - ``tb/`` with TensorBoard scalars when ``--tensorboard`` and tensorboard is installed.
 
 Steps are numbered by completed optimisation iterations (1..steps). A step
@@ -51,10 +51,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
-from vo import checkpoint as ckpt
-from vo import distributed as vdist
-from vo.progress import Progress
-from vo.train_config import (  # noqa: F401  (re-exported: vo.train's configuration API)
+from vo.common.progress import Progress
+from vo.method import checkpoint as ckpt
+from vo.training import distributed as vdist
+from vo.training.train_config import (  # noqa: F401  (re-exported: vo.training.trainer's configuration API)
     CONFIG_FORMAT,
     CONFIG_VERSION,
     DATASET_BUILDERS,
@@ -98,7 +98,7 @@ class _EpochItems(Dataset):
 
 
 class StepBatchSampler(Sampler):
-    """Batches of ``(index, epoch)`` for steps ``start .. stop-1`` of this rank (see vo.distributed)."""
+    """Batches of ``(index, epoch)`` for steps ``start .. stop-1`` of this rank (see vo.training.distributed)."""
 
     def __init__(self, n: int, batch: int, seed: int, start: int, stop: int,
                  rank: int = 0, world_size: int = 1) -> None:
@@ -122,8 +122,8 @@ class StepBatchSampler(Sampler):
 
 def build_model(cfg: dict[str, Any]) -> torch.nn.Module:
     """``Struct2Depth`` from the ``model`` section."""
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     return Struct2Depth(ModelConfig.from_dict(cfg["model"]))
 
@@ -501,7 +501,7 @@ class Trainer:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vo.intrinsics import add_footage_flags
+    from vo.data.intrinsics import add_footage_flags
 
     S = argparse.SUPPRESS
     p = argparse.ArgumentParser(
@@ -512,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
         argument_default=S,
     )
     g = p.add_argument_group("data")
-    g.add_argument("--data-root", help="data root in KITTI layout (default: vo.paths default)")
+    g.add_argument("--data-root", help="data root in KITTI layout (default: vo.common.paths default)")
     g.add_argument("--sequences", help="comma-separated sequence names, e.g. 00,01,02")
     g.add_argument("--format", help=f"dataset layout (default kitti; known: {', '.join(sorted(DATASET_BUILDERS))})")
     g.add_argument("--size", help="network input WIDTHxHEIGHT (default 416x128)")

@@ -15,7 +15,7 @@ agrees with the self-supervised model's units: the networks' depth is up to scal
 Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True``):
 ``depth_gt`` (B, 1, H, W) metres of the middle frame (0 = none), ``ego_gt`` (B, 2, 4, 4)
 ``[T_k-1_k, T_k_k+1]``, ``gt_valid`` (B,) bool (depth and poses known), ``objects_gt``
-(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.model`) and
+(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.method.model`) and
 ``objects_gt_valid`` (B, M) bool.
 """
 

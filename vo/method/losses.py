@@ -3,7 +3,7 @@ edge-aware disparity smoothness, and the object size constraint; options from la
 (monodepth2's auto-mask, SC-SfMLearner's depth consistency).
 
 Each function computes one term of the paper's objective for a batch; weights are applied by
-the caller (:mod:`vo.model`), so each function here is testable on hand-made cases.
+the caller (:mod:`vo.method.model`), so each function here is testable on hand-made cases.
 """
 
 from __future__ import annotations
@@ -191,7 +191,7 @@ def depth_consistency_loss(computed: torch.Tensor, sampled: torch.Tensor,
     ``D_diff(p) = |D_k->s(p) - D'_s(p)| / (D_k->s(p) + D'_s(p))`` and
     ``L_GC = mean_{valid p} D_diff(p)``, where ``computed`` is ``D_k->s``, frame k's depth
     moved into view s (the ``z`` of ``T_s_k D_k(p) K^-1 p``) and ``sampled`` is ``D'_s``, view
-    s's predicted depth read where that point projects (:func:`vo.geometry.warp_depth`). The
+    s's predicted depth read where that point projects (:func:`vo.method.geometry.warp_depth`). The
     normalised difference lies in [0, 1) and is 0 exactly where the two agree; it is
     invariant to a common scale of both.
 

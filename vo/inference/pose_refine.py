@@ -1,15 +1,15 @@
 """Direct photometric refinement of one pair's ego-motion on learned depth (``vo-run
 --pose-refine STEPS``).
 
-The network (or the geometric back-end, :mod:`vo.geometric`) gives ``T_k_k+1``; this module
+The network (or the geometric back-end, :mod:`vo.inference.geometric`) gives ``T_k_k+1``; this module
 adjusts its six parameters, and nothing else, so that frame k+1 warped into frame k with frame
 k's depth matches frame k: the direct image alignment of DSO (Engel et al. 2017) and D3VO
 (Yang et al. 2020) on the network's depth, with the photometric error of training
-(struct2depth Eq. 1-3, :mod:`vo.losses`). The network's weights are not touched (compare
-:mod:`vo.refine`, the paper's online refinement, which adapts them and costs a backward pass
+(struct2depth Eq. 1-3, :mod:`vo.method.losses`). The network's weights are not touched (compare
+:mod:`vo.inference.refine`, the paper's online refinement, which adapts them and costs a backward pass
 through both networks per step).
 
-Warp (struct2depth Eq. 1, :func:`vo.geometry.inverse_warp`): the target is frame k (its
+Warp (struct2depth Eq. 1, :func:`vo.method.geometry.inverse_warp`): the target is frame k (its
 depth is known), the source is k+1, so the motion the warp needs is ``T_src_tgt = T_k+1_k =
 T_k_k+1^-1``: ``I_hat_k(p) = I_k+1< pi(K T_k+1_k D_k(p) K^-1 p) >``.
 
@@ -19,7 +19,7 @@ mean_valid (1 - SSIM(I_hat_k, I_k)) / 2``, SSIM's 3x3 windows counted where all 
 are valid.
 
 Update: a left perturbation of the source camera, ``T_k+1_k <- exp(xi) T_k+1_k`` with ``xi =
-[t, r]`` (:func:`vo.geometry.se3_exp`), by one of two solvers:
+[t, r]`` (:func:`vo.method.geometry.se3_exp`), by one of two solvers:
 
 - ``"gn"`` (default): Gauss-Newton / Levenberg-Marquardt on the per-pixel photometric
   residual ``r(p) = I_hat_k(p) - I_k(p)`` with Huber weights (IRLS; the L1 part of ``E``),
@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn.functional as F
 
-from vo.geometry import (
+from vo.method.geometry import (
     GeometryShapeError,
     inverse_warp,
     invert,
@@ -50,7 +50,7 @@ from vo.geometry import (
     pyramid_intrinsics,
     se3_exp,
 )
-from vo.losses import box3, l1_error, ssim_error
+from vo.method.losses import box3, l1_error, ssim_error
 
 __all__ = [
     "METHODS",
@@ -132,7 +132,7 @@ def pair_photometric_loss(target: torch.Tensor, warped: torch.Tensor, valid: tor
     """The training loss's photometric mix on one warped pair, masked: 0-dim tensor.
 
     ``l1_weight * mean_valid |warped - target| + ssim_weight * mean_valid' ssim_error``, where
-    ``valid'`` keeps the SSIM windows (3x3, :func:`vo.losses.ssim_error`) whose nine pixels are
+    ``valid'`` keeps the SSIM windows (3x3, :func:`vo.method.losses.ssim_error`) whose nine pixels are
     all valid. target, warped (B, C, H, W); valid (B, 1, H, W) 0/1. ``inf`` where no pixel is
     valid (so an empty overlap never counts as an improvement).
     """
@@ -227,7 +227,7 @@ class _Level:
 
     def gn_system(self, T_k1_k: torch.Tensor, huber: float):
         """The IRLS normal equations ``(J^T W J, J^T W r)`` (6, 6), (6,) at ``T_k1_k``."""
-        from vo.geometry import bilinear_sample
+        from vo.method.geometry import bilinear_sample
 
         T = T_k1_k[0].double()
         X1 = T[:3, :3] @ self.X + T[:3, 3:4]  # 3, N in camera k+1
@@ -447,7 +447,7 @@ def _adam(lv: _Level, T_k1_k: torch.Tensor, steps: int, lr: float, depth, usable
 class PairPoseRefiner:
     """``vo-run --pose-refine STEPS``'s glue: each pair's final motion (the network's or the
     geometric back-end's) refined on the network-resolution frames the run holds (a
-    :class:`vo.engine.FrameSource`'s ``cache``: frames k and k+1 are both still there when
+    :class:`vo.inference.engine.FrameSource`'s ``cache``: frames k and k+1 are both still there when
     pair k is emitted, which is right after the triplet centred at k+1) and frame k's depth in
     the run's unit (the engine's, as it wrote it).
     Pixels on instance masks (possibly-moving objects), where the run has them, are not used.

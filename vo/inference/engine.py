@@ -1,4 +1,4 @@
-"""The ``vo-run`` engine: a model over a whole sequence, into a run directory (``vo.run`` is its
+"""The ``vo-run`` engine: a model over a whole sequence, into a run directory (``vo.cli.run`` is its
 command line).
 
 The sequence is streamed: at most ``batch + 2`` preprocessed frames are held at once, depth is
@@ -14,7 +14,7 @@ SE(3) (mean of the two se(3) logs, mapped back with exp), which cancels part of 
 only.
 
 Units: every frame's depth and motion are brought into the first frame's unit by
-:class:`vo.scale.ScaleChain` (``scale_chain="depth"``), each frame's depth computed once
+:class:`vo.inference.scale.ScaleChain` (``scale_chain="depth"``), each frame's depth computed once
 (plain runs) or by the refined weights of its triplet (refinement).
 """
 
@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from rundir.outputs import sha256_file
+from vo.common.progress import Progress, format_duration
 from vo.data.instances import ID_ALIGNMENTS
 from vo.data.preprocess import Preprocess
-from vo.progress import Progress, format_duration
 
 __all__ = [
     "MODES",
@@ -50,10 +50,10 @@ __all__ = [
 MODES = ("baseline", "motion", "refine", "motion+refine")
 #: where each pair's ego-motion comes from: the paper's network, or geometry on its depth
 POSES = ("net", "geometric")
-#: how a run's per-frame units are brought into one (vo.scale); auto: ground for models whose
+#: how a run's per-frame units are brought into one (vo.inference.scale); auto: ground for models whose
 #: depth is mean-normalised, none for the others
 SCALE_CHAINS = ("auto", "ground", "depth", "none")
-#: the camera height's weight in each frame's scale with scale_chain="ground" (vo.scale); chosen
+#: the camera height's weight in each frame's scale with scale_chain="ground" (vo.inference.scale); chosen
 #: on sequences no trajectory figure is scored on (KITTI 04, synthetic test1/test2, shipped
 #: checkpoint; bench/bench_scale_chain.py): full-trajectory Sim(3) ATE 0.40 / 2.69 / 3.04 m
 #: against 2.74 / 3.51 / 4.35 for the ratio chain alone and 0.54 / 2.68 / 3.08 unchained
@@ -93,7 +93,7 @@ def _se3_mean(T_a, T_b) -> np.ndarray:
     """Mean of two rigid motions on SE(3): exp of the mean of their se(3) logs."""
     import torch
 
-    from vo.geometry import se3_exp, se3_log
+    from vo.method.geometry import se3_exp, se3_log
 
     Ta, Tb = (torch.as_tensor(np.asarray(T), dtype=torch.float64)[None] for T in (T_a, T_b))
     return se3_exp((se3_log(Ta) + se3_log(Tb)) / 2)[0].numpy()
@@ -164,7 +164,7 @@ class TripletPredictor:
     computed), with the raw middle disparity (``disparity``, what the collapse guard reads)
     and the middle inverse depth in the translations' unit (``inverse_depth``, what the
     small-motion test reads). :meth:`motion` is the ego-motion alone (what
-    :meth:`vo.refine.Refiner.refine_and_predict` needs of the unrefined weights).
+    :meth:`vo.inference.refine.Refiner.refine_and_predict` needs of the unrefined weights).
     """
 
     def __init__(self, use_masks: bool, depth_slots: tuple[int, ...] = (0, 1, 2)):
@@ -202,7 +202,7 @@ class TripletPredictor:
         ego = self.motion(model, batch)
         out["ego"] = ego
         if masks is not None:
-            from vo.model import object_motions_in_camera_frames
+            from vo.method.model import object_motions_in_camera_frames
 
             ids = torch.arange(1, batch["instance_classes"].shape[1] + 1, device=images.device)
             om = model.predict_object_motions(images, depth_mid, ego, batch["K"], masks,
@@ -219,7 +219,7 @@ class FrameSource:
                  id_alignment: str = "ids") -> None:
         self.seq, self.pre, self.use_masks = seq, pre, use_masks
         self.model, self.device = model, device
-        self.reader = None  # a vo.pipeline.FrameReader when frames are read ahead
+        self.reader = None  # a vo.inference.pipeline.FrameReader when frames are read ahead
         self.id_alignment = id_alignment  # how a triplet's ids are matched (vo.data.instances)
         self.cache: OrderedDict[int, tuple] = OrderedDict()
         self.depth: dict = {}
@@ -266,7 +266,7 @@ class FrameSource:
 
 def _triplet_batch(frames: FrameSource, chunk: list[int], class_of: dict, K, size,
                    device: str) -> tuple[dict, list]:
-    """The batch of the triplets centred at ``chunk`` (model input, see vo.model) and, in
+    """The batch of the triplets centred at ``chunk`` (model input, see vo.method.model) and, in
     motion mode, each triplet's original instance ids in column order."""
     import torch
 
@@ -338,13 +338,13 @@ OBJECT_MOTIONS = ("net", "geometric")
 
 class GeometricObjects:
     """``--object-motion geometric``'s glue: each object's point transform ``P`` (X_k ->
-    X_k+1, camera k -> camera k+1) from :mod:`vo.geometric_objects` on the native frames kept
+    X_k+1, camera k -> camera k+1) from :mod:`vo.inference.geometric_objects` on the native frames kept
     by :class:`FrameSource`, while they are there (the triplet centred at k holds k and k+1);
     :class:`ObjectLog` makes ``M_k = T_k_k+1 @ P`` once the run's pair k is written."""
 
     def __init__(self, source: FrameSource, K_native: np.ndarray, cfg=None,
                  exact_ids: bool = True, prune: bool = False) -> None:
-        from vo.geometric_objects import ObjectMotionConfig, ObjectStats
+        from vo.inference.geometric_objects import ObjectMotionConfig, ObjectStats
 
         self.source, self.K = source, np.asarray(K_native, dtype=np.float64)
         self.cfg = cfg or ObjectMotionConfig()
@@ -355,8 +355,8 @@ class GeometricObjects:
     def point_motion(self, frame: int, oid: int, mask_net: np.ndarray, depth: np.ndarray,
                      T_net: np.ndarray, M_net: np.ndarray):
         """``P`` (4, 4) of object ``oid`` over (frame, frame+1), or None (the fallback)."""
-        from vo.geometric import _invert
-        from vo.geometric_objects import native_mask, object_point_motion
+        from vo.inference.geometric import _invert
+        from vo.inference.geometric_objects import native_mask, object_point_motion
 
         image_k, ids_k = self.source.native[frame]
         image_k1 = self.source.native[frame + 1][0]
@@ -399,7 +399,7 @@ class ObjectLog:
         geometric solver's initial guess, with ``motions``)."""
         import torch
 
-        from vo.geometry import so3_log
+        from vo.method.geometry import so3_log
 
         masks = masks.cpu().numpy()
         slots = [(1, centre, 1)]
@@ -433,7 +433,7 @@ class ObjectLog:
         run's frames so far): ``M_k = T_k_k+1 @ P``, or the network's where P is None."""
         import torch
 
-        from vo.geometry import so3_log
+        from vo.method.geometry import so3_log
 
         while self.pending and self.pending[0][0]["frame"] - first_frame + 1 < len(poses):
             rec, P, M = self.pending.pop(0)
@@ -485,13 +485,13 @@ class ObjectLog:
 
 def _units(scale_chain: str, normalisation: str, first: int, summary: dict) -> dict:
     """run.json's statement of the unit of depth, translations, objects and tracks
-    (``summary``: the scale chain's, :meth:`vo.scale.ScaleChain.summary`)."""
+    (``summary``: the scale chain's, :meth:`vo.inference.scale.ScaleChain.summary`)."""
     if summary.get("camera_height") is not None:
         found = summary["first_plane_index"]
         if found is not None:
             unit = (f"metres: the camera's height above the ground plane taken as "
                     f"{summary['camera_height']:g} m (--camera-height), the depth-warp ratio "
-                    "chain anchored to it (vo.scale)")
+                    "chain anchored to it (vo.inference.scale)")
             if found > 0:
                 unit += (f"; frame {first} showed no road, so frames before {first + found} "
                          "are in a unit converging to metres")
@@ -506,10 +506,10 @@ def _units(scale_chain: str, normalisation: str, first: int, summary: dict) -> d
                 "metric_from_frame": None}
     if scale_chain == "depth":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
-                "motion brought to it by vo.scale's depth-warp ratio chain")
+                "motion brought to it by vo.inference.scale's depth-warp ratio chain")
     elif scale_chain == "ground":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
-                "motion brought to it by vo.scale's depth-warp ratio chain, anchored to the "
+                "motion brought to it by vo.inference.scale's depth-warp ratio chain, anchored to the "
                 "camera's height above the ground plane")
     elif normalisation == "mean":
         unit = "each triplet's own middle-frame mean depth (not chained: --scale-chain none)"
@@ -567,7 +567,7 @@ class _Run:
         self.pairs = PairMotions(b - a, pair_motion)
         self.objects = objects  # an ObjectLog in motion mode, else None
         self.geometric = geometric  # a GeometricPairs with --pose geometric, else None
-        self.pose_refine = pose_refine  # a vo.pose_refine.PairPoseRefiner, else None
+        self.pose_refine = pose_refine  # a vo.inference.pose_refine.PairPoseRefiner, else None
         #: run-unit depth of each frame whose outgoing pair is not written yet (what the
         #: geometric back-end and the pose refinement read); None: neither runs
         self.pair_depth: dict[int, np.ndarray] | None = (
@@ -579,7 +579,7 @@ class _Run:
     def add_triplet(self, i: int, c: int, ego: np.ndarray, pred: dict, raw_depth, masks,
                     orig_ids) -> None:
         """Depth, pair estimates and object records of triplet ``i`` (centred at ``c``)."""
-        from vo.scale import scaled_translation
+        from vo.inference.scale import scaled_translation
 
         p, writer, chain = c - self.a, self.writer, self.chain
         if p == 1:
@@ -625,7 +625,7 @@ class _Run:
 
 
 class GeometricPairs:
-    """``--pose geometric``'s glue: each pair's motion from :mod:`vo.geometric` on the native
+    """``--pose geometric``'s glue: each pair's motion from :mod:`vo.inference.geometric` on the native
     frames (kept by :class:`FrameSource`) and frame k's depth in the run's unit, with the
     network's pair motion as the initial guess and the fallback."""
 
@@ -754,29 +754,29 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
 
     ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
-    written by a writer thread (:mod:`vo.pipeline`); the outputs are the serial loop's.
+    written by a writer thread (:mod:`vo.inference.pipeline`); the outputs are the serial loop's.
     ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them.
     ``id_alignment`` (motion modes): how each triplet's instance ids are matched,
     :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice).
     ``camera_height`` (metres above the road, e.g. KITTI's 1.65): the run is written in metres
-    (:class:`vo.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
+    (:class:`vo.inference.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
     ``pose``: ``"net"`` (the paper's ego-motion network) or ``"geometric"`` (each pair's motion
-    from correspondences and the depth, :mod:`vo.geometric`, configured by ``geometric_cfg``, a
-    :class:`vo.geometric.GeometricConfig`; the network's motion is its guess and fallback).
+    from correspondences and the depth, :mod:`vo.inference.geometric`, configured by ``geometric_cfg``, a
+    :class:`vo.inference.geometric.GeometricConfig`; the network's motion is its guess and fallback).
     ``object_motion`` (motion modes): ``"net"`` (the object-motion network) or ``"geometric"``
-    (each object's motion from its masked corners and the depth, :mod:`vo.geometric_objects`,
+    (each object's motion from its masked corners and the depth, :mod:`vo.inference.geometric_objects`,
     configured by ``object_cfg``, composed with the run's ego-motion; the network's as guess
     and counted fallback).
 
     ``pose_refine``: Gauss-Newton steps of direct photometric refinement of each pair's motion
-    on the network's depth (:mod:`vo.pose_refine`; 0: off), ``pose_refine_options`` further
-    keywords of :class:`vo.pose_refine.PairPoseRefiner` (method, levels, ...)."""
+    on the network's depth (:mod:`vo.inference.pose_refine`; 0: off), ``pose_refine_options`` further
+    keywords of :class:`vo.inference.pose_refine.PairPoseRefiner` (method, levels, ...)."""
     import torch
 
+    from rundir import RunWriter
     from vo.data.dataset import class_index
-    from vo.refine import RefineConfig, Refiner
-    from vo.rundir import RunWriter
-    from vo.scale import ScaleChain
+    from vo.inference.refine import RefineConfig, Refiner
+    from vo.inference.scale import ScaleChain
 
     scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment,
                                 camera_height)
@@ -809,7 +809,7 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
     source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
     geometric = None
     if pose == "geometric":
-        from vo.geometric import GeometricPose
+        from vo.inference.geometric import GeometricPose
 
         source.native = {}
         geometric = GeometricPairs(GeometricPose(geometric_cfg), source, seq.K_native)
@@ -821,13 +821,13 @@ def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
                                        exact_ids=id_alignment == "ids", prune=geometric is None)
     refine_pose = None
     if pose_refine:
-        from vo.pose_refine import PairPoseRefiner
+        from vo.inference.pose_refine import PairPoseRefiner
 
         refine_pose = PairPoseRefiner(source, K, pose_refine, **(pose_refine_options or {}))
     writer = RunWriter(out, overwrite=overwrite,
                        protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
     if pipeline:
-        from vo.pipeline import FrameReader, ThreadedWriter
+        from vo.inference.pipeline import FrameReader, ThreadedWriter
 
         writer = ThreadedWriter(writer)
         source.reader = FrameReader(source.read, range(a, b), ahead=read_ahead)

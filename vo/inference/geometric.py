@@ -11,7 +11,7 @@ This module does that with OpenCV, torch-free (numpy arrays in, 4x4 ``T_k_k+1`` 
    resolution, plus the previous pair's inliers carried on; no corner on the (dilated) instance
    masks of possibly-moving objects (the paper's semantics, used for geometry).
 2. :func:`sample_depth`: the network's depth of frame k at each corner (bilinear on the network
-   image's pixel grid; pixel centres on integers as :mod:`vo.geometry`).
+   image's pixel grid; pixel centres on integers as :mod:`vo.method.geometry`).
 3. :func:`essential_motion`: the 5-point essential matrix (Nister 2004) in MAGSAC++ (Barath et
    al. CVPR 2020), cheirality-checked, polished on its inliers by least squares of their Sampson
    distances (:func:`refine_essential`): rotation and the translation's direction from the
@@ -120,7 +120,7 @@ class PoseInfo:
 class SolverCounts:
     """What a geometric solver's run.json section counts: the fallbacks and why, and the
     median correspondences tracked and kept (:class:`PoseStats`, and the objects' stats of
-    :mod:`vo.geometric_objects`)."""
+    :mod:`vo.inference.geometric_objects`)."""
 
     fallbacks: int = 0
     fallback_reasons: dict = field(default_factory=dict)

@@ -1,7 +1,7 @@
 """``vo-run``: depth, ego-motion and object motion over a whole sequence, into a run directory.
 
 The command line: flags, checks, the checkpoint and the sequence; the engine (streaming, the
-pair-motion choice, the scale chain, objects, the manifest) is :mod:`vo.engine`, whose
+pair-motion choice, the scale chain, objects, the manifest) is :mod:`vo.inference.engine`, whose
 ``run_sequence``, ``TripletPredictor``, ``RunError``, ``MODES`` and ``parse_frames`` are
 importable from here as well.
 """
@@ -12,9 +12,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from vo.common.paths import resolve_data_root
 from vo.data.kitti import SequenceError
 from vo.data.preprocess import parse_size
-from vo.engine import (  # noqa: F401  (re-exported: vo.run's engine API)
+from vo.inference.engine import (  # noqa: F401  (re-exported: vo.cli.run's engine API)
     MODES,
     FrameProgress,
     RunError,
@@ -23,9 +24,8 @@ from vo.engine import (  # noqa: F401  (re-exported: vo.run's engine API)
     run_sequence,
     sha256_file,
 )
-from vo.paths import resolve_data_root
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "struct2depth_synth.safetensors"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "struct2depth_synth.safetensors"
 
 
 def baselines_available() -> bool:
@@ -37,7 +37,7 @@ def baselines_available() -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vo.intrinsics import add_footage_flags
+    from vo.data.intrinsics import add_footage_flags
 
     p = argparse.ArgumentParser(
         prog="vo-run",
@@ -77,12 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "network (default); geometric, tracked corners at the native resolution "
                         "and the network's depth (essential matrix scaled by depth and tracks, "
                         "PnP where parallax is small, moving objects' masks left out; the "
-                        "network's motion where geometry fails: vo.geometric)")
+                        "network's motion where geometry fails: vo.inference.geometric)")
     p.add_argument("--pose-refine", type=int, default=0, metavar="STEPS",
                    help="refine each pair's motion (after --pose) by STEPS Gauss-Newton steps "
                         "of direct photometric alignment on the network's depth, the network "
                         "untouched; a pair whose loss does not decrease keeps its motion "
-                        "(default 0: off; vo.pose_refine)")
+                        "(default 0: off; vo.inference.pose_refine)")
     p.add_argument("--pose-refine-dof", default="se3", choices=("se3", "so3"),
                    help="what --pose-refine adjusts: se3, rotation and translation (default); "
                         "so3, the rotation only (the translation kept as --pose gave it)")
@@ -94,10 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "object-motion network (default); geometric, corners tracked inside "
                         "the object's mask and the network's depth (PnP), composed with the "
                         "run's ego-motion; the network's motion where too few corners or "
-                        "inliers, or where it fits the corners already (vo.geometric_objects)")
+                        "inliers, or where it fits the corners already (vo.inference.geometric_objects)")
     p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
                    help="bring every frame's depth and motion into the first frame's unit: "
-                        "depth: by the depth-warp ratio chain (vo.scale; drifts where the "
+                        "depth: by the depth-warp ratio chain (vo.inference.scale; drifts where the "
                         "network's depth is inconsistent); ground: that chain anchored to the "
                         "camera's height above the road (road footage; frames without a ground "
                         "plane take the chain alone); none: each triplet's own unit; auto: "
@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--backend", choices=("torch", "onnx"),
                    help="plain modes: run the networks with torch (batch norm folded) or ONNX "
-                        "Runtime (see vo.backends). Default, with neither --backend nor "
+                        "Runtime (see vo.inference.backends). Default, with neither --backend nor "
                         "--precision: onnx fp32 in baseline mode on a CPU without native "
                         "bfloat16 where onnxruntime is installed (faster, same depth within "
                         "~1e-4), else torch fp32; run.json config.inference says which and why")
@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# Numeric flags of vo-run and their ranges (vo.validate): refused, never clamped.
+# Numeric flags of vo-run and their ranges (vo.common.validate): refused, never clamped.
 RUN_FLAG_RULES = {
     "batch": {"minimum": 1, "integer": True},
     "threads": {"minimum": 1, "integer": True},
@@ -182,15 +182,15 @@ RUN_FLAG_RULES = {
 
 def validate_args(args) -> None:
     """Refuse out-of-range flags before anything is read or written (RunError names it)."""
+    from vo.common.validate import FlagError, check_args
     from vo.data.preprocess import parse_size
-    from vo.validate import FlagError, check_args
 
     try:
         check_args(args, RUN_FLAG_RULES)
     except FlagError as exc:
         raise RunError(str(exc)) from None
     if getattr(args, "camera_height", None) is not None:
-        from vo.engine import check_camera_height
+        from vo.inference.engine import check_camera_height
 
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):
@@ -215,7 +215,7 @@ SCALE_DRIFT_WARN = 2.0
 def _warn_scale_drift(run_dir: Path) -> None:
     """Say so when the scale chain moved the unit a lot: on real video the shipped network's
     depth changes less between frames than its motion implies, and the ratio chain's
-    trajectory shrinks (vo.scale, docs/training.md); --scale-chain ground anchors it to the
+    trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it to the
     camera height, none keeps per-triplet units."""
     import json
 
@@ -254,7 +254,7 @@ def refine_cost_options(args, device: str) -> tuple[int | None, str]:
     it; ``bench/bench_refine.py``, README). Per-triplet refinement keeps the paper's 4 scales
     and fp32. An explicit ``bf16`` on a CPU without native bf16 is refused (it would be
     emulated, several times slower)."""
-    from vo.backends import cpu_supports_bf16
+    from vo.inference.backends import cpu_supports_bf16
 
     loss_scales = args.refine_loss_scales
     if loss_scales is None and args.refine_continuous:
@@ -273,13 +273,13 @@ def _geometric_config(args):
     """--pose geometric's configuration from the flags (None for --pose net)."""
     if args.pose != "geometric":
         return None
-    from vo.geometric import GeometricConfig
+    from vo.inference.geometric import GeometricConfig
 
     return GeometricConfig(method=args.pose_method)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from vo.validate import glue_dash_values
+    from vo.common.validate import glue_dash_values
 
     args = build_parser().parse_args(glue_dash_values(argv, ("--frames",)))
     try:
@@ -316,7 +316,7 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
                                  "(--mode motion)")
     if device != "cpu":
         return "torch", "fp32", f"default: torch on {device}"
-    from vo.backends import cpu_supports_bf16
+    from vo.inference.backends import cpu_supports_bf16
 
     if cpu_supports_bf16():
         return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
@@ -335,8 +335,8 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
 def _main(args) -> int:
     import torch
 
-    from vo.checkpoint import CheckpointError, load_model
-    from vo.refine import RefineConfig
+    from vo.inference.refine import RefineConfig
+    from vo.method.checkpoint import CheckpointError, load_model
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -345,7 +345,7 @@ def _main(args) -> int:
         from vo.synth import ensure_demo
 
         ensure_demo(data_root)
-    from vo.footage import open_run_input
+    from vo.inference.footage import open_run_input
 
     seq, subsampled = open_run_input(args, data_root)
     for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
@@ -368,7 +368,7 @@ def _main(args) -> int:
         raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
                        f"was trained in {model_cfg.get('mode')!r} mode")
     out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
-    from vo.rundir import check_out_dir
+    from rundir import check_out_dir
 
     # before any work: an --out that would destroy the input or a user's folder
     check_out_dir(out, args.overwrite, protect=(data_root, getattr(seq, "path", None),
@@ -393,7 +393,7 @@ def _main(args) -> int:
             raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
                            "torch --precision fp32 only (see the --refine-* options)")
     else:
-        from vo.backends import BackendError, calibration_frames, inference_model
+        from vo.inference.backends import BackendError, calibration_frames, inference_model
 
         calib = None
         if backend == "onnx" and precision == "int8":
@@ -411,7 +411,7 @@ def _main(args) -> int:
                          "masked ego-motion and the object motion run on torch (fp32): the "
                          "exported graphs do not take instance masks")
     id_alignment = args.id_alignment
-    if id_alignment == "auto":  # what training saw (vo.train_config's default is iou)
+    if id_alignment == "auto":  # what training saw (vo.training.train_config's default is iou)
         id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"
     cfg = {**cfg, "inference": inference}  # the engine adds batch, pipeline and threads
     run_dir = run_sequence(

@@ -5,14 +5,14 @@ Files (opset :data:`OPSET`, batch dimension dynamic, H and W fixed to the checkp
 ``depth.onnx``
     ``images`` (B, 3, H, W) float32 RGB in [0, 1] -> ``depth`` (B, 1, H, W), the finest scale,
     in the units of the motion translations (what ``vo-run`` writes;
-    :meth:`vo.model.Struct2Depth.predict_depth`).
+    :meth:`vo.method.model.Struct2Depth.predict_depth`).
 ``ego_motion.onnx``
     ``frames`` (B, 3, 3, H, W) frames (k-1, k, k+1) -> ``vectors`` (B, 2, 6) ``[tx ty tz rx
     ry rz]`` of ``T_k-1_k`` and ``T_k_k+1`` and ``transforms`` (B, 2, 4, 4) (no masks: the
     baseline-mode input).
 ``object_motion.onnx``
     ``frames`` and ``masks`` (B, 3, 1, H, W) (an instance's masks, 1 inside) -> ``vectors``
-    (B, 2, 6), the object network's raw output (see :class:`vo.networks.MotionNet`).
+    (B, 2, 6), the object network's raw output (see :class:`vo.method.networks.MotionNet`).
 ``onnx.json``
     opset, sizes, inputs and outputs, the checkpoint's sha256 and step.
 """
@@ -88,7 +88,7 @@ def export_onnx(checkpoint: str | Path, out_dir: str | Path,
     """Write the ONNX files of ``checkpoint`` into ``out_dir``; returns the ``onnx.json`` dict."""
     import torch
 
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     try:
         import onnx  # noqa: F401  (the exporter needs it)

@@ -10,7 +10,7 @@ ENV_DATA_ROOT = "VO_DATA_ROOT"
 
 def repository_root() -> Path:
     """The checkout this package was imported from (editable installs)."""
-    return Path(__file__).resolve().parents[1]
+    return Path(__file__).resolve().parents[2]
 
 
 def default_data_root() -> Path:

@@ -14,7 +14,7 @@ k into k+1 (the *forward* estimate); with the one of the triplet centred at k+1 
 it warps k+1 into k (*backward*); both, when present, are averaged in log. Then
 ``g_k+1 = g_k r_k`` with ``g_first = 1``: multiplying frame k's depth and the translations of
 the triplet centred at k by ``g_k`` puts everything into the first frame's unit (its mean
-depth). Numpy only; the run engine (:mod:`vo.run`) streams frames through :class:`ScaleChain`.
+depth). Numpy only; the run engine (:mod:`vo.cli.run`) streams frames through :class:`ScaleChain`.
 
 The ratios are unbiased only if the network's depth maps are: measured against the ground
 truth on the held-out synthetic streets, the shipped network's ratio is low by ~0.45 % a pair

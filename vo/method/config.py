@@ -24,13 +24,13 @@ MOTION_SCALING = {
 
 class ConfigError(ValueError):
     """An invalid configuration: a model field, or a ``vo-train`` configuration (file, flag,
-    resume), the one class for both (``vo.train.ConfigError`` and ``vo.train_config.ConfigError``
+    resume), the one class for both (``vo.training.trainer.ConfigError`` and ``vo.training.train_config.ConfigError``
     are this class)."""
 
 
 @dataclass
 class ModelConfig:
-    """Everything that defines a :class:`vo.model.Struct2Depth` and its training losses.
+    """Everything that defines a :class:`vo.method.model.Struct2Depth` and its training losses.
 
     Defaults are the original implementation's (REFERENCE.md), except ``motion_scaling`` which
     defaults to the intended rather than the buggy scaling, and ``size_prior`` which defaults to
@@ -68,7 +68,7 @@ class ModelConfig:
     # monodepth2's auto-masking of pixels that the unwarped sources explain better (off: paper)
     auto_mask: bool = False
     # SC-SfMLearner's depth (geometry) consistency between frame k and its sources, weight
-    # (0 = off: the paper); see vo.losses.depth_consistency_loss
+    # (0 = off: the paper); see vo.method.losses.depth_consistency_loss
     depth_consistency_weight: float = 0.0
     # monodepth2's M+S: the other camera of a rectified pair (known baseline, metres) as an
     # extra source of frame k's photometric loss. Needs depth_normalisation="none": the

@@ -98,7 +98,7 @@ def adaptation_batch(batch: dict[str, torch.Tensor], scale: float) -> dict[str, 
     ``scale == 1``: ``batch`` itself."""
     import torch.nn.functional as F
 
-    from vo.geometry import resize_intrinsics
+    from vo.method.geometry import resize_intrinsics
 
     if scale >= 1.0:
         return batch

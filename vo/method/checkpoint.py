@@ -198,7 +198,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
     if raw_meta.get("format") != FORMAT:
         raise CheckpointError(
             f"checkpoint {path}: metadata 'format' is {raw_meta.get('format')!r}, "
-            f"expected {FORMAT!r} (a file written by vo.checkpoint)"
+            f"expected {FORMAT!r} (a file written by vo.method.checkpoint)"
         )
     meta: dict[str, Any] = dict(raw_meta)
     try:
@@ -568,8 +568,8 @@ def load_model(
         CheckpointError: naming the file and the mismatch (unknown model
             config keys, missing/unexpected keys, shape mismatches).
     """
-    from vo.config import ModelConfig
-    from vo.model import Struct2Depth
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
 
     tensors, meta = read_checkpoint(path)
     cfg = meta["config"]

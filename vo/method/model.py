@@ -31,8 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vo.config import ModelConfig
-from vo.geometry import (
+from vo.method.config import ModelConfig
+from vo.method.geometry import (
     compose,
     inverse_warp,
     inverse_warp_pixels,
@@ -40,7 +40,7 @@ from vo.geometry import (
     pyramid_intrinsics,
     warp_depth,
 )
-from vo.losses import (
+from vo.method.losses import (
     auto_mask,
     depth_consistency_loss,
     l1_error,
@@ -50,8 +50,8 @@ from vo.losses import (
     smoothness_loss,
     ssim_error,
 )
-from vo.networks import DepthNet, MotionNet
-from vo.supervision import Supervision, pose_loss, scale_invariant_depth_loss
+from vo.method.networks import DepthNet, MotionNet
+from vo.method.supervision import Supervision, pose_loss, scale_invariant_depth_loss
 
 __all__ = [
     "ObjectMotions",
@@ -390,9 +390,9 @@ class Struct2Depth(nn.Module):
         metric through it (and the ego-motion with it); with ``"mean"`` the depth is in units
         of each image's mean depth, where the baseline is ``b / mean depth (m)``, unknown
         because the normalisation removes exactly that number, so the option is refused there
-        (:class:`vo.config.ModelConfig`).
+        (:class:`vo.method.config.ModelConfig`).
 
-        ``supervision`` (not the paper's; :mod:`vo.supervision`): weights of supervised terms
+        ``supervision`` (not the paper's; :mod:`vo.method.supervision`): weights of supervised terms
         against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
         ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
         """
@@ -597,7 +597,7 @@ class Struct2Depth(nn.Module):
     def _depth_consistency(self, images: torch.Tensor, K: torch.Tensor, depth: torch.Tensor,
                            T_src_tgt: torch.Tensor, motion: _MotionInputs | None
                            ) -> torch.Tensor:
-        """SC-SfMLearner's depth consistency (:func:`vo.losses.depth_consistency_loss`) of
+        """SC-SfMLearner's depth consistency (:func:`vo.method.losses.depth_consistency_loss`) of
         frame k against sources k-1 and k+1, at full resolution on the finest scale's depths
         (the depth net runs on the sources too, only for this term), averaged over both;
         scale-aligned per image with ``depth_normalisation="mean"`` (see the loss). In motion
@@ -632,7 +632,7 @@ class Struct2Depth(nn.Module):
 
     def _auto_mask(self, sources, target, l1_maps, ssim_maps, identity: dict,
                    stereo_valid: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, 1, h-2, w-2) auto-mask (:func:`vo.losses.auto_mask`) on SSIM's valid grid, with
+        """(B, 1, h-2, w-2) auto-mask (:func:`vo.method.losses.auto_mask`) on SSIM's valid grid, with
         the photometric loss's own weights combining L1 and SSIM into one error per pixel.
 
         The unwarped sources' error depends on the images only (no gradient): it is computed
@@ -659,7 +659,7 @@ class Struct2Depth(nn.Module):
 
     @staticmethod
     def _supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:
-        """Weighted supervised terms (:mod:`vo.supervision`) of one batch; the ground-truth
+        """Weighted supervised terms (:mod:`vo.method.supervision`) of one batch; the ground-truth
         translations are put into the prediction's unit by the depth's scale."""
         for key in ("depth_gt", "ego_gt", "gt_valid"):
             if key not in batch:

@@ -5,7 +5,7 @@ Precedence: built-in defaults < ``--config FILE`` (JSON, the sections ``data``, 
 ``train``, ``model``, ``run``, any subset) < explicit flags. With ``--resume`` the saved
 configuration takes the defaults' place, and any difference outside the run-control section
 (``run``) is an error that lists the differing keys. Every error is a
-:class:`vo.config.ConfigError` naming the key, the flag or the file.
+:class:`vo.method.config.ConfigError` naming the key, the flag or the file.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from vo.config import ConfigError
+from vo.method.config import ConfigError
 
 __all__ = [
     "CONFIG_FORMAT",
@@ -89,7 +89,7 @@ def default_config() -> dict[str, Any]:
             # {format, data_root, sequences, repeat, camera}; see normalise_mix.
             "mix": [],
         },
-        # Supervised terms against synthetic ground truth (vo.supervision; 0 = off, the
+        # Supervised terms against synthetic ground truth (vo.method.supervision; 0 = off, the
         # paper's recipe): depth (scale-invariant log), ego and object motion (L1).
         "supervision": _default_supervision_dict(),
         "train": {
@@ -119,13 +119,13 @@ def default_config() -> dict[str, Any]:
 def _default_supervision_dict() -> dict[str, Any]:
     from dataclasses import asdict
 
-    from vo.supervision import Supervision
+    from vo.method.supervision import Supervision
 
     return asdict(Supervision())
 
 
 def _default_model_dict() -> dict[str, Any]:
-    from vo.config import ModelConfig
+    from vo.method.config import ModelConfig
 
     return ModelConfig().to_dict()
 
@@ -340,7 +340,7 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _check_numbers(t: dict[str, Any], d: dict[str, Any]) -> None:
     """Finite, in-range optimisation numbers (a negative grad_clip reverses the gradient)."""
-    from vo.validate import FlagError, check_number
+    from vo.common.validate import FlagError, check_number
 
     rules = [("train.grad_clip (--grad-clip)", t.get("grad_clip"), {"above": 0}),
              ("train.lr (--lr)", t.get("lr"), {"above": 0}),
@@ -400,8 +400,8 @@ def validate_config(cfg: dict[str, Any]) -> None:
         raise ConfigError(f"run.keep_periodic (--keep-periodic) must be an int >= 0, got {r['keep_periodic']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
-    from vo.config import ModelConfig
-    from vo.supervision import Supervision
+    from vo.method.config import ModelConfig
+    from vo.method.supervision import Supervision
 
     try:
         ModelConfig.from_dict(cfg["model"])
@@ -440,7 +440,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         last = out / "last.safetensors"
         if not last.is_file():
             raise ConfigError(f"--resume: no checkpoint to resume from at {last}")
-        from vo.checkpoint import read_checkpoint
+        from vo.method.checkpoint import read_checkpoint
 
         _, meta = read_checkpoint(last)
         if meta.get("kind") != "training":
@@ -457,7 +457,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
     if cfg["run"]["out"]:
         cfg["run"]["out"] = str(Path(cfg["run"]["out"]).expanduser().resolve())
     if cfg["data"]["data_root"] is None:
-        from vo.paths import resolve_data_root
+        from vo.common.paths import resolve_data_root
 
         cfg["data"]["data_root"] = str(resolve_data_root(None).resolve())
     cfg["data"]["mix"] = normalise_mix(cfg["data"].get("mix", []), given.get("mix_root"))
@@ -479,8 +479,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
 
 
 def supervision_of(cfg: dict[str, Any]):
-    """The :class:`vo.supervision.Supervision` of the ``supervision`` section."""
-    from vo.supervision import Supervision
+    """The :class:`vo.method.supervision.Supervision` of the ``supervision`` section."""
+    from vo.method.supervision import Supervision
 
     return Supervision.from_dict(cfg.get("supervision"))
 

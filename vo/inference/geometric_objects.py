@@ -1,18 +1,18 @@
 """Each object's 3D motion from its own masked correspondences and the network's depth
-(``vo-run --mode motion --object-motion geometric``), torch-free, the way :mod:`vo.geometric`
+(``vo-run --mode motion --object-motion geometric``), torch-free, the way :mod:`vo.inference.geometric`
 gets the ego-motion:
 
 1. corners inside the object's instance mask of frame k (native resolution; the mask shrunk by
    ``cfg.erode_px`` so that corners on the silhouette, half background, are not taken), tracked
-   into frame k+1 by :func:`vo.geometric.track_corners` (pyramidal Lucas-Kanade with the
+   into frame k+1 by :func:`vo.inference.geometric.track_corners` (pyramidal Lucas-Kanade with the
    forward-backward check);
-2. back-projected with frame k's depth (:func:`vo.geometric.sample_depth`,
-   :func:`vo.geometric.backproject_points`): points ``X_k`` of the object in camera k;
-3. PnP + RANSAC (:func:`vo.geometric.pose_pnp`) on their pixels in k+1: the rigid transform
+2. back-projected with frame k's depth (:func:`vo.inference.geometric.sample_depth`,
+   :func:`vo.inference.geometric.backproject_points`): points ``X_k`` of the object in camera k;
+3. PnP + RANSAC (:func:`vo.inference.geometric.pose_pnp`) on their pixels in k+1: the rigid transform
    ``P`` that takes the object's points at time k, in camera k, to the same points at time
    k+1 in camera k+1 (``X_k+1 = P X_k``; for a static object ``P = T_k+1_k``);
 4. with the run's ego-motion ``T_k_k+1`` (camera k+1 -> camera k), the object's motion in
-   camera-k coordinates (docs/run-directory.md; :func:`vo.model.object_motions_in_camera_frames`)
+   camera-k coordinates (docs/run-directory.md; :func:`vo.method.model.object_motions_in_camera_frames`)
    is ``M_k = T_k_k+1 @ P``: it moves a point of the object at time k to its position at k+1,
    both in camera k (identity for a static object).
 
@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, replace
 import cv2
 import numpy as np
 
-from vo.geometric import (
+from vo.inference.geometric import (
     GeometricConfig,
     SolverCounts,
     _invert,
@@ -74,7 +74,7 @@ class ObjectMotionConfig:
     #                               wrong, and the network is the more precise on static objects
 
     def tracking(self) -> GeometricConfig:
-        """The :class:`vo.geometric.GeometricConfig` that :func:`track_corners` and
+        """The :class:`vo.inference.geometric.GeometricConfig` that :func:`track_corners` and
         :func:`pose_pnp` read (the exclusion's dilation is the mask's erosion)."""
         return replace(GeometricConfig(method="pnp"), detector="gftt", track_width=0,
                        max_corners=self.max_corners,

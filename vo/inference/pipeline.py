@@ -88,7 +88,7 @@ class FrameReader:
 
 
 class ThreadedWriter:
-    """A :class:`vo.rundir.RunWriter` whose per-frame calls run on a writer thread, in order.
+    """A :class:`rundir.RunWriter` whose per-frame calls run on a writer thread, in order.
 
     Any other attribute or method is the wrapped writer's, reached after the queue has drained
     (so ``finish``, ``write_json``, ``tmp`` ... see every earlier call done).

@@ -12,7 +12,7 @@ back-projected cloud, coloured by the image, with K from ``--K``/``--calib``/``-
 metres with ``--scale M`` (multiply), ``--gt-scale RUN_DIR`` (the similarity scale that aligns
 that run's trajectory to its ground truth, as ``vo-eval traj`` computes it; the run must come
 from the same checkpoint) or ``--camera-height H`` (each frame scaled so that the camera is H
-metres above the ground plane fitted to its depth, :func:`vo.scale.ground_height`; a frame
+metres above the ground plane fitted to its depth, :func:`vo.inference.scale.ground_height`; a frame
 without a level plane takes the median scale of the input's frames that had one).
 
 ``--split FILE`` (lines ``DATE/DRIVE FRAME l|r``, or ``eigen`` for the 697 Eigen test frames)
@@ -140,7 +140,7 @@ class DepthPredictor:
                  device: str = "auto"):
         import torch
 
-        from vo.checkpoint import CheckpointError, load_model
+        from vo.method.checkpoint import CheckpointError, load_model
 
         if not Path(checkpoint).is_file():
             raise DepthCliError(f"--checkpoint {checkpoint}: file not found")
@@ -185,7 +185,7 @@ class GroundScale:
         self.held: list = []
 
     def add(self, item, depth: np.ndarray, K: np.ndarray) -> list[tuple]:
-        from vo.scale import ground_height
+        from vo.inference.scale import ground_height
 
         h = ground_height(depth, K)
         if h is None:
@@ -224,7 +224,7 @@ def gt_scale_of_run(run_dir: str, checkpoint: str | Path | None = None) -> float
 
     if checkpoint is not None:
         from rundir.format import read_manifest
-        from vo.engine import sha256_file
+        from vo.inference.engine import sha256_file
 
         try:
             made_with = (read_manifest(run_dir).get("checkpoint") or {})
@@ -274,13 +274,13 @@ def _resize(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _open_input(path: str, args):
     """The frames of INPUT: (name, sequence) where sequence has read_image/frame_names/K."""
-    from vo.footage import open_footage
+    from vo.inference.footage import open_footage
 
     p = Path(path).expanduser()
     if p.is_file() and p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"):
         from vo.data.image_folder import ImageListSequence, image_size
-        from vo.footage import _report_assumed
-        from vo.intrinsics import IntrinsicsError, resolve_intrinsics
+        from vo.data.intrinsics import IntrinsicsError, resolve_intrinsics
+        from vo.inference.footage import _report_assumed
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -458,7 +458,7 @@ def run_split(args, predictor: DepthPredictor, scale: float) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vo.run import SHIPPED_CHECKPOINT
+    from vo.cli.run import SHIPPED_CHECKPOINT
 
     p = argparse.ArgumentParser(
         prog="vo-depth",
@@ -515,8 +515,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``vo-depth`` (also ``python -m vo.depth_cli``)."""
-    from vo.validate import glue_dash_values
+    """Entry point of ``vo-depth`` (also ``python -m vo.cli.depth_cli``)."""
+    from vo.common.validate import glue_dash_values
 
     parser = build_parser()
     args = parser.parse_args(glue_dash_values(argv, ("--frames",)))
@@ -525,8 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import torch
 
+        from vo.common.validate import check_number
         from vo.data.preprocess import parse_size
-        from vo.validate import check_number
 
         for flag, value, rule in (("--batch", args.batch, {"minimum": 1, "integer": True}),
                                   ("--threads", args.threads, {"minimum": 1, "integer": True}),
@@ -547,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.scale is not None and not args.scale > 0:
             raise DepthCliError(f"--scale must be positive, got {args.scale}")
         if args.camera_height is not None:
-            from vo.engine import check_camera_height
+            from vo.inference.engine import check_camera_height
 
             check_camera_height(args.camera_height, "ground")  # vo-run's rule (RunError: exit 2)
             scale, units = 1.0, f"metres (--camera-height {args.camera_height:g}: ground plane)"

@@ -1,0 +1,1 @@
+"""Command lines: parse flags, refuse bad values by name, call an engine."""

@@ -1,0 +1,1 @@
+"""Helpers every room may use (torch-free): default paths, flag checks, progress."""

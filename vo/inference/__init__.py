@@ -1,0 +1,1 @@
+"""Inference: the run engine, pose back-ends, refinement, scale, backends."""

@@ -1,0 +1,1 @@
+"""Training: configuration, the Trainer, torchrun set-up."""
