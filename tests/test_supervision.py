@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from vo.data import TripletDataset, open_sequence
+from vo.data.dataset import mirror_transform
 from vo.method.config import ModelConfig
 from vo.method.model import Struct2Depth
 from vo.method.supervision import (
     Supervision,
-    mirror_transform,
     pose_loss,
     scale_invariant_depth_loss,
 )
@@ -176,7 +176,8 @@ def test_supervised_training_step_reduces_the_supervised_terms(synth_seq):
 
 
 def _resolved(argv):
-    from vo.training.trainer import build_parser, resolve_config
+    from vo.cli.train import build_parser
+    from vo.training.train_config import resolve_config
 
     return resolve_config(build_parser().parse_args(argv))[0]
 

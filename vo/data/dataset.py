@@ -89,6 +89,18 @@ def randomise_domain(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
     return out.clamp(0.0, 1.0).contiguous()
 
 
+def mirror_transform(T) -> object:
+    """The motion seen in the horizontally flipped image: ``F T F`` with ``F = diag(-1,1,1,1)``.
+
+    Works on numpy arrays and tensors of shape (..., 4, 4)."""
+    sign = [-1.0, 1.0, 1.0, 1.0]
+    if isinstance(T, torch.Tensor):
+        f = torch.tensor(sign, dtype=T.dtype, device=T.device)
+    else:
+        f = np.asarray(sign, dtype=T.dtype)
+    return T * f[:, None] * f[None, :]
+
+
 def augment_triplet(images: torch.Tensor, masks: torch.Tensor, K: np.ndarray,
                     depth: torch.Tensor | None, seed: int, epoch: int, index: int,
                     domain_randomisation: bool = False):
@@ -222,8 +234,6 @@ class TripletDataset(Dataset):
                 self.domain_randomisation)
         stereo = {}
         if self.stereo:
-            from vo.method.supervision import mirror_transform
-
             T = partner[1] if partner is not None else np.eye(4)
             if flipped:
                 T = mirror_transform(T)
@@ -249,8 +259,6 @@ class TripletDataset(Dataset):
 
     def _ground_truth(self, si: int, k: int, order: list[int], flipped: bool) -> dict:
         """Ego and object motions of triplet ``k`` of sequence ``si`` (see the class docstring)."""
-        from vo.method.supervision import mirror_transform
-
         seq = self.sequences[si]
         eye = np.eye(4)
         ego = np.stack([eye, eye])

@@ -120,17 +120,3 @@ def pose_loss(T_pred: torch.Tensor, T_gt: torch.Tensor, scale: torch.Tensor,
     t_err = (Tp[..., :3, 3] - s[:, None, None] * Tg[..., :3, 3]).abs().sum(-1)
     r_err = (Tp[..., :3, :3] - Tg[..., :3, :3]).abs().sum((-2, -1))
     return (t_err + rotation_weight * r_err).mean()
-
-
-def mirror_transform(T) -> object:
-    """The motion seen in the horizontally flipped image: ``F T F`` with ``F = diag(-1,1,1,1)``.
-
-    Works on numpy arrays and tensors of shape (..., 4, 4)."""
-    sign = [-1.0, 1.0, 1.0, 1.0]
-    if isinstance(T, torch.Tensor):
-        f = torch.tensor(sign, dtype=T.dtype, device=T.device)
-    else:
-        import numpy as np
-
-        f = np.asarray(sign, dtype=T.dtype)
-    return T * f[:, None] * f[None, :]
