@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="also write the results to this file")
     a = p.parse_args(argv)
 
+    from vo.cli.train import build_parser
     from vo.data import open_sequence, parse_size
     from vo.method.checkpoint import load_model
     from vo.synth import generate
@@ -160,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                       "--device", a.device, "--out", str(out), *budget]
         if a.lr is not None:
             argv_train += ["--lr", str(a.lr)]
-        cfg, _ = T.resolve_config(T.build_parser().parse_args(argv_train))
+        cfg, _ = T.resolve_config(build_parser().parse_args(argv_train))
         T.seed_everything(int(cfg["train"]["seed"]))
         untrained = T.build_model(cfg)  # the initial weights vo-train starts from
         before = {k: evaluate(untrained, s, size) for k, s in held.items()}

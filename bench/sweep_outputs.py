@@ -59,7 +59,7 @@ def _entry(command: str):
     elif command == "vo-depth":
         from vo.cli.depth_cli import main
     elif command == "vo-train":
-        from vo.training.trainer import main
+        from vo.cli.train import main
     elif command == "vo-prep":
         from vo.cli.prep import main
     elif command == "vo-synth":

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-PARSERS = ["vo.cli.run", "vo.training.trainer", "vo.synth.cli", "vo.cli.prep", "vo.cli.depth_cli",
+PARSERS = ["vo.cli.run", "vo.cli.train", "vo.synth.cli", "vo.cli.prep", "vo.cli.depth_cli",
            "vo.cli.export",
            "eval.cli", "viz.cli"]
 

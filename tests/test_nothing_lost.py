@@ -283,7 +283,7 @@ def test_vo_export_never_replaces_a_training_checkpoint(tmp_path, capsys):
 def test_vo_train_out_a_folder_it_did_not_write_is_refused(tmp_path, capsys, kind):
     from test_train import tiny_args, write_sequence
 
-    from vo.training.trainer import main
+    from vo.cli.train import main
 
     write_sequence(tmp_path, "00", n=6)
     out = _user_folder(tmp_path / "mine")
@@ -496,7 +496,7 @@ def test_vo_train_refuses_nan_weights_boolean_counts_and_zero_steps(tmp_path, ca
                                                                      needle):
     from test_train import tiny_args, write_sequence
 
-    from vo.training.trainer import main
+    from vo.cli.train import main
 
     write_sequence(tmp_path, "00", n=6)
     (tmp_path / "c.json").write_text(config)
@@ -656,15 +656,15 @@ def test_vo_eval_may_write_its_results_into_a_run_but_not_over_its_files(tmp_pat
 def test_vo_train_read_only_out_is_one_line(tmp_path, capsys, monkeypatch):
     from test_train import tiny_args, write_sequence
 
-    import vo.training.trainer
+    import vo.cli.train
 
     write_sequence(tmp_path, "00", n=6)
 
     def read_only(*a, **k):
         raise PermissionError(13, "Permission denied", str(tmp_path / "out"))
 
-    monkeypatch.setattr(vo.training.trainer, "train", read_only)
-    rc = vo.training.trainer.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
+    monkeypatch.setattr(vo.cli.train, "train", read_only)
+    rc = vo.cli.train.main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1"))
     _ok_error(capsys, rc, "Permission denied", str(tmp_path / "out"))
 
 
@@ -950,7 +950,7 @@ def test_vo_train_number_errors_name_the_flag(tmp_path, capsys, flag, value):
     """They named only the config key (run.workers, ModelConfig.l1_weight)."""
     from test_train import tiny_args, write_sequence
 
-    from vo.training.trainer import main
+    from vo.cli.train import main
 
     write_sequence(tmp_path, "00", n=6)
     rc = main(tiny_args(tmp_path, tmp_path / "out", "--steps", "1", flag, value))

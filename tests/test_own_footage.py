@@ -204,7 +204,8 @@ def test_vo_run_bad_footage_flags_exit_2(tmp_path, capsys, argv, needle):
 
 def test_vo_train_reads_video_and_folder_configs(tmp_path):
     """vo-train's flags land in data.* and build a triplet dataset (K as a 4-list)."""
-    from vo.training.trainer import build_dataset, build_parser, resolve_config
+    from vo.cli.train import build_parser
+    from vo.training.train_config import build_dataset, resolve_config
 
     clip = write_video(tmp_path / "clip.mp4", n=9)
     write_folder(tmp_path / "frames" / "a", n=5)

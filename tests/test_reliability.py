@@ -425,7 +425,7 @@ def test_gray_png_in_a_colour_sequence_is_converted_with_a_warning(tmp_path):
 def test_vo_train_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
     from test_train import tiny_args, write_sequence
 
-    from vo.training.trainer import main
+    from vo.cli.train import main
 
     write_sequence(tmp_path, "00", n=4)
     rc = main(tiny_args(tmp_path, tmp_path / "out", *flags))
@@ -446,7 +446,7 @@ def test_vo_synth_refuses_out_of_range_numbers(tmp_path, capsys, flags, name):
 
 
 def test_vo_train_resume_from_a_weights_only_file_says_so(tmp_path, capsys):
-    from vo.training.trainer import main
+    from vo.cli.train import main
 
     out = tmp_path / "out"
     out.mkdir()

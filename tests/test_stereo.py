@@ -163,7 +163,8 @@ def test_stereo_is_refused_with_mean_normalised_depth_and_without_its_batch_keys
 
 
 def test_vo_train_steps_with_stereo(tmp_path):
-    from vo.training.trainer import build_parser, resolve_config, train
+    from vo.cli.train import build_parser
+    from vo.training.trainer import resolve_config, train
 
     write_stereo_drive(tmp_path / "raw")
     out = tmp_path / "run"

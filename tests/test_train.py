@@ -99,7 +99,8 @@ def tiny_args(root: Path, out: Path, *extra: str) -> list[str]:
 
 
 def resolved(argv: list[str]):
-    from vo.training.trainer import build_parser, resolve_config
+    from vo.cli.train import build_parser
+    from vo.training.train_config import resolve_config
 
     return resolve_config(build_parser().parse_args(argv))
 

@@ -7,7 +7,7 @@ import json
 from test_train import write_sequence
 
 from vo.cli.prep import main as prep_main
-from vo.training.trainer import main as train_main
+from vo.cli.train import main as train_main
 
 
 def test_train_on_struct2depth_strips(tmp_path):

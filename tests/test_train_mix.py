@@ -79,7 +79,8 @@ def test_test_drives_are_refused_in_every_mix_source(tmp_path):
 
 
 def _mix_cfg(synth, raw, *extra):
-    from vo.training.trainer import build_parser, resolve_config
+    from vo.cli.train import build_parser
+    from vo.training.train_config import resolve_config
 
     argv = ["--data-root", str(synth), "--sequences", "s1", "--size", "64x32", "--batch", "4",
             "--device", "cpu", "--log-every", "1", "--mode", "motion",
@@ -160,7 +161,8 @@ def test_mix_config_errors_name_the_key(mix_roots, tmp_path):
 def test_shipped_real_config_mixes_drive_0005s_four_cameras_at_about_a_quarter(tmp_path):
     from test_train import REPO
 
-    from vo.training.trainer import build_parser, resolve_config
+    from vo.cli.train import build_parser
+    from vo.training.train_config import resolve_config
 
     args = build_parser().parse_args([
         "--config", str(REPO / "configs" / "shipped_real.json"), "--data-root", str(tmp_path),
