@@ -486,12 +486,14 @@ class ObjectLog:
 def _units(scale_chain: str, normalisation: str, first: int, summary: dict) -> dict:
     """run.json's statement of the unit of depth, translations, objects and tracks
     (``summary``: the scale chain's, :meth:`vo.inference.scale.ScaleChain.summary`)."""
+    # the texts name vo.scale (now vo.inference.scale) as runs said it before issue 26, so a
+    # run's run.json stays byte-identical
     if summary.get("camera_height") is not None:
         found = summary["first_plane_index"]
         if found is not None:
             unit = (f"metres: the camera's height above the ground plane taken as "
                     f"{summary['camera_height']:g} m (--camera-height), the depth-warp ratio "
-                    "chain anchored to it (vo.inference.scale)")
+                    "chain anchored to it (vo.scale)")
             if found > 0:
                 unit += (f"; frame {first} showed no road, so frames before {first + found} "
                          "are in a unit converging to metres")
@@ -506,10 +508,10 @@ def _units(scale_chain: str, normalisation: str, first: int, summary: dict) -> d
                 "metric_from_frame": None}
     if scale_chain == "depth":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
-                "motion brought to it by vo.inference.scale's depth-warp ratio chain")
+                "motion brought to it by vo.scale's depth-warp ratio chain")
     elif scale_chain == "ground":
         unit = (f"mean depth of frame {first} (the run's first frame): every frame's depth and "
-                "motion brought to it by vo.inference.scale's depth-warp ratio chain, anchored to the "
+                "motion brought to it by vo.scale's depth-warp ratio chain, anchored to the "
                 "camera's height above the ground plane")
     elif normalisation == "mean":
         unit = "each triplet's own middle-frame mean depth (not chained: --scale-chain none)"
