@@ -17,9 +17,10 @@ import json
 import sys
 from pathlib import Path
 
-# what differs between two runs of the same code on the same data: the wall-clock timings, and
-# the shipped checkpoint's absolute path (the checkout it was read from)
-VOLATILE = ("timings", "checkpoint.path")
+# what differs between two runs of the same code on the same data: the wall-clock timings (the
+# run's, --pose-refine's cost a pair), and the checkpoint's absolute path (the checkout it was
+# read from)
+VOLATILE = ("timings", "pose.refine.ms_per_pair", "checkpoint.path")
 
 
 def _files(root: Path) -> set[str]:
