@@ -80,8 +80,8 @@ def child(args) -> dict:
     oneDNN's start)."""
     import torch
 
-    from vo.backends import InferenceModel, cpu_supports_bf16
-    from vo.checkpoint import load_model
+    from vo.inference.backends import InferenceModel, cpu_supports_bf16
+    from vo.method.checkpoint import load_model
 
     res = {"isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"), "threads":
            torch.get_num_threads(), "cpu_bf16": cpu_supports_bf16(),
@@ -186,9 +186,9 @@ def accuracy(args) -> dict:
     from bench_model import _drive_depth
 
     from eval.summary import evaluate_run
-    from vo.checkpoint import load_model
     from vo.data import open_sequence
-    from vo.run import run_sequence
+    from vo.inference.engine import run_sequence
+    from vo.method.checkpoint import load_model
 
     if args.threads:
         torch.set_num_threads(args.threads)

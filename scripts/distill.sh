@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the distilled student (vo/checkpoints/struct2depth_synth_lite.safetensors, issue 25):
-# the shipped model's depth net at half width (vo.distill: pruned from the teacher's channels,
+# the shipped model's depth net at half width (vo.training.distill: pruned from the teacher's channels,
 # then trained on the teacher's multi-scale disparities), on training frames only: the
 # synthetic train1-12 and KITTI raw drive 0005's four cameras without its velodyne frames 0-4.
 #   bash scripts/distill.sh [SYNTH_ROOT] [OUT_DIR] [RAW_ROOT] [STEPS] [TIME_LIMIT_S] [EXPORT]
@@ -16,7 +16,7 @@ LIMIT=${5:-0}
 EXPORT=${6:-$OUT/student.safetensors}
 bash scripts/synth_streets.sh "$ROOT"
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-python -m vo.distill --teacher vo/checkpoints/struct2depth_synth.safetensors --out "$OUT" \
+python -m vo.cli.distill --teacher vo/checkpoints/struct2depth_synth.safetensors --out "$OUT" \
   --synth-root "$ROOT" --raw-root "$RAW" --width 0.5 --steps "$STEPS" --batch 4 --lr 5e-4 \
   --grad-weight 1 --real-fraction 0.4 --seed 0 --time-limit-s "$LIMIT" --threads 1 \
   --export "$EXPORT"

@@ -7,11 +7,12 @@ import json
 import pytest
 import torch
 
-from vo.config import ConfigError, ModelConfig
-from vo.distill import distillation_loss, main, prune_depth_net, student_model
-from vo.lite import LITE_SIZE, SHIPPED_CHECKPOINT, choose_checkpoint
-from vo.model import Struct2Depth
-from vo.networks import DepthNet
+from vo.cli.distill import main
+from vo.inference.lite import LITE_SIZE, SHIPPED_CHECKPOINT, choose_checkpoint
+from vo.method.config import ConfigError, ModelConfig
+from vo.method.model import Struct2Depth
+from vo.method.networks import DepthNet
+from vo.training.distill import distillation_loss, prune_depth_net, student_model
 
 
 @pytest.mark.parametrize("width, enc, dec", [
@@ -126,7 +127,7 @@ def test_student_checkpoint_round_trip_reads_the_architecture(tmp_path):
     """The student is saved and loaded by the ordinary checkpoint format; load_model builds
     the width the file's config says (not guessed), and an old config (no depth_width) loads
     as the full-width net."""
-    from vo.checkpoint import load_model, save_model_only
+    from vo.method.checkpoint import load_model, save_model_only
 
     torch.manual_seed(0)
     teacher = Struct2Depth(ModelConfig(activation="elu", depth_normalisation="mean")).eval()
@@ -183,11 +184,11 @@ def test_default_checkpoint_selection(tmp_path, monkeypatch):
     path, why = pick(checkpoint="mine.safetensors")
     assert str(path) == "mine.safetensors" and why == "--checkpoint"
     # native_bf16=None asks the CPU (mocked here)
-    import vo.backends
+    import vo.inference.backends
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: True)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: True)
     assert pick(native_bf16=None)[0] == SHIPPED_CHECKPOINT
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: False)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: False)
     assert pick(native_bf16=None)[0] == lite
 
 
@@ -195,11 +196,11 @@ def test_vo_run_records_the_model_choice(tmp_path, monkeypatch):
     """run.json's config.inference.model says which checkpoint the default chose and why."""
     import numpy as np
 
-    import vo.backends
-    from vo.run import main as vo_run
+    import vo.inference.backends
+    from vo.cli.run import main as vo_run
     from vo.synth import generate
 
-    monkeypatch.setattr(vo.backends, "cpu_supports_bf16", lambda: True)
+    monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: True)
     generate("s", tmp_path, frames=4, size=(64, 32), seed=3)
     rc = vo_run(["s", "--data-root", str(tmp_path), "--size", "64x32", "--no-eval",
                  "--threads", "1", "--out", str(tmp_path / "run")])

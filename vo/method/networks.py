@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vo.geometry import motion_vector_to_matrix
+from vo.method.geometry import motion_vector_to_matrix
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -92,7 +92,7 @@ class ResNet18Encoder(nn.Module):
 
     Input: normalised images (B, 3, H, W). Output: five feature maps, channels 64, 64, 128, 256,
     512 at strides 2, 4, 8, 16, 32 (times ``width``, see :func:`scaled_channels`: a slimmer
-    encoder of the same topology for a distilled depth net, :mod:`vo.distill`).
+    encoder of the same topology for a distilled depth net, :mod:`vo.training.distill`).
     """
 
     channels = (64, 64, 128, 256, 512)
@@ -188,7 +188,7 @@ class DepthNet(nn.Module):
     ``initial_disparity``: None (PyTorch's default init of the heads: disparity about 5 at
     the start), or the disparity the heads' bias starts at. ``width``: every encoder and
     decoder channel count times it (:func:`scaled_channels`; 1 = the paper's network, 0.5 =
-    the distilled student of :mod:`vo.distill`, a quarter of the arithmetic).
+    the distilled student of :mod:`vo.training.distill`, a quarter of the arithmetic).
     """
 
     filters = (16, 32, 64, 128, 256)

@@ -15,7 +15,7 @@ agrees with the self-supervised model's units: the networks' depth is up to scal
 Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True``):
 ``depth_gt`` (B, 1, H, W) metres of the middle frame (0 = none), ``ego_gt`` (B, 2, 4, 4)
 ``[T_k-1_k, T_k_k+1]``, ``gt_valid`` (B,) bool (depth and poses known), ``objects_gt``
-(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.model`) and
+(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.method.model`) and
 ``objects_gt_valid`` (B, M) bool.
 """
 
@@ -120,17 +120,3 @@ def pose_loss(T_pred: torch.Tensor, T_gt: torch.Tensor, scale: torch.Tensor,
     t_err = (Tp[..., :3, 3] - s[:, None, None] * Tg[..., :3, 3]).abs().sum(-1)
     r_err = (Tp[..., :3, :3] - Tg[..., :3, :3]).abs().sum((-2, -1))
     return (t_err + rotation_weight * r_err).mean()
-
-
-def mirror_transform(T) -> object:
-    """The motion seen in the horizontally flipped image: ``F T F`` with ``F = diag(-1,1,1,1)``.
-
-    Works on numpy arrays and tensors of shape (..., 4, 4)."""
-    sign = [-1.0, 1.0, 1.0, 1.0]
-    if isinstance(T, torch.Tensor):
-        f = torch.tensor(sign, dtype=T.dtype, device=T.device)
-    else:
-        import numpy as np
-
-        f = np.asarray(sign, dtype=T.dtype)
-    return T * f[:, None] * f[None, :]

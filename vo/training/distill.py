@@ -1,6 +1,7 @@
-"""A slimmer depth net distilled from a trained one (issue 25): ``vo-distill``.
+"""A slimmer depth net distilled from a trained one (issue 25): the loop of ``vo-distill``
+(command line: :mod:`vo.cli.distill`).
 
-The student is :class:`vo.networks.DepthNet` at a channel width below 1 (``ModelConfig.
+The student is :class:`vo.method.networks.DepthNet` at a channel width below 1 (``ModelConfig.
 depth_width``; 0.5: a quarter of the arithmetic). It starts from the teacher itself: every
 layer keeps the teacher's most important channels (:func:`prune_depth_net`: batch-norm scale
 magnitudes in the encoder, weight norms in the decoder, one choice per residual stream so the
@@ -25,11 +26,9 @@ same command again continues from it. ``scripts/distill.sh`` is the shipped stud
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import random
-import sys
 import time
 from pathlib import Path
 
@@ -37,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vo.networks import BasicBlock, DepthNet
+from vo.method.networks import BasicBlock, DepthNet
 
 #: drive 0005's frames with velodyne scans: its depth validation, never trained on
 RAW_DRIVE = "2011_09_26_drive_0005_sync"
@@ -245,7 +244,7 @@ def student_model(teacher_model, width: float):
     motion nets and priors) whose depth net is :func:`prune_depth_net` of the teacher's."""
     from dataclasses import replace
 
-    from vo.model import Struct2Depth
+    from vo.method.model import Struct2Depth
 
     cfg = replace(teacher_model.config, depth_width=width)
     student = Struct2Depth(cfg)
@@ -266,8 +265,7 @@ def _lr(step: int, steps: int, lr: float, warmup: int = 50) -> float:
 def distill(args) -> Path:
     """The training loop of vo-distill (see the module docstring); returns ``--out``."""
     from rundir.atomic import write_text_atomic
-    from vo.backends import fold_batchnorm
-    from vo.checkpoint import (
+    from vo.method.checkpoint import (
         CheckpointError,
         load_model,
         load_training_state,
@@ -316,7 +314,7 @@ def distill(args) -> Path:
         return _export(student, cfg, step, args.export or out / "student.safetensors", out,
                        save_model_only, write_text_atomic)
     out.mkdir(parents=True, exist_ok=True)
-    tnet = fold_batchnorm(teacher.depth_net).eval()
+    tnet = teacher.depth_net.eval()  # batch norm on running statistics, no gradients
     for p in tnet.parameters():
         p.requires_grad_(False)
     t0 = time.monotonic()
@@ -374,58 +372,6 @@ def _sha256(path) -> str:
     from rundir.outputs import sha256_file
 
     return sha256_file(path)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vo-distill", description=__doc__.splitlines()[0])
-    p.add_argument("--teacher", required=True, help="the full-width checkpoint to distil")
-    p.add_argument("--out", required=True, help="training folder (last.safetensors, log)")
-    p.add_argument("--width", type=float, default=0.5, help="student channel width (0, 1)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=4)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--grad-weight", type=float, default=1.0)
-    p.add_argument("--real-fraction", type=float, default=0.4,
-                   help="share of each batch drawn from the real drive's frames")
-    p.add_argument("--synth-root", help="root of the synthetic streets (sequences/train*)")
-    p.add_argument("--raw-root", help="KITTI raw root holding 2011_09_26/" + RAW_DRIVE)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
-    p.add_argument("--ckpt-every", type=int, default=100)
-    p.add_argument("--log-every", type=int, default=20)
-    p.add_argument("--export-only", action="store_true",
-                   help="only write --export from OUT/last.safetensors (no training)")
-    p.add_argument("--keep-steps", action="store_true", help="also keep step_N.safetensors")
-    p.add_argument("--export", help="weights-only file to write at the end (default "
-                                    "OUT/student.safetensors)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if not 0.0 < args.width < 1.0:
-            raise DistillError(f"--width must be in (0, 1), got {args.width}")
-        for flag in ("steps", "batch", "ckpt_every", "log_every"):
-            if getattr(args, flag) < 1:
-                raise DistillError(f"--{flag.replace('_', '-')} must be >= 1, got "
-                                   f"{getattr(args, flag)}")
-        if not 0.0 <= args.real_fraction <= 1.0:
-            raise DistillError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
-        if not Path(args.teacher).is_file():
-            raise DistillError(f"--teacher {args.teacher}: no such file")
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        distill(args)
-    except (DistillError, ValueError) as exc:
-        print(f"vo-distill: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
 
 
 __all__ = ["DistillError", "TrainingFrames", "distill", "distillation_loss", "prune_depth_net",

@@ -1,5 +1,5 @@
 """Which checkpoint a default ``vo-run`` loads (issue 25): the shipped model, or on a CPU without
-native bf16 the depth net distilled from it (``vo.distill``), where that student passed its
+native bf16 the depth net distilled from it (:mod:`vo.training.distill`), where that student passed its
 validation gate.
 
 The student (:data:`LITE_CHECKPOINT`, beside the shipped file) is the shipped model with a
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 SHIPPED_CHECKPOINT = CHECKPOINTS / "struct2depth_synth.safetensors"
 LITE_CHECKPOINT = CHECKPOINTS / "struct2depth_synth_lite.safetensors"
 LITE_SIZE = (416, 128)
@@ -40,7 +40,7 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
                       lite: Path | None = None, gate: dict | None = None
                       ) -> tuple[Path, str]:
     """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``native_bf16``
-    None: ask the CPU (:func:`vo.backends.cpu_supports_bf16`); ``lite`` / ``gate``: the
+    None: ask the CPU (:func:`vo.inference.backends.cpu_supports_bf16`); ``lite`` / ``gate``: the
     student file and its gate record (tests pass their own)."""
     if checkpoint:
         return Path(checkpoint), "--checkpoint"
@@ -55,7 +55,7 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
     if device != "cpu":
         return SHIPPED_CHECKPOINT, shipped + f" (on {device})"
     if native_bf16 is None:
-        from vo.backends import cpu_supports_bf16
+        from vo.inference.backends import cpu_supports_bf16
 
         native_bf16 = cpu_supports_bf16()
     if native_bf16:

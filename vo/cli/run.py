@@ -1,0 +1,461 @@
+"""``vo-run``: depth, ego-motion and object motion over a whole sequence, into a run directory.
+
+The command line: flags, checks, the checkpoint and the sequence; the engine (streaming, the
+pair-motion choice, the scale chain, objects, the manifest) is :mod:`vo.inference.engine`, whose
+``run_sequence``, ``TripletPredictor``, ``RunError``, ``MODES`` and ``parse_frames`` are
+importable from here as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from vo.common.paths import resolve_data_root
+from vo.data.kitti import SequenceError
+from vo.data.preprocess import parse_size
+from vo.inference.engine import (  # noqa: F401  (re-exported: vo.cli.run's engine API)
+    MODES,
+    FrameProgress,
+    RunError,
+    TripletPredictor,
+    parse_frames,
+    run_sequence,
+    sha256_file,
+)
+from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
+
+
+def baselines_available() -> bool:
+    """The mean-odometry baseline needs the KITTI ground truth of 00-08."""
+    from eval.summary import default_gt_dir
+
+    gt = default_gt_dir()
+    return gt is not None and (Path(gt) / "poses" / "00.txt").is_file()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from vo.data.intrinsics import add_footage_flags
+
+    p = argparse.ArgumentParser(
+        prog="vo-run",
+        description="Run the struct2depth networks over a sequence: depth for every frame, "
+                    "ego-motion for every pair, object motions when masks exist; writes a run "
+                    "directory and prints the ATE when ground truth exists. "
+                    "`vo-run demo` generates the synthetic demo sequence and uses the shipped "
+                    "checkpoint.")
+    p.add_argument("sequence", help="sequence name under DATA_ROOT/sequences (e.g. 09), 'demo', "
+                   "or a video file (.mp4/.avi/.mov: --format video is then implied)")
+    p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
+                   "repository's sequences/ folder)")
+    p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
+                   f"{SHIPPED_CHECKPOINT.name}; in baseline mode on a CPU without native bf16 "
+                   f"its distilled student {LITE_CHECKPOINT.name} where that passed its "
+                   "validation gate: vo.inference.lite)")
+    p.add_argument("--mode", default="baseline", choices=MODES,
+                   help="baseline: depth + ego-motion; motion: + object motion (needs masks); "
+                        "refine: online refinement; motion+refine: both (default baseline)")
+    p.add_argument("--frames", help="A:B frame range (B exclusive); for a video, source frame "
+                   "numbers, applied before --every/--fps")
+    p.add_argument("--size", help="network input WxH (default: the checkpoint's)")
+    p.add_argument("--out", help="run directory (default: runs/SEQ-MODE)")
+    p.add_argument("--batch", type=int, default=4,
+                   help="triplets per forward pass in plain modes (default 4: on 2 CPU cores "
+                        "1.5x the frames/s of 1; refinement runs one triplet at a time)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                   help="where the networks run (default auto: GPU if present)")
+    p.add_argument("--format", default="kitti",
+                   choices=("kitti", "kitti-raw", "cityscapes", "folder", "video"),
+                   help="data layout of --data-root (see docs/datasets.md); video: SEQUENCE is "
+                        "a video file (or a file under --data-root)")
+    add_footage_flags(p)
+    p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
+    p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
+                   help="which of the two overlapping 3-frame estimates of a pair to use")
+    p.add_argument("--pose", default="net", choices=("net", "geometric"),
+                   help="where each pair's ego-motion comes from: net, the paper's ego-motion "
+                        "network (default); geometric, tracked corners at the native resolution "
+                        "and the network's depth (essential matrix scaled by depth and tracks, "
+                        "PnP where parallax is small, moving objects' masks left out; the "
+                        "network's motion where geometry fails: vo.inference.geometric)")
+    p.add_argument("--pose-refine", type=int, default=0, metavar="STEPS",
+                   help="refine each pair's motion (after --pose) by STEPS Gauss-Newton steps "
+                        "of direct photometric alignment on the network's depth, the network "
+                        "untouched; a pair whose loss does not decrease keeps its motion "
+                        "(default 0: off; vo.inference.pose_refine)")
+    p.add_argument("--pose-refine-dof", default="se3", choices=("se3", "so3"),
+                   help="what --pose-refine adjusts: se3, rotation and translation (default); "
+                        "so3, the rotation only (the translation kept as --pose gave it)")
+    p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
+                   help="--pose geometric's solver (default auto: essential matrix where the "
+                        "parallax allows, else PnP)")
+    p.add_argument("--object-motion", default="net", choices=("net", "geometric"),
+                   help="motion modes: where each object's motion comes from: net, the "
+                        "object-motion network (default); geometric, corners tracked inside "
+                        "the object's mask and the network's depth (PnP), composed with the "
+                        "run's ego-motion; the network's motion where too few corners or "
+                        "inliers, or where it fits the corners already (vo.inference.geometric_objects)")
+    p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
+                   help="bring every frame's depth and motion into the first frame's unit: "
+                        "depth: by the depth-warp ratio chain (vo.inference.scale; drifts where the "
+                        "network's depth is inconsistent); ground: that chain anchored to the "
+                        "camera's height above the road (road footage; frames without a ground "
+                        "plane take the chain alone); none: each triplet's own unit; auto: "
+                        "ground when the model's depth is mean-normalised, else none")
+    p.add_argument("--camera-height", type=float, metavar="METRES",
+                   help="the camera's height above the road in metres (KITTI: 1.65): write "
+                        "the run in metres, the ground-anchored chain's unit set by it (road "
+                        "footage; run.json units.metric says whether a ground plane was found; "
+                        "score with vo-eval traj --align se3)")
+    p.add_argument("--refine-steps", type=int, default=20,
+                   help="Adam steps of online refinement per triplet (default 20, the paper's)")
+    p.add_argument("--refine-lr", type=float, default=1e-4,
+                   help="learning rate of online refinement (default 1e-4)")
+    p.add_argument("--refine-continuous", action="store_true",
+                   help="carry adapted weights from triplet to triplet (fewer steps each)")
+    p.add_argument("--refine-continuous-steps", type=int, default=5,
+                   help="steps per triplet with --refine-continuous (default 5)")
+    p.add_argument("--refine-small-motion", choices=("relative", "absolute"), default="relative",
+                   help="keep the unrefined prediction when the refined translation is below "
+                        "--refine-min-translation: relative to the median depth (default) or "
+                        "absolute (the original, with 0.01)")
+    p.add_argument("--refine-min-translation", type=float,
+                   help="threshold of that test (default 0.001 relative, 0.01 absolute)")
+    p.add_argument("--refine-adapt-scale", type=float, default=1.0, metavar="F",
+                   help="run the refinement's adaptation steps on the triplet resized by F "
+                        "(0.5: a quarter of the pixels); predictions stay at --size (default 1)")
+    p.add_argument("--refine-loss-scales", type=int, metavar="N",
+                   help="adaptation loss over the finest N disparity scales only (default: 2 "
+                        "with --refine-continuous, all of them per triplet, as the paper)")
+    p.add_argument("--refine-precision", default="auto", choices=("auto", "fp32", "bf16"),
+                   help="the depth net of the adaptation steps in bf16 autocast (weights and "
+                        "Adam stay fp32); auto: bf16 with --refine-continuous on a CPU with "
+                        "native bf16, else fp32")
+    p.add_argument("--refine-freeze-encoder", action="store_true",
+                   help="adapt the depth decoder and the motion nets only, not the depth "
+                        "encoder (cheaper backward pass)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
+    p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--backend", choices=("torch", "onnx"),
+                   help="plain modes: run the networks with torch (batch norm folded) or ONNX "
+                        "Runtime (see vo.inference.backends). Default, with neither --backend nor "
+                        "--precision: onnx fp32 in baseline mode on a CPU without native "
+                        "bfloat16 where onnxruntime is installed (faster, same depth within "
+                        "~1e-4), else torch fp32; run.json config.inference says which and why")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8"),
+                   help="plain modes: fp32 (default); bf16 (torch, CPUs with native bfloat16 "
+                        "or CUDA autocast); int8 (onnx: static quantisation of the depth net, "
+                        "calibrated on the run's frames; approximate: with the shipped 416x128 "
+                        "checkpoint its depth is ~8-13%% off fp32's Abs Rel, bf16 < 1%%)")
+    p.add_argument("--id-alignment", default="auto", choices=("auto", "iou", "ids"),
+                   help="motion modes: match each triplet's instance ids by IoU (struct2depth's "
+                        "greedy matching, for per-frame ids) or trust stored ids (stable "
+                        "across the sequence); default: what the checkpoint was trained with")
+    pipe = p.add_mutually_exclusive_group()
+    pipe.add_argument("--pipeline", dest="pipeline", action="store_const", const=True,
+                      default="auto", help="read and write on their own threads (default: "
+                      "only where torch's threads leave a CPU core free, or on a GPU)")
+    pipe.add_argument("--no-pipeline", dest="pipeline", action="store_const", const=False,
+                      help="read and write in the main loop (no reader/writer threads)")
+    return p
+
+
+# Numeric flags of vo-run and their ranges (vo.common.validate): refused, never clamped.
+RUN_FLAG_RULES = {
+    "batch": {"minimum": 1, "integer": True},
+    "threads": {"minimum": 1, "integer": True},
+    "refine_steps": {"minimum": 1, "integer": True},
+    "pose_refine": {"minimum": 0, "integer": True},
+    "refine_lr": {"above": 0},
+    "refine_continuous_steps": {"minimum": 1, "integer": True},
+    "refine_min_translation": {"minimum": 0},
+    "refine_adapt_scale": {"minimum": 0.1, "maximum": 1},
+    "refine_loss_scales": {"minimum": 1, "maximum": 4, "integer": True},
+    "fps": {"above": 0},
+    "fov": {"above": 0, "maximum": 179},
+    "every": {"minimum": 1, "integer": True},
+    "camera": {"minimum": 0, "maximum": 3, "integer": True},
+}
+
+
+def validate_args(args) -> None:
+    """Refuse out-of-range flags before anything is read or written (RunError names it)."""
+    from vo.common.validate import FlagError, check_args
+    from vo.data.preprocess import parse_size
+
+    try:
+        check_args(args, RUN_FLAG_RULES)
+    except FlagError as exc:
+        raise RunError(str(exc)) from None
+    if getattr(args, "camera_height", None) is not None:
+        from vo.inference.engine import check_camera_height
+
+        check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
+    if getattr(args, "size", None):
+        try:
+            from vo.data.preprocess import check_size_memory
+
+            check_size_memory(parse_size(args.size), getattr(args, "batch", 1) or 1)
+        except ValueError as exc:
+            raise RunError(str(exc) if str(exc).startswith("--size") else f"--size: {exc}") from None
+    if getattr(args, "device", None) == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RunError("--device cuda: no CUDA device is available to this torch "
+                           f"({torch.__version__}); use --device cpu or auto")
+
+
+#: vo-run warns when the scale chain moved the run's unit by more than this factor
+SCALE_DRIFT_WARN = 2.0
+
+
+def _warn_scale_drift(run_dir: Path) -> None:
+    """Say so when the scale chain moved the unit a lot: on real video the shipped network's
+    depth changes less between frames than its motion implies, and the ratio chain's
+    trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it to the
+    camera height, none keeps per-triplet units."""
+    import json
+
+    chain = json.loads((Path(run_dir) / "run.json").read_text()).get("scale_chain") or {}
+    drift = chain.get("scale_range")
+    if chain.get("enabled") and drift is not None and drift > SCALE_DRIFT_WARN:
+        print(f"vo-run: warning: the scale chain moved the run's unit by {drift:.1f}x over "
+              f"{chain.get('pairs')} pairs (final {chain.get('final_scale'):.3g}); the network's "
+              "depth is not consistent between frames here, so the full trajectory's scale "
+              "drifts; --scale-chain ground anchors it to the camera's height on road "
+              "footage, none keeps each triplet's own unit", file=sys.stderr)
+
+
+def _warn_not_metric(units: dict) -> None:
+    """--camera-height given, but no frame showed a ground plane: the run is not in metres."""
+    if units.get("camera_height") is not None and not units.get("metric"):
+        print("vo-run: warning: --camera-height: no frame showed a level ground plane in its "
+              "depth, so the run is in the first frame's unit, not metres (run.json units)",
+              file=sys.stderr)
+
+
+def _assume(seq, note: str) -> None:
+    """Warn of an assumption as vo-run warns of the sequence's, and record it in run.json."""
+    print(f"vo-run: warning: {note}", file=sys.stderr)
+    if getattr(seq, "assumptions", None) is None:
+        seq.assumptions = []
+    seq.assumptions.append(note)
+
+
+def refine_cost_options(args, device: str) -> tuple[int | None, str]:
+    """``(loss_scales, adapt_precision)`` of the refinement from the flags and their defaults.
+
+    Continuous refinement adapts over the 2 finest scales in bf16 where the CPU has it: on the
+    real clips at 416x128 that cost 2.1-2.5x less a triplet than the 4 scales in fp32 at the
+    same 5-frame ATE (06 +4 %, 01 +0.1 %, within the few % that rounding-level changes move
+    it; ``bench/bench_refine.py``, README). Per-triplet refinement keeps the paper's 4 scales
+    and fp32. An explicit ``bf16`` on a CPU without native bf16 is refused (it would be
+    emulated, several times slower)."""
+    from vo.inference.backends import cpu_supports_bf16
+
+    loss_scales = args.refine_loss_scales
+    if loss_scales is None and args.refine_continuous:
+        loss_scales = 2
+    precision = args.refine_precision
+    native = device == "cpu" and cpu_supports_bf16()
+    if precision == "auto":
+        precision = "bf16" if args.refine_continuous and native else "fp32"
+    elif precision == "bf16" and device == "cpu" and not native:
+        raise RunError("--refine-precision bf16: this CPU has no native bfloat16 "
+                       "(avx512_bf16 / amx_bf16); use fp32 (or auto)")
+    return loss_scales, precision
+
+
+def _geometric_config(args):
+    """--pose geometric's configuration from the flags (None for --pose net)."""
+    if args.pose != "geometric":
+        return None
+    from vo.inference.geometric import GeometricConfig
+
+    return GeometricConfig(method=args.pose_method)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vo.common.validate import glue_dash_values
+
+    args = build_parser().parse_args(glue_dash_values(argv, ("--frames",)))
+    try:
+        validate_args(args)
+        return _main(args)
+    except (RunError, SequenceError, FileExistsError) as exc:
+        print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # bad values met past the checks (--K abc, a checkpoint, ...)
+        print(f"vo-run: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: the partial run directory is removed
+        print(f"vo-run: error: {exc.filename + ': ' if exc.filename else ''}"
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vo-run: interrupted; no run directory was written (the partial one is removed)",
+              file=sys.stderr)
+        return 130
+
+
+def resolve_inference(args, device: str) -> tuple[str, str, str]:
+    """``(backend, precision, why)`` of the run's networks: the flags where either is given
+    (the other then defaults to torch / fp32, as before), else the fastest path that keeps
+    fp32's outputs for this CPU (issue 25; ``bench/bench_fp32_paths.py``): ONNX Runtime fp32
+    in baseline mode on a CPU without native bf16 (its NCHWc convolutions beat torch's oneDNN
+    fp32 there, depth within ~1e-4 relative), torch fp32 otherwise."""
+    if args.backend is not None or args.precision is not None:
+        return args.backend or "torch", args.precision or "fp32", "flags"
+    if "refine" in args.mode:
+        return "torch", "fp32", "default: refinement adapts the float32 torch weights"
+    if args.mode != "baseline":
+        return "torch", "fp32", ("default: the exported ONNX graphs take no instance masks "
+                                 "(--mode motion)")
+    if device != "cpu":
+        return "torch", "fp32", f"default: torch on {device}"
+    from vo.inference.backends import cpu_supports_bf16
+
+    if cpu_supports_bf16():
+        return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
+                                 "bf16 is faster, approximate)")
+    try:
+        import onnx  # noqa: F401  (the export needs it)
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
+                                 "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
+    return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "
+                            "than torch fp32 there, the same depth within ~1e-4 relative; "
+                            "--backend torch for torch)")
+
+
+def _main(args) -> int:
+    import torch
+
+    from vo.inference.refine import RefineConfig
+    from vo.method.checkpoint import CheckpointError, load_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_root = resolve_data_root(args.data_root)
+    if args.sequence == "demo":
+        from vo.synth import ensure_demo
+
+        ensure_demo(data_root)
+    from vo.inference.footage import open_run_input
+
+    seq, subsampled = open_run_input(args, data_root)
+    for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
+        print(f"vo-run: warning: {note}", file=sys.stderr)
+    frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    from vo.inference.lite import choose_checkpoint  # the shipped model or its student
+
+    ckpt, model_why = choose_checkpoint(
+        args.checkpoint, mode=args.mode, device=device,
+        size=parse_size(args.size) if args.size else None,
+        inference_flags=args.backend is not None or args.precision is not None)
+    if not ckpt.is_file():
+        raise RunError(f"checkpoint {ckpt} not found")
+    try:
+        model, cfg, info = load_model(ckpt, device=device)
+    except CheckpointError as exc:
+        raise RunError(str(exc)) from None
+    model_cfg = cfg.get("model", {})
+    trained_size = cfg.get("data", {}).get("size", (416, 128))
+    size = parse_size(args.size) if args.size else tuple(trained_size)
+    if args.mode.startswith("motion") and model_cfg.get("mode") != "motion":
+        raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
+                       f"was trained in {model_cfg.get('mode')!r} mode")
+    out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
+    from rundir import check_out_dir
+
+    # before any work: an --out that would destroy the input or a user's folder
+    check_out_dir(out, args.overwrite, protect=(data_root, getattr(seq, "path", None),
+                                                getattr(seq, "image_dir", None)))
+    min_t = args.refine_min_translation
+    if min_t is None:
+        min_t = 0.001 if args.refine_small_motion == "relative" else 0.01
+    loss_scales, refine_precision = refine_cost_options(args, device)
+    refine_cfg = RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
+                              continuous=args.refine_continuous,
+                              continuous_steps=args.refine_continuous_steps,
+                              small_motion=args.refine_small_motion, min_translation=min_t,
+                              adapt_scale=args.refine_adapt_scale,
+                              loss_scales=loss_scales,
+                              adapt_precision=refine_precision,
+                              freeze_depth_encoder=args.refine_freeze_encoder)
+    run_model = model
+    backend, precision, chosen = resolve_inference(args, device)
+    inference = {"backend": "torch", "precision": "fp32", "wrapped": False, "chosen": chosen,
+                 "model": model_why}
+    if "refine" in args.mode:
+        if backend != "torch" or precision != "fp32":
+            raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
+                           "torch --precision fp32 only (see the --refine-* options)")
+    else:
+        from vo.inference.backends import BackendError, calibration_frames, inference_model
+
+        calib = None
+        if backend == "onnx" and precision == "int8":
+            calib = calibration_frames(seq, size, frames)
+        try:
+            run_model = inference_model(model, backend, precision, device=device,
+                                        calibration=calib, size=tuple(size))
+        except BackendError as exc:
+            raise RunError(str(exc)) from None
+        inference = {**run_model.describe(), "wrapped": True, "chosen": chosen,
+                     "model": model_why}
+        for note in run_model.assumptions:
+            _assume(seq, note)
+        if backend == "onnx" and args.mode == "motion":
+            _assume(seq, "--backend onnx --mode motion: depth runs on ONNX Runtime, but the "
+                         "masked ego-motion and the object motion run on torch (fp32): the "
+                         "exported graphs do not take instance masks")
+    id_alignment = args.id_alignment
+    if id_alignment == "auto":  # what training saw (vo.training.train_config's default is iou)
+        id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"
+    cfg = {**cfg, "inference": inference}  # the engine adds batch, pipeline and threads
+    run_dir = run_sequence(
+        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
+        device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
+        checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
+                         "step": info.get("step")},
+        config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
+        scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
+        camera_height=args.camera_height, pose=args.pose,
+        geometric_cfg=_geometric_config(args), object_motion=args.object_motion,
+        pose_refine=args.pose_refine, pose_refine_options={"dof": args.pose_refine_dof})
+    print(f"run directory: {run_dir}")
+    _warn_scale_drift(run_dir)
+    import json
+
+    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
+    _warn_not_metric(units)
+    if not args.no_eval and seq.poses is not None:
+        from eval.table import build_table, to_markdown
+
+        try:
+            print(to_markdown(build_table([run_dir],
+                                          baselines=baselines_available() or "zero")))
+            if units.get("metric"):  # the metres as written
+                se3 = to_markdown(build_table([run_dir], align="se3"))
+                print(se3[se3.index("Full trajectory"):])
+        except ValueError as exc:  # the run is written; a degenerate GT only costs the table
+            print(f"vo-run: evaluation skipped: {exc}", file=sys.stderr)
+    if args.rerun:
+        from viz.recording import write_recording
+
+        rrd = write_recording(run_dir, data_root=data_root)
+        print(f"recording: {rrd}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
