@@ -3,7 +3,7 @@ native bf16, and its accuracy against the teacher's on the validation sets.
 
     python bench/bench_lite.py [--student CKPT] [--teacher CKPT] [--rounds 7] [--e2e-rounds 2]
                                [--sequence 04] [--isa AVX2,native] [--skip speed,accuracy]
-                               [--held-out] [--json OUT]
+                               [--speed-threads N] [--held-out] [--json OUT]
 
 Speed (a child process per oneDNN ISA, ``ONEDNN_MAX_CPU_ISA=AVX2`` emulating a CPU without
 native bf16, and ``native``; torch's default threads; ONNX Runtime's own kernels ignore the
@@ -83,6 +83,8 @@ def child(args) -> dict:
     from vo.inference.backends import InferenceModel, cpu_supports_bf16
     from vo.method.checkpoint import load_model
 
+    if args.speed_threads:
+        torch.set_num_threads(args.speed_threads)
     res = {"isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"), "threads":
            torch.get_num_threads(), "cpu_bf16": cpu_supports_bf16(),
            "load_average_start": os.getloadavg()}
@@ -104,6 +106,8 @@ def child(args) -> dict:
     best = _timed(cands, args.rounds)
     res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
     seq = [args.sequence, "--data-root", args.data_root]
+    if args.speed_threads:
+        seq += ["--threads", str(args.speed_threads)]
     e2e: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.e2e_rounds):
@@ -129,6 +133,8 @@ def speed(args) -> list[dict]:
         cmd = [sys.executable, __file__, "--child", "--student", args.student, "--teacher",
                args.teacher, "--rounds", str(args.rounds), "--e2e-rounds", str(args.e2e_rounds),
                "--sequence", args.sequence, "--data-root", args.data_root]
+        if args.speed_threads:
+            cmd += ["--speed-threads", str(args.speed_threads)]
         p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
                            env={**env, "PYTHONPATH": str(REPO)})
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("CHILD ")]
@@ -251,7 +257,9 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=7)
     p.add_argument("--e2e-rounds", type=int, default=2)
     p.add_argument("--isa", default="AVX2,native")
-    p.add_argument("--threads", type=int, help="accuracy part only (speed: torch's default)")
+    p.add_argument("--threads", type=int, help="accuracy part only")
+    p.add_argument("--speed-threads", type=int, help="speed part (default: torch's, 2 on 2 "
+                   "cores; 1 is steadier on a loaded machine)")
     p.add_argument("--skip", default="", help="speed and/or accuracy")
     p.add_argument("--held-out", action="store_true", help="also score 07 and drive 0009")
     p.add_argument("--json")
