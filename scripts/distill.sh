@@ -11,7 +11,7 @@ cd "$(dirname "$0")/.."
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/distill-w050}
 RAW=${3:-../shared/data/kitti-raw-train}
-STEPS=${4:-2800}
+STEPS=${4:-2000}
 LIMIT=${5:-0}
 EXPORT=${6:-$OUT/student.safetensors}
 bash scripts/synth_streets.sh "$ROOT"

@@ -12,7 +12,7 @@ import sys
 import pytest
 
 PARSERS = ["vo.cli.run", "vo.cli.train", "vo.synth.cli", "vo.cli.prep", "vo.cli.depth_cli",
-           "vo.cli.export",
+           "vo.cli.export", "vo.cli.distill",
            "eval.cli", "viz.cli"]
 
 

@@ -19,18 +19,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher", required=True, help="the full-width checkpoint to distil")
     p.add_argument("--out", required=True, help="training folder (last.safetensors, log)")
     p.add_argument("--width", type=float, default=0.5, help="student channel width (0, 1)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=4)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--grad-weight", type=float, default=1.0)
+    p.add_argument("--steps", type=int, default=2000,
+                   help="optimiser steps (the cosine schedule's length; default 2000)")
+    p.add_argument("--batch", type=int, default=4, help="frames a step (default 4)")
+    p.add_argument("--lr", type=float, default=5e-4, help="peak Adam learning rate")
+    p.add_argument("--grad-weight", type=float, default=1.0,
+                   help="weight of the log-disparity gradient term (default 1)")
     p.add_argument("--real-fraction", type=float, default=0.4,
                    help="share of each batch drawn from the real drive's frames")
     p.add_argument("--synth-root", help="root of the synthetic streets (sequences/train*)")
     p.add_argument("--raw-root", help="KITTI raw root holding 2011_09_26/" + RAW_DRIVE)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
-    p.add_argument("--ckpt-every", type=int, default=100)
-    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--ckpt-every", type=int, default=100,
+                   help="steps between OUT/last.safetensors writes (default 100)")
+    p.add_argument("--log-every", type=int, default=20,
+                   help="steps between OUT/log.jsonl lines (default 20)")
     p.add_argument("--export-only", action="store_true",
                    help="only write --export from OUT/last.safetensors (no training)")
     p.add_argument("--keep-steps", action="store_true", help="also keep step_N.safetensors")

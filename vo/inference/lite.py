@@ -26,7 +26,12 @@ LITE_SIZE = (416, 128)
 #: the student's validation against the teacher (``python bench/bench_lite.py --skip speed``,
 #: torch fp32, 416x128): ``passed`` says whether every gated figure was within the tolerance
 #: (Abs Rel +1 %, 5-frame ATE +2 % of the teacher's); ``sha256`` the file it was measured on.
-LITE_GATE: dict = {"passed": False, "sha256": None, "figures": {}}
+LITE_GATE: dict = {
+    "passed": False,  # depth Abs Rel +7.5 % / +9.2 % / +10.0 %: over the +1 % gate
+    "sha256": "9764cf73632f8851af9d8b815f7cd93a32db39709dc76006074b3318a8db953b",
+    "figures": {"synthetic test1 Abs Rel": 0.075, "test2 Abs Rel": 0.092,
+                "drive 0005 Abs Rel": 0.100, "04 5-frame ATE": 0.015},
+}
 
 
 def _sha256(path: Path) -> str:
@@ -65,13 +70,15 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
                                               f"is gated at {LITE_SIZE[0]}x{LITE_SIZE[1]})")
     if not lite.is_file():
         return SHIPPED_CHECKPOINT, shipped + f" (no distilled student {lite.name})"
+    figures = ", ".join(f"{k} {v:+.1%}" for k, v in gate.get("figures", {}).items())
     if not gate.get("passed"):
-        return SHIPPED_CHECKPOINT, shipped + (f" (the distilled student {lite.name} did not "
-                                              "pass its validation gate)")
+        return SHIPPED_CHECKPOINT, shipped + (
+            f" (the distilled student {lite.name} did not pass its validation gate, Abs Rel "
+            f"within +1 % and 5-frame ATE within +2 % of the shipped model's: "
+            f"{figures or 'not measured'}; --checkpoint {lite.name} runs it)")
     if gate.get("sha256") != _sha256(lite):
         return SHIPPED_CHECKPOINT, shipped + (f" ({lite.name} is not the file that passed the "
                                               "gate: its SHA-256 differs)")
-    figures = ", ".join(f"{k} {v:+.1%}" for k, v in gate.get("figures", {}).items())
     return lite, (f"default: the distilled student {lite.name} on a CPU without native bf16 "
                   f"(a quarter of the depth net's arithmetic; validation against the shipped "
                   f"model: {figures or 'passed'})")
