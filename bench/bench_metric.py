@@ -60,6 +60,7 @@ def main() -> int:
     from vo.data import open_sequence, read_kitti_poses
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions, ScaleOptions
     from vo.inference.refine import RefineConfig
     from vo.method.checkpoint import load_model
 
@@ -81,9 +82,12 @@ def main() -> int:
             clips += [(n, Path(args.synth)) for n in ("test1", "test2")]
         for (name, root), (label, mode, rc) in itertools.product(clips, variants):
             seq = open_sequence(name, root)
-            run = run_sequence(seq, model, work / f"{name}-{label}", mode=mode, size=size,
-                               refine_cfg=rc, progress=False, frames=(0, min(51, len(seq))),
-                               camera_height=args.height)
+            run = run_sequence(seq, model, work / f"{name}-{label}",
+                               RunOptions(inference=InferenceOptions(mode=mode, size=size,
+                                                                     refine=rc,
+                                                                     frames=(0, min(51, len(seq)))),
+                                          scale=ScaleOptions(camera_height=args.height),
+                                          output=OutputOptions(progress=False)))
             manifest = json.loads((run / "run.json").read_text())
             gt = seq.poses[:manifest["frame_count"]]
             sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
@@ -102,8 +106,10 @@ def main() -> int:
         gt_file = work / "gt.npz"
         np.savez(gt_file, names=np.array(names), **{f"depth_{i:04d}": g for i, g in enumerate(gts)})
         seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync_02"])[0]
-        run = run_sequence(seq, model, work / "raw", size=size, progress=False,
-                           camera_height=args.height)
+        run = run_sequence(seq, model, work / "raw",
+                           RunOptions(inference=InferenceOptions(size=size),
+                                      scale=ScaleOptions(camera_height=args.height),
+                                      output=OutputOptions(progress=False)))
         depth = {s: evaluate_depth(gt_file, run, scaling=s) for s in ("none", "median")}
         rows.append({"drive": "0009", "abs_rel_as_written": depth["none"]["abs_rel"],
                      "abs_rel_median_scaled": depth["median"]["abs_rel"],

@@ -41,9 +41,13 @@ CLIPS = ("06", "01")
 
 def _run(seq, model, out: Path, mode: str, size, refine_cfg=None) -> Path:
     from vo.cli.run import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
-    return run_sequence(seq, model, out, mode=mode, size=size, refine_cfg=refine_cfg,
-                        progress=False, frames=(0, len(seq)))
+    return run_sequence(seq, model, out,
+                        RunOptions(inference=InferenceOptions(mode=mode, size=size,
+                                                              refine=refine_cfg,
+                                                              frames=(0, len(seq))),
+                                   output=OutputOptions(progress=False)))
 
 
 def kitti_clips(model, cfg, shared: Path, sizes, refine_modes, work: Path) -> list[dict]:
@@ -169,14 +173,18 @@ def _refined_depths(model, raw: Path, drive: str, frames: list[int], size, work:
     frame: the triplet at that end), as ``vo-run --mode refine`` writes it."""
     from vo.cli.run import run_sequence
     from vo.data.formats import open_sequences
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 
     seq = open_sequences("kitti-raw", raw, [drive])[0]
     depths = []
     for f in frames:
         a = min(max(f - 1, 0), len(seq) - 3)
-        run = run_sequence(seq, model, work / f"{f:04d}", mode="refine", size=size,
-                           refine_cfg=RefineConfig(), progress=False, frames=(a, a + 3))
+        run = run_sequence(seq, model, work / f"{f:04d}",
+                           RunOptions(inference=InferenceOptions(mode="refine", size=size,
+                                                                 refine=RefineConfig(),
+                                                                 frames=(a, a + 3)),
+                                      output=OutputOptions(progress=False)))
         depths.append(np.load(run / "depth" / f"{f:06d}.npy").astype(np.float32))
     return depths
 

@@ -49,27 +49,23 @@ FIRST_FRAMES = {"04": 51, "06": 51, "01": 51, "07": 160}
 
 
 def _variants(skip: set[str]) -> list[tuple[str, dict]]:
-    import inspect
-
-    from vo.inference.engine import run_sequence
+    """(label, the variant's vo.inference.options groups: {group: {field: value}})."""
     from vo.inference.geometric import GeometricConfig
 
-    out = [("net", {"mode": "baseline"})]
+    out = [("net", {"inference": {"mode": "baseline"}})]
     if "refine" not in skip:
         from vo.cli.run import refine_cost_options
         from vo.inference.refine import RefineConfig
 
         scales, precision = refine_cost_options(argparse.Namespace(
             refine_continuous=True, refine_loss_scales=None, refine_precision="auto"), "cpu")
-        out.append(("net + refine", {"mode": "refine", "refine_cfg": RefineConfig(
+        out.append(("net + refine", {"inference": {"mode": "refine", "refine": RefineConfig(
             continuous=True, continuous_steps=5, loss_scales=scales,
-            adapt_precision=precision)}))
-    out.append(("geometric", {"mode": "baseline", "pose": "geometric",
-                              "geometric_cfg": GeometricConfig()}))
-    if "pose_refine" in inspect.signature(run_sequence).parameters:
-        out.append(("geometric + pose refine", {"mode": "baseline", "pose": "geometric",
-                                                "geometric_cfg": GeometricConfig(),
-                                                "pose_refine": 3}))
+            adapt_precision=precision)}}))
+    out.append(("geometric", {"pose": {"source": "geometric", "geometric": GeometricConfig()}}))
+    out.append(("geometric + pose refine", {"pose": {"source": "geometric",
+                                                     "geometric": GeometricConfig(),
+                                                     "refine_steps": 3}}))
     return out
 
 
@@ -132,14 +128,24 @@ def bench_clip(model, size, shared: Path, name: str, height: float, variants, wo
     from eval.summary import evaluate_run
     from vo.data import open_sequence, read_kitti_poses
     from vo.inference.engine import run_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        PoseOptions,
+        RunOptions,
+        ScaleOptions,
+    )
 
     seq = open_sequence(name, shared / "kitti-odometry-mini")
     n = min(FIRST_FRAMES.get(name, 51), len(seq))
     gt_len = _path_length(seq.poses[:n])
     rows, first_run = [], None
     for label, kw in variants:
-        run = run_sequence(seq, model, work / f"{name}-{label.replace(' ', '')}", size=size,
-                           frames=(0, n), progress=False, camera_height=height, **kw)
+        opts = RunOptions(
+            inference=InferenceOptions(size=size, frames=(0, n), **kw.get("inference", {})),
+            scale=ScaleOptions(camera_height=height), pose=PoseOptions(**kw.get("pose", {})),
+            output=OutputOptions(progress=False))
+        run = run_sequence(seq, model, work / f"{name}-{label.replace(' ', '')}", opts)
         manifest = json.loads((run / "run.json").read_text())
         sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
         rows.append({"clip": name, "variant": label, "ate5": sim3["ate5_mean"],

@@ -63,6 +63,7 @@ def main() -> int:
     from eval.summary import evaluate_run
     from vo.cli.run import SHIPPED_CHECKPOINT, run_sequence
     from vo.inference.backends import inference_model
+    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
     from vo.inference.refine import RefineConfig
     from vo.method.checkpoint import load_model
 
@@ -84,10 +85,13 @@ def main() -> int:
             for r in range(args.rounds):
                 for pose, n, dof in variants:
                     out = Path(tmp) / f"{clip}-{pose}-{n}-{dof}-{r}"
-                    run_sequence(seq, run_model, out, size=size, frames=(a, b),
-                                 progress=False, pose=pose, pose_refine=n,
-                                 pose_refine_options={"dof": dof} if dof else None,
-                                 data_root=DATA, batch=4)
+                    run_sequence(seq, run_model, out,
+                                 RunOptions(inference=InferenceOptions(size=size, frames=(a, b),
+                                                                       batch=4),
+                                            pose=PoseOptions(
+                                                source=pose, refine_steps=n,
+                                                refine_options={"dof": dof} if dof else {}),
+                                            output=OutputOptions(progress=False, data_root=DATA)))
                     man = json.loads((out / "run.json").read_text())
                     ev = evaluate_run(out)
                     ms = 1000 * man["timings"]["total_s"] / (b - a - 1)
@@ -105,8 +109,10 @@ def main() -> int:
             a, b = (int(v) for v in args.online_frames.split(":"))
             out = Path(tmp) / "online"
             rc = RefineConfig(continuous=True, continuous_steps=5, loss_scales=2)
-            run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                         refine_cfg=rc, progress=False, data_root=DATA)
+            run_sequence(seq, model, out,
+                         RunOptions(inference=InferenceOptions(mode="refine", size=size,
+                                                               frames=(a, b), refine=rc),
+                                    output=OutputOptions(progress=False, data_root=DATA)))
             man = json.loads((out / "run.json").read_text())
             online = 1000 * man["timings"]["total_s"] / (b - a - 1)
             print(f"online refinement (--mode refine --refine-continuous) on {clips[0]} "

@@ -67,6 +67,7 @@ def main() -> int:
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
     from vo.inference.backends import InferenceModel, calibration_frames, cpu_supports_bf16
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.method.checkpoint import load_model
     from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
 
@@ -107,7 +108,10 @@ def main() -> int:
                     onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
                     if spec[1] == "int8" else None)
                 out = tmp / f"run-{rname}-{lab.replace('/', '_').replace(' ', '_')}"
-                run_sequence(seq, m, out, size=size, progress=False, data_root=Path(args.data_root))
+                run_sequence(seq, m, out,
+                             RunOptions(inference=InferenceOptions(size=size),
+                                        output=OutputOptions(progress=False,
+                                                             data_root=Path(args.data_root))))
                 row[f"ate5_{rname}"] = evaluate_run(out)["ate5_mean"]
                 depths = sorted((out / "depth").glob("*.npy"))
                 if lab == "fp32 (unfused model)":

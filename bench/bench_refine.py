@@ -101,6 +101,7 @@ def main() -> int:
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
     from vo.inference.backends import cpu_supports_bf16
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
     from vo.method.checkpoint import load_model
 
@@ -128,7 +129,9 @@ def main() -> int:
         for name in args.sequences.split(","):
             seq = open_sequence(name, args.data_root)
             out = Path(tmp) / f"{name}-plain"
-            run_sequence(seq, model, out, size=size, frames=(a, b), progress=False)
+            run_sequence(seq, model, out,
+                         RunOptions(inference=InferenceOptions(size=size, frames=(a, b)),
+                                    output=OutputOptions(progress=False)))
             res[f"{name}/unrefined"] = {"ate5": evaluate_run(out)["ate5_mean"]}
             print(name, "unrefined", res[f"{name}/unrefined"], flush=True)
             for vname, opts in variants.items():
@@ -137,8 +140,10 @@ def main() -> int:
                     rc = RefineConfig(**{"steps": steps, "continuous": continuous,
                                          "continuous_steps": steps, **opts})
                     out = Path(tmp) / f"{name}-{len(res)}-{r}"
-                    run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                                 refine_cfg=rc, progress=False)
+                    run_sequence(seq, model, out,
+                                 RunOptions(inference=InferenceOptions(mode="refine", size=size,
+                                                                       frames=(a, b), refine=rc),
+                                            output=OutputOptions(progress=False)))
                     man = json.loads((out / "run.json").read_text())
                     s_per_frame = man["timings"]["total_s"] / man["frame_count"]
                     best = s_per_frame if best is None else min(best, s_per_frame)

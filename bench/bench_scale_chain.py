@@ -100,6 +100,13 @@ def main() -> int:
     from eval.summary import evaluate_run
     from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        PoseOptions,
+        RunOptions,
+        ScaleOptions,
+    )
     from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(args.checkpoint)
@@ -114,8 +121,10 @@ def main() -> int:
             seq = open_sequence(name, args.kitti if kind == "kitti" else args.synth)
             frames = (0, min(len(seq), args.frames))
             for chain in CHAINS:
-                out = run_sequence(seq, model, Path(tmp) / f"{name}-{chain}", size=size,
-                                   frames=frames, progress=False, scale_chain=chain)
+                out = run_sequence(seq, model, Path(tmp) / f"{name}-{chain}",
+                                   RunOptions(inference=InferenceOptions(size=size, frames=frames),
+                                              scale=ScaleOptions(chain=chain),
+                                              output=OutputOptions(progress=False)))
                 res = evaluate_run(out)
                 man = json.loads((Path(out) / "run.json").read_text())
                 row = {"sequence": name, "frames": frames[1], "chain": chain,
@@ -124,9 +133,12 @@ def main() -> int:
                        "unit_range": man["scale_chain"].get("scale_range"),
                        "ground_heights_found": man["scale_chain"].get("ground_heights_found")}
                 if chain == "none" and kind == "synth":
-                    fwd = run_sequence(seq, model, Path(tmp) / f"{name}-fwd", size=size,
-                                       frames=frames, progress=False, scale_chain="none",
-                                       pair_motion="forward")
+                    fwd = run_sequence(seq, model, Path(tmp) / f"{name}-fwd",
+                                       RunOptions(inference=InferenceOptions(size=size,
+                                                                             frames=frames),
+                                                  scale=ScaleOptions(chain="none"),
+                                                  pose=PoseOptions(pair_motion="forward"),
+                                                  output=OutputOptions(progress=False)))
                     row.update(chain_bias(Path(fwd), seq, size))
                 rows.append(row)
                 print(json.dumps(row), flush=True)

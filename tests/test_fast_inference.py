@@ -13,6 +13,7 @@ import torch
 from vo.cli.run import run_sequence
 from vo.data import open_sequence
 from vo.inference.backends import BackendError, InferenceModel, cpu_supports_bf16, fold_batchnorm
+from vo.inference.options import InferenceOptions, OutputOptions, RunOptions, ScaleOptions
 from vo.inference.pipeline import FrameReader, ThreadedWriter
 from vo.method.config import ModelConfig
 from vo.method.model import Struct2Depth
@@ -151,9 +152,12 @@ def test_pipeline_writes_what_the_serial_loop_writes(tmp_path, batch):
     model = InferenceModel(_model(), "torch", "fp32")
     runs = {}
     for pipeline in (False, True):
-        runs[pipeline] = run_sequence(seq, model, tmp_path / f"run-{pipeline}", size=(W, H),
-                                      batch=batch, progress=False, pipeline=pipeline,
-                                      read_ahead=2)
+        runs[pipeline] = run_sequence(seq, model, tmp_path / f"run-{pipeline}",
+                                      RunOptions(inference=InferenceOptions(size=(W, H),
+                                                                            batch=batch,
+                                                                            pipeline=pipeline,
+                                                                            read_ahead=2),
+                                                 output=OutputOptions(progress=False)))
     files = sorted(p.relative_to(runs[False]) for p in runs[False].rglob("*") if p.is_file())
     assert Path("poses.txt") in files and Path("depth/000008.npy") in files
     assert files == sorted(p.relative_to(runs[True]) for p in runs[True].rglob("*")
@@ -379,9 +383,12 @@ def test_refined_run_writes_every_frames_depth(tmp_path, monkeypatch, frames):
 
     monkeypatch.setattr(Refiner, "refine_and_predict", spy)
     write_coded_sequence(tmp_path, "r", 8, size=(W, H))
-    out = run_sequence(open_sequence("r", tmp_path), _model(), tmp_path / "run", mode="refine",
-                       size=(W, H), frames=frames, progress=False, scale_chain="none",
-                       refine_cfg=RefineConfig(steps=1, min_translation=0.0))
+    out = run_sequence(open_sequence("r", tmp_path), _model(), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(mode="refine", size=(W, H),
+                                                             frames=frames,
+                                                             refine=RefineConfig(steps=1, min_translation=0.0)),
+                                  scale=ScaleOptions(chain="none"),
+                                  output=OutputOptions(progress=False)))
     a, b = frames
     assert len(predicted) == b - a - 2  # one triplet per centre a+1 .. b-2
     expected = {a: predicted[0][0], b - 1: predicted[-1][2]}

@@ -253,6 +253,7 @@ class _RenderedModel:
 def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_path):
     from vo.data import open_sequence, read_kitti_poses
     from vo.inference.engine import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 
     n = 6
     step = _T([0.0, 0.02, 0.0], [0.05, 0.0, 1.0])
@@ -275,8 +276,10 @@ def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_pat
         "".join(" ".join(f"{v:.12e}" for v in p[:3].ravel()) + "\n" for p in poses))
     seq = open_sequence("r", tmp_path)
     model = _RenderedModel([np.repeat(i[:, :, None], 3, 2) for i in images], depths)
-    runs = {pose: run_sequence(seq, model, tmp_path / pose, size=(W // 2, H // 2),
-                               progress=False, pose=pose) for pose in ("net", "geometric")}
+    runs = {pose: run_sequence(seq, model, tmp_path / pose,
+                               RunOptions(inference=InferenceOptions(size=(W // 2, H // 2)),
+                                          pose=PoseOptions(source=pose),
+                                          output=OutputOptions(progress=False))) for pose in ("net", "geometric")}
     motions = {p: read_kitti_poses(r / "motions.txt") for p, r in runs.items()}
     np.testing.assert_allclose(motions["net"][:, 2, 3], 0.5, atol=1e-6)  # the network's
     for T in motions["geometric"]:  # the drive, in the depth's unit (metres here)

@@ -17,6 +17,7 @@ from test_run import GroundTruthModel, write_coded_sequence
 
 from vo.cli.run import run_sequence
 from vo.data import open_sequence
+from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
 
 def _tree(root: Path) -> dict:
@@ -102,10 +103,12 @@ def test_vo_depth_gt_scale_of_a_run_of_another_checkpoint_is_refused(tmp_path, c
 
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
-    run = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
-                       progress=False, data_root=tmp_path,
-                       checkpoint_info={"path": "/elsewhere/other.safetensors",
-                                        "sha256": "0" * 64})
+    run = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                  output=OutputOptions(
+                                      progress=False, data_root=tmp_path,
+                                      checkpoint_info={"path": "/elsewhere/other.safetensors",
+                                                       "sha256": "0" * 64})))
     out = tmp_path / "depth"
     rc = main([str(seq.path / "image_2"), "--gt-scale", str(run), "--out", str(out),
                "--threads", "1"])
@@ -122,20 +125,23 @@ def test_vo_run_overwrite_needs_a_run_that_proves_it_is_one(tmp_path):
     (fake / "run.json").write_text('{"format": "vo-run"}\n')
     before = _tree(fake)
     with pytest.raises(FileExistsError, match="not a run directory"):
-        run_sequence(seq, GroundTruthModel(gt), fake, size=(32, 16), overwrite=True,
-                     progress=False)
+        run_sequence(seq, GroundTruthModel(gt), fake,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(overwrite=True, progress=False)))
     assert _tree(fake) == before
 
 
 def test_vo_run_overwrite_keeps_files_a_run_does_not_write(tmp_path):
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
-    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
-                       progress=False)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                  output=OutputOptions(progress=False)))
     (out / "notes.txt").write_text("what I saw")
     with pytest.raises(FileExistsError, match="notes.txt"):
-        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
-                     progress=False)
+        run_sequence(seq, GroundTruthModel(gt), out,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(overwrite=True, progress=False)))
     assert (out / "notes.txt").read_text() == "what I saw" and (out / "poses.txt").is_file()
 
 
@@ -143,8 +149,9 @@ def test_vo_run_into_an_empty_folder_needs_no_overwrite(tmp_path):
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
     (tmp_path / "empty").mkdir()
-    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "empty", size=(32, 16),
-                       progress=False)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "empty",
+                       RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                  output=OutputOptions(progress=False)))
     assert (out / "run.json").is_file()
     assert os.path.samefile(out, tmp_path / "empty")
 
@@ -605,7 +612,9 @@ def test_vo_run_out_a_user_folder_says_it_is_not_a_run_without_suggesting_overwr
     seq = open_sequence("c", tmp_path)
     mine = _user_folder(tmp_path / "mine")
     with pytest.raises(FileExistsError) as err:
-        run_sequence(seq, GroundTruthModel(gt), mine, size=(32, 16), progress=False)
+        run_sequence(seq, GroundTruthModel(gt), mine,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(progress=False)))
     assert "not a run directory" in str(err.value) and "use --overwrite" not in str(err.value)
     assert (mine / "thesis.tex").read_text() == "months of work"
 
@@ -809,20 +818,25 @@ def test_vo_run_overwrite_of_a_run_with_vo_eval_outputs_replaces_it(tmp_path):
 
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
-    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
-                       progress=False, data_root=tmp_path)
+    out = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                  output=OutputOptions(progress=False, data_root=tmp_path)))
     assert main(["table", str(out), "--data-root", str(tmp_path), "--csv",
                  str(out / "table.csv")]) == 0
-    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False,
-                 data_root=tmp_path)
+    run_sequence(seq, GroundTruthModel(gt), out,
+                 RunOptions(inference=InferenceOptions(size=(32, 16)),
+                            output=OutputOptions(overwrite=True, progress=False,
+                                                 data_root=tmp_path)))
     assert not (out / "table.csv").exists() and (out / "poses.txt").is_file()
     # a forged ledger proves nothing: the recorded hash must be the file's
     (out / "mine.csv").write_text("mine")
     (out / ".vo-written.json").write_text(json.dumps(
         {"format": "vo-written", "version": 1, "files": {"mine.csv": {"sha256": "0" * 64}}}))
     with pytest.raises(FileExistsError, match="mine.csv"):
-        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
-                     progress=False, data_root=tmp_path)
+        run_sequence(seq, GroundTruthModel(gt), out,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(overwrite=True, progress=False,
+                                                     data_root=tmp_path)))
     assert (out / "mine.csv").read_text() == "mine"
 
 

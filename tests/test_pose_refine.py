@@ -205,11 +205,14 @@ def test_vo_run_hook_records_the_refinement(tmp_path, batch):
 
     from vo.cli.run import run_sequence
     from vo.data import open_sequence, read_kitti_poses
+    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 
     gt = write_coded_sequence(tmp_path, "c", 8)
     run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
-                       size=(32, 16), frames=(1, 8), batch=batch, progress=False,
-                       pose_refine=2)
+                       RunOptions(inference=InferenceOptions(size=(32, 16), frames=(1, 8),
+                                                             batch=batch),
+                                  pose=PoseOptions(refine_steps=2),
+                                  output=OutputOptions(progress=False)))
     refine = json.loads((run / "run.json").read_text())["pose"]["refine"]
     assert refine["steps"] == 2 and refine["pairs"] == 6
     assert refine["improved"] + refine["kept"] == 6 and refine["kept"] == 6

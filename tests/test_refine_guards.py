@@ -115,17 +115,16 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
     from tests.test_run import write_coded_sequence
     from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     write_coded_sequence(tmp_path, "r", 6, size=(64, 32))
     torch.manual_seed(0)
     model = Struct2Depth(ModelConfig(depth_normalisation="mean")).eval()
     trained = {k: v.clone() for k, v in model.state_dict().items()}
-    run_sequence(open_sequence("r", tmp_path), model, tmp_path / "run", mode="refine",
-                 size=(64, 32), progress=False,
-                 refine_cfg=RefineConfig(steps=2, continuous=continuous, continuous_steps=2,
-                                         lr=1e-2, min_translation=0.0,
-                                         collapse_translation_ratio=0.0,
-                                         collapse_disp_fraction=1.1))  # every triplet kept
+    run_sequence(open_sequence("r", tmp_path), model, tmp_path / "run",
+                 RunOptions(inference=InferenceOptions(mode="refine", size=(64, 32),
+                                                       refine=RefineConfig(steps=2, continuous=continuous, continuous_steps=2, lr=1e-2, min_translation=0.0, collapse_translation_ratio=0.0, collapse_disp_fraction=1.1)),
+                            output=OutputOptions(progress=False)))  # every triplet kept
     stats = json.loads((tmp_path / "run" / "run.json").read_text())["refinement"]
     # every triplet adapted (so the weights did move during the run) and none kept unrefined:
     # the restore below is tested, not vacuous (no collapse is possible in this set-up)

@@ -19,6 +19,7 @@ from test_run import GroundTruthModel, write_coded_sequence
 from rundir import RunWriter
 from vo.cli.run import run_sequence
 from vo.data import open_sequence
+from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,8 +38,9 @@ def test_overwrite_refuses_a_directory_that_is_not_a_run(tmp_path):
     seq = open_sequence("c", tmp_path)
     mine = _user_folder(tmp_path / "mine")
     with pytest.raises(FileExistsError, match="not a run directory"):
-        run_sequence(seq, GroundTruthModel(np.stack([np.eye(4)] * 5)), mine, size=(32, 16),
-                     overwrite=True, progress=False)
+        run_sequence(seq, GroundTruthModel(np.stack([np.eye(4)] * 5)), mine,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(overwrite=True, progress=False)))
     assert (mine / "thesis.tex").read_text() == "months of work"
     assert not list(tmp_path.glob("mine.partial-*"))
 
@@ -47,9 +49,13 @@ def test_overwrite_replaces_a_previous_run(tmp_path):
     gt = write_coded_sequence(tmp_path, "c", 5)
     seq = open_sequence("c", tmp_path)
     out = tmp_path / "run"
-    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), progress=False)
+    run_sequence(seq, GroundTruthModel(gt), out,
+                 RunOptions(inference=InferenceOptions(size=(32, 16)),
+                            output=OutputOptions(progress=False)))
     (out / "poses.txt").write_text("old run\n")  # a run file: replaced
-    run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True, progress=False)
+    run_sequence(seq, GroundTruthModel(gt), out,
+                 RunOptions(inference=InferenceOptions(size=(32, 16)),
+                            output=OutputOptions(overwrite=True, progress=False)))
     assert (out / "poses.txt").read_text() != "old run\n" and (out / "run.json").is_file()
 
 
@@ -61,8 +67,10 @@ def test_out_that_is_or_contains_the_input_is_refused(tmp_path, where):
     out = {"sequence": seq.path, "data_root": root, "above": tmp_path}[where]
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     with pytest.raises(FileExistsError, match="input data"):
-        run_sequence(seq, GroundTruthModel(gt), out, size=(32, 16), overwrite=True,
-                     progress=False, data_root=root)
+        run_sequence(seq, GroundTruthModel(gt), out,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(overwrite=True, progress=False,
+                                                     data_root=root)))
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
 
 
@@ -78,7 +86,9 @@ def test_directory_appearing_during_the_run_is_not_replaced(tmp_path):
             return super().predict_depth(images)
 
     with pytest.raises(FileExistsError, match="kept in"):
-        run_sequence(seq, Intruder(gt), out, size=(32, 16), progress=False)
+        run_sequence(seq, Intruder(gt), out,
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(progress=False)))
     assert (out / "thesis.tex").read_text() == "months of work"
     kept = list(tmp_path.glob("run.new-*"))
     assert len(kept) == 1 and (kept[0] / "run.json").is_file()

@@ -12,6 +12,7 @@ import torch
 
 from vo.cli.run import RunError, main, parse_frames, run_sequence
 from vo.data import open_sequence, read_kitti_poses
+from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 from vo.inference.refine import RefineConfig, Refiner
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,8 +89,11 @@ def test_chaining_reproduces_ground_truth(tmp_path, pair_motion, batch):
     n = 9
     gt = write_coded_sequence(tmp_path, "c", n)
     seq = open_sequence("c", tmp_path)
-    run = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run", size=(32, 16),
-                       frames=(2, 9), batch=batch, pair_motion=pair_motion, progress=False)
+    run = run_sequence(seq, GroundTruthModel(gt), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(size=(32, 16), frames=(2, 9),
+                                                             batch=batch),
+                                  pose=PoseOptions(pair_motion=pair_motion),
+                                  output=OutputOptions(progress=False)))
     poses = read_kitti_poses(run / "poses.txt")
     expected = np.linalg.inv(gt[2]) @ gt[2:9]  # re-based on the run's first frame
     np.testing.assert_allclose(poses, expected, atol=2e-5)
@@ -122,7 +126,9 @@ def test_interrupted_run_leaves_nothing(tmp_path):
             return super().predict_ego_motion(images, masks)
 
     with pytest.raises(KeyboardInterrupt):
-        run_sequence(seq, Exploding(gt), tmp_path / "run", size=(32, 16), progress=False)
+        run_sequence(seq, Exploding(gt), tmp_path / "run",
+                     RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                output=OutputOptions(progress=False)))
     assert not (tmp_path / "run").exists()
     assert not list(tmp_path.glob("run.partial-*"))
 
@@ -163,7 +169,8 @@ def test_zero_motion_baseline_needs_no_kitti_ground_truth(tmp_path):
 
     gt = write_coded_sequence(tmp_path, "c", 8)
     run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
-                       size=(32, 16), progress=False)
+                       RunOptions(inference=InferenceOptions(size=(32, 16)),
+                                  output=OutputOptions(progress=False)))
     table = build_table([run], gt_dir=tmp_path / "nowhere", baselines="zero")
     rows = {r["method"]: r for r in table["rows"]}
     assert set(rows) == {"run", "Zero motion"}

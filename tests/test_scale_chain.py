@@ -88,6 +88,13 @@ def _ate_sim3(gt: np.ndarray, pred: np.ndarray) -> float:
 @pytest.mark.parametrize("pair_motion", ["mean", "forward"])
 def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
     from vo.cli.run import run_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        PoseOptions,
+        RunOptions,
+        ScaleOptions,
+    )
 
     seq = _synth(tmp_path)
     n = len(seq)
@@ -99,8 +106,11 @@ def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
 
     runs = {}
     for chain in ("ground", "depth", "none"):
-        out = run_sequence(seq, model, tmp_path / f"run-{chain}", size=(208, 64),
-                           pair_motion=pair_motion, progress=False, scale_chain=chain)
+        out = run_sequence(seq, model, tmp_path / f"run-{chain}",
+                           RunOptions(inference=InferenceOptions(size=(208, 64)),
+                                      scale=ScaleOptions(chain=chain),
+                                      pose=PoseOptions(pair_motion=pair_motion),
+                                      output=OutputOptions(progress=False)))
         runs[chain] = out
     pred = read_kitti_poses(runs["depth"] / "poses.txt")
     unchained = read_kitti_poses(runs["none"] / "poses.txt")
@@ -288,13 +298,21 @@ def test_camera_height_makes_the_run_metric(tmp_path):
     """Ground truth in per-frame units through the real engine with --camera-height 1.65 (the
     synthetic camera's): depth and trajectory come out in metres, no alignment needed."""
     from vo.cli.run import run_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        RunOptions,
+        ScaleOptions,
+    )
 
     seq = _synth(tmp_path, frames=16)
     n = len(seq)
     factors = np.exp(np.random.default_rng(1).uniform(np.log(0.3), np.log(3.0), n))
     model = PerFrameUnitModel(seq, (208, 64), factors)
-    run = run_sequence(seq, model, tmp_path / "metric", size=(208, 64), progress=False,
-                       camera_height=1.65)
+    run = run_sequence(seq, model, tmp_path / "metric",
+                       RunOptions(inference=InferenceOptions(size=(208, 64)),
+                                  scale=ScaleOptions(camera_height=1.65),
+                                  output=OutputOptions(progress=False)))
     manifest = json.loads((run / "run.json").read_text())
     units = manifest["units"]
     assert units["metric"] is True and units["camera_height"] == 1.65
@@ -310,7 +328,9 @@ def test_camera_height_makes_the_run_metric(tmp_path):
         valid = model.depth[k] < 299
         assert np.median(d[valid] / model.depth[k][valid]) == pytest.approx(1.0, rel=0.02)
     # the same run without it is in frame 0's unit (metres * f_0)
-    plain = run_sequence(seq, model, tmp_path / "plain", size=(208, 64), progress=False)
+    plain = run_sequence(seq, model, tmp_path / "plain",
+                         RunOptions(inference=InferenceOptions(size=(208, 64)),
+                                    output=OutputOptions(progress=False)))
     assert json.loads((plain / "run.json").read_text())["units"]["metric"] is False
     scale = (np.linalg.norm(read_kitti_poses(plain / "poses.txt")[-1, :3, 3])
              / np.linalg.norm(pred[-1, :3, 3]))

@@ -24,6 +24,14 @@ from vo.inference.engine import (  # noqa: F401  (re-exported: vo.cli.run's engi
     run_sequence,
     sha256_file,
 )
+from vo.inference.options import (
+    InferenceOptions,
+    ObjectOptions,
+    OutputOptions,
+    PoseOptions,
+    RunOptions,
+    ScaleOptions,
+)
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "struct2depth_synth.safetensors"
 
@@ -37,8 +45,7 @@ def baselines_available() -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vo.data.intrinsics import add_footage_flags
-
+    """vo-run's flags, by group (docs/architecture.md lists where each is handled)."""
     p = argparse.ArgumentParser(
         prog="vo-run",
         description="Run the struct2depth networks over a sequence: depth for every frame, "
@@ -46,6 +53,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "directory and prints the ATE when ground truth exists. "
                     "`vo-run demo` generates the synthetic demo sequence and uses the shipped "
                     "checkpoint.")
+    for add in (_add_input_flags, _add_pose_flags, _add_scale_flags, _add_refine_flags,
+                _add_output_flags, _add_inference_flags):
+        add(p)
+    return p
+
+
+def _add_input_flags(p: argparse.ArgumentParser) -> None:
+    """The sequence, the checkpoint, the mode, frames, size, --out, batch, device and the
+    input's format and intrinsics."""
     p.add_argument("sequence", help="sequence name under DATA_ROOT/sequences (e.g. 09), 'demo', "
                    "or a video file (.mp4/.avi/.mov: --format video is then implied)")
     p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
@@ -68,8 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("kitti", "kitti-raw", "cityscapes", "folder", "video"),
                    help="data layout of --data-root (see docs/datasets.md); video: SEQUENCE is "
                         "a video file (or a file under --data-root)")
+    from vo.data.intrinsics import add_footage_flags
+
     add_footage_flags(p)
     p.add_argument("--camera", type=int, help="camera index (default: 2 if present, else 0)")
+
+def _add_pose_flags(p: argparse.ArgumentParser) -> None:
+    """Where each pair's ego-motion and each object's motion come from."""
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
     p.add_argument("--pose", default="net", choices=("net", "geometric"),
@@ -95,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the object's mask and the network's depth (PnP), composed with the "
                         "run's ego-motion; the network's motion where too few corners or "
                         "inliers, or where it fits the corners already (vo.inference.geometric_objects)")
+
+def _add_scale_flags(p: argparse.ArgumentParser) -> None:
+    """The run's unit: the scale chain and the camera height."""
     p.add_argument("--scale-chain", default="auto", choices=("auto", "ground", "depth", "none"),
                    help="bring every frame's depth and motion into the first frame's unit: "
                         "depth: by the depth-warp ratio chain (vo.inference.scale; drifts where the "
@@ -107,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the run in metres, the ground-anchored chain's unit set by it (road "
                         "footage; run.json units.metric says whether a ground plane was found; "
                         "score with vo-eval traj --align se3)")
+
+def _add_refine_flags(p: argparse.ArgumentParser) -> None:
+    """Online refinement (--mode refine): steps, rate, continuous, guards and cost."""
     p.add_argument("--refine-steps", type=int, default=20,
                    help="Adam steps of online refinement per triplet (default 20, the paper's)")
     p.add_argument("--refine-lr", type=float, default=1e-4,
@@ -134,9 +161,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-freeze-encoder", action="store_true",
                    help="adapt the depth decoder and the motion nets only, not the depth "
                         "encoder (cheaper backward pass)")
+
+def _add_output_flags(p: argparse.ArgumentParser) -> None:
+    """What happens with the run directory: overwrite, a recording, the ATE table."""
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--rerun", action="store_true", help="also write a Rerun recording (vo-viz)")
     p.add_argument("--no-eval", action="store_true", help="skip the ATE table at the end")
+
+def _add_inference_flags(p: argparse.ArgumentParser) -> None:
+    """How the networks run: threads, backend, precision, id alignment, pipeline."""
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--backend", choices=("torch", "onnx"),
                    help="plain modes: run the networks with torch (batch norm folded) or ONNX "
@@ -159,7 +192,6 @@ def build_parser() -> argparse.ArgumentParser:
                       "only where torch's threads leave a CPU core free, or on a GPU)")
     pipe.add_argument("--no-pipeline", dest="pipeline", action="store_const", const=False,
                       help="read and write in the main loop (no reader/writer threads)")
-    return p
 
 
 # Numeric flags of vo-run and their ranges (vo.common.validate): refused, never clamped.
@@ -332,14 +364,9 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
                             "--backend torch for torch)")
 
 
-def _main(args) -> int:
-    import torch
-
-    from vo.inference.refine import RefineConfig
-    from vo.method.checkpoint import CheckpointError, load_model
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
+def _open_input(args):
+    """``(data_root, seq, frames)``: the sequence the flags name (the demo generated if
+    missing), its warnings printed, the run's frame range."""
     data_root = resolve_data_root(args.data_root)
     if args.sequence == "demo":
         from vo.synth import ensure_demo
@@ -351,12 +378,17 @@ def _main(args) -> int:
     for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
         print(f"vo-run: warning: {note}", file=sys.stderr)
     frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)
+    return data_root, seq, frames
+
+
+def _load_checkpoint(args, device: str):
+    """``(path, model, config, info, size)`` of ``--checkpoint`` (default: the shipped one);
+    ``--size`` or the size it was trained at; motion modes need a motion-mode checkpoint."""
+    from vo.method.checkpoint import CheckpointError, load_model
+
     ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")
-    device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         model, cfg, info = load_model(ckpt, device=device)
     except CheckpointError as exc:
@@ -367,67 +399,96 @@ def _main(args) -> int:
     if args.mode.startswith("motion") and model_cfg.get("mode") != "motion":
         raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
                        f"was trained in {model_cfg.get('mode')!r} mode")
+    return ckpt, model, cfg, info, size
+
+
+def _out_dir(args, seq, data_root: Path) -> Path:
+    """``--out`` (default runs/SEQ-MODE), refused before any work where it would destroy the
+    input or a user's folder."""
     out = Path(args.out) if args.out else Path("runs") / f"{seq.name}-{args.mode.replace('+', '_')}"
     from rundir import check_out_dir
 
-    # before any work: an --out that would destroy the input or a user's folder
     check_out_dir(out, args.overwrite, protect=(data_root, getattr(seq, "path", None),
                                                 getattr(seq, "image_dir", None)))
+    return out
+
+
+def refine_config(args, device: str):
+    """The online refinement's :class:`~vo.inference.refine.RefineConfig` from ``--refine-*``."""
+    from vo.inference.refine import RefineConfig
+
     min_t = args.refine_min_translation
     if min_t is None:
         min_t = 0.001 if args.refine_small_motion == "relative" else 0.01
     loss_scales, refine_precision = refine_cost_options(args, device)
-    refine_cfg = RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
-                              continuous=args.refine_continuous,
-                              continuous_steps=args.refine_continuous_steps,
-                              small_motion=args.refine_small_motion, min_translation=min_t,
-                              adapt_scale=args.refine_adapt_scale,
-                              loss_scales=loss_scales,
-                              adapt_precision=refine_precision,
-                              freeze_depth_encoder=args.refine_freeze_encoder)
-    run_model = model
+    return RefineConfig(steps=args.refine_steps, lr=args.refine_lr,
+                        continuous=args.refine_continuous,
+                        continuous_steps=args.refine_continuous_steps,
+                        small_motion=args.refine_small_motion, min_translation=min_t,
+                        adapt_scale=args.refine_adapt_scale,
+                        loss_scales=loss_scales,
+                        adapt_precision=refine_precision,
+                        freeze_depth_encoder=args.refine_freeze_encoder)
+
+
+def _run_model(args, seq, model, device: str, size, frames):
+    """``(model, inference)``: the networks as ``--backend``/``--precision`` run them (plain
+    modes; refinement adapts the torch weights themselves) and run.json's ``inference``."""
     backend, precision, chosen = resolve_inference(args, device)
-    inference = {"backend": "torch", "precision": "fp32", "wrapped": False, "chosen": chosen}
     if "refine" in args.mode:
         if backend != "torch" or precision != "fp32":
             raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "
                            "torch --precision fp32 only (see the --refine-* options)")
-    else:
-        from vo.inference.backends import BackendError, calibration_frames, inference_model
+        return model, {"backend": "torch", "precision": "fp32", "wrapped": False,
+                       "chosen": chosen}
+    from vo.inference.backends import BackendError, calibration_frames, inference_model
 
-        calib = None
-        if backend == "onnx" and precision == "int8":
-            calib = calibration_frames(seq, size, frames)
-        try:
-            run_model = inference_model(model, backend, precision, device=device,
-                                        calibration=calib, size=tuple(size))
-        except BackendError as exc:
-            raise RunError(str(exc)) from None
-        inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
-        for note in run_model.assumptions:
-            _assume(seq, note)
-        if backend == "onnx" and args.mode == "motion":
-            _assume(seq, "--backend onnx --mode motion: depth runs on ONNX Runtime, but the "
-                         "masked ego-motion and the object motion run on torch (fp32): the "
-                         "exported graphs do not take instance masks")
+    calib = None
+    if backend == "onnx" and precision == "int8":
+        calib = calibration_frames(seq, size, frames)
+    try:
+        run_model = inference_model(model, backend, precision, device=device,
+                                    calibration=calib, size=tuple(size))
+    except BackendError as exc:
+        raise RunError(str(exc)) from None
+    inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
+    for note in run_model.assumptions:
+        _assume(seq, note)
+    if backend == "onnx" and args.mode == "motion":
+        _assume(seq, "--backend onnx --mode motion: depth runs on ONNX Runtime, but the "
+                     "masked ego-motion and the object motion run on torch (fp32): the "
+                     "exported graphs do not take instance masks")
+    return run_model, inference
+
+
+def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dict,
+                config: dict, data_root: Path) -> RunOptions:
+    """The engine's :class:`~vo.inference.options.RunOptions` from vo-run's flags and what
+    :func:`_main` resolved (size, frames, device, the refinement, the checkpoint, run.json's
+    config with ``inference``)."""
     id_alignment = args.id_alignment
     if id_alignment == "auto":  # what training saw (vo.training.train_config's default is iou)
-        id_alignment = cfg.get("data", {}).get("id_alignment") or "iou"
-    cfg = {**cfg, "inference": inference}  # the engine adds batch, pipeline and threads
-    run_dir = run_sequence(
-        seq, run_model, out, mode=args.mode, size=size, frames=frames, batch=max(1, args.batch),
-        device=device, pair_motion=args.pair_motion, refine_cfg=refine_cfg,
-        checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
-                         "step": info.get("step")},
-        config=cfg, overwrite=args.overwrite, progress=True, data_root=data_root,
-        scale_chain=args.scale_chain, pipeline=args.pipeline, id_alignment=id_alignment,
-        camera_height=args.camera_height, pose=args.pose,
-        geometric_cfg=_geometric_config(args), object_motion=args.object_motion,
-        pose_refine=args.pose_refine, pose_refine_options={"dof": args.pose_refine_dof})
-    print(f"run directory: {run_dir}")
-    _warn_scale_drift(run_dir)
+        id_alignment = config.get("data", {}).get("id_alignment") or "iou"
+    return RunOptions(
+        inference=InferenceOptions(mode=args.mode, size=size, frames=frames,
+                                   batch=max(1, args.batch), device=device,
+                                   pipeline=args.pipeline, refine=refine),
+        scale=ScaleOptions(chain=args.scale_chain, camera_height=args.camera_height),
+        pose=PoseOptions(source=args.pose, pair_motion=args.pair_motion,
+                         geometric=_geometric_config(args), refine_steps=args.pose_refine,
+                         refine_options={"dof": args.pose_refine_dof}),
+        objects=ObjectOptions(motion=args.object_motion, id_alignment=id_alignment),
+        output=OutputOptions(overwrite=args.overwrite, progress=True, data_root=data_root,
+                             checkpoint_info=checkpoint_info, config=config))
+
+
+def _report(args, run_dir: Path, seq, data_root: Path) -> None:
+    """After the run: its directory, the scale warnings, the ATE table where ground truth
+    exists (unless ``--no-eval``), the Rerun recording with ``--rerun``."""
     import json
 
+    print(f"run directory: {run_dir}")
+    _warn_scale_drift(run_dir)
     units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
     _warn_not_metric(units)
     if not args.no_eval and seq.poses is not None:
@@ -446,6 +507,31 @@ def _main(args) -> int:
 
         rrd = write_recording(run_dir, data_root=data_root)
         print(f"recording: {rrd}")
+
+
+def _main(args) -> int:
+    """vo-run after its flags are checked, in steps: the input, the checkpoint, the output
+    folder, the refinement, the networks' backend, the engine's options, the run, the report."""
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_root, seq, frames = _open_input(args)
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    ckpt, model, cfg, info, size = _load_checkpoint(args, device)
+    out = _out_dir(args, seq, data_root)
+    refine = refine_config(args, device)
+    run_model, inference = _run_model(args, seq, model, device, size, frames)
+    options = run_options(
+        args, size=size, frames=frames, device=device, refine=refine,
+        checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
+                         "step": info.get("step")},
+        config={**cfg, "inference": inference},  # the engine adds batch, pipeline and threads
+        data_root=data_root)
+    run_dir = run_sequence(seq, run_model, out, options)
+    _report(args, run_dir, seq, data_root)
     return 0
 
 

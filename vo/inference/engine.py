@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from rundir.outputs import sha256_file
 from vo.common.progress import Progress, format_duration
 from vo.data.instances import ID_ALIGNMENTS
 from vo.data.preprocess import Preprocess
+from vo.inference.options import RunOptions
 
 __all__ = [
     "MODES",
@@ -40,6 +42,7 @@ __all__ = [
     "FrameProgress",
     "ObjectLog",
     "RunError",
+    "RunOptions",
     "TripletPredictor",
     "parse_frames",
     "pipeline_helps",
@@ -686,11 +689,12 @@ def _image_files(seq, a: int, n: int) -> list[str] | None:
     return names
 
 
-def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pair_motion,
-              refiner, gt_poses, use_masks, elapsed, scale_chain, chain, data_root,
-              id_alignment) -> dict:
-    chain_summary = chain.summary()
+def _manifest(seq, model, o: RunOptions, s: _Setup, gt_poses: str | None,
+              elapsed: float) -> dict:
     """run.json (docs/run-directory.md)."""
+    a, n, mode, pair_motion = s.a, s.b - s.a, o.inference.mode, o.pose.pair_motion
+    chain_summary = s.chain.summary()
+    data_root = o.output.data_root
     manifest = {
         "sequence": seq.name,
         "data_root": str(Path(data_root).resolve()) if data_root else str(seq.path.parent.parent),
@@ -699,28 +703,28 @@ def _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config, pai
         "mode": mode,
         "first_frame": a,
         "frame_count": n,
-        "image_size": list(size),
+        "image_size": list(o.inference.size),
         "native_size": list(seq.native_size),
-        "preprocess": pre.to_dict(),
-        "intrinsics": K.cpu().double().tolist(),
+        "preprocess": s.pre.to_dict(),
+        "intrinsics": s.K.cpu().double().tolist(),
         "intrinsics_source": getattr(seq, "K_source", None),
         "source_frames": _source_frames(seq, a, n),
         "image_files": _image_files(seq, a, n),
-        "checkpoint": checkpoint_info or {},
-        "config": {**(config or {}), "pair_motion": pair_motion,
-                   "refine": refiner.cfg.to_dict() if refiner is not None else None},
+        "checkpoint": dict(o.output.checkpoint_info or {}),
+        "config": {**s.config, "pair_motion": pair_motion,
+                   "refine": s.refiner.cfg.to_dict() if s.refiner is not None else None},
         "gt_poses": gt_poses,
         "assumptions": list(getattr(seq, "assumptions", None) or []),
-        "has_objects": bool(use_masks),
-        "id_alignment": id_alignment if use_masks else None,
+        "has_objects": bool(s.use_masks),
+        "id_alignment": o.objects.id_alignment if s.use_masks else None,
         "timings": {"total_s": elapsed, "frames_per_s": n / elapsed if elapsed else None},
         "motion_source": f"pair_motion={pair_motion}: see vo.run docstring",
-        "units": _units(scale_chain, getattr(getattr(model, "config", None),
-                                             "depth_normalisation", "none"), a, chain_summary),
+        "units": _units(s.scale_chain, getattr(getattr(model, "config", None),
+                                               "depth_normalisation", "none"), a, chain_summary),
         "scale_chain": chain_summary,
     }
-    if refiner is not None:
-        manifest["refinement"] = refiner.stats.to_dict()
+    if s.refiner is not None:
+        manifest["refinement"] = s.refiner.stats.to_dict()
     return manifest
 
 
@@ -743,143 +747,193 @@ def pipeline_helps(device: str = "cpu") -> bool:
     return torch.get_num_threads() < cores
 
 
-def run_sequence(seq, model, out: Path, mode: str = "baseline", size=(416, 128),
-                 frames: tuple[int, int] | None = None, batch: int = 1, device: str = "cpu",
-                 pair_motion: str = "mean", refine_cfg=None, checkpoint_info: dict | None = None,
-                 config: dict | None = None, overwrite: bool = False, progress: bool = True,
-                 data_root: Path | None = None, scale_chain: str = "auto",
-                 pipeline: bool | str = "auto", read_ahead: int = 4,
-                 id_alignment: str = "ids", camera_height: float | None = None,
-                 pose: str = "net", geometric_cfg=None, object_motion: str = "net",
-                 object_cfg=None, pose_refine: int = 0,
-                 pose_refine_options: dict | None = None) -> Path:
-    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md).
+# ------------------------------------------------------------------ run_sequence, step by step
 
-    ``pipeline``: frames are read by a reader thread (``read_ahead`` ahead) and the files
-    written by a writer thread (:mod:`vo.inference.pipeline`); the outputs are the serial loop's.
-    ``"auto"`` (:func:`pipeline_helps`): only where a core is left for them.
-    ``id_alignment`` (motion modes): how each triplet's instance ids are matched,
-    :func:`vo.data.instances.align_triplet` (vo-run passes the checkpoint's training choice).
-    ``camera_height`` (metres above the road, e.g. KITTI's 1.65): the run is written in metres
-    (:class:`vo.inference.scale.ScaleChain`; needs the ground-anchored chain, which ``auto`` then is).
-    ``pose``: ``"net"`` (the paper's ego-motion network) or ``"geometric"`` (each pair's motion
-    from correspondences and the depth, :mod:`vo.inference.geometric`, configured by ``geometric_cfg``, a
-    :class:`vo.inference.geometric.GeometricConfig`; the network's motion is its guess and fallback).
-    ``object_motion`` (motion modes): ``"net"`` (the object-motion network) or ``"geometric"``
-    (each object's motion from its masked corners and the depth, :mod:`vo.inference.geometric_objects`,
-    configured by ``object_cfg``, composed with the run's ego-motion; the network's as guess
-    and counted fallback).
 
-    ``pose_refine``: Gauss-Newton steps of direct photometric refinement of each pair's motion
-    on the network's depth (:mod:`vo.inference.pose_refine`; 0: off), ``pose_refine_options`` further
-    keywords of :class:`vo.inference.pose_refine.PairPoseRefiner` (method, levels, ...)."""
+def _check_options(seq, model, o: RunOptions) -> tuple[str, bool]:
+    """Refuse a bad option (RunError names its flag); ``(scale chain, pipeline)`` as ``auto``
+    resolves them."""
+    mode, pose, objects = o.inference.mode, o.pose, o.objects
+    scale_chain = _check_inputs(seq, mode, pose.pair_motion, o.scale.chain, model,
+                                objects.id_alignment, o.scale.camera_height)
+    if pose.source not in POSES:
+        raise RunError(f"--pose must be one of {', '.join(POSES)}, got {pose.source!r}")
+    if objects.motion not in OBJECT_MOTIONS:
+        raise RunError(f"--object-motion must be one of {', '.join(OBJECT_MOTIONS)}, got "
+                       f"{objects.motion!r}")
+    if objects.motion == "geometric" and not mode.startswith("motion"):
+        raise RunError(f"--object-motion geometric needs a motion mode (--mode motion or "
+                       f"motion+refine: instance masks), got --mode {mode}")
+    if not isinstance(pose.refine_steps, int) or pose.refine_steps < 0:
+        raise RunError(f"--pose-refine must be an integer >= 0, got {pose.refine_steps!r}")
+    pipeline = o.inference.pipeline
+    if pipeline == "auto":
+        pipeline = pipeline_helps(o.inference.device)
+    return scale_chain, pipeline
+
+
+@dataclass
+class _Setup:
+    """What :func:`run_sequence` builds before its first frame."""
+
+    a: int  # the run's frames: a .. b-1
+    b: int
+    use_masks: bool  # motion modes
+    scale_chain: str  # as auto resolved it
+    pipeline: bool
+    batch: int  # 1 in refinement modes
+    refiner: object  # a Refiner in refinement modes, else None
+    config: dict  # run.json's config, with how the loop runs
+    pre: Preprocess
+    K: object  # 3x3 tensor, pixels of the network input
+    class_of: dict  # instance id -> class index
+    predictor: TripletPredictor
+    chain: object  # the ScaleChain
+    source: FrameSource
+    geometric: GeometricPairs | None = None  # --pose geometric
+    geo_objects: GeometricObjects | None = None  # --object-motion geometric
+    refine_pose: object = None  # --pose-refine: a PairPoseRefiner
+
+
+def _setup(seq, model, o: RunOptions, scale_chain: str, pipeline: bool) -> _Setup:
+    """The frames, the refiner, preprocessing, K, the scale chain and the frame source."""
     import torch
 
-    from rundir import RunWriter
     from vo.data.dataset import class_index
     from vo.inference.refine import RefineConfig, Refiner
     from vo.inference.scale import ScaleChain
 
-    scale_chain = _check_inputs(seq, mode, pair_motion, scale_chain, model, id_alignment,
-                                camera_height)
-    if pose not in POSES:
-        raise RunError(f"--pose must be one of {', '.join(POSES)}, got {pose!r}")
-    if object_motion not in OBJECT_MOTIONS:
-        raise RunError(f"--object-motion must be one of {', '.join(OBJECT_MOTIONS)}, got "
-                       f"{object_motion!r}")
-    if object_motion == "geometric" and not mode.startswith("motion"):
-        raise RunError(f"--object-motion geometric needs a motion mode (--mode motion or "
-                       f"motion+refine: instance masks), got --mode {mode}")
-    if not isinstance(pose_refine, int) or pose_refine < 0:
-        raise RunError(f"--pose-refine must be an integer >= 0, got {pose_refine!r}")
-    if pipeline == "auto":
-        pipeline = pipeline_helps(device)
-    a, b = frames if frames else parse_frames(None, len(seq), seq.name)
-    n, use_masks = b - a, mode.startswith("motion")
-    refiner = Refiner(model, refine_cfg or RefineConfig()) if "refine" in mode else None
-    batch = 1 if refiner is not None else batch
-    config = dict(config or {})  # run.json records how the loop ran, as decided here
+    inf = o.inference
+    a, b = inf.frames if inf.frames else parse_frames(None, len(seq), seq.name)
+    use_masks = inf.mode.startswith("motion")
+    refiner = Refiner(model, inf.refine or RefineConfig()) if "refine" in inf.mode else None
+    batch = 1 if refiner is not None else inf.batch
+    config = dict(o.output.config or {})  # run.json records how the loop ran, as decided here
     config["inference"] = {**config.get("inference", {}), "batch": batch,
                            "pipeline": bool(pipeline), "threads": torch.get_num_threads()}
-    pre = Preprocess(tuple(size), seq.native_size)
-    K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=device)
-    class_of = {i: class_index(c) for i, c in seq.class_map.items()}
-    predictor = TripletPredictor(use_masks)
+    pre = Preprocess(tuple(inf.size), seq.native_size)
+    K = torch.tensor(pre.K(seq.K_native), dtype=torch.float32, device=inf.device)
     chain = ScaleChain(K.cpu().double().numpy(), enabled=scale_chain in ("depth", "ground"),
                        ground_anchor=GROUND_ANCHOR if scale_chain == "ground" else 0.0,
-                       camera_height=camera_height)
-    source = FrameSource(seq, pre, use_masks, model, device, id_alignment)
-    geometric = None
-    if pose == "geometric":
+                       camera_height=o.scale.camera_height)
+    s = _Setup(a, b, use_masks, scale_chain, pipeline, batch, refiner, config, pre, K,
+               {i: class_index(c) for i, c in seq.class_map.items()},
+               TripletPredictor(use_masks), chain,
+               FrameSource(seq, pre, use_masks, model, inf.device, o.objects.id_alignment))
+    _pair_stages(seq, o, s)
+    return s
+
+
+def _pair_stages(seq, o: RunOptions, s: _Setup) -> None:
+    """The stages that read native frames or the run's depth: ``--pose geometric``,
+    ``--object-motion geometric``, ``--pose-refine``."""
+    if o.pose.source == "geometric":
         from vo.inference.geometric import GeometricPose
 
-        source.native = {}
-        geometric = GeometricPairs(GeometricPose(geometric_cfg), source, seq.K_native)
-    geo_objects = None
-    if object_motion == "geometric":
-        if source.native is None:
-            source.native = {}
-        geo_objects = GeometricObjects(source, seq.K_native, object_cfg,
-                                       exact_ids=id_alignment == "ids", prune=geometric is None)
-    refine_pose = None
-    if pose_refine:
+        s.source.native = {}
+        s.geometric = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native)
+    if o.objects.motion == "geometric":
+        if s.source.native is None:
+            s.source.native = {}
+        s.geo_objects = GeometricObjects(s.source, seq.K_native, o.objects.geometric,
+                                         exact_ids=o.objects.id_alignment == "ids",
+                                         prune=s.geometric is None)
+    if o.pose.refine_steps:
         from vo.inference.pose_refine import PairPoseRefiner
 
-        refine_pose = PairPoseRefiner(source, K, pose_refine, **(pose_refine_options or {}))
-    writer = RunWriter(out, overwrite=overwrite,
-                       protect=(data_root, seq.path, getattr(seq, "image_dir", None)))
-    if pipeline:
+        s.refine_pose = PairPoseRefiner(s.source, s.K, o.pose.refine_steps,
+                                        **dict(o.pose.refine_options or {}))
+
+
+def _open_writer(seq, out: Path, o: RunOptions, s: _Setup):
+    """The run's writer (complete or absent), threaded with a frame reader when pipelined."""
+    from rundir import RunWriter
+
+    writer = RunWriter(out, overwrite=o.output.overwrite,
+                       protect=(o.output.data_root, seq.path, getattr(seq, "image_dir", None)))
+    if s.pipeline:
         from vo.inference.pipeline import FrameReader, ThreadedWriter
 
         writer = ThreadedWriter(writer)
-        source.reader = FrameReader(source.read, range(a, b), ahead=read_ahead)
-    writer.first_frame = a
+        s.source.reader = FrameReader(s.source.read, range(s.a, s.b), ahead=o.inference.read_ahead)
+    writer.first_frame = s.a
+    return writer
+
+
+def _stream(seq, o: RunOptions, s: _Setup, writer, bar) -> _Run:
+    """Every triplet through the networks, batch by batch; depth, motions and objects written
+    as they complete."""
+    a, b = s.a, s.b
+    writer.write_times(seq.times[a:b])
+    writer.add_first_pose()
+    run = _Run(writer, s.chain, a, b, o.pose.pair_motion,
+               ObjectLog(seq, s.K, s.geo_objects) if s.use_masks else None, s.geometric,
+               s.refine_pose)
+    centres = list(range(a + 1, b - 1))
+    for start in range(0, len(centres), s.batch):
+        chunk = centres[start:start + s.batch]
+        s.source.forget_before(chunk[0] - 1)
+        bt, orig_ids = _triplet_batch(s.source, chunk, s.class_of, s.K, o.inference.size,
+                                      o.inference.device)
+        pred, raw_depth = _predict(s.source, chunk, bt, s.predictor, s.refiner, (a, b - 1))
+        ego = pred["ego"].detach().double().cpu().numpy()
+        for i, c in enumerate(chunk):
+            run.add_triplet(i, c, ego, pred, raw_depth, bt["masks"], orig_ids)
+        run.emit_pairs(chunk[-1] - a)
+        if bar:  # frames whose depth is written
+            bar.update(chunk[-1] - a + 1 + (1 if chunk[-1] == b - 2 else 0))
+    if run.pairs.next_pair != b - a - 1:
+        raise RuntimeError(f"internal error: wrote {run.pairs.next_pair} motions for {b - a} "
+                           "frames")
+    if s.pipeline:
+        s.source.reader.close()
+        writer.flush()
+    return run
+
+
+def _finish(seq, model, o: RunOptions, s: _Setup, writer, run: _Run, elapsed: float) -> dict:
+    """run.json's manifest, the pose back-ends' and the objects' summaries; the object log and
+    its tracks written."""
+    manifest = _manifest(seq, model, o, s, _gt_poses(seq, writer), elapsed)
+    manifest["pose"] = s.geometric.summary() if s.geometric is not None else {"backend": "net"}
+    manifest["pose"]["refine"] = s.refine_pose.summary() if s.refine_pose is not None else None
+    if s.use_masks:
+        run.objects.flush(writer, run.poses, s.a)
+        manifest["object_motion"] = (s.geo_objects.summary() if s.geo_objects is not None
+                                     else {"source": "net"})
+        writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, s.a)})
+    return manifest
+
+
+def run_sequence(seq, model, out: Path, options: RunOptions | None = None) -> Path:
+    """Run the model over ``seq`` and write the run directory ``out`` (see docs/run-directory.md)
+    as ``options`` say (:class:`vo.inference.options.RunOptions`; None: every default).
+
+    The steps: the options checked (:func:`_check_options`), the run's parts built
+    (:func:`_setup`: frames, refiner, preprocessing, scale chain, frame source, the pair stages
+    of ``--pose geometric``, ``--object-motion geometric`` and ``--pose-refine``), the writer
+    opened (:func:`_open_writer`; reader and writer threads with ``pipeline``, the outputs the
+    serial loop's), the triplets streamed (:func:`_stream`), run.json assembled
+    (:func:`_finish`) and the directory published whole. On any error nothing is left under
+    ``out``; the caller's model leaves as it came (continuous refinement adapts it)."""
+    o = options if options is not None else RunOptions()
+    scale_chain, pipeline = _check_options(seq, model, o)
+    s = _setup(seq, model, o, scale_chain, pipeline)
+    writer = _open_writer(seq, out, o, s)
     t0 = time.perf_counter()
-    bar = FrameProgress(total=n, label=f"vo-run {seq.name} {mode}") if progress else None
+    bar = (FrameProgress(total=s.b - s.a, label=f"vo-run {seq.name} {o.inference.mode}")
+           if o.output.progress else None)
     try:
-        writer.write_times(seq.times[a:b])
-        writer.add_first_pose()
-        run = _Run(writer, chain, a, b, pair_motion,
-                   ObjectLog(seq, K, geo_objects) if use_masks else None, geometric,
-                   refine_pose)
-        centres = list(range(a + 1, b - 1))
-        for start in range(0, len(centres), batch):
-            chunk = centres[start:start + batch]
-            source.forget_before(chunk[0] - 1)
-            bt, orig_ids = _triplet_batch(source, chunk, class_of, K, size, device)
-            pred, raw_depth = _predict(source, chunk, bt, predictor, refiner, (a, b - 1))
-            ego = pred["ego"].detach().double().cpu().numpy()
-            for i, c in enumerate(chunk):
-                run.add_triplet(i, c, ego, pred, raw_depth, bt["masks"], orig_ids)
-            run.emit_pairs(chunk[-1] - a)
-            if bar:  # frames whose depth is written
-                bar.update(chunk[-1] - a + 1 + (1 if chunk[-1] == b - 2 else 0))
-        if run.pairs.next_pair != n - 1:
-            raise RuntimeError(f"internal error: wrote {run.pairs.next_pair} motions for {n} "
-                               "frames")
-        if pipeline:
-            source.reader.close()
-            writer.flush()
-        elapsed = time.perf_counter() - t0
-        manifest = _manifest(seq, model, mode, a, n, size, pre, K, checkpoint_info, config,
-                             pair_motion, refiner, _gt_poses(seq, writer), use_masks, elapsed,
-                             scale_chain, chain, data_root, id_alignment)
-        manifest["pose"] = (geometric.summary() if geometric is not None
-                            else {"backend": "net"})
-        manifest["pose"]["refine"] = refine_pose.summary() if refine_pose is not None else None
-        if use_masks:
-            run.objects.flush(writer, run.poses, a)
-            manifest["object_motion"] = (geo_objects.summary() if geo_objects is not None
-                                         else {"source": "net"})
-            writer.write_json("object_tracks.json", {"tracks": run.objects.tracks(run.poses, a)})
+        run = _stream(seq, o, s, writer, bar)
+        manifest = _finish(seq, model, o, s, writer, run, time.perf_counter() - t0)
         if bar:
             bar.close()
         return writer.finish(manifest)
     except BaseException:
-        if source.reader is not None:
-            source.reader.close()
+        if s.source.reader is not None:
+            s.source.reader.close()
         writer.abort()
         raise
     finally:
-        if refiner is not None:  # the caller's model leaves as it came (continuous adapts it)
-            refiner.restore()
+        if s.refiner is not None:  # the caller's model leaves as it came (continuous adapts it)
+            s.refiner.restore()
