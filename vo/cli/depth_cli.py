@@ -305,15 +305,11 @@ def _open_input(path: str, args):
                         frames=args.frames, every=args.every, prog="vo-depth")
 
 
-def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int:
-    import cv2
-
-    percentiles = _parse_range(args.range)
-    colourise(np.ones((1, 1), np.float32), args.cmap, percentiles)  # check --cmap up front
-    from rundir.atomic import write_text_atomic
+def _output_folders(args, seqs) -> list[Path]:
+    """One folder per INPUT (``--out`` itself for one), refused before any work where it is
+    an input or a folder vo-depth did not write."""
     from rundir.outputs import check_output_dir
 
-    seqs = [_open_input(i, args) for i in args.inputs]
     out = Path(args.out) if args.out else Path("depth")
     inputs = [Path(i).expanduser() for i in args.inputs]
     folders = [out] if len(seqs) == 1 else [out / seq.name for seq in seqs]
@@ -325,6 +321,81 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
     for folder in folders:  # before any work: never into the input or a user's folder
         check_output_dir(folder, "--out", _owned_depth_folder,
                          f"depth.json with \"format\": \"{DEPTH_FORMAT}\"", inputs=inputs)
+    return folders
+
+
+def _write_frame(args, folder: Path, seq, name: str, img: np.ndarray, d: np.ndarray,
+                 factor: float, percentiles: tuple[float, float]) -> None:
+    """One frame's NAME.npy (and .png, .ply) in ``folder``, its depth times ``factor``."""
+    import cv2
+
+    from rundir.atomic import write_text_atomic
+
+    d = d * np.float32(factor)
+    if args.full_res:
+        d = _resize(d, (img.shape[1], img.shape[0]))
+    d = d.astype(np.float32)
+    if not _owned_depth_folder(folder):  # claimed first: an interrupted run stays ours
+        write_text_atomic(folder / "depth.json", json.dumps(
+            {"format": DEPTH_FORMAT, "complete": False}) + "\n")
+    stem = folder / name
+    _save_npy(stem.with_suffix(".npy"), d)  # all or nothing (a full disk: OSError)
+    if not args.no_png:
+        rgb = colourise(d, args.cmap, percentiles)
+        _save_png(stem.with_suffix(".png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if args.ply:
+        h, w = d.shape
+        K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), (w, h))
+        pts = backproject(d, K).reshape(-1, 3)
+        cols = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+        ok = np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)
+        write_ply(stem.with_suffix(".ply"), pts[ok], cols[ok])
+
+
+def _predict_sequence(args, seq, predictor: DepthPredictor, scale: float, ground, write) -> None:
+    """Every frame of ``seq`` through the depth network, ``--batch`` at a time, handed to
+    ``write(i, image, depth, factor, source)``: at ``scale``, or as ``ground`` (a
+    :class:`GroundScale`, ``--camera-height``) releases it with its metres."""
+    step = max(1, args.batch)
+    for start in range(0, len(seq), step):
+        idx = list(range(start, min(len(seq), start + step)))
+        images = [seq.read_image(i) for i in idx]
+        batch = dict(zip(idx, images))
+        for i, img, d in zip(idx, images, predictor(images)):
+            if ground is None:
+                write(i, img, d, scale, None)
+                continue
+            K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), predictor.size)
+            for (j, dj), factor, source in ground.add((i, d), d, K):  # held: no image kept
+                write(j, batch[j] if j in batch else seq.read_image(j), dj, factor, source)
+    if ground is not None:
+        for (j, dj), factor, source in ground.finish():
+            write(j, seq.read_image(j), dj, factor, source)
+
+
+def _depth_info(args, seq, predictor: DepthPredictor, names: list[str], scale: float,
+                units: str, ground, scales: dict) -> dict:
+    """depth.json: what the numbers are and where they came from."""
+    info = {"format": DEPTH_FORMAT, "units": units, "scale": scale if ground is None else None,
+            "checkpoint": str(predictor.checkpoint.resolve()),
+            "network_size": list(predictor.size), "full_res": bool(args.full_res),
+            "source": str(Path(getattr(seq, "video_path", seq.path)).resolve()),
+            "frames": names, "intrinsics_source": getattr(seq, "K_source", None),
+            "K_native": np.asarray(seq.K_native).tolist()}
+    if ground is not None:  # name -> [metres per network unit, "ground" | "median"]
+        info.update(camera_height=args.camera_height, scales=scales)
+    return info
+
+
+def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int:
+    """Depth of every INPUT into its folder (:func:`_output_folders`), frame by frame
+    (:func:`_predict_sequence`, :func:`_write_frame`), then its depth.json; frames written."""
+    from rundir.atomic import write_text_atomic
+
+    percentiles = _parse_range(args.range)
+    colourise(np.ones((1, 1), np.float32), args.cmap, percentiles)  # check --cmap up front
+    seqs = [_open_input(i, args) for i in args.inputs]
+    folders = _output_folders(args, seqs)
     written = 0
     for seq, folder in zip(seqs, folders):
         names = list(seq.frame_names)
@@ -336,49 +407,11 @@ def run_inputs(args, predictor: DepthPredictor, scale: float, units: str) -> int
                   scales=scales):
             if source is not None:
                 scales[names[i]] = [factor, source]
-            d = d * np.float32(factor)
-            if args.full_res:
-                d = _resize(d, (img.shape[1], img.shape[0]))
-            d = d.astype(np.float32)
-            if not _owned_depth_folder(folder):  # claimed first: an interrupted run stays ours
-                write_text_atomic(folder / "depth.json", json.dumps(
-                    {"format": DEPTH_FORMAT, "complete": False}) + "\n")
-            stem = folder / names[i]
-            _save_npy(stem.with_suffix(".npy"), d)  # all or nothing (a full disk: OSError)
-            if not args.no_png:
-                rgb = colourise(d, args.cmap, percentiles)
-                _save_png(stem.with_suffix(".png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            if args.ply:
-                h, w = d.shape
-                K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), (w, h))
-                pts = backproject(d, K).reshape(-1, 3)
-                cols = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).reshape(-1, 3)
-                ok = np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)
-                write_ply(stem.with_suffix(".ply"), pts[ok], cols[ok])
+            _write_frame(args, folder, seq, names[i], img, d, factor, percentiles)
 
-        for start in range(0, len(seq), max(1, args.batch)):
-            idx = list(range(start, min(len(seq), start + max(1, args.batch))))
-            images = [seq.read_image(i) for i in idx]
-            batch = dict(zip(idx, images))
-            for i, img, d in zip(idx, images, predictor(images)):
-                if ground is None:
-                    write(i, img, d, scale, None)
-                    continue
-                K = _network_K(seq.K_native, (img.shape[1], img.shape[0]), predictor.size)
-                for (j, dj), factor, source in ground.add((i, d), d, K):  # held: no image kept
-                    write(j, batch[j] if j in batch else seq.read_image(j), dj, factor, source)
-        if ground is not None:
-            for (j, dj), factor, source in ground.finish():
-                write(j, seq.read_image(j), dj, factor, source)
+        _predict_sequence(args, seq, predictor, scale, ground, write)
         written += len(names)
-        info = {"format": DEPTH_FORMAT, "units": units, "scale": scale if ground is None else None,
-                "checkpoint": str(predictor.checkpoint.resolve()),
-                "network_size": list(predictor.size), "full_res": bool(args.full_res),
-                "source": str(Path(getattr(seq, "video_path", seq.path)).resolve()),
-                "frames": names, "intrinsics_source": getattr(seq, "K_source", None),
-                "K_native": np.asarray(seq.K_native).tolist()}
-        if ground is not None:  # name -> [metres per network unit, "ground" | "median"]
-            info.update(camera_height=args.camera_height, scales=scales)
+        info = _depth_info(args, seq, predictor, names, scale, units, ground, scales)
         write_text_atomic(folder / "depth.json", json.dumps(info, indent=1) + "\n")
         print(f"vo-depth: {len(names)} frames of {seq.name} -> {folder}", file=sys.stderr)
     return written

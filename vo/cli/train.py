@@ -16,8 +16,7 @@ from vo.training.trainer import TrainingError, train
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vo.data.intrinsics import add_footage_flags
-
+    """vo-train's flags, by group; every default SUPPRESSed, so only typed flags override."""
     S = argparse.SUPPRESS
     p = argparse.ArgumentParser(
         prog="vo-train",
@@ -26,6 +25,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "the saved run's config replaces the defaults.",
         argument_default=S,
     )
+    for add in (_add_data_flags, _add_optimisation_flags,
+                _add_loss_flags, _add_run_control_flags):
+        add(p)
+    return p
+
+
+def _add_data_flags(p: argparse.ArgumentParser) -> None:
+    """The data: root, sequences, format, size, camera, mixes, footage, frames, augmentation."""
+    from vo.data.intrinsics import add_footage_flags
+
     g = p.add_argument_group("data")
     g.add_argument("--data-root", help="data root in KITTI layout (default: vo.common.paths default)")
     g.add_argument("--sequences", help="comma-separated sequence names, e.g. 00,01,02")
@@ -43,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "exclusive), applied before --every/--fps")
     g.add_argument("--augment", action=argparse.BooleanOptionalAction,
                    help="colour jitter + horizontal flip (default on)")
+
+
+def _add_optimisation_flags(p: argparse.ArgumentParser) -> None:
+    """Mode, batch, steps, Adam, seed, the non-finite guard, clipping, --init."""
     g = p.add_argument_group("optimisation")
     g.add_argument("--mode", choices=("baseline", "motion"), help="struct2depth mode (default baseline)")
     g.add_argument("--batch", type=int, help="batch size per process (default 4)")
@@ -56,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grad-clip", type=float, help="clip the gradient norm (default: off)")
     g.add_argument("--init", help="start from this checkpoint's weights (another training "
                    "stage; a fresh optimiser)")
+
+
+def _add_loss_flags(p: argparse.ArgumentParser) -> None:
+    """Loss weights and the size prior (the model configuration), --set."""
     g = p.add_argument_group("loss weights (model config)")
     g.add_argument("--w-l1", type=float, help="photometric L1 weight (default 0.85)")
     g.add_argument("--w-ssim", type=float, help="photometric SSIM weight (default 0.15)")
@@ -65,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="object height prior: per_class (paper, default) or global (original code)")
     g.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="set any config key, VALUE as JSON (repeatable), e.g. model.smooth_weight=0.02")
+
+
+def _add_run_control_flags(p: argparse.ArgumentParser) -> None:
+    """--out, --resume, --config, checkpoints, logs, workers, device, limits."""
     g = p.add_argument_group("run control")
     g.add_argument("--out", help="run directory for checkpoints and logs (default runs/train)")
     g.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -80,7 +101,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop (with a checkpoint) after this many seconds of training")
     g.add_argument("--print-config", action="store_true",
                    help="print the resolved configuration and exit")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
