@@ -249,30 +249,16 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
         if stereo:
             _check_stereo([ds])
         return ds
-    from vo.data.dataset import MixedDataset, RepeatedDataset
+    from vo.data.dataset import MixedDataset
 
     if fmt == "struct2depth":
         raise ValueError("data.mix: the main source (data.format) must be a sequence format "
                          "to mix with, not struct2depth (its strips carry other keys)")
     parts, names = [ds], [f"{fmt} {d.get('data_root')}"]
     for j, entry in enumerate(mix):
-        if entry.get("format") not in MIX_FORMATS:
-            raise ValueError(f"data.mix[{j}].format must be one of {', '.join(MIX_FORMATS)}, "
-                             f"got {entry.get('format')!r}")
-        if not entry.get("data_root"):
-            raise ValueError(f"data.mix[{j}].data_root is not set (give it in the config or "
-                             f"with vo-train --mix-root)")
-        sub = {**d, "format": entry["format"], "data_root": entry["data_root"],
-               "sequences": list(entry.get("sequences") or []), "camera": entry.get("camera"),
-               "mix": [], **{k: None for k in ("K", "calib", "fps", "fov", "every", "frames")}}
-        part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt, stereo)
-        repeat = int(entry.get("repeat", 1))
-        n = len(part)
-        if repeat > 1:
-            part = RepeatedDataset(part, repeat)
+        part, name = _mix_source(d, j, entry, seed, with_gt, stereo)
         parts.append(part)
-        names.append(f"mix[{j}] {entry['format']} {entry['data_root']}"
-                     + (f" ({n} x {repeat})" if repeat > 1 else ""))
+        names.append(name)
     mixed = MixedDataset(parts, names)
     if cfg.get("model", {}).get("mode") == "motion":
         _check_motion_masks(mixed.sequences, "mix", {
@@ -281,6 +267,29 @@ def dataset_from_config(cfg: dict, with_gt: bool = False) -> object:
     if stereo:
         _check_stereo([getattr(p, "base", p) for p in parts])
     return mixed
+
+
+def _mix_source(d: dict, j: int, entry: dict, seed: int, with_gt: bool, stereo: bool):
+    """``(dataset, name)`` of ``data.mix[j]``: the main source's settings with the entry's
+    format, root, sequences and camera, its own seed, oversampled ``repeat`` times."""
+    from vo.data.dataset import RepeatedDataset
+
+    if entry.get("format") not in MIX_FORMATS:
+        raise ValueError(f"data.mix[{j}].format must be one of {', '.join(MIX_FORMATS)}, "
+                         f"got {entry.get('format')!r}")
+    if not entry.get("data_root"):
+        raise ValueError(f"data.mix[{j}].data_root is not set (give it in the config or "
+                         f"with vo-train --mix-root)")
+    sub = {**d, "format": entry["format"], "data_root": entry["data_root"],
+           "sequences": list(entry.get("sequences") or []), "camera": entry.get("camera"),
+           "mix": [], **{k: None for k in ("K", "calib", "fps", "fov", "every", "frames")}}
+    part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt, stereo)
+    repeat = int(entry.get("repeat", 1))
+    n = len(part)
+    if repeat > 1:
+        part = RepeatedDataset(part, repeat)
+    return part, (f"mix[{j}] {entry['format']} {entry['data_root']}"
+                  + (f" ({n} x {repeat})" if repeat > 1 else ""))
 
 
 def _source_dataset(d: dict, seed: int, with_gt: bool, stereo: bool = False):

@@ -357,10 +357,8 @@ def import_png_folder(src: Path, sequence, link: str = "auto") -> tuple[list, di
     return _assemble(sequence, by_frame, link)
 
 
-def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
-    """A COCO-style JSON -> (masks at the served size, {id: class}). Ids are linked by IoU
-    (``link="keep"`` trusts ``annotations[].track_id`` or ``instance_id`` when present)."""
-    path = Path(path)
+def _read_coco(path: Path) -> tuple[dict, dict, list]:
+    """``(images by id, category names by id, annotations)`` of a COCO-style JSON."""
     try:
         data = json.loads(path.read_text())
         images = {int(im["id"]): im for im in data["images"]}
@@ -371,16 +369,27 @@ def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
     except (ValueError, KeyError, TypeError) as exc:
         raise SequenceError(f"{path}: not a COCO-style JSON with images, annotations and "
                             f"categories ({exc})") from None
-    lookup = _frame_lookup(sequence)
-    frames: dict[int, list] = {}
-    image_frame: dict[int, int] = {}
-    for im_id, im in images.items():
-        i = _frame_of(lookup, str(im.get("file_name", "")))
-        if i is None:
-            raise SequenceError(f"{path}: image {im.get('file_name')!r} matches no frame of "
-                                f"{sequence.name}")
-        image_frame[im_id] = i
-        frames.setdefault(i, [])
+    return images, cats, anns
+
+
+def _track_id(ann: dict, where: str) -> int | None:
+    """An annotation's ``track_id`` (or ``instance_id``), an integer 1..65535, or None."""
+    track = ann.get("track_id", ann.get("instance_id"))
+    if track is None:
+        return None
+    # ids go into 16-bit masks: -5 would wrap to 65531, 3.7 be truncated to 3
+    if (isinstance(track, bool) or not isinstance(track, (int, float))
+            or track != int(track) or not 1 <= track <= 65535):
+        key = "track_id" if "track_id" in ann else "instance_id"
+        raise SequenceError(f"{where}: {key} must be an integer 1..65535 (0 is the "
+                            f"background), got {track!r}")
+    return int(track)
+
+
+def _coco_instances(path: Path, sequence, images: dict, cats: dict, anns: list,
+                    frames: dict, image_frame: dict) -> dict[str, int]:
+    """Every annotation of a movable class into ``frames`` (frame -> [(mask at the served
+    size, class, score, track id)]); the count of annotations skipped, by category."""
     skipped: dict[str, int] = {}
     for n, ann in enumerate(anns):
         where = f"{path}: annotations[{n}]"
@@ -405,17 +414,28 @@ def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
         except (KeyError, ValueError) as exc:
             raise SequenceError(f"{where}: {exc}") from None
         _mask_size_ok(sequence, m.shape, where)
-        track = ann.get("track_id", ann.get("instance_id"))
-        if track is not None:
-            # ids go into 16-bit masks: -5 would wrap to 65531, 3.7 be truncated to 3
-            if (isinstance(track, bool) or not isinstance(track, (int, float))
-                    or track != int(track) or not 1 <= track <= 65535):
-                key = "track_id" if "track_id" in ann else "instance_id"
-                raise SequenceError(f"{where}: {key} must be an integer 1..65535 (0 is the "
-                                    f"background), got {track!r}")
-            track = int(track)
+        track = _track_id(ann, where)
         frames[image_frame[int(ann["image_id"])]].append(
             (_served(sequence, m), cls, float(ann.get("score", 1.0)), track))
+    return skipped
+
+
+def import_coco(path: Path, sequence, link: str = "auto") -> tuple[list, dict]:
+    """A COCO-style JSON -> (masks at the served size, {id: class}). Ids are linked by IoU
+    (``link="keep"`` trusts ``annotations[].track_id`` or ``instance_id`` when present)."""
+    path = Path(path)
+    images, cats, anns = _read_coco(path)
+    lookup = _frame_lookup(sequence)
+    frames: dict[int, list] = {}
+    image_frame: dict[int, int] = {}
+    for im_id, im in images.items():
+        i = _frame_of(lookup, str(im.get("file_name", "")))
+        if i is None:
+            raise SequenceError(f"{path}: image {im.get('file_name')!r} matches no frame of "
+                                f"{sequence.name}")
+        image_frame[im_id] = i
+        frames.setdefault(i, [])
+    skipped = _coco_instances(path, sequence, images, cats, anns, frames, image_frame)
     if skipped:
         import sys
 

@@ -83,6 +83,26 @@ def _compact_ids(masks: list[np.ndarray]) -> tuple[list[np.ndarray], dict[int, i
     return out, lut
 
 
+def _write_strip_masks(seq_dir: Path, number: str, masks: list[np.ndarray], class_map: dict,
+                       fseg_bits: int) -> None:
+    """A strip's ``NUMBER-fseg.png`` (the triplet's ids aligned by IoU, 8 or 16 bits) and its
+    ``NUMBER_classes.json``."""
+    aligned = align_triplet_ids(masks)
+    ids = sorted(set(np.unique(np.stack(aligned))) - {0})
+    classes = {int(i): class_map[int(i)] for i in ids if int(i) in class_map}
+    if fseg_bits == 8:
+        if ids and max(ids) > 255:
+            aligned, lut = _compact_ids(aligned)
+            classes = {lut[i]: c for i, c in classes.items()}
+        seg = np.concatenate(aligned, axis=1).astype(np.uint8)
+        seg = np.repeat(seg[:, :, None], 3, axis=2)
+    else:
+        seg = np.concatenate(aligned, axis=1).astype(np.uint16)
+    _write_png(seq_dir / f"{number}-fseg.png", seg)
+    write_text_atomic(seq_dir / f"{number}_classes.json",
+                      json.dumps({str(k): v for k, v in classes.items()}), durable=False)
+
+
 def write_strips(sequence, out_dir: str | os.PathLike, size: tuple[int, int] = (416, 128),
                  folder: str | None = None, fseg_bits: int = 16, step: int = 1,
                  append_list: bool = True, progress=None) -> list[str]:
@@ -131,20 +151,7 @@ def write_strips(sequence, out_dir: str | os.PathLike, size: tuple[int, int] = (
         _write_png(seq_dir / f"{number}.png", cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
         write_text_atomic(seq_dir / f"{number}_cam.txt", cam_text, durable=False)
         if sequence.has_masks:
-            aligned = align_triplet_ids([m for _, m in loaded])
-            ids = sorted(set(np.unique(np.stack(aligned))) - {0})
-            classes = {int(i): class_map[int(i)] for i in ids if int(i) in class_map}
-            if fseg_bits == 8:
-                if ids and max(ids) > 255:
-                    aligned, lut = _compact_ids(aligned)
-                    classes = {lut[i]: c for i, c in classes.items()}
-                seg = np.concatenate(aligned, axis=1).astype(np.uint8)
-                seg = np.repeat(seg[:, :, None], 3, axis=2)
-            else:
-                seg = np.concatenate(aligned, axis=1).astype(np.uint16)
-            _write_png(seq_dir / f"{number}-fseg.png", seg)
-            write_text_atomic(seq_dir / f"{number}_classes.json",
-                              json.dumps({str(k): v for k, v in classes.items()}), durable=False)
+            _write_strip_masks(seq_dir, number, [m for _, m in loaded], class_map, fseg_bits)
         lines.append(f"{folder} {number}")
         if progress is not None:
             progress(n, len(frames) - 2)

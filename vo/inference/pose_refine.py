@@ -321,21 +321,9 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
     ``l1_weight``, ``ssim_weight``: the photometric mix of training (struct2depth's defaults).
     The pose returned never has a higher loss (at the given resolution) than the initial one.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if dof not in DOFS:
-        raise ValueError(f"dof must be one of {', '.join(DOFS)}, got {dof!r}")
-    if steps < 0 or levels < 1 or stride < 1:
-        raise ValueError(f"steps must be >= 0, levels and stride >= 1, got {steps}, {levels} "
-                         f"and {stride}")
+    _check_solver(method, dof, steps, levels, stride)
     depth, K, T_init = _check_inputs(image_k, image_k1, depth_k, K, T_k_k1_init, mask)
-    dtype = image_k.dtype if image_k.is_floating_point() else torch.float32
-    image_k, image_k1 = image_k.to(dtype), image_k1.to(dtype)
-    depth, K = depth.to(dtype), K.to(dtype)
-    usable = (torch.isfinite(depth) & (depth > 0)).to(dtype)
-    if mask is not None:
-        usable = usable * mask.to(dtype)
-    depth = torch.where(usable > 0, depth, torch.ones_like(depth))
+    image_k, image_k1, depth, usable, K = _usable(image_k, image_k1, depth, K, mask)
     T_init = T_init.double()
     T_k1_k = invert(T_init)
     info = PoseRefineInfo(method=method, steps=0)
@@ -351,7 +339,7 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
         info.reason = "too few valid pixels"
         return T_init[0], info
     best = T_k1_k
-    for level in reversed(range(levels)):
+    for level in reversed(range(levels)):  # coarse to fine
         lv = fine if level == 0 else _Level(
             *_pyramid(image_k, image_k1, depth, usable, K, level), l1_weight, ssim_weight,
             stride)
@@ -363,6 +351,35 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
             best, run, acc = _adam(lv, best, steps, lr, depth, usable, dof)
         info.steps += run
         info.accepted += acc
+    return _keep_if_better(fine, best, e0, T_init, info)
+
+
+def _check_solver(method: str, dof: str, steps: int, levels: int, stride: int) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if dof not in DOFS:
+        raise ValueError(f"dof must be one of {', '.join(DOFS)}, got {dof!r}")
+    if steps < 0 or levels < 1 or stride < 1:
+        raise ValueError(f"steps must be >= 0, levels and stride >= 1, got {steps}, {levels} "
+                         f"and {stride}")
+
+
+def _usable(image_k, image_k1, depth, K, mask):
+    """The inputs in one float dtype, the pixels that may be used (finite positive depth,
+    inside ``mask``) and the depth with 1 where it may not."""
+    dtype = image_k.dtype if image_k.is_floating_point() else torch.float32
+    image_k, image_k1 = image_k.to(dtype), image_k1.to(dtype)
+    depth, K = depth.to(dtype), K.to(dtype)
+    usable = (torch.isfinite(depth) & (depth > 0)).to(dtype)
+    if mask is not None:
+        usable = usable * mask.to(dtype)
+    depth = torch.where(usable > 0, depth, torch.ones_like(depth))
+    return image_k, image_k1, depth, usable, K
+
+
+def _keep_if_better(fine, best, e0, T_init, info: PoseRefineInfo):
+    """``(T_k_k1, info)``: the refined pose where its loss at full resolution is lower than the
+    initial ``e0``, else the initial pose."""
     with torch.no_grad():
         e1, frac1 = fine.loss(best)
     if not (float(e1) < float(e0)):

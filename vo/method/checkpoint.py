@@ -470,6 +470,26 @@ def _model_tensors(model: torch.nn.Module, kind: str) -> dict[str, torch.Tensor]
     return tensors
 
 
+def _encode_model_only(model: torch.nn.Module, cfg: dict[str, Any], kind: str,
+                       info: dict[str, Any] | None) -> bytes:
+    """The bytes of a weights-only file of ``model`` stored as ``kind`` (float16, float32,
+    int8), with its metadata (format, version, step, config, torch and parameter count)."""
+    n_params = sum(p.numel() for p in model.parameters())
+    metadata = {
+        "format": FORMAT,
+        "version": str(VERSION),
+        "kind": "model",
+        "step": str(int((info or {}).get("step", 0))),
+        "dtype": kind,
+        "config": json.dumps(cfg, sort_keys=True),
+        "info": json.dumps(
+            {"torch": torch.__version__, "parameters": n_params, **(info or {})},
+            sort_keys=True,
+        ),
+    }
+    return _serialise(_model_tensors(model, kind), metadata)
+
+
 def save_model_only(
     model: torch.nn.Module,
     cfg: dict[str, Any],
@@ -508,22 +528,9 @@ def save_model_only(
     if "model" not in cfg:
         raise ValueError("save_model_only: cfg must hold the model config under 'model'")
     model = _unwrap(model)
-    n_params = sum(p.numel() for p in model.parameters())
 
     def encode(kind: str) -> bytes:
-        metadata = {
-            "format": FORMAT,
-            "version": str(VERSION),
-            "kind": "model",
-            "step": str(int((info or {}).get("step", 0))),
-            "dtype": kind,
-            "config": json.dumps(cfg, sort_keys=True),
-            "info": json.dumps(
-                {"torch": torch.__version__, "parameters": n_params, **(info or {})},
-                sort_keys=True,
-            ),
-        }
-        return _serialise(_model_tensors(model, kind), metadata)
+        return _encode_model_only(model, cfg, kind, info)
 
     if kind == "auto":
         data = encode("float16")

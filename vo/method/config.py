@@ -73,7 +73,7 @@ class ModelConfig:
     # monodepth2's M+S: the other camera of a rectified pair (known baseline, metres) as an
     # extra source of frame k's photometric loss. Needs depth_normalisation="none": the
     # baseline's length in a mean-normalised depth's unit is b / (the image's mean depth in
-    # metres), which the normalisation takes away (see Struct2Depth.forward)
+    # metres), which the normalisation takes away (see Struct2Depth._stereo_inputs)
     stereo: bool = False
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
@@ -82,6 +82,12 @@ class ModelConfig:
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first invalid field."""
+        self._check_choices()
+        self._check_numbers()
+        self._check_motion_scaling()
+        self._check_switches()
+
+    def _check_choices(self) -> None:
         choices = {
             "mode": ("baseline", "motion"), "size_prior": ("per_class", "global"),
             "motion_scaling": ("intended", "original", "custom"),
@@ -93,6 +99,8 @@ class ModelConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"ModelConfig.{name} must be one of {allowed}, "
                                   f"got {getattr(self, name)!r}")
+
+    def _check_numbers(self) -> None:
         for name in ("l1_weight", "ssim_weight", "smooth_weight", "size_weight",
                      "depth_consistency_weight"):
             value = getattr(self, name)
@@ -114,6 +122,8 @@ class ModelConfig:
         if len(self.class_names) != self.num_classes:
             raise ConfigError(f"ModelConfig.class_names has {len(self.class_names)} names but "
                               f"num_classes is {self.num_classes}")
+
+    def _check_motion_scaling(self) -> None:
         if self.motion_scaling == "custom":
             for name in ("translation_scale", "rotation_scale"):
                 if (not isinstance(getattr(self, name), (int, float))
@@ -124,6 +134,8 @@ class ModelConfig:
             raise ConfigError("ModelConfig.translation_scale/rotation_scale are only used with "
                               f"motion_scaling='custom', got motion_scaling="
                               f"{self.motion_scaling!r}")
+
+    def _check_switches(self) -> None:
         if self.initial_disparity is not None and (
                 not isinstance(self.initial_disparity, (int, float))
                 or not 0.01 < self.initial_disparity < 10.01):

@@ -381,27 +381,38 @@ class Struct2Depth(nn.Module):
         ``depth_consistency_weight`` > 0 (not the paper's; SC-SfMLearner, Bian et al. 2019):
         adds ``consistency`` (weighted) and ``consistency_raw`` (:meth:`_depth_consistency`).
 
-        ``stereo`` (not the paper's; monodepth2's M+S, Godard et al. 2019): the other camera of
-        a rectified pair at frame k (``stereo_image``, ``T_stereo`` = ``T_partner_k`` in
-        metres, ``stereo_valid``) is warped into k with frame k's depth at every scale and
-        joins the per-pixel minimum (and the auto-mask) as a third source; samples without a
-        partner never win the minimum. The known baseline ``b`` (metres) is only usable in the
-        depth's unit: with ``depth_normalisation="none"`` the depth ``1 / disparity`` becomes
-        metric through it (and the ego-motion with it); with ``"mean"`` the depth is in units
-        of each image's mean depth, where the baseline is ``b / mean depth (m)``, unknown
-        because the normalisation removes exactly that number, so the option is refused there
-        (:class:`vo.method.config.ModelConfig`).
+        ``stereo`` (not the paper's; monodepth2's M+S): the other camera of a rectified pair
+        joins the per-pixel minimum as a third source (:meth:`_stereo_inputs`).
 
         ``supervision`` (not the paper's; :mod:`vo.method.supervision`): weights of supervised terms
         against the batch's ground truth (``depth_gt``, ``ego_gt``, ``objects_gt``...), added to
         ``total`` as ``sup_depth``, ``sup_ego``, ``sup_objects`` (weighted) when active.
         """
         images, K = self._check_batch(batch)
-        H, W = images.shape[-2:]
         disps = self.depth_net(images[:, 1])
         motion = self._motion_inputs(batch, images)  # None in baseline mode
         ego, T_src_tgt = self._source_transforms(images, motion)
         stereo = self._stereo_inputs(batch, images) if self.config.stereo else None
+        raw, objects, depth_full = self._losses_over_scales(disps, images, K, motion, T_src_tgt,
+                                                            stereo)
+        total, terms = self._weighted_terms(raw, objects)
+        if self.config.depth_consistency_weight > 0:
+            raw_gc = self._depth_consistency(images, K, depth_full, T_src_tgt, motion)
+            weighted = self.config.depth_consistency_weight * raw_gc
+            total = total + weighted
+            terms.update(consistency=weighted, consistency_raw=raw_gc, total=total)
+        if supervision is not None and supervision.active:
+            total = self._add_supervised(batch, supervision, depth_full, ego, objects, total,
+                                         terms)
+        return total, terms
+
+    # ------------------------------------------------------------------- steps of forward
+
+    def _losses_over_scales(self, disps, images, K, motion, T_src_tgt, stereo):
+        """``(raw, objects, depth_full)``: the unweighted ``l1``, ``ssim``, ``smooth``, ``size``
+        terms summed over the scales of ``disps``, the object motions of the finest scale and
+        its depth at full resolution."""
+        H, W = images.shape[-2:]
         raw = dict.fromkeys(("l1", "ssim", "smooth", "size"), images.new_zeros(()))
         objects = depth_full = None
         identity: dict = {}  # auto-mask errors of the unwarped sources, by image size
@@ -421,22 +432,17 @@ class Struct2Depth(nn.Module):
             for name, value in self._scale_loss(s, disp, images[:, 1], scale, recon,
                                                 motion, identity, stereo_s).items():
                 raw[name] = raw[name] + value
-        total, terms = self._weighted_terms(raw, objects)
-        if self.config.depth_consistency_weight > 0:
-            raw_gc = self._depth_consistency(images, K, depth_full, T_src_tgt, motion)
-            weighted = self.config.depth_consistency_weight * raw_gc
-            total = total + weighted
-            terms.update(consistency=weighted, consistency_raw=raw_gc, total=total)
-        if supervision is not None and supervision.active:
-            O, idx_b, idx_j = objects[:3] if objects is not None else (None, None, None)
-            sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
-            for name, value in sup.items():
-                total = total + value
-                terms[name] = value
-            terms["total"] = total
-        return total, terms
+        return raw, objects, depth_full
 
-    # ------------------------------------------------------------------- steps of forward
+    def _add_supervised(self, batch, supervision, depth_full, ego, objects, total, terms):
+        """``total`` plus the supervised terms, each recorded in ``terms`` (and the new total)."""
+        O, idx_b, idx_j = objects[:3] if objects is not None else (None, None, None)
+        sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
+        for name, value in sup.items():
+            total = total + value
+            terms[name] = value
+        terms["total"] = total
+        return total
 
     @staticmethod
     def _check_batch(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -530,7 +536,18 @@ class Struct2Depth(nn.Module):
     def _stereo_inputs(self, batch: dict, images: torch.Tensor
                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``model.stereo``: the batch's ``stereo_image`` (B, 3, H, W), ``T_stereo`` (B, 4, 4)
-        and ``stereo_valid`` (B,), checked (:class:`vo.data.TripletDataset` with ``stereo``)."""
+        and ``stereo_valid`` (B,), checked (:class:`vo.data.TripletDataset` with ``stereo``).
+
+        Monodepth2's M+S (Godard et al. 2019), not the paper's: the other camera of a rectified
+        pair at frame k (``stereo_image``, ``T_stereo`` = ``T_partner_k`` in metres,
+        ``stereo_valid``) is warped into k with frame k's depth at every scale and joins the
+        per-pixel minimum (and the auto-mask) as a third source; samples without a partner
+        never win the minimum. The known baseline ``b`` (metres) is only usable in the depth's
+        unit: with ``depth_normalisation="none"`` the depth ``1 / disparity`` becomes metric
+        through it (and the ego-motion with it); with ``"mean"`` the depth is in units of each
+        image's mean depth, where the baseline is ``b / mean depth (m)``, unknown because the
+        normalisation removes exactly that number, so the option is refused there
+        (:class:`vo.method.config.ModelConfig`)."""
         B, _, C, H, W = images.shape
         missing = [k for k in ("stereo_image", "T_stereo", "stereo_valid") if k not in batch]
         if missing:

@@ -230,35 +230,45 @@ def normalise_mix(mix: Any, mix_roots: list[str] | None = None) -> list[dict[str
 
     if not isinstance(mix, list):
         raise ConfigError(f"data.mix must be a list of sources, got {mix!r}")
-    out = []
-    for j, entry in enumerate(mix):
-        where = f"data.mix[{j}]"
-        if not isinstance(entry, dict):
-            raise ConfigError(f"{where} must be an object {{format, data_root, sequences, "
-                              f"repeat, camera}}, got {entry!r}")
-        unknown = sorted(set(entry) - set(MIX_ENTRY_DEFAULTS))
-        if unknown:
-            raise ConfigError(f"{where}: unknown keys {unknown} (known: "
-                              f"{', '.join(MIX_ENTRY_DEFAULTS)})")
-        e = {**copy.deepcopy(MIX_ENTRY_DEFAULTS), **copy.deepcopy(entry)}
-        if e["format"] not in MIX_FORMATS:
-            raise ConfigError(f"{where}.format must be one of {', '.join(MIX_FORMATS)}, got "
-                              f"{e['format']!r}")
-        seqs = e["sequences"]
-        if isinstance(seqs, str):
-            seqs = [x.strip() for x in seqs.split(",") if x.strip()]
-        if not isinstance(seqs, list) or not all(isinstance(x, str) for x in seqs):
-            raise ConfigError(f"{where}.sequences must be a list of names, got {seqs!r}")
-        if e["format"] == "kitti" and not seqs:
-            raise ConfigError(f"{where}.sequences is empty: a kitti source names its sequences")
-        e["sequences"] = seqs
-        r = e["repeat"]
-        if not isinstance(r, int) or isinstance(r, bool) or r < 1:
-            raise ConfigError(f"{where}.repeat must be an int >= 1, got {r!r}")
-        if e["camera"] is not None and (not isinstance(e["camera"], int) or isinstance(
-                e["camera"], bool) or not 0 <= e["camera"] <= 3):
-            raise ConfigError(f"{where}.camera must be 0-3 or null, got {e['camera']!r}")
-        out.append(e)
+    out = [_mix_entry(j, entry, MIX_FORMATS) for j, entry in enumerate(mix)]
+    _set_mix_roots(out, mix_roots)
+    return out
+
+
+def _mix_entry(j: int, entry: Any, formats) -> dict[str, Any]:
+    """Entry ``j`` of ``data.mix``, checked and completed (its data root as given)."""
+    where = f"data.mix[{j}]"
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{where} must be an object {{format, data_root, sequences, "
+                          f"repeat, camera}}, got {entry!r}")
+    unknown = sorted(set(entry) - set(MIX_ENTRY_DEFAULTS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown} (known: "
+                          f"{', '.join(MIX_ENTRY_DEFAULTS)})")
+    e = {**copy.deepcopy(MIX_ENTRY_DEFAULTS), **copy.deepcopy(entry)}
+    if e["format"] not in formats:
+        raise ConfigError(f"{where}.format must be one of {', '.join(formats)}, got "
+                          f"{e['format']!r}")
+    seqs = e["sequences"]
+    if isinstance(seqs, str):
+        seqs = [x.strip() for x in seqs.split(",") if x.strip()]
+    if not isinstance(seqs, list) or not all(isinstance(x, str) for x in seqs):
+        raise ConfigError(f"{where}.sequences must be a list of names, got {seqs!r}")
+    if e["format"] == "kitti" and not seqs:
+        raise ConfigError(f"{where}.sequences is empty: a kitti source names its sequences")
+    e["sequences"] = seqs
+    r = e["repeat"]
+    if not isinstance(r, int) or isinstance(r, bool) or r < 1:
+        raise ConfigError(f"{where}.repeat must be an int >= 1, got {r!r}")
+    if e["camera"] is not None and (not isinstance(e["camera"], int) or isinstance(
+            e["camera"], bool) or not 0 <= e["camera"] <= 3):
+        raise ConfigError(f"{where}.camera must be 0-3 or null, got {e['camera']!r}")
+    return e
+
+
+def _set_mix_roots(out: list[dict[str, Any]], mix_roots: list[str] | None) -> None:
+    """``--mix-root`` into the entries (one for every entry without a root, or one each in
+    order); every entry's root then made absolute."""
     if mix_roots:
         if not out:
             raise ConfigError("--mix-root: data.mix is empty (no source to give a root to)")
@@ -280,7 +290,6 @@ def normalise_mix(mix: Any, mix_roots: list[str] | None = None) -> list[dict[str
         if not isinstance(e["data_root"], str):
             raise ConfigError(f"data.mix[{j}].data_root must be a path, got {e['data_root']!r}")
         e["data_root"] = str(Path(e["data_root"]).expanduser().resolve())
-    return out
 
 
 def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -367,6 +376,12 @@ def _is_int(value) -> bool:
 def validate_config(cfg: dict[str, Any]) -> None:
     """Check types and ranges; raise :class:`ConfigError` with the offending key."""
     d, t, r = cfg["data"], cfg["train"], cfg["run"]
+    _check_data_and_train(d, t)
+    _check_run(r)
+    _check_model_and_sources(cfg, d, t)
+
+
+def _check_data_and_train(d: dict[str, Any], t: dict[str, Any]) -> None:
     if not d["sequences"] and d["format"] == "kitti":
         raise ConfigError("data.sequences is empty: pass --sequences A,B,... (or put them in --config)")
     if not isinstance(d["sequences"], list) or not all(isinstance(s, str) for s in d["sequences"]):
@@ -387,6 +402,9 @@ def validate_config(cfg: dict[str, Any]) -> None:
         raise ConfigError(f"train.lr must be > 0, got {t['lr']!r}")
     if not _is_int(t["max_nonfinite"]) or t["max_nonfinite"] < 1:
         raise ConfigError(f"train.max_nonfinite (--max-nonfinite) must be an int >= 1, got {t['max_nonfinite']!r}")
+
+
+def _check_run(r: dict[str, Any]) -> None:
     for key in ("steps", "ckpt_every", "log_every"):
         if not _is_int(r[key]) or r[key] < 1:  # --steps 0 trained nothing, wrote nothing
             raise ConfigError(f"run.{key} (--{key.replace('_', '-')}) must be an integer >= 1, "
@@ -400,6 +418,9 @@ def validate_config(cfg: dict[str, Any]) -> None:
         raise ConfigError(f"run.keep_periodic (--keep-periodic) must be an int >= 0, got {r['keep_periodic']!r}")
     if r["device"] not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"run.device must be auto, cpu or cuda, got {r['device']!r}")
+
+
+def _check_model_and_sources(cfg: dict[str, Any], d: dict[str, Any], t: dict[str, Any]) -> None:
     from vo.method.config import ModelConfig
     from vo.method.supervision import Supervision
 
