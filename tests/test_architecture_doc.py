@@ -19,7 +19,7 @@ COMMANDS = {"vo-run": "vo.cli.run", "vo-train": "vo.cli.train", "vo-depth": "vo.
 
 def _section(command: str) -> str:
     """The text under ``### COMMAND`` up to the next heading."""
-    m = re.search(rf"^### {re.escape(command)}\b.*?$(.*?)(?=^#)", DOC, re.M | re.S)
+    m = re.search(rf"^### {re.escape(command)}\b.*?$(.*?)(?=^#)", DOC, re.MULTILINE | re.DOTALL)
     assert m, f"docs/architecture.md has no '### {command}' section"
     return m.group(1)
 
