@@ -211,20 +211,7 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     if g0.shape != g1.shape:
         raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
     if 0 < cfg.track_width < g0.shape[1]:  # track a resized pair, answer in the frames' pixels
-        s = cfg.track_width / g0.shape[1]
-        size = (cfg.track_width, max(8, round(g0.shape[0] * s)))
-        sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
-        small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (g0, g1)]
-        ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
-                                                     interpolation=cv2.INTER_NEAREST) > 0
-        sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
-            sx, sy] - 0.5
-        back, fwd = np.array([1 / sx, 1 / sy]), np.array([sx, sy])
-        small_predict = None if predict is None else (
-            lambda p: (predict((p + 0.5) * back - 0.5) + 0.5) * fwd - 0.5)
-        p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd,
-                                    small_predict)
-        return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
+        return _track_resized(g0, g1, cfg, exclude, seeds, predict)
     detect = None
     if exclude is not None:
         if exclude.shape != g0.shape:
@@ -247,6 +234,30 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
         return empty, empty, np.zeros(0, int)
     p0 = np.concatenate([seed_pts, corners]).astype(np.float32).reshape(-1, 1, 2)
     index = np.concatenate([seed_idx, np.full(len(corners), -1)])
+    return _lucas_kanade(g0, g1, p0, index, cfg, predict)
+
+
+def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict):
+    """:func:`track_corners` on the pair resized to ``cfg.track_width``, in the frames' pixels."""
+    s = cfg.track_width / g0.shape[1]
+    size = (cfg.track_width, max(8, round(g0.shape[0] * s)))
+    sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
+    small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (g0, g1)]
+    ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
+                                                 interpolation=cv2.INTER_NEAREST) > 0
+    sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
+        sx, sy] - 0.5
+    back, fwd = np.array([1 / sx, 1 / sy]), np.array([sx, sy])
+    small_predict = None if predict is None else (
+        lambda p: (predict((p + 0.5) * back - 0.5) + 0.5) * fwd - 0.5)
+    p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd,
+                                small_predict)
+    return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
+
+
+def _lucas_kanade(g0, g1, p0, index, cfg: GeometricConfig, predict):
+    """Points ``p0`` (N, 1, 2) float32 of ``g0`` tracked into ``g1`` (from ``predict``'s guess
+    where given), kept where tracked inside the frame (and back home with ``fb_max_px``)."""
     lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
           "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
     h, w = g0.shape
