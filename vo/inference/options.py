@@ -17,7 +17,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the configurations' modules import torch or cv2; this one imports neither
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.geometric_objects import ObjectMotionConfig
+    from vo.inference.refine import RefineConfig
 
 
 @dataclass(frozen=True)
@@ -39,7 +44,7 @@ class InferenceOptions:
     #: frames the reader thread reads ahead
     read_ahead: int = 4
     #: refinement modes: a :class:`vo.inference.refine.RefineConfig`; None: its defaults
-    refine: Any = None
+    refine: RefineConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,7 @@ class PoseOptions:
     #: which of a pair's two overlapping network estimates (mean | forward | backward)
     pair_motion: str = "mean"
     #: ``source="geometric"``: a :class:`vo.inference.geometric.GeometricConfig`; None: defaults
-    geometric: Any = None
+    geometric: GeometricConfig | None = None
     #: Gauss-Newton steps of direct photometric refinement of each pair (0: off)
     refine_steps: int = 0
     #: further keywords of :class:`vo.inference.pose_refine.PairPoseRefiner` (dof, levels, ...)
@@ -76,7 +81,7 @@ class ObjectOptions:
     #: net (the object-motion network) | geometric (:mod:`vo.inference.geometric_objects`)
     motion: str = "net"
     #: ``motion="geometric"``: an :class:`vo.inference.geometric_objects.ObjectMotionConfig`
-    geometric: Any = None
+    geometric: ObjectMotionConfig | None = None
     #: how each triplet's instance ids are matched (:func:`vo.data.instances.align_triplet`)
     id_alignment: str = "ids"
 
