@@ -339,6 +339,26 @@ def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
     path = Path(run_dir)
     manifest = read_manifest(path)
     mpath = path / "run.json"
+    first, count = _frame_range(manifest, mpath)
+    K, size = _camera(manifest, mpath)
+    poses, motions = _read_trajectory(path, rigid_tol)
+    n = poses.shape[0]
+    if count is not None and count != n:
+        raise RunDirError(f"{mpath}: frame_count {count} but poses.txt has {n} lines")
+    frames = np.arange(first, first + n, dtype=np.int64)
+    run = Run(path=path, manifest=manifest, frames=frames, poses=poses, motions=motions,
+              times=_read_times(path, n), intrinsics=K, image_size=size)
+    if (path / "objects.jsonl").is_file():
+        run.objects = read_objects_jsonl(path / "objects.jsonl")
+    if (path / "object_tracks.json").is_file():
+        run.tracks = read_object_tracks(path / "object_tracks.json")
+    _sequence_side(run, data_root)
+    _ground_truth(run, gt_path, data_root, gt_dir, rigid_tol, gt_reader, manifest_root)
+    return run
+
+
+def _frame_range(manifest: dict, mpath: Path) -> tuple[int, int | None]:
+    """``first_frame`` (default 0) and ``frame_count`` (None when absent, else >= 1)."""
     try:
         first = int(manifest.get("first_frame", 0))
         count = manifest.get("frame_count")
@@ -348,8 +368,12 @@ def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
                           f"({exc})") from None
     if count is not None and count < 1:
         raise RunDirError(f"{mpath}: frame_count must be >= 1, got {count}")
-    K, size = _camera(manifest, mpath)
+    return first, count
 
+
+def _read_trajectory(path: Path, rigid_tol: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Poses T_w_k (n, 4, 4) and motions M_k (n - 1, 4, 4) of the run, each from its file or,
+    when one of poses.txt / motions.txt is absent, derived from the other."""
     poses_path, motions_path = path / "poses.txt", path / "motions.txt"
     poses = motions = None
     if poses_path.is_file():
@@ -371,26 +395,26 @@ def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
             f"{motions_path}: {motions.shape[0]} motions for {poses.shape[0]} poses in "
             f"{poses_path}; expected {poses.shape[0] - 1}"
         )
-    n = poses.shape[0]
-    if count is not None and count != n:
-        raise RunDirError(f"{mpath}: frame_count {count} but {poses_path.name} has {n} lines")
-    frames = np.arange(first, first + n, dtype=np.int64)
-    times = None
-    if (path / "times.txt").is_file():
-        times = read_run_times(path / "times.txt")
-        if times.shape[0] != n:
-            raise RunDirError(f"{path / 'times.txt'}: {times.shape[0]} timestamps for {n} frames")
+    return poses, motions
 
-    run = Run(path=path, manifest=manifest, frames=frames, poses=poses, motions=motions,
-              times=times, intrinsics=K, image_size=size)
-    if (path / "objects.jsonl").is_file():
-        run.objects = read_objects_jsonl(path / "objects.jsonl")
-    if (path / "object_tracks.json").is_file():
-        run.tracks = read_object_tracks(path / "object_tracks.json")
-    _sequence_side(run, data_root)
 
+def _read_times(path: Path, n: int) -> np.ndarray | None:
+    """times.txt (n,) seconds, or None when the run has none."""
+    if not (path / "times.txt").is_file():
+        return None
+    times = read_run_times(path / "times.txt")
+    if times.shape[0] != n:
+        raise RunDirError(f"{path / 'times.txt'}: {times.shape[0]} timestamps for {n} frames")
+    return times
+
+
+def _ground_truth(run: Run, gt_path: PathLike | None, data_root: PathLike | None,
+                  gt_dir: PathLike | None, rigid_tol: float | None, gt_reader,
+                  manifest_root: bool) -> None:
+    """Find and read the run's ground truth (if any) into ``run.gt_*`` (read_run's args)."""
+    path, manifest = run.path, run.manifest
     gt_file = Path(gt_path) if gt_path else find_gt_poses(manifest, data_root, gt_dir,
-                                                              manifest_root, run_dir=path)
+                                                          manifest_root, run_dir=path)
     foreign = (gt_path is None and gt_file is not None and manifest.get("gt_poses")
                and Path(str(manifest["gt_poses"])) == gt_file
                and not _gt_where_allowed(gt_file, path, [r for r in (
@@ -401,21 +425,21 @@ def read_run(run_dir: PathLike, gt_path: PathLike | None = None,
 
         print(f"note: {path / 'run.json'} names {gt_file} as its ground truth (gt_poses), "
               f"outside the run and any data root; reading it as KITTI poses", file=sys.stderr)
-    if gt_file is not None:
-        try:
-            idx, gt_all = (gt_reader(gt_file) if gt_reader is not None
-                           else read_kitti_pose_file(gt_file, rigid_tol, RunDirError))
-        except FormatError:
-            if not foreign:
-                raise
-            raise RunDirError(f"{path / 'run.json'}: gt_poses {gt_file} is not a KITTI pose "
-                              f"file (its lines are not shown: the file is not the run's); pass "
-                              f"--gt FILE") from None
-        run.gt_frames_all = np.arange(gt_all.shape[0], dtype=np.int64) if idx is None else idx
-        run.gt_poses_all = gt_all
-        run.gt_poses = select_frames(run.gt_frames_all, gt_all, frames, str(gt_file))
-        run.gt_pose_file = gt_file
-    return run
+    if gt_file is None:
+        return
+    try:
+        idx, gt_all = (gt_reader(gt_file) if gt_reader is not None
+                       else read_kitti_pose_file(gt_file, rigid_tol, RunDirError))
+    except FormatError:
+        if not foreign:
+            raise
+        raise RunDirError(f"{path / 'run.json'}: gt_poses {gt_file} is not a KITTI pose "
+                          f"file (its lines are not shown: the file is not the run's); pass "
+                          f"--gt FILE") from None
+    run.gt_frames_all = np.arange(gt_all.shape[0], dtype=np.int64) if idx is None else idx
+    run.gt_poses_all = gt_all
+    run.gt_poses = select_frames(run.gt_frames_all, gt_all, run.frames, str(gt_file))
+    run.gt_pose_file = gt_file
 
 
 def load_depth(run: Run, frame: int) -> np.ndarray:

@@ -633,13 +633,30 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     run = _read_checked(run_dir, data_root, every, voxel, max_depth)
     al = align_run(run, resolve_align(run, align))
     out = Path(out) if out is not None else run.path / "recording.rrd"
-    # before any work: never over a file of the run, an input image or the ground truth
+    _check_outputs(run, out, ply)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    want_map = (ply is not None) if log_map is None else log_map
+    sc = _prepare(run, al, max_depth)
+    _record(out, run, al, sc, want_map=want_map, every=every, voxel=voxel, ply=ply,
+            max_depth=max_depth, keep_sky=keep_sky, jpeg_quality=jpeg_quality, progress=progress)
+    _record_ledger(out, ply)
+    if serve:
+        serve_web(out, web_port=web_port, grpc_port=grpc_port)
+    elif spawn:
+        open_native_viewer(out)
+    return out
+
+
+def _check_outputs(run: Run, out: Path, ply) -> None:
+    """Before any work: never write over a file of the run, an input image or the ground truth.
+
+    A file already at ``out`` is replaced only when vo-viz wrote it (its ledger; the run's
+    own recording.rrd): a user's scene.rrd or cloud.ply is not. Raises OutputPathError.
+    """
     from rundir.outputs import OutputPathError, check_output_file
 
     reads = (run.image_video, run.gt_pose_file)
     folders = (run.image_dir, run.mask_dir)
-    # a file already there is replaced only when vo-viz wrote it (its ledger; the run's own
-    # recording.rrd): a user's scene.rrd or cloud.ply was overwritten
     default = out == run.path / "recording.rrd"
     check_output_file(out, "--out", inputs=reads, input_dirs=folders,
                       own=lambda p: default)
@@ -647,13 +664,19 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         check_output_file(ply, "--ply", inputs=reads, input_dirs=folders)
         if Path(os.path.abspath(ply)) == Path(os.path.abspath(out)):
             raise OutputPathError(f"--ply {ply} is the recording's --out; give two files")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    want_map = (ply is not None) if log_map is None else log_map
+
+
+def _record(out: Path, run: Run, al: Alignment, sc: _Scene, *, want_map: bool, every: int,
+            voxel: float, ply, max_depth: float, keep_sky: bool, jpeg_quality: int,
+            progress: bool) -> None:
+    """Log the static entities, every frame and (optionally) the fused map into ``out``.
+
+    The recording appears complete or not at all (rundir.atomic); a fresh recording id
+    each time, so re-recordings do not merge. ``ply`` is written beside it when given.
+    """
     has_masks = run.mask_dir is not None
-    sc = _prepare(run, al, max_depth)
     summary = _summary_markdown(run, al, sc.units, *_notes(sc, max_depth, keep_sky))
-    rec = rr.RecordingStream(APP_ID)  # a fresh recording id: re-recordings must not merge
-    # the recording appears complete or not at all (rundir.atomic)
+    rec = rr.RecordingStream(APP_ID)
     with atomic_path(out, suffix=".rrd") as tmp:
         rec.save(tmp, default_blueprint=_blueprint(sc, has_masks))
         # The map needs a grid even when the per-frame clouds are not down-sampled.
@@ -673,16 +696,15 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
         finally:
             if sc.video is not None:
                 sc.video.close()
+
+
+def _record_ledger(out: Path, ply) -> None:
+    """Note the recording (and the .ply, when one was written) in vo-viz's ledger of outputs."""
     from rundir.outputs import record_written
 
     record_written(out, "vo-viz --out")
     if ply is not None and Path(ply).is_file():
         record_written(ply, "vo-viz --ply")
-    if serve:
-        serve_web(out, web_port=web_port, grpc_port=grpc_port)
-    elif spawn:
-        open_native_viewer(out)
-    return out
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
