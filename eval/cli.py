@@ -30,20 +30,17 @@ def _add_gt_options(p: argparse.ArgumentParser, gt_help: str) -> None:
                    help="tolerance of the rotation check max|R^T R - I|, |det R - 1| (default 1e-4)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="vo-eval",
-        description="Evaluate visual odometry and depth: 5-frame ATE (Zhou et al. 2017), full-trajectory "
-                    "ATE/RPE/KITTI segment errors (as kitti-odom-eval), depth metrics (Eigen protocol), "
-                    "object motions. See docs/eval.md.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_ate5_command(sub) -> None:
+    """``ate5``: snippet ATE of a run, pose file or snippet folder."""
     p = sub.add_parser("ate5", help="snippet ATE (mean ± std over all L-frame snippets)")
     _add_gt_options(p, "ground-truth KITTI pose file (default: the run's gt_poses or GT_DIR/poses/SEQ.txt)")
     p.add_argument("--pred", required=True, help="run directory, KITTI pose file (12/13 columns) or snippet folder")
     p.add_argument("--length", type=int, default=5, help="snippet length L (default 5)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_traj_command(sub) -> None:
+    """``traj``: full-trajectory ATE, RPE and KITTI segment errors."""
     p = sub.add_parser("traj", help="full-trajectory ATE, RPE and KITTI segment errors")
     _add_gt_options(p, "ground-truth KITTI pose file")
     p.add_argument("--pred", required=True, help="run directory or KITTI pose file (12/13 columns)")
@@ -55,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write evo's result format (APE after this alignment) for evo_res")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_snippets_command(sub) -> None:
+    """``snippets``: cut a trajectory into L-frame snippet files."""
     p = sub.add_parser("snippets", help="write L-frame snippets in the TUM/SfMLearner format")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--gt", help="KITTI pose file to cut into snippets")
@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--length", type=int, required=True, help="snippet length L")
     p.add_argument("--out", required=True, help="output folder (files %%06d.txt)")
 
+
+def _add_depth_command(sub) -> None:
+    """``depth``: depth metrics against KITTI ground-truth depth."""
     p = sub.add_parser("depth", help="depth metrics (abs_rel, sq_rel, rmse, rmse_log, a1-a3)")
     p.add_argument("--gt", required=True, help="folder of 16-bit KITTI PNGs or .npy, or an .npz (vo-prep eigen-gt)")
     p.add_argument("--pred", required=True, help="run directory (depth/NNNNNN.npy), folder of .npy/.png, or .npz")
@@ -74,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-image median scaling (default) or none (metric predictions)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_table_command(sub) -> None:
+    """``table``: the ATE table of several runs."""
     p = sub.add_parser("table", help="ATE table of runs: rows = methods, columns = sequences")
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories or KITTI pose files named NN.txt")
     p.add_argument("--data-root", help="KITTI-layout root searched for poses/SEQ.txt")
@@ -89,12 +95,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latex", metavar="FILE", help="also write the table as LaTeX")
     p.add_argument("--plot", metavar="DIR", help="write top-view PNGs per run and sequence")
 
+
+def _add_objects_command(sub) -> None:
+    """``objects``: object-motion errors against synthetic ground truth."""
     p = sub.add_parser("objects", help="object-motion errors of a run against synthetic ground truth")
     p.add_argument("run", metavar="RUN_DIR", help="run directory with objects.jsonl")
     p.add_argument("--gt-objects", required=True, help="objects.txt: 'frame id class' + 12 numbers of T_w_o")
     p.add_argument("--gt", help="ground-truth camera poses (default: the run's gt_poses)")
     p.add_argument("--data-root", help="KITTI-layout root searched for poses/SEQ.txt")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vo-eval",
+        description="Evaluate visual odometry and depth: 5-frame ATE (Zhou et al. 2017), full-trajectory "
+                    "ATE/RPE/KITTI segment errors (as kitti-odom-eval), depth metrics (Eigen protocol), "
+                    "object motions. See docs/eval.md.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_ate5_command(sub)
+    _add_traj_command(sub)
+    _add_snippets_command(sub)
+    _add_depth_command(sub)
+    _add_table_command(sub)
+    _add_objects_command(sub)
     return parser
 
 

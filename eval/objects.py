@@ -101,6 +101,35 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
                         "scale", str(run_dir / "poses.txt")).scale
     gt_obj = read_gt_objects(gt_objects)
     records = read_pred_objects(run_dir / "objects.jsonl")
+    errs, per_class, unmatched = _score_records(records, gt_obj, run, scale,
+                                                str(gt_path or run.gt_pose_file))
+    if not errs["t"]:
+        raise EvalInputError(
+            f"{run_dir / 'objects.jsonl'}: none of {len(records)} predicted object motions has ground truth "
+            f"in {gt_objects} (instances are matched by id and frame)"
+        )
+    stats = {name: _stats(errs[key]) for name, key in (
+        ("obj_trans_err", "t"), ("obj_rot_err", "r"), ("obj_centroid_err", "c"),
+        ("static_trans_err", "st"), ("static_rot_err", "sr"), ("static_centroid_err", "sc"))}
+    out = {"obj_count": len(errs["t"]), "obj_unmatched": unmatched, "ego_scale": scale}
+    out.update({name: s["mean"] for name, s in stats.items()})
+    out["per_class"] = {c: {"count": len(v["t"]), "obj_trans_err": float(np.mean(v["t"])),
+                            "obj_rot_err": float(np.mean(v["r"]))} for c, v in sorted(per_class.items())}
+    tracks_path = run_dir / "object_tracks.json"
+    if tracks_path.is_file():
+        out.update(_track_errors(tracks_path, run, gt_obj, scale))
+    out["stats"] = stats
+    return out
+
+
+def _score_records(records: list, gt_obj: dict, run, scale: float, gt_name: str
+                   ) -> tuple[dict[str, list[float]], dict[str, dict[str, list[float]]], int]:
+    """Errors of each predicted motion with ground truth at frames k and k+1.
+
+    Returns the error lists (``t``, ``c``, ``st``, ``sc`` in m after ``scale``, ``r``, ``sr``
+    in deg; ``s*`` the M = identity baseline), the ``t``/``r`` lists per class and the
+    count of records without ground truth.
+    """
     gt_frames, gt_cams = run.gt_frames_all, run.gt_poses_all
     errs = {k: [] for k in ("t", "r", "c", "st", "sr", "sc")}
     per_class: dict[str, dict[str, list[float]]] = {}
@@ -111,7 +140,7 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
         if a is None or b is None or not np.isin([k], gt_frames).all():
             unmatched += 1
             continue
-        cam = select_frames(gt_frames, gt_cams, np.array([k]), str(gt_path or run.gt_pose_file))[0]
+        cam = select_frames(gt_frames, gt_cams, np.array([k]), gt_name)[0]
         m_gt = inverse(cam[None])[0] @ b[1] @ inverse(a[1][None])[0] @ cam
         m_pred = se3_from_rt(rec.r, rec.t * scale)[0]
         t_err = float(np.linalg.norm(m_pred[:3, 3] - m_gt[:3, 3]))
@@ -130,23 +159,7 @@ def evaluate_objects(run_dir: PathLike, gt_objects: PathLike, gt_path: PathLike 
             disp_gt = m_gt[:3, :3] @ c + m_gt[:3, 3] - c
             errs["c"].append(float(np.linalg.norm(disp_pred - disp_gt)))
             errs["sc"].append(float(np.linalg.norm(disp_gt)))
-    if not errs["t"]:
-        raise EvalInputError(
-            f"{run_dir / 'objects.jsonl'}: none of {len(records)} predicted object motions has ground truth "
-            f"in {gt_objects} (instances are matched by id and frame)"
-        )
-    stats = {name: _stats(errs[key]) for name, key in (
-        ("obj_trans_err", "t"), ("obj_rot_err", "r"), ("obj_centroid_err", "c"),
-        ("static_trans_err", "st"), ("static_rot_err", "sr"), ("static_centroid_err", "sc"))}
-    out = {"obj_count": len(errs["t"]), "obj_unmatched": unmatched, "ego_scale": scale}
-    out.update({name: s["mean"] for name, s in stats.items()})
-    out["per_class"] = {c: {"count": len(v["t"]), "obj_trans_err": float(np.mean(v["t"])),
-                            "obj_rot_err": float(np.mean(v["r"]))} for c, v in sorted(per_class.items())}
-    tracks_path = run_dir / "object_tracks.json"
-    if tracks_path.is_file():
-        out.update(_track_errors(tracks_path, run, gt_obj, scale))
-    out["stats"] = stats
-    return out
+    return errs, per_class, unmatched
 
 
 def _track_errors(path: Path, run: dict, gt_obj: dict, scale: float) -> dict:

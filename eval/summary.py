@@ -75,24 +75,8 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
         raise EvalFileNotFoundError(f"{pred}: prediction not found (a run directory, pose file or snippet folder)")
     out: dict = {"path": str(pred), "motions": None, "snippets": None, "manifest": None}
     if is_run_dir(pred):
-        run = read_run(pred, gt_path=gt_path, data_root=data_root, rigid_tol=rigid_tol)
-        if run.gt_pose_file is None and gt_dir is not None:
-            run = read_run(pred, gt_path=_gt_in_dir(gt_dir, run.manifest.get("sequence")),
-                           data_root=data_root, rigid_tol=rigid_tol)
-        out.update(kind="run", name=pred.name, sequence=run.manifest.get("sequence"),
-                   frames=run.frames, poses=run.poses, motions=run.motions,
-                   gt_frames_all=run.gt_frames_all, gt_poses_all=run.gt_poses_all,
-                   gt_path=None if run.gt_pose_file is None else str(run.gt_pose_file),
-                   manifest=run.manifest)
-        return out
-    if pred.is_dir() and re.search(r"\.(partial|new)-\d+$", pred.name):
-        kind = "partial" if ".partial-" in pred.name else "new"
-        raise EvalInputError(
-            f"{pred}: an interrupted run (vo-run writes RUN.partial-PID while it runs and renames "
-            f"it when it finishes); score the finished run directory instead"
-            if kind == "partial" else
-            f"{pred}: a finished run vo-run could not move into place (a directory appeared at "
-            f"its name); rename it to a run directory name first")
+        return _load_run(out, pred, gt_path, data_root, gt_dir, rigid_tol)
+    _refuse_unfinished_run(pred)
     sequence = _sequence_from_name(pred)
     if pred.is_dir():
         starts, xyz, _ = read_snippet_dir(pred)
@@ -102,6 +86,46 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
         frames, poses = read_poses(pred, rigid_tol=rigid_tol)
         out.update(kind="poses", name=pred.parent.name or pred.stem, sequence=sequence,
                    frames=frames, poses=poses)
+    gt_file = _find_gt_file(pred, gt_path, sequence, data_root, gt_dir)
+    gf, gp = read_poses_indexed(gt_file, rigid_tol=rigid_tol)
+    out.update(gt_frames_all=gf, gt_poses_all=gp, gt_path=str(gt_file))
+    if out["kind"] == "poses" and out["frames"] is None:
+        _match_by_time(out, pred, gt_file, gf)
+    if out["kind"] == "poses" and out["frames"] is None:
+        _match_by_count(out, pred, gt_file, gf, gp)
+    return out
+
+
+def _load_run(out: dict, pred: Path, gt_path, data_root, gt_dir, rigid_tol) -> dict:
+    """``out`` filled from the run directory ``pred`` (its ground truth looked up, then in
+    ``gt_dir`` by the manifest's sequence)."""
+    run = read_run(pred, gt_path=gt_path, data_root=data_root, rigid_tol=rigid_tol)
+    if run.gt_pose_file is None and gt_dir is not None:
+        run = read_run(pred, gt_path=_gt_in_dir(gt_dir, run.manifest.get("sequence")),
+                       data_root=data_root, rigid_tol=rigid_tol)
+    out.update(kind="run", name=pred.name, sequence=run.manifest.get("sequence"),
+               frames=run.frames, poses=run.poses, motions=run.motions,
+               gt_frames_all=run.gt_frames_all, gt_poses_all=run.gt_poses_all,
+               gt_path=None if run.gt_pose_file is None else str(run.gt_pose_file),
+               manifest=run.manifest)
+    return out
+
+
+def _refuse_unfinished_run(pred: Path) -> None:
+    """EvalInputError for vo-run's working folders (``RUN.partial-PID``, ``RUN.new-PID``)."""
+    if pred.is_dir() and re.search(r"\.(partial|new)-\d+$", pred.name):
+        kind = "partial" if ".partial-" in pred.name else "new"
+        raise EvalInputError(
+            f"{pred}: an interrupted run (vo-run writes RUN.partial-PID while it runs and renames "
+            f"it when it finishes); score the finished run directory instead"
+            if kind == "partial" else
+            f"{pred}: a finished run vo-run could not move into place (a directory appeared at "
+            f"its name); rename it to a run directory name first")
+
+
+def _find_gt_file(pred: Path, gt_path, sequence: str | None, data_root, gt_dir) -> Path:
+    """``gt_path``, else ``poses/SEQ.txt`` under ``data_root`` then ``gt_dir``; EvalInputError
+    when there is none."""
     gt_file = Path(gt_path) if gt_path else None
     if gt_file is None and sequence is not None:
         for root in (data_root, gt_dir):
@@ -111,19 +135,20 @@ def load_prediction(pred: PathLike, gt_path: PathLike | None = None, data_root: 
                     break
     if gt_file is None:
         raise EvalInputError(f"{pred}: no ground truth given (use --gt POSES)")
-    gf, gp = read_poses_indexed(gt_file, rigid_tol=rigid_tol)
-    out.update(gt_frames_all=gf, gt_poses_all=gp, gt_path=str(gt_file))
-    if out["kind"] == "poses" and out["frames"] is None:
-        _match_by_time(out, pred, gt_file, gf)
-    if out["kind"] == "poses" and out["frames"] is None:
-        poses = out["poses"]
-        if poses.shape[0] != gp.shape[0]:
-            raise EvalInputError(
-                f"{pred}: {poses.shape[0]} poses but {gt_file} has {gp.shape[0]}; files of "
-                "12 columns must cover the same frames (add a frame-index column otherwise)"
-            )
-        out["frames"] = gf.copy()
-    return out
+    return gt_file
+
+
+def _match_by_count(out: dict, pred: Path, gt_file: Path, gt_frames: np.ndarray,
+                    gt_poses: np.ndarray) -> None:
+    """A 12-column pose file without times: its lines are the ground truth's frames, one to
+    one (EvalInputError when the counts differ)."""
+    poses = out["poses"]
+    if poses.shape[0] != gt_poses.shape[0]:
+        raise EvalInputError(
+            f"{pred}: {poses.shape[0]} poses but {gt_file} has {gt_poses.shape[0]}; files of "
+            "12 columns must cover the same frames (add a frame-index column otherwise)"
+        )
+    out["frames"] = gt_frames.copy()
 
 
 def _match_by_time(out: dict, pred: Path, gt_file: Path, gt_frames: np.ndarray) -> None:
