@@ -380,10 +380,30 @@ def test_end_to_end_conventions_with_ground_truth_networks():
     assert loss_of("motion", ego_vec, -obj_vec) > 1.5 * good_motion  # inverted object motion
 
 
-def test_ground_truth_of_synthetic_street_explains_the_moving_car(tmp_path):
-    """vo-synth ground truth (depth, poses, object poses) through the readers and this model's
-    conventions: the lead car is reconstructed far better with its object motion than without,
-    i.e. synth, readers and model agree on every frame convention."""
+def _euler_vec(T):
+    """(6,) [t, euler angles] of a 4x4 motion, the ego and object nets' output convention."""
+    return torch.cat([T[:3, 3], g.matrix_to_euler(T[None, :3, :3])[0]])
+
+
+def _tracked_instances(seq, k, T_w_o):
+    """Instances seen in frames k-1, k, k+1 with ground-truth poses at k: their ids and the
+    (3, H, W) int64 masks renumbered 1..n in that order."""
+    import numpy as np
+
+    raw = [seq.read_mask(j).astype(np.int64) for j in (k - 1, k, k + 1)]
+    ids = [i for i in np.unique(raw[1]) if i > 0 and (k, i) in T_w_o
+           and all((r == i).any() for r in raw)]
+    masks = np.zeros((3, *raw[1].shape), np.int64)
+    for n, i in enumerate(ids, 1):
+        for f in range(3):
+            masks[f][raw[f] == i] = n
+    return ids, masks
+
+
+def _lead_street_triplet(tmp_path):
+    """A vo-synth "lead" street's triplet around k = 2 as the model's batch, with the ground
+    truth as network outputs: (batch, depth (H, W), ego vectors (2, 6), object vectors
+    (n, 2, 6), masks (3, H, W), index of the moving car among the instances)."""
     import numpy as np
 
     from vo.data import open_sequence
@@ -395,23 +415,13 @@ def test_ground_truth_of_synthetic_street_explains_the_moving_car(tmp_path):
     P = torch.tensor(seq.poses)
     T_w_o = {(o.frame, o.id): torch.tensor(o.T_w_o) for o in seq.objects()}
     inv = torch.linalg.inv
-
-    def euler_vec(T):
-        return torch.cat([T[:3, 3], g.matrix_to_euler(T[None, :3, :3])[0]])
-
-    raw = [seq.read_mask(j).astype(np.int64) for j in (k - 1, k, k + 1)]
-    ids = [i for i in np.unique(raw[1]) if i > 0 and (k, i) in T_w_o
-           and all((r == i).any() for r in raw)]
-    masks = np.zeros((3, *raw[1].shape), np.int64)
-    for n, i in enumerate(ids, 1):
-        for f in range(3):
-            masks[f][raw[f] == i] = n
+    ids, masks = _tracked_instances(seq, k, T_w_o)
     # object motions O_s (time k -> s, camera-k coordinates) as the object net's vectors
     O = [[inv(P[k]) @ T_w_o[(s, i)] @ inv(T_w_o[(k, i)]) @ P[k] for s in (k - 1, k + 1)]
          for i in ids]
     moving = int(np.argmax([float(o[1][:3, 3].norm()) for o in O]))  # the lead car
-    obj_vec = torch.stack([torch.stack([euler_vec(o[0]), euler_vec(inv(o[1]))]) for o in O])
-    ego_vec = torch.stack([euler_vec(inv(P[k - 1]) @ P[k]), euler_vec(inv(P[k]) @ P[k + 1])])
+    obj_vec = torch.stack([torch.stack([_euler_vec(o[0]), _euler_vec(inv(o[1]))]) for o in O])
+    ego_vec = torch.stack([_euler_vec(inv(P[k - 1]) @ P[k]), _euler_vec(inv(P[k]) @ P[k + 1])])
     depth = torch.from_numpy(seq.read_depth(k)).double()
     depth[depth <= 0] = 1000.0  # sky
     images = torch.stack([torch.from_numpy(seq.read_image(j)).permute(2, 0, 1).double() / 255
@@ -419,33 +429,43 @@ def test_ground_truth_of_synthetic_street_explains_the_moving_car(tmp_path):
     classes = torch.full((1, len(ids)), 0)
     batch = {"images": images[None], "K": torch.tensor(seq.K_native)[None],
              "masks": torch.from_numpy(masks)[None], "instance_classes": classes}
+    return batch, depth, ego_vec, obj_vec, masks, moving
 
+
+def _photometric_error(batch, depth, ego_vec, obj, lead_mask):
+    """Mean min-over-sources photometric error of the model fed ``depth``, ``ego_vec`` and
+    object vectors ``obj``: over the ``lead_mask`` pixels (H, W) and over the whole image."""
     captured = []
+    model = Struct2Depth(ModelConfig(mode="motion", scales=1)).double()
+    model.depth_net = _Fixed([1.0 / depth[None, None]])
+    model.ego_net = _Fixed(ego_vec[None])
 
-    def l1_on_lead(obj):
-        model = Struct2Depth(ModelConfig(mode="motion", scales=1)).double()
-        model.depth_net = _Fixed([1.0 / depth[None, None]])
-        model.ego_net = _Fixed(ego_vec[None])
+    class _Objects(_Fixed):
+        def forward(self, x, masks=None):
+            return self.out
 
-        class _Objects(_Fixed):
-            def forward(self, x, masks=None):
-                return self.out
+    model.object_net = _Objects(obj)
+    import vo.model as vm
 
-        model.object_net = _Objects(obj)
-        import vo.model as vm
+    original = vm.min_over_sources
+    vm.min_over_sources = lambda e: captured.append(original(e)) or captured[-1]
+    try:
+        model(batch)
+    finally:
+        vm.min_over_sources = original
+    err = captured[0][0].mean(0)
+    return err[torch.from_numpy(lead_mask)].mean().item(), err.mean().item()
 
-        original = vm.min_over_sources
-        vm.min_over_sources = lambda e: captured.append(original(e)) or captured[-1]
-        try:
-            model(batch)
-        finally:
-            vm.min_over_sources = original
-        err = captured[0][0].mean(0)
-        captured.clear()
-        return err[torch.from_numpy(masks[1] == moving + 1)].mean().item(), err.mean().item()
 
-    with_motion, overall_with = l1_on_lead(obj_vec)
-    without, overall_without = l1_on_lead(torch.zeros_like(obj_vec))
+def test_ground_truth_of_synthetic_street_explains_the_moving_car(tmp_path):
+    """vo-synth ground truth (depth, poses, object poses) through the readers and this model's
+    conventions: the lead car is reconstructed far better with its object motion than without,
+    i.e. synth, readers and model agree on every frame convention."""
+    batch, depth, ego_vec, obj_vec, masks, moving = _lead_street_triplet(tmp_path)
+    lead = masks[1] == moving + 1
+    with_motion, overall_with = _photometric_error(batch, depth, ego_vec, obj_vec, lead)
+    without, overall_without = _photometric_error(batch, depth, ego_vec,
+                                                  torch.zeros_like(obj_vec), lead)
     assert with_motion < 0.6 * without, (with_motion, without)
     assert overall_with < overall_without
     assert overall_with < 0.02  # ground truth explains the whole image

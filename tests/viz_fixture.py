@@ -125,8 +125,6 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
     ``net_scale``. Object lines follow docs/run-directory.md: ``centroid_cam``
     is the mean of the back-projected mask pixels, tracks chain ``M_k``.
     """
-    from scipy.spatial.transform import Rotation
-
     root = Path(root)
     W, H = size
     Wn, Hn = native
@@ -137,7 +135,6 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
     seq_dir = root / "data" / "sequences" / sequence
     img_dir = seq_dir / "image_2"
     img_dir.mkdir(parents=True, exist_ok=True)
-    mask_dir = seq_dir / "instances_2"
     (root / "data" / "poses").mkdir(parents=True, exist_ok=True)
     gt_world = gt_trajectory(n_seq)  # the sequence's world is its frame 0, as in KITTI
     gt_file = root / "data" / "poses" / f"{sequence}.txt"
@@ -145,62 +142,93 @@ def make_run_dir(root: str | Path, n_frames: int = 5, size: tuple[int, int] = (3
     (seq_dir / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(n_seq)))
     car_T = [car_pose(i, gt_world[i, 2, 3]) for i in range(n_seq)] if objects else None
     if objects:
-        mask_dir.mkdir(exist_ok=True)
-        (mask_dir / "classes.json").write_text(json.dumps({str(CAR_ID): "car"}))
-        with open(seq_dir / "objects.txt", "w") as f:
-            f.writelines(f"{i} {CAR_ID} car " + " ".join(f"{v:.9e}" for v in T[:3, :4].ravel())
-                        + "\n" for i, T in enumerate(car_T))
-            # A parked car behind the left wall (never seen), as vo-synth lists every object.
-            parked = " ".join(f"{v:.9e}" for v in np.eye(4)[:3, :4].ravel()).split()
-            parked[3], parked[11] = f"{STREET_CX - WALL_X - 5:.3f}", "20.0"
-            f.writelines(f"{i} {PARKED_ID} car " + " ".join(parked) + "\n" for i in range(n_seq))
+        _write_gt_objects(seq_dir, car_T, n_seq)
 
     frames = list(range(first_frame, first_frame + n_frames))
-    masks_net = {}
-    depth_m = {}
-    for i in range(n_seq):
-        _, img, mask = render_street(K_native, native, gt_world[i], car_T[i] if objects else None)
-        cv2.imwrite(str(img_dir / f"{i:06d}.png"), img)
+    depth_m, masks_net = _render_sequence(seq_dir, K, K_native, size, native, gt_world, car_T,
+                                          frames)
+    motions = _predicted_motions(gt_world, first_frame, frames, net_scale, yaw_drift)
+    manifest = {
+        "sequence": sequence, "data_root": str(root / "data"), "camera": 2,
+        "image_dir": str(img_dir), "mode": "motion", "first_frame": first_frame,
+        "frame_count": n_frames, "image_size": [W, H], "native_size": [Wn, Hn],
+        "preprocess": {"kind": "resize"}, "intrinsics": K.tolist(),
+        "checkpoint": {"path": "synthetic", "sha256": "0" * 64}, "config": {},
+        "gt_poses": str(gt_file), "has_objects": objects,
+        "timings": {"total_s": 0.0, "frames_per_s": 0.0}, "motion_source": "synthetic",
+    }
+    # overwrite: a second call on the same root replaces the run, as writing in place did
+    writer = RunWriter(root / "run", overwrite=True, protect=(root / "data",))
+    try:
+        pred = _write_trajectory_and_depth(writer, motions, frames, depth_m, net_scale)
         if objects:
-            cv2.imwrite(str(mask_dir / f"{i:06d}.png"), mask)
+            writer.write_json("object_tracks.json",
+                              _object_records(writer, frames, masks_net, depth_m, gt_world, car_T,
+                                              pred, K, size, net_scale))
+        return writer.finish(manifest)
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _write_gt_objects(seq_dir: Path, car_T: list[np.ndarray], n_seq: int) -> None:
+    """instances_2/classes.json and objects.txt: the moving car, and a parked car behind the
+    left wall (never seen), as vo-synth lists every object."""
+    mask_dir = seq_dir / "instances_2"
+    mask_dir.mkdir(exist_ok=True)
+    (mask_dir / "classes.json").write_text(json.dumps({str(CAR_ID): "car"}))
+    with open(seq_dir / "objects.txt", "w") as f:
+        f.writelines(f"{i} {CAR_ID} car " + " ".join(f"{v:.9e}" for v in T[:3, :4].ravel())
+                     + "\n" for i, T in enumerate(car_T))
+        parked = " ".join(f"{v:.9e}" for v in np.eye(4)[:3, :4].ravel()).split()
+        parked[3], parked[11] = f"{STREET_CX - WALL_X - 5:.3f}", "20.0"
+        f.writelines(f"{i} {PARKED_ID} car " + " ".join(parked) + "\n" for i in range(n_seq))
+
+
+def _render_sequence(seq_dir: Path, K: np.ndarray, K_native: np.ndarray, size: tuple[int, int],
+                     native: tuple[int, int], gt_world: np.ndarray,
+                     car_T: list[np.ndarray] | None, frames: list[int]) -> tuple[dict, dict]:
+    """Write every frame's image_2 PNG (and instances_2 PNG with objects) at ``native`` size;
+    return the run's frames' metric depth (H, W) and instance masks at the network ``size``."""
+    masks_net, depth_m = {}, {}
+    for i in range(len(gt_world)):
+        car = car_T[i] if car_T is not None else None
+        _, img, mask = render_street(K_native, native, gt_world[i], car)
+        cv2.imwrite(str(seq_dir / "image_2" / f"{i:06d}.png"), img)
+        if car_T is not None:
+            cv2.imwrite(str(seq_dir / "instances_2" / f"{i:06d}.png"), mask)
         if i in frames:
-            d, _, m = render_street(K, size, gt_world[i], car_T[i] if objects else None)
+            d, _, m = render_street(K, size, gt_world[i], car)
             depth_m[i], masks_net[i] = d, m
+    return depth_m, masks_net
+
+
+def _predicted_motions(gt_world: np.ndarray, first_frame: int, frames: list[int],
+                       net_scale: float, yaw_drift: float) -> np.ndarray:
+    """The "network's" motions M_k (n - 1, 4, 4): the true ones with translations divided by
+    ``net_scale``, then an extra yaw of ``yaw_drift`` rad each."""
+    from scipy.spatial.transform import Rotation
 
     G = np.linalg.inv(gt_world[first_frame]) @ gt_world[frames]  # re-based metric truth
     drift = np.eye(4)
     drift[:3, :3] = Rotation.from_rotvec([0.0, yaw_drift, 0.0]).as_matrix()
     motions = np.linalg.inv(G[:-1]) @ G[1:]
     motions[:, :3, 3] /= net_scale
-    motions = motions @ drift
+    return motions @ drift
 
-    # overwrite: a second call on the same root replaces the run, as writing in place did
-    writer = RunWriter(root / "run", overwrite=True, protect=(root / "data",))
-    try:
-        writer.add_first_pose()
-        pred = [writer.T_w_k.copy()]
-        for M in motions:  # the writer chains T_w_k+1 = T_w_k @ M_k
-            pred.append(writer.add_motion(M).copy())
-        pred = np.array(pred)
-        for f in frames:
-            writer.add_depth(f, depth_m[f] / net_scale)
-        writer.write_times(0.1 * np.asarray(frames, dtype=np.float64))
-        if objects:
-            writer.write_json("object_tracks.json",
-                              _object_records(writer, frames, masks_net, depth_m, gt_world, car_T,
-                                              pred, K, size, net_scale))
-        return writer.finish({
-            "sequence": sequence, "data_root": str(root / "data"), "camera": 2,
-            "image_dir": str(img_dir), "mode": "motion", "first_frame": first_frame,
-            "frame_count": n_frames, "image_size": [W, H], "native_size": [Wn, Hn],
-            "preprocess": {"kind": "resize"}, "intrinsics": K.tolist(),
-            "checkpoint": {"path": "synthetic", "sha256": "0" * 64}, "config": {},
-            "gt_poses": str(gt_file), "has_objects": objects,
-            "timings": {"total_s": 0.0, "frames_per_s": 0.0}, "motion_source": "synthetic",
-        })
-    except BaseException:
-        writer.abort()
-        raise
+
+def _write_trajectory_and_depth(writer: RunWriter, motions: np.ndarray, frames: list[int],
+                                depth_m: dict, net_scale: float) -> np.ndarray:
+    """Poses (chained by the writer), depth in network units and times; return the
+    predicted poses T_w_k (n, 4, 4)."""
+    writer.add_first_pose()
+    pred = [writer.T_w_k.copy()]
+    for M in motions:  # the writer chains T_w_k+1 = T_w_k @ M_k
+        pred.append(writer.add_motion(M).copy())
+    for f in frames:
+        writer.add_depth(f, depth_m[f] / net_scale)
+    writer.write_times(0.1 * np.asarray(frames, dtype=np.float64))
+    return np.array(pred)
 
 
 def _object_records(writer: RunWriter, frames: list[int], masks_net: dict, depth_m: dict,
