@@ -252,20 +252,18 @@ def run_case(case: Case, template: Path, limit_s: int = 20) -> tuple[str, str]:
 
 # ---------------------------------------------------------------- the cases
 
-def cases() -> list[Case]:
-    S = ["s", "--data-root", f"{T}/data"]
-    RUN = ["--size", "64x32", "--threads", "1", "--no-eval"]
-    GT, PRED = f"{T}/gt.txt", f"{T}/pred.txt"
-    TRAIN = ["--data-root", f"{T}/data", "--sequences", "s", "--size", "32x16", "--batch", "2",
-             "--steps", "1", "--no-augment", "--workers", "0", "--device", "cpu"]
-    DEPTH = [f"{T}/frames", "--threads", "1", "--size", "64x32"]
-    VIZ = [f"{T}/run", "-q"]
-    c: list[Case] = []
+# argv pieces of the cases (@T: the case's folder)
+S = ["s", "--data-root", f"{T}/data"]
+RUN = ["--size", "64x32", "--threads", "1", "--no-eval"]
+GT, PRED = f"{T}/gt.txt", f"{T}/pred.txt"
+TRAIN = ["--data-root", f"{T}/data", "--sequences", "s", "--size", "32x16", "--batch", "2",
+         "--steps", "1", "--no-augment", "--workers", "0", "--device", "cpu"]
+DEPTH = [f"{T}/frames", "--threads", "1", "--size", "64x32"]
+VIZ = [f"{T}/run", "-q"]
 
-    def add(*a, **k):
-        c.append(Case(*a, **k))
 
-    # ---- vo-eval: existing user files and inputs at every output flag
+def _eval_output_cases(add) -> None:
+    """vo-eval: existing user files and inputs at every output flag."""
     add("eval table --csv existing user csv", "vo-eval",
         ["table", f"{T}/run", "--csv", f"{T}/user/notes.csv"], "--csv")
     add("eval table --json existing user json", "vo-eval",
@@ -320,7 +318,10 @@ def cases() -> list[Case]:
         ["snippets", "--gt", GT, "--length", "1000000000", "--out", f"{T}/sn"], "--length")
     add("eval snippets --times the gt file", "vo-eval",
         ["snippets", "--gt", GT, "--length", "3", "--times", GT, "--out", f"{T}/sn"], GT)
-    # ---- vo-eval numbers
+
+
+def _eval_number_cases(add) -> None:
+    """vo-eval: numbers out of range."""
     add("eval depth --cap inf", "vo-eval",
         ["depth", "--gt", f"{T}/data/sequences/s/depth_2", "--pred", f"{T}/run", "--cap", "inf"],
         "--cap")
@@ -342,7 +343,9 @@ def cases() -> list[Case]:
     add("eval table --length 1e6", "vo-eval",
         ["table", f"{T}/run", "--length", "1000000"], expect="handle")
 
-    # ---- vo-depth
+
+def _depth_cases(add) -> None:
+    """vo-depth: output folders and numbers."""
     add("depth --out a user file", "vo-depth", [*DEPTH, "--out", f"{T}/user/thesis.tex"],
         "--out")
     add("depth --out a run directory", "vo-depth", [*DEPTH, "--out", f"{T}/run"], "--out")
@@ -369,7 +372,9 @@ def cases() -> list[Case]:
         "--frames")
     add("depth --fps inf", "vo-depth", [*DEPTH, "--out", f"{T}/d", "--fps", "inf"], "--fps")
 
-    # ---- vo-run
+
+def _run_cases(add) -> None:
+    """vo-run: output folders and numbers."""
     add("run --out a user file", "vo-run", [*S, *RUN, "--out", f"{T}/user/thesis.tex"],
         "thesis.tex")
     add("run --out inside the sequence folder", "vo-run",
@@ -403,7 +408,9 @@ def cases() -> list[Case]:
     add("run --batch 1e9", "vo-run", [*S, *RUN, "--out", f"{T}/r", "--batch", "1000000000"],
         "1000000000 frame")
 
-    # ---- vo-train
+
+def _train_cases(add) -> None:
+    """vo-train: output folders, numbers and the --init file."""
     add("train --out a user file", "vo-train", [*TRAIN, "--out", f"{T}/user/thesis.tex"],
         "--out")
     add("train --out the data root", "vo-train", [*TRAIN, "--out", f"{T}/data"], "--out")
@@ -422,7 +429,9 @@ def cases() -> list[Case]:
     add("train --init a user file", "vo-train",
         [*TRAIN, "--out", f"{T}/tr", "--init", f"{T}/user/model.safetensors"], "model.safetensors")
 
-    # ---- vo-prep
+
+def _prep_cases(add) -> None:
+    """vo-prep: output folders and numbers."""
     add("prep strips --out the data root", "vo-prep",
         ["strips", "s", "--data-root", f"{T}/data", "--out", f"{T}/data", "--size", "32x16"],
         "--out")
@@ -448,7 +457,9 @@ def cases() -> list[Case]:
         ["import-masks", f"{T}/data/sequences/s/instances_2", "--data-root", f"{T}/data",
          "--sequence", "s", "--force"], "instances_2")
 
-    # ---- vo-synth
+
+def _synth_cases(add) -> None:
+    """vo-synth: names, data roots and numbers."""
     add("synth name ../escape (outside the data root)", "vo-synth",
         ["../escape", "--data-root", f"{T}/data", "--frames", "3", "--size", "32x16", "--quiet"],
         "name")
@@ -467,7 +478,9 @@ def cases() -> list[Case]:
         ["x", "--data-root", f"{T}/ro", "--frames", "3", "--size", "32x16", "--quiet"],
         f"{T}/ro", read_only=f"{T}/ro")
 
-    # ---- vo.export
+
+def _export_cases(add) -> None:
+    """vo.export: destinations and sizes."""
     add("export DST an existing user file", "vo.export",
         [f"{T}/tr.safetensors", f"{T}/user/model.safetensors"], "DST",
         prepare=_training_checkpoint)
@@ -482,7 +495,9 @@ def cases() -> list[Case]:
     add("export --size 100000x100000", "vo.export",
         ["--onnx", f"{T}/on", "--size", "100000x100000"], "--size")
 
-    # ---- vo-viz
+
+def _viz_cases(add) -> None:
+    """vo-viz: output files and numbers."""
     add("viz --out an existing user file", "vo-viz", [*VIZ, "--out", f"{T}/user/scene.rrd"],
         "--out")
     add("viz --ply an existing user file", "vo-viz", [*VIZ, "--ply", f"{T}/user/cloud.ply"],
@@ -501,6 +516,21 @@ def cases() -> list[Case]:
         [*VIZ, "--out", f"{T}/a.rrd", "--jpeg-quality", "101"], "--jpeg-quality")
     add("viz --max-depth inf", "vo-viz", [*VIZ, "--out", f"{T}/a.rrd", "--max-depth", "inf"],
         "--max-depth")
+
+
+# The cases, one group per command: each ``add(name, command, argv, needle, ...)`` is a Case.
+_CASE_GROUPS = (_eval_output_cases, _eval_number_cases, _depth_cases, _run_cases, _train_cases,
+                _prep_cases, _synth_cases, _export_cases, _viz_cases)
+
+
+def cases() -> list[Case]:
+    c: list[Case] = []
+
+    def add(*a, **k):
+        c.append(Case(*a, **k))
+
+    for group in _CASE_GROUPS:
+        group(add)
     return c
 
 
