@@ -107,7 +107,7 @@ def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(REPO / "configs" / "shipped.json"),
                    help="training recipe (its data size, mode and run sections are overridden; "
@@ -126,18 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
     p.add_argument("--workdir", default=None, help="keep data and runs here (default: temp)")
     p.add_argument("--json", default=None, help="also write the results to this file")
-    a = p.parse_args(argv)
+    return p.parse_args(argv)
 
-    from vo import train as T
-    from vo.checkpoint import load_model
-    from vo.data import open_sequence, parse_size
+
+def _render_data(a: argparse.Namespace, root: Path, size: tuple[int, int], t0: float
+                 ) -> tuple[list[str], dict]:
+    """The training and held-out synthetic sequences under ``root`` (rendered once); return
+    the training names and the held-out sequences by kind (``mixed``, ``lead``)."""
+    from vo.data import open_sequence
     from vo.synth import generate
 
-    torch.set_num_threads(a.threads)
-    size = parse_size(a.size)
-    work = Path(a.workdir) if a.workdir else Path(tempfile.mkdtemp(prefix="bench_learning_"))
-    root = work / "data"
-    t0 = time.monotonic()
     train_names = [f"train{i}" for i in range(a.train_seqs)]
     specs = [(n, a.frames, 100 + i, "mixed") for i, n in enumerate(train_names)]
     specs += [("held_mixed", a.test_frames, 900, "mixed"), ("held_lead", a.test_frames, 901, "lead")]
@@ -148,34 +146,43 @@ def main(argv: list[str] | None = None) -> int:
           f"{a.test_frames} + {a.test_frames}, {size[0]}x{size[1]} "
           f"({time.monotonic() - t0:.0f} s to render) in {root}", flush=True)
     held = {"mixed": open_sequence("held_mixed", root), "lead": open_sequence("held_lead", root)}
+    return train_names, held
 
-    results = {}
-    for mode in [m.strip() for m in a.modes.split(",") if m.strip()]:
-        out = work / f"run_{mode}"
-        budget = (["--steps", str(a.steps)] if a.steps else
-                  ["--steps", "100000000", "--time-limit-s", str(a.minutes * 60)])
-        argv_train = ["--config", a.config, "--data-root", str(root),
-                      "--sequences", ",".join(train_names), "--mode", mode, "--size", a.size,
-                      "--batch", str(a.batch), "--ckpt-every", "100000000", "--log-every", "10",
-                      "--device", a.device, "--out", str(out), *budget]
-        if a.lr is not None:
-            argv_train += ["--lr", str(a.lr)]
-        cfg, _ = T.resolve_config(T.build_parser().parse_args(argv_train))
-        T.seed_everything(int(cfg["train"]["seed"]))
-        untrained = T.build_model(cfg)  # the initial weights vo-train starts from
-        before = {k: evaluate(untrained, s, size) for k, s in held.items()}
-        resume = (out / "last.safetensors").is_file()
-        t1 = time.monotonic()
-        summary = T.train(cfg, resume=resume, stream=sys.stderr if sys.stderr.isatty() else io.StringIO())
-        train_s = time.monotonic() - t1
-        model, _, _ = load_model(out / "last.safetensors")  # evaluated on the CPU
-        after = {k: evaluate(model, s, size) for k, s in held.items()}
-        log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-        results[mode] = {"steps": summary["step"], "train_s": train_s, "before": before,
-                         "after": after,
-                         "photometric_first": log[0].get("photometric") if log else None,
-                         "photometric_last": log[-1].get("photometric") if log else None}
 
+def _train_and_score(a: argparse.Namespace, mode: str, work: Path, root: Path,
+                     train_names: list[str], held: dict, size: tuple[int, int]) -> dict:
+    """Train ``mode`` for the budget; held-out Abs Rel before and after, steps, seconds and the
+    first and last photometric loss."""
+    from vo import train as T
+    from vo.checkpoint import load_model
+
+    out = work / f"run_{mode}"
+    budget = (["--steps", str(a.steps)] if a.steps else
+              ["--steps", "100000000", "--time-limit-s", str(a.minutes * 60)])
+    argv_train = ["--config", a.config, "--data-root", str(root),
+                  "--sequences", ",".join(train_names), "--mode", mode, "--size", a.size,
+                  "--batch", str(a.batch), "--ckpt-every", "100000000", "--log-every", "10",
+                  "--device", a.device, "--out", str(out), *budget]
+    if a.lr is not None:
+        argv_train += ["--lr", str(a.lr)]
+    cfg, _ = T.resolve_config(T.build_parser().parse_args(argv_train))
+    T.seed_everything(int(cfg["train"]["seed"]))
+    untrained = T.build_model(cfg)  # the initial weights vo-train starts from
+    before = {k: evaluate(untrained, s, size) for k, s in held.items()}
+    resume = (out / "last.safetensors").is_file()
+    t1 = time.monotonic()
+    summary = T.train(cfg, resume=resume, stream=sys.stderr if sys.stderr.isatty() else io.StringIO())
+    train_s = time.monotonic() - t1
+    model, _, _ = load_model(out / "last.safetensors")  # evaluated on the CPU
+    after = {k: evaluate(model, s, size) for k, s in held.items()}
+    log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    return {"steps": summary["step"], "train_s": train_s, "before": before, "after": after,
+            "photometric_first": log[0].get("photometric") if log else None,
+            "photometric_last": log[-1].get("photometric") if log else None}
+
+
+def _print_results(results: dict) -> None:
+    """The table of Abs Rel per mode and held-out sequence, then baseline vs motion."""
     print(f"\n{'mode':9} {'steps':>6} {'held-out':9} {'AbsRel untrained':>17} {'trained':>8} "
           f"{'moving untrained':>17} {'trained':>8}")
     for mode, r in results.items():
@@ -188,6 +195,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nmoving-object Abs Rel, baseline vs motion: mixed {mb['mixed']['moving_abs_rel']:.3f} "
               f"vs {mm['mixed']['moving_abs_rel']:.3f}; lead car {mb['lead']['moving_abs_rel']:.3f} "
               f"vs {mm['lead']['moving_abs_rel']:.3f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parse_args(argv)
+    from vo.data import parse_size
+
+    torch.set_num_threads(a.threads)
+    size = parse_size(a.size)
+    work = Path(a.workdir) if a.workdir else Path(tempfile.mkdtemp(prefix="bench_learning_"))
+    root = work / "data"
+    t0 = time.monotonic()
+    train_names, held = _render_data(a, root, size, t0)
+    results = {}
+    for mode in [m.strip() for m in a.modes.split(",") if m.strip()]:
+        results[mode] = _train_and_score(a, mode, work, root, train_names, held, size)
+    _print_results(results)
     budget = f"{a.steps} steps" if a.steps else f"{a.minutes:g} min"
     print(f"(budget {budget} per mode, config {a.config}, batch {a.batch}, {a.threads} threads; "
           f"total {time.monotonic() - t0:.0f} s; runs in {work})")

@@ -38,7 +38,7 @@ def _path_length(poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?",
                    default=str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors"))
@@ -50,66 +50,75 @@ def main() -> int:
     p.add_argument("--synth", default=None,
                    help="vo-synth root holding test1/test2 (scripts/train_shipped.sh): score "
                         "them too")
-    args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    os.environ.setdefault("HOME", tempfile.mkdtemp())
-    from eval.depth import evaluate_depth
+    return p.parse_args()
+
+
+def _variants(refine: bool) -> list[tuple]:
+    """(label, mode, RefineConfig or None): plain, and with ``refine`` vo-run
+    --refine-continuous's defaults."""
+    from vo.refine import RefineConfig
+    from vo.run import refine_cost_options
+
+    variants = [("plain", "baseline", None)]
+    if refine:
+        scales, precision = refine_cost_options(argparse.Namespace(
+            refine_continuous=True, refine_loss_scales=None, refine_precision="auto"), "cpu")
+        variants.append(("continuous", "refine", RefineConfig(
+            continuous=True, continuous_steps=5, loss_scales=scales,
+            adapt_precision=precision)))
+    return variants
+
+
+def _clip_row(name: str, root: Path, variant: tuple, model, size, height: float,
+              work: Path) -> dict:
+    """First 51 frames of the clip: path length over the GT's, Sim(3) scale, ATE after SE(3)
+    and Sim(3) (m) and the median camera height in the written unit."""
     from eval.summary import evaluate_run
-    from vo.checkpoint import load_model
     from vo.data import open_sequence, read_kitti_poses
+    from vo.run import run_sequence
+
+    label, mode, rc = variant
+    seq = open_sequence(name, root)
+    run = run_sequence(seq, model, work / f"{name}-{label}", mode=mode, size=size,
+                       refine_cfg=rc, progress=False, frames=(0, min(51, len(seq))),
+                       camera_height=height)
+    manifest = json.loads((run / "run.json").read_text())
+    gt = seq.poses[:manifest["frame_count"]]
+    sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
+    return {"clip": name, "variant": label, "metric": manifest["units"]["metric"],
+            "length_ratio": _path_length(read_kitti_poses(run / "poses.txt"))
+            / _path_length(gt),
+            "sim3_scale": sim3["align_scale"], "ate_se3": se3["ate"],
+            "ate_sim3": sim3["ate"],
+            "height_median": manifest["scale_chain"]["ground_height_median"]}
+
+
+def _raw_depth_row(shared: Path, model, size, height: float, work: Path) -> dict:
+    """Raw drive 0009, frames 0, 5, ..., 50 against their velodyne: Abs Rel of the depth as
+    written and median-scaled, and the GT / prediction median ratio."""
+    from eval.depth import evaluate_depth
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
-    from vo.refine import RefineConfig
-    from vo.run import refine_cost_options, run_sequence
+    from vo.run import run_sequence
 
-    model, cfg, _info = load_model(args.checkpoint)
-    size = tuple(cfg["data"]["size"])
-    shared = Path(args.shared)
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        work = Path(tmp)
-        variants = [("plain", "baseline", None)]
-        if args.refine:
-            scales, precision = refine_cost_options(argparse.Namespace(
-                refine_continuous=True, refine_loss_scales=None, refine_precision="auto"), "cpu")
-            variants.append(("continuous", "refine", RefineConfig(
-                continuous=True, continuous_steps=5, loss_scales=scales,
-                adapt_precision=precision)))
-        clips = [(n, shared / "kitti-odometry-mini") for n in ("06", "01", "04")]
-        if args.synth:
-            clips += [(n, Path(args.synth)) for n in ("test1", "test2")]
-        for (name, root), (label, mode, rc) in itertools.product(clips, variants):
-            seq = open_sequence(name, root)
-            run = run_sequence(seq, model, work / f"{name}-{label}", mode=mode, size=size,
-                               refine_cfg=rc, progress=False, frames=(0, min(51, len(seq))),
-                               camera_height=args.height)
-            manifest = json.loads((run / "run.json").read_text())
-            gt = seq.poses[:manifest["frame_count"]]
-            sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
-            rows.append({"clip": name, "variant": label, "metric": manifest["units"]["metric"],
-                         "length_ratio": _path_length(read_kitti_poses(run / "poses.txt"))
-                         / _path_length(gt),
-                         "sim3_scale": sim3["align_scale"], "ate_se3": se3["ate"],
-                         "ate_sim3": sim3["ate"],
-                         "height_median": manifest["scale_chain"]["ground_height_median"]})
-            print(json.dumps(rows[-1]), flush=True)
-        raw = shared / "kitti-raw-mini"
-        split = work / "split.txt"
-        split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n"
-                                 for f in range(0, 51, 5)))
-        names, gts = eigen_ground_truth(raw, split, vel_depth=True)
-        gt_file = work / "gt.npz"
-        np.savez(gt_file, names=np.array(names), **{f"depth_{i:04d}": g for i, g in enumerate(gts)})
-        seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync_02"])[0]
-        run = run_sequence(seq, model, work / "raw", size=size, progress=False,
-                           camera_height=args.height)
-        depth = {s: evaluate_depth(gt_file, run, scaling=s) for s in ("none", "median")}
-        rows.append({"drive": "0009", "abs_rel_as_written": depth["none"]["abs_rel"],
-                     "abs_rel_median_scaled": depth["median"]["abs_rel"],
-                     "median_ratio_gt_over_pred": depth["median"]["scale_median"]})
-        print(json.dumps(rows[-1]), flush=True)
-    print(f"\n### vo-run --camera-height {args.height:g}, first 51 frames\n")
+    raw = shared / "kitti-raw-mini"
+    split = work / "split.txt"
+    split.write_text("".join(f"2011_09_26/2011_09_26_drive_0009_sync {f} l\n"
+                             for f in range(0, 51, 5)))
+    names, gts = eigen_ground_truth(raw, split, vel_depth=True)
+    gt_file = work / "gt.npz"
+    np.savez(gt_file, names=np.array(names), **{f"depth_{i:04d}": g for i, g in enumerate(gts)})
+    seq = open_sequences("kitti-raw", raw, ["2011_09_26_drive_0009_sync_02"])[0]
+    run = run_sequence(seq, model, work / "raw", size=size, progress=False,
+                       camera_height=height)
+    depth = {s: evaluate_depth(gt_file, run, scaling=s) for s in ("none", "median")}
+    return {"drive": "0009", "abs_rel_as_written": depth["none"]["abs_rel"],
+            "abs_rel_median_scaled": depth["median"]["abs_rel"],
+            "median_ratio_gt_over_pred": depth["median"]["scale_median"]}
+
+
+def _print_table(rows: list[dict], height: float) -> None:
+    print(f"\n### vo-run --camera-height {height:g}, first 51 frames\n")
     print("| clip | variant | metric | path length / GT | Sim(3) scale | ATE SE(3) m | "
           "ATE Sim(3) m | height median m |")
     print("|---|---|---|---|---|---|---|---|")
@@ -121,6 +130,31 @@ def main() -> int:
     print(f"\nraw drive 0009 depth Abs Rel: as written {r['abs_rel_as_written']:.3f}, "
           f"median-scaled {r['abs_rel_median_scaled']:.3f} (GT / prediction median ratio "
           f"{r['median_ratio_gt_over_pred']:.3f})")
+
+
+def main() -> int:
+    args = _parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+    from vo.checkpoint import load_model
+
+    model, cfg, _info = load_model(args.checkpoint)
+    size = tuple(cfg["data"]["size"])
+    shared = Path(args.shared)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        variants = _variants(args.refine)
+        clips = [(n, shared / "kitti-odometry-mini") for n in ("06", "01", "04")]
+        if args.synth:
+            clips += [(n, Path(args.synth)) for n in ("test1", "test2")]
+        for (name, root), variant in itertools.product(clips, variants):
+            rows.append(_clip_row(name, root, variant, model, size, args.height, work))
+            print(json.dumps(rows[-1]), flush=True)
+        rows.append(_raw_depth_row(shared, model, size, args.height, work))
+        print(json.dumps(rows[-1]), flush=True)
+    _print_table(rows, args.height)
     return 0
 
 

@@ -62,7 +62,7 @@ def run_mode(seq_name, root, mode, ckpt, out, frames, extra=()):
     return time.perf_counter() - t
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
     p.add_argument("--synth-root")
@@ -74,46 +74,41 @@ def main() -> int:
     p.add_argument("--refine-frames", help="frame range of the refinement runs (and then of all)")
     p.add_argument("--out", default="/tmp/bench-modes")
     p.add_argument("--json")
-    args = p.parse_args()
+    return p.parse_args()
 
+
+def _score_mode(args, name: str, root: Path, seq, mode: str, synthetic: bool) -> dict:
+    """One vo-run of ``name`` in ``mode``: seconds, ATE-5 and Sim(3) ATE (m), the refinement
+    record and, on synthetic sequences, depth and (motion modes) object-motion errors."""
     from eval.objects import evaluate_objects
     from eval.summary import evaluate_run
-    from vo.data import open_sequence
 
-    out = Path(args.out)
-    rows = []
-    jobs = [(s, Path(args.synth_root), True) for s in args.synth.split(",") if s]
-    jobs += [(s, Path(args.kitti_root), False) for s in args.kitti.split(",") if s]
-    for name, root, synthetic in jobs:
-        seq = open_sequence(name, root)
-        for mode in args.modes.split(","):
-            if mode.startswith("motion") and not seq.has_masks:
-                continue
-            extra = []
-            real_mode = mode
-            if mode == "refine-continuous":
-                real_mode, extra = "refine", ["--refine-continuous"]
-            frames = args.refine_frames or args.frames
-            run_dir = out / f"{name}-{mode.replace('+', '_')}"
-            secs = run_mode(name, root, real_mode, args.checkpoint, run_dir, frames, extra)
-            res = evaluate_run(run_dir)
-            row = {"sequence": name, "mode": mode, "seconds": secs,
-                   "s_per_frame": secs / res["frame_count"],
-                   "ate5_mean": res["ate5_mean"], "ate5_std": res["ate5_std"],
-                   "ate5_count": res["ate5_count"], "ate_sim3": res["ate"]}
-            manifest = json.loads((run_dir / "run.json").read_text())
-            if "refinement" in manifest:
-                row["refinement"] = manifest["refinement"]
-            if synthetic:
-                row.update(depth_errors(run_dir, seq))
-                if mode.startswith("motion"):
-                    obj = evaluate_objects(run_dir, seq.path / "objects.txt")
-                    row.update({k: obj.get(k) for k in ("obj_count", "obj_trans_err",
-                                "static_trans_err", "obj_rot_err", "static_rot_err",
-                                "track_err", "static_track_err")})
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    extra = []
+    real_mode = mode
+    if mode == "refine-continuous":
+        real_mode, extra = "refine", ["--refine-continuous"]
+    frames = args.refine_frames or args.frames
+    run_dir = Path(args.out) / f"{name}-{mode.replace('+', '_')}"
+    secs = run_mode(name, root, real_mode, args.checkpoint, run_dir, frames, extra)
+    res = evaluate_run(run_dir)
+    row = {"sequence": name, "mode": mode, "seconds": secs,
+           "s_per_frame": secs / res["frame_count"],
+           "ate5_mean": res["ate5_mean"], "ate5_std": res["ate5_std"],
+           "ate5_count": res["ate5_count"], "ate_sim3": res["ate"]}
+    manifest = json.loads((run_dir / "run.json").read_text())
+    if "refinement" in manifest:
+        row["refinement"] = manifest["refinement"]
+    if synthetic:
+        row.update(depth_errors(run_dir, seq))
+        if mode.startswith("motion"):
+            obj = evaluate_objects(run_dir, seq.path / "objects.txt")
+            row.update({k: obj.get(k) for k in ("obj_count", "obj_trans_err",
+                        "static_trans_err", "obj_rot_err", "static_rot_err",
+                        "track_err", "static_track_err")})
+    return row
 
+
+def _print_table(rows: list[dict]) -> None:
     def f(v, d=4):
         return "—" if v is None else f"{v:.{d}f}"
 
@@ -126,6 +121,23 @@ def main() -> int:
         print(f"| {r['sequence']} | {r['mode']} | {f(r['ate5_mean'])} ± {f(r['ate5_std'])} | "
               f"{f(r['ate_sim3'], 3)} | {f(r.get('abs_rel'))} | {f(r.get('moving_abs_rel'))} | "
               f"{obj} | {r['s_per_frame']:.2f} |")
+
+
+def main() -> int:
+    args = _parse_args()
+    from vo.data import open_sequence
+
+    rows = []
+    jobs = [(s, Path(args.synth_root), True) for s in args.synth.split(",") if s]
+    jobs += [(s, Path(args.kitti_root), False) for s in args.kitti.split(",") if s]
+    for name, root, synthetic in jobs:
+        seq = open_sequence(name, root)
+        for mode in args.modes.split(","):
+            if mode.startswith("motion") and not seq.has_masks:
+                continue
+            rows.append(_score_mode(args, name, root, seq, mode, synthetic))
+            print(json.dumps(rows[-1]), flush=True)
+    _print_table(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0

@@ -42,7 +42,7 @@ def open_clip(name: str):
     return open_sequence(name, DATA / "kitti-odometry-mini")
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--clips", default="04,raw0005,06,01")
     p.add_argument("--steps", default="3", help="comma-separated --pose-refine values")
@@ -54,17 +54,80 @@ def main() -> int:
     p.add_argument("--online-frames", default=None, metavar="A:B",
                    help="also time --mode refine --refine-continuous on these frames")
     p.add_argument("--threads", type=int, default=1)
-    args = p.parse_args()
+    return p.parse_args()
+
+
+def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, rows: dict) -> None:
+    """Into ``rows`` keyed (clip, pose, n, dof): ATE5 and full ATE (m), the run's ms per pair
+    of each round and the refinement's record and ms per pair."""
+    from eval.summary import evaluate_run
+    from vo.run import run_sequence
+
+    seq = open_clip(clip)
+    a, b = (int(v) for v in args.frames.split(":"))
+    b = min(b, len(seq))
+    for r in range(args.rounds):
+        for pose, n, dof in variants:
+            out = Path(tmp) / f"{clip}-{pose}-{n}-{dof}-{r}"
+            run_sequence(seq, run_model, out, size=size, frames=(a, b),
+                         progress=False, pose=pose, pose_refine=n,
+                         pose_refine_options={"dof": dof} if dof else None,
+                         data_root=DATA, batch=4)
+            man = json.loads((out / "run.json").read_text())
+            ev = evaluate_run(out)
+            ms = 1000 * man["timings"]["total_s"] / (b - a - 1)
+            ref = man["pose"].get("refine") or {}
+            key = (clip, pose, n, dof)
+            row = rows.setdefault(key, {"ms_pair": [], "ate5": ev["ate5_mean"],
+                                        "ate": ev["ate"], "refine": ref})
+            row["ms_pair"].append(ms)
+            row.setdefault("refine_ms", []).append(ref.get("ms_per_pair"))
+            print(clip, pose, n, dof, f"ate5 {ev['ate5_mean']:.4f} ate {ev['ate']:.3f} "
+                  f"{ms:.0f} ms/pair", json.dumps(ref), flush=True)
+
+
+def _online_cost(clip: str, frames: str, model, size, tmp: str) -> float:
+    """ms per pair of the paper's online refinement (vo-run's continuous defaults)."""
+    from vo.refine import RefineConfig
+    from vo.run import run_sequence
+
+    seq = open_clip(clip)
+    a, b = (int(v) for v in frames.split(":"))
+    out = Path(tmp) / "online"
+    rc = RefineConfig(continuous=True, continuous_steps=5, loss_scales=2)
+    run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
+                 refine_cfg=rc, progress=False, data_root=DATA)
+    man = json.loads((out / "run.json").read_text())
+    online = 1000 * man["timings"]["total_s"] / (b - a - 1)
+    print(f"online refinement (--mode refine --refine-continuous) on {clip} "
+          f"{a}:{b}: {online:.0f} ms/pair", flush=True)
+    return online
+
+
+def _print_table(rows: dict) -> None:
+    print("\n| clip | pose | --pose-refine | dof | ATE5 (m) | ATE full (m) | run ms/pair (min) | "
+          "refinement ms/pair | improved/kept |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (clip, pose, n, dof), row in rows.items():
+        ref = row["refine"]
+        rms = [v for v in row["refine_ms"] if v is not None]
+        print(f"| {clip} | {pose} | {n} | {dof or '—'} | {row['ate5']:.4f} | {row['ate']:.3f} | "
+              f"{min(row['ms_pair']):.0f} | {min(rms):.1f} |" if rms else
+              f"| {clip} | {pose} | {n} | {dof or '—'} | {row['ate5']:.4f} | {row['ate']:.3f} | "
+              f"{min(row['ms_pair']):.0f} | — |", end="")
+        print(f" {ref.get('improved')}/{ref.get('kept')} |" if ref else " — |")
+
+
+def main() -> int:
+    args = _parse_args()
     clips = args.clips.split(",")
     if "07" in clips:
         raise SystemExit("07 is held out")
     torch.set_num_threads(args.threads)
 
-    from eval.summary import evaluate_run
     from vo.backends import inference_model
     from vo.checkpoint import load_model
-    from vo.refine import RefineConfig
-    from vo.run import SHIPPED_CHECKPOINT, run_sequence
+    from vo.run import SHIPPED_CHECKPOINT
 
     model, cfg, _ = load_model(SHIPPED_CHECKPOINT)
     model.eval()
@@ -78,50 +141,11 @@ def main() -> int:
     rows: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for clip in clips:
-            seq = open_clip(clip)
-            a, b = (int(v) for v in args.frames.split(":"))
-            b = min(b, len(seq))
-            for r in range(args.rounds):
-                for pose, n, dof in variants:
-                    out = Path(tmp) / f"{clip}-{pose}-{n}-{dof}-{r}"
-                    run_sequence(seq, run_model, out, size=size, frames=(a, b),
-                                 progress=False, pose=pose, pose_refine=n,
-                                 pose_refine_options={"dof": dof} if dof else None,
-                                 data_root=DATA, batch=4)
-                    man = json.loads((out / "run.json").read_text())
-                    ev = evaluate_run(out)
-                    ms = 1000 * man["timings"]["total_s"] / (b - a - 1)
-                    ref = man["pose"].get("refine") or {}
-                    key = (clip, pose, n, dof)
-                    row = rows.setdefault(key, {"ms_pair": [], "ate5": ev["ate5_mean"],
-                                                "ate": ev["ate"], "refine": ref})
-                    row["ms_pair"].append(ms)
-                    row.setdefault("refine_ms", []).append(ref.get("ms_per_pair"))
-                    print(clip, pose, n, dof, f"ate5 {ev['ate5_mean']:.4f} ate {ev['ate']:.3f} "
-                          f"{ms:.0f} ms/pair", json.dumps(ref), flush=True)
+            _run_variants(clip, args, run_model, size, variants, tmp, rows)
         online = None
         if args.online_frames:
-            seq = open_clip(clips[0])
-            a, b = (int(v) for v in args.online_frames.split(":"))
-            out = Path(tmp) / "online"
-            rc = RefineConfig(continuous=True, continuous_steps=5, loss_scales=2)
-            run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                         refine_cfg=rc, progress=False, data_root=DATA)
-            man = json.loads((out / "run.json").read_text())
-            online = 1000 * man["timings"]["total_s"] / (b - a - 1)
-            print(f"online refinement (--mode refine --refine-continuous) on {clips[0]} "
-                  f"{a}:{b}: {online:.0f} ms/pair", flush=True)
-    print("\n| clip | pose | --pose-refine | dof | ATE5 (m) | ATE full (m) | run ms/pair (min) | "
-          "refinement ms/pair | improved/kept |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for (clip, pose, n, dof), row in rows.items():
-        ref = row["refine"]
-        rms = [v for v in row["refine_ms"] if v is not None]
-        print(f"| {clip} | {pose} | {n} | {dof or '—'} | {row['ate5']:.4f} | {row['ate']:.3f} | "
-              f"{min(row['ms_pair']):.0f} | {min(rms):.1f} |" if rms else
-              f"| {clip} | {pose} | {n} | {dof or '—'} | {row['ate5']:.4f} | {row['ate']:.3f} | "
-              f"{min(row['ms_pair']):.0f} | — |", end="")
-        print(f" {ref.get('improved')}/{ref.get('kept')} |" if ref else " — |")
+            online = _online_cost(clips[0], args.online_frames, model, size, tmp)
+    _print_table(rows)
     if online is not None:
         print(f"\nonline refinement: {online:.0f} ms/pair ({clips[0]} {args.online_frames})")
     return 0

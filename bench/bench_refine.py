@@ -77,7 +77,7 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
     return best
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
     p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
@@ -91,18 +91,75 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=1)
     p.add_argument("--variants", default="all")
     p.add_argument("--cost-only", action="store_true", help="only the interleaved cost")
-    args = p.parse_args()
+    return p.parse_args()
+
+
+def _chosen_variants(names: str) -> dict:
+    """``VARIANTS`` named in ``names`` (``all``: every one), without bf16 on a CPU lacking it."""
+    from vo.backends import cpu_supports_bf16
+
+    variants = {k: v for k, v in VARIANTS.items() if names == "all" or k in names.split(",")}
+    if not cpu_supports_bf16():
+        variants = {k: v for k, v in variants.items() if v.get("adapt_precision") != "bf16"}
+    return variants
+
+
+def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants: dict,
+                steps: int, continuous: bool, tmp: str, res: dict) -> None:
+    """Into ``res``: the clip's unrefined ATE5 and, per variant, the best seconds per frame
+    over ``args.rounds`` runs, the ATE5 (m) and the run's refinement record."""
+    from eval.summary import evaluate_run
+    from vo.data import open_sequence
+    from vo.refine import RefineConfig
+    from vo.run import run_sequence
+
+    a, b = frames
+    seq = open_sequence(name, args.data_root)
+    out = Path(tmp) / f"{name}-plain"
+    run_sequence(seq, model, out, size=size, frames=(a, b), progress=False)
+    res[f"{name}/unrefined"] = {"ate5": evaluate_run(out)["ate5_mean"]}
+    print(name, "unrefined", res[f"{name}/unrefined"], flush=True)
+    for vname, opts in variants.items():
+        best = None
+        for r in range(args.rounds):
+            rc = RefineConfig(**{"steps": steps, "continuous": continuous,
+                                 "continuous_steps": steps, **opts})
+            out = Path(tmp) / f"{name}-{len(res)}-{r}"
+            run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
+                         refine_cfg=rc, progress=False)
+            man = json.loads((out / "run.json").read_text())
+            s_per_frame = man["timings"]["total_s"] / man["frame_count"]
+            best = s_per_frame if best is None else min(best, s_per_frame)
+        ate = evaluate_run(out)["ate5_mean"]
+        res[f"{name}/{vname}"] = {"s_per_frame": best, "ate5": ate,
+                                  "refinement": man.get("refinement")}
+        print(name, vname, json.dumps(res[f"{name}/{vname}"]), flush=True)
+
+
+def _print_table(res: dict, cost: dict) -> None:
+    """The markdown table: cost and ATE5 of each variant against the default's."""
+    print("\n| clip | variant | s/frame | cost vs default | ATE5 (m) | ATE vs default |")
+    print("|---|---|---|---|---|---|")
+    for key, row in res.items():
+        name, vname = key.split("/", 1)
+        if vname == "unrefined":
+            print(f"| {name} | unrefined | — | — | {row['ate5']:.4f} | — |")
+            continue
+        base = res[f"{name}/default"]
+        print(f"| {name} | {vname} | {row['s_per_frame']:.3f} | "
+              f"{cost['default'] / cost[vname]:.2f}x cheaper | {row['ate5']:.4f} | "
+              f"{100 * (row['ate5'] - base['ate5']) / base['ate5']:+.1f}% |")
+
+
+def main() -> int:
+    args = _parse_args()
     if "07" in args.sequences.split(","):
         raise SystemExit("07 is held out")
     torch.set_num_threads(args.threads)
 
-    from eval.summary import evaluate_run
-    from vo.backends import cpu_supports_bf16
     from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
-    from vo.refine import RefineConfig
-    from vo.run import run_sequence
 
     model, cfg, _ = load_model(args.checkpoint)
     model.eval()
@@ -110,10 +167,7 @@ def main() -> int:
     a, b = (int(v) for v in args.frames.split(":"))
     continuous = not args.per_triplet
     steps = args.steps or (5 if continuous else 20)
-    variants = {k: v for k, v in VARIANTS.items()
-                if args.variants == "all" or k in args.variants.split(",")}
-    if not cpu_supports_bf16():
-        variants = {k: v for k, v in variants.items() if v.get("adapt_precision") != "bf16"}
+    variants = _chosen_variants(args.variants)
     print(f"load average {os.getloadavg()}, threads {args.threads}, size {size}, frames {a}:{b}, "
           f"{'continuous' if continuous else 'per-triplet'} {steps} steps", flush=True)
     res: dict = {}
@@ -126,37 +180,8 @@ def main() -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.sequences.split(","):
-            seq = open_sequence(name, args.data_root)
-            out = Path(tmp) / f"{name}-plain"
-            run_sequence(seq, model, out, size=size, frames=(a, b), progress=False)
-            res[f"{name}/unrefined"] = {"ate5": evaluate_run(out)["ate5_mean"]}
-            print(name, "unrefined", res[f"{name}/unrefined"], flush=True)
-            for vname, opts in variants.items():
-                best = None
-                for r in range(args.rounds):
-                    rc = RefineConfig(**{"steps": steps, "continuous": continuous,
-                                         "continuous_steps": steps, **opts})
-                    out = Path(tmp) / f"{name}-{len(res)}-{r}"
-                    run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                                 refine_cfg=rc, progress=False)
-                    man = json.loads((out / "run.json").read_text())
-                    s_per_frame = man["timings"]["total_s"] / man["frame_count"]
-                    best = s_per_frame if best is None else min(best, s_per_frame)
-                ate = evaluate_run(out)["ate5_mean"]
-                res[f"{name}/{vname}"] = {"s_per_frame": best, "ate5": ate,
-                                          "refinement": man.get("refinement")}
-                print(name, vname, json.dumps(res[f"{name}/{vname}"]), flush=True)
-    print("\n| clip | variant | s/frame | cost vs default | ATE5 (m) | ATE vs default |")
-    print("|---|---|---|---|---|---|")
-    for key, row in res.items():
-        name, vname = key.split("/", 1)
-        if vname == "unrefined":
-            print(f"| {name} | unrefined | — | — | {row['ate5']:.4f} | — |")
-            continue
-        base = res[f"{name}/default"]
-        print(f"| {name} | {vname} | {row['s_per_frame']:.3f} | "
-              f"{cost['default'] / cost[vname]:.2f}x cheaper | {row['ate5']:.4f} | "
-              f"{100 * (row['ate5'] - base['ate5']) / base['ate5']:+.1f}% |")
+            _score_clip(name, args, model, size, (a, b), variants, steps, continuous, tmp, res)
+    _print_table(res, cost)
     res["interleaved_cost_s"] = cost
     print(json.dumps(res))
     return 0

@@ -74,7 +74,7 @@ def chain_bias(run_dir: Path, seq, size) -> dict:
             "bias_per_pair_gt_motion": float(np.mean(gt_err)), "pairs": n - 1}
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?",
                    default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
@@ -87,49 +87,43 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--anchor", type=float, default=None,
                    help="the ground chain's anchor weight (default vo.engine.GROUND_ANCHOR)")
-    args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.anchor is not None:
-        if not 0 <= args.anchor <= 1:
-            raise SystemExit("--anchor must be in [0, 1]")
-        import vo.engine
+    return p.parse_args()
 
-        vo.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
 
+def _score_sequence(spec: str, args, model, size, tmp: str) -> list[dict]:
+    """``NAME:kind`` run with each chain: Sim(3) ATE, RPE, ATE5, how far the unit moved and,
+    on synthetic sequences, the ratio chain's bias (:func:`chain_bias`); one row per chain."""
     from eval.summary import evaluate_run
-    from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.run import run_sequence
 
-    model, cfg, _ = load_model(args.checkpoint)
-    model.eval()
-    size = tuple(cfg["data"]["size"])
+    name, kind = spec.split(":")
+    if name == "07":
+        raise SystemExit("07 is held out")
+    seq = open_sequence(name, args.kitti if kind == "kitti" else args.synth)
+    frames = (0, min(len(seq), args.frames))
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for spec in args.sequences.split(","):
-            name, kind = spec.split(":")
-            if name == "07":
-                raise SystemExit("07 is held out")
-            seq = open_sequence(name, args.kitti if kind == "kitti" else args.synth)
-            frames = (0, min(len(seq), args.frames))
-            for chain in CHAINS:
-                out = run_sequence(seq, model, Path(tmp) / f"{name}-{chain}", size=size,
-                                   frames=frames, progress=False, scale_chain=chain)
-                res = evaluate_run(out)
-                man = json.loads((Path(out) / "run.json").read_text())
-                row = {"sequence": name, "frames": frames[1], "chain": chain,
-                       "ate_sim3": res["ate"], "rpe_trans": res["rpe_trans"],
-                       "ate5": res["ate5_mean"],
-                       "unit_range": man["scale_chain"].get("scale_range"),
-                       "ground_heights_found": man["scale_chain"].get("ground_heights_found")}
-                if chain == "none" and kind == "synth":
-                    fwd = run_sequence(seq, model, Path(tmp) / f"{name}-fwd", size=size,
-                                       frames=frames, progress=False, scale_chain="none",
-                                       pair_motion="forward")
-                    row.update(chain_bias(Path(fwd), seq, size))
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+    for chain in CHAINS:
+        out = run_sequence(seq, model, Path(tmp) / f"{name}-{chain}", size=size,
+                           frames=frames, progress=False, scale_chain=chain)
+        res = evaluate_run(out)
+        man = json.loads((Path(out) / "run.json").read_text())
+        row = {"sequence": name, "frames": frames[1], "chain": chain,
+               "ate_sim3": res["ate"], "rpe_trans": res["rpe_trans"],
+               "ate5": res["ate5_mean"],
+               "unit_range": man["scale_chain"].get("scale_range"),
+               "ground_heights_found": man["scale_chain"].get("ground_heights_found")}
+        if chain == "none" and kind == "synth":
+            fwd = run_sequence(seq, model, Path(tmp) / f"{name}-fwd", size=size,
+                               frames=frames, progress=False, scale_chain="none",
+                               pair_motion="forward")
+            row.update(chain_bias(Path(fwd), seq, size))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def _print_table(rows: list[dict]) -> None:
     print("\n| sequence | frames | --scale-chain | Sim(3) ATE (m) | RPE (m) | 5-frame ATE | unit "
           "moved (max/min) | ground found |")
     print("|---|---|---|---|---|---|---|---|")
@@ -143,6 +137,29 @@ def main() -> int:
             print(f"{r['sequence']}: ratio chain bias per pair {100 * r['bias_per_pair_pred_motion']:+.2f} % "
                   f"(predicted motion), {100 * r['bias_per_pair_gt_motion']:+.2f} % (ground-truth "
                   f"motion) over {r['pairs']} pairs")
+
+
+def main() -> int:
+    args = _parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.anchor is not None:
+        if not 0 <= args.anchor <= 1:
+            raise SystemExit("--anchor must be in [0, 1]")
+        import vo.engine
+
+        vo.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
+
+    from vo.checkpoint import load_model
+
+    model, cfg, _ = load_model(args.checkpoint)
+    model.eval()
+    size = tuple(cfg["data"]["size"])
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in args.sequences.split(","):
+            rows += _score_sequence(spec, args, model, size, tmp)
+    _print_table(rows)
     return 0
 
 
