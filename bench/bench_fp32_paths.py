@@ -78,20 +78,13 @@ def real_frames(root: str, n: int, size, lo: float = 0.0, hi: float = 1.0):
 def child(args) -> dict:
     import warnings
 
-    import numpy as np
     import torch
 
     warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
 
     torch.set_num_threads(args.threads)
-    from vo.backends import (
-        InferenceModel,
-        cpu_supports_bf16,
-        export_model_onnx,
-        fold_batchnorm,
-        quantize_depth_int8,
-    )
+    from vo.backends import InferenceModel, cpu_supports_bf16
     from vo.checkpoint import load_model
     from vo.data.preprocess import parse_size
 
@@ -109,6 +102,41 @@ def child(args) -> dict:
     paths: dict = {}  # name -> (depth fn on a (1,3,H,W) float tensor, setup seconds)
     ref = InferenceModel(model, "torch", "fp32")
     paths["torch fp32 (vo-run today)"] = (ref.predict_depth, 0.0)
+    _add_torch_paths(args, model, frames, paths)
+    tmp, so = _add_onnx_paths(args, model, (W, H), calib, paths)
+    acc = _accuracy(paths, ref, frames)
+    ego = _ego_candidates(ref, frames, tmp, so, acc)
+    times = _interleaved_times(paths, ego, frames, args.rounds)
+    info["load_after"] = os.getloadavg()
+    rows = [{"path": k, "ms": 1e3 * statistics.median(v), "ms_min": 1e3 * min(v),
+             "max_rel": acc[k][0], "abs_rel": acc[k][1],
+             "setup_s": paths[k][1] if k in paths else 0.0}
+            for k, v in times.items()]
+    return {"info": info, "rows": rows, "eval_frames": idx}
+
+
+def _finest_disparity(net):
+    """``net`` (the depth net) as a module returning its finest disparity only (the class is
+    built here: torch is imported in the child only)."""
+    import torch
+
+    class Disp(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, x):
+            return self.net(x)[0]
+
+    return Disp(net)
+
+
+def _add_torch_paths(args, model, frames, paths: dict) -> None:
+    """Into ``paths``: channels-last, TorchScript frozen, torch.compile (unless --no-compile)
+    and, on a CPU with native bf16, torch bf16; a path that does not run here is reported."""
+    import torch
+
+    from vo.backends import InferenceModel, cpu_supports_bf16, fold_batchnorm
 
     folded = fold_batchnorm(model.depth_net)
     cl = copy.deepcopy(folded).to(memory_format=torch.channels_last)
@@ -119,18 +147,10 @@ def child(args) -> dict:
         return model.depth_from_disparity(disp.float().contiguous())
     paths["torch fp32 channels-last"] = (cl_fn, 0.0)
 
-    class Disp(torch.nn.Module):
-        def __init__(self, net):
-            super().__init__()
-            self.net = net
-
-        def forward(self, x):
-            return self.net(x)[0]
-
     t = time.perf_counter()
     try:
         with torch.no_grad():
-            ts = torch.jit.freeze(torch.jit.trace(Disp(copy.deepcopy(folded)).eval(),
+            ts = torch.jit.freeze(torch.jit.trace(_finest_disparity(copy.deepcopy(folded)).eval(),
                                                   frames[:1]))
             ts = torch.jit.optimize_for_inference(ts)
             ts(frames[:1]), ts(frames[:1])
@@ -145,7 +165,7 @@ def child(args) -> dict:
     if not args.no_compile:
         t = time.perf_counter()
         try:
-            comp = torch.compile(Disp(copy.deepcopy(folded)).eval())
+            comp = torch.compile(_finest_disparity(copy.deepcopy(folded)).eval())
             with torch.no_grad():
                 comp(frames[:1]), comp(frames[:1])
 
@@ -160,23 +180,38 @@ def child(args) -> dict:
         bf = InferenceModel(model, "torch", "bf16")
         paths["torch bf16 channels-last (native only)"] = (bf.predict_depth, 0.0)
 
+
+def _ort_path(so):
+    """``file -> depth fn`` with an ONNX Runtime session of the options ``so`` holds now."""
+    import numpy as np
     import onnxruntime as ort
+    import torch
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench_fp32_paths-"))
-    export_model_onnx(model, tmp, (W, H))
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = args.threads
-    so.inter_op_num_threads = 1
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-
-    def ort_path(file):
+    def make(file):
         sess = ort.InferenceSession(str(file), so, providers=["CPUExecutionProvider"])
 
         def fn(x, s=sess):
             return torch.from_numpy(s.run(["depth"], {"images": np.ascontiguousarray(
                 x.numpy())})[0])
         return fn
+    return make
+
+
+def _add_onnx_paths(args, model, size, calib, paths: dict):
+    """Into ``paths``: ONNX Runtime fp32 (all and extended optimisations) and, unless
+    --no-int8, the int8 ones; return the export folder and the session options."""
+    import onnxruntime as ort
+
+    from vo.backends import export_model_onnx
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fp32_paths-"))
+    export_model_onnx(model, tmp, size)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = args.threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    ort_path = _ort_path(so)
 
     paths["onnxruntime fp32"] = (ort_path(tmp / "depth.onnx"), 0.0)
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
@@ -184,29 +219,43 @@ def child(args) -> dict:
                                                                   0.0)
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if not args.no_int8:
+        _add_int8_paths(tmp, calib, ort_path, paths)
+    return tmp, so
+
+
+def _add_int8_paths(tmp: Path, calib, ort_path, paths: dict) -> None:
+    """vo-run's static QDQ int8, the same with its ends fp32, and dynamic int8."""
+    from vo.backends import quantize_depth_int8
+
+    t = time.perf_counter()
+    quantize_depth_int8(tmp / "depth.onnx", tmp / "int8.onnx", calib)
+    paths["onnxruntime int8 static (vo-run's)"] = (ort_path(tmp / "int8.onnx"),
+                                                   time.perf_counter() - t)
+    try:
         t = time.perf_counter()
-        quantize_depth_int8(tmp / "depth.onnx", tmp / "int8.onnx", calib)
-        paths["onnxruntime int8 static (vo-run's)"] = (ort_path(tmp / "int8.onnx"),
+        _int8_fallback(tmp / "depth.onnx", tmp / "int8_fb.onnx", calib)
+        paths["onnxruntime int8 static, ends fp32"] = (ort_path(tmp / "int8_fb.onnx"),
                                                        time.perf_counter() - t)
-        try:
-            t = time.perf_counter()
-            _int8_fallback(tmp / "depth.onnx", tmp / "int8_fb.onnx", calib)
-            paths["onnxruntime int8 static, ends fp32"] = (ort_path(tmp / "int8_fb.onnx"),
-                                                           time.perf_counter() - t)
-        except Exception as exc:  # noqa: BLE001
-            print(f"int8 fallback: skipped ({type(exc).__name__}: {exc})", flush=True)
-        try:
-            from onnxruntime.quantization import QuantType, quantize_dynamic
-            from onnxruntime.quantization.shape_inference import quant_pre_process
+    except Exception as exc:  # noqa: BLE001
+        print(f"int8 fallback: skipped ({type(exc).__name__}: {exc})", flush=True)
+    try:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+        from onnxruntime.quantization.shape_inference import quant_pre_process
 
-            quant_pre_process(str(tmp / "depth.onnx"), str(tmp / "pre_dyn.onnx"))
-            quantize_dynamic(str(tmp / "pre_dyn.onnx"), str(tmp / "int8_dyn.onnx"),
-                             weight_type=QuantType.QUInt8)
-            paths["onnxruntime int8 dynamic"] = (ort_path(tmp / "int8_dyn.onnx"), 0.0)
-        except Exception as exc:  # noqa: BLE001
-            print(f"int8 dynamic: skipped ({type(exc).__name__}: {exc})", flush=True)
+        quant_pre_process(str(tmp / "depth.onnx"), str(tmp / "pre_dyn.onnx"))
+        quantize_dynamic(str(tmp / "pre_dyn.onnx"), str(tmp / "int8_dyn.onnx"),
+                         weight_type=QuantType.QUInt8)
+        paths["onnxruntime int8 dynamic"] = (ort_path(tmp / "int8_dyn.onnx"), 0.0)
+    except Exception as exc:  # noqa: BLE001
+        print(f"int8 dynamic: skipped ({type(exc).__name__}: {exc})", flush=True)
 
-    # accuracy on the real frames, against torch fp32
+
+def _accuracy(paths: dict, ref, frames) -> dict:
+    """Per path, against torch fp32 on the real frames: (largest relative difference of any
+    pixel, mean per-frame Abs Rel)."""
+    import numpy as np
+    import torch
+
     with torch.no_grad():
         want = [ref.predict_depth(frames[i:i + 1]).double() for i in range(len(frames))]
     acc = {}
@@ -217,8 +266,15 @@ def child(args) -> dict:
             r = (got - want[i]).abs() / want[i]
             rel, absrel = max(rel, r.max().item()), absrel + [r.mean().item()]
         acc[name] = (rel, float(np.mean(absrel)))
+    return acc
 
-    # the ego-motion net (3 frames, once a frame in vo-run): torch fp32 and ONNX Runtime fp32
+
+def _ego_candidates(ref, frames, tmp: Path, so, acc: dict) -> dict:
+    """The ego-motion net (3 frames, once a frame in vo-run): torch fp32 and ONNX Runtime
+    fp32 as timed callables; their largest absolute difference into ``acc``."""
+    import onnxruntime as ort
+    import torch
+
     trip = frames[torch.arange(3) % len(frames)].unsqueeze(0).contiguous()
     ego_sess = ort.InferenceSession(str(tmp / "ego_motion.onnx"), so,
                                     providers=["CPUExecutionProvider"])
@@ -229,23 +285,23 @@ def child(args) -> dict:
     e_ort = torch.from_numpy(list(ego.values())[1]()).double()
     acc["ego-motion net: torch fp32 (vo-run today)"] = (0.0, 0.0)
     acc["ego-motion net: onnxruntime fp32"] = ((e_ort - e_ref).abs().max().item(), float("nan"))
+    return ego
 
+
+def _interleaved_times(paths: dict, ego: dict, frames, rounds: int) -> dict:
+    """Seconds of each path on one frame (and of the ego candidates), ``rounds`` rounds with
+    the candidates interleaved, after one warm-up call each."""
     x = frames[:1].clone()
     cands = {k: (lambda fn=fn: fn(x)) for k, (fn, _) in paths.items()} | ego
     times = {k: [] for k in cands}
     for fn in cands.values():
         fn()
-    for _ in range(args.rounds):
+    for _ in range(rounds):
         for k, fn in cands.items():
             t = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t)
-    info["load_after"] = os.getloadavg()
-    rows = [{"path": k, "ms": 1e3 * statistics.median(v), "ms_min": 1e3 * min(v),
-             "max_rel": acc[k][0], "abs_rel": acc[k][1],
-             "setup_s": paths[k][1] if k in paths else 0.0}
-            for k, v in times.items()]
-    return {"info": info, "rows": rows, "eval_frames": idx}
+    return times
 
 
 def _int8_fallback(src: Path, dst: Path, calibration) -> None:

@@ -46,7 +46,7 @@ def label(backend, precision, ego_fp32):
     return f"{backend}/{precision}" + ("" if ego_fp32 else " ego-bf16")
 
 
-def main() -> int:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
     p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
@@ -55,72 +55,65 @@ def main() -> int:
     p.add_argument("--synth-frames", type=int, default=30)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--configs", default="all", help="comma list of labels, or all")
-    args = p.parse_args()
-    if "07" in args.sequences.split(","):
-        raise SystemExit("07 is held out: not used for gates")
-    torch.set_num_threads(args.threads)
+    return p.parse_args()
 
+
+def _render_gate_sequences(tmp: Path, frames: int, size) -> None:
+    """The held-out synthetic gate sequences (``SYNTH_SEEDS``) rendered by vo-synth under ``tmp``."""
+    import subprocess
+
+    for name, seed in SYNTH_SEEDS.items():
+        subprocess.run([sys.executable, "-m", "vo.synth", name, "--data-root", str(tmp),
+                        "--frames", str(frames), "--seed", str(seed),
+                        "--size", f"{size[0]}x{size[1]}", "--quiet"], check=True,
+                       cwd=REPO)
+
+
+def _runner(model, spec, seq, size, tmp: Path):
+    """``spec`` itself (the fp32 model) or the model wrapped as (backend, precision, ego
+    fp32), int8 calibrated on ``seq``."""
+    from vo.backends import InferenceModel, calibration_frames
+
+    return spec if not isinstance(spec, tuple) else InferenceModel(
+        model, spec[0], spec[1], ego_fp32=spec[2], size=size,
+        onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
+        if spec[1] == "int8" else None)
+
+
+def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref: dict,
+           data_root: str) -> dict:
+    """One configuration: Abs Rel on the synthetic frames, ATE5 of a vo-run on each real clip
+    and the median relative depth difference against the fp32 run's (whose runs go to ``ref``)."""
     from bench_learning import evaluate
 
     from eval.summary import evaluate_run
-    from vo.backends import InferenceModel, calibration_frames, cpu_supports_bf16
-    from vo.checkpoint import load_model
-    from vo.data import open_sequence
-    from vo.data.preprocess import parse_size
     from vo.run import run_sequence
-    from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
 
-    size = tuple(parse_size(args.size))
-    model, _, _ = load_model(args.checkpoint)
-    model.eval()
-    configs = [c for c in CONFIGS if args.configs == "all" or label(*c) in args.configs.split(",")]
-    if not cpu_supports_bf16():
-        configs = [c for c in configs if c[1] != "bf16"]
-        print("this CPU has no native bf16: bf16 configurations skipped")
-    res: dict = {"size": list(size), "threads": args.threads, "configs": {}}
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        import subprocess
+    row = {}
+    for sname, seq in synth.items():
+        row[f"absrel_{sname}"] = evaluate(_runner(model, spec, seq, size, tmp), seq,
+                                          size)["abs_rel"]
+    for rname, seq in real.items():
+        m = _runner(model, spec, seq, size, tmp)
+        out = tmp / f"run-{rname}-{lab.replace('/', '_').replace(' ', '_')}"
+        run_sequence(seq, m, out, size=size, progress=False, data_root=Path(data_root))
+        row[f"ate5_{rname}"] = evaluate_run(out)["ate5_mean"]
+        depths = sorted((out / "depth").glob("*.npy"))
+        if lab == "fp32 (unfused model)":
+            ref[rname] = out
+        else:
+            diffs = []
+            for f in depths:
+                a = np.load(f).astype(np.float64)
+                b = np.load(ref[rname] / "depth" / f.name).astype(np.float64)
+                diffs.append(float(np.mean(np.abs(a - b) / b)))
+            row[f"depth_reldiff_{rname}"] = float(np.median(diffs))
+    return row
 
-        for name, seed in SYNTH_SEEDS.items():
-            subprocess.run([sys.executable, "-m", "vo.synth", name, "--data-root", str(tmp),
-                            "--frames", str(args.synth_frames), "--seed", str(seed),
-                            "--size", f"{size[0]}x{size[1]}", "--quiet"], check=True,
-                           cwd=REPO)
-        synth = {n: open_sequence(n, tmp) for n in SYNTH_SEEDS}
-        real = {n: open_sequence(n, args.data_root) for n in args.sequences.split(",")}
-        runners = {"fp32 (unfused model)": model}
-        for backend, precision, ego32 in configs:
-            runners[label(backend, precision, ego32)] = (backend, precision, ego32)
-        ref = {}
-        for lab, spec in runners.items():
-            row = {}
-            for sname, seq in synth.items():
-                m = spec if not isinstance(spec, tuple) else InferenceModel(
-                    model, spec[0], spec[1], ego_fp32=spec[2], size=size,
-                    onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
-                    if spec[1] == "int8" else None)
-                row[f"absrel_{sname}"] = evaluate(m, seq, size)["abs_rel"]
-            for rname, seq in real.items():
-                m = spec if not isinstance(spec, tuple) else InferenceModel(
-                    model, spec[0], spec[1], ego_fp32=spec[2], size=size,
-                    onnx_dir=tmp / "onnx", calibration=calibration_frames(seq, size, (0, len(seq)))
-                    if spec[1] == "int8" else None)
-                out = tmp / f"run-{rname}-{lab.replace('/', '_').replace(' ', '_')}"
-                run_sequence(seq, m, out, size=size, progress=False, data_root=Path(args.data_root))
-                row[f"ate5_{rname}"] = evaluate_run(out)["ate5_mean"]
-                depths = sorted((out / "depth").glob("*.npy"))
-                if lab == "fp32 (unfused model)":
-                    ref[rname] = out
-                else:
-                    diffs = []
-                    for f in depths:
-                        a = np.load(f).astype(np.float64)
-                        b = np.load(ref[rname] / "depth" / f.name).astype(np.float64)
-                        diffs.append(float(np.mean(np.abs(a - b) / b)))
-                    row[f"depth_reldiff_{rname}"] = float(np.median(diffs))
-            res["configs"][lab] = row
-            print(lab, json.dumps(row), flush=True)
+
+def _print_gates(res: dict, size) -> None:
+    """The table against the fp32 model: Abs Rel within 1%, ATE5 within 2% (relative); sets
+    each row's ``gates_pass``."""
     base = res["configs"]["fp32 (unfused model)"]
     keys = list(dict.fromkeys(k for row in res["configs"].values() for k in row))
     print(f"\n| config ({size[0]}x{size[1]}) | " + " | ".join(keys) + " | gates |")
@@ -140,6 +133,42 @@ def main() -> int:
                 cells.append(f"{v:.4f} ({100 * rel:+.2f}%)")
         row["gates_pass"] = bool(ok)
         print(f"| {lab} | " + " | ".join(cells) + f" | {'pass' if ok else 'FAIL'} |")
+
+
+def main() -> int:
+    args = _parse_args()
+    if "07" in args.sequences.split(","):
+        raise SystemExit("07 is held out: not used for gates")
+    torch.set_num_threads(args.threads)
+
+    from vo.backends import cpu_supports_bf16
+    from vo.checkpoint import load_model
+    from vo.data import open_sequence
+    from vo.data.preprocess import parse_size
+    from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
+
+    size = tuple(parse_size(args.size))
+    model, _, _ = load_model(args.checkpoint)
+    model.eval()
+    configs = [c for c in CONFIGS if args.configs == "all" or label(*c) in args.configs.split(",")]
+    if not cpu_supports_bf16():
+        configs = [c for c in configs if c[1] != "bf16"]
+        print("this CPU has no native bf16: bf16 configurations skipped")
+    res: dict = {"size": list(size), "threads": args.threads, "configs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _render_gate_sequences(tmp, args.synth_frames, size)
+        synth = {n: open_sequence(n, tmp) for n in SYNTH_SEEDS}
+        real = {n: open_sequence(n, args.data_root) for n in args.sequences.split(",")}
+        runners = {"fp32 (unfused model)": model}
+        for backend, precision, ego32 in configs:
+            runners[label(backend, precision, ego32)] = (backend, precision, ego32)
+        ref = {}
+        for lab, spec in runners.items():
+            res["configs"][lab] = _score(lab, spec, model, synth, real, size, tmp, ref,
+                                         args.data_root)
+            print(lab, json.dumps(res["configs"][lab]), flush=True)
+    _print_gates(res, size)
     print(json.dumps(res))
     return 0
 

@@ -164,7 +164,7 @@ def refine_cost(model, size, steps, continuous, triplets, **opts):
     return best
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
     p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
@@ -179,19 +179,16 @@ def main() -> None:
     p.add_argument("--memory", action="store_true", help="peak RSS over 100 / 1,000 frames")
     p.add_argument("--refine", action="store_true", help="seconds per frame of refinement")
     p.add_argument("--quick", action="store_true", help="fewer rounds")
-    args = p.parse_args()
+    return p.parse_args()
+
+
+def _machine(args, threads: int, W: int, H: int) -> tuple[dict, float]:
+    """Print and return the machine's record (CPU, flags, load, matmul GFLOP/s) and the fp32
+    matmul rate (GFLOP/s)."""
     import torch
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    threads = torch.get_num_threads()
-    if args.quick:
-        args.rounds, args.e2e_rounds = 2, 1
-    from vo.backends import BackendError, InferenceModel, cpu_flags, cpu_supports_bf16
-    from vo.checkpoint import load_model
-    from vo.data.preprocess import parse_size
+    from vo.backends import cpu_flags, cpu_supports_bf16
 
-    W, H = parse_size(args.size)
     flags = cpu_flags()
     res: dict = {"cpu": cpu_model(), "flags": sorted(f for f in FLAGS if f in flags),
                  "threads": threads, "size": [W, H], "load_average": os.getloadavg(),
@@ -206,16 +203,14 @@ def main() -> None:
         res["matmul_bf16_gflops"] = matmul_gflops(torch.bfloat16, args.rounds)
         line += f"; bf16 matmul: {res['matmul_bf16_gflops']:.0f} GFLOP/s (native bf16)"
     print(line, flush=True)
+    return res, peak
 
-    model, cfg, _ = load_model(args.checkpoint, device=args.device)
-    model.eval()
-    frame = torch.rand(1, 3, H, W, device=args.device)
-    trip = torch.rand(1, 3, 3, H, W, device=args.device)
-    with torch.no_grad():
-        g_depth = count_gflop(lambda: model.predict_depth(frame))
-        g_ego = count_gflop(lambda: model.predict_ego_motion(trip))
-    g_ours = g_depth + g_ego
-    res["gflop_per_frame"] = {"depth": g_depth, "ego": g_ego}
+
+def _our_candidates(args, model, frame, trip, W: int, H: int, g_depth: float,
+                    g_ego: float) -> tuple[dict, dict]:
+    """Our depth net (one frame) and ego net (one triplet) per backend/precision and
+    unwrapped: callables by name, and their GFLOP."""
+    from vo.backends import BackendError, InferenceModel
 
     cands, gflop = {}, {}
     for c in args.configs.split(","):
@@ -231,42 +226,56 @@ def main() -> None:
     cands["ours unwrapped fp32: depth"] = lambda: model.predict_depth(frame)
     cands["ours unwrapped fp32: ego"] = lambda: model.predict_ego_motion(trip)
     gflop["ours unwrapped fp32: depth"], gflop["ours unwrapped fp32: ego"] = g_depth, g_ego
-    md2 = None
-    if not args.no_monodepth2:
-        try:
-            from monodepth2_standin import monodepth2_nets
+    return cands, gflop
 
-            nets, standin = monodepth2_nets()
-            nets = tuple(n.to(args.device) for n in nets)
-            pair = torch.rand(1, 6, H, W, device=args.device)
-            enc, dec, penc, pdec = nets
-            cands["monodepth2: depth"] = lambda: dec(enc(frame))
-            cands["monodepth2: pose pair"] = lambda: pdec([penc(pair)])
-            with torch.no_grad():
-                gflop["monodepth2: depth"] = count_gflop(lambda: dec(enc(frame)))
-                gflop["monodepth2: pose pair"] = count_gflop(lambda: pdec([penc(pair)]))
-            md2 = "torchvision stand-in" if standin else "torchvision"
-        except ImportError as exc:
-            print(f"monodepth2 not installed ({exc}): pip install --no-deps monodepth2")
-    best = interleaved(cands, args.rounds)
+
+def _add_monodepth2(args, frame, W: int, H: int, cands: dict, gflop: dict) -> str | None:
+    """monodepth2's depth net (one frame) and pose net (one pair) into ``cands``/``gflop``;
+    return which monodepth2 was used (None: not installed)."""
+    import torch
+
+    try:
+        from monodepth2_standin import monodepth2_nets
+
+        nets, standin = monodepth2_nets()
+        nets = tuple(n.to(args.device) for n in nets)
+        pair = torch.rand(1, 6, H, W, device=args.device)
+        enc, dec, penc, pdec = nets
+        cands["monodepth2: depth"] = lambda: dec(enc(frame))
+        cands["monodepth2: pose pair"] = lambda: pdec([penc(pair)])
+        with torch.no_grad():
+            gflop["monodepth2: depth"] = count_gflop(lambda: dec(enc(frame)))
+            gflop["monodepth2: pose pair"] = count_gflop(lambda: pdec([penc(pair)]))
+        return "torchvision stand-in" if standin else "torchvision"
+    except ImportError as exc:
+        print(f"monodepth2 not installed ({exc}): pip install --no-deps monodepth2")
+    return None
+
+
+def _print_networks(best: dict, gflop: dict, peak: float, args, W: int, H: int,
+                    threads: int) -> dict:
+    """Print each network's ms, GFLOP and rate; return ms per frame (depth + one motion) by
+    network family (``ours torch/fp32``, ``monodepth2``, ...)."""
     print(f"\nnetworks alone, {W}x{H}, batch 1, min of {args.rounds} interleaved rounds, "
           f"{threads} threads (GFLOP/s as a fraction of the fp32 matmul rate):")
     nets_ms = {}
     for k, s in best.items():
         print(f"  {k:36s} {1e3 * s:7.1f} ms  {gflop[k]:6.2f} GFLOP  {gflop[k] / s:6.0f} GFLOP/s "
               f"({gflop[k] / s / peak:.2f} of fp32 matmul)")
-    for k in best:
+    for k, s in best.items():
         name = k.split(":")[0]
-        nets_ms[name] = nets_ms.get(name, 0.0) + 1e3 * best[k]
+        nets_ms[name] = nets_ms.get(name, 0.0) + 1e3 * s
     print("  per frame (depth + one motion):")
     for name, ms in nets_ms.items():
         g = sum(v for kk, v in gflop.items() if kk.startswith(name + ":"))
         print(f"    {name:32s} {ms:7.1f} ms = {1e3 / ms:5.1f} frames/s "
               f"({g * 1e3 / ms / peak:.2f} of fp32 matmul)")
-    res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
-    res["networks_per_frame_ms"] = nets_ms
+    return nets_ms
 
-    # ------------------------------------------------------------------ end to end
+
+def _end_to_end(args, cands: dict, W: int, H: int, threads: int) -> tuple[dict, str]:
+    """vo-run subprocesses per configuration, then the best one with other batch/pipeline
+    flags: (loop s, process s, frames) by name (min over rounds), and the best configuration."""
     seq_args = [args.sequence, "--data-root", args.data_root, "--size", f"{W}x{H}",
                 "--checkpoint", args.checkpoint, "--device", args.device]
     e2e = {}
@@ -287,6 +296,11 @@ def main() -> None:
                 loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
                 old = e2e.get(name, (float("inf"), float("inf"), n))
                 e2e[name] = (min(old[0], loop), min(old[1], wall), n)
+    return e2e, best_c
+
+
+def _print_end_to_end(args, e2e: dict, best_c: str, W: int, H: int, threads: int,
+                      g_ours: float, peak: float) -> None:
     print(f"\nvo-run end to end on {args.sequence} ({e2e[best_c][2]} frames, {W}x{H}, "
           f"{threads} threads, min of {args.e2e_rounds}; vo-run's defaults: --batch 4, reader/"
           "writer threads only with a free core): loop = decode + resize + networks + "
@@ -296,8 +310,10 @@ def main() -> None:
         print(f"  {c:28s} loop {n / loop:5.1f} frames/s ({ms:6.1f} ms/frame, "
               f"{g_ours / ms * 1e3 / peak:.2f} of fp32 matmul); process {n / wall:5.1f} frames/s "
               f"({wall:.1f} s)")
-    res["e2e"] = {c: {"loop_fps": v[2] / v[0], "process_fps": v[2] / v[1], "frames": v[2]}
-                  for c, v in e2e.items()}
+
+
+def _print_targets(res: dict, e2e: dict, best_c: str, nets_ms: dict, md2: str | None) -> None:
+    """Into ``res`` and printed: end to end against 2x monodepth2's networks and 30 frames/s."""
     ms_best = 1e3 * e2e[best_c][0] / e2e[best_c][2]
     print("\ntargets:")
     if "monodepth2" in nets_ms:
@@ -311,26 +327,76 @@ def main() -> None:
     print(f"  end to end {fps:.1f} frames/s (target >= 30: "
           f"{'met' if fps >= 30 else 'SHORT by ' + format(30 / fps, '.2f') + 'x'})")
 
+
+def _memory(args, res: dict) -> None:
+    """Peak RSS of vo-run over 100 (and 1,000) frames of a noise sequence, into ``res``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        for n in ((100,) if args.quick else (100, 1000)):
+            write_noise_sequence(root, f"len{n}", n)
+            rss, secs = peak_rss_of_run(root, f"len{n}", args.checkpoint, "208x64")
+            res[f"peak_rss_mb_{n}"] = rss
+            print(f"vo-run over {n} frames (208x64): peak RSS {rss:.0f} MB, "
+                  f"{n / secs:.1f} frames/s", flush=True)
+
+
+def _refine_costs(args, model, cfg: dict, res: dict) -> None:
+    """Seconds per frame of per-triplet and continuous refinement, into ``res``."""
+    from vo.backends import cpu_supports_bf16
+
+    size = tuple(cfg["data"]["size"])
+    for name, steps, cont, opts in (
+            ("per-triplet 20 steps", 20, False, {}),
+            ("continuous 5 steps", 5, True, {}),
+            ("continuous 5 steps, adapt_scale=0.5 + bf16", 5, True,
+             {"adapt_scale": 0.5, "adapt_precision": "bf16"} if cpu_supports_bf16()
+             else {"adapt_scale": 0.5})):
+        s = refine_cost(model, size, steps, cont, 2 if args.quick else 3, **opts)
+        res[f"refine_s_per_frame {name}"] = s
+        print(f"refinement {name} at {size[0]}x{size[1]}: {s:.2f} s/frame", flush=True)
+
+
+def main() -> None:
+    args = _parse_args()
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    threads = torch.get_num_threads()
+    if args.quick:
+        args.rounds, args.e2e_rounds = 2, 1
+    from vo.checkpoint import load_model
+    from vo.data.preprocess import parse_size
+
+    W, H = parse_size(args.size)
+    res, peak = _machine(args, threads, W, H)
+
+    model, cfg, _ = load_model(args.checkpoint, device=args.device)
+    model.eval()
+    frame = torch.rand(1, 3, H, W, device=args.device)
+    trip = torch.rand(1, 3, 3, H, W, device=args.device)
+    with torch.no_grad():
+        g_depth = count_gflop(lambda: model.predict_depth(frame))
+        g_ego = count_gflop(lambda: model.predict_ego_motion(trip))
+    g_ours = g_depth + g_ego
+    res["gflop_per_frame"] = {"depth": g_depth, "ego": g_ego}
+
+    cands, gflop = _our_candidates(args, model, frame, trip, W, H, g_depth, g_ego)
+    md2 = None if args.no_monodepth2 else _add_monodepth2(args, frame, W, H, cands, gflop)
+    best = interleaved(cands, args.rounds)
+    nets_ms = _print_networks(best, gflop, peak, args, W, H, threads)
+    res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
+    res["networks_per_frame_ms"] = nets_ms
+
+    e2e, best_c = _end_to_end(args, cands, W, H, threads)
+    _print_end_to_end(args, e2e, best_c, W, H, threads, g_ours, peak)
+    res["e2e"] = {c: {"loop_fps": v[2] / v[0], "process_fps": v[2] / v[1], "frames": v[2]}
+                  for c, v in e2e.items()}
+    _print_targets(res, e2e, best_c, nets_ms, md2)
     if args.memory and args.device == "cpu":
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            for n in ((100,) if args.quick else (100, 1000)):
-                write_noise_sequence(root, f"len{n}", n)
-                rss, secs = peak_rss_of_run(root, f"len{n}", args.checkpoint, "208x64")
-                res[f"peak_rss_mb_{n}"] = rss
-                print(f"vo-run over {n} frames (208x64): peak RSS {rss:.0f} MB, "
-                      f"{n / secs:.1f} frames/s", flush=True)
+        _memory(args, res)
     if args.refine and args.device == "cpu":
-        size = tuple(cfg["data"]["size"])
-        for name, steps, cont, opts in (
-                ("per-triplet 20 steps", 20, False, {}),
-                ("continuous 5 steps", 5, True, {}),
-                ("continuous 5 steps, adapt_scale=0.5 + bf16", 5, True,
-                 {"adapt_scale": 0.5, "adapt_precision": "bf16"} if cpu_supports_bf16()
-                 else {"adapt_scale": 0.5})):
-            s = refine_cost(model, size, steps, cont, 2 if args.quick else 3, **opts)
-            res[f"refine_s_per_frame {name}"] = s
-            print(f"refinement {name} at {size[0]}x{size[1]}: {s:.2f} s/frame", flush=True)
+        _refine_costs(args, model, cfg, res)
     print(json.dumps(res))
 
 
