@@ -84,9 +84,9 @@ def child(args) -> dict:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
 
     torch.set_num_threads(args.threads)
-    from vo.backends import InferenceModel, cpu_supports_bf16
-    from vo.checkpoint import load_model
     from vo.data.preprocess import parse_size
+    from vo.inference.backends import InferenceModel, cpu_supports_bf16
+    from vo.method.checkpoint import load_model
 
     W, H = parse_size(args.size)
     model, _, _ = load_model(args.checkpoint)
@@ -136,7 +136,7 @@ def _add_torch_paths(args, model, frames, paths: dict) -> None:
     and, on a CPU with native bf16, torch bf16; a path that does not run here is reported."""
     import torch
 
-    from vo.backends import InferenceModel, cpu_supports_bf16, fold_batchnorm
+    from vo.inference.backends import InferenceModel, cpu_supports_bf16, fold_batchnorm
 
     folded = fold_batchnorm(model.depth_net)
     cl = copy.deepcopy(folded).to(memory_format=torch.channels_last)
@@ -202,7 +202,7 @@ def _add_onnx_paths(args, model, size, calib, paths: dict):
     --no-int8, the int8 ones; return the export folder and the session options."""
     import onnxruntime as ort
 
-    from vo.backends import export_model_onnx
+    from vo.inference.backends import export_model_onnx
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_fp32_paths-"))
     export_model_onnx(model, tmp, size)
@@ -225,7 +225,7 @@ def _add_onnx_paths(args, model, size, calib, paths: dict):
 
 def _add_int8_paths(tmp: Path, calib, ort_path, paths: dict) -> None:
     """vo-run's static QDQ int8, the same with its ends fp32, and dynamic int8."""
-    from vo.backends import quantize_depth_int8
+    from vo.inference.backends import quantize_depth_int8
 
     t = time.perf_counter()
     quantize_depth_int8(tmp / "depth.onnx", tmp / "int8.onnx", calib)

@@ -56,8 +56,8 @@ def _parse_args() -> argparse.Namespace:
 def _variants(refine: bool) -> list[tuple]:
     """(label, mode, RefineConfig or None): plain, and with ``refine`` vo-run
     --refine-continuous's defaults."""
-    from vo.refine import RefineConfig
-    from vo.run import refine_cost_options
+    from vo.cli.run import refine_cost_options
+    from vo.inference.refine import RefineConfig
 
     variants = [("plain", "baseline", None)]
     if refine:
@@ -74,8 +74,8 @@ def _clip_row(name: str, root: Path, variant: tuple, model, size, height: float,
     """First 51 frames of the clip: path length over the GT's, Sim(3) scale, ATE after SE(3)
     and Sim(3) (m) and the median camera height in the written unit."""
     from eval.summary import evaluate_run
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence, read_kitti_poses
-    from vo.run import run_sequence
 
     label, mode, rc = variant
     seq = open_sequence(name, root)
@@ -97,9 +97,9 @@ def _raw_depth_row(shared: Path, model, size, height: float, work: Path) -> dict
     """Raw drive 0009, frames 0, 5, ..., 50 against their velodyne: Abs Rel of the depth as
     written and median-scaled, and the GT / prediction median ratio."""
     from eval.depth import evaluate_depth
+    from vo.cli.run import run_sequence
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
-    from vo.run import run_sequence
 
     raw = shared / "kitti-raw-mini"
     split = work / "split.txt"
@@ -137,7 +137,7 @@ def main() -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     model, cfg, _info = load_model(args.checkpoint)
     size = tuple(cfg["data"]["size"])

@@ -4,7 +4,7 @@
                                       [--rounds 1] [--online-frames 0:8] [--threads 1]
 
 For each clip, in one process and interleaved round by round (the machine is shared: its
-load moves from minute to minute), ``vo-run`` (in process, :func:`vo.run.run_sequence`, the
+load moves from minute to minute), ``vo-run`` (in process, :func:`vo.cli.run.run_sequence`, the
 networks wrapped as vo-run wraps them) with ``--pose net``, ``--pose net --pose-refine N``,
 ``--pose geometric``, ``--pose geometric --pose-refine N``. Prints the 5-frame ATE
 (``ate5_mean``) and the full-trajectory Sim(3) ATE (``ate``) of
@@ -61,7 +61,7 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
     """Into ``rows`` keyed (clip, pose, n, dof): ATE5 and full ATE (m), the run's ms per pair
     of each round and the refinement's record and ms per pair."""
     from eval.summary import evaluate_run
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
 
     seq = open_clip(clip)
     a, b = (int(v) for v in args.frames.split(":"))
@@ -88,8 +88,8 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
 
 def _online_cost(clip: str, frames: str, model, size, tmp: str) -> float:
     """ms per pair of the paper's online refinement (vo-run's continuous defaults)."""
-    from vo.refine import RefineConfig
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
+    from vo.inference.refine import RefineConfig
 
     seq = open_clip(clip)
     a, b = (int(v) for v in frames.split(":"))
@@ -125,9 +125,9 @@ def main() -> int:
         raise SystemExit("07 is held out")
     torch.set_num_threads(args.threads)
 
-    from vo.backends import inference_model
-    from vo.checkpoint import load_model
-    from vo.run import SHIPPED_CHECKPOINT
+    from vo.cli.run import SHIPPED_CHECKPOINT
+    from vo.inference.backends import inference_model
+    from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(SHIPPED_CHECKPOINT)
     model.eval()

@@ -9,7 +9,7 @@ vo-run's choice), torch bf16 with the ego-motion net in bf16 too, onnx fp32, onn
 * depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
   frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
   (relative) of the fp32 model's Abs Rel;
-* 5-frame ATE of a full ``vo-run`` (:func:`vo.run.run_sequence`, baseline mode) on the real
+* 5-frame ATE of a full ``vo-run`` (:func:`vo.cli.run.run_sequence`, baseline mode) on the real
   clips (KITTI odometry 06 and 01 of ``shared/data/kitti-odometry-mini``; never 07), gate:
   within 2% (relative) of the fp32 run's; also the largest per-pixel relative depth difference
   against the fp32 run's written depth (median over frames).
@@ -72,7 +72,7 @@ def _render_gate_sequences(tmp: Path, frames: int, size) -> None:
 def _runner(model, spec, seq, size, tmp: Path):
     """``spec`` itself (the fp32 model) or the model wrapped as (backend, precision, ego
     fp32), int8 calibrated on ``seq``."""
-    from vo.backends import InferenceModel, calibration_frames
+    from vo.inference.backends import InferenceModel, calibration_frames
 
     return spec if not isinstance(spec, tuple) else InferenceModel(
         model, spec[0], spec[1], ego_fp32=spec[2], size=size,
@@ -87,7 +87,7 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
     from bench_learning import evaluate
 
     from eval.summary import evaluate_run
-    from vo.run import run_sequence
+    from vo.cli.run import run_sequence
 
     row = {}
     for sname, seq in synth.items():
@@ -141,10 +141,10 @@ def main() -> int:
         raise SystemExit("07 is held out: not used for gates")
     torch.set_num_threads(args.threads)
 
-    from vo.backends import cpu_supports_bf16
-    from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
+    from vo.inference.backends import cpu_supports_bf16
+    from vo.method.checkpoint import load_model
     from vo.synth import generate  # noqa: F401  (fails early if the renderer is missing)
 
     size = tuple(parse_size(args.size))

@@ -3,8 +3,8 @@
     python bench/bench_refine.py [--data-root ROOT] [--sequences 06,01] [--size 208x64]
                                  [--frames 0:51] [--continuous | --per-triplet] [--threads 1]
 
-Runs ``vo-run --mode refine`` (in process, :func:`vo.run.run_sequence`) on the real clips with
-the :class:`vo.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
+Runs ``vo-run --mode refine`` (in process, :func:`vo.cli.run.run_sequence`) on the real clips with
+the :class:`vo.inference.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
 adaptation steps on a downscaled triplet), ``loss_scales`` (fewer disparity scales in the
 adaptation loss), ``adapt_precision="bf16"`` (bf16 autocast forward). Prints the cost per frame
 (the run's own loop time over its frames) and, for the ratio to the default's, the cost of one
@@ -52,9 +52,9 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
     minute to minute, so the runs' own times are not comparable across variants."""
     import time
 
+    from vo.cli.run import TripletPredictor
     from vo.data.preprocess import Preprocess
-    from vo.refine import RefineConfig, Refiner
-    from vo.run import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner
 
     pre = Preprocess(tuple(size), seq.native_size)
     imgs = torch.stack([torch.from_numpy(pre.image(seq.read_image(j))).permute(2, 0, 1).float()
@@ -96,7 +96,7 @@ def _parse_args() -> argparse.Namespace:
 
 def _chosen_variants(names: str) -> dict:
     """``VARIANTS`` named in ``names`` (``all``: every one), without bf16 on a CPU lacking it."""
-    from vo.backends import cpu_supports_bf16
+    from vo.inference.backends import cpu_supports_bf16
 
     variants = {k: v for k, v in VARIANTS.items() if names == "all" or k in names.split(",")}
     if not cpu_supports_bf16():
@@ -109,9 +109,9 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
     """Into ``res``: the clip's unrefined ATE5 and, per variant, the best seconds per frame
     over ``args.rounds`` runs, the ATE5 (m) and the run's refinement record."""
     from eval.summary import evaluate_run
+    from vo.cli.run import run_sequence
     from vo.data import open_sequence
-    from vo.refine import RefineConfig
-    from vo.run import run_sequence
+    from vo.inference.refine import RefineConfig
 
     a, b = frames
     seq = open_sequence(name, args.data_root)
@@ -157,9 +157,9 @@ def main() -> int:
         raise SystemExit("07 is held out")
     torch.set_num_threads(args.threads)
 
-    from vo.checkpoint import load_model
     from vo.data import open_sequence
     from vo.data.preprocess import parse_size
+    from vo.method.checkpoint import load_model
 
     model, cfg, _ = load_model(args.checkpoint)
     model.eval()

@@ -125,7 +125,7 @@ def write_noise_sequence(root: Path, name: str, n: int, size=(416, 128)):
 def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float, float]:
     code = (
         "import resource, sys, time; sys.argv=['vo-run'];"
-        "from vo.run import main; t=time.perf_counter();"
+        "from vo.cli.run import main; t=time.perf_counter();"
         f"rc=main([{name!r}, '--data-root', {str(root)!r}, '--checkpoint', {ckpt!r},"
         f" '--size', {size!r}, '--out', {str(root / ('run-' + name))!r}, '--no-eval',"
         " '--batch', '4']);"
@@ -145,8 +145,8 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
 def refine_cost(model, size, steps, continuous, triplets, **opts):
     import torch
 
-    from vo.refine import RefineConfig, Refiner
-    from vo.run import TripletPredictor
+    from vo.cli.run import TripletPredictor
+    from vo.inference.refine import RefineConfig, Refiner
 
     w, h = size
     refiner = Refiner(model, RefineConfig(steps=steps, continuous=continuous,
@@ -187,7 +187,7 @@ def _machine(args, threads: int, W: int, H: int) -> tuple[dict, float]:
     matmul rate (GFLOP/s)."""
     import torch
 
-    from vo.backends import cpu_flags, cpu_supports_bf16
+    from vo.inference.backends import cpu_flags, cpu_supports_bf16
 
     flags = cpu_flags()
     res: dict = {"cpu": cpu_model(), "flags": sorted(f for f in FLAGS if f in flags),
@@ -210,7 +210,7 @@ def _our_candidates(args, model, frame, trip, W: int, H: int, g_depth: float,
                     g_ego: float) -> tuple[dict, dict]:
     """Our depth net (one frame) and ego net (one triplet) per backend/precision and
     unwrapped: callables by name, and their GFLOP."""
-    from vo.backends import BackendError, InferenceModel
+    from vo.inference.backends import BackendError, InferenceModel
 
     cands, gflop = {}, {}
     for c in args.configs.split(","):
@@ -342,7 +342,7 @@ def _memory(args, res: dict) -> None:
 
 def _refine_costs(args, model, cfg: dict, res: dict) -> None:
     """Seconds per frame of per-triplet and continuous refinement, into ``res``."""
-    from vo.backends import cpu_supports_bf16
+    from vo.inference.backends import cpu_supports_bf16
 
     size = tuple(cfg["data"]["size"])
     for name, steps, cont, opts in (
@@ -365,8 +365,8 @@ def main() -> None:
     threads = torch.get_num_threads()
     if args.quick:
         args.rounds, args.e2e_rounds = 2, 1
-    from vo.checkpoint import load_model
     from vo.data.preprocess import parse_size
+    from vo.method.checkpoint import load_model
 
     W, H = parse_size(args.size)
     res, peak = _machine(args, threads, W, H)

@@ -104,7 +104,7 @@ def main() -> int:
                                                       str(REPO.parent / "shared" / "data")))
     args = p.parse_args()
 
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     model, cfg, info = load_model(args.checkpoint)
     size = tuple(cfg["data"]["size"])

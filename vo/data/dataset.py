@@ -89,6 +89,18 @@ def randomise_domain(images: torch.Tensor, rng: random.Random) -> torch.Tensor:
     return out.clamp(0.0, 1.0).contiguous()
 
 
+def mirror_transform(T) -> object:
+    """The motion seen in the horizontally flipped image: ``F T F`` with ``F = diag(-1,1,1,1)``.
+
+    Works on numpy arrays and tensors of shape (..., 4, 4)."""
+    sign = [-1.0, 1.0, 1.0, 1.0]
+    if isinstance(T, torch.Tensor):
+        f = torch.tensor(sign, dtype=T.dtype, device=T.device)
+    else:
+        f = np.asarray(sign, dtype=T.dtype)
+    return T * f[:, None] * f[None, :]
+
+
 def augment_triplet(images: torch.Tensor, masks: torch.Tensor, K: np.ndarray,
                     depth: torch.Tensor | None, seed: int, epoch: int, index: int,
                     domain_randomisation: bool = False):
@@ -123,13 +135,13 @@ class TripletDataset(Dataset):
       ``index`` int64 (); ``depth_gt`` float32 (1, H, W) of the middle frame when the sequence
       has ``depth_2`` (metres, 0 = none), when ``with_depth``.
 
-    ``with_gt`` adds the ground truth the supervised losses use (:mod:`vo.supervision`), with
+    ``with_gt`` adds the ground truth the supervised losses use (:mod:`vo.method.supervision`), with
     the same keys for every item so that batches of sequences with and without it collate:
     ``depth_gt`` (1, H, W, zeros where unknown), ``ego_gt`` float32 (2, 4, 4)
     ``[T_k-1_k, T_k_k+1]`` from the poses, ``gt_valid`` bool (): the sequence has both dense
     depth and poses (synthetic data: without depth the metric translation has no unit the
     network's can be matched to), ``objects_gt`` float32 (max_instances, 2, 4, 4)
-    ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.model`'s semantics) from ``objects.txt`` and
+    ``[O_k-1, O_k+1]`` of instance j+1 (:mod:`vo.method.model`'s semantics) from ``objects.txt`` and
     ``objects_gt_valid`` bool (max_instances,). Flipped triplets get mirrored motions.
 
     ``stereo`` adds the other camera of the sequence's rectified pair at frame k (monodepth2's
@@ -222,8 +234,6 @@ class TripletDataset(Dataset):
                 self.domain_randomisation)
         stereo = {}
         if self.stereo:
-            from vo.supervision import mirror_transform
-
             T = partner[1] if partner is not None else np.eye(4)
             if flipped:
                 T = mirror_transform(T)
@@ -249,8 +259,6 @@ class TripletDataset(Dataset):
 
     def _ground_truth(self, si: int, k: int, order: list[int], flipped: bool) -> dict:
         """Ego and object motions of triplet ``k`` of sequence ``si`` (see the class docstring)."""
-        from vo.supervision import mirror_transform
-
         seq = self.sequences[si]
         eye = np.eye(4)
         ego = np.stack([eye, eye])
