@@ -62,6 +62,7 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
     of each round and the refinement's record and ms per pair."""
     from eval.summary import evaluate_run
     from vo.cli.run import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 
     seq = open_clip(clip)
     a, b = (int(v) for v in args.frames.split(":"))
@@ -69,10 +70,11 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
     for r in range(args.rounds):
         for pose, n, dof in variants:
             out = Path(tmp) / f"{clip}-{pose}-{n}-{dof}-{r}"
-            run_sequence(seq, run_model, out, size=size, frames=(a, b),
-                         progress=False, pose=pose, pose_refine=n,
-                         pose_refine_options={"dof": dof} if dof else None,
-                         data_root=DATA, batch=4)
+            run_sequence(seq, run_model, out,
+                         RunOptions(inference=InferenceOptions(size=size, frames=(a, b), batch=4),
+                                    pose=PoseOptions(source=pose, refine_steps=n,
+                                                     refine_options={"dof": dof} if dof else {}),
+                                    output=OutputOptions(progress=False, data_root=DATA)))
             man = json.loads((out / "run.json").read_text())
             ev = evaluate_run(out)
             ms = 1000 * man["timings"]["total_s"] / (b - a - 1)
@@ -89,14 +91,17 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
 def _online_cost(clip: str, frames: str, model, size, tmp: str) -> float:
     """ms per pair of the paper's online refinement (vo-run's continuous defaults)."""
     from vo.cli.run import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 
     seq = open_clip(clip)
     a, b = (int(v) for v in frames.split(":"))
     out = Path(tmp) / "online"
     rc = RefineConfig(continuous=True, continuous_steps=5, loss_scales=2)
-    run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                 refine_cfg=rc, progress=False, data_root=DATA)
+    run_sequence(seq, model, out,
+                 RunOptions(inference=InferenceOptions(mode="refine", size=size, frames=(a, b),
+                                                       refine=rc),
+                            output=OutputOptions(progress=False, data_root=DATA)))
     man = json.loads((out / "run.json").read_text())
     online = 1000 * man["timings"]["total_s"] / (b - a - 1)
     print(f"online refinement (--mode refine --refine-continuous) on {clip} "

@@ -88,6 +88,7 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
 
     from eval.summary import evaluate_run
     from vo.cli.run import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     row = {}
     for sname, seq in synth.items():
@@ -96,7 +97,9 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
     for rname, seq in real.items():
         m = _runner(model, spec, seq, size, tmp)
         out = tmp / f"run-{rname}-{lab.replace('/', '_').replace(' ', '_')}"
-        run_sequence(seq, m, out, size=size, progress=False, data_root=Path(data_root))
+        run_sequence(seq, m, out,
+                     RunOptions(inference=InferenceOptions(size=size),
+                                output=OutputOptions(progress=False, data_root=Path(data_root))))
         row[f"ate5_{rname}"] = evaluate_run(out)["ate5_mean"]
         depths = sorted((out / "depth").glob("*.npy"))
         if lab == "fp32 (unfused model)":

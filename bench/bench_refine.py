@@ -111,12 +111,15 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
     from eval.summary import evaluate_run
     from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 
     a, b = frames
     seq = open_sequence(name, args.data_root)
     out = Path(tmp) / f"{name}-plain"
-    run_sequence(seq, model, out, size=size, frames=(a, b), progress=False)
+    run_sequence(seq, model, out,
+                 RunOptions(inference=InferenceOptions(size=size, frames=(a, b)),
+                            output=OutputOptions(progress=False)))
     res[f"{name}/unrefined"] = {"ate5": evaluate_run(out)["ate5_mean"]}
     print(name, "unrefined", res[f"{name}/unrefined"], flush=True)
     for vname, opts in variants.items():
@@ -125,8 +128,10 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
             rc = RefineConfig(**{"steps": steps, "continuous": continuous,
                                  "continuous_steps": steps, **opts})
             out = Path(tmp) / f"{name}-{len(res)}-{r}"
-            run_sequence(seq, model, out, mode="refine", size=size, frames=(a, b),
-                         refine_cfg=rc, progress=False)
+            run_sequence(seq, model, out,
+                         RunOptions(inference=InferenceOptions(mode="refine", size=size,
+                                                               frames=(a, b), refine=rc),
+                                    output=OutputOptions(progress=False)))
             man = json.loads((out / "run.json").read_text())
             s_per_frame = man["timings"]["total_s"] / man["frame_count"]
             best = s_per_frame if best is None else min(best, s_per_frame)
