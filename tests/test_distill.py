@@ -222,3 +222,25 @@ def test_vo_distill_bad_input_is_one_line_exit_2(tmp_path, capsys):
                  "--synth-root", str(tmp_path)]) == 2
     assert "--synth-root" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_vo_distill_trains_resumes_and_exports(tmp_path):
+    """Two steps on a tiny synthetic train sequence, resumed to three; the export loads as a
+    half-width model; a different --width on the same --out is refused."""
+    from vo.method.checkpoint import load_model
+    from vo.synth import generate
+
+    generate("train1", tmp_path / "synth", frames=3, size=(64, 32), seed=5)
+    out = tmp_path / "run"
+    common = ["--teacher", str(SHIPPED_CHECKPOINT), "--out", str(out), "--synth-root",
+              str(tmp_path / "synth"), "--batch", "1", "--log-every", "1", "--ckpt-every", "1",
+              "--threads", "1"]
+    assert main([*common, "--steps", "2"]) == 0
+    assert len((out / "log.jsonl").read_text().splitlines()) == 2
+    assert main([*common, "--steps", "3"]) == 0
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3]
+    model, cfg, info = load_model(out / "student.safetensors")
+    assert model.config.depth_width == 0.5 and info["step"] == 3
+    assert cfg["distill"]["frames"] == {"synth": 3, "real": 0}
+    assert main([*common, "--steps", "3", "--width", "0.25"]) == 2

@@ -86,17 +86,23 @@ def prune_depth_net(teacher: DepthNet, width: float) -> DepthNet:
         raise ValueError(f"prune_depth_net: width must be in (0, 1), got {width!r}")
     act = "elu" if isinstance(teacher.upconvs[0][1], nn.ELU) else "relu"
     student = DepthNet(scales=teacher.scales, activation=act, width=width)
-    te, se = teacher.encoder, student.encoder
+    streams = _prune_encoder(teacher.encoder, student.encoder)
+    # the encoder's outputs: f1 (stem), f2 (layer1) share streams[0]; f3..f5 streams 1..3
+    _prune_decoder(teacher, student, [streams[0], streams[0], streams[1], streams[2],
+                                      streams[3]])
+    return student
+
+
+def _prune_encoder(te, se) -> list[torch.Tensor]:
+    """Copy the kept channels of encoder ``te`` into ``se``; the four streams' indices."""
     c = se.channels
-    streams = []
     score = _gamma(te.bn1) + sum(_gamma(b.bn2) for b in te.layer1)
-    streams.append(_top(score, c[0]))  # stem and layer1 share one stream (identity shortcuts)
+    streams = [_top(score, c[0])]  # stem and layer1 share one stream (identity shortcuts)
     for name, k in (("layer2", c[2]), ("layer3", c[3]), ("layer4", c[4])):
         layer = getattr(te, name)
         score = sum(_gamma(b.bn2) for b in layer) + _gamma(layer[0].downsample[1])
         streams.append(_top(score, k))
-    rgb = torch.arange(3)
-    _copy_conv(se.conv1, te.conv1, streams[0], rgb)
+    _copy_conv(se.conv1, te.conv1, streams[0], torch.arange(3))
     _copy_bn(se.bn1, te.bn1, streams[0])
     stream_in = streams[0]
     for li, name in enumerate(("layer1", "layer2", "layer3", "layer4")):
@@ -112,10 +118,15 @@ def prune_depth_net(teacher: DepthNet, width: float) -> DepthNet:
                 _copy_conv(sb.downsample[0], tb.downsample[0], out, stream_in)
                 _copy_bn(sb.downsample[1], tb.downsample[1], out)
             stream_in = out
-    # the encoder's outputs: f1 (stem), f2 (layer1) share streams[0]; f3..f5 streams 1..3
-    feat_idx = [streams[0], streams[0], streams[1], streams[2], streams[3]]
+    return streams
+
+
+def _prune_decoder(teacher: DepthNet, student: DepthNet, feat_idx: list) -> None:
+    """Copy the kept channels of ``teacher``'s decoder and heads into ``student``'s, the skips'
+    inputs following the encoder features' kept indices ``feat_idx`` (f1..f5)."""
     skip_idx = {4: feat_idx[3], 3: feat_idx[2], 2: feat_idx[1], 1: feat_idx[0], 0: None}
-    skip_ch_t = {lvl: (0 if lvl == 0 else te.channels[lvl - 1]) for lvl in range(5)}
+    skip_ch_t = {lvl: (0 if lvl == 0 else teacher.encoder.channels[lvl - 1])
+                 for lvl in range(5)}
     prev = feat_idx[4]
     for i, level in enumerate(range(4, -1, -1)):
         tu, su = teacher.upconvs[i][0], student.upconvs[i][0]
@@ -129,13 +140,11 @@ def prune_depth_net(teacher: DepthNet, width: float) -> DepthNet:
             offset += skip_ch_t[level]
         if ti.in_channels > offset:  # the upsampled coarser disparity
             parts.append(torch.arange(offset, ti.in_channels))
-        inp = torch.cat(parts)
         out = _top(ti.weight.detach().pow(2).sum(dim=(1, 2, 3)), si.out_channels)
-        _copy_conv(si, ti, out, inp)
+        _copy_conv(si, ti, out, torch.cat(parts))
         if str(level) in teacher.heads:
             _copy_conv(student.heads[str(level)], teacher.heads[str(level)], torch.arange(1), out)
         prev = out
-    return student
 
 
 # ------------------------------------------------------------------------------ the loss
@@ -265,16 +274,26 @@ def _lr(step: int, steps: int, lr: float, warmup: int = 50) -> float:
 def distill(args) -> Path:
     """The training loop of vo-distill (see the module docstring); returns ``--out``."""
     from rundir.atomic import write_text_atomic
-    from vo.method.checkpoint import (
-        CheckpointError,
-        load_model,
-        load_training_state,
-        publish_as,
-        save_model_only,
-        save_training_checkpoint,
-    )
+    from vo.method.checkpoint import publish_as, save_model_only, save_training_checkpoint
 
     out = Path(args.out)
+    teacher, student, opt, cfg, frames, rng, step = _setup(args, out / "last.safetensors")
+    export = args.export or out / "student.safetensors"
+    if args.export_only:  # the weights of last.safetensors, written while a run goes on
+        return _export(student, cfg, step, export, out, save_model_only, write_text_atomic)
+    out.mkdir(parents=True, exist_ok=True)
+    step = _train(args, out, teacher, student, opt, cfg, frames, rng, step,
+                  save_training_checkpoint)
+    if args.keep_steps:
+        publish_as(out / "last.safetensors", out / f"step_{step}.safetensors")
+    return _export(student, cfg, step, export, out, save_model_only, write_text_atomic)
+
+
+def _setup(args, last: Path):
+    """The teacher, the student (resumed from ``last`` when it exists), its optimiser, the
+    config to save, the frames, the sampler's RNG and the step reached."""
+    from vo.method.checkpoint import CheckpointError, load_model, load_training_state
+
     teacher, tcfg, _ = load_model(args.teacher)
     if teacher.config.depth_width != 1.0:
         raise DistillError(f"--teacher {args.teacher}: its depth net has width "
@@ -284,8 +303,7 @@ def distill(args) -> Path:
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     student = student_model(teacher, args.width)
-    net = student.depth_net
-    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    opt = torch.optim.Adam(student.depth_net.parameters(), lr=args.lr)
     cfg = {**tcfg, "model": student.config.to_dict(),
            "distill": {"teacher": str(Path(args.teacher).name),
                        "teacher_sha256": _sha256(args.teacher), "width": args.width,
@@ -293,7 +311,6 @@ def distill(args) -> Path:
                        "grad_weight": args.grad_weight, "real_fraction": args.real_fraction,
                        "seed": args.seed, "frames": frames.counts(),
                        "raw_excluded_frames": sorted(RAW_VALIDATION_FRAMES)}}
-    last = out / "last.safetensors"
     step = 0
     if last.is_file():
         try:
@@ -310,16 +327,19 @@ def distill(args) -> Path:
         print(f"vo-distill: resumed from {last} at step {step}", flush=True)
     elif args.export_only:
         raise DistillError(f"--export-only: {last} does not exist")
-    if args.export_only:  # the weights of last.safetensors, written while a run goes on
-        return _export(student, cfg, step, args.export or out / "student.safetensors", out,
-                       save_model_only, write_text_atomic)
-    out.mkdir(parents=True, exist_ok=True)
+    return teacher, student, opt, cfg, frames, rng, step
+
+
+def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
+           save_training_checkpoint) -> int:
+    """Steps until ``--steps`` or ``--time-limit-s``; saves ``last.safetensors`` every
+    ``--ckpt-every`` steps and at the end; returns the step reached."""
+    last, log = out / "last.safetensors", out / "log.jsonl"
     tnet = teacher.depth_net.eval()  # batch norm on running statistics, no gradients
     for p in tnet.parameters():
         p.requires_grad_(False)
+    net = student.depth_net.train()
     t0 = time.monotonic()
-    log = out / "log.jsonl"
-    net.train()
     sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
     while step < args.steps:
         if args.time_limit_s and time.monotonic() - t0 > args.time_limit_s:
@@ -335,9 +355,8 @@ def distill(args) -> Path:
         loss.backward()
         opt.step()
         step += 1
-        sums["loss"] += float(loss.detach())
-        sums["log_l1"] += terms["log_l1"]
-        sums["grad_l1"] += terms["grad_l1"]
+        for k, v in (("loss", float(loss.detach())), *terms.items()):
+            sums[k] += v
         count += 1
         if step % args.log_every == 0:
             rec = {"step": step, **{k: v / count for k, v in sums.items()},
@@ -350,10 +369,7 @@ def distill(args) -> Path:
             save_training_checkpoint(last, student, opt, step, cfg)
     if step % args.ckpt_every != 0 and step != args.steps:
         save_training_checkpoint(last, student, opt, step, cfg)
-    if args.keep_steps:
-        publish_as(last, out / f"step_{step}.safetensors")
-    return _export(student, cfg, step, args.export or out / "student.safetensors", out,
-                   save_model_only, write_text_atomic)
+    return step
 
 
 def _export(student, cfg, step, export, out, save_model_only, write_text_atomic) -> Path:
