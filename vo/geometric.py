@@ -72,7 +72,10 @@ class GeometricConfig:
     track_width: int = 640        # frames wider than this are tracked resized to this width
     #                               (0: at native size). KITTI's 1226-1242 px at about half
     #                               size: on 04 / raw 0005 the same 5-frame ATE as native for a
-    #                               third of the tracking cost; smaller frames stay as they are
+    #                               third of the tracking cost; smaller frames stay as they are.
+    #                               Native size was tried again: 04's rotation and direction
+    #                               spread fall, but on raw 0005 the first pair's depth ratio
+    #                               comes out 2.6x (path 1.89 of the truth against 1.09)
     fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
@@ -85,7 +88,11 @@ class GeometricConfig:
     mask_dilate_px: int = 7       # margin around possibly-moving objects' masks
     min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
     robust: str = "magsac"        # essential matrix estimator: magsac (OpenCV USAC) or ransac
-    depth_scale_weight: float = 0.05 # the depth's weight in each pair's log scale
+    depth_scale_weight: float = 0.02 # the depth's weight in each pair's log scale: low, so
+    #                               the tracks give the trajectory's shape and the depth its
+    #                               unit over tens of pairs (04 / raw 0005 full trajectory,
+    #                               SE(3) in metres: 0.53 / 1.04 m at 0.05, 0.31 / 0.33 m here;
+    #                               5-frame ATE unchanged; 0.01: 0.39 / 0.60 m)
     min_carried: int = 20         # tracks carried from the previous pair that s_track needs
     max_carried: int = 500        # tracks carried at most (an even subset)
     min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
