@@ -5,7 +5,7 @@ direction, or its length, measured pair by pair against the ground truth.
         [--frames 51] [--json OUT.json]
 
 For each clip: one plain ``vo-run`` (the network's depth and motion, as ``--pose geometric``
-gets them), then ``vo.geometric.GeometricPose`` with its defaults over the same frames and
+gets them), then ``vo.inference.geometric.GeometricPose`` with its defaults over the same frames and
 depth, and pair by pair against the ground truth ``T_k_k+1``:
 
 - the rotation's error (deg);
@@ -67,7 +67,7 @@ class _Recorder:
     """``GeometricPose`` whose essential-matrix inliers of each pair are kept for the analysis."""
 
     def __new__(cls, cfg):
-        from vo.geometric import GeometricPose
+        from vo.inference.geometric import GeometricPose
 
         class Recording(GeometricPose):
             def solve(self, pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev=None):
@@ -110,7 +110,7 @@ def _rotate_direction(T: np.ndarray, offset_deg: np.ndarray) -> np.ndarray:
 def _pairs(seq, run: Path, n: int, K: np.ndarray):
     """Each pair's geometric estimate, the network's motion, the inliers, from a plain run."""
     from vo.data import read_kitti_poses
-    from vo.geometric import GeometricConfig, essential_motion
+    from vo.inference.geometric import GeometricConfig, essential_motion
 
     net = read_kitti_poses(run / "poses.txt")
     be = _Recorder(GeometricConfig())
@@ -129,7 +129,7 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
 
 def bench_clip(model, size, shared: Path, name: str, n: int, work: Path) -> dict:
     from vo.data import open_sequence
-    from vo.engine import run_sequence
+    from vo.inference.engine import run_sequence
 
     seq = open_sequence(name, shared / "kitti-odometry-mini")
     n = min(n, len(seq))
@@ -181,7 +181,7 @@ def main() -> int:
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     import cv2
 
-    from vo.checkpoint import load_model
+    from vo.method.checkpoint import load_model
 
     cv2.setNumThreads(1)
     model, cfg, _info = load_model(args.checkpoint)
