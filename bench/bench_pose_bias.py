@@ -5,8 +5,8 @@ direction, or its length, measured pair by pair against the ground truth.
         [--frames 51] [--json OUT.json]
 
 For each clip: one plain ``vo-run`` (the network's depth and motion, as ``--pose geometric``
-gets them), then ``vo.inference.geometric.GeometricPose`` with its defaults over the same frames and
-depth, and pair by pair against the ground truth ``T_k_k+1``:
+gets them), then ``vo.inference.geometric.GeometricPose`` with its defaults over the same
+frames and depth, and pair by pair against the ground truth ``T_k_k+1``:
 
 - the rotation's error (deg);
 - the translation direction's error in camera k as azimuth (about y, + to the right) and
