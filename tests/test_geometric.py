@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -215,6 +216,48 @@ def test_a_stopped_car_is_solved_by_pnp_not_the_essential_matrix(street):
     T, info = be.estimate(img0, img0, street["depth"][0], K, _T([0, 0, 0], [0, 0, 0.5]))
     assert info.source == "pnp"  # no parallax: the essential matrix is undetermined
     assert np.linalg.norm(T[:3, 3]) < 0.01 and _rot_err_deg(T, np.eye(4)) < 0.01
+
+
+def _drive_lengths(cfg: GeometricConfig, lengths: list[float]) -> list[float]:
+    """Translation lengths the back-end gives over a straight drive of these true step lengths,
+    from exact correspondences of one far point cloud (each point tracked on where the
+    back-end carries it); the first pair's depth is the truth, the later ones' 3x off
+    (weight 0: the tracks carry the unit)."""
+    rng = np.random.default_rng(4)
+    X_w = np.c_[rng.uniform(-20, 20, 500), rng.uniform(-5, 1.5, 500), rng.uniform(35, 80, 500)]
+    be = GeometricPose(cfg)
+    out, z_prev, position = [], None, 0.0
+    for j, step in enumerate(lengths):
+        X_k, X_k1 = X_w - [0, 0, position], X_w - [0, 0, position + step]
+        z_net = X_k[:, 2] * (1.0 if j == 0 else 3.0)
+        pts_k1 = _project(X_k1)
+        T, info = be.solve(_project(X_k), pts_k1, z_net, K, np.eye(4), z_prev)
+        assert info.source == "essential"
+        carried, z_carried = be._carry  # the inliers' pixels in k+1 and their depth there
+        match = np.linalg.norm(pts_k1[:, None] - carried[None], axis=2) < 1e-9
+        assert match.sum(axis=0).min() == 1 and match.sum() >= 50
+        z_prev = np.full(len(X_w), np.nan)
+        z_prev[match.argmax(axis=0)] = z_carried
+        out.append(float(np.linalg.norm(T[:3, 3])))
+        position += step
+    return out
+
+
+def test_the_speed_prior_keeps_the_unit_through_an_acceleration():
+    # 1 m a pair, 6 pairs accelerating by 10 % each, then cruising: what the tracks measure
+    # must end up in the run's unit (the constant-velocity prior of gain 0.3 alone held back
+    # 70 % of every change for good: 0.67 of the true speed after this drive)
+    true = [1.0] * 3 + [1.1 ** k for k in range(1, 7)] + [1.1 ** 6] * 10
+    cfg = GeometricConfig(method="essential", depth_scale_weight=0.0)  # far: little parallax
+    est = _drive_lengths(cfg, true)
+    assert est[0] == pytest.approx(true[0], rel=1e-3)
+    assert est[-1] == pytest.approx(true[-1], rel=0.03)
+    assert sum(est) == pytest.approx(sum(true), rel=0.08)
+    held = _drive_lengths(replace(cfg, speed_rate_gain=0.0), true)
+    assert held[-1] < 0.75 * true[-1]
+    # at constant speed the prior changes nothing
+    steady = _drive_lengths(cfg, [1.3] * 6)
+    np.testing.assert_allclose(steady, 1.3, rtol=1e-3)
 
 
 def test_config_refuses_an_unknown_method():

@@ -99,8 +99,15 @@ class GeometricConfig:
     refine_essential: bool = True  # polish R, t on the inliers (Sampson distance)
     max_rotation_gap_deg: float = 2.0  # an essential matrix's rotation further than this
     #                                    from the network's and PnP's is not used (0: off)
-    speed_gain: float = 0.3       # each pair's length pulled towards the previous one's
-    #                               (1: not at all; a constant-velocity prior, in log space)
+    speed_gain: float = 0.3       # each pair's change of length (log) pulled towards the
+    #                               predicted change (1: not at all): a prior on the speed
+    speed_rate_gain: float = 0.5  # how fast the predicted change follows the measured ones
+    #                               (an alpha-beta filter on the log length; 0: the prediction
+    #                               is "no change", a constant-velocity prior, which holds back
+    #                               70 % of every real speed change for good: the tracks carry
+    #                               the run's unit on. Synthetic stop-and-go streets train1 /
+    #                               train2 Sim(3) 6.5 / 7.1 -> 4.8 / 1.5 m; constant-speed 04 /
+    #                               raw 0005 0.29 / 0.33 -> 0.32 / 0.50 m)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -527,6 +534,7 @@ class GeometricPose:
         self.stats = PoseStats()
         self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
         self._length: float | None = None  # the previous pair's translation length
+        self._rate = 0.0  # the predicted change of log length from pair to pair
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
@@ -632,9 +640,13 @@ class GeometricPose:
         else:
             a = cfg.depth_scale_weight
             scale = math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
-        if scale is not None and s_track is not None and self._length is not None:
-            g = cfg.speed_gain  # only along unbroken tracks: a fallback resets the prior
-            scale = math.exp((1 - g) * math.log(self._length) + g * math.log(scale))
+        if s_track is None or self._length is None:
+            self._rate = 0.0  # only along unbroken tracks: a fallback resets the prior
+        elif scale is not None:
+            change = math.log(scale) - math.log(self._length)
+            predicted = self._rate
+            self._rate += cfg.speed_rate_gain * (change - predicted)
+            scale = self._length * math.exp(predicted + cfg.speed_gain * (change - predicted))
         return scale
 
     def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k) -> None:
