@@ -2,7 +2,7 @@
 geometry on its depth, beside zero motion, mean odometry and a textbook feature tracker.
 
     python bench/bench_pose.py [CKPT] [--shared ../shared/data] [--clips 04,06,01,07]
-        [--height 1.65] [--skip refine] [--json OUT.json]
+        [--height 1.65] [--skip refine,pose_refine] [--json OUT.json]
 
 For each clip (first 51 frames of 06, 01, 04; all 160 of the held-out 07, run last and never
 tuned on), every variant is one ``vo-run`` of the checkpoint at its size with
@@ -63,9 +63,10 @@ def _variants(skip: set[str]) -> list[tuple[str, dict]]:
             continuous=True, continuous_steps=5, loss_scales=scales,
             adapt_precision=precision)}}))
     out.append(("geometric", {"pose": {"source": "geometric", "geometric": GeometricConfig()}}))
-    out.append(("geometric + pose refine", {"pose": {"source": "geometric",
-                                                     "geometric": GeometricConfig(),
-                                                     "refine_steps": 3}}))
+    if "pose_refine" not in skip:
+        out.append(("geometric + pose refine", {"pose": {"source": "geometric",
+                                                         "geometric": GeometricConfig(),
+                                                         "refine_steps": 3}}))
     return out
 
 
@@ -181,7 +182,7 @@ def main() -> int:
                                                       str(REPO.parent / "shared" / "data")))
     p.add_argument("--clips", default=",".join(CLIPS))
     p.add_argument("--height", type=float, default=1.65)
-    p.add_argument("--skip", default="", help="comma-separated: refine")
+    p.add_argument("--skip", default="", help="comma-separated: refine, pose_refine")
     p.add_argument("--json", help="also write the rows here")
     args = p.parse_args()
     os.environ.setdefault("HOME", tempfile.mkdtemp())

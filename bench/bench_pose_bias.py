@@ -130,11 +130,13 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
 def bench_clip(model, size, shared: Path, name: str, n: int, work: Path) -> dict:
     from vo.data import open_sequence
     from vo.inference.engine import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     seq = open_sequence(name, shared / "kitti-odometry-mini")
     n = min(n, len(seq))
     gt_file = shared / "kitti-odometry-mini" / "poses" / f"{name}.txt"
-    run = run_sequence(seq, model, work / name, size=size, frames=(0, n), progress=False)
+    run = run_sequence(seq, model, work / name, RunOptions(
+        inference=InferenceOptions(size=size, frames=(0, n)), output=OutputOptions(progress=False)))
     K = np.asarray(seq.K_native, dtype=np.float64)
     gt = seq.poses[:n]
     pairs = _pairs(seq, run, n, K)
