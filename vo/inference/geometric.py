@@ -72,7 +72,10 @@ class GeometricConfig:
     track_width: int = 640        # frames wider than this are tracked resized to this width
     #                               (0: at native size). KITTI's 1226-1242 px at about half
     #                               size: on 04 / raw 0005 the same 5-frame ATE as native for a
-    #                               third of the tracking cost; smaller frames stay as they are
+    #                               third of the tracking cost; smaller frames stay as they are.
+    #                               Native size was tried again: 04's rotation and direction
+    #                               spread fall, but on raw 0005 the first pair's depth ratio
+    #                               comes out 2.6x (path 1.89 of the truth against 1.09)
     fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
     #                               RANSAC rejects the bad tracks as well at half the cost)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
@@ -85,15 +88,26 @@ class GeometricConfig:
     mask_dilate_px: int = 7       # margin around possibly-moving objects' masks
     min_depth: float = 1e-3       # depth (run unit) below which a corner is not back-projected
     robust: str = "magsac"        # essential matrix estimator: magsac (OpenCV USAC) or ransac
-    depth_scale_weight: float = 0.05 # the depth's weight in each pair's log scale
+    depth_scale_weight: float = 0.02 # the depth's weight in each pair's log scale: low, so
+    #                               the tracks give the trajectory's shape and the depth its
+    #                               unit over tens of pairs (04 / raw 0005 full trajectory,
+    #                               SE(3) in metres: 0.53 / 1.04 m at 0.05, 0.31 / 0.33 m here;
+    #                               5-frame ATE unchanged; 0.01: 0.39 / 0.60 m)
     min_carried: int = 20         # tracks carried from the previous pair that s_track needs
     max_carried: int = 500        # tracks carried at most (an even subset)
     min_triangulation_deg: float = 0.0  # rays meeting at less: the point gives no scale
     refine_essential: bool = True  # polish R, t on the inliers (Sampson distance)
     max_rotation_gap_deg: float = 2.0  # an essential matrix's rotation further than this
     #                                    from the network's and PnP's is not used (0: off)
-    speed_gain: float = 0.3       # each pair's length pulled towards the previous one's
-    #                               (1: not at all; a constant-velocity prior, in log space)
+    speed_gain: float = 0.3       # each pair's change of length (log) pulled towards the
+    #                               predicted change (1: not at all): a prior on the speed
+    speed_rate_gain: float = 0.5  # how fast the predicted change follows the measured ones
+    #                               (an alpha-beta filter on the log length; 0: the prediction
+    #                               is "no change", a constant-velocity prior, which holds back
+    #                               70 % of every real speed change for good: the tracks carry
+    #                               the run's unit on. Synthetic stop-and-go streets train1 /
+    #                               train2 Sim(3) 6.5 / 7.1 -> 4.8 / 1.5 m; constant-speed 04 /
+    #                               raw 0005 0.29 / 0.33 -> 0.32 / 0.50 m)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -531,6 +545,7 @@ class GeometricPose:
         self.stats = PoseStats()
         self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
         self._length: float | None = None  # the previous pair's translation length
+        self._rate = 0.0  # the predicted change of log length from pair to pair
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
@@ -636,9 +651,13 @@ class GeometricPose:
         else:
             a = cfg.depth_scale_weight
             scale = math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
-        if scale is not None and s_track is not None and self._length is not None:
-            g = cfg.speed_gain  # only along unbroken tracks: a fallback resets the prior
-            scale = math.exp((1 - g) * math.log(self._length) + g * math.log(scale))
+        if s_track is None or self._length is None:
+            self._rate = 0.0  # only along unbroken tracks: a fallback resets the prior
+        elif scale is not None:
+            change = math.log(scale) - math.log(self._length)
+            predicted = self._rate
+            self._rate += cfg.speed_rate_gain * (change - predicted)
+            scale = self._length * math.exp(predicted + cfg.speed_gain * (change - predicted))
         return scale
 
     def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k) -> None:
