@@ -194,6 +194,7 @@ def accuracy(args) -> dict:
     from eval.summary import evaluate_run
     from vo.data import open_sequence
     from vo.inference.engine import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.method.checkpoint import load_model
 
     if args.threads:
@@ -213,8 +214,10 @@ def accuracy(args) -> dict:
         for clip, n in clips:
             seq = open_sequence(clip, shared / "kitti-odometry-mini")
             for label, model in models.items():
-                run = run_sequence(seq, model, work / f"{clip}-{label}", mode="baseline",
-                                   size=size, progress=False, frames=(0, n or len(seq)))
+                run = run_sequence(seq, model, work / f"{clip}-{label}", RunOptions(
+                    inference=InferenceOptions(mode="baseline", size=size,
+                                               frames=(0, n or len(seq))),
+                    output=OutputOptions(progress=False)))
                 rows[label][f"kitti {clip} ate5"] = evaluate_run(run)["ate5_mean"]
         drives = [("0005", "kitti-raw-train", "2011_09_26_drive_0005_sync", range(5))]
         if args.held_out:
