@@ -24,6 +24,7 @@ from vo.inference.engine import (  # noqa: F401  (re-exported: vo.cli.run's engi
     run_sequence,
     sha256_file,
 )
+from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
 from vo.inference.options import (
     InferenceOptions,
     ObjectOptions,
@@ -32,8 +33,6 @@ from vo.inference.options import (
     RunOptions,
     ScaleOptions,
 )
-
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "struct2depth_synth.safetensors"
 
 
 def baselines_available() -> bool:
@@ -67,7 +66,9 @@ def _add_input_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
                    "repository's sequences/ folder)")
     p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
-                   f"{SHIPPED_CHECKPOINT.name})")
+                   f"{SHIPPED_CHECKPOINT.name}; in baseline mode on a CPU without native bf16 "
+                   f"its distilled student {LITE_CHECKPOINT.name} where that passed its "
+                   "validation gate: vo.inference.lite)")
     p.add_argument("--mode", default="baseline", choices=MODES,
                    help="baseline: depth + ego-motion; motion: + object motion (needs masks); "
                         "refine: online refinement; motion+refine: both (default baseline)")
@@ -382,11 +383,16 @@ def _open_input(args):
 
 
 def _load_checkpoint(args, device: str):
-    """``(path, model, config, info, size)`` of ``--checkpoint`` (default: the shipped one);
+    """``(path, model, config, info, size, why)`` of ``--checkpoint`` (default: the shipped one,
+    or its distilled student where :mod:`vo.inference.lite` picks it; ``why`` says which);
     ``--size`` or the size it was trained at; motion modes need a motion-mode checkpoint."""
+    from vo.inference.lite import choose_checkpoint
     from vo.method.checkpoint import CheckpointError, load_model
 
-    ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    ckpt, why = choose_checkpoint(
+        args.checkpoint, mode=args.mode, device=device,
+        size=parse_size(args.size) if args.size else None,
+        inference_flags=args.backend is not None or args.precision is not None)
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")
     try:
@@ -399,7 +405,7 @@ def _load_checkpoint(args, device: str):
     if args.mode.startswith("motion") and model_cfg.get("mode") != "motion":
         raise RunError(f"--mode {args.mode} needs a checkpoint trained in motion mode; {ckpt} "
                        f"was trained in {model_cfg.get('mode')!r} mode")
-    return ckpt, model, cfg, info, size
+    return ckpt, model, cfg, info, size, why
 
 
 def _out_dir(args, seq, data_root: Path) -> Path:
@@ -520,10 +526,11 @@ def _main(args) -> int:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    ckpt, model, cfg, info, size = _load_checkpoint(args, device)
+    ckpt, model, cfg, info, size, model_why = _load_checkpoint(args, device)
     out = _out_dir(args, seq, data_root)
     refine = refine_config(args, device)
     run_model, inference = _run_model(args, seq, model, device, size, frames)
+    inference = {**inference, "model": model_why}  # which checkpoint the run chose, and why
     options = run_options(
         args, size=size, frames=frames, device=device, refine=refine,
         checkpoint_info={"path": str(ckpt.resolve()), "sha256": sha256_file(ckpt),
