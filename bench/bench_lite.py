@@ -34,7 +34,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,21 +42,6 @@ sys.path.insert(0, str(REPO / "bench"))
 
 CKPTS = REPO / "vo" / "checkpoints"
 GATE = {"abs_rel": 0.01, "ate5": 0.02}  # relative tolerance of the student against the teacher
-
-
-def _timed(cands: dict, rounds: int) -> dict:
-    import torch
-
-    best = {k: float("inf") for k in cands}
-    with torch.no_grad():
-        for fn in cands.values():
-            fn()
-        for _ in range(rounds):
-            for k, fn in cands.items():
-                t = time.perf_counter()
-                fn()
-                best[k] = min(best[k], time.perf_counter() - t)
-    return best
 
 
 def _vo_run(args_list: list[str], out: Path) -> dict:
@@ -103,7 +87,9 @@ def child(args) -> dict:
     pair = torch.rand(1, 6, H, W)
     cands["monodepth2|depth"] = lambda: dec(enc(frame))
     cands["monodepth2|ego"] = lambda: pdec([penc(pair)])
-    best = _timed(cands, args.rounds)
+    from bench_run import interleaved  # candidates interleaved per round, min of each
+
+    best = interleaved(cands, args.rounds)
     res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
     seq = [args.sequence, "--data-root", args.data_root]
     if args.speed_threads:
