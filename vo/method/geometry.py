@@ -211,8 +211,11 @@ def motion_vector_to_matrix(
 # ---------------------------------------------------------------------------------- intrinsics
 
 
-def _check_K(K: torch.Tensor, name: str = "K") -> None:
+def _check_K(K: torch.Tensor, name: str = "K", batch: int | None = None) -> None:
+    """``K`` is (B, 3, 3); with ``batch``, B must be it (one K per image of the batch)."""
     _check(K, name, (None, 3, 3), "(B, 3, 3)")
+    if batch is not None and K.shape[0] != batch:
+        raise GeometryShapeError(f"{name} must have shape ({batch}, 3, 3), got {tuple(K.shape)}")
 
 
 def resize_intrinsics(
@@ -447,9 +450,7 @@ def inverse_warp(
     B, _C, H, W = source.shape
     _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
-    _check_K(K)
-    if K.shape[0] != B:
-        raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
+    _check_K(K, batch=B)
     dtype = source.dtype
     # The projection written as the target pixel plus a displacement: identity motion is an
     # exact no-op (see _motion_in_pixels).
@@ -528,9 +529,7 @@ def warp_depth(
     B, _, H, W = depth_target.shape
     _check(depth_source, "depth_source", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
-    _check_K(K)
-    if K.shape[0] != B:
-        raise GeometryShapeError(f"K must have shape ({B}, 3, 3), got {tuple(K.shape)}")
+    _check_K(K, batch=B)
     dtype = depth_target.dtype
     M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
     pix = pixel_grid(H, W, dtype, depth_target.device).view(1, 3, H * W)
