@@ -368,8 +368,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-eval: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full or read-only disk: the file being written is not left
-        print(f"vo-eval: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-eval: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     return 0
 

@@ -26,3 +26,9 @@ class RunDirNotFoundError(RunDirError, FormatFileNotFoundError):
 
 class SequenceError(FormatError):
     """A sequence on disk is missing or does not have the expected layout."""
+
+
+def os_error_text(exc: OSError) -> str:
+    """A command line's one-line text of a disk error: ``FILE: reason`` (or the reason alone),
+    e.g. ``/out/run.json: No space left on device``."""
+    return f"{exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}"

@@ -600,8 +600,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-depth: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full or read-only disk: the file being written is not left
-        print(f"vo-depth: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-depth: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     return 0
 

@@ -192,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-prep {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full or read-only disk: files are written atomically
-        print(f"vo-prep {args.command}: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-prep {args.command}: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
 
 

@@ -325,8 +325,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-run: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full or read-only disk: the partial run directory is removed
-        print(f"vo-run: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-run: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vo-run: interrupted; no run directory was written (the partial one is removed)",

@@ -116,8 +116,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-train: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a read-only or full disk outside a checkpoint write
-        print(f"vo-train: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-train: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vo-train: interrupted; resume with --resume from the last checkpoint",

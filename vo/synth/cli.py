@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vo-synth: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a read-only or full disk: the half-written sequence is removed
-        print(f"vo-synth: error: {exc.filename + ': ' if exc.filename else ''}"
-              f"{exc.strerror or exc}", file=sys.stderr)
+        from rundir.errors import os_error_text
+
+        print(f"vo-synth: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
