@@ -63,19 +63,16 @@ def _direction_with_rotation(pts_k, pts_k1, K, R_k1_k) -> np.ndarray:
     return centre / np.linalg.norm(centre) * np.sign(centre[2] or 1.0)
 
 
-class _Recorder:
-    """``GeometricPose`` whose essential-matrix inliers of each pair are kept for the analysis."""
+def _recording_backend(cfg):
+    """A ``GeometricPose`` that keeps each pair's correspondences (``.last``) for the analysis."""
+    from vo.inference.geometric import GeometricPose
 
-    def __new__(cls, cfg):
-        from vo.inference.geometric import GeometricPose
+    class Recording(GeometricPose):
+        def solve(self, pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev=None):
+            self.last = (pts_k, pts_k1)
+            return super().solve(pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev)
 
-        class Recording(GeometricPose):
-            def solve(self, pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev=None):
-                T, info = super().solve(pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev)
-                self.last = (pts_k, pts_k1)
-                return T, info
-
-        return Recording(cfg)
+    return Recording(cfg)
 
 
 def _ate5(motions: list[np.ndarray], gt_file: Path, n: int) -> float:
@@ -113,7 +110,7 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
     from vo.inference.geometric import GeometricConfig, essential_motion
 
     net = read_kitti_poses(run / "poses.txt")
-    be = _Recorder(GeometricConfig())
+    be = _recording_backend(GeometricConfig())
     images = [seq.read_image(j, keep_gray=True) for j in range(n)]
     out = []
     for j in range(n - 1):
