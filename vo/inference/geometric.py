@@ -7,8 +7,8 @@ al. CVPR 2020) keep the network for per-pixel depth and recover the pose by mult
 This module does that with OpenCV, torch-free (numpy arrays in, 4x4 ``T_k_k+1`` out):
 
 1. :func:`track_corners`: corners of frame k (:func:`detect_corners`: FAST bucketed over a grid,
-   or Shi-Tomasi) tracked into frame k+1 by pyramidal Lucas-Kanade at the image's native
-   resolution, plus the previous pair's inliers carried on; no corner on the (dilated) instance
+   or Shi-Tomasi) tracked into frame k+1 by pyramidal Lucas-Kanade (frames wider than
+   ``track_width``, 640 px, resized to it: KITTI at about half size), plus the previous pair's inliers carried on; no corner on the (dilated) instance
    masks of possibly-moving objects (the paper's semantics, used for geometry).
 2. :func:`sample_depth`: the network's depth of frame k at each corner (bilinear on the network
    image's pixel grid; pixel centres on integers as :mod:`vo.method.geometry`).
@@ -25,8 +25,8 @@ This module does that with OpenCV, torch-free (numpy arrays in, 4x4 ``T_k_k+1`` 
    initial guess; where that fails too, the network's motion itself, counted as a fallback.
 
 :class:`PoseInfo` says how each pair was obtained; :class:`PoseStats` sums them for
-``run.json``'s ``pose`` section. Every default was chosen on KITTI 04 and raw drive 0005 (and
-synthetic frames), never on a scored or held-out clip (``bench/bench_pose.py``,
+``run.json``'s ``pose`` section. Every default was chosen on KITTI 04, raw drive 0005 and
+synthetic streets, never on a scored or held-out clip (``bench/bench_pose.py``,
 docs/pose.md).
 """
 
