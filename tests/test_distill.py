@@ -244,3 +244,37 @@ def test_vo_distill_trains_resumes_and_exports(tmp_path):
     assert model.config.depth_width == 0.5 and info["step"] == 3
     assert cfg["distill"]["frames"] == {"synth": 3, "real": 0}
     assert main([*common, "--steps", "3", "--width", "0.25"]) == 2
+
+
+def test_vo_distill_init_continues_a_student_and_freeze_bn_keeps_its_statistics(tmp_path):
+    """--init starts from an exported student (its depth net exactly, not the pruned teacher);
+    --freeze-bn trains with the running statistics, so they stay the initial ones; an --init of
+    another width and a missing --init file are one-line errors."""
+    from vo.method.checkpoint import load_model
+    from vo.synth import generate
+    from vo.training.distill import _init_from
+
+    generate("train1", tmp_path / "synth", frames=3, size=(64, 32), seed=5)
+    common = ["--teacher", str(SHIPPED_CHECKPOINT), "--synth-root", str(tmp_path / "synth"),
+              "--batch", "1", "--threads", "1"]
+    assert main([*common, "--out", str(tmp_path / "a"), "--steps", "2"]) == 0
+    first, _, _ = load_model(tmp_path / "a" / "student.safetensors")
+    teacher, _, _ = load_model(SHIPPED_CHECKPOINT)
+    fresh = student_model(teacher, 0.5)
+    _init_from(fresh, tmp_path / "a" / "student.safetensors", 0.5)
+    for k, v in first.depth_net.state_dict().items():
+        assert torch.equal(fresh.depth_net.state_dict()[k].float(), v.float()), k
+    assert main([*common, "--out", str(tmp_path / "b"), "--steps", "2", "--freeze-bn",
+                 "--init", str(tmp_path / "a" / "student.safetensors")]) == 0
+    second, cfg, _ = load_model(tmp_path / "b" / "student.safetensors")
+    assert cfg["distill"]["freeze_bn"] is True and cfg["distill"]["init"] == "student.safetensors"
+    bn = [k for k in first.depth_net.state_dict() if k.endswith("running_mean")]
+    assert bn
+    for k in bn:  # frozen: the statistics are the initial student's (up to the fp16 export)
+        assert torch.allclose(second.depth_net.state_dict()[k], first.depth_net.state_dict()[k])
+    assert any(not torch.equal(second.depth_net.state_dict()[k], first.depth_net.state_dict()[k])
+               for k in first.depth_net.state_dict() if k.endswith("conv1.weight"))
+    assert main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "none")]) == 2
+    assert main([*common, "--out", str(tmp_path / "d"), "--width", "0.25", "--steps", "1",
+                 "--init", str(tmp_path / "a" / "student.safetensors")]) == 2
+    assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()

@@ -41,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export", help="weights-only file to write at the end (default "
                                     "OUT/student.safetensors)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--init", help="start from this student checkpoint (a vo-distill export of "
+                                  "the same --width) instead of pruning the teacher")
+    p.add_argument("--freeze-bn", action="store_true",
+                   help="train with batch norm on its running statistics (the pruned "
+                        "teacher's), as inference runs, instead of a batch's statistics")
     return p
 
 
@@ -57,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
             raise DistillError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
         if not Path(args.teacher).is_file():
             raise DistillError(f"--teacher {args.teacher}: no such file")
+        if args.init and not Path(args.init).is_file():
+            raise DistillError(f"--init {args.init}: no such file")
         if args.threads:
             torch.set_num_threads(args.threads)
         distill(args)

@@ -303,6 +303,8 @@ def _setup(args, last: Path):
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     student = student_model(teacher, args.width)
+    if getattr(args, "init", None):
+        _init_from(student, args.init, args.width)
     opt = torch.optim.Adam(student.depth_net.parameters(), lr=args.lr)
     cfg = {**tcfg, "model": student.config.to_dict(),
            "distill": {"teacher": str(Path(args.teacher).name),
@@ -310,6 +312,8 @@ def _setup(args, last: Path):
                        "steps": args.steps, "batch": args.batch, "lr": args.lr,
                        "grad_weight": args.grad_weight, "real_fraction": args.real_fraction,
                        "seed": args.seed, "frames": frames.counts(),
+                       "init": Path(args.init).name if getattr(args, "init", None) else None,
+                       "freeze_bn": bool(getattr(args, "freeze_bn", False)),
                        "raw_excluded_frames": sorted(RAW_VALIDATION_FRAMES)}}
     step = 0
     if last.is_file():
@@ -318,9 +322,10 @@ def _setup(args, last: Path):
         except CheckpointError as exc:
             raise DistillError(str(exc)) from None
         saved = meta["config"].get("distill", {})
-        for key in ("teacher_sha256", "width", "batch", "grad_weight", "seed"):
-            if saved.get(key) != cfg["distill"][key]:
-                raise DistillError(f"{last}: saved with distill.{key}={saved.get(key)!r}, "
+        for key in ("teacher_sha256", "width", "batch", "grad_weight", "seed", "freeze_bn"):
+            was = saved.get(key, False if key == "freeze_bn" else None)
+            if was != cfg["distill"][key]:
+                raise DistillError(f"{last}: saved with distill.{key}={was!r}, "
                                    f"this command has {cfg['distill'][key]!r}; use a new --out")
         step = meta["step"]
         rng.seed(args.seed + step)
@@ -328,6 +333,30 @@ def _setup(args, last: Path):
     elif args.export_only:
         raise DistillError(f"--export-only: {last} does not exist")
     return teacher, student, opt, cfg, frames, rng, step
+
+
+def _init_from(student, path, width: float) -> None:
+    """Load the depth net of the vo-distill export ``path`` (width ``width``) into ``student``."""
+    from vo.method.checkpoint import CheckpointError, load_model
+
+    try:
+        init, _, _ = load_model(path)
+    except CheckpointError as exc:
+        raise DistillError(f"--init {path}: {exc}") from None
+    if init.config.depth_width != width:
+        raise DistillError(f"--init {path}: its depth net has width {init.config.depth_width}, "
+                           f"--width is {width}")
+    student.depth_net.load_state_dict(
+        {k: v.float() for k, v in init.depth_net.state_dict().items()})
+
+
+def _frozen_bn(net: nn.Module) -> nn.Module:
+    """``net`` in training mode with every batch norm on its running statistics."""
+    net.train()
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eval()
+    return net
 
 
 def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
@@ -338,7 +367,8 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
     tnet = teacher.depth_net.eval()  # batch norm on running statistics, no gradients
     for p in tnet.parameters():
         p.requires_grad_(False)
-    net = student.depth_net.train()
+    net = (_frozen_bn(student.depth_net) if getattr(args, "freeze_bn", False)
+           else student.depth_net.train())
     t0 = time.monotonic()
     sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
     while step < args.steps:
