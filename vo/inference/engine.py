@@ -634,16 +634,19 @@ class GeometricPairs:
     frames (kept by :class:`FrameSource`) and frame k's depth in the run's unit, with the
     network's pair motion as the initial guess and the fallback."""
 
-    def __init__(self, backend, source: FrameSource, K_native: np.ndarray) -> None:
+    def __init__(self, backend, source: FrameSource, K_native: np.ndarray, chain=None) -> None:
         self.backend, self.source = backend, source
         self.K = np.asarray(K_native, dtype=np.float64)
+        self.chain = chain  # the ScaleChain: the camera's height in the run's unit, once known
 
     def pair(self, k: int, T_net: np.ndarray, depth_k: np.ndarray) -> np.ndarray:
         """``T_k_k+1`` of frames k, k+1 (both read) from frame k's depth in the run's unit."""
         image_k, ids_k = self.source.native.pop(k)
         image_k1 = self.source.native[k + 1][0]
         exclude = ids_k > 0 if ids_k is not None else None
-        T, _info = self.backend.estimate(image_k, image_k1, depth_k, self.K, T_net, exclude)
+        height = getattr(self.chain, "ref_height", None)
+        T, _info = self.backend.estimate(image_k, image_k1, depth_k, self.K, T_net, exclude,
+                                         camera_height=height)
         return T
 
     def summary(self) -> dict:
@@ -831,7 +834,8 @@ def _pair_stages(seq, o: RunOptions, s: _Setup) -> None:
         from vo.inference.geometric import GeometricPose
 
         s.source.native = {}
-        s.geometric = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native)
+        s.geometric = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native,
+                                     s.chain)
     if o.objects.motion == "geometric":
         if s.source.native is None:
             s.source.native = {}

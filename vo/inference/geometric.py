@@ -38,6 +38,8 @@ from dataclasses import asdict, dataclass, field, replace
 import cv2
 import numpy as np
 
+from vo.inference.road_scale import RoadScaleConfig
+
 __all__ = [
     "GeometricConfig",
     "GeometricPose",
@@ -109,7 +111,20 @@ class GeometricConfig:
     #                               train2 Sim(3) 6.5 / 7.1 -> 4.8 / 1.5 m; constant-speed 04 /
     #                               raw 0005 0.29 / 0.33 -> 0.32 / 0.50 m)
 
+    ground_scale_weight: float = 0.1  # the road plane's weight in each pair's log length
+    #                                   (vo.inference.road_scale; needs the camera's height in
+    #                                   the run's unit: the ground-anchored scale chain's; 0:
+    #                                   off). --camera-height 1.65, 04 / raw 0005: path / GT
+    #                                   1.008 / 1.158 -> 0.994 / 1.041, Sim(3) 0.32 / 0.50 ->
+    #                                   0.25 / 0.31 m; 04's 5-frame 0.0070 -> 0.0072 (the
+    #                                   road's per-pair noise, 3 % on 04, 11 % on 0005's parked
+    #                                   cars; 0.2-0.5: 5-frame 0.0077-0.0092)
+    road: RoadScaleConfig = field(default_factory=RoadScaleConfig)
+
     def __post_init__(self) -> None:
+        if not 0.0 <= self.ground_scale_weight <= 1.0:
+            raise ValueError(f"ground_scale_weight must be in [0, 1], got "
+                             f"{self.ground_scale_weight!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
 
@@ -128,6 +143,8 @@ class PoseInfo:
     reason: str = ""     # why the network's motion was used, where it was
     scale_depth: float | None = None  # translation length from the network's depth
     scale_track: float | None = None  # from the previous pair's triangulated tracks
+    scale_road: float | None = None   # from the road plane (vo.inference.road_scale)
+    road_points: int = 0              # road corners on that plane
 
 
 @dataclass
@@ -164,9 +181,11 @@ class PoseStats(SolverCounts):
 
     pairs: int = 0
     sources: dict = field(default_factory=dict)
+    road_scales: int = 0  # pairs whose length the road plane measured
 
     def add(self, info: PoseInfo) -> None:
         self.pairs += 1
+        self.road_scales += info.scale_road is not None
         self.sources[info.source] = self.sources.get(info.source, 0) + 1
         self._count(info, info.source == "network")
 
@@ -500,6 +519,32 @@ def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarr
     return predict
 
 
+def _road_measure(image_k, image_k1, depth_k: np.ndarray, K: np.ndarray, camera_height: float,
+                  cfg: RoadScaleConfig, exclude_k=None):
+    """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
+    network's depth shows no road plane to start the warp from)."""
+    from vo.inference.road_scale import road_length
+    from vo.inference.scale import ground_plane
+
+    h, w = depth_k.shape
+    W, H = image_k.shape[1], image_k.shape[0]
+    K = np.asarray(K, dtype=np.float64)
+    K_d = K.copy()  # the depth map's pixels: u_net = (u + 0.5) w / W - 0.5 (sample_depth)
+    K_d[0] *= w / W
+    K_d[1] *= h / H
+    K_d[0, 2] = (K[0, 2] + 0.5) * w / W - 0.5
+    K_d[1, 2] = (K[1, 2] + 0.5) * h / H - 0.5
+    plane = ground_plane(depth_k, K_d)
+    if plane is None:
+        return None
+    g0, g1 = _gray(image_k), _gray(image_k1)
+
+    def measure(R, t_unit, length_guess):
+        return road_length(g0, g1, K, R, t_unit, length_guess, plane, camera_height, cfg,
+                           exclude_k)
+    return measure
+
+
 class _Lazy:
     """A value computed on first use (PnP, needed only where the essential matrix is not)."""
 
@@ -552,12 +597,15 @@ class GeometricPose:
         self._carry = self._length = None
 
     def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
-                 K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, PoseInfo]:
+                 K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None,
+                 camera_height: float | None = None) -> tuple[np.ndarray, PoseInfo]:
         """``image_k``, ``image_k1``: native uint8 frames (gray or RGB); ``depth_k`` (h, w):
         frame k's depth at the network's size, in the run's unit; ``K``: the native 3x3;
         ``T_net_k_k1``: the network's motion (PnP's initial guess and the fallback, same unit);
-        ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out."""
+        ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out;
+        ``camera_height``: the camera's height above the road in the run's unit (the
+        ground-anchored scale chain's), which the road plane's length needs
+        (``cfg.ground_scale_weight > 0``)."""
         cfg = self.cfg
         carry, self._carry = self._carry, None
         if carry is None:
@@ -577,14 +625,20 @@ class GeometricPose:
         z_prev = np.full(len(pts_k), np.nan)
         if carry is not None and len(seed_idx):
             z_prev[seed_idx >= 0] = carry[1][seed_idx[seed_idx >= 0]]
-        return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev)
+        road = None
+        if cfg.ground_scale_weight > 0 and camera_height is not None:
+            road = _road_measure(image_k, image_k1, np.asarray(depth_k), K, camera_height,
+                                 cfg.road, exclude_k)
+        return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev, road)
 
     def solve(self, pts_k: np.ndarray, pts_k1: np.ndarray, z_k: np.ndarray, K: np.ndarray,
-              T_net_k_k1: np.ndarray, z_prev: np.ndarray | None = None
+              T_net_k_k1: np.ndarray, z_prev: np.ndarray | None = None, road=None
               ) -> tuple[np.ndarray, PoseInfo]:
         """The pose of correspondences ``pts_k`` -> ``pts_k1`` (N, 2) with frame k's depth at
         them ``z_k`` (N,) (and, where known, their depth from the previous pair ``z_prev``,
-        NaN elsewhere): what :meth:`estimate` does after tracking."""
+        NaN elsewhere): what :meth:`estimate` does after tracking. ``road``: a function
+        ``(R, t_unit, length_guess) -> (length or None, road corners)`` (the road plane's
+        length, :func:`vo.inference.road_scale.road_length`), or None."""
         cfg = self.cfg
         K = np.asarray(K, dtype=np.float64)
         T_net = np.asarray(T_net_k_k1, dtype=np.float64)
@@ -593,7 +647,7 @@ class GeometricPose:
         info = PoseInfo(source="network", tracked=len(pts_k))
         T = None
         if len(pts_k) >= cfg.min_inliers:
-            T = self._solve(pts_k, pts_k1, z_k, z_prev, K, T_net, info)
+            T = self._solve(pts_k, pts_k1, z_k, z_prev, K, T_net, info, road)
         else:
             info.reason = "too few tracked corners"
         if T is None:
@@ -602,7 +656,7 @@ class GeometricPose:
         self.stats.add(info)
         return T, info
 
-    def _solve(self, pts_k, pts_k1, z_net, z_prev, K, T_net, info: PoseInfo):
+    def _solve(self, pts_k, pts_k1, z_net, z_prev, K, T_net, info: PoseInfo, road=None):
         cfg = self.cfg
         pnp = _Lazy(lambda: self._pnp(pts_k, pts_k1, z_net, K, T_net))
         if cfg.method != "pnp":
@@ -614,7 +668,8 @@ class GeometricPose:
                 R, t, good, z_unit = est
                 info.parallax_px = derotated_parallax(pts_k[good], pts_k1[good], K, R)
                 if cfg.method == "essential" or info.parallax_px >= cfg.min_parallax_px:
-                    scale = self._scale(z_net, z_prev, z_unit, info)
+                    on_road = None if road is None else (lambda g, R=R, t=t: road(R, t, g))
+                    scale = self._scale(z_net, z_prev, z_unit, info, on_road)
                     if scale is not None:
                         info.source, info.inliers = "essential", int(good.sum())
                         self._length = scale
@@ -641,7 +696,7 @@ class GeometricPose:
             return False
         return pnp.value is not None and _rotation_gap_deg(R_k1_k.T, pnp.value[0][:3, :3]) > gap
 
-    def _scale(self, z_net, z_prev, z_unit, info: PoseInfo) -> float | None:
+    def _scale(self, z_net, z_prev, z_unit, info: PoseInfo, road=None) -> float | None:
         cfg = self.cfg
         s_depth = _median_ratio(z_net, z_unit, cfg.min_inliers)
         s_track = _median_ratio(z_prev, z_unit, cfg.min_carried)
@@ -651,6 +706,11 @@ class GeometricPose:
         else:
             a = cfg.depth_scale_weight
             scale = math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
+        if road is not None and scale is not None:  # the road plane: an absolute length
+            info.scale_road, info.road_points = road(scale)
+            if info.scale_road is not None:
+                w = cfg.ground_scale_weight
+                scale = math.exp((1 - w) * math.log(scale) + w * math.log(info.scale_road))
         if s_track is None or self._length is None:
             self._rate = 0.0  # only along unbroken tracks: a fallback resets the prior
         elif scale is not None:

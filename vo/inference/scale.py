@@ -125,7 +125,15 @@ GROUND_MIN_NORMAL_Y = 0.85
 
 
 def ground_height(depth: np.ndarray, K: np.ndarray) -> float | None:
-    """The camera's height above the ground plane, in ``depth``'s unit, or None.
+    """The camera's height above the ground plane, in ``depth``'s unit, or None
+    (:func:`ground_plane`'s distance)."""
+    plane = ground_plane(depth, K)
+    return None if plane is None else plane[1]
+
+
+def ground_plane(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """``(normal, h)``: the ground plane ``normal . X = h`` of a depth map (``normal`` (3,) unit,
+    pointing down, +y; ``h`` the camera's height above it in ``depth``'s unit), or None.
 
     Back-projects every 2nd pixel of the bottom :data:`GROUND_FRACTION` of the image, fits a
     plane by RANSAC (3-point hypotheses, nearly level, below the camera; the largest consensus
@@ -173,8 +181,9 @@ def ground_height(depth: np.ndarray, K: np.ndarray) -> float | None:
     normal = np.linalg.eigh(cov)[1][:, 0]  # the least-variance direction
     if abs(normal[1]) < GROUND_MIN_NORMAL_Y:
         return None
+    normal = -normal if normal[1] < 0 else normal
     h = abs(float(normal @ c))
-    return h if math.isfinite(h) and h > 0 else None
+    return (normal, h) if math.isfinite(h) and h > 0 else None
 
 
 def pair_scale_ratio(depth_k: np.ndarray, depth_k1: np.ndarray, K: np.ndarray,

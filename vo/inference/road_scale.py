@@ -1,0 +1,221 @@
+"""A pair's translation length from the road in front of the car (``vo-run --pose geometric``).
+
+The geometric back-end (:mod:`vo.inference.geometric`) gets each pair's rotation and the
+direction of its translation from the essential matrix; the length needs something metric. The
+network's depth gives one, but in a unit that changes with the scene: its road is anchored to
+the camera's height, its parked cars and façades are not, and the tracked corners sit mostly on
+those. The road itself is a plane at a known distance below the camera, which does not change
+while driving: triangulate corners of the road at unit baseline, fit the plane, and the
+translation's length is ``camera_height / h_unit`` (classical monocular VO's ground-plane scale:
+Kitt et al. IV 2011; Song & Chandraker CVPR 2014).
+
+Road texture is fine-grained and the road's image motion is a strong homography (the near road
+moves tens of pixels and shears), which plain Lucas-Kanade tracks badly. So :func:`road_length`
+first warps frame k+1 into frame k's view of the road with the *predicted* road homography
+``H = K (R + t n^T / h) K^-1`` (the essential matrix's rotation, its direction at the pair's
+current length, the network depth's road plane ``n, h``), detects Shi-Tomasi corners in the
+bottom of frame k, tracks them into the warped frame at native resolution (a small residual
+motion, forward-backward checked), maps them back through ``H`` and triangulates them with the
+essential matrix's ``R, t``. A RANSAC plane, nearly level and below the camera, collects the
+road's corners (parked cars, kerbs and the car ahead fall out), and its distance is
+``h_unit`` (fitted in inverse depth, where the triangulation's noise is even:
+:func:`fit_road_plane`). Lucas-Kanade's tracks lean towards the warp's guess (it models a
+shift, not the residual homography), so a second pass warps with the plane the first fitted. Numpy and OpenCV only.
+
+Chosen on KITTI 04 and raw drive 0005 (bench/bench_pose.py; docs/pose.md): on 04 the per-pair
+length is within 4 % (log spread) of the ground truth's, on 0005's residential street 17 %
+(parked cars along the whole road; the fusion weight in :class:`vo.inference.geometric.
+GeometricConfig` is what makes that usable).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "RoadScaleConfig",
+    "fit_road_plane",
+    "predicted_road_homography",
+    "road_corners",
+    "road_length",
+]
+
+
+@dataclass(frozen=True)
+class RoadScaleConfig:
+    """Knobs of :func:`road_length`; chosen on KITTI 04 and raw drive 0005."""
+
+    track_width: int = 640        # frames wider than this are measured resized to it (0:
+    #                               native size; KITTI at about half size: the same per-pair
+    #                               spread on 04 / raw 0005 as native, for half the cost)
+    fraction: float = 0.35        # the bottom fraction of the frame searched for road corners
+    side_margin: float = 0.15     # ... without this fraction of the width on either side
+    bottom_margin_px: int = 5     # ... and the last rows (the bonnet's edge, rectification)
+    corners: int = 500            # Shi-Tomasi corners at most
+    quality: float = 0.001        # ... their quality relative to the strongest (road grain)
+    min_distance: int = 5         # ... pixels apart (of the measured size)
+    window: int = 15              # Lucas-Kanade window (pixels of the measured size) on the
+    #                               warped frame
+    fb_max_px: float = 0.2        # forward-backward disagreement kept
+    min_points: int = 30          # road corners the plane needs
+    plane_tolerance: float = 0.05  # inlier distance, a fraction of the plane's distance
+    min_normal_y: float = 0.95    # the plane within ~18 deg of level (y down in the camera)
+    passes: int = 2               # track, fit, re-warp with the fitted plane, track again (the
+    #                               tracks lean towards the warp's guess: 15 % off gives 3 %
+    #                               off after one pass on a rendered road, < 1 % after two)
+    iterations: int = 200         # RANSAC hypotheses (a fixed seed: the same input, the same
+    #                               plane)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def predicted_road_homography(K: np.ndarray, R: np.ndarray, t: np.ndarray, normal: np.ndarray,
+                              height: float) -> np.ndarray:
+    """``K (R + t n^T / h) K^-1``: pixels of frame k on the plane ``n . X = h`` (camera k) to
+    frame k+1, for ``X_k+1 = R X_k + t``."""
+    K = np.asarray(K, dtype=np.float64)
+    return K @ (np.asarray(R, float) + np.outer(t, np.asarray(normal, float) / height)) @ \
+        np.linalg.inv(K)
+
+
+def _roi(shape: tuple[int, int], cfg: RoadScaleConfig) -> tuple[int, int, int, int]:
+    H, W = shape
+    v0 = int(H * (1 - cfg.fraction))
+    v1 = H - cfg.bottom_margin_px
+    u0, u1 = int(W * cfg.side_margin), int(W * (1 - cfg.side_margin))
+    return v0, v1, u0, u1
+
+
+def road_corners(gray_k: np.ndarray, gray_k1: np.ndarray, H_pred: np.ndarray,
+                 cfg: RoadScaleConfig, exclude: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of the bottom of ``gray_k`` and where they are in ``gray_k1`` (both (N, 2),
+    native pixels), tracked on ``gray_k1`` warped by ``H_pred`` (frame k pixel -> frame k+1)
+    into frame k's view; ``exclude`` (H, W) bool: no corner there (possibly-moving objects)."""
+    v0, v1, u0, u1 = _roi(gray_k.shape, cfg)
+    empty = np.zeros((0, 2))
+    if v1 - v0 < 8 or u1 - u0 < 8:
+        return empty, empty
+    crop = np.array([[1.0, 0, u0], [0, 1.0, v0], [0, 0, 1.0]])  # crop pixel -> frame pixel
+    warped = cv2.warpPerspective(gray_k1, H_pred @ crop, (u1 - u0, v1 - v0),
+                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    a = np.ascontiguousarray(gray_k[v0:v1, u0:u1])
+    mask = None
+    if exclude is not None:
+        mask = np.where(exclude[v0:v1, u0:u1], 0, 255).astype(np.uint8)
+    c = cv2.goodFeaturesToTrack(a, cfg.corners, cfg.quality, cfg.min_distance, mask=mask)
+    if c is None:
+        return empty, empty
+    p0 = c.reshape(-1, 1, 2).astype(np.float32)
+    win = (cfg.window, cfg.window)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, warped, p0, p0.copy(), winSize=win, maxLevel=1,
+                                         flags=flags)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(warped, a, p1, p0.copy(), winSize=win, maxLevel=1,
+                                          flags=flags)
+    fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+    ok = (st.ravel() > 0) & (st2.ravel() > 0) & (fb < cfg.fb_max_px)
+    pk = p0.reshape(-1, 2)[ok].astype(np.float64) + [u0, v0]
+    q = np.c_[p1.reshape(-1, 2)[ok].astype(np.float64) + [u0, v0], np.ones(int(ok.sum()))]
+    q = q @ H_pred.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pk1 = q[:, :2] / q[:, 2:]
+    good = np.isfinite(pk1).all(axis=1)
+    return pk[good], pk1[good]
+
+
+def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
+                   ) -> tuple[float, int, np.ndarray] | None:
+    """``(h, inliers, normal)``: the distance from the camera of the nearly level plane below it that
+    holds most of the points ``X`` (N, 3) in front of the camera, or None when it holds fewer
+    than ``cfg.min_points``.
+
+    Fitted in inverse depth, where triangulation's noise is even (a point's depth error grows
+    with its depth squared; a least-squares plane through the points themselves tilts towards
+    the far ones and comes out 5 % too close on a rendered road): a point ``Z r`` on the plane
+    ``n . X = h`` (``r`` its ray with ``r_z = 1``) has ``1 / Z = m . r`` with ``m = n / h``, a
+    linear model; RANSAC over 3-point solutions (level and below the camera), inliers within
+    ``cfg.plane_tolerance`` of each point's inverse depth, then least squares on them."""
+    X = np.asarray(X, dtype=np.float64)
+    X = X[np.isfinite(X).all(axis=1) & (X[:, 2] > 0)]
+    if len(X) < max(3, cfg.min_points):
+        return None
+    r, w = X / X[:, 2:], 1.0 / X[:, 2]
+    rng = np.random.default_rng(0)
+    picks = np.stack([rng.choice(len(X), 3, replace=False) for _ in range(cfg.iterations)])
+    A = r[picks]                                            # (iters, 3, 3)
+    ok = np.abs(np.linalg.det(A)) > 1e-12
+    if not ok.any():
+        return None
+    m = np.linalg.solve(A[ok], w[picks[ok]][..., None])[..., 0]  # (hyp, 3)
+    norm = np.linalg.norm(m, axis=1)
+    level = (m[:, 1] >= cfg.min_normal_y * norm) & (norm > 0)
+    if not level.any():
+        return None
+    m = m[level]
+    counts = (np.abs(r @ m.T - w[:, None]) < cfg.plane_tolerance * w[:, None]).sum(axis=0)
+    best = m[int(np.argmax(counts))]
+    inl = np.abs(r @ best - w) < cfg.plane_tolerance * w
+    if inl.sum() < cfg.min_points:
+        return None
+    m = np.linalg.lstsq(r[inl], w[inl], rcond=None)[0]
+    norm = float(np.linalg.norm(m))
+    if not (math.isfinite(norm) and norm > 0 and m[1] >= cfg.min_normal_y * norm):
+        return None
+    return 1.0 / norm, int(inl.sum()), m / norm
+
+
+def _resized(gray_k, gray_k1, K, exclude, width: int):
+    """The pair, its K and mask at ``width`` (pixel centres on integers: ``u' = (u + 0.5) s -
+    0.5``); the road's plane at unit baseline does not depend on the pixels' size."""
+    s = width / gray_k.shape[1]
+    size = (width, max(8, round(gray_k.shape[0] * s)))
+    sx, sy = size[0] / gray_k.shape[1], size[1] / gray_k.shape[0]
+    small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (gray_k, gray_k1)]
+    Ks = K.copy()
+    Ks[0] *= sx
+    Ks[1] *= sy
+    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    if exclude is not None:
+        exclude = cv2.resize(exclude.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    return small[0], small[1], Ks, exclude
+
+
+def road_length(gray_k: np.ndarray, gray_k1: np.ndarray, K: np.ndarray, R: np.ndarray,
+                t_unit: np.ndarray, length_guess: float, plane: tuple[np.ndarray, float],
+                camera_height: float, cfg: RoadScaleConfig | None = None,
+                exclude: np.ndarray | None = None) -> tuple[float | None, int]:
+    """``(length, road corners)``: the translation length of the pair (``X_k+1 = R X_k + t``,
+    ``t = length * t_unit``) that puts the road ``camera_height`` below camera k, or ``(None,
+    n)`` where the road's plane is not found. ``gray_k``, ``gray_k1``: native uint8 (H, W);
+    ``K`` native; ``length_guess`` and ``plane`` (the road's normal and distance in the same
+    unit as ``camera_height``, e.g. the network depth's): only the warp's starting point."""
+    cfg = cfg or RoadScaleConfig()
+    K = np.asarray(K, dtype=np.float64)
+    if 0 < cfg.track_width < gray_k.shape[1]:
+        gray_k, gray_k1, K, exclude = _resized(gray_k, gray_k1, K, exclude, cfg.track_width)
+    t_unit = np.asarray(t_unit, dtype=np.float64)
+    t_unit = t_unit / np.linalg.norm(t_unit)
+    normal, h = plane[0], plane[1] / length_guess  # the guess's plane at unit baseline
+    fit, count = None, 0
+    for _ in range(cfg.passes):
+        H_pred = predicted_road_homography(K, R, t_unit, normal, h)
+        pk, pk1 = road_corners(gray_k, gray_k1, H_pred, cfg, exclude)
+        count = len(pk)
+        if count < cfg.min_points:
+            return None, count
+        X = cv2.triangulatePoints(K @ np.c_[np.eye(3), np.zeros(3)], K @ np.c_[R, t_unit],
+                                  pk.T, pk1.T)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            X = (X[:3] / X[3]).T
+        fit = fit_road_plane(X[X[:, 1] > 0], cfg)
+        if fit is None:
+            return None, count
+        h, _, normal = fit  # the next pass warps with the road as measured
+    return camera_height / fit[0], fit[1]
