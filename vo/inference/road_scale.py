@@ -58,8 +58,11 @@ class RoadScaleConfig:
     corners: int = 500            # Shi-Tomasi corners at most
     quality: float = 0.001        # ... their quality relative to the strongest (road grain)
     min_distance: int = 5         # ... pixels apart (of the measured size)
-    window: int = 15              # Lucas-Kanade window (pixels of the measured size) on the
+    window: int = 11              # Lucas-Kanade window (pixels of the measured size) on the
     #                               warped frame
+    levels: int = 0               # ... pyramid levels above it: none, the warp leaves a small
+    #                               motion (window 15 and one level: 04's per-pair spread 3.4 %
+    #                               against 2.1 % here, raw 0005's 11 / 12 %, twice the cost)
     fb_max_px: float = 0.2        # forward-backward disagreement kept
     min_points: int = 30          # road corners the plane needs
     plane_tolerance: float = 0.05  # inlier distance, a fraction of the plane's distance
@@ -114,10 +117,10 @@ def road_corners(gray_k: np.ndarray, gray_k1: np.ndarray, H_pred: np.ndarray,
     p0 = c.reshape(-1, 1, 2).astype(np.float32)
     win = (cfg.window, cfg.window)
     flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, warped, p0, p0.copy(), winSize=win, maxLevel=1,
-                                         flags=flags)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(warped, a, p1, p0.copy(), winSize=win, maxLevel=1,
-                                          flags=flags)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, warped, p0, p0.copy(), winSize=win,
+                                         maxLevel=cfg.levels, flags=flags)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(warped, a, p1, p0.copy(), winSize=win,
+                                          maxLevel=cfg.levels, flags=flags)
     fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
     ok = (st.ravel() > 0) & (st2.ravel() > 0) & (fb < cfg.fb_max_px)
     pk = p0.reshape(-1, 2)[ok].astype(np.float64) + [u0, v0]
@@ -127,6 +130,17 @@ def road_corners(gray_k: np.ndarray, gray_k1: np.ndarray, H_pred: np.ndarray,
         pk1 = q[:, :2] / q[:, 2:]
     good = np.isfinite(pk1).all(axis=1)
     return pk[good], pk1[good]
+
+
+def _triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """``count`` triples (count, 3) of distinct indices below ``n`` (n >= 3)."""
+    a = rng.integers(0, n, count)
+    b = (a + rng.integers(1, n, count)) % n                 # != a
+    c = rng.integers(0, n - 2, count)                       # the third: skip a and b
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c = c + (c >= lo)
+    c = c + (c >= hi)
+    return np.stack([a, b, c], axis=1)
 
 
 def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
@@ -147,7 +161,7 @@ def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
         return None
     r, w = X / X[:, 2:], 1.0 / X[:, 2]
     rng = np.random.default_rng(0)
-    picks = np.stack([rng.choice(len(X), 3, replace=False) for _ in range(cfg.iterations)])
+    picks = _triples(rng, len(X), cfg.iterations)
     A = r[picks]                                            # (iters, 3, 3)
     ok = np.abs(np.linalg.det(A)) > 1e-12
     if not ok.any():
