@@ -355,10 +355,9 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
     if cpu_supports_bf16():
         return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
                                  "bf16 is faster, approximate)")
-    try:
-        import onnx  # noqa: F401  (the export needs it)
-        import onnxruntime  # noqa: F401
-    except ImportError:
+    from importlib.util import find_spec
+
+    if find_spec("onnx") is None or find_spec("onnxruntime") is None:  # found, not imported
         return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
                                  "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
     return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "

@@ -169,41 +169,47 @@ class InferenceModel:
 
     # ------------------------------------------------------------------------------ onnx
     def _init_onnx(self, onnx_dir, calibration, size) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise BackendError("--backend onnx needs onnxruntime: pip install "
-                               "'struct2depth-vo[onnx]'") from None
+        ort = import_onnxruntime()
         if size is None:
             raise BackendError("--backend onnx needs the network size (W, H)")
-        W, H = size
-        root = Path(onnx_dir) if onnx_dir else default_onnx_cache()
-        key = _state_key(self.model, size)
-        d = root / key
-        if not (d / "depth.onnx").is_file() or not (d / "ego_motion.onnx").is_file():
-            export_model_onnx(self.model, d, size)
-        depth_file = d / "depth.onnx"
-        if self.precision == "int8":
-            if calibration is None:
-                calibration = torch.rand(4, 3, H, W)
-                self.calibration_source = "4 random frames (no calibration frames given)"
-                note = ("--precision int8: no calibration frames given, the depth net's "
-                        "activation ranges are calibrated on 4 random frames, not on footage")
-                self.assumptions.append(note)
-                warnings.warn(note, stacklevel=3)
-            else:
-                self.calibration_source = f"{len(calibration)} frames"
-            cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
-            depth_file = d / f"depth_int8_{cal_key}.onnx"
-            if not depth_file.is_file():
-                quantize_depth_int8(d / "depth.onnx", depth_file, calibration)
+        d = (Path(onnx_dir) if onnx_dir else default_onnx_cache()) / _state_key(self.model, size)
         so = ort.SessionOptions()
         so.intra_op_num_threads = torch.get_num_threads()
         so.inter_op_num_threads = 1
-        prov = ["CPUExecutionProvider"]
-        self._depth_sess = ort.InferenceSession(str(depth_file), so, providers=prov)
-        self._ego_sess = ort.InferenceSession(str(d / "ego_motion.onnx"), so, providers=prov)
-        self.onnx_files = {"depth": str(depth_file), "ego_motion": str(d / "ego_motion.onnx")}
+        # the pool's threads wait blocked, not spinning: a spinning thread holds its core while
+        # the other one, or the decode, the batching and torch's threads between the runs, wait
+        # for one (2 cores, loaded: the depth net 75 against 141 ms a frame spinning inside a
+        # run only; bench/bench_lite.py, issue 25)
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        export = lambda: export_model_onnx(self.model, d, size)
+        ego_file = d / "ego_motion.onnx"
+        self._ego_sess = _cached_session(ort, ego_file, so, export, ["frames"], "transforms")
+        depth_file = d / "depth.onnx"
+        self._depth_sess = _cached_session(ort, depth_file, so, export, ["images"], "depth")
+        if self.precision == "int8":
+            depth_file = self._int8_file(d, calibration, size)
+            self._depth_sess = _cached_session(
+                ort, depth_file, so, lambda: quantize_depth_int8(d / "depth.onnx", depth_file,
+                                                                 self._calibration),
+                ["images"], "depth")
+        self.onnx_files = {"depth": str(depth_file), "ego_motion": str(ego_file)}
+
+    def _int8_file(self, d: Path, calibration, size) -> Path:
+        """The int8 depth graph's cache file for these calibration frames (random ones, said
+        in ``assumptions``, when none are given)."""
+        W, H = size
+        if calibration is None:
+            calibration = torch.rand(4, 3, H, W)
+            self.calibration_source = "4 random frames (no calibration frames given)"
+            note = ("--precision int8: no calibration frames given, the depth net's "
+                    "activation ranges are calibrated on 4 random frames, not on footage")
+            self.assumptions.append(note)
+            warnings.warn(note, stacklevel=4)
+        else:
+            self.calibration_source = f"{len(calibration)} frames"
+        self._calibration = calibration
+        cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
+        return d / f"depth_int8_{cal_key}.onnx"
 
     # ------------------------------------------------------------------------------ API
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
@@ -236,6 +242,45 @@ class InferenceModel:
         with torch.no_grad():
             vec = self._run(lambda t: self._ego_net(t, static), x)
         return self.model.ego_net.transforms(vec.float())
+
+
+def import_onnxruntime():
+    """``onnxruntime``, imported with its telemetry off (``ORT_DISABLE_TELEMETRY``, unless the
+    environment says otherwise): its import otherwise writes a device id under
+    ``~/.cache/Microsoft``, and a vo-run writes nothing outside its run directory and the ONNX
+    cache. BackendError where it is not installed."""
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+    try:
+        import onnxruntime
+    except ImportError:
+        raise BackendError("--backend onnx needs onnxruntime: pip install "
+                           "'struct2depth-vo[onnx]'") from None
+    return onnxruntime
+
+
+def _cached_session(ort, path: Path, so, build, inputs: list[str], output: str):
+    """An ONNX Runtime session of the cache file ``path``, written by ``build()`` where it is
+    missing, and rebuilt once where it does not load or is not the graph expected (inputs
+    ``inputs``, an output ``output``): a truncated, corrupt or foreign file in the cache is
+    replaced, never crashed on (the cache holds only files this toolkit wrote)."""
+    prov = ["CPUExecutionProvider"]
+    for attempt in range(2):
+        if attempt or not path.is_file():
+            build()
+        try:
+            sess = ort.InferenceSession(str(path), so, providers=prov)
+        except Exception as exc:  # noqa: BLE001  (onnxruntime's errors are bare Exceptions)
+            if attempt:
+                raise BackendError(f"{path}: ONNX Runtime cannot load the file it just "
+                                   f"exported ({exc})") from None
+            continue
+        names_in = [i.name for i in sess.get_inputs()]
+        if names_in == inputs and output in [o.name for o in sess.get_outputs()]:
+            return sess
+        if attempt:
+            raise BackendError(f"{path}: the exported graph has inputs {names_in}, expected "
+                               f"{inputs} and an output {output!r}")
+    raise AssertionError("unreachable")
 
 
 def default_onnx_cache() -> Path:
