@@ -235,14 +235,15 @@ class FrameSource:
         import torch
 
         native = self.seq.read_image(j, keep_gray=True)
-        img = torch.from_numpy(self.pre.image(native))
-        img = img.permute(2, 0, 1).float()
+        # channels first in uint8 (a third of the bytes), so every later stack is a plain copy
+        img = torch.from_numpy(np.ascontiguousarray(self.pre.image(native).transpose(2, 0, 1)))
+        img = img.float()
         native_mask = self.seq.read_mask(j) if (self.use_masks or (
             self.native is not None and self.seq.has_masks)) else None
         mask = self.pre.mask(native_mask) if self.use_masks else None
         if self.native is not None:
             self.native[j] = (native, native_mask)
-        return img / 255.0, mask
+        return img.div_(255.0), mask
 
     def load(self, j: int):
         if j not in self.cache:
@@ -275,17 +276,18 @@ def _triplet_batch(frames: FrameSource, chunk: list[int], class_of: dict, K, siz
 
     from vo.data.instances import align_triplet, renumber
 
-    imgs, masks_l, classes_l, orig_ids = [], [], [], []
-    for c in chunk:
-        trip = [frames.load(j) for j in (c - 1, c, c + 1)]
-        imgs.append(torch.stack([t[0] for t in trip]))
+    masks_l, classes_l, orig_ids = [], [], []
+    trips = [[frames.load(j) for j in (c - 1, c, c + 1)] for c in chunk]
+    # one copy of the batch's frames (each is read and converted once, in FrameSource.load)
+    images = torch.stack([t[0] for trip in trips for t in trip]).unflatten(0, (len(chunk), 3))
+    for trip in trips:
         if frames.use_masks:
             aligned = align_triplet([t[1] for t in trip], frames.id_alignment)
             m, cl, order = renumber(aligned, class_of, MAX_INSTANCES)
             masks_l.append(torch.from_numpy(m))
             classes_l.append(torch.from_numpy(cl))
             orig_ids.append(order)
-    bt = {"images": torch.stack(imgs).to(device), "K": K.expand(len(chunk), 3, 3)}
+    bt = {"images": images.to(device), "K": K.expand(len(chunk), 3, 3)}
     if frames.use_masks:
         bt["masks"] = torch.stack(masks_l).to(device)
         bt["instance_classes"] = torch.stack(classes_l).to(device)
