@@ -99,6 +99,34 @@ def test_default_run_writes_only_its_run_dir_and_the_onnx_cache(tmp_path):
     inf = json.loads((out / "run.json").read_text())["config"]["inference"]
     assert (inf["backend"], inf["precision"], inf["cpu_bf16"]) == ("onnx", "fp32", False)
     assert inf["chosen"].startswith("default: ONNX Runtime fp32 on a CPU without native bf16")
+    # the networks on ONNX Runtime's --threads, torch's glue on one thread, both recorded
+    assert inf["onnx_threads"] == 1 and inf["torch_threads"].startswith("1: ")
+    assert inf["threads"] == 1
+
+
+def test_pipelined_onnx_run_writes_what_the_serial_one_writes(tmp_path):
+    """The default path's reader and writer threads (on by ``--pipeline auto`` once torch's
+    glue runs on one thread) change no byte of the outputs."""
+    _onnx()
+    from vo.cli.run import main
+
+    _write_sequence(tmp_path, 9)
+    runs = {}
+    for flag in ("--pipeline", "--no-pipeline"):
+        out = tmp_path / flag.strip("-")
+        assert main(["p", "--data-root", str(tmp_path), "--size", f"{W}x{H}", "--out",
+                     str(out), "--no-eval", "--threads", "1", "--backend", "onnx",
+                     "--batch", "3", flag]) == 0
+        runs[flag] = out
+        assert json.loads((out / "run.json").read_text())["config"]["inference"][
+            "pipeline"] is (flag == "--pipeline")
+    a, b = runs.values()
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert Path("depth/000008.npy") in files
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    for f in files:
+        if f.name != "run.json":
+            assert (a / f).read_bytes() == (b / f).read_bytes(), f
 
 
 @pytest.mark.parametrize("pipeline", ["--pipeline", "--no-pipeline"])

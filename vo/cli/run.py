@@ -365,6 +365,20 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
                             "--backend torch for torch)")
 
 
+def glue_threads() -> str:
+    """Every network of a baseline run on ONNX Runtime (its own pool, sized by ``--threads``):
+    torch is left with the work between them (stacking and converting frames, small SE(3)
+    products), on one thread, and says so for run.json. Two torch threads stalled on each
+    other's barriers there for copies of a few MB; with one (and the reader and writer threads
+    that ``--pipeline auto`` then turns on) vo-run 04 ran 1.3x faster end to end on 2 loaded
+    cores (AVX2 cap), the same files (issue 25)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return ("1: the networks run on ONNX Runtime's onnx_threads; torch only stacks and "
+            "converts frames between them")
+
+
 def _open_input(args):
     """``(data_root, seq, frames)``: the sequence the flags name (the demo generated if
     missing), its warnings printed, the run's frame range."""
@@ -458,6 +472,8 @@ def _run_model(args, seq, model, device: str, size, frames):
     except BackendError as exc:
         raise RunError(str(exc)) from None
     inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
+    if backend == "onnx" and args.mode == "baseline":
+        inference["torch_threads"] = glue_threads()
     for note in run_model.assumptions:
         _assume(seq, note)
     if backend == "onnx" and args.mode == "motion":

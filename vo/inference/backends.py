@@ -137,6 +137,7 @@ class InferenceModel:
              "cpu_bf16": cpu_supports_bf16()}
         if self.backend == "onnx":  # what the exported graphs do not cover runs on torch
             d["torch_parts"] = ["masked ego-motion", "object motion"]
+            d["onnx_threads"] = self.onnx_threads
         if self.calibration_source is not None:
             d["int8_calibration"] = self.calibration_source
         return d
@@ -174,7 +175,7 @@ class InferenceModel:
             raise BackendError("--backend onnx needs the network size (W, H)")
         d = (Path(onnx_dir) if onnx_dir else default_onnx_cache()) / _state_key(self.model, size)
         so = ort.SessionOptions()
-        so.intra_op_num_threads = torch.get_num_threads()
+        self.onnx_threads = so.intra_op_num_threads = torch.get_num_threads()
         so.inter_op_num_threads = 1
         # the pool's threads wait blocked, not spinning: a spinning thread holds its core while
         # the other one, or the decode, the batching and torch's threads between the runs, wait
