@@ -13,7 +13,9 @@ rounds of monodepth2's networks (depth net on a frame plus its pose net on a pai
 (torch fp32 with batch norm folded, ONNX Runtime fp32); then ``vo-run`` end to end on
 ``--sequence`` (the loop of run.json's ``timings``: decode, resize, networks, scale chain,
 writes) with its defaults and no ``--checkpoint`` (what it chooses for that CPU, printed from
-run.json's ``config.inference``), and with the teacher given explicitly.
+run.json's ``config.inference``), and with the teacher given explicitly; then where the
+default run's frame goes, ms per frame by stage (``bench/stage_times.py``: PNG decode, resize,
+conversion, batching, each network, the scale chain, writes, the rest of the loop).
 
 Accuracy (in this process, torch fp32): validation sets only unless ``--held-out``: depth Abs
 Rel on the held-out synthetic test1 / test2 (every 3rd frame, ``bench_learning.evaluate``), the
@@ -105,9 +107,19 @@ def child(args) -> dict:
                 r = _vo_run(seq + extra, Path(tmp) / "run")
                 if label not in e2e or r["loop_s"] < e2e[label]["loop_s"]:
                     e2e[label] = r
-    res["e2e"] = e2e
+        res["e2e"] = e2e
+        res["stages"] = _default_stages(seq, Path(tmp) / "stages")
     res["load_average_end"] = os.getloadavg()
     return res
+
+
+def _default_stages(seq: list[str], out: Path) -> dict:
+    """Where the default run's loop goes, ms per frame by stage (``stage_times``: one more run
+    of vo-run's defaults in this process, timers around each stage's functions)."""
+    from stage_times import stage_times
+
+    stages, manifest = stage_times([*seq, "--no-eval", "--out", str(out), "--overwrite"])
+    return {k: 1e3 * v / manifest["frame_count"] for k, v in stages.items()}
 
 
 def speed(args) -> list[dict]:
@@ -162,6 +174,7 @@ def _print_speed(results: list[dict]) -> None:
     print("| load average (start, end) | " + " | ".join(
         f"{r['load_average_start'][0]:.1f}, {r['load_average_end'][0]:.1f}" for r in results)
         + " |")
+    _print_stages(results, heads)
     for r in results:
         e = r["e2e"]["vo-run default"]
         print(f"\n{r['isa']}: vo-run default chose {e['checkpoint']}: model: {e['model']}; "
@@ -170,6 +183,22 @@ def _print_speed(results: list[dict]) -> None:
         m = r["networks_ms"]["monodepth2|depth"] + r["networks_ms"]["monodepth2|ego"]
         print(f"  targets: {m / ms:.2f}x monodepth2 (>= 2: {'met' if m / ms >= 2 else 'short'}),"
               f" {1e3 / ms:.1f} frames/s (>= 15: {'met' if 1e3 / ms >= 15 else 'short'})")
+
+
+def _print_stages(results: list[dict], heads: list[str]) -> None:
+    """The default run's loop by stage, one column per ISA (stages on the pipeline's reader or
+    writer thread overlap the loop and are not in its sum)."""
+    print("\n### Where the default run's frame goes (ms/frame; one more run, timers around each "
+          "stage: bench/stage_times.py)\n")
+    print("| stage | " + " | ".join(heads) + " |")
+    print("|---|" + "---|" * len(results))
+    names = sorted({k for r in results for k in r["stages"]},
+                   key=lambda k: -max(r["stages"].get(k, 0.0) for r in results))
+    for k in names:
+        print(f"| {k} | " + " | ".join(f"{r['stages'].get(k, 0.0):.1f}" for r in results) + " |")
+    print("| **loop** | " + " | ".join(
+        f"**{sum(v for k, v in r['stages'].items() if 'thread)' not in k):.1f}**"
+        for r in results) + " |")
 
 
 def accuracy(args) -> dict:
