@@ -1,6 +1,7 @@
 """Where a vo-run's frame goes: the loop's time split by stage (issue 25).
 
-    python bench/stage_times.py [VO-RUN FLAGS ...]      e.g. 04 --data-root ../shared/data/kitti-odometry-mini
+    python bench/stage_times.py [--stages-json OUT] [VO-RUN FLAGS ...]
+    python bench/stage_times.py 04 --data-root ../shared/data/kitti-odometry-mini
 
 runs ``vo-run`` in this process with timers around the functions each stage calls and prints
 milliseconds per frame: PNG decode, resize, the rest of a frame's read (conversion to the
@@ -128,6 +129,11 @@ def main() -> int:
     import tempfile
 
     argv = sys.argv[1:]
+    json_out = None
+    if "--stages-json" in argv:
+        i = argv.index("--stages-json")
+        json_out = argv[i + 1]
+        del argv[i:i + 2]
     with tempfile.TemporaryDirectory() as tmp:
         if "--out" not in argv:
             argv += ["--out", str(Path(tmp) / "run")]
@@ -135,8 +141,11 @@ def main() -> int:
             argv.append("--no-eval")
         stages, manifest = stage_times(argv)
     inf = manifest["config"]["inference"]
+    if json_out:
+        Path(json_out).write_text(json.dumps({"frames": manifest["frame_count"],
+                                              "seconds": stages, "inference": inf}) + "\n")
     print_stages(stages, manifest["frame_count"],
-                 f"vo-run {' '.join(sys.argv[1:])} [{inf['backend']} {inf['precision']}, "
+                 f"vo-run {' '.join(argv)} [{inf['backend']} {inf['precision']}, "
                  f"{inf['threads']} threads, pipeline {inf['pipeline']}]")
     return 0
 

@@ -23,5 +23,6 @@ PY=${PYTHON:-python3}
 if ! "$PY" -c "import torch" 2>/dev/null; then
   "$PY" -m pip install -q "torch==2.13.0"
 fi
-# the onnx extra too: vo.export --onnx and vo-run --backend onnx ship, so their tests must run
+# onnx and onnxruntime are core dependencies since issue 25 (the default path on CPUs without
+# native bf16); the onnx extra names them again, for installs made before
 "$PY" -m pip install -q -e ".[dev,onnx]"
