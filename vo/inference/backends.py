@@ -179,8 +179,9 @@ class InferenceModel:
         so.inter_op_num_threads = 1
         # the pool's threads wait blocked, not spinning: a spinning thread holds its core while
         # the other one, or the decode, the batching and torch's threads between the runs, wait
-        # for one (2 cores, loaded: the depth net 75 against 141 ms a frame spinning inside a
-        # run only; bench/bench_lite.py, issue 25)
+        # for one (issue 25, 2 cores at load 10, one process, min of 12 interleaved runs: the
+        # depth net 75 ms a frame blocked against 141 spinning within runs only; vo-run 04's
+        # loop with the AVX2 cap 453 -> 274 ms a frame together with the engine's changes)
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         export = lambda: export_model_onnx(self.model, d, size)
         ego_file = d / "ego_motion.onnx"
