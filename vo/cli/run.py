@@ -355,15 +355,28 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
     if cpu_supports_bf16():
         return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
                                  "bf16 is faster, approximate)")
-    try:
-        import onnx  # noqa: F401  (the export needs it)
-        import onnxruntime  # noqa: F401
-    except ImportError:
+    from importlib.util import find_spec
+
+    if find_spec("onnx") is None or find_spec("onnxruntime") is None:  # found, not imported
         return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
                                  "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
     return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "
                             "than torch fp32 there, the same depth within ~1e-4 relative; "
                             "--backend torch for torch)")
+
+
+def glue_threads() -> str:
+    """Every network of a baseline run on ONNX Runtime (its own pool, sized by ``--threads``):
+    torch is left with the work between them (stacking and converting frames, small SE(3)
+    products), on one thread, and says so for run.json. Two torch threads stalled on each
+    other's barriers there for copies of a few MB; with one (and the reader and writer threads
+    that ``--pipeline auto`` then turns on) vo-run 04 ran 1.3x faster end to end on 2 loaded
+    cores (AVX2 cap), the same files (issue 25)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return ("1: the networks run on ONNX Runtime's onnx_threads; torch only stacks and "
+            "converts frames between them")
 
 
 def _open_input(args):
@@ -459,6 +472,8 @@ def _run_model(args, seq, model, device: str, size, frames):
     except BackendError as exc:
         raise RunError(str(exc)) from None
     inference = {**run_model.describe(), "wrapped": True, "chosen": chosen}
+    if backend == "onnx" and args.mode == "baseline":
+        inference["torch_threads"] = glue_threads()
     for note in run_model.assumptions:
         _assume(seq, note)
     if backend == "onnx" and args.mode == "motion":
