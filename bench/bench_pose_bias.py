@@ -2,7 +2,7 @@
 direction, or its length, measured pair by pair against the ground truth.
 
     python bench/bench_pose_bias.py [CKPT] [--shared ../shared/data] [--clips 04,06,01]
-        [--frames 51] [--json OUT.json]
+        [--frames 51] [--json OUT.json] [--reference-offset CLIP:AZ,EL ...]
 
 For each clip: one plain ``vo-run`` (the network's depth and motion, as ``--pose geometric``
 gets them), then ``vo.inference.geometric.GeometricPose`` with its defaults over the same
@@ -18,6 +18,11 @@ frames and depth, and pair by pair against the ground truth ``T_k_k+1``:
 - 5-frame ATE (m) as estimated; with the ground truth's rotation; with the ground truth's
   translation direction; and with each clip's mean direction offset taken out (an oracle: what
   the clip would score if the only error were that one constant).
+
+``--reference-offset 06:-0.34,0.12``: also the 5-frame ATE with an offset that an independent
+reference measured (bench/bench_direction_reference.py) taken out, instead of the estimate's
+own mean: what the clip would score against a ground truth whose direction that reference
+corrects.
 
 Printed, never asserted. The held-out 07 is not in the default clips.
 """
@@ -124,7 +129,8 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
     return out
 
 
-def bench_clip(model, size, shared: Path, name: str, n: int, work: Path) -> dict:
+def bench_clip(model, size, shared: Path, name: str, n: int, work: Path,
+               reference_offset: list[float] | None = None) -> dict:
     from vo.data import open_sequence
     from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
@@ -164,6 +170,11 @@ def bench_clip(model, size, shared: Path, name: str, n: int, work: Path) -> dict
         "ate5": _ate5(motions, gt_file, n), "ate5_gt_rotation": _ate5(with_gt_R, gt_file, n),
         "ate5_gt_direction": _ate5(with_gt_dir, gt_file, n),
         "ate5_offset_removed": _ate5(debiased, gt_file, n),
+        **({} if reference_offset is None else {
+            "reference_offset_deg": list(reference_offset),
+            "ate5_reference_offset_removed": _ate5(
+                [_rotate_direction(T, np.asarray(reference_offset)) for T in motions],
+                gt_file, n)}),
     }
 
 
@@ -176,7 +187,21 @@ def main() -> int:
     ap.add_argument("--clips", default="04,06,01")
     ap.add_argument("--frames", type=int, default=51)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--reference-offset", action="append", default=[], metavar="CLIP:AZ,EL",
+                    help="the ground truth's direction offset (deg) that an independent "
+                         "reference measured on CLIP (bench/bench_direction_reference.py): "
+                         "also score the estimate with it taken out; repeatable")
     args = ap.parse_args()
+    offsets = {}
+    for item in args.reference_offset:
+        clip, _, value = item.partition(":")
+        try:
+            offsets[clip] = [float(v) for v in value.split(",")]
+        except ValueError:
+            offsets[clip] = []
+        if len(offsets[clip]) != 2:
+            ap.exit(2, f"bench_pose_bias: --reference-offset {item!r}: expected CLIP:AZ,EL "
+                       f"(degrees)\n")
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     import cv2
 
@@ -188,7 +213,8 @@ def main() -> int:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.clips.split(","):
-            results.append(bench_clip(model, size, args.shared, name, args.frames, Path(tmp)))
+            results.append(bench_clip(model, size, args.shared, name, args.frames, Path(tmp),
+                                      offsets.get(name)))
             print(json.dumps(results[-1]), flush=True)
     print("\n| clip | rotation err (deg/pair) | direction offset az / el (deg) | spread az / el "
           "| offset with GT rotation | 5-frame ATE | with GT rotation | with GT direction "
@@ -201,6 +227,10 @@ def main() -> int:
               f"{s[0]:.2f} / {s[1]:.2f} | {g[0]:+.2f} / {g[1]:+.2f} | {r['ate5']:.4f} | "
               f"{r['ate5_gt_rotation']:.4f} | {r['ate5_gt_direction']:.4f} | "
               f"{r['ate5_offset_removed']:.4f} |")
+        if "ate5_reference_offset_removed" in r:
+            o = r["reference_offset_deg"]
+            print(f"| {r['clip']}: with the reference's offset {o[0]:+.2f} / {o[1]:+.2f} taken "
+                  f"out | | | | | {r['ate5_reference_offset_removed']:.4f} | | | |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
