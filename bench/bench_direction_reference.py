@@ -3,7 +3,8 @@ estimate of the translation's direction against each reference, per clip.
 
     python bench/bench_direction_reference.py [--shared ../shared/data] [--clips 04,06]
         [--raw-drive 2011_09_26_drive_0005_sync] [--synth-root DIR | --synth-seeds 102,103]
-        [--synth-frames 120] [--chord 10] [--skip synth,raw,clips] [--json OUT.json]
+        [--synth-frames 120] [--synth-lengths 0.6,inf] [--chord 10]
+        [--skip synth,raw,clips] [--json OUT.json]
 
 Estimates (each pair k -> k+1, no network involved: the direction needs none):
 
@@ -130,12 +131,13 @@ def mono_matches(g0, g1, which: str, sift: Sift | None):
     return a, b
 
 
-def mono_motion(pts_k, pts_k1, K) -> np.ndarray | None:
-    """``T_k_k+1`` with a unit translation from the back-end's essential-matrix solver."""
+def mono_motion(pts_k, pts_k1, K, cfg=None) -> np.ndarray | None:
+    """``T_k_k+1`` with a unit translation from the back-end's essential-matrix solver (its
+    defaults, or ``cfg``)."""
     from vo.inference.geometric import GeometricConfig, essential_motion
 
     est = essential_motion(np.asarray(pts_k, float), np.asarray(pts_k1, float), K,
-                           GeometricConfig())
+                           cfg or GeometricConfig())
     return None if est is None else np.linalg.inv(_T(est[0], est[1]))
 
 
@@ -342,18 +344,19 @@ def exact_correspondences(pts_k: np.ndarray, depth_k: np.ndarray, K: np.ndarray,
     return p[inside], q[inside]
 
 
-def synthetic_pairs(seq, max_rotation_deg: float = 1.0, min_length: float = 0.6):
-    """Indices k of a synthetic sequence's straight, moving pairs (KITTI 04 / 06-like)."""
+def synthetic_pairs(seq, max_rotation_deg: float = 1.0, lengths=(0.6, np.inf)):
+    """Indices k of a synthetic sequence's straight pairs whose motion is within ``lengths``
+    (m; by default at least 0.6 m: KITTI 04 / 06-like)."""
     out = []
     for k in range(len(seq) - 1):
         T = np.linalg.inv(seq.poses[k]) @ seq.poses[k + 1]
         rot = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
-        if np.linalg.norm(T[:3, 3]) >= min_length and rot <= max_rotation_deg:
+        if lengths[0] <= np.linalg.norm(T[:3, 3]) <= lengths[1] and rot <= max_rotation_deg:
             out.append(k)
     return out
 
 
-def synthetic_errors(seq, noise_px: float = 0.3) -> dict:
+def synthetic_errors(seq, lengths=(0.6, np.inf), noise_px: float = 0.3) -> dict:
     """Per straight pair, each estimate's direction minus the exact one (deg)."""
     import cv2
 
@@ -361,14 +364,20 @@ def synthetic_errors(seq, noise_px: float = 0.3) -> dict:
 
     K = np.asarray(seq.K_native, float)
     rng, sift, errs = np.random.default_rng(0), Sift(), {}
-    for k in synthetic_pairs(seq):
+    solvers = {"": None, ", plain RANSAC": replace(GeometricConfig(), robust="ransac"),
+               ", no Sampson polish": replace(GeometricConfig(), refine_essential=False)}
+    for k in synthetic_pairs(seq, lengths=lengths):
         T = np.linalg.inv(seq.poses[k]) @ seq.poses[k + 1]
         g0, g1 = (_gray(seq.read_image(j, keep_gray=True)) for j in (k, k + 1))
         depth = cv2.imread(str(seq.path / "depth_2" / f"{k:06d}.png"),
                            cv2.IMREAD_UNCHANGED).astype(float) / 256.0
         p, q = exact_correspondences(detect_corners(g0, GeometricConfig()), depth, K, T,
                                      (g0.shape[1], g0.shape[0]))
-        matches = {"exact": (p, q), f"exact + {noise_px} px noise":
+        for label, cfg in solvers.items():
+            M = mono_motion(p, q, K, cfg) if len(p) >= 30 else None
+            if M is not None:
+                errs.setdefault("exact" + label, []).append(angles(M[:3, 3]) - angles(T[:3, 3]))
+        matches = {f"exact + {noise_px} px noise":
                    (p, q + rng.normal(0.0, noise_px, q.shape)),
                    "mono": mono_matches(g0, g1, "tracker", sift),
                    "mono_native": mono_matches(g0, g1, "native", sift),
@@ -393,14 +402,14 @@ def render_synthetic(root: Path, seeds: list[int], frames: int) -> list[str]:
     return names
 
 
-def bench_synthetic(root: Path, names: list[str]) -> list[dict]:
+def bench_synthetic(root: Path, names: list[str], lengths=(0.6, np.inf)) -> list[dict]:
     from vo.data import open_sequence
 
     pooled: dict[str, list] = {}
     for name in names:
-        for est, e in synthetic_errors(open_sequence(name, root)).items():
+        for est, e in synthetic_errors(open_sequence(name, root), lengths).items():
             pooled.setdefault(est, []).extend(e)
-    label = "synthetic " + "+".join(names)
+    label = f"synthetic {'+'.join(names)}, pairs of {lengths[0]}-{lengths[1]} m"
     return [{"clip": label, "estimate": est, "against": "exact poses", "chord": 1,
              **offset(np.array(e)),
              "sem_deg": (np.std(e, axis=0) / np.sqrt(len(e))).round(4).tolist()}
@@ -437,10 +446,21 @@ def parse_args(argv=None):
     ap.add_argument("--synth-seqs", default=None, help="their names (with --synth-root)")
     ap.add_argument("--synth-seeds", default="102,103")
     ap.add_argument("--synth-frames", type=int, default=120)
+    ap.add_argument("--synth-lengths", default="0.6,inf", metavar="MIN,MAX",
+                    help="the synthetic pairs' motion (m): 0.6,inf is KITTI 04 / 06's speed; "
+                         "0.2,0.6 raw drive 0005's")
     ap.add_argument("--chord", type=int, default=10)
     ap.add_argument("--skip", default="", help="comma list of synth, raw, clips")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
+    try:
+        lengths = tuple(float(v) for v in args.synth_lengths.split(","))
+    except ValueError:
+        lengths = ()
+    if len(lengths) != 2 or not 0 <= lengths[0] < lengths[1]:
+        ap.exit(2, f"bench_direction_reference: --synth-lengths {args.synth_lengths!r}: "
+                   f"expected MIN,MAX in metres with 0 <= MIN < MAX\n")
+    args.synth_lengths = lengths
     bad = [c for c in args.clips.split(",") + [args.raw_drive] if c in HELD_OUT]
     if bad:
         ap.exit(2, f"bench_direction_reference: --clips / --raw-drive: {bad[0]} is held out "
@@ -459,7 +479,7 @@ def main(argv=None) -> int:
             root = args.synth_root or Path(tmp)
             names = (args.synth_seqs.split(",") if args.synth_seqs else render_synthetic(
                 root, [int(s) for s in args.synth_seeds.split(",")], args.synth_frames))
-            rows += bench_synthetic(root, names)
+            rows += bench_synthetic(root, names, args.synth_lengths)
             print_table(rows)
     clips = ([] if "raw" in skip else ["raw"]) + ([] if "clips" in skip else
                                                    args.clips.split(","))

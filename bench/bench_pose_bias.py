@@ -130,7 +130,7 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
 
 
 def bench_clip(model, size, shared: Path, name: str, n: int, work: Path,
-               reference_offset: list[float] | None = None) -> dict:
+               reference_offsets: list | None = None) -> dict:
     from vo.data import open_sequence
     from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
@@ -170,11 +170,10 @@ def bench_clip(model, size, shared: Path, name: str, n: int, work: Path,
         "ate5": _ate5(motions, gt_file, n), "ate5_gt_rotation": _ate5(with_gt_R, gt_file, n),
         "ate5_gt_direction": _ate5(with_gt_dir, gt_file, n),
         "ate5_offset_removed": _ate5(debiased, gt_file, n),
-        **({} if reference_offset is None else {
-            "reference_offset_deg": list(reference_offset),
-            "ate5_reference_offset_removed": _ate5(
-                [_rotate_direction(T, np.asarray(reference_offset)) for T in motions],
-                gt_file, n)}),
+        "reference_offsets": [
+            {"offset_deg": list(o), "ate5_removed": _ate5(
+                [_rotate_direction(T, np.asarray(o)) for T in motions], gt_file, n)}
+            for o in reference_offsets or []],
     }
 
 
@@ -196,10 +195,11 @@ def main() -> int:
     for item in args.reference_offset:
         clip, _, value = item.partition(":")
         try:
-            offsets[clip] = [float(v) for v in value.split(",")]
+            o = [float(v) for v in value.split(",")]
         except ValueError:
-            offsets[clip] = []
-        if len(offsets[clip]) != 2:
+            o = []
+        offsets.setdefault(clip, []).append(o)
+        if len(o) != 2:
             ap.exit(2, f"bench_pose_bias: --reference-offset {item!r}: expected CLIP:AZ,EL "
                        f"(degrees)\n")
     os.environ.setdefault("HOME", tempfile.mkdtemp())
@@ -227,10 +227,10 @@ def main() -> int:
               f"{s[0]:.2f} / {s[1]:.2f} | {g[0]:+.2f} / {g[1]:+.2f} | {r['ate5']:.4f} | "
               f"{r['ate5_gt_rotation']:.4f} | {r['ate5_gt_direction']:.4f} | "
               f"{r['ate5_offset_removed']:.4f} |")
-        if "ate5_reference_offset_removed" in r:
-            o = r["reference_offset_deg"]
+        for ref in r["reference_offsets"]:
+            o = ref["offset_deg"]
             print(f"| {r['clip']}: with the reference's offset {o[0]:+.2f} / {o[1]:+.2f} taken "
-                  f"out | | | | | {r['ate5_reference_offset_removed']:.4f} | | | |")
+                  f"out | | | | | {ref['ate5_removed']:.4f} | | | |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -114,3 +114,11 @@ def test_held_out_clips_are_refused_with_exit_2(capsys):
     with pytest.raises(SystemExit) as exc:
         bdr.parse_args(["--raw-drive", "2011_09_26_drive_0009_sync"])
     assert exc.value.code == 2
+
+
+def test_bad_synthetic_lengths_are_refused_with_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bdr.parse_args(["--synth-lengths", "0.6"])
+    assert exc.value.code == 2
+    assert "--synth-lengths" in capsys.readouterr().err
+    assert bdr.parse_args(["--synth-lengths", "0.2,0.6"]).synth_lengths == (0.2, 0.6)
