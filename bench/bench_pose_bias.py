@@ -73,14 +73,15 @@ def _recording_backend(cfg):
     from vo.inference.geometric import GeometricPose
 
     class Recording(GeometricPose):
-        def solve(self, pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev=None):
+        def solve(self, pts_k, pts_k1, *args, **kwargs):  # whatever else solve takes
             self.last = (pts_k, pts_k1)
-            return super().solve(pts_k, pts_k1, z_k, K, T_net_k_k1, z_prev)
+            return super().solve(pts_k, pts_k1, *args, **kwargs)
 
     return Recording(cfg)
 
 
-def _ate5(motions: list[np.ndarray], gt_file: Path, n: int) -> float:
+def _ate5(motions: list[np.ndarray], gt_file: Path, n: int, key: str = "ate5_mean") -> float:
+    """The 5-frame ATE of chained ``motions`` (``key="ate"``: the full trajectory's, Sim(3))."""
     from eval.summary import evaluate_run
     from vo.data import read_kitti_poses
     from vo.data.kitti import write_kitti_poses
@@ -93,12 +94,19 @@ def _ate5(motions: list[np.ndarray], gt_file: Path, n: int) -> float:
         write_kitti_poses(gt, read_kitti_poses(gt_file)[:n])
         pred = Path(tmp) / "poses.txt"
         write_kitti_poses(pred, np.stack(poses))
-        return float(evaluate_run(pred, gt_path=gt)["ate5_mean"])
+        return float(evaluate_run(pred, gt_path=gt)[key])
 
 
 def _with_translation(T: np.ndarray, direction: np.ndarray) -> np.ndarray:
     out = T.copy()
     out[:3, 3] = direction / np.linalg.norm(direction) * np.linalg.norm(T[:3, 3])
+    return out
+
+
+def _with_length(T: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """``T`` with the ground truth's translation length (its own direction)."""
+    out = T.copy()
+    out[:3, 3] *= np.linalg.norm(T_gt[:3, 3]) / max(np.linalg.norm(T[:3, 3]), 1e-12)
     return out
 
 
@@ -116,12 +124,14 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
 
     net = read_kitti_poses(run / "poses.txt")
     be = _recording_backend(GeometricConfig())
+    # the camera's height in the run's unit, as vo-run gives it (the road plane's length)
+    height = json.loads((run / "run.json").read_text())["scale_chain"].get("ground_height")
     images = [seq.read_image(j, keep_gray=True) for j in range(n)]
     out = []
     for j in range(n - 1):
         depth = np.load(run / "depth" / f"{j:06d}.npy")
         T_net = np.linalg.inv(net[j]) @ net[j + 1]
-        T, info = be.estimate(images[j], images[j + 1], depth, K, T_net)
+        T, info = be.estimate(images[j], images[j + 1], depth, K, T_net, camera_height=height)
         pts_k, pts_k1 = be.last
         est = essential_motion(pts_k, pts_k1, K, be.cfg) if info.source == "essential" else None
         good = est[2] if est is not None else np.ones(len(pts_k), bool)
@@ -161,7 +171,11 @@ def bench_clip(model, size, shared: Path, name: str, n: int, work: Path,
                  for T, g in zip(motions, gt_motions)]
     with_gt_dir = [_with_translation(T, g[:3, 3]) for T, g in zip(motions, gt_motions)]
     debiased = [_rotate_direction(T, offset) for T in motions]
-    return {
+    with_gt_len = [_with_length(T, g) for T, g in zip(motions, gt_motions)]
+    sim3 = {f"sim3{tag}": _ate5(m, gt_file, n, "ate") for tag, m in (
+        ("", motions), ("_gt_rotation", with_gt_R), ("_gt_direction", with_gt_dir),
+        ("_gt_length", with_gt_len))}
+    return {**sim3,
         "clip": name, "pairs": len(rows),
         "rotation_err_deg": float(np.mean([r[1] for r in rows])),
         "direction_offset_deg": offset.tolist(), "direction_sd_deg": err.std(axis=0).tolist(),
@@ -231,6 +245,12 @@ def main() -> int:
             o = ref["offset_deg"]
             print(f"| {r['clip']}: with the reference's offset {o[0]:+.2f} / {o[1]:+.2f} taken "
                   f"out | | | | | {ref['ate5_removed']:.4f} | | | |")
+    print("\n| clip | full-trajectory Sim(3) ATE (m) | with GT rotation | with GT direction "
+          "| with GT length |")
+    print("|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r['clip']} | {r['sim3']:.3f} | {r['sim3_gt_rotation']:.3f} | "
+              f"{r['sim3_gt_direction']:.3f} | {r['sim3_gt_length']:.3f} |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
