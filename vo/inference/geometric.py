@@ -523,18 +523,15 @@ def _road_measure(image_k, image_k1, depth_k: np.ndarray, K: np.ndarray, camera_
                   cfg: RoadScaleConfig, exclude_k=None):
     """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
     network's depth shows no road plane to start the warp from)."""
+    from vo.data.preprocess import scale_intrinsics
     from vo.inference.road_scale import road_length
     from vo.inference.scale import ground_plane
 
     h, w = depth_k.shape
     W, H = image_k.shape[1], image_k.shape[0]
     K = np.asarray(K, dtype=np.float64)
-    K_d = K.copy()  # the depth map's pixels: u_net = (u + 0.5) w / W - 0.5 (sample_depth)
-    K_d[0] *= w / W
-    K_d[1] *= h / H
-    K_d[0, 2] = (K[0, 2] + 0.5) * w / W - 0.5
-    K_d[1, 2] = (K[1, 2] + 0.5) * h / H - 0.5
-    plane = ground_plane(depth_k, K_d)
+    # the depth map's pixels: u_net = (u + 0.5) w / W - 0.5, as sample_depth reads them
+    plane = ground_plane(depth_k, scale_intrinsics(K, w / W, h / H))
     if plane is None:
         return None
     g0, g1 = _gray(image_k), _gray(image_k1)

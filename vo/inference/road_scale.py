@@ -36,6 +36,8 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from vo.data.preprocess import scale_intrinsics
+
 __all__ = [
     "RoadScaleConfig",
     "fit_road_plane",
@@ -191,11 +193,7 @@ def _resized(gray_k, gray_k1, K, exclude, width: int):
     size = (width, max(8, round(gray_k.shape[0] * s)))
     sx, sy = size[0] / gray_k.shape[1], size[1] / gray_k.shape[0]
     small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (gray_k, gray_k1)]
-    Ks = K.copy()
-    Ks[0] *= sx
-    Ks[1] *= sy
-    Ks[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    Ks[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    Ks = scale_intrinsics(K, sx, sy)
     if exclude is not None:
         exclude = cv2.resize(exclude.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     return small[0], small[1], Ks, exclude
