@@ -231,7 +231,7 @@ def detect_corners(gray: np.ndarray, cfg: GeometricConfig,
 
 def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfig,
                   exclude: np.ndarray | None = None, seeds: np.ndarray | None = None,
-                  predict=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  predict=None, resized=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corners of ``image_k`` tracked into ``image_k1`` (both (H, W) or (H, W, 3) uint8, the
     same size): ``(pts_k, pts_k1, seed_index)``, the points (N, 2) float64 pixel coordinates.
     ``exclude`` (H, W) bool: where no corner may be detected and no seed is kept
@@ -239,12 +239,14 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     frame k tracked too (the previous pair's tracks), before the new corners; ``seed_index``
     (N,) is each output's row in ``seeds``, -1 for a new corner. ``predict``: a function of
     points of frame k (N, 2) -> where they should be in frame k+1 (N, 2), Lucas-Kanade's
-    starting guess (the network's motion and depth: fast motion stays in the pyramid's reach)."""
+    starting guess (the network's motion and depth: fast motion stays in the pyramid's reach).
+    ``resized``: the gray pair already resized to ``cfg.track_width`` (:func:`resize_gray`),
+    where the frames are wider (a run resizes each frame once, not once a pair and stage)."""
     g0, g1 = _gray(image_k), _gray(image_k1)
     if g0.shape != g1.shape:
         raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
     if 0 < cfg.track_width < g0.shape[1]:  # track a resized pair, answer in the frames' pixels
-        return _track_resized(g0, g1, cfg, exclude, seeds, predict)
+        return _track_resized(g0, g1, cfg, exclude, seeds, predict, resized)
     detect = None
     if exclude is not None:
         if exclude.shape != g0.shape:
@@ -270,12 +272,17 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     return _lucas_kanade(g0, g1, p0, index, cfg, predict)
 
 
-def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict):
+def resize_gray(gray: np.ndarray, width: int) -> np.ndarray:
+    """``gray`` (H, W) at ``width`` (INTER_AREA), its height in proportion (at least 8)."""
+    size = (width, max(8, round(gray.shape[0] * width / gray.shape[1])))
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+
+def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict, resized=None):
     """:func:`track_corners` on the pair resized to ``cfg.track_width``, in the frames' pixels."""
-    s = cfg.track_width / g0.shape[1]
-    size = (cfg.track_width, max(8, round(g0.shape[0] * s)))
+    small = resized or [resize_gray(g, cfg.track_width) for g in (g0, g1)]
+    size = (small[0].shape[1], small[0].shape[0])
     sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
-    small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (g0, g1)]
     ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
                                                  interpolation=cv2.INTER_NEAREST) > 0
     sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
@@ -519,10 +526,11 @@ def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarr
     return predict
 
 
-def _road_measure(image_k, image_k1, depth_k: np.ndarray, K: np.ndarray, camera_height: float,
-                  cfg: RoadScaleConfig, exclude_k=None):
+def _road_measure(frames: _FrameCache, image_k, image_k1, depth_k: np.ndarray, K: np.ndarray,
+                  camera_height: float, cfg: RoadScaleConfig, exclude_k=None):
     """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
-    network's depth shows no road plane to start the warp from)."""
+    network's depth shows no road plane to start the warp from); ``frames`` gives their gray
+    and resized versions."""
     from vo.data.preprocess import scale_intrinsics
     from vo.inference.road_scale import road_length
     from vo.inference.scale import ground_plane
@@ -534,12 +542,42 @@ def _road_measure(image_k, image_k1, depth_k: np.ndarray, K: np.ndarray, camera_
     plane = ground_plane(depth_k, scale_intrinsics(K, w / W, h / H))
     if plane is None:
         return None
-    g0, g1 = _gray(image_k), _gray(image_k1)
+    g0, g1 = frames.gray(image_k), frames.gray(image_k1)
+    resized = None
+    if 0 < cfg.track_width < W:
+        resized = (frames.resized(image_k, cfg.track_width),
+                   frames.resized(image_k1, cfg.track_width))
 
     def measure(R, t_unit, length_guess):
         return road_length(g0, g1, K, R, t_unit, length_guess, plane, camera_height, cfg,
-                           exclude_k)
+                           exclude_k, resized)
     return measure
+
+
+class _FrameCache:
+    """Each frame's gray and resized versions, computed once: frame k+1 of one pair is frame k
+    of the next, and the tracker and the road plane both read them. Holds the last two frames
+    (by identity; the entry keeps the frame alive, so its id cannot be reused meanwhile)."""
+
+    def __init__(self) -> None:
+        self._items: list[tuple[np.ndarray, np.ndarray, dict]] = []
+
+    def _entry(self, image: np.ndarray):
+        for entry in self._items:
+            if entry[0] is image:
+                return entry
+        entry = (image, _gray(image), {})
+        self._items = [*self._items, entry][-2:]
+        return entry
+
+    def gray(self, image: np.ndarray) -> np.ndarray:
+        return self._entry(image)[1]
+
+    def resized(self, image: np.ndarray, width: int) -> np.ndarray:
+        _, gray, by_width = self._entry(image)
+        if width not in by_width:
+            by_width[width] = resize_gray(gray, width)
+        return by_width[width]
 
 
 class _Lazy:
@@ -588,6 +626,7 @@ class GeometricPose:
         self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
         self._length: float | None = None  # the previous pair's translation length
         self._rate = 0.0  # the predicted change of log length from pair to pair
+        self._frames = _FrameCache()
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
@@ -616,16 +655,21 @@ class GeometricPose:
         if cfg.predict_tracks:
             predict = _motion_prediction(np.asarray(depth_k), native, np.asarray(K, float),
                                          np.asarray(T_net_k_k1, float))
-        pts_k, pts_k1, seed_idx = track_corners(image_k, image_k1, cfg, exclude_k, seeds,
-                                                predict)
+        frames = self._frames
+        resized = None
+        if 0 < cfg.track_width < image_k.shape[1]:
+            resized = (frames.resized(image_k, cfg.track_width),
+                       frames.resized(image_k1, cfg.track_width))
+        pts_k, pts_k1, seed_idx = track_corners(frames.gray(image_k), frames.gray(image_k1),
+                                                cfg, exclude_k, seeds, predict, resized)
         z_net = sample_depth(depth_k, pts_k, native) if len(pts_k) else np.zeros(0)
         z_prev = np.full(len(pts_k), np.nan)
         if carry is not None and len(seed_idx):
             z_prev[seed_idx >= 0] = carry[1][seed_idx[seed_idx >= 0]]
         road = None
         if cfg.ground_scale_weight > 0 and camera_height is not None:
-            road = _road_measure(image_k, image_k1, np.asarray(depth_k), K, camera_height,
-                                 cfg.road, exclude_k)
+            road = _road_measure(frames, image_k, image_k1, np.asarray(depth_k), K,
+                                 camera_height, cfg.road, exclude_k)
         return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev, road)
 
     def solve(self, pts_k: np.ndarray, pts_k1: np.ndarray, z_k: np.ndarray, K: np.ndarray,

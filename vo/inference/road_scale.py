@@ -186,13 +186,15 @@ def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
     return 1.0 / norm, int(inl.sum()), m / norm
 
 
-def _resized(gray_k, gray_k1, K, exclude, width: int):
-    """The pair, its K and mask at ``width`` (pixel centres on integers: ``u' = (u + 0.5) s -
-    0.5``); the road's plane at unit baseline does not depend on the pixels' size."""
-    s = width / gray_k.shape[1]
-    size = (width, max(8, round(gray_k.shape[0] * s)))
+def _resized(gray_k, gray_k1, K, exclude, width: int, resized=None):
+    """The pair (``resized`` where the caller has it already), its K and mask at ``width``
+    (pixel centres on integers: ``u' = (u + 0.5) s - 0.5``); the road's plane at unit baseline
+    does not depend on the pixels' size."""
+    from vo.inference.geometric import resize_gray  # (geometric imports this module)
+
+    small = resized or [resize_gray(g, width) for g in (gray_k, gray_k1)]
+    size = (small[0].shape[1], small[0].shape[0])
     sx, sy = size[0] / gray_k.shape[1], size[1] / gray_k.shape[0]
-    small = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (gray_k, gray_k1)]
     Ks = scale_intrinsics(K, sx, sy)
     if exclude is not None:
         exclude = cv2.resize(exclude.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
@@ -202,16 +204,18 @@ def _resized(gray_k, gray_k1, K, exclude, width: int):
 def road_length(gray_k: np.ndarray, gray_k1: np.ndarray, K: np.ndarray, R: np.ndarray,
                 t_unit: np.ndarray, length_guess: float, plane: tuple[np.ndarray, float],
                 camera_height: float, cfg: RoadScaleConfig | None = None,
-                exclude: np.ndarray | None = None) -> tuple[float | None, int]:
+                exclude: np.ndarray | None = None, resized=None) -> tuple[float | None, int]:
     """``(length, road corners)``: the translation length of the pair (``X_k+1 = R X_k + t``,
     ``t = length * t_unit``) that puts the road ``camera_height`` below camera k, or ``(None,
     n)`` where the road's plane is not found. ``gray_k``, ``gray_k1``: native uint8 (H, W);
     ``K`` native; ``length_guess`` and ``plane`` (the road's normal and distance in the same
-    unit as ``camera_height``, e.g. the network depth's): only the warp's starting point."""
+    unit as ``camera_height``, e.g. the network depth's): only the warp's starting point;
+    ``resized``: the gray pair already at ``cfg.track_width``, where the caller has it."""
     cfg = cfg or RoadScaleConfig()
     K = np.asarray(K, dtype=np.float64)
     if 0 < cfg.track_width < gray_k.shape[1]:
-        gray_k, gray_k1, K, exclude = _resized(gray_k, gray_k1, K, exclude, cfg.track_width)
+        gray_k, gray_k1, K, exclude = _resized(gray_k, gray_k1, K, exclude, cfg.track_width,
+                                               resized)
     t_unit = np.asarray(t_unit, dtype=np.float64)
     t_unit = t_unit / np.linalg.norm(t_unit)
     normal, h = plane[0], plane[1] / length_guess  # the guess's plane at unit baseline
