@@ -303,7 +303,7 @@ def _setup(args, last: Path):
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     student = student_model(teacher, args.width)
-    if getattr(args, "init", None):
+    if args.init:
         _init_from(student, args.init, args.width)
     opt = torch.optim.Adam(student.depth_net.parameters(), lr=args.lr)
     cfg = {**tcfg, "model": student.config.to_dict(),
@@ -312,8 +312,8 @@ def _setup(args, last: Path):
                        "steps": args.steps, "batch": args.batch, "lr": args.lr,
                        "grad_weight": args.grad_weight, "real_fraction": args.real_fraction,
                        "seed": args.seed, "frames": frames.counts(),
-                       "init": Path(args.init).name if getattr(args, "init", None) else None,
-                       "freeze_bn": bool(getattr(args, "freeze_bn", False)),
+                       "init": Path(args.init).name if args.init else None,
+                       "freeze_bn": bool(args.freeze_bn),
                        "raw_excluded_frames": sorted(RAW_VALIDATION_FRAMES)}}
     step = 0
     if last.is_file():
@@ -367,7 +367,7 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
     tnet = teacher.depth_net.eval()  # batch norm on running statistics, no gradients
     for p in tnet.parameters():
         p.requires_grad_(False)
-    net = (_frozen_bn(student.depth_net) if getattr(args, "freeze_bn", False)
+    net = (_frozen_bn(student.depth_net) if args.freeze_bn
            else student.depth_net.train())
     t0 = time.monotonic()
     sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
