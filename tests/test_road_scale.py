@@ -160,3 +160,56 @@ def test_geometric_pose_uses_the_road_only_with_a_camera_height_and_a_weight():
 def test_ground_scale_weight_is_checked():
     with pytest.raises(ValueError, match="ground_scale_weight"):
         GeometricConfig(ground_scale_weight=1.5)
+
+
+def _chain_units(cfg: GeometricConfig, pairs: int, break_at: int | None = None) -> list[float]:
+    """The unit (length / true length) of each pair of a straight drive of exact
+    correspondences, the network's depth 30 % long, the road measuring the true length: the
+    tracks carried into each pair hold the depth in the unit the previous pair left (as
+    ``estimate`` carries them), except after ``break_at`` (no tracks: a new chain)."""
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(-12, 12, 400), rng.uniform(-2.0, 1.5, 400),
+                         rng.uniform(6, 40, 400)])
+    R, t = _rot_y(0.3).T, np.array([0.0, 0.0, -1.0])  # X_k+1 = R X_k + t: 1 m forward
+    T_net = np.eye(4)
+    T_net[:3, :3], T_net[:3, 3] = R.T, -R.T @ t
+
+    def project(P):
+        p = P @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    be = GeometricPose(cfg)
+    road = lambda R_, t_, guess: (1.0, 50)
+    units, unit = [], None
+    for j in range(pairs):
+        z_prev = np.full(len(X), np.nan) if unit is None or j == break_at else X[:, 2] * unit
+        T, info = be.solve(project(X), project(X @ R.T + t), 1.3 * X[:, 2], K, T_net, z_prev,
+                           road)
+        assert info.source == "essential" and info.scale_road == 1.0
+        unit = float(np.linalg.norm(T[:3, 3]))
+        units.append(unit)
+    return units
+
+
+def test_the_road_corrects_a_chain_s_starting_unit_within_a_few_pairs():
+    """A chain starts in the depth's unit (here 30 % long); the road's gain starts as a running
+    mean (``road_prior`` measurements' worth for the starting unit), so the unit is within 8 %
+    of the truth after 6 pairs, where a fixed gain of 0.1 leaves it > 15 % long; a chain that
+    breaks (no tracks) starts its running mean again."""
+    cfg = {"method": "essential", "min_parallax_px": 0.0, "ground_scale_weight": 0.1}
+    warm = _chain_units(GeometricConfig(**cfg, road_prior=1.0), 12)
+    fixed = _chain_units(GeometricConfig(**cfg, road_prior=1e9), 12)
+    assert warm[0] == pytest.approx(math.sqrt(1.3), rel=0.01)   # gain 1/2 on the first
+    assert fixed[0] == pytest.approx(1.3 ** 0.9, rel=0.01)      # gain 0.1
+    assert abs(warm[5] - 1.0) < 0.08 and fixed[5] > 1.15
+    assert abs(warm[-1] - 1.0) < abs(fixed[-1] - 1.0)
+    broken = _chain_units(GeometricConfig(**cfg, road_prior=1.0), 12, break_at=6)
+    assert broken[6] == pytest.approx(math.sqrt(1.3), rel=0.01)  # the depth's unit, gain 1/2
+    assert abs(broken[-1] - 1.0) < 0.08
+
+
+def test_road_weights_are_checked():
+    for bad in ({"road_depth_weight": -0.1}, {"depth_scale_weight": 2.0},
+                {"road_prior": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            GeometricConfig(**bad)

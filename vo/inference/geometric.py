@@ -119,12 +119,28 @@ class GeometricConfig:
     #                                   0.25 / 0.31 m; 04's 5-frame 0.0070 -> 0.0072 (the
     #                                   road's per-pair noise, 3 % on 04, 11 % on 0005's parked
     #                                   cars; 0.2-0.5: 5-frame 0.0077-0.0092)
+    road_depth_weight: float = 0.005  # the depth's weight (depth_scale_weight's) in a pair
+    #                                   whose road was measured: the road gives the unit, the
+    #                                   depth only where the road is not seen (04 / 0005,
+    #                                   with road_prior 1: SE(3) 0.31 / 0.44 -> 0.14 / 0.38 m,
+    #                                   path 0.996 / 1.029 -> 0.999 / 1.008, 5-frame unchanged;
+    #                                   0: 0.12 / 0.42 m; 0.01: 0.20 / 0.40 m)
+    road_prior: float = 1.0       # the unit a chain starts with (the depth's) is worth this
+    #                               many road measurements: the road's gain is
+    #                               max(ground_scale_weight, 1 / (1 + road_prior + n)) after n
+    #                               along an unbroken chain (a running mean at first, then the
+    #                               fixed weight), so a wrong starting unit is corrected in a
+    #                               few pairs instead of ~1/weight (04 / 0005 Sim(3) 0.21 / 0.37
+    #                               -> 0.12 / 0.38 m; 0: 0.12 / 0.37, 2: 0.14 / 0.35, 5: 0.18 /
+    #                               0.37)
     road: RoadScaleConfig = field(default_factory=RoadScaleConfig)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.ground_scale_weight <= 1.0:
-            raise ValueError(f"ground_scale_weight must be in [0, 1], got "
-                             f"{self.ground_scale_weight!r}")
+        for name in ("ground_scale_weight", "depth_scale_weight", "road_depth_weight"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not self.road_prior >= 0.0:
+            raise ValueError(f"road_prior must be >= 0, got {self.road_prior!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
 
@@ -510,6 +526,13 @@ def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | N
 # ------------------------------------------------------------------------------ the back-end
 
 
+def _fuse(a: float | None, b: float | None, weight: float) -> float | None:
+    """``a ** (1 - weight) * b ** weight`` (a weighted mean in log), or whichever is known."""
+    if a is None or b is None:
+        return b if a is None else a
+    return math.exp((1 - weight) * math.log(a) + weight * math.log(b))
+
+
 def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarray,
                        T_k_k1: np.ndarray):
     """Where points of frame k land in k+1 under the motion ``T_k_k1`` and frame k's depth."""
@@ -627,10 +650,12 @@ class GeometricPose:
         self._length: float | None = None  # the previous pair's translation length
         self._rate = 0.0  # the predicted change of log length from pair to pair
         self._frames = _FrameCache()
+        self._roads = 0  # road lengths fused along the current unbroken chain of tracks
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
         self._carry = self._length = None
+        self._roads = 0
 
     def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
                  K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None,
@@ -742,16 +767,18 @@ class GeometricPose:
         s_depth = _median_ratio(z_net, z_unit, cfg.min_inliers)
         s_track = _median_ratio(z_prev, z_unit, cfg.min_carried)
         info.scale_depth, info.scale_track = s_depth, s_track
-        if s_depth is None or s_track is None:
-            scale = s_depth if s_track is None else s_track
-        else:
-            a = cfg.depth_scale_weight
-            scale = math.exp((1 - a) * math.log(s_track) + a * math.log(s_depth))
+        if s_track is None:
+            self._roads = 0  # a new chain starts from the depth's unit
+        scale = _fuse(s_track, s_depth, cfg.depth_scale_weight)
         if road is not None and scale is not None:  # the road plane: an absolute length
+            scale = _fuse(s_track, s_depth, cfg.road_depth_weight)
             info.scale_road, info.road_points = road(scale)
-            if info.scale_road is not None:
-                w = cfg.ground_scale_weight
-                scale = math.exp((1 - w) * math.log(scale) + w * math.log(info.scale_road))
+            if info.scale_road is None:
+                scale = _fuse(s_track, s_depth, cfg.depth_scale_weight)
+            else:
+                w = max(cfg.ground_scale_weight, 1.0 / (1.0 + cfg.road_prior + self._roads))
+                self._roads += 1
+                scale = _fuse(scale, info.scale_road, w)
         if s_track is None or self._length is None:
             self._rate = 0.0  # only along unbroken tracks: a fallback resets the prior
         elif scale is not None:
