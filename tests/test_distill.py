@@ -278,3 +278,76 @@ def test_vo_distill_init_continues_a_student_and_freeze_bn_keeps_its_statistics(
     assert main([*common, "--out", str(tmp_path / "d"), "--width", "0.25", "--steps", "1",
                  "--init", str(tmp_path / "a" / "student.safetensors")]) == 2
     assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()
+
+
+def test_a_slim_decoder_student_keeps_the_teachers_encoder_exactly():
+    """Width 1 with a decoder width: the encoder is the teacher's (weights and output), the
+    decoder has the narrower filters, and a teacher whose dropped decoder channels are zero
+    computes exactly what that student computes; the config says so and round-trips, and is
+    absent where unset (every older file reads as before)."""
+    torch.manual_seed(0)
+    teacher = DepthNet(scales=4, activation="elu", initial_disparity=0.1)
+    g = torch.Generator().manual_seed(1)
+    slim = DepthNet(width=1.0, decoder_width=0.5)
+    assert slim.encoder.channels == (64, 64, 128, 256, 512)
+    assert slim.filters == (8, 16, 32, 64, 128)
+    with torch.no_grad():
+        for tu, su in zip(teacher.upconvs, slim.upconvs, strict=True):
+            m = torch.zeros(tu[0].out_channels, dtype=torch.bool)
+            m[torch.randperm(len(m), generator=g)[:su[0].out_channels]] = True
+            tu[0].weight.data[:, ~m] = 0
+            tu[0].bias.data[~m] = 0
+        for ti, si in zip(teacher.iconvs, slim.iconvs, strict=True):
+            m = torch.zeros(ti[0].out_channels, dtype=torch.bool)
+            m[torch.randperm(len(m), generator=g)[:si[0].out_channels]] = True
+            ti[0].weight.data[~m] = 0
+            ti[0].bias.data[~m] = 0
+    teacher.eval()
+    student = prune_depth_net(teacher, 1.0, decoder_width=0.5).eval()
+    for k, v in teacher.encoder.state_dict().items():
+        assert torch.equal(student.encoder.state_dict()[k], v), k
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        for t, s in zip(teacher(x), student(x), strict=True):
+            torch.testing.assert_close(s, t, rtol=1e-4, atol=1e-5)
+        feats = teacher.encoder(teacher.normalise(x))
+        for a, b in zip(student.decode(feats, x.shape[-2:]), student(x), strict=True):
+            torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="one of them below 1"):
+        prune_depth_net(teacher, 1.0)
+    with pytest.raises(ConfigError, match="depth_decoder_width"):
+        ModelConfig(depth_decoder_width=0.0)
+    assert "depth_decoder_width" not in ModelConfig().to_dict()
+    cfg = ModelConfig(depth_decoder_width=0.5)
+    assert ModelConfig.from_dict(cfg.to_dict()).depth_decoder_width == 0.5
+    assert Struct2Depth(cfg).depth_net.filters == (8, 16, 32, 64, 128)
+
+
+def test_vo_distill_slim_decoder_trains_only_the_decoder(tmp_path):
+    """--width 1 --decoder-width 0.5: the export has the teacher's encoder unchanged (frozen,
+    batch norm statistics included) and a trained decoder; a bad --decoder-width is a
+    one-line error, exit 2."""
+    from vo.method.checkpoint import load_model
+    from vo.synth import generate
+
+    generate("train1", tmp_path / "synth", frames=3, size=(64, 32), seed=5)
+    common = ["--teacher", str(SHIPPED_CHECKPOINT), "--synth-root", str(tmp_path / "synth"),
+              "--batch", "1", "--threads", "1", "--width", "1"]
+    out = tmp_path / "dec"
+    assert main([*common, "--out", str(out), "--steps", "2", "--decoder-width", "0.5",
+                 "--lr", "0.05"]) == 0
+    model, cfg, _ = load_model(out / "student.safetensors")
+    teacher, _, _ = load_model(SHIPPED_CHECKPOINT)
+    assert model.config.depth_width == 1.0 and model.config.depth_decoder_width == 0.5
+    assert cfg["distill"]["decoder_width"] == 0.5
+    for k, v in teacher.depth_net.encoder.state_dict().items():  # int8 storage, re-quantised
+        torch.testing.assert_close(model.depth_net.encoder.state_dict()[k].float(), v.float(),
+                                   rtol=1e-6, atol=0, msg=k)
+    assert (out / "student.safetensors").stat().st_size < 20e6  # int8 weights, as shipped
+    pruned = prune_depth_net(teacher.depth_net.float(), 1.0, 0.5).state_dict()
+    moved = torch.cat([(v.float() - pruned[k]).abs().reshape(-1)  # Adam: ~lr a step, each
+                       for k, v in model.depth_net.state_dict().items()
+                       if k.startswith(("upconvs.", "iconvs.")) and k.endswith("weight")])
+    assert float(moved.median()) > 1e-3  # the decoder trained (int8 storage moves < 4e-4)
+    assert main([*common, "--out", str(tmp_path / "bad"), "--decoder-width", "1.5"]) == 2
+    assert not (tmp_path / "bad").exists()

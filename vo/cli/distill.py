@@ -18,7 +18,11 @@ def build_parser() -> argparse.ArgumentParser:
                                 "from a trained checkpoint (issue 25).")
     p.add_argument("--teacher", required=True, help="the full-width checkpoint to distil")
     p.add_argument("--out", required=True, help="training folder (last.safetensors, log)")
-    p.add_argument("--width", type=float, default=0.5, help="student channel width (0, 1)")
+    p.add_argument("--width", type=float, default=0.5,
+                   help="student channel width (0, 1]; 1 with --decoder-width: the teacher's "
+                        "encoder, frozen")
+    p.add_argument("--decoder-width", type=float, default=None,
+                   help="the student decoder's own channel width (0, 1) (default: --width)")
     p.add_argument("--steps", type=int, default=2000,
                    help="optimiser steps (the cosine schedule's length; default 2000)")
     p.add_argument("--batch", type=int, default=4, help="frames a step (default 4)")
@@ -52,8 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if not 0.0 < args.width < 1.0:
+        if args.decoder_width is None and not 0.0 < args.width < 1.0:
             raise DistillError(f"--width must be in (0, 1), got {args.width}")
+        if args.decoder_width is not None and not (0.0 < args.width <= 1.0
+                                                   and 0.0 < args.decoder_width < 1.0):
+            raise DistillError(f"--decoder-width must be in (0, 1) and --width in (0, 1], got "
+                               f"{args.decoder_width} / {args.width}")
         for flag in ("steps", "batch", "ckpt_every", "log_every"):
             if getattr(args, flag) < 1:
                 raise DistillError(f"--{flag.replace('_', '-')} must be >= 1, got "

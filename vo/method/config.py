@@ -80,6 +80,10 @@ class ModelConfig:
     # distilled from the shipped model (vo.training.distill). Stored in a checkpoint's config only when
     # not 1, so every older checkpoint and training run reads as width 1, as it was trained.
     depth_width: float = 1.0
+    # the depth decoder's own channel multiplier (None: depth_width's): a full-width encoder
+    # with a slimmer decoder, the student that keeps the teacher's encoder (vo.training.distill
+    # --decoder-width). Stored only when set.
+    depth_decoder_width: float | None = None
     class_names: tuple[str, ...] = field(default_factory=lambda: tuple(CLASSES))
 
     def __post_init__(self) -> None:
@@ -162,6 +166,12 @@ class ModelConfig:
             raise ConfigError(f"ModelConfig.depth_width must be a number in (0, 1], got "
                               f"{self.depth_width!r}")
         self.depth_width = float(self.depth_width)
+        w = self.depth_decoder_width
+        if w is not None:
+            if not isinstance(w, (int, float)) or isinstance(w, bool) or not 0.0 < w <= 1.0:
+                raise ConfigError(f"ModelConfig.depth_decoder_width must be a number in (0, 1] "
+                                  f"or null, got {w!r}")
+            self.depth_decoder_width = float(w)
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"ModelConfig.mask_threshold must be in (0, 1), got "
                               f"{self.mask_threshold!r}")
@@ -187,6 +197,8 @@ class ModelConfig:
         d["class_names"] = list(self.class_names)
         if d["depth_width"] == 1.0:  # the full-width net: configs as before the field existed
             del d["depth_width"]
+        if d["depth_decoder_width"] is None:
+            del d["depth_decoder_width"]
         return d
 
     @classmethod

@@ -208,7 +208,8 @@ class Struct2Depth(nn.Module):
         t_scale, r_scale = cfg.motion_scales
         self.depth_net = DepthNet(scales=cfg.scales, activation=cfg.activation,
                                   initial_disparity=cfg.initial_disparity,
-                                  width=cfg.depth_width)
+                                  width=cfg.depth_width,
+                                  decoder_width=cfg.depth_decoder_width)
         self.ego_net = MotionNet(t_scale, r_scale, cfg.rotation)
         self.object_net = MotionNet(t_scale, r_scale, cfg.rotation)
         self.height_priors = nn.Parameter(torch.tensor(cfg.initial_height_priors()))

@@ -188,27 +188,32 @@ class DepthNet(nn.Module):
     ``initial_disparity``: None (PyTorch's default init of the heads: disparity about 5 at
     the start), or the disparity the heads' bias starts at. ``width``: every encoder and
     decoder channel count times it (:func:`scaled_channels`; 1 = the paper's network, 0.5 =
-    the distilled student of :mod:`vo.training.distill`, a quarter of the arithmetic).
+    the distilled student of :mod:`vo.training.distill`, a quarter of the arithmetic);
+    ``decoder_width``: the decoder's alone where given (a full-width encoder, a slim decoder).
     """
 
     filters = (16, 32, 64, 128, 256)
 
     def __init__(self, scales: int = 4, activation: str = "relu",
-                 initial_disparity: float | None = None, width: float = 1.0) -> None:
+                 initial_disparity: float | None = None, width: float = 1.0,
+                 decoder_width: float | None = None) -> None:
         super().__init__()
         if not 1 <= scales <= 4:
             raise ValueError(f"DepthNet supports 1..4 disparity scales, got {scales}")
         if not 0.0 < width <= 1.0:
             raise ValueError(f"DepthNet width must be in (0, 1], got {width!r}")
+        if decoder_width is not None and not 0.0 < decoder_width <= 1.0:
+            raise ValueError(f"DepthNet decoder_width must be in (0, 1], got {decoder_width!r}")
         if activation not in ("relu", "elu"):
             raise ValueError(f"activation must be 'relu' or 'elu', got {activation!r}")
         self.scales = scales
         self.width = width
+        self.decoder_width = width if decoder_width is None else decoder_width
         self.normalise = _Normalise()
         self.encoder = ResNet18Encoder(width)
         act = nn.ReLU if activation == "relu" else nn.ELU
         skip_ch = (0,) + self.encoder.channels[:4]  # skips at strides 1, 2, 4, 8, 16
-        self.filters = tuple(scaled_channels(f, width) for f in DepthNet.filters)
+        self.filters = tuple(scaled_channels(f, self.decoder_width) for f in DepthNet.filters)
         self.upconvs = nn.ModuleList()
         self.iconvs = nn.ModuleList()
         self.heads = nn.ModuleDict()
@@ -236,8 +241,13 @@ class DepthNet(nn.Module):
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"DepthNet expects images (B, 3, H, W), got {tuple(images.shape)}")
-        H, W = images.shape[-2:]
-        feats = self.encoder(self.normalise(images))
+        return self.decode(self.encoder(self.normalise(images)), images.shape[-2:])
+
+    def decode(self, feats: list[torch.Tensor], size) -> list[torch.Tensor]:
+        """The disparities (finest first) of the encoder's features ``feats`` for images of
+        ``size`` (H, W): the decoder and heads alone (a student that shares its teacher's
+        encoder is trained on features computed once for both)."""
+        H, W = size
         skips = [None] + feats[:4]
         x = feats[4]
         disps: dict[int, torch.Tensor] = {}

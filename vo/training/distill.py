@@ -74,19 +74,28 @@ def _gamma(bn: nn.BatchNorm2d) -> torch.Tensor:
     return bn.weight.detach().abs()
 
 
-def prune_depth_net(teacher: DepthNet, width: float) -> DepthNet:
-    """A :class:`DepthNet` of ``width`` whose every layer is a sub-layer of ``teacher``'s.
+def prune_depth_net(teacher: DepthNet, width: float,
+                    decoder_width: float | None = None) -> DepthNet:
+    """A :class:`DepthNet` of ``width`` (its decoder of ``decoder_width`` where given) whose
+    every layer is a sub-layer of ``teacher``'s (at width 1 the encoder is the teacher's).
 
     Each residual stream (the stem with layer1, and layers 2, 3, 4) keeps the channels with the
     largest summed ``|gamma|`` of the batch norms that write into it; a block's inner channels
     the largest ``|gamma|`` of its first norm; each decoder conv the output channels of largest
     weight L2 norm. The inputs of every layer follow the choice of what feeds them (the
     decoder's skips take the encoder's streams, the upsampled-disparity channel is kept)."""
-    if not 0.0 < width < 1.0:
-        raise ValueError(f"prune_depth_net: width must be in (0, 1), got {width!r}")
+    dec = width if decoder_width is None else decoder_width
+    if not (0.0 < width <= 1.0 and 0.0 < dec <= 1.0 and min(width, dec) < 1.0):
+        raise ValueError(f"prune_depth_net: width {width!r} and decoder width {dec!r} must be "
+                         f"in (0, 1], one of them below 1")
     act = "elu" if isinstance(teacher.upconvs[0][1], nn.ELU) else "relu"
-    student = DepthNet(scales=teacher.scales, activation=act, width=width)
-    streams = _prune_encoder(teacher.encoder, student.encoder)
+    student = DepthNet(scales=teacher.scales, activation=act, width=width,
+                       decoder_width=decoder_width)
+    if width == 1.0:
+        student.encoder.load_state_dict(teacher.encoder.state_dict())
+        streams = [torch.arange(c) for c in student.encoder.channels[1:]]
+    else:
+        streams = _prune_encoder(teacher.encoder, student.encoder)
     # the encoder's outputs: f1 (stem), f2 (layer1) share streams[0]; f3..f5 streams 1..3
     _prune_decoder(teacher, student, [streams[0], streams[0], streams[1], streams[2],
                                       streams[3]])
@@ -248,20 +257,27 @@ class TrainingFrames:
 # ------------------------------------------------------------------------------ training
 
 
-def student_model(teacher_model, width: float):
-    """A ``Struct2Depth`` like ``teacher_model`` (its config with ``depth_width=width``, its
-    motion nets and priors) whose depth net is :func:`prune_depth_net` of the teacher's."""
+def student_model(teacher_model, width: float, decoder_width: float | None = None):
+    """A ``Struct2Depth`` like ``teacher_model`` (its config with ``depth_width=width`` and
+    ``depth_decoder_width=decoder_width``, its motion nets and priors) whose depth net is
+    :func:`prune_depth_net` of the teacher's."""
     from dataclasses import replace
 
     from vo.method.model import Struct2Depth
 
-    cfg = replace(teacher_model.config, depth_width=width)
+    cfg = replace(teacher_model.config, depth_width=width, depth_decoder_width=decoder_width)
     student = Struct2Depth(cfg)
     state = {k: v for k, v in teacher_model.state_dict().items()
              if not k.startswith("depth_net.")}
     student.load_state_dict({**student.state_dict(), **state})
-    student.depth_net = prune_depth_net(teacher_model.depth_net, width)
+    student.depth_net = prune_depth_net(teacher_model.depth_net, width, decoder_width)
     return student
+
+
+def shares_encoder(args) -> bool:
+    """Whether the student keeps the teacher's encoder (width 1, a slimmer decoder): it is
+    then frozen, and each batch's features are computed once for both."""
+    return args.width == 1.0 and args.decoder_width is not None
 
 
 def _lr(step: int, steps: int, lr: float, warmup: int = 50) -> float:
@@ -302,13 +318,17 @@ def _setup(args, last: Path):
     frames = TrainingFrames(size, args.synth_root, args.raw_root, args.real_fraction)
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
-    student = student_model(teacher, args.width)
+    student = student_model(teacher, args.width, args.decoder_width)
     if args.init:
-        _init_from(student, args.init, args.width)
-    opt = torch.optim.Adam(student.depth_net.parameters(), lr=args.lr)
+        _init_from(student, args.init, args.width, args.decoder_width)
+    net = student.depth_net
+    params = ([p for n, p in net.named_parameters() if not n.startswith("encoder.")]
+              if shares_encoder(args) else list(net.parameters()))
+    opt = torch.optim.Adam(params, lr=args.lr)
     cfg = {**tcfg, "model": student.config.to_dict(),
            "distill": {"teacher": str(Path(args.teacher).name),
                        "teacher_sha256": _sha256(args.teacher), "width": args.width,
+                       "decoder_width": args.decoder_width,
                        "steps": args.steps, "batch": args.batch, "lr": args.lr,
                        "grad_weight": args.grad_weight, "real_fraction": args.real_fraction,
                        "seed": args.seed, "frames": frames.counts(),
@@ -322,7 +342,8 @@ def _setup(args, last: Path):
         except CheckpointError as exc:
             raise DistillError(str(exc)) from None
         saved = meta["config"].get("distill", {})
-        for key in ("teacher_sha256", "width", "batch", "grad_weight", "seed", "freeze_bn"):
+        for key in ("teacher_sha256", "width", "decoder_width", "batch", "grad_weight", "seed",
+                    "freeze_bn"):
             was = saved.get(key, False if key == "freeze_bn" else None)
             if was != cfg["distill"][key]:
                 raise DistillError(f"{last}: saved with distill.{key}={was!r}, "
@@ -335,17 +356,19 @@ def _setup(args, last: Path):
     return teacher, student, opt, cfg, frames, rng, step
 
 
-def _init_from(student, path, width: float) -> None:
-    """Load the depth net of the vo-distill export ``path`` (width ``width``) into ``student``."""
+def _init_from(student, path, width: float, decoder_width: float | None = None) -> None:
+    """Load the depth net of the vo-distill export ``path`` (width ``width``, decoder width
+    ``decoder_width``) into ``student``."""
     from vo.method.checkpoint import CheckpointError, load_model
 
     try:
         init, _, _ = load_model(path)
     except CheckpointError as exc:
         raise DistillError(f"--init {path}: {exc}") from None
-    if init.config.depth_width != width:
-        raise DistillError(f"--init {path}: its depth net has width {init.config.depth_width}, "
-                           f"--width is {width}")
+    have = (init.config.depth_width, init.config.depth_decoder_width)
+    if have != (width, decoder_width):
+        raise DistillError(f"--init {path}: its depth net has width / decoder width {have[0]} / "
+                           f"{have[1]}, --width / --decoder-width are {width} / {decoder_width}")
     student.depth_net.load_state_dict(
         {k: v.float() for k, v in init.depth_net.state_dict().items()})
 
@@ -369,6 +392,9 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
         p.requires_grad_(False)
     net = (_frozen_bn(student.depth_net) if args.freeze_bn
            else student.depth_net.train())
+    shared = shares_encoder(args)
+    if shared:
+        net.encoder.eval()  # the teacher's, frozen: its running statistics, no gradients
     t0 = time.monotonic()
     sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
     while step < args.steps:
@@ -377,10 +403,12 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
             break
         x = frames.sample(rng, args.batch)
         with torch.no_grad():
-            target = tnet(x)
+            feats = tnet.encoder(tnet.normalise(x))
+            target = tnet.decode(feats, x.shape[-2:])
         for g in opt.param_groups:
             g["lr"] = _lr(step, args.steps, args.lr)
-        loss, terms = distillation_loss(net(x), target, args.grad_weight)
+        pred = net.decode(feats, x.shape[-2:]) if shared else net(x)
+        loss, terms = distillation_loss(pred, target, args.grad_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -405,7 +433,10 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
 def _export(student, cfg, step, export, out, save_model_only, write_text_atomic) -> Path:
     student.eval()
     export = Path(export)
-    size_b = save_model_only(student, cfg, export, dtype="float16",
+    # a student with the teacher's encoder is nearly the teacher's size: stored as the shipped
+    # model is (per-channel int8 weights; the teacher's encoder re-quantised exactly), else fp16
+    dtype = "float16" if cfg["distill"].get("decoder_width") is None else "int8"
+    size_b = save_model_only(student, cfg, export, dtype=dtype,
                              info={"step": step, "distilled_from": cfg["distill"]["teacher"]})
     if out.is_dir():
         write_text_atomic(out / "export.json", json.dumps(
@@ -421,4 +452,4 @@ def _sha256(path) -> str:
 
 
 __all__ = ["DistillError", "TrainingFrames", "distill", "distillation_loss", "prune_depth_net",
-           "student_model"]
+           "shares_encoder", "student_model"]
