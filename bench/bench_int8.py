@@ -19,7 +19,10 @@ frames scored), and each variant's depth is compared with ONNX Runtime fp32's on
 Groups of variants: ``calib`` (MinMax, more frames, Percentile, Entropy, Distribution),
 ``acts`` (int8 / uint8 activations, symmetric, reduce_range), ``ops`` (op types quantised),
 ``sens`` (every block of the net kept fp32 in turn, and quantised alone), ``fix`` (the
-candidate recipes). ``vo-run``'s current recipe is the first row. Prints a table and one JSON
+candidate recipes), ``split`` (the disparity inputs of the decoder's concatenations convolved
+apart, in float32), ``mixed`` (only the encoder, or the encoder and the coarsest decoder
+levels, in int8). The first rows: the old recipe (everything int8) and vo-run's.
+``--speed`` times the variants named instead (batch 1, 1 and 2 threads). Prints a table and one JSON
 line; asserts nothing.
 """
 
@@ -60,9 +63,16 @@ BLOCKS = {
 }
 
 
+#: vo-run's recipe before issue 25 (everything ONNX Runtime can quantise, MinMax ranges)
+OLD_RECIPE = {"only": None, "input_range": False}
+
+
 def variants() -> dict[str, dict]:
-    """name -> (group, recipe overrides of vo.inference.backends.INT8_RECIPE, calib frames)."""
-    v = {"current (minmax uint8)": ("base", {}, None)}
+    """name -> (group, recipe: overrides of OLD_RECIPE, calibration frames' multiple)."""
+    from vo.inference.backends import INT8_RECIPE
+
+    v = {"old (all int8, minmax uint8)": ("base", {}, None),
+         "vo-run's recipe (INT8_RECIPE)": ("base", dict(INT8_RECIPE), None)}
     v["minmax, 4x calib frames"] = ("calib", {}, 4)
     for p in (99.9, 99.99, 99.999):
         v[f"percentile {p}"] = ("calib", {"method": "percentile", "percentile": p}, None)
@@ -182,7 +192,8 @@ def speed(model, names: list[str], tmp: Path, calib, args) -> dict:
 
     table = variants()
     for k, name in enumerate(names):
-        quantize_depth_int8(tmp / "depth.onnx", tmp / f"speed{k}.onnx", calib, table[name][1])
+        quantize_depth_int8(tmp / "depth.onnx", tmp / f"speed{k}.onnx", calib,
+                            {**OLD_RECIPE, **table[name][1]})
     x = calib[:1].contiguous()
     res = {"load_before": os.getloadavg()[0]}
     net = fold_batchnorm(model.depth_net)
@@ -267,7 +278,7 @@ def run_variant(name, spec, pre: Path, tmp: Path, calib, args, evalset, ref) -> 
     cal = calib if mult is None else calibration_set(ref["size"], args.calib_frames * mult)
     dst = tmp / "v.onnx"
     t = time.perf_counter()
-    quantize_depth_int8(pre, dst, cal, recipe)
+    quantize_depth_int8(pre, dst, cal, {**OLD_RECIPE, **recipe})
     t_q = time.perf_counter() - t
     res = _score(_session(dst, args.threads), evalset, ref)["row"]
     for k in [k for k in res if k.startswith("absrel_")]:

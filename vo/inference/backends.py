@@ -15,9 +15,10 @@ model unchanged, in float32.
     ``bf16`` is autocast mixed precision instead (unmeasured here: no GPU in this session).
 ``backend="onnx"``
     ONNX Runtime sessions of :mod:`vo.inference.onnx_export`'s files; ``precision="int8"`` quantises the
-    depth net statically (QDQ, per-channel int8 weights, uint8 activations calibrated on frames
-    of the sequence being run); the ego-motion net stays float32 (it is ~5% of the arithmetic
-    and the trajectory's only input).
+    depth net's encoder statically (QDQ, per-channel int8 weights, uint8 activations calibrated
+    on frames of the sequence being run; :data:`INT8_RECIPE`: the decoder stays float32, int8
+    there is 3e-2 off fp32's depth); the ego-motion net stays float32 (it is ~5% of the
+    arithmetic and the trajectory's only input).
 
 Depth comes back float32 whatever the precision: the disparity is cast before ``1 / disp``
 and the mean normalisation, so the scale chain and the files see float32 as before.
@@ -211,7 +212,7 @@ class InferenceModel:
             self.calibration_source = f"{len(calibration)} frames"
         self._calibration = calibration
         cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
-        return d / f"depth_int8_{cal_key}.onnx"
+        return d / f"depth_int8_{int8_recipe_key()}_{cal_key}.onnx"
 
     # ------------------------------------------------------------------------------ API
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
@@ -318,11 +319,17 @@ def export_model_onnx(model, out_dir: Path, size) -> None:
                     ["vectors", "transforms"])
 
 
-#: How :func:`quantize_depth_int8` quantises the depth graph (its fields, see there). Part of
-#: the int8 cache file's name, so a changed recipe never reuses an old file.
+#: How :func:`quantize_depth_int8` quantises the depth graph (its fields, see there): the
+#: ResNet encoder int8 (55 % of the arithmetic), the decoder float32, the image's range as the
+#: first convolution's (bench/bench_int8.py, issue 25: the whole net in int8 is 4.8e-2 mean
+#: |log| off fp32's depth, +14 / +22 % Abs Rel on the gate frames, its error carried by the
+#: decoder (the finest level's and the disparity heads' per-tensor uint8 ranges: a disparity
+#: of 0.01-0.76 in steps of 3e-3, beside ELU features of -1..25 with std 1); the encoder alone
+#: 1.5e-3, +0.1 % Abs Rel). Part of the int8 cache file's name, so a changed recipe never
+#: reuses an old file.
 INT8_RECIPE = {"method": "minmax", "percentile": None, "activation": "uint8",
                "symmetric": False, "reduce_range": False, "op_types": None, "fp32": [],
-               "split_thin": False, "input_range": False}
+               "only": [r"^/depth_net/encoder/"], "split_thin": False, "input_range": True}
 
 
 def int8_recipe_key(recipe: dict | None = None) -> str:
@@ -426,7 +433,9 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
     ``percentile``), entropy, distribution), ``activation`` uint8 / int8, ``symmetric``
     activation ranges, ``reduce_range`` (7-bit weights), ``op_types`` (the op types to
     quantise; None: all ONNX Runtime can), ``fp32`` (regular expressions of node names kept
-    float32), ``only`` (where given, regular expressions of the only nodes quantised).
+    float32), ``only`` (None, or regular expressions of the only nodes quantised),
+    ``input_range`` (the first convolution's input range is all the normalised image can hold,
+    not the calibration frames'), ``split_thin`` (:func:`split_thin_concat_inputs` first).
     """
     import onnx
     from onnxruntime.quantization import (

@@ -1,0 +1,104 @@
+"""Issue 25: the int8 depth recipe (vo.inference.backends.INT8_RECIPE) — the encoder in int8, the
+decoder in float32, the image's full range at the first convolution — stays within tolerance of
+fp32 where the old one (everything int8) was not, and its cache files never mix with the old's.
+
+Tolerances: on this small random net (64x32, the depth mean-normalised) the recipe's depth is
+~3-5e-5 mean |log ratio| off ONNX Runtime fp32's (AVX-512 VNNI kernels), the old recipe's
+~2.4-2.9e-3. The bound, 5e-4, is 10x the recipe's figure, so other CPUs' int8 kernels (AVX2's
+u8s8 products saturate at int16, VNNI's do not) pass, and 5x below the old recipe's, so
+quantising the decoder again fails it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_fast_inference import H, W, _frames, _model
+
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+from vo.inference import backends
+from vo.inference.backends import (
+    InferenceModel,
+    export_model_onnx,
+    import_onnxruntime,
+    quantize_depth_int8,
+)
+
+TOL = 5e-4
+OLD = {"only": None, "input_range": False}  # the recipe before issue 25
+
+
+def _depth(path: Path, x: torch.Tensor) -> np.ndarray:
+    ort = import_onnxruntime()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return sess.run(["depth"], {"images": x.numpy()})[0].astype(np.float64)
+
+
+def _dev(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(np.log(a / b)).mean())
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    d = tmp_path_factory.mktemp("int8")
+    export_model_onnx(_model(), d, (W, H))
+    return d
+
+
+def test_recipe_is_within_tolerance_where_all_int8_is_not(exported):
+    x, cal = _frames(4, 5), _frames(4, 9)
+    ref = _depth(exported / "depth.onnx", x)
+    quantize_depth_int8(exported / "depth.onnx", exported / "new.onnx", cal)
+    quantize_depth_int8(exported / "depth.onnx", exported / "old.onnx", cal, OLD)
+    new, old = _dev(_depth(exported / "new.onnx", x), ref), _dev(_depth(exported / "old.onnx", x),
+                                                                 ref)
+    assert new < TOL, new
+    assert old > 4 * TOL, old  # the net is one on which the recipe matters
+
+
+def test_frames_brighter_than_the_calibration_are_not_clipped(exported):
+    """Ranges calibrated on dark frames, depth of bright ones: the first convolution's input
+    range is the image's, not the calibration frames' (KITTI 04's sky was clipped: 2e-2)."""
+    dark, bright = 0.4 * _frames(4, 9), 0.6 + 0.4 * _frames(4, 5)
+    ref = _depth(exported / "depth.onnx", bright)
+    quantize_depth_int8(exported / "depth.onnx", exported / "dark.onnx", dark)
+    quantize_depth_int8(exported / "depth.onnx", exported / "dark_cal.onnx", dark,
+                        {"input_range": False})
+    assert _dev(_depth(exported / "dark.onnx", bright), ref) < TOL
+    assert _dev(_depth(exported / "dark_cal.onnx", bright), ref) > 4 * TOL
+
+
+def test_only_the_encoder_is_quantised(exported):
+    import onnx
+
+    quantize_depth_int8(exported / "depth.onnx", exported / "q.onnx", _frames(4, 9))
+    g = onnx.load(str(exported / "q.onnx")).graph
+    made_by = {o: n for n in g.node for o in n.output}
+    floats = {t.name for t in g.initializer if t.data_type == onnx.TensorProto.FLOAT}
+    convs = [n for n in g.node if n.op_type in ("Conv", "ConvTranspose")]
+    enc = [n for n in convs if "/encoder/" in n.name]
+    dec = [n for n in convs if "/encoder/" not in n.name]
+    assert len(enc) == 20 and len(dec) == 14  # ResNet-18's convolutions; the decoder's
+    for n in enc:  # weights dequantised from int8
+        assert made_by[n.input[1]].op_type == "DequantizeLinear", n.name
+    for n in dec:  # float32 weights, no quantised input
+        assert n.input[1] in floats, n.name
+
+
+def test_the_recipe_is_part_of_the_cache_key(tmp_path, monkeypatch):
+    model, cal = _model(), _frames(4, 9)
+    a = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H), calibration=cal)
+    monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
+    b = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H), calibration=cal)
+    fa, fb = Path(a.onnx_files["depth"]), Path(b.onnx_files["depth"])
+    assert fa != fb and fa.is_file() and fb.is_file()  # the old recipe's file is its own
+    x = _frames(2, 5)
+    ref = _depth(fa.parent / "depth.onnx", x)
+    assert _dev(a.predict_depth(x).numpy(), ref) < TOL < _dev(b.predict_depth(x).numpy(), ref)
