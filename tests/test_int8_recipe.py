@@ -102,3 +102,65 @@ def test_the_recipe_is_part_of_the_cache_key(tmp_path, monkeypatch):
     x = _frames(2, 5)
     ref = _depth(fa.parent / "depth.onnx", x)
     assert _dev(a.predict_depth(x).numpy(), ref) < TOL < _dev(b.predict_depth(x).numpy(), ref)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from vo.inference.lite import SHIPPED_CHECKPOINT
+    from vo.method.checkpoint import load_model
+
+    return load_model(SHIPPED_CHECKPOINT)[0].eval()
+
+
+@pytest.mark.parametrize("case, want, why", [
+    ("gated", ("onnx", "int8"), "encoder in int8"),
+    ("no vnni", ("onnx", "fp32"), "no VNNI"),
+    ("other size", ("onnx", "fp32"), "416x128 only"),
+    ("other weights", ("onnx", "fp32"), "416x128 only"),
+    ("other recipe", ("onnx", "fp32"), "recipe"),
+    ("gate failed", ("onnx", "fp32"), "did not pass"),
+    ("flags", ("onnx", "fp32"), "flags"),
+])
+def test_the_default_is_int8_only_where_its_gate_and_timing_hold(monkeypatch, shipped, case,
+                                                                 want, why):
+    """vo-run's default on a CPU without native bf16 (baseline mode) is the int8 depth net for
+    the weights, size and recipe its gate passed with, on a CPU with the VNNI kernels it was
+    timed faster with; else ONNX Runtime fp32, and ``chosen`` says why not int8."""
+    from vo.cli.run import build_parser, resolve_inference
+
+    monkeypatch.setattr(backends, "cpu_supports_bf16", lambda: False)
+    vnni = case != "no vnni"
+    monkeypatch.setattr(backends, "cpu_flags",
+                        lambda: {"avx2", "fma"} | ({"avx512_vnni"} if vnni else set()))
+    if case == "other recipe":
+        monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
+    if case == "gate failed":
+        monkeypatch.setitem(backends.INT8_GATE, "passed", False)
+    model = _model() if case == "other weights" else shipped
+    size = (208, 64) if case == "other size" else (416, 128)
+    flags = ["--backend", "onnx", "--precision", "fp32"] if case == "flags" else []
+    args = build_parser().parse_args(["s", *flags])
+    backend, precision, chosen = resolve_inference(args, "cpu", model, size)
+    assert (backend, precision) == want and why in chosen, chosen
+    assert resolve_inference(args, "cuda", model, size)[:2] == (
+        ("onnx", "fp32") if flags else ("torch", "fp32"))
+
+
+def test_the_thin_input_split_is_exact_in_fp32(exported, tmp_path):
+    """split_thin_concat_inputs (measured by bench_int8.py; not in the recipe) convolves the
+    decoder's 1-channel disparity inputs apart: the same depth in fp32, up to rounding."""
+    import onnx
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from vo.inference.backends import split_thin_concat_inputs
+
+    quant_pre_process(str(exported / "depth.onnx"), str(tmp_path / "pre.onnx"))
+    model = onnx.load(str(tmp_path / "pre.onnx"))
+    thin = split_thin_concat_inputs(model)
+    assert len(thin) == 3  # the levels that take an upsampled coarser disparity
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp_path / "split.onnx"))
+    x = _frames(2, 5)
+    ref = _depth(exported / "depth.onnx", x)
+    np.testing.assert_allclose(_depth(tmp_path / "split.onnx", x), ref, rtol=1e-4)
+    assert split_thin_concat_inputs(model) == []  # nothing left to split

@@ -335,12 +335,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def resolve_inference(args, device: str) -> tuple[str, str, str]:
+def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, str, str]:
     """``(backend, precision, why)`` of the run's networks: the flags where either is given
-    (the other then defaults to torch / fp32, as before), else the fastest path that keeps
-    fp32's outputs for this CPU (issue 25; ``bench/bench_fp32_paths.py``): ONNX Runtime fp32
-    in baseline mode on a CPU without native bf16 (its NCHWc convolutions beat torch's oneDNN
-    fp32 there, depth within ~1e-4 relative), torch fp32 otherwise."""
+    (the other then defaults to torch / fp32, as before), else the fastest path that passes
+    the accuracy gates for this CPU (issue 25; ``bench/bench_fp32_paths.py``,
+    ``bench/bench_int8.py``): in baseline mode on a CPU without native bf16, ONNX Runtime with
+    the depth net's encoder in int8 where :func:`vo.inference.backends.int8_default_refused`
+    has nothing against it for ``model`` at ``size``, else ONNX Runtime fp32 (its NCHWc
+    convolutions beat torch's oneDNN fp32 there, depth within ~1e-4 relative); torch fp32
+    otherwise."""
     if args.backend is not None or args.precision is not None:
         return args.backend or "torch", args.precision or "fp32", "flags"
     if "refine" in args.mode:
@@ -360,9 +363,18 @@ def resolve_inference(args, device: str) -> tuple[str, str, str]:
     if find_spec("onnx") is None or find_spec("onnxruntime") is None:  # found, not imported
         return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
                                  "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
+    from vo.inference.backends import INT8_GATE, int8_default_refused
+
+    refused = "no model given" if model is None else int8_default_refused(model, size)
+    if refused is None:
+        figures = ", ".join(f"{k} {v:+.2%}" for k, v in INT8_GATE["figures"].items())
+        return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on a "
+                                "CPU without native bf16 and with VNNI (faster than fp32 there; "
+                                f"its accuracy gate against fp32: {figures}; --backend onnx "
+                                "--precision fp32 for fp32)")
     return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "
                             "than torch fp32 there, the same depth within ~1e-4 relative; "
-                            "--backend torch for torch)")
+                            f"--backend torch for torch; not int8: {refused})")
 
 
 def glue_threads() -> str:
@@ -454,7 +466,7 @@ def refine_config(args, device: str):
 def _run_model(args, seq, model, device: str, size, frames):
     """``(model, inference)``: the networks as ``--backend``/``--precision`` run them (plain
     modes; refinement adapts the torch weights themselves) and run.json's ``inference``."""
-    backend, precision, chosen = resolve_inference(args, device)
+    backend, precision, chosen = resolve_inference(args, device, model, size)
     if "refine" in args.mode:
         if backend != "torch" or precision != "fp32":
             raise RunError(f"--mode {args.mode} adapts the float32 torch weights: --backend "

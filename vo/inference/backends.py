@@ -332,6 +332,40 @@ INT8_RECIPE = {"method": "minmax", "percentile": None, "activation": "uint8",
                "only": [r"^/depth_net/encoder/"], "split_thin": False, "input_range": True}
 
 
+#: The int8 depth net's accuracy gate (``python bench/bench_precision.py --threads 1 --configs
+#: torch/fp32,onnx/fp32,onnx/int8``, 416x128, each run's int8 calibrated on 8 of its frames):
+#: the weights and size it was measured on (:func:`_state_key`), the recipe
+#: (:func:`int8_recipe_key`), and the figures relative to fp32's (gates: depth Abs Rel on the
+#: held-out synthetic gate frames within +1 %, 5-frame ATE on 06 / 01 within +2 %).
+INT8_GATE: dict = {
+    "passed": True,
+    "state_key": "ff2c803b453d5198-416x128",  # the shipped struct2depth_synth.safetensors
+    "recipe": "a54cf6e8",
+    "figures": {"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
+                "01 ATE5": 0.0008},
+}
+#: the CPU flags of the int8 dot products (ONNX Runtime's MLAS VNNI kernels) the int8 depth net
+#: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
+#: them (plain AVX2: u8s8 products through vpmaddubsw) it is unmeasured
+INT8_FAST_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+def int8_default_refused(model, size) -> str | None:
+    """Why the int8 depth net is not a default for ``model`` at ``size`` on this CPU, or None
+    where it is (its gate passed for these very weights, size and recipe, and the CPU has the
+    kernels it was timed with)."""
+    if not INT8_GATE["passed"]:
+        return "its accuracy gate did not pass"
+    if int8_recipe_key() != INT8_GATE["recipe"]:
+        return "the int8 recipe is not the one its gate was measured with"
+    if not cpu_flags() & INT8_FAST_FLAGS:
+        return ("this CPU has no VNNI (avx512_vnni / avx_vnni): int8 was measured faster than "
+                "fp32 only with it")
+    if _state_key(model, tuple(size)) != INT8_GATE["state_key"]:
+        return "its gate was measured with the shipped weights at 416x128 only"
+    return None
+
+
 def int8_recipe_key(recipe: dict | None = None) -> str:
     """A short hash of ``recipe`` (default :data:`INT8_RECIPE`) for cache file names."""
     import json
