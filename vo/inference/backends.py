@@ -387,11 +387,10 @@ def split_thin_concat_inputs(model) -> list[str]:
     arithmetic: every ``Conv(Concat(features..., thin...))`` whose concatenation has 1-channel
     inputs (the decoder's upsampled coarser disparity, 0.01-0.5 beside features in [-1, 25])
     becomes ``Conv(Concat(features...)) + Conv(thin...)``, the convolution's input channels
-    split between the two. Returns the names of the thin convolutions: kept float32, they keep
-    the disparity out of a per-tensor uint8 range that would quantise it in steps of ~0.08
-    (larger than its median, 0.09). Other graphs pass unchanged (an empty list)."""
-    from onnx import helper, numpy_helper
-
+    split between the two. Returns the names of the thin convolutions, to be kept float32 so
+    that the disparity stays out of a per-tensor uint8 range that quantises it in steps of
+    ~0.08 (bench_int8.py: measured worse than not splitting, so not in :data:`INT8_RECIPE`).
+    Other graphs pass unchanged (an empty list)."""
     g = model.graph
     chans = {v.name: v.type.tensor_type.shape.dim[1].dim_value
              for v in list(g.value_info) + list(g.input)
@@ -411,38 +410,44 @@ def split_thin_concat_inputs(model) -> list[str]:
                 or set(ch) == {1}
                 or any(a.name == "group" and a.i != 1 for a in conv.attribute)):
             continue
-        w = numpy_helper.to_array(inits[conv.input[1]])
-        offs = np.cumsum([0] + ch)
-        wide = [k for k, c in enumerate(ch) if c != 1]
-        thin = [k for k, c in enumerate(ch) if c == 1]
-        name, out = conv.name, conv.output[0]
-        for tag, ks in (("wide", wide), ("thin", thin)):
-            part = np.concatenate([w[:, offs[k]:offs[k + 1]] for k in ks], 1)
-            g.initializer.append(numpy_helper.from_array(part, f"{name}.w_{tag}"))
-        nodes, ins = [], {}
-        for tag, ks in (("wide", wide), ("thin", thin)):
-            ins[tag] = cat.input[ks[0]]
-            if len(ks) > 1:
-                ins[tag] = f"{out}_{tag}_in"
-                nodes.append(helper.make_node("Concat", [cat.input[k] for k in ks], [ins[tag]],
-                                              name=f"{cat.name}_{tag}", axis=1))
-        c_wide = helper.make_node("Conv", [ins["wide"], name + ".w_wide", *conv.input[2:]],
-                                  [out + "_wide"], name=name + "_wide")
-        c_thin = helper.make_node("Conv", [ins["thin"], name + ".w_thin"], [out + "_thin"],
-                                  name=name + "_thin")
-        for c in (c_wide, c_thin):
-            c.attribute.extend(conv.attribute)
-        nodes += [c_wide, c_thin, helper.make_node("Add", [out + "_wide", out + "_thin"], [out],
-                                                   name=name + "_sum")]
-        at = list(g.node).index(cat)  # every input of the concatenation is made before it
-        g.node.remove(conv)
-        g.node.remove(cat)
+        thin_convs.append(_split_conv(g, cat, conv, ch, inits[conv.input[1]]))
         if len(users[conv.input[1]]) == 1:  # the unsplit weights, now unused
             g.initializer.remove(inits[conv.input[1]])
-        for k, n in enumerate(nodes):
-            g.node.insert(at + k, n)
-        thin_convs.append(c_thin.name)
     return thin_convs
+
+
+def _split_conv(g, cat, conv, ch: list[int], weight) -> str:
+    """:func:`split_thin_concat_inputs` of one concatenation ``cat`` (input channels ``ch``)
+    and its convolution ``conv``; returns the thin convolution's name."""
+    from onnx import helper, numpy_helper
+
+    w = numpy_helper.to_array(weight)
+    offs = np.cumsum([0] + ch)
+    name, out = conv.name, conv.output[0]
+    nodes, ins = [], {}
+    for tag, ks in (("wide", [k for k, c in enumerate(ch) if c != 1]),
+                    ("thin", [k for k, c in enumerate(ch) if c == 1])):
+        part = np.concatenate([w[:, offs[k]:offs[k + 1]] for k in ks], 1)
+        g.initializer.append(numpy_helper.from_array(part, f"{name}.w_{tag}"))
+        ins[tag] = cat.input[ks[0]]
+        if len(ks) > 1:
+            ins[tag] = f"{out}_{tag}_in"
+            nodes.append(helper.make_node("Concat", [cat.input[k] for k in ks], [ins[tag]],
+                                          name=f"{cat.name}_{tag}", axis=1))
+    c_wide = helper.make_node("Conv", [ins["wide"], name + ".w_wide", *conv.input[2:]],
+                              [out + "_wide"], name=name + "_wide")
+    c_thin = helper.make_node("Conv", [ins["thin"], name + ".w_thin"], [out + "_thin"],
+                              name=name + "_thin")
+    for c in (c_wide, c_thin):
+        c.attribute.extend(conv.attribute)
+    nodes += [c_wide, c_thin, helper.make_node("Add", [out + "_wide", out + "_thin"], [out],
+                                               name=name + "_sum")]
+    at = list(g.node).index(cat)  # every input of the concatenation is made before it
+    g.node.remove(conv)
+    g.node.remove(cat)
+    for k, n in enumerate(nodes):
+        g.node.insert(at + k, n)
+    return c_thin.name
 
 
 def _input_range(graph) -> dict:
@@ -455,6 +460,22 @@ def _input_range(graph) -> dict:
     lo = min(-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
     hi = max((1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
     return {first.input[0]: [{"rmin": np.float32(lo), "rmax": np.float32(hi)}]}
+
+
+def _reader(calibration: torch.Tensor):
+    """An ONNX Runtime calibration reader of the (N, 3, H, W) frames, one at a time."""
+    from onnxruntime.quantization import CalibrationDataReader
+
+    frames = [{"images": calibration[i:i + 1].float().numpy()} for i in range(len(calibration))]
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(frames)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    return Reader()
 
 
 def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
@@ -472,25 +493,10 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
     not the calibration frames'), ``split_thin`` (:func:`split_thin_concat_inputs` first).
     """
     import onnx
-    from onnxruntime.quantization import (
-        CalibrationDataReader,
-        CalibrationMethod,
-        QuantFormat,
-        QuantType,
-        quantize_static,
-    )
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     r = {**INT8_RECIPE, **(recipe or {})}
-    frames = [{"images": calibration[i:i + 1].float().numpy()} for i in range(len(calibration))]
-
-    class Reader(CalibrationDataReader):
-        def __init__(self):
-            self.it = iter(frames)
-
-        def get_next(self):
-            return next(self.it, None)
-
     methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
                "entropy": CalibrationMethod.Entropy,
                "distribution": CalibrationMethod.Distribution}
@@ -511,7 +517,7 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
             extra["TensorQuantOverrides"] = _input_range(graph)
         only = int8_nodes(graph, r["only"]) if r.get("only") else None
         with atomic_path(dst, suffix=".onnx") as tmp:
-            quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
+            quantize_static(str(pre), str(tmp), _reader(calibration), quant_format=QuantFormat.QDQ,
                             per_channel=True, activation_type=act, weight_type=QuantType.QInt8,
                             reduce_range=bool(r["reduce_range"]), op_types_to_quantize=r["op_types"],
                             nodes_to_exclude=fp32, nodes_to_quantize=only,
