@@ -65,7 +65,7 @@ def test_recipe_is_within_tolerance_where_all_int8_is_not(exported):
 
 def test_frames_brighter_than_the_calibration_are_not_clipped(exported):
     """Ranges calibrated on dark frames, depth of bright ones: the first convolution's input
-    range is the image's, not the calibration frames' (KITTI 04's sky was clipped: 2e-2)."""
+    range is the image's, not the calibration frames' (KITTI 04's brightest pixels were clipped: 2e-2)."""
     dark, bright = 0.4 * _frames(4, 9), 0.6 + 0.4 * _frames(4, 5)
     ref = _depth(exported / "depth.onnx", bright)
     quantize_depth_int8(exported / "depth.onnx", exported / "dark.onnx", dark)

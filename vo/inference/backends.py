@@ -453,7 +453,8 @@ def _split_conv(g, cat, conv, ch: list[int], weight) -> str:
 def _input_range(graph) -> dict:
     """The range override of the first convolution's input, the ImageNet-normalised image: all
     it can hold, ``[min (0 - mean) / std, max (1 - mean) / std]``, not the calibration frames'
-    (a frame brighter than all of them, 04's sky, was clipped: 2e-2 mean |log| depth error)."""
+    (training frames' ranges clipped 3.5 % of KITTI 04's values, its brightest pixels: 2e-2
+    mean |log| depth error on 04)."""
     from vo.method.networks import IMAGENET_MEAN, IMAGENET_STD
 
     first = next(n for n in graph.node if n.op_type == "Conv")
