@@ -15,9 +15,10 @@ model unchanged, in float32.
     ``bf16`` is autocast mixed precision instead (unmeasured here: no GPU in this session).
 ``backend="onnx"``
     ONNX Runtime sessions of :mod:`vo.inference.onnx_export`'s files; ``precision="int8"`` quantises the
-    depth net statically (QDQ, per-channel int8 weights, uint8 activations calibrated on frames
-    of the sequence being run); the ego-motion net stays float32 (it is ~5% of the arithmetic
-    and the trajectory's only input).
+    depth net's encoder statically (QDQ, per-channel int8 weights, uint8 activations calibrated
+    on frames of the sequence being run; :data:`INT8_RECIPE`: the decoder stays float32, int8
+    there is 3e-2 off fp32's depth); the ego-motion net stays float32 (it is ~5% of the
+    arithmetic and the trajectory's only input).
 
 Depth comes back float32 whatever the precision: the disparity is cast before ``1 / disp``
 and the mean normalisation, so the scale chain and the files see float32 as before.
@@ -211,7 +212,7 @@ class InferenceModel:
             self.calibration_source = f"{len(calibration)} frames"
         self._calibration = calibration
         cal_key = hashlib.sha256(calibration.numpy().tobytes()).hexdigest()[:12]
-        return d / f"depth_int8_{cal_key}.onnx"
+        return d / f"depth_int8_{int8_recipe_key()}_{cal_key}.onnx"
 
     # ------------------------------------------------------------------------------ API
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
@@ -318,16 +319,153 @@ def export_model_onnx(model, out_dir: Path, size) -> None:
                     ["vectors", "transforms"])
 
 
-def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None:
-    """Static QDQ quantisation of the depth graph: per-channel int8 weights, uint8 activations
-    with MinMax ranges over ``calibration`` (N, 3, H, W) frames in [0, 1]."""
-    from onnxruntime.quantization import (
-        CalibrationDataReader,
-        QuantFormat,
-        QuantType,
-        quantize_static,
-    )
-    from onnxruntime.quantization.shape_inference import quant_pre_process
+#: How :func:`quantize_depth_int8` quantises the depth graph (its fields, see there): the
+#: ResNet encoder int8 (55 % of the arithmetic), the decoder float32, the image's range as the
+#: first convolution's (bench/bench_int8.py, issue 25: the whole net in int8 is 4.8e-2 mean
+#: |log| off fp32's depth, +14 / +22 % Abs Rel on the gate frames, its error carried by the
+#: decoder (the finest level's and the disparity heads' per-tensor uint8 ranges: a disparity
+#: of 0.01-0.76 in steps of 3e-3, beside ELU features of -1..25 with std 1); the encoder alone
+#: 1.5e-3, +0.1 % Abs Rel). Part of the int8 cache file's name, so a changed recipe never
+#: reuses an old file.
+INT8_RECIPE = {"method": "minmax", "percentile": None, "activation": "uint8",
+               "symmetric": False, "reduce_range": False, "op_types": None, "fp32": [],
+               "only": [r"^/depth_net/encoder/"], "split_thin": False, "input_range": True}
+
+
+#: The int8 depth net's accuracy gate (``python bench/bench_precision.py --threads 1 --configs
+#: torch/fp32,onnx/fp32,onnx/int8``, 416x128, each run's int8 calibrated on 8 of its frames):
+#: the weights and size it was measured on (:func:`_state_key`), the recipe
+#: (:func:`int8_recipe_key`), and the figures relative to fp32's (gates: depth Abs Rel on the
+#: held-out synthetic gate frames within +1 %, 5-frame ATE on 06 / 01 within +2 %).
+INT8_GATE: dict = {
+    "passed": True,
+    "state_key": "ff2c803b453d5198-416x128",  # the shipped struct2depth_synth.safetensors
+    "recipe": "a54cf6e8",
+    "figures": {"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
+                "01 ATE5": 0.0008},
+}
+#: the CPU flags of the int8 dot products (ONNX Runtime's MLAS VNNI kernels) the int8 depth net
+#: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
+#: them (plain AVX2: u8s8 products through vpmaddubsw) it is unmeasured
+INT8_FAST_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+def int8_default_refused(model, size) -> str | None:
+    """Why the int8 depth net is not a default for ``model`` at ``size`` on this CPU, or None
+    where it is (its gate passed for these very weights, size and recipe, and the CPU has the
+    kernels it was timed with)."""
+    if not INT8_GATE["passed"]:
+        return "its accuracy gate did not pass"
+    if int8_recipe_key() != INT8_GATE["recipe"]:
+        return "the int8 recipe is not the one its gate was measured with"
+    if not cpu_flags() & INT8_FAST_FLAGS:
+        return ("this CPU has no VNNI (avx512_vnni / avx_vnni): int8 was measured faster than "
+                "fp32 only with it")
+    if _state_key(model, tuple(size)) != INT8_GATE["state_key"]:
+        return "its gate was measured with the shipped weights at 416x128 only"
+    return None
+
+
+def int8_recipe_key(recipe: dict | None = None) -> str:
+    """A short hash of ``recipe`` (default :data:`INT8_RECIPE`) for cache file names."""
+    import json
+
+    r = {**INT8_RECIPE, **(recipe or {})}
+    return hashlib.sha256(json.dumps(r, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def int8_nodes(graph, patterns: list[str]) -> list[str]:
+    """The names of ``graph``'s nodes that match any of the regular expressions ``patterns``
+    (``re.search`` on the node name)."""
+    import re
+
+    return [n.name for n in graph.node if any(re.search(p, n.name) for p in patterns)]
+
+
+def split_thin_concat_inputs(model) -> list[str]:
+    """Rewrite ``model`` (an ONNX ModelProto with shapes inferred) in place, exactly in real
+    arithmetic: every ``Conv(Concat(features..., thin...))`` whose concatenation has 1-channel
+    inputs (the decoder's upsampled coarser disparity, 0.01-0.5 beside features in [-1, 25])
+    becomes ``Conv(Concat(features...)) + Conv(thin...)``, the convolution's input channels
+    split between the two. Returns the names of the thin convolutions, to be kept float32 so
+    that the disparity stays out of a per-tensor uint8 range that quantises it in steps of
+    ~0.08 (bench_int8.py: measured worse than not splitting, so not in :data:`INT8_RECIPE`).
+    Other graphs pass unchanged (an empty list)."""
+    g = model.graph
+    chans = {v.name: v.type.tensor_type.shape.dim[1].dim_value
+             for v in list(g.value_info) + list(g.input)
+             if len(v.type.tensor_type.shape.dim) == 4}
+    inits = {t.name: t for t in g.initializer}
+    users: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            users.setdefault(i, []).append(n)
+    thin_convs = []
+    for cat in [n for n in g.node if n.op_type == "Concat"]:
+        axis = next((a.i for a in cat.attribute if a.name == "axis"), None)
+        conv = users.get(cat.output[0], [None])[0]
+        ch = [chans.get(i, 0) for i in cat.input]
+        if (axis != 1 or len(users[cat.output[0]]) != 1 or conv.op_type != "Conv"
+                or conv.input[1] not in inits or min(ch) <= 0 or 1 not in ch
+                or set(ch) == {1}
+                or any(a.name == "group" and a.i != 1 for a in conv.attribute)):
+            continue
+        thin_convs.append(_split_conv(g, cat, conv, ch, inits[conv.input[1]]))
+        if len(users[conv.input[1]]) == 1:  # the unsplit weights, now unused
+            g.initializer.remove(inits[conv.input[1]])
+    return thin_convs
+
+
+def _split_conv(g, cat, conv, ch: list[int], weight) -> str:
+    """:func:`split_thin_concat_inputs` of one concatenation ``cat`` (input channels ``ch``)
+    and its convolution ``conv``; returns the thin convolution's name."""
+    from onnx import helper, numpy_helper
+
+    w = numpy_helper.to_array(weight)
+    offs = np.cumsum([0] + ch)
+    name, out = conv.name, conv.output[0]
+    nodes, ins = [], {}
+    for tag, ks in (("wide", [k for k, c in enumerate(ch) if c != 1]),
+                    ("thin", [k for k, c in enumerate(ch) if c == 1])):
+        part = np.concatenate([w[:, offs[k]:offs[k + 1]] for k in ks], 1)
+        g.initializer.append(numpy_helper.from_array(part, f"{name}.w_{tag}"))
+        ins[tag] = cat.input[ks[0]]
+        if len(ks) > 1:
+            ins[tag] = f"{out}_{tag}_in"
+            nodes.append(helper.make_node("Concat", [cat.input[k] for k in ks], [ins[tag]],
+                                          name=f"{cat.name}_{tag}", axis=1))
+    c_wide = helper.make_node("Conv", [ins["wide"], name + ".w_wide", *conv.input[2:]],
+                              [out + "_wide"], name=name + "_wide")
+    c_thin = helper.make_node("Conv", [ins["thin"], name + ".w_thin"], [out + "_thin"],
+                              name=name + "_thin")
+    for c in (c_wide, c_thin):
+        c.attribute.extend(conv.attribute)
+    nodes += [c_wide, c_thin, helper.make_node("Add", [out + "_wide", out + "_thin"], [out],
+                                               name=name + "_sum")]
+    at = list(g.node).index(cat)  # every input of the concatenation is made before it
+    g.node.remove(conv)
+    g.node.remove(cat)
+    for k, n in enumerate(nodes):
+        g.node.insert(at + k, n)
+    return c_thin.name
+
+
+def _input_range(graph) -> dict:
+    """The range override of the first convolution's input, the ImageNet-normalised image: all
+    it can hold, ``[min (0 - mean) / std, max (1 - mean) / std]``, not the calibration frames'
+    (training frames' ranges clipped 3.5 % of KITTI 04's values, its brightest pixels: 2e-2
+    mean |log| depth error on 04)."""
+    from vo.method.networks import IMAGENET_MEAN, IMAGENET_STD
+
+    first = next(n for n in graph.node if n.op_type == "Conv")
+    lo = min(-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
+    hi = max((1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
+    return {first.input[0]: [{"rmin": np.float32(lo), "rmax": np.float32(hi)}]}
+
+
+def _reader(calibration: torch.Tensor):
+    """An ONNX Runtime calibration reader of the (N, 3, H, W) frames, one at a time."""
+    from onnxruntime.quantization import CalibrationDataReader
 
     frames = [{"images": calibration[i:i + 1].float().numpy()} for i in range(len(calibration))]
 
@@ -338,13 +476,53 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor) -> None
         def get_next(self):
             return next(self.it, None)
 
+    return Reader()
+
+
+def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
+                        recipe: dict | None = None) -> None:
+    """Static QDQ quantisation of the depth graph ``src`` into ``dst``: per-channel int8
+    weights, activations as ``recipe`` says (default :data:`INT8_RECIPE`), their ranges
+    calibrated on ``calibration`` (N, 3, H, W) frames in [0, 1].
+
+    ``recipe`` fields: ``method`` (ONNX Runtime's calibration: minmax, percentile (with
+    ``percentile``), entropy, distribution), ``activation`` uint8 / int8, ``symmetric``
+    activation ranges, ``reduce_range`` (7-bit weights), ``op_types`` (the op types to
+    quantise; None: all ONNX Runtime can), ``fp32`` (regular expressions of node names kept
+    float32), ``only`` (None, or regular expressions of the only nodes quantised),
+    ``input_range`` (the first convolution's input range is all the normalised image can hold,
+    not the calibration frames'), ``split_thin`` (:func:`split_thin_concat_inputs` first).
+    """
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    r = {**INT8_RECIPE, **(recipe or {})}
+    methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+               "entropy": CalibrationMethod.Entropy,
+               "distribution": CalibrationMethod.Distribution}
+    extra = {"ActivationSymmetric": bool(r["symmetric"])}
+    if r["percentile"] is not None:
+        extra["CalibPercentile"] = float(r["percentile"])
+    act = QuantType.QUInt8 if r["activation"] == "uint8" else QuantType.QInt8
     pre = dst.with_name(dst.stem + f".pre-{os.getpid()}.onnx")  # an intermediate, removed
     try:
         quant_pre_process(str(src), str(pre))
+        model = onnx.load(str(pre))
+        fp32 = int8_nodes(model.graph, r["fp32"])
+        if r.get("split_thin"):
+            fp32 += split_thin_concat_inputs(model)
+            onnx.save(model, str(pre))
+        graph = model.graph
+        if r.get("input_range"):
+            extra["TensorQuantOverrides"] = _input_range(graph)
+        only = int8_nodes(graph, r["only"]) if r.get("only") else None
         with atomic_path(dst, suffix=".onnx") as tmp:
-            quantize_static(str(pre), str(tmp), Reader(), quant_format=QuantFormat.QDQ,
-                            per_channel=True, activation_type=QuantType.QUInt8,
-                            weight_type=QuantType.QInt8)
+            quantize_static(str(pre), str(tmp), _reader(calibration), quant_format=QuantFormat.QDQ,
+                            per_channel=True, activation_type=act, weight_type=QuantType.QInt8,
+                            reduce_range=bool(r["reduce_range"]), op_types_to_quantize=r["op_types"],
+                            nodes_to_exclude=fp32, nodes_to_quantize=only,
+                            calibrate_method=methods[r["method"]], extra_options=extra)
     finally:
         pre.unlink(missing_ok=True)
 
