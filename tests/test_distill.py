@@ -351,3 +351,26 @@ def test_vo_distill_slim_decoder_trains_only_the_decoder(tmp_path):
     assert float(moved.median()) > 1e-3  # the decoder trained (int8 storage moves < 4e-4)
     assert main([*common, "--out", str(tmp_path / "bad"), "--decoder-width", "1.5"]) == 2
     assert not (tmp_path / "bad").exists()
+
+
+def test_vo_distill_stop_at_stops_within_the_longer_schedule(tmp_path):
+    """--stop-at N: training stops (and exports) at step N while the learning rate follows the
+    --steps schedule; an N beyond --steps is a one-line error, exit 2."""
+    from vo.method.checkpoint import load_model
+    from vo.synth import generate
+    from vo.training.distill import _lr
+
+    generate("train1", tmp_path / "synth", frames=3, size=(64, 32), seed=5)
+    common = ["--teacher", str(SHIPPED_CHECKPOINT), "--synth-root", str(tmp_path / "synth"),
+              "--batch", "1", "--threads", "1", "--log-every", "30", "--ckpt-every", "60",
+              "--lr", "1e-3"]
+    out = tmp_path / "s"
+    assert main([*common, "--out", str(out), "--steps", "200", "--stop-at", "60"]) == 0
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [30, 60]
+    # past the 50 warm-up steps: the 200-step cosine's rate, not the end of a 60-step one's
+    assert lines[-1]["lr"] == pytest.approx(_lr(59, 200, 1e-3))
+    assert _lr(59, 60, 1e-3) < 0.5 * _lr(59, 200, 1e-3)
+    assert load_model(out / "student.safetensors")[2]["step"] == 60
+    assert main([*common, "--out", str(tmp_path / "t"), "--steps", "2", "--stop-at", "3"]) == 2
+    assert not (tmp_path / "t").exists()

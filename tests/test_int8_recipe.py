@@ -135,7 +135,8 @@ def test_the_default_is_int8_only_where_its_gate_and_timing_hold(monkeypatch, sh
     if case == "other recipe":
         monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
     if case == "gate failed":
-        monkeypatch.setitem(backends.INT8_GATE, "passed", False)
+        for key, gate in backends.INT8_GATES.items():
+            monkeypatch.setitem(backends.INT8_GATES, key, {**gate, "passed": False})
     model = _model() if case == "other weights" else shipped
     size = (208, 64) if case == "other size" else (416, 128)
     flags = ["--backend", "onnx", "--precision", "fp32"] if case == "flags" else []

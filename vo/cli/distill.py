@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raw-root", help="KITTI raw root holding 2011_09_26/" + RAW_DRIVE)
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="stop (and export) at this step, the schedule still --steps long (the "
+                        "shipped student is the 2,600-step schedule's step 1,500)")
     p.add_argument("--ckpt-every", type=int, default=100,
                    help="steps between OUT/last.safetensors writes (default 100)")
     p.add_argument("--log-every", type=int, default=20,
@@ -62,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    and 0.0 < args.decoder_width < 1.0):
             raise DistillError(f"--decoder-width must be in (0, 1) and --width in (0, 1], got "
                                f"{args.decoder_width} / {args.width}")
+        if args.stop_at is not None and not 1 <= args.stop_at <= args.steps:
+            raise DistillError(f"--stop-at must be in [1, --steps], got {args.stop_at}")
         for flag in ("steps", "batch", "ckpt_every", "log_every"):
             if getattr(args, flag) < 1:
                 raise DistillError(f"--{flag.replace('_', '-')} must be >= 1, got "

@@ -363,11 +363,11 @@ def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, st
     if find_spec("onnx") is None or find_spec("onnxruntime") is None:  # found, not imported
         return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
                                  "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
-    from vo.inference.backends import INT8_GATE, int8_default_refused
+    from vo.inference.backends import int8_default_refused, int8_gate
 
     refused = "no model given" if model is None else int8_default_refused(model, size)
     if refused is None:
-        figures = ", ".join(f"{k} {v:+.2%}" for k, v in INT8_GATE["figures"].items())
+        figures = ", ".join(f"{k} {v:+.2%}" for k, v in int8_gate(model, size)["figures"].items())
         return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on a "
                                 "CPU without native bf16 and with VNNI (faster than fp32 there; "
                                 f"its accuracy gate against fp32: {figures}; --backend onnx "

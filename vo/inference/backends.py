@@ -332,17 +332,22 @@ INT8_RECIPE = {"method": "minmax", "percentile": None, "activation": "uint8",
                "only": [r"^/depth_net/encoder/"], "split_thin": False, "input_range": True}
 
 
-#: The int8 depth net's accuracy gate (``python bench/bench_precision.py --threads 1 --configs
-#: torch/fp32,onnx/fp32,onnx/int8``, 416x128, each run's int8 calibrated on 8 of its frames):
-#: the weights and size it was measured on (:func:`_state_key`), the recipe
-#: (:func:`int8_recipe_key`), and the figures relative to fp32's (gates: depth Abs Rel on the
-#: held-out synthetic gate frames within +1 %, 5-frame ATE on 06 / 01 within +2 %).
-INT8_GATE: dict = {
-    "passed": True,
-    "state_key": "ff2c803b453d5198-416x128",  # the shipped struct2depth_synth.safetensors
-    "recipe": "a54cf6e8",
-    "figures": {"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
-                "01 ATE5": 0.0008},
+#: The int8 depth net's accuracy gates (``python bench/bench_precision.py --threads 1 --configs
+#: torch/fp32,onnx/fp32,onnx/int8 [--checkpoint FILE]``, 416x128, each run's int8 calibrated
+#: on 8 of its frames), by the weights and size each was measured on (:func:`_state_key`), with
+#: the recipe they were measured with (:func:`int8_recipe_key`) and the figures relative to
+#: fp32's (gates: depth Abs Rel on the held-out synthetic gate frames within +1 %, 5-frame ATE
+#: on 06 / 01 within +2 %).
+INT8_GATE_RECIPE = "a54cf6e8"
+INT8_GATES: dict[str, dict] = {
+    "ff2c803b453d5198-416x128": {
+        "weights": "struct2depth_synth.safetensors", "passed": True,
+        "figures": {"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
+                    "01 ATE5": 0.0008}},
+    "4f46217b2df7acc4-416x128": {  # the same encoder, so the same int8 layers
+        "weights": "struct2depth_synth_lite.safetensors", "passed": True,
+        "figures": {"gate_a Abs Rel": 0.0003, "gate_b Abs Rel": -0.0002, "06 ATE5": 0.0005,
+                    "01 ATE5": 0.0004}},
 }
 #: the CPU flags of the int8 dot products (ONNX Runtime's MLAS VNNI kernels) the int8 depth net
 #: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
@@ -350,19 +355,26 @@ INT8_GATE: dict = {
 INT8_FAST_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 
 
+def int8_gate(model, size) -> dict | None:
+    """The :data:`INT8_GATES` record of ``model``'s weights at ``size``, or None."""
+    return INT8_GATES.get(_state_key(model, tuple(size)))
+
+
 def int8_default_refused(model, size) -> str | None:
     """Why the int8 depth net is not a default for ``model`` at ``size`` on this CPU, or None
     where it is (its gate passed for these very weights, size and recipe, and the CPU has the
     kernels it was timed with)."""
-    if not INT8_GATE["passed"]:
-        return "its accuracy gate did not pass"
-    if int8_recipe_key() != INT8_GATE["recipe"]:
-        return "the int8 recipe is not the one its gate was measured with"
+    if int8_recipe_key() != INT8_GATE_RECIPE:
+        return "the int8 recipe is not the one its gates were measured with"
     if not cpu_flags() & INT8_FAST_FLAGS:
         return ("this CPU has no VNNI (avx512_vnni / avx_vnni): int8 was measured faster than "
                 "fp32 only with it")
-    if _state_key(model, tuple(size)) != INT8_GATE["state_key"]:
-        return "its gate was measured with the shipped weights at 416x128 only"
+    gate = int8_gate(model, size)
+    if gate is None:
+        names = " and ".join(sorted({g["weights"] for g in INT8_GATES.values()}))
+        return f"its gate was measured with the weights of {names} at 416x128 only"
+    if not gate["passed"]:
+        return f"its accuracy gate with {gate['weights']} did not pass"
     return None
 
 

@@ -3,8 +3,11 @@ native bf16 the depth net distilled from it (:mod:`vo.training.distill`), where 
 validation gate.
 
 The student (:data:`LITE_CHECKPOINT`, beside the shipped file) is the shipped model with a
-depth net of half the width (a quarter of the arithmetic; the same ego- and object-motion
-nets). It is the default only where all of these hold, each because the gate was measured so:
+slimmer depth net: the shipped encoder exactly, its decoder at half the channels (1.13 GFLOP
+at 416x128 against 3.12, the whole net 4.98 against 6.97; the same ego- and object-motion
+nets), distilled by
+``vo-distill --width 1 --decoder-width 0.5`` (``scripts/distill.sh``). It is the default only
+where all of these hold, each because the gate was measured so:
 no ``--checkpoint`` (a user's choice is kept), no ``--backend`` / ``--precision`` (the default
 inference path), ``--mode baseline``, the CPU (not CUDA) without native bf16 (with it, bf16 is
 the fast path and the defaults stay the teacher's), ``--size`` the checkpoints' 416x128, the
@@ -27,10 +30,10 @@ LITE_SIZE = (416, 128)
 #: torch fp32, 416x128): ``passed`` says whether every gated figure was within the tolerance
 #: (Abs Rel +1 %, 5-frame ATE +2 % of the teacher's); ``sha256`` the file it was measured on.
 LITE_GATE: dict = {
-    "passed": False,  # depth Abs Rel +7.5 % / +9.2 % / +10.0 %: over the +1 % gate
-    "sha256": "9764cf73632f8851af9d8b815f7cd93a32db39709dc76006074b3318a8db953b",
-    "figures": {"synthetic test1 Abs Rel": 0.075, "test2 Abs Rel": 0.092,
-                "drive 0005 Abs Rel": 0.100, "04 5-frame ATE": 0.015},
+    "passed": True,  # depth Abs Rel -2.9 / -1.4 / -5.7 %, 5-frame ATE +0.9 %: within the gate
+    "sha256": "70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+    "figures": {"synthetic test1 Abs Rel": -0.029, "test2 Abs Rel": -0.014,
+                "drive 0005 Abs Rel": -0.057, "04 5-frame ATE": 0.009},
 }
 
 
@@ -80,5 +83,6 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
         return SHIPPED_CHECKPOINT, shipped + (f" ({lite.name} is not the file that passed the "
                                               "gate: its SHA-256 differs)")
     return lite, (f"default: the distilled student {lite.name} on a CPU without native bf16 "
-                  f"(a quarter of the depth net's arithmetic; validation against the shipped "
-                  f"model: {figures or 'passed'})")
+                  f"(the shipped encoder, a decoder of half the channels: 71 % of the depth "
+                  f"net's arithmetic; validation against the shipped model: "
+                  f"{figures or 'passed'})")

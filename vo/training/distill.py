@@ -397,7 +397,8 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
         net.encoder.eval()  # the teacher's, frozen: its running statistics, no gradients
     t0 = time.monotonic()
     sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
-    while step < args.steps:
+    stop = args.steps if args.stop_at is None else args.stop_at
+    while step < stop:
         if args.time_limit_s and time.monotonic() - t0 > args.time_limit_s:
             print(f"vo-distill: time limit reached at step {step}", flush=True)
             break
@@ -423,9 +424,9 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
                 fh.write(json.dumps(rec) + "\n")
             print(json.dumps(rec), flush=True)
             sums, count = dict.fromkeys(sums, 0.0), 0
-        if step % args.ckpt_every == 0 or step == args.steps:
+        if step % args.ckpt_every == 0 or step == stop:
             save_training_checkpoint(last, student, opt, step, cfg)
-    if step % args.ckpt_every != 0 and step != args.steps:
+    if step % args.ckpt_every != 0 and step != stop:
         save_training_checkpoint(last, student, opt, step, cfg)
     return step
 
