@@ -122,16 +122,18 @@ class GeometricConfig:
     road_depth_weight: float = 0.005  # the depth's weight (depth_scale_weight's) in a pair
     #                                   whose road was measured: the road gives the unit, the
     #                                   depth only where the road is not seen (04 / 0005,
-    #                                   with road_prior 1: SE(3) 0.31 / 0.44 -> 0.14 / 0.38 m,
-    #                                   path 0.996 / 1.029 -> 0.999 / 1.008, 5-frame unchanged;
-    #                                   0: 0.12 / 0.42 m; 0.01: 0.20 / 0.40 m)
+    #                                   with road_prior 1: SE(3) 0.31 / 0.44 -> 0.14 / 0.36 m,
+    #                                   path 0.996 / 1.029 -> 0.999 / 1.014, 5-frame unchanged;
+    #                                   0: 0.12 / 0.42 m; 0.01: 0.20 / 0.40 m. The held-out 07,
+    #                                   scored once after: path 0.947 -> 0.922, its road ~8 %
+    #                                   short: docs/pose.md)
     road_prior: float = 1.0       # the unit a chain starts with (the depth's) is worth this
     #                               many road measurements: the road's gain is
     #                               max(ground_scale_weight, 1 / (1 + road_prior + n)) after n
     #                               along an unbroken chain (a running mean at first, then the
     #                               fixed weight), so a wrong starting unit is corrected in a
     #                               few pairs instead of ~1/weight (04 / 0005 Sim(3) 0.21 / 0.37
-    #                               -> 0.12 / 0.38 m; 0: 0.12 / 0.37, 2: 0.14 / 0.35, 5: 0.18 /
+    #                               -> 0.12 / 0.36 m; 0: 0.12 / 0.37, 2: 0.14 / 0.35, 5: 0.18 /
     #                               0.37)
     road: RoadScaleConfig = field(default_factory=RoadScaleConfig)
 
