@@ -187,14 +187,15 @@ class InferenceModel:
         export = lambda: export_model_onnx(self.model, d, size)
         ego_file = d / "ego_motion.onnx"
         self._ego_sess = _cached_session(ort, ego_file, so, export, ["frames"], "transforms")
-        depth_file = d / "depth.onnx"
-        self._depth_sess = _cached_session(ort, depth_file, so, export, ["images"], "depth")
-        if self.precision == "int8":
+        depth_file = fp32_file = d / "depth.onnx"
+        build = export
+        if self.precision == "int8":  # the fp32 graph is loaded only where it is quantised
             depth_file = self._int8_file(d, calibration, size)
-            self._depth_sess = _cached_session(
-                ort, depth_file, so, lambda: quantize_depth_int8(d / "depth.onnx", depth_file,
-                                                                 self._calibration),
-                ["images"], "depth")
+
+            def build():
+                _cached_session(ort, fp32_file, so, export, ["images"], "depth")
+                quantize_depth_int8(fp32_file, depth_file, self._calibration)
+        self._depth_sess = _cached_session(ort, depth_file, so, build, ["images"], "depth")
         self.onnx_files = {"depth": str(depth_file), "ego_motion": str(ego_file)}
 
     def _int8_file(self, d: Path, calibration, size) -> Path:
