@@ -38,7 +38,9 @@ from dataclasses import asdict, dataclass, field, replace
 import cv2
 import numpy as np
 
-from vo.inference.road_scale import RoadScaleConfig
+from vo.data.preprocess import scale_intrinsics
+from vo.inference.road_scale import RoadScaleConfig, road_length
+from vo.inference.scale import ground_plane
 
 __all__ = [
     "GeometricConfig",
@@ -556,10 +558,6 @@ def _road_measure(frames: _FrameCache, image_k, image_k1, depth_k: np.ndarray, K
     """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
     network's depth shows no road plane to start the warp from); ``frames`` gives their gray
     and resized versions."""
-    from vo.data.preprocess import scale_intrinsics
-    from vo.inference.road_scale import road_length
-    from vo.inference.scale import ground_plane
-
     h, w = depth_k.shape
     W, H = image_k.shape[1], image_k.shape[0]
     K = np.asarray(K, dtype=np.float64)
@@ -771,16 +769,16 @@ class GeometricPose:
         info.scale_depth, info.scale_track = s_depth, s_track
         if s_track is None:
             self._roads = 0  # a new chain starts from the depth's unit
-        scale = _fuse(s_track, s_depth, cfg.depth_scale_weight)
-        if road is not None and scale is not None:  # the road plane: an absolute length
-            scale = _fuse(s_track, s_depth, cfg.road_depth_weight)
-            info.scale_road, info.road_points = road(scale)
-            if info.scale_road is None:
-                scale = _fuse(s_track, s_depth, cfg.depth_scale_weight)
-            else:
+        scale = None
+        if road is not None and (s_track is not None or s_depth is not None):
+            guess = _fuse(s_track, s_depth, cfg.road_depth_weight)  # the road plane: absolute
+            info.scale_road, info.road_points = road(guess)
+            if info.scale_road is not None:
                 w = max(cfg.ground_scale_weight, 1.0 / (1.0 + cfg.road_prior + self._roads))
                 self._roads += 1
-                scale = _fuse(scale, info.scale_road, w)
+                scale = _fuse(guess, info.scale_road, w)
+        if scale is None:
+            scale = _fuse(s_track, s_depth, cfg.depth_scale_weight)
         if s_track is None or self._length is None:
             self._rate = 0.0  # only along unbroken tracks: a fallback resets the prior
         elif scale is not None:

@@ -436,7 +436,7 @@ def _export(student, cfg, step, export, out, save_model_only, write_text_atomic)
     export = Path(export)
     # a student with the teacher's encoder is nearly the teacher's size: stored as the shipped
     # model is (per-channel int8 weights; the teacher's encoder re-quantised exactly), else fp16
-    dtype = "float16" if cfg["distill"].get("decoder_width") is None else "int8"
+    dtype = "float16" if cfg["distill"]["decoder_width"] is None else "int8"
     size_b = save_model_only(student, cfg, export, dtype=dtype,
                              info={"step": step, "distilled_from": cfg["distill"]["teacher"]})
     if out.is_dir():
