@@ -12,7 +12,9 @@ import pytest
 from vo.inference.geometric import GeometricConfig, GeometricPose
 from vo.inference.road_scale import (
     RoadScaleConfig,
+    corridor_mask,
     fit_road_plane,
+    heading_change,
     predicted_road_homography,
     road_length,
 )
@@ -30,12 +32,21 @@ def _texture(seed: int = 0) -> np.ndarray:
     return np.clip(0.6 * fine + 0.4 * coarse, 0, 255).astype(np.float32)
 
 
+def _sample(tex: np.ndarray, x: np.ndarray, z: np.ndarray, x0: float) -> np.ndarray:
+    """``tex`` at the surface coordinates ``(x - x0, z)`` metres."""
+    with np.errstate(invalid="ignore"):
+        tu, tv = ((x - x0) / CELL).astype(np.float32), (z / CELL).astype(np.float32)
+    return cv2.remap(tex, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
 def _render(tex: np.ndarray, R_w: np.ndarray, C_w: np.ndarray, height: float,
-            ss: int = 3) -> np.ndarray:
+            ss: int = 3, kerb: tuple[float, float, np.ndarray] | None = None) -> np.ndarray:
     """The road ``y = height`` (frame-k coordinates, y down) seen by a camera at ``C_w`` with
     orientation ``R_w`` (camera -> frame k); above the horizon a flat gray. Rendered at ``ss``
     times the size and area-averaged down, as a lens and a sensor's pixels do (a point-sampled
-    far road aliases, and its grain then moves between frames as no real road does)."""
+    far road aliases, and its grain then moves between frames as no real road does).
+    ``kerb`` ``(x, rise, texture)``: right of ``x`` a sidewalk ``rise`` above the road, its
+    texture 2.5 times the road's contrast (tiles' edges outshine asphalt), and the kerb's face."""
     v, u = np.mgrid[0:H * ss, 0:W * ss].astype(np.float64)
     u, v = (u + 0.5) / ss - 0.5, (v + 0.5) / ss - 0.5
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ R_w.T
@@ -43,11 +54,18 @@ def _render(tex: np.ndarray, R_w: np.ndarray, C_w: np.ndarray, height: float,
         lam = (height - C_w[1]) / rays[..., 1]
     X = C_w + lam[..., None] * rays
     hit = (lam > 0) & np.isfinite(lam)
-    tu = ((X[..., 0] + 10.0) / CELL).astype(np.float32)
-    tv = (X[..., 2] / CELL).astype(np.float32)
-    img = cv2.remap(tex, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                    borderValue=128)
+    img = _sample(tex, X[..., 0], X[..., 2], -10.0)
     img[~hit] = 128
+    if kerb is not None:
+        kx, rise, side = kerb
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ls = (height - rise - C_w[1]) / rays[..., 1]
+            lf = (kx - C_w[0]) / rays[..., 0]
+        S, F = C_w + ls[..., None] * rays, C_w + lf[..., None] * rays
+        on_side = (ls > 0) & (S[..., 0] >= kx)
+        on_face = ~on_side & hit & (X[..., 0] > kx) & (lf > 0)
+        img[on_side] = (128 + 2.5 * (_sample(side, S[..., 0], S[..., 2], kx) - 128))[on_side]
+        img[on_face] = 0.7 * _sample(side, F[..., 1], F[..., 2], -5.0)[on_face]
     img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
     return np.clip(img, 0, 255).astype(np.uint8)
 
@@ -56,14 +74,17 @@ def _rot_y(deg: float) -> np.ndarray:
     return cv2.Rodrigues(np.array([0.0, math.radians(deg), 0.0]))[0]
 
 
-def _pair(length: float, yaw_deg: float = 0.5, height: float = 1.65):
-    """Frames k, k+1 of the road and the motion ``X_k+1 = R X_k + t`` between them."""
+def _pair(length: float, yaw_deg: float = 0.5, height: float = 1.65,
+          kerb_x: float | None = None):
+    """Frames k, k+1 of the road (with a 0.15 m kerb ``kerb_x`` to the right) and the motion
+    ``X_k+1 = R X_k + t`` between them."""
     tex = _texture()
+    kerb = None if kerb_x is None else (kerb_x, 0.15, _texture(seed=7))
     R_c = _rot_y(yaw_deg)                       # camera k+1's orientation in frame k
     C = np.array([0.02, 0.0, length])           # its centre in frame k (mostly forward)
     C *= length / np.linalg.norm(C)
-    img_k = _render(tex, np.eye(3), np.zeros(3), height)
-    img_k1 = _render(tex, R_c, C, height)
+    img_k = _render(tex, np.eye(3), np.zeros(3), height, kerb=kerb)
+    img_k1 = _render(tex, R_c, C, height, kerb=kerb)
     R = R_c.T
     t = -R @ C
     return img_k, img_k1, R, t
@@ -81,6 +102,47 @@ def test_road_length_is_the_true_length_on_a_rendered_road(length):
                          guess_plane, 1.65)
     assert n >= 50
     assert got == pytest.approx(length, rel=0.01)
+
+
+@pytest.mark.parametrize("length", [0.6, 1.2])
+def test_a_sidewalk_beside_the_road_does_not_shorten_the_length(length):
+    """A 0.15 m kerb 4 m to the right and a sidewalk of sharper texture beyond it: measured in
+    the corridor along the car's path the length is the true one (within 1 %); searched over
+    the whole bottom of the frame, the sidewalk's corners tilt the plane and the length comes
+    out short (what the corridor is for)."""
+    img_k, img_k1, R, t = _pair(length, kerb_x=4.0)
+    plane = (np.array([0.0, 1.0, 0.0]), 1.65)
+    t_unit = t / np.linalg.norm(t)
+    got, n = road_length(img_k, img_k1, K, R, t_unit, 1.15 * length, plane, 1.65)
+    assert n >= 50
+    assert got == pytest.approx(length, rel=0.01)
+    wide, _ = road_length(img_k, img_k1, K, R, t_unit, 1.15 * length, plane, 1.65,
+                          RoadScaleConfig(corridor=0))
+    assert wide < 0.985 * length
+
+
+def test_the_corridor_follows_the_turn():
+    """Straight: the pixels whose road point is within the half width (in camera heights) of the
+    camera's line, none above the horizon. Bent by a right turn: the near corridor's middle
+    moves right, as the arc through the camera does (its lateral offset ``(1 - sqrt(1 - (k
+    z)^2)) / k`` at distance z), and the heading change of a right turn is positive."""
+    roi = (0, H, 0, W)
+    n = np.array([0.0, 1.0, 0.0])
+    straight = corridor_mask(K, n, 1.0, roi)
+    assert not straight[: int(K[1, 2])].any()
+    row = H - 1                                  # the road 1.65 * 300 / 96.5 = 5.1 m ahead
+    z = 300.0 / (row - K[1, 2])                  # in camera heights
+    cols = np.nonzero(straight[row])[0]
+    lateral = (cols - K[0, 2]) / 300.0 * z       # camera heights
+    assert lateral.min() == pytest.approx(-1.0, abs=0.02)
+    assert lateral.max() == pytest.approx(1.0, abs=0.02)
+    k = 0.15                                     # a 6.7-height radius to the right
+    bent = np.nonzero(corridor_mask(K, n, 1.0, roi, curvature=k)[row])[0]
+    middle = ((bent.min() + bent.max()) / 2 - K[0, 2]) / 300.0 * z
+    assert middle == pytest.approx((1 - math.sqrt(1 - (k * z) ** 2)) / k, abs=0.05)
+    right = _rot_y(3.0).T                        # camera k+1 turned 3 deg towards +x
+    assert heading_change(right, n) == pytest.approx(math.radians(3.0), rel=1e-6)
+    assert heading_change(right.T, n) == pytest.approx(-math.radians(3.0), rel=1e-6)
 
 
 def test_road_length_scales_with_the_camera_height_and_needs_the_road():
@@ -117,6 +179,20 @@ def test_fit_road_plane_ignores_a_car_and_refuses_a_wall():
     wall = np.c_[np.full(100, 3.0), rng.uniform(-2, 1.6, 100), rng.uniform(4, 30, 100)]
     assert fit_road_plane(wall, cfg) is None
     assert fit_road_plane(road[:10], cfg) is None
+
+
+def test_the_refits_untilt_a_plane_a_kerb_leant_on():
+    """Exact road points near the car and, farther out, a sidewalk 0.15 m up within the RANSAC's
+    tolerance of a slightly tilted plane: the first least squares leans on the sidewalk, the
+    refits at half the tolerance each time come back to the road."""
+    rng = np.random.default_rng(2)
+    road = np.c_[rng.uniform(-3, 3, 150), np.full(150, 1.65), rng.uniform(6, 14, 150)]
+    side = np.c_[rng.uniform(4.5, 9, 40), np.full(40, 1.50), rng.uniform(12, 22, 40)]
+    X = np.r_[road, side]
+    h, _, _ = fit_road_plane(X, RoadScaleConfig())
+    assert h == pytest.approx(1.65, rel=0.002)
+    h0, _, _ = fit_road_plane(X, RoadScaleConfig(refits=0))
+    assert abs(h0 / 1.65 - 1) > 0.005
 
 
 def test_geometric_pose_uses_the_road_only_with_a_camera_height_and_a_weight():

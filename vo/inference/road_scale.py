@@ -14,18 +14,20 @@ moves tens of pixels and shears), which plain Lucas-Kanade tracks badly. So :fun
 first warps frame k+1 into frame k's view of the road with the *predicted* road homography
 ``H = K (R + t n^T / h) K^-1`` (the essential matrix's rotation, its direction at the pair's
 current length, the network depth's road plane ``n, h``), detects Shi-Tomasi corners in the
-bottom of frame k, tracks them into the warped frame at native resolution (a small residual
+bottom of frame k along the car's path (a corridor a lane and a half wide, bent by the pair's
+turn: the road the wheels roll over, not the kerbs and sidewalks beside it), tracks them into the warped frame at native resolution (a small residual
 motion, forward-backward checked), maps them back through ``H`` and triangulates them with the
 essential matrix's ``R, t``. A RANSAC plane, nearly level and below the camera, collects the
 road's corners (parked cars, kerbs and the car ahead fall out), and its distance is
-``h_unit`` (fitted in inverse depth, where the triangulation's noise is even:
-:func:`fit_road_plane`). Lucas-Kanade's tracks lean towards the warp's guess (it models a
+``h_unit`` (fitted in inverse depth, where the triangulation's noise grows with the depth
+instead of its cube: :func:`fit_road_plane`). Lucas-Kanade's tracks lean towards the warp's guess (it models a
 shift, not the residual homography), so a second pass warps with the plane the first fitted. Numpy and OpenCV only.
 
-Chosen on KITTI 04 and raw drive 0005 (bench/bench_pose.py; docs/pose.md): on 04 the per-pair
-length is within 4 % (log spread) of the ground truth's, on 0005's residential street 17 %
-(parked cars along the whole road; the fusion weight in :class:`vo.inference.geometric.
-GeometricConfig` is what makes that usable).
+Chosen on KITTI 04, raw drive 0005 and KITTI-size synthetic streets (bench/bench_pose.py,
+bench/bench_road_scale.py; docs/pose.md): on 04 the per-pair length is within 2 % (log spread)
+of the ground truth's, on 0005's residential street 11 % (parked cars along the whole road, and
+OXTS's own noise; the fusion weight in :class:`vo.inference.geometric.GeometricConfig` is what
+makes that usable), on the synthetic streets' exact poses within 1 % on average.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from vo.data.preprocess import scale_intrinsics
 
 __all__ = [
     "RoadScaleConfig",
+    "corridor_mask",
     "fit_road_plane",
     "predicted_road_homography",
     "road_corners",
@@ -49,16 +52,31 @@ __all__ = [
 
 @dataclass(frozen=True)
 class RoadScaleConfig:
-    """Knobs of :func:`road_length`; chosen on KITTI 04 and raw drive 0005."""
+    """Knobs of :func:`road_length`; chosen on KITTI 04, raw drive 0005 and KITTI-size synthetic
+    streets (1242x375, exact poses: ``vo-synth kNNN --size 1242x375``)."""
 
     track_width: int = 640        # frames wider than this are measured resized to it (0:
     #                               native size; KITTI at about half size: the same per-pair
     #                               spread on 04 / raw 0005 as native, for half the cost)
     fraction: float = 0.35        # the bottom fraction of the frame searched for road corners
     side_margin: float = 0.15     # ... without this fraction of the width on either side
+    corridor: float = 2.0         # ... and only where the predicted road lies within this many
+    #                               camera heights of the camera's path, left or right (+-3.3 m
+    #                               at 1.65 m: the lane and half the next; 0 searches the whole
+    #                               bottom). Kerbs, sidewalks and parked cars beside the road are
+    #                               other planes (0.15 m up on the synthetic streets) whose far
+    #                               points tilt the fit: without the corridor six synthetic
+    #                               streets' paths came out 2.3 % short on average, with it 1.3 %
+    #                               (straight ahead 2.5 %, +-2.5 m 1.6 %); 04 / 0005 0.999 / 1.014
+    #                               without, 0.991 / 1.026 with
+    follow_turn: bool = True      # ... the path an arc of the pair's turn (its heading change over
+    #                               its length guess), not straight ahead: in a turn the road
+    #                               straight ahead is the corner's sidewalk
     bottom_margin_px: int = 5     # ... and the last rows (the bonnet's edge, rectification)
     corners: int = 500            # Shi-Tomasi corners at most
-    quality: float = 0.001        # ... their quality relative to the strongest (road grain)
+    quality: float = 1e-4         # ... their quality relative to the strongest in the corridor
+    #                               (a lane marking's corner outshines the asphalt's grain by
+    #                               10^3-10^4; 10^-3 left 30-60 corners of a synthetic road)
     min_distance: int = 5         # ... pixels apart (of the measured size)
     window: int = 11              # Lucas-Kanade window (pixels of the measured size) on the
     #                               warped frame
@@ -74,6 +92,10 @@ class RoadScaleConfig:
     #                               off after one pass on a rendered road, < 1 % after two)
     iterations: int = 200         # RANSAC hypotheses (a fixed seed: the same input, the same
     #                               plane)
+    refits: int = 3               # least squares repeated on the inliers of the last fit, the
+    #                               tolerance halved each time (a kerb's points within the RANSAC's
+    #                               tolerance tilt the first fit: 2.6 % too far on average on the
+    #                               exact points of a synthetic street, 0.1 % after three refits)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -96,12 +118,53 @@ def _roi(shape: tuple[int, int], cfg: RoadScaleConfig) -> tuple[int, int, int, i
     return v0, v1, u0, u1
 
 
+def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plane's down normal and its lateral / forward axes (the camera's x / z along it)."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    e = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    e = e / np.linalg.norm(e)
+    return n, e, np.cross(e, n)
+
+
+def heading_change(R: np.ndarray, normal: np.ndarray) -> float:
+    """The pair's turn about the plane's normal, radians, + to the right (the camera's x):
+    ``X_k+1 = R X_k + t`` turns camera k's forward axis to ``R^T z``. Over a translation of
+    length ``L`` the path's curvature is ``heading_change / L``."""
+    _, e, f = _plane_axes(normal)
+    heading = np.asarray(R, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
+    return float(math.atan2(heading @ e, heading @ f))
+
+
+def corridor_mask(K: np.ndarray, normal: np.ndarray, half_width: float,
+                  roi: tuple[int, int, int, int], curvature: float = 0.0) -> np.ndarray:
+    """(v1 - v0, u1 - u0) bool over ``roi`` (v0, v1, u0, u1): the pixels whose ray meets the
+    plane of ``normal`` (camera k, y down) below the horizon within ``half_width`` plane
+    distances of the camera's path, an arc of ``curvature`` (per plane distance, + to the
+    right; 0: straight ahead). The plane's distance cancels: a ray ``r`` meets the plane at
+    ``h r / (n . r)``, lateral and forward offsets ``h (r . e) / (n . r)``, ``h (r . f) / (n .
+    r)``; its signed distance from the arc through the camera is ``(k (a^2 + b^2) - 2 a) / (1 +
+    sqrt((1 - k a)^2 + (k b)^2))`` (``a, b`` those offsets in plane distances; ``-a`` at k=0)."""
+    v0, v1, u0, u1 = roi
+    n, e, f = _plane_axes(normal)
+    Ki = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    v, u = np.mgrid[v0:v1, u0:u1]
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
+    down = rays @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (rays @ e) / down, (rays @ f) / down
+        k = curvature
+        off = (k * (a * a + b * b) - 2.0 * a) / (1.0 + np.sqrt((1.0 - k * a) ** 2 + (k * b) ** 2))
+    return (down > 0) & (np.abs(off) < half_width)
+
+
 def road_corners(gray_k: np.ndarray, gray_k1: np.ndarray, H_pred: np.ndarray,
-                 cfg: RoadScaleConfig, exclude: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 cfg: RoadScaleConfig, exclude: np.ndarray | None = None,
+                 corridor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Corners of the bottom of ``gray_k`` and where they are in ``gray_k1`` (both (N, 2),
     native pixels), tracked on ``gray_k1`` warped by ``H_pred`` (frame k pixel -> frame k+1)
-    into frame k's view; ``exclude`` (H, W) bool: no corner there (possibly-moving objects)."""
+    into frame k's view; ``exclude`` (H, W) bool: no corner there (possibly-moving objects);
+    ``corridor`` (the search region's shape, :func:`corridor_mask`): corners only there."""
     v0, v1, u0, u1 = _roi(gray_k.shape, cfg)
     empty = np.zeros((0, 2))
     if v1 - v0 < 8 or u1 - u0 < 8:
@@ -110,9 +173,10 @@ def road_corners(gray_k: np.ndarray, gray_k1: np.ndarray, H_pred: np.ndarray,
     warped = cv2.warpPerspective(gray_k1, H_pred @ crop, (u1 - u0, v1 - v0),
                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     a = np.ascontiguousarray(gray_k[v0:v1, u0:u1])
-    mask = None
+    keep = np.ones(a.shape, dtype=bool) if corridor is None else corridor.copy()
     if exclude is not None:
-        mask = np.where(exclude[v0:v1, u0:u1], 0, 255).astype(np.uint8)
+        keep &= ~exclude[v0:v1, u0:u1]
+    mask = None if keep.all() else keep.astype(np.uint8) * 255
     c = cv2.goodFeaturesToTrack(a, cfg.corners, cfg.quality, cfg.min_distance, mask=mask)
     if c is None:
         return empty, empty
@@ -151,12 +215,15 @@ def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
     holds most of the points ``X`` (N, 3) in front of the camera, or None when it holds fewer
     than ``cfg.min_points``.
 
-    Fitted in inverse depth, where triangulation's noise is even (a point's depth error grows
-    with its depth squared; a least-squares plane through the points themselves tilts towards
+    Fitted in inverse depth, where triangulation's noise is far more even (driving forward, a
+    road point's depth error grows like its depth cubed, its inverse depth's like its depth; a
+    least-squares plane through the points themselves tilts towards
     the far ones and comes out 5 % too close on a rendered road): a point ``Z r`` on the plane
     ``n . X = h`` (``r`` its ray with ``r_z = 1``) has ``1 / Z = m . r`` with ``m = n / h``, a
     linear model; RANSAC over 3-point solutions (level and below the camera), inliers within
-    ``cfg.plane_tolerance`` of each point's inverse depth, then least squares on them."""
+    ``cfg.plane_tolerance`` of each point's inverse depth, then least squares on them,
+    ``cfg.refits`` times more on the last fit's inliers at half the tolerance each time (while
+    ``cfg.min_points`` are left)."""
     X = np.asarray(X, dtype=np.float64)
     X = X[np.isfinite(X).all(axis=1) & (X[:, 2] > 0)]
     if len(X) < max(3, cfg.min_points):
@@ -180,6 +247,14 @@ def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
     if inl.sum() < cfg.min_points:
         return None
     m = np.linalg.lstsq(r[inl], w[inl], rcond=None)[0]
+    tolerance = cfg.plane_tolerance
+    for _ in range(cfg.refits):
+        tolerance *= 0.5
+        tighter = np.abs(r @ m - w) < tolerance * w
+        if tighter.sum() < cfg.min_points:
+            break
+        inl = tighter
+        m = np.linalg.lstsq(r[inl], w[inl], rcond=None)[0]
     norm = float(np.linalg.norm(m))
     if not (math.isfinite(norm) and norm > 0 and m[1] >= cfg.min_normal_y * norm):
         return None
@@ -222,7 +297,12 @@ def road_length(gray_k: np.ndarray, gray_k1: np.ndarray, K: np.ndarray, R: np.nd
     fit, count = None, 0
     for _ in range(cfg.passes):
         H_pred = predicted_road_homography(K, R, t_unit, normal, h)
-        pk, pk1 = road_corners(gray_k, gray_k1, H_pred, cfg, exclude)
+        corridor = None
+        if cfg.corridor > 0:
+            # the arc's curvature in plane distances: the turn over the unit baseline, times h
+            curvature = heading_change(R, normal) * h if cfg.follow_turn else 0.0
+            corridor = corridor_mask(K, normal, cfg.corridor, _roi(gray_k.shape, cfg), curvature)
+        pk, pk1 = road_corners(gray_k, gray_k1, H_pred, cfg, exclude, corridor)
         count = len(pk)
         if count < cfg.min_points:
             return None, count
