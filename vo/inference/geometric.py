@@ -126,9 +126,11 @@ class GeometricConfig:
     #                                   depth only where the road is not seen (04 / 0005,
     #                                   with road_prior 1: SE(3) 0.31 / 0.44 -> 0.14 / 0.36 m,
     #                                   path 0.996 / 1.029 -> 0.999 / 1.014, 5-frame unchanged;
-    #                                   0: 0.12 / 0.42 m; 0.01: 0.20 / 0.40 m. The held-out 07,
-    #                                   scored once after: path 0.947 -> 0.922, its road ~8 %
-    #                                   short: docs/pose.md)
+    #                                   0: 0.12 / 0.42 m; 0.01: 0.20 / 0.40 m; figures of the
+    #                                   road over the whole bottom of the frame. The held-out
+    #                                   07, scored once after: path 0.947 -> 0.922, its road
+    #                                   short; with the road along the car's path, RoadScaleConfig
+    #                                   .corridor: 0.990: docs/pose.md)
     road_prior: float = 1.0       # the unit a chain starts with (the depth's) is worth this
     #                               many road measurements: the road's gain is
     #                               max(ground_scale_weight, 1 / (1 + road_prior + n)) after n
