@@ -15,6 +15,7 @@ from vo.inference.road_scale import (
     corridor_mask,
     fit_road_plane,
     heading_change,
+    path_curvature,
     predicted_road_homography,
     road_length,
 )
@@ -143,6 +144,13 @@ def test_the_corridor_follows_the_turn():
     right = _rot_y(3.0).T                        # camera k+1 turned 3 deg towards +x
     assert heading_change(right, n) == pytest.approx(math.radians(3.0), rel=1e-6)
     assert heading_change(right.T, n) == pytest.approx(-math.radians(3.0), rel=1e-6)
+    cfg = RoadScaleConfig()
+    # 3 deg over a baseline of half a plane distance (0.8 m at 1.65 m): the road 2 baselines
+    # below, a radius of 9.5 plane distances; over 0.08 m (20 baselines below) the radius would
+    # be 0.95: bounded to a car's tightest turn
+    assert path_curvature(right, n, 2.0, cfg) == pytest.approx(2 * math.radians(3.0))
+    assert path_curvature(right, n, 20.0, cfg) == pytest.approx(1 / cfg.min_turn_radius)
+    assert path_curvature(right.T, n, 20.0, cfg) == pytest.approx(-1 / cfg.min_turn_radius)
 
 
 def test_road_length_scales_with_the_camera_height_and_needs_the_road():

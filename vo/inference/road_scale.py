@@ -44,6 +44,8 @@ __all__ = [
     "RoadScaleConfig",
     "corridor_mask",
     "fit_road_plane",
+    "heading_change",
+    "path_curvature",
     "predicted_road_homography",
     "road_corners",
     "road_length",
@@ -72,6 +74,9 @@ class RoadScaleConfig:
     follow_turn: bool = True      # ... the path an arc of the pair's turn (its heading change over
     #                               its length guess), not straight ahead: in a turn the road
     #                               straight ahead is the corner's sidewalk
+    min_turn_radius: float = 3.0  # ... of no less than this many camera heights (5 m at 1.65 m,
+    #                               a car's tightest turn: a crawling car's rotation noise over
+    #                               its tiny length would bend the arc without bound)
     bottom_margin_px: int = 5     # ... and the last rows (the bonnet's edge, rectification)
     corners: int = 500            # Shi-Tomasi corners at most
     quality: float = 1e-4         # ... their quality relative to the strongest in the corridor
@@ -134,6 +139,15 @@ def heading_change(R: np.ndarray, normal: np.ndarray) -> float:
     _, e, f = _plane_axes(normal)
     heading = np.asarray(R, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
     return float(math.atan2(heading @ e, heading @ f))
+
+
+def path_curvature(R: np.ndarray, normal: np.ndarray, h_unit: float,
+                   cfg: RoadScaleConfig) -> float:
+    """The car's path's curvature in plane distances (+ to the right) for a pair of unit
+    baseline whose road plane is ``h_unit`` away: the turn over the baseline, times ``h_unit``,
+    at most ``1 / cfg.min_turn_radius``."""
+    bound = 1.0 / cfg.min_turn_radius
+    return float(np.clip(heading_change(R, normal) * h_unit, -bound, bound))
 
 
 def corridor_mask(K: np.ndarray, normal: np.ndarray, half_width: float,
@@ -299,8 +313,7 @@ def road_length(gray_k: np.ndarray, gray_k1: np.ndarray, K: np.ndarray, R: np.nd
         H_pred = predicted_road_homography(K, R, t_unit, normal, h)
         corridor = None
         if cfg.corridor > 0:
-            # the arc's curvature in plane distances: the turn over the unit baseline, times h
-            curvature = heading_change(R, normal) * h if cfg.follow_turn else 0.0
+            curvature = path_curvature(R, normal, h, cfg) if cfg.follow_turn else 0.0
             corridor = corridor_mask(K, normal, cfg.corridor, _roi(gray_k.shape, cfg), curvature)
         pk, pk1 = road_corners(gray_k, gray_k1, H_pred, cfg, exclude, corridor)
         count = len(pk)
