@@ -162,11 +162,18 @@ def corridor_mask(K: np.ndarray, normal: np.ndarray, half_width: float,
     v0, v1, u0, u1 = roi
     n, e, f = _plane_axes(normal)
     Ki = np.linalg.inv(np.asarray(K, dtype=np.float64))
-    v, u = np.mgrid[v0:v1, u0:u1]
-    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
-    down = rays @ n
+    u = np.arange(u0, u1, dtype=np.float64)[None, :]
+    v = np.arange(v0, v1, dtype=np.float64)[:, None]
+    # elementwise, not an (N, 3) @ (3, 3) product: BLAS's threads would wake and spin against
+    # torch's (vo.inference.scale.ground_plane says how much that costs)
+    ray = [Ki[i, 0] * u + Ki[i, 1] * v + Ki[i, 2] for i in range(3)]
+
+    def along(axis: np.ndarray) -> np.ndarray:
+        return ray[0] * axis[0] + ray[1] * axis[1] + ray[2] * axis[2]
+
+    down = along(n)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a, b = (rays @ e) / down, (rays @ f) / down
+        a, b = along(e) / down, along(f) / down
         k = curvature
         off = (k * (a * a + b * b) - 2.0 * a) / (1.0 + np.sqrt((1.0 - k * a) ** 2 + (k * b) ** 2))
     return (down > 0) & (np.abs(off) < half_width)
