@@ -241,6 +241,56 @@ def test_geometric_pose_uses_the_road_only_with_a_camera_height_and_a_weight():
     assert info.scale_road is None
 
 
+def _road_depth(scale: float = 1.3):
+    """The rendered road's depth at 160x48 (the network's size) in a unit ``scale`` off, and
+    that size's intrinsics."""
+    v = np.mgrid[0:48, 0:160][0].astype(np.float64)
+    Kd = K.copy()
+    Kd[0] *= 160 / W
+    Kd[1] *= 48 / H
+    Kd[0, 2] = (K[0, 2] + 0.5) * 160 / W - 0.5
+    Kd[1, 2] = (K[1, 2] + 0.5) * 48 / H - 0.5
+    with np.errstate(divide="ignore"):
+        depth = np.where(v > Kd[1, 2] + 1, 1.65 * Kd[1, 1] / (v - Kd[1, 2]), 80.0)
+    return np.minimum(depth, 80.0) * scale, Kd
+
+
+def test_the_road_starts_from_the_scale_chains_plane_not_a_second_fit(monkeypatch):
+    """The anchored scale chain fits each frame's ground plane; with ``keep_planes`` it hands
+    that plane over once, in the run's unit (the camera height in the scaled depth), and the
+    back-end's road then fits none of its own: the same length as fitting it itself."""
+    import vo.inference.geometric as geometric
+    from vo.inference.scale import ScaleChain, ground_plane
+
+    depth, Kd = _road_depth()
+    chain = ScaleChain(Kd, enabled=True, ground_anchor=0.1, camera_height=1.65)
+    chain.keep_planes = True
+    g = chain.start(depth)
+    normal, h = chain.take_plane(0)
+    own = ground_plane((depth * g).astype(np.float32), Kd)
+    np.testing.assert_allclose(normal, own[0], atol=1e-6)
+    assert h == pytest.approx(own[1], rel=1e-6) and h == pytest.approx(1.65, rel=1e-6)
+    assert chain.take_plane(0) is None                  # handed out once
+    quiet = ScaleChain(Kd, enabled=True, ground_anchor=0.1, camera_height=1.65)
+    quiet.start(depth)
+    assert quiet.take_plane(0) is None                  # nobody asked: nothing kept
+
+    img_k, img_k1, R, t = _pair(1.0)
+    T_true = np.eye(4)
+    T_true[:3, :3], T_true[:3, 3] = R.T, -R.T @ t
+    cfg = GeometricConfig(method="essential", ground_scale_weight=1.0, min_parallax_px=0.0)
+    _, fitted = GeometricPose(cfg).estimate(img_k, img_k1, depth * g, K, T_true,
+                                            camera_height=1.65)
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("the road fitted the depth's ground plane a second time")
+
+    monkeypatch.setattr(geometric, "ground_plane", refuse)
+    _, shared = GeometricPose(cfg).estimate(img_k, img_k1, depth * g, K, T_true,
+                                            camera_height=1.65, ground=(normal, h))
+    assert shared.scale_road == pytest.approx(fitted.scale_road, rel=1e-3)
+
+
 def test_ground_scale_weight_is_checked():
     with pytest.raises(ValueError, match="ground_scale_weight"):
         GeometricConfig(ground_scale_weight=1.5)

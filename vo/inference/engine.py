@@ -624,7 +624,8 @@ class _Run:
                 k = self.a + len(self.poses) - 1
                 depth_k = self.pair_depth.pop(k)
                 if self.geometric is not None:
-                    T = self.geometric.pair(k, T, depth_k)
+                    plane = self.chain.take_plane(k - self.a) if self.chain else None
+                    T = self.geometric.pair(k, T, depth_k, plane)
                 if self.pose_refine is not None:  # after the motion is chosen
                     T = self.pose_refine.pair(k, T, depth_k)
             self.writer.add_motion(T)
@@ -641,14 +642,15 @@ class GeometricPairs:
         self.K = np.asarray(K_native, dtype=np.float64)
         self.chain = chain  # the ScaleChain: the camera's height in the run's unit, once known
 
-    def pair(self, k: int, T_net: np.ndarray, depth_k: np.ndarray) -> np.ndarray:
-        """``T_k_k+1`` of frames k, k+1 (both read) from frame k's depth in the run's unit."""
+    def pair(self, k: int, T_net: np.ndarray, depth_k: np.ndarray, plane=None) -> np.ndarray:
+        """``T_k_k+1`` of frames k, k+1 (both read) from frame k's depth in the run's unit
+        (``plane``: its ground plane in that unit where the scale chain measured it)."""
         image_k, ids_k = self.source.native.pop(k)
         image_k1 = self.source.native[k + 1][0]
         exclude = ids_k > 0 if ids_k is not None else None
         height = getattr(self.chain, "ref_height", None)
         T, _info = self.backend.estimate(image_k, image_k1, depth_k, self.K, T_net, exclude,
-                                         camera_height=height)
+                                         camera_height=height, ground=plane)
         return T
 
     def summary(self) -> dict:
@@ -838,6 +840,7 @@ def _pair_stages(seq, o: RunOptions, s: _Setup) -> None:
         s.source.native = {}
         s.geometric = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native,
                                      s.chain)
+        s.chain.keep_planes = True  # the road's warp starts from the plane the anchor fitted
     if o.objects.motion == "geometric":
         if s.source.native is None:
             s.source.native = {}

@@ -556,15 +556,16 @@ def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarr
 
 
 def _road_measure(frames: _FrameCache, image_k, image_k1, depth_k: np.ndarray, K: np.ndarray,
-                  camera_height: float, cfg: RoadScaleConfig, exclude_k=None):
+                  camera_height: float, cfg: RoadScaleConfig, exclude_k=None, plane=None):
     """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
     network's depth shows no road plane to start the warp from); ``frames`` gives their gray
-    and resized versions."""
+    and resized versions; ``plane``: the depth's ground plane where the caller has it."""
     h, w = depth_k.shape
     W, H = image_k.shape[1], image_k.shape[0]
     K = np.asarray(K, dtype=np.float64)
-    # the depth map's pixels: u_net = (u + 0.5) w / W - 0.5, as sample_depth reads them
-    plane = ground_plane(depth_k, scale_intrinsics(K, w / W, h / H))
+    if plane is None:
+        # the depth map's pixels: u_net = (u + 0.5) w / W - 0.5, as sample_depth reads them
+        plane = ground_plane(depth_k, scale_intrinsics(K, w / W, h / H))
     if plane is None:
         return None
     g0, g1 = frames.gray(image_k), frames.gray(image_k1)
@@ -661,14 +662,15 @@ class GeometricPose:
 
     def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
                  K: np.ndarray, T_net_k_k1: np.ndarray, exclude_k: np.ndarray | None = None,
-                 camera_height: float | None = None) -> tuple[np.ndarray, PoseInfo]:
+                 camera_height: float | None = None, ground=None) -> tuple[np.ndarray, PoseInfo]:
         """``image_k``, ``image_k1``: native uint8 frames (gray or RGB); ``depth_k`` (h, w):
         frame k's depth at the network's size, in the run's unit; ``K``: the native 3x3;
         ``T_net_k_k1``: the network's motion (PnP's initial guess and the fallback, same unit);
         ``exclude_k`` (H, W) bool: possibly-moving objects of frame k, left out;
         ``camera_height``: the camera's height above the road in the run's unit (the
         ground-anchored scale chain's), which the road plane's length needs
-        (``cfg.ground_scale_weight > 0``)."""
+        (``cfg.ground_scale_weight > 0``); ``ground``: ``depth_k``'s ground plane ``(normal,
+        h)`` where the caller has it (the scale chain's), else fitted here."""
         cfg = self.cfg
         carry, self._carry = self._carry, None
         if carry is None:
@@ -696,7 +698,7 @@ class GeometricPose:
         road = None
         if cfg.ground_scale_weight > 0 and camera_height is not None:
             road = _road_measure(frames, image_k, image_k1, np.asarray(depth_k), K,
-                                 camera_height, cfg.road, exclude_k)
+                                 camera_height, cfg.road, exclude_k, ground)
         return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev, road)
 
     def solve(self, pts_k: np.ndarray, pts_k1: np.ndarray, z_k: np.ndarray, K: np.ndarray,

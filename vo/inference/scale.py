@@ -256,6 +256,10 @@ class ScaleChain:
         self.ref_height: float | None = camera_height  # camera height in the run's unit
         self.heights: list[float] = []  # each measured height, in the run's unit (scaled)
         self.first_height_frame: int | None = None
+        #: each anchored frame's ground plane in the run's unit, until taken (take_plane);
+        #: kept only where a reader asks for them (keep_planes)
+        self.planes: dict[int, tuple[np.ndarray, float]] = {}
+        self.keep_planes = False
         self._frame = -1
         self._depth: np.ndarray | None = None
 
@@ -263,9 +267,10 @@ class ScaleChain:
         """``scale`` pulled towards what the camera height says (ground_anchor > 0)."""
         if self.ground_anchor <= 0:
             return scale
-        h = ground_height(depth, self.K)
-        if h is None:
+        plane = ground_plane(depth, self.K)
+        if plane is None:
             return scale
+        h = plane[1]
         self.heights_found += 1
         if self.first_height_frame is None:
             self.first_height_frame = self._frame
@@ -278,7 +283,16 @@ class ScaleChain:
             a = self.ground_anchor
             new = math.exp((1 - a) * math.log(scale) + a * math.log(self.ref_height / h))
         self.heights.append(h * new)
+        if self.keep_planes:
+            self.planes[self._frame] = (plane[0], h * new)
         return new
+
+    def take_plane(self, index: int) -> tuple[np.ndarray, float] | None:
+        """The ground plane ``(normal, h)`` of the run's frame ``index`` (0: the first) in the
+        run's unit, as the anchor measured it (h: the camera height in that frame's scaled
+        depth), or None where none was measured; each is handed out once (the geometric back-end
+        reads it instead of fitting the same plane again)."""
+        return self.planes.pop(index, None)
 
     def start(self, depth_first: np.ndarray) -> float:
         self._depth = np.asarray(depth_first)
