@@ -259,7 +259,7 @@ def test_the_road_starts_from_the_scale_chains_plane_not_a_second_fit(monkeypatc
     """The anchored scale chain fits each frame's ground plane; with ``keep_planes`` it hands
     that plane over once, in the run's unit (the camera height in the scaled depth), and the
     back-end's road then fits none of its own: the same length as fitting it itself."""
-    import vo.inference.geometric as geometric
+    from vo.inference import geometric
     from vo.inference.scale import ScaleChain, ground_plane
 
     depth, Kd = _road_depth()
