@@ -212,15 +212,7 @@ def test_geometric_pose_uses_the_road_only_with_a_camera_height_and_a_weight():
     img_k, img_k1, R, t = _pair(length)
     T_true = np.eye(4)
     T_true[:3, :3], T_true[:3, 3] = R.T, -R.T @ t   # T_k_k+1
-    v = np.mgrid[0:48, 0:160][0].astype(np.float64)
-    Kd = K.copy()
-    Kd[0] *= 160 / W
-    Kd[1] *= 48 / H
-    Kd[0, 2] = (K[0, 2] + 0.5) * 160 / W - 0.5
-    Kd[1, 2] = (K[1, 2] + 0.5) * 48 / H - 0.5
-    with np.errstate(divide="ignore"):
-        depth = np.where(v > Kd[1, 2] + 1, 1.65 * Kd[1, 1] / (v - Kd[1, 2]), 80.0)
-    depth = np.minimum(depth, 80.0) * 1.3  # the network's unit 30 % off
+    depth, _ = _road_depth(1.3)  # the network's unit 30 % off
     lengths = {}
     for w in (0.0, 0.5, 1.0):
         be = GeometricPose(GeometricConfig(method="essential", ground_scale_weight=w,
