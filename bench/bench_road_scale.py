@@ -66,18 +66,27 @@ def measure(root: Path, name: str, cfg: RoadScaleConfig, step: int) -> np.ndarra
         g0, g1 = (cv2.cvtColor(seq.read_image(j), cv2.COLOR_RGB2GRAY) for j in (k, k + 1))
         got, _ = road_length(g0, g1, K, R, t / length, 1.15 * length, plane, 1.65, cfg)
         rows.append((turn, np.nan if got is None else got / length))
-    return np.array(rows)
+    return np.array(rows, dtype=np.float64).reshape(-1, 2)
 
 
 def summary(r: np.ndarray) -> dict:
+    """Measured pairs, their length / truth (geometric mean, median, rms of the log) and the
+    turns' (more than 1 deg) geometric mean; None where nothing was measured."""
+    r = r.reshape(-1, 2)
     ok = np.isfinite(r[:, 1])
     lr = np.log(r[ok, 1])
     turns = ok & (r[:, 0] > 1.0)
+    some = bool(ok.any())
     return {"measured": int(ok.sum()), "pairs": len(r),
-            "geo_mean": float(np.exp(lr.mean())), "median": float(np.exp(np.median(lr))),
-            "rms_log": float(np.sqrt(np.mean(lr ** 2))),
+            "geo_mean": float(np.exp(lr.mean())) if some else None,
+            "median": float(np.exp(np.median(lr))) if some else None,
+            "rms_log": float(np.sqrt(np.mean(lr ** 2))) if some else None,
             "turns": int(turns.sum()),
             "turns_geo_mean": float(np.exp(np.log(r[turns, 1]).mean())) if turns.any() else None}
+
+
+def _fmt(x: float | None) -> str:
+    return "—" if x is None else f"{x:.3f}"
 
 
 def main() -> None:
@@ -106,7 +115,7 @@ def main() -> None:
             tm = row["turns_geo_mean"]
             turns = "—" if tm is None else f"{tm:.3f} ({row['turns']})"
             print(f"| {tag} | {row['street']} | {row['measured']}/{row['pairs']} | "
-                  f"{row['geo_mean']:.3f} | {row['median']:.3f} | {row['rms_log']:.3f} | "
+                  f"{_fmt(row['geo_mean'])} | {_fmt(row['median'])} | {_fmt(row['rms_log'])} | "
                   f"{turns} |", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
