@@ -25,6 +25,13 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return out
 
 
+def resize_gray(gray: np.ndarray, width: int) -> np.ndarray:
+    """``gray`` (H, W) at ``width`` (INTER_AREA), its height in proportion (at least 8); its
+    intrinsics are :func:`scale_intrinsics` by the two sizes' ratios."""
+    size = (width, max(8, round(gray.shape[0] * width / gray.shape[1])))
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+
+
 def crop_intrinsics(K: np.ndarray, x0: float, y0: float) -> np.ndarray:
     """Intrinsics of the crop whose top-left pixel is (x0, y0) of the original."""
     out = np.asarray(K, dtype=np.float64).copy()

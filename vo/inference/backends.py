@@ -531,11 +531,13 @@ def quantize_depth_int8(src: Path, dst: Path, calibration: torch.Tensor,
             extra["TensorQuantOverrides"] = _input_range(graph)
         only = int8_nodes(graph, r["only"]) if r.get("only") else None
         with atomic_path(dst, suffix=".onnx") as tmp:
-            quantize_static(str(pre), str(tmp), _reader(calibration), quant_format=QuantFormat.QDQ,
-                            per_channel=True, activation_type=act, weight_type=QuantType.QInt8,
-                            reduce_range=bool(r["reduce_range"]), op_types_to_quantize=r["op_types"],
-                            nodes_to_exclude=fp32, nodes_to_quantize=only,
-                            calibrate_method=methods[r["method"]], extra_options=extra)
+            quantize_static(str(pre), str(tmp), _reader(calibration),
+                            quant_format=QuantFormat.QDQ, per_channel=True,
+                            activation_type=act, weight_type=QuantType.QInt8,
+                            reduce_range=bool(r["reduce_range"]),
+                            op_types_to_quantize=r["op_types"], nodes_to_exclude=fp32,
+                            nodes_to_quantize=only, calibrate_method=methods[r["method"]],
+                            extra_options=extra)
     finally:
         pre.unlink(missing_ok=True)
 

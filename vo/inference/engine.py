@@ -624,7 +624,7 @@ class _Run:
                 k = self.a + len(self.poses) - 1
                 depth_k = self.pair_depth.pop(k)
                 if self.geometric is not None:
-                    plane = self.chain.take_plane(k - self.a) if self.chain else None
+                    plane = self.chain.take_plane(k - self.a)
                     T = self.geometric.pair(k, T, depth_k, plane)
                 if self.pose_refine is not None:  # after the motion is chosen
                     T = self.pose_refine.pair(k, T, depth_k)

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field, replace
 import cv2
 import numpy as np
 
-from vo.data.preprocess import scale_intrinsics
+from vo.data.preprocess import resize_gray, scale_intrinsics
 from vo.inference.road_scale import RoadScaleConfig, road_length
 from vo.inference.scale import ground_plane
 
@@ -292,12 +292,6 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
     p0 = np.concatenate([seed_pts, corners]).astype(np.float32).reshape(-1, 1, 2)
     index = np.concatenate([seed_idx, np.full(len(corners), -1)])
     return _lucas_kanade(g0, g1, p0, index, cfg, predict)
-
-
-def resize_gray(gray: np.ndarray, width: int) -> np.ndarray:
-    """``gray`` (H, W) at ``width`` (INTER_AREA), its height in proportion (at least 8)."""
-    size = (width, max(8, round(gray.shape[0] * width / gray.shape[1])))
-    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
 
 
 def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict, resized=None):

@@ -15,13 +15,14 @@ first warps frame k+1 into frame k's view of the road with the *predicted* road 
 ``H = K (R + t n^T / h) K^-1`` (the essential matrix's rotation, its direction at the pair's
 current length, the network depth's road plane ``n, h``), detects Shi-Tomasi corners in the
 bottom of frame k along the car's path (a corridor a lane and a half wide, bent by the pair's
-turn: the road the wheels roll over, not the kerbs and sidewalks beside it), tracks them into the warped frame at native resolution (a small residual
-motion, forward-backward checked), maps them back through ``H`` and triangulates them with the
-essential matrix's ``R, t``. A RANSAC plane, nearly level and below the camera, collects the
-road's corners (parked cars, kerbs and the car ahead fall out), and its distance is
-``h_unit`` (fitted in inverse depth, where the triangulation's noise grows with the depth
-instead of its cube: :func:`fit_road_plane`). Lucas-Kanade's tracks lean towards the warp's guess (it models a
-shift, not the residual homography), so a second pass warps with the plane the first fitted. Numpy and OpenCV only.
+turn: the road the wheels roll over, not the kerbs and sidewalks beside it), tracks them into
+the warped frame (a small residual motion, forward-backward checked), maps them back through
+``H`` and triangulates them with the essential matrix's ``R, t``. A RANSAC plane, nearly level
+and below the camera, collects the road's corners (parked cars, kerbs and the car ahead fall
+out), and its distance is ``h_unit`` (fitted in inverse depth, where the triangulation's
+noise grows with the depth instead of its cube: :func:`fit_road_plane`). Lucas-Kanade's
+tracks lean towards the warp's guess (it models a shift, not the residual homography), so a
+second pass warps with the plane the first fitted. Numpy and OpenCV only.
 
 Chosen on KITTI 04, raw drive 0005 and KITTI-size synthetic streets (bench/bench_pose.py,
 bench/bench_road_scale.py; docs/pose.md): on 04 the per-pair length is within 2 % (log spread)
@@ -38,7 +39,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from vo.data.preprocess import scale_intrinsics
+from vo.data.preprocess import resize_gray, scale_intrinsics
 
 __all__ = [
     "RoadScaleConfig",
@@ -232,8 +233,8 @@ def _triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
 
 def fit_road_plane(X: np.ndarray, cfg: RoadScaleConfig
                    ) -> tuple[float, int, np.ndarray] | None:
-    """``(h, inliers, normal)``: the distance from the camera of the nearly level plane below it that
-    holds most of the points ``X`` (N, 3) in front of the camera, or None when it holds fewer
+    """``(h, inliers, normal)``: the distance from the camera of the nearly level plane below it
+    that holds most of the points ``X`` (N, 3) in front of the camera, or None when it holds fewer
     than ``cfg.min_points``.
 
     Fitted in inverse depth, where triangulation's noise is far more even (driving forward, a
@@ -286,8 +287,6 @@ def _resized(gray_k, gray_k1, K, exclude, width: int, resized=None):
     """The pair (``resized`` where the caller has it already), its K and mask at ``width``
     (pixel centres on integers: ``u' = (u + 0.5) s - 0.5``); the road's plane at unit baseline
     does not depend on the pixels' size."""
-    from vo.inference.geometric import resize_gray  # (geometric imports this module)
-
     small = resized or [resize_gray(g, width) for g in (gray_k, gray_k1)]
     size = (small[0].shape[1], small[0].shape[0])
     sx, sy = size[0] / gray_k.shape[1], size[1] / gray_k.shape[0]
