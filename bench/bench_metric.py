@@ -74,8 +74,8 @@ def _clip_row(name: str, root: Path, variant: tuple, model, size, height: float,
     """First 51 frames of the clip: path length over the GT's, Sim(3) scale, ATE after SE(3)
     and Sim(3) (m) and the median camera height in the written unit."""
     from eval.summary import evaluate_run
-    from vo.cli.run import run_sequence
     from vo.data import open_sequence, read_kitti_poses
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions, ScaleOptions
 
     label, mode, rc = variant
@@ -100,9 +100,9 @@ def _raw_depth_row(shared: Path, model, size, height: float, work: Path) -> dict
     """Raw drive 0009, frames 0, 5, ..., 50 against their velodyne: Abs Rel of the depth as
     written and median-scaled, and the GT / prediction median ratio."""
     from eval.depth import evaluate_depth
-    from vo.cli.run import run_sequence
     from vo.data.formats import open_sequences
     from vo.data.velodyne import eigen_ground_truth
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions, ScaleOptions
 
     raw = shared / "kitti-raw-mini"

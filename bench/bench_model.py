@@ -40,7 +40,7 @@ CLIPS = ("06", "01")
 
 
 def _run(seq, model, out: Path, mode: str, size, refine_cfg=None) -> Path:
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     return run_sequence(seq, model, out,
@@ -171,8 +171,8 @@ def _refined_depths(model, raw: Path, drive: str, frames: list[int], size, work:
     """Each test frame's depth after the paper's online refinement (Sec. 3.4, its defaults:
     20 steps, lr 1e-4, per triplet) on the triplet centred on it (the drive's first and last
     frame: the triplet at that end), as ``vo-run --mode refine`` writes it."""
-    from vo.cli.run import run_sequence
     from vo.data.formats import open_sequences
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 

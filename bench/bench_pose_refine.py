@@ -4,7 +4,7 @@
                                       [--rounds 1] [--online-frames 0:8] [--threads 1]
 
 For each clip, in one process and interleaved round by round (the machine is shared: its
-load moves from minute to minute), ``vo-run`` (in process, :func:`vo.cli.run.run_sequence`, the
+load moves from minute to minute), ``vo-run`` (in process, :func:`vo.inference.engine.run_sequence`, the
 networks wrapped as vo-run wraps them) with ``--pose net``, ``--pose net --pose-refine N``,
 ``--pose geometric``, ``--pose geometric --pose-refine N``. Prints the 5-frame ATE
 (``ate5_mean``) and the full-trajectory Sim(3) ATE (``ate``) of
@@ -61,7 +61,7 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
     """Into ``rows`` keyed (clip, pose, n, dof): ATE5 and full ATE (m), the run's ms per pair
     of each round and the refinement's record and ms per pair."""
     from eval.summary import evaluate_run
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 
     seq = open_clip(clip)
@@ -90,7 +90,7 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
 
 def _online_cost(clip: str, frames: str, model, size, tmp: str) -> float:
     """ms per pair of the paper's online refinement (vo-run's continuous defaults)."""
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 

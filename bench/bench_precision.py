@@ -9,7 +9,7 @@ vo-run's choice), torch bf16 with the ego-motion net in bf16 too, onnx fp32, onn
 * depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
   frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
   (relative) of the fp32 model's Abs Rel;
-* 5-frame ATE of a full ``vo-run`` (:func:`vo.cli.run.run_sequence`, baseline mode) on the real
+* 5-frame ATE of a full ``vo-run`` (:func:`vo.inference.engine.run_sequence`, baseline mode) on the real
   clips (KITTI odometry 06 and 01 of ``shared/data/kitti-odometry-mini``; never 07), gate:
   within 2% (relative) of the fp32 run's; also the largest per-pixel relative depth difference
   against the fp32 run's written depth (median over frames).
@@ -87,7 +87,7 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
     from bench_learning import evaluate
 
     from eval.summary import evaluate_run
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     row = {}

@@ -3,7 +3,7 @@
     python bench/bench_refine.py [--data-root ROOT] [--sequences 06,01] [--size 208x64]
                                  [--frames 0:51] [--continuous | --per-triplet] [--threads 1]
 
-Runs ``vo-run --mode refine`` (in process, :func:`vo.cli.run.run_sequence`) on the real clips with
+Runs ``vo-run --mode refine`` (in process, :func:`vo.inference.engine.run_sequence`) on the real clips with
 the :class:`vo.inference.refine.RefineConfig` options one at a time and together: ``adapt_scale`` (the
 adaptation steps on a downscaled triplet), ``loss_scales`` (fewer disparity scales in the
 adaptation loss), ``adapt_precision="bf16"`` (bf16 autocast forward). Prints the cost per frame
@@ -52,8 +52,8 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
     minute to minute, so the runs' own times are not comparable across variants."""
     import time
 
-    from vo.cli.run import TripletPredictor
     from vo.data.preprocess import Preprocess
+    from vo.inference.frames import TripletPredictor
     from vo.inference.refine import RefineConfig, Refiner
 
     pre = Preprocess(tuple(size), seq.native_size)
@@ -109,8 +109,8 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
     """Into ``res``: the clip's unrefined ATE5 and, per variant, the best seconds per frame
     over ``args.rounds`` runs, the ATE5 (m) and the run's refinement record."""
     from eval.summary import evaluate_run
-    from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 

@@ -145,7 +145,7 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
 def refine_cost(model, size, steps, continuous, triplets, **opts):
     import torch
 
-    from vo.cli.run import TripletPredictor
+    from vo.inference.frames import TripletPredictor
     from vo.inference.refine import RefineConfig, Refiner
 
     w, h = size

@@ -3,7 +3,7 @@
     python bench/bench_scale_chain.py [CKPT] [--sequences 04:kitti,test1:synth,test2:synth]
                                       [--frames 150] [--threads 2] [--anchor 0.2]
 
-Runs ``vo-run`` (in process, :func:`vo.cli.run.run_sequence`, plain mode at the checkpoint's size)
+Runs ``vo-run`` (in process, :func:`vo.inference.engine.run_sequence`, plain mode at the checkpoint's size)
 with ``--scale-chain none``, ``depth`` (the depth-warp ratio chain alone) and ``ground`` (that
 chain anchored to the camera height) and prints each run's full-trajectory Sim(3) ATE, RPE and
 how far the chain moved the unit; on synthetic sequences (exact depth) also the chain's bias:
@@ -94,8 +94,8 @@ def _score_sequence(spec: str, args, model, size, tmp: str) -> list[dict]:
     """``NAME:kind`` run with each chain: Sim(3) ATE, RPE, ATE5, how far the unit moved and,
     on synthetic sequences, the ratio chain's bias (:func:`chain_bias`); one row per chain."""
     from eval.summary import evaluate_run
-    from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import (
         InferenceOptions,
         OutputOptions,

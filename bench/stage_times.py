@@ -34,20 +34,21 @@ def _targets():
     import vo.data.kitti
     import vo.inference.scale
     from vo.data.preprocess import Preprocess
-    from vo.inference import engine
+    from vo.inference import engine, pairs
     from vo.inference.backends import InferenceModel
+    from vo.inference.frames import FrameSource
 
     return [
         (vo.data.kitti, "read_image_file", "PNG decode"),
         (Preprocess, "image", "resize"),
-        (engine.FrameSource, "read", "read: to float tensor"),
-        (engine, "_triplet_batch", "batching"),
-        (engine.FrameSource, "depth_once", "batching"),
+        (FrameSource, "read", "read: to float tensor"),
+        (engine, "triplet_batch", "batching"),
+        (FrameSource, "depth_once", "batching"),
         (InferenceModel, "predict_depth", "depth net"),
         (InferenceModel, "predict_ego_motion", "ego-motion net"),
         (vo.inference.scale.ScaleChain, "step", "scale chain"),
         (vo.inference.scale.ScaleChain, "start", "scale chain"),
-        (engine, "_se3_mean", "pair motions"),
+        (pairs, "se3_mean", "pair motions"),
         (rundir.writer.RunWriter, "add_depth", "writes"),
         (rundir.writer.RunWriter, "add_motion", "writes"),
     ]

@@ -152,7 +152,7 @@ def test_frames_are_read_once_into_contiguous_float_tensors(tmp_path):
     with the values of the uint8 image / 255."""
     from vo.data import open_sequence
     from vo.data.preprocess import Preprocess
-    from vo.inference.engine import FrameSource
+    from vo.inference.frames import FrameSource
 
     _write_sequence(tmp_path, 4)
     seq = open_sequence("p", tmp_path)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from vo.cli.run import run_sequence
 from vo.data import open_sequence
 from vo.inference.backends import BackendError, InferenceModel, cpu_supports_bf16, fold_batchnorm
+from vo.inference.engine import run_sequence
 from vo.inference.options import InferenceOptions, OutputOptions, RunOptions, ScaleOptions
 from vo.inference.pipeline import FrameReader, ThreadedWriter
 from vo.method.config import ModelConfig
@@ -222,7 +222,7 @@ def _refine_batch():
 
 
 def test_cheaper_refinement_options_adapt_and_restore():
-    from vo.cli.run import TripletPredictor
+    from vo.inference.frames import TripletPredictor
     from vo.inference.refine import RefineConfig, Refiner, adaptation_batch, finest_scales
 
     batch = _refine_batch()
@@ -281,7 +281,7 @@ def test_pipeline_auto_only_with_a_free_core(monkeypatch):
 
     import torch
 
-    from vo.inference.engine import pipeline_helps
+    from vo.inference.pipeline import pipeline_helps
 
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     threads = torch.get_num_threads()
@@ -313,7 +313,7 @@ def test_lazy_unrefined_prediction_equals_the_eager_one(continuous, branch):
     guard keeps it, from the weights the triplet started from: the same prediction, weights
     and decisions as predicting it before adapting, in every branch, per-triplet and
     continuous (where the carried-over weights, not the trained ones, are the unrefined)."""
-    from vo.inference.engine import TripletPredictor
+    from vo.inference.frames import TripletPredictor
     from vo.inference.refine import RefineConfig, Refiner
 
     batch = _refine_batch()
@@ -346,7 +346,7 @@ def test_lazy_unrefined_prediction_equals_the_eager_one(continuous, branch):
 def test_predictor_depth_slots():
     """Only the asked slots' depth is computed (NaN elsewhere); the middle one is the same as
     from the whole triplet; the middle slot is required."""
-    from vo.inference.engine import TripletPredictor
+    from vo.inference.frames import TripletPredictor
 
     batch, model = _refine_batch(), _model()
     with torch.no_grad():
@@ -429,7 +429,8 @@ def test_explicit_bf16_refinement_refused_without_native_bf16(monkeypatch):
     import argparse
 
     import vo.inference.backends
-    from vo.cli.run import RunError, refine_cost_options
+    from vo.cli.run import refine_cost_options
+    from vo.inference.checks import RunError
 
     monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: False)
     args = argparse.Namespace(refine_continuous=True, refine_loss_scales=None,

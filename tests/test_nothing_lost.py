@@ -15,8 +15,8 @@ import pytest
 from test_own_footage import write_folder
 from test_run import GroundTruthModel, write_coded_sequence
 
-from vo.cli.run import run_sequence
 from vo.data import open_sequence
+from vo.inference.engine import run_sequence
 from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
 

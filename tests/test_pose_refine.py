@@ -203,8 +203,8 @@ def test_vo_run_hook_records_the_refinement(tmp_path, batch):
     network's motion, so the trajectory stays the ground truth."""
     from test_run import GroundTruthModel, write_coded_sequence
 
-    from vo.cli.run import run_sequence
     from vo.data import open_sequence, read_kitti_poses
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 
     gt = write_coded_sequence(tmp_path, "c", 8)

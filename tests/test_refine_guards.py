@@ -11,7 +11,7 @@ import json
 import pytest
 import torch
 
-from vo.cli.run import TripletPredictor
+from vo.inference.frames import TripletPredictor
 from vo.inference.refine import DISPARITY_CEILING, RefineConfig, Refiner
 from vo.method.config import ModelConfig
 from vo.method.model import Struct2Depth
@@ -113,8 +113,8 @@ def test_a_refined_run_leaves_the_callers_model_as_it_came(tmp_path, continuous)
     """Continuous refinement carries adapted weights from triplet to triplet; after the run the
     model must be the trained one again (a second run, or an evaluation, would use it)."""
     from tests.test_run import write_coded_sequence
-    from vo.cli.run import run_sequence
     from vo.data import open_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     write_coded_sequence(tmp_path, "r", 6, size=(64, 32))

@@ -17,8 +17,8 @@ import pytest
 from test_run import GroundTruthModel, write_coded_sequence
 
 from rundir import RunWriter
-from vo.cli.run import run_sequence
 from vo.data import open_sequence
+from vo.inference.engine import run_sequence
 from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
 REPO = Path(__file__).resolve().parents[1]

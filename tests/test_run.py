@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from vo.cli.run import RunError, main, parse_frames, run_sequence
+from vo.cli.run import main
 from vo.data import open_sequence, read_kitti_poses
+from vo.inference.checks import RunError, parse_frames
+from vo.inference.engine import run_sequence
 from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
 from vo.inference.refine import RefineConfig, Refiner
 

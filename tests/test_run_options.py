@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from vo.cli.run import build_parser, run_options
-from vo.inference.engine import RunError, run_sequence
+from vo.inference.checks import RunError
+from vo.inference.engine import run_sequence
 from vo.inference.geometric import GeometricConfig
 from vo.inference.options import (
     InferenceOptions,

@@ -87,7 +87,7 @@ def _ate_sim3(gt: np.ndarray, pred: np.ndarray) -> float:
 
 @pytest.mark.parametrize("pair_motion", ["mean", "forward"])
 def test_run_chains_per_frame_units_into_one_trajectory(tmp_path, pair_motion):
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import (
         InferenceOptions,
         OutputOptions,
@@ -297,7 +297,7 @@ def test_ground_anchor_stops_the_drift_of_a_biased_ratio(monkeypatch):
 def test_camera_height_makes_the_run_metric(tmp_path):
     """Ground truth in per-frame units through the real engine with --camera-height 1.65 (the
     synthetic camera's): depth and trajectory come out in metres, no alignment needed."""
-    from vo.cli.run import run_sequence
+    from vo.inference.engine import run_sequence
     from vo.inference.options import (
         InferenceOptions,
         OutputOptions,

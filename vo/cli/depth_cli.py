@@ -224,7 +224,7 @@ def gt_scale_of_run(run_dir: str, checkpoint: str | Path | None = None) -> float
 
     if checkpoint is not None:
         from rundir.format import read_manifest
-        from vo.inference.engine import sha256_file
+        from rundir.outputs import sha256_file
 
         try:
             made_with = (read_manifest(run_dir).get("checkpoint") or {})
@@ -580,7 +580,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.scale is not None and not args.scale > 0:
             raise DepthCliError(f"--scale must be positive, got {args.scale}")
         if args.camera_height is not None:
-            from vo.inference.engine import check_camera_height
+            from vo.inference.checks import check_camera_height
 
             check_camera_height(args.camera_height, "ground")  # vo-run's rule (RunError: exit 2)
             scale, units = 1.0, f"metres (--camera-height {args.camera_height:g}: ground plane)"

@@ -1,9 +1,7 @@
 """``vo-run``: depth, ego-motion and object motion over a whole sequence, into a run directory.
 
 The command line: flags, checks, the checkpoint and the sequence; the engine (streaming, the
-pair-motion choice, the scale chain, objects, the manifest) is :mod:`vo.inference.engine`, whose
-``run_sequence``, ``TripletPredictor``, ``RunError``, ``MODES`` and ``parse_frames`` are
-importable from here as well.
+pair-motion choice, the scale chain, objects, the manifest) is :mod:`vo.inference.engine`.
 """
 
 from __future__ import annotations
@@ -12,18 +10,12 @@ import argparse
 import sys
 from pathlib import Path
 
+from rundir.outputs import sha256_file
 from vo.common.paths import resolve_data_root
 from vo.data.kitti import SequenceError
 from vo.data.preprocess import parse_size
-from vo.inference.engine import (  # noqa: F401  (re-exported: vo.cli.run's engine API)
-    MODES,
-    FrameProgress,
-    RunError,
-    TripletPredictor,
-    parse_frames,
-    run_sequence,
-    sha256_file,
-)
+from vo.inference.checks import MODES, RunError, check_camera_height, parse_frames
+from vo.inference.engine import run_sequence
 from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
 from vo.inference.options import (
     InferenceOptions,
@@ -223,7 +215,6 @@ def validate_args(args) -> None:
     except FlagError as exc:
         raise RunError(str(exc)) from None
     if getattr(args, "camera_height", None) is not None:
-        from vo.inference.engine import check_camera_height
 
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):

@@ -159,3 +159,22 @@ class ThreadedWriter:
     def __setattr__(self, name, value):
         self.flush()
         setattr(self._writer, name, value)
+
+
+def pipeline_helps(device: str = "cpu") -> bool:
+    """Whether the reader and writer threads pay: on a GPU, or where torch's threads leave a
+    CPU core free. Where the networks' threads take every core, the threads only preempt them
+    (each preemption stalls the whole parallel region at its next barrier): on 2 cores with 2
+    torch threads the pipelined loop measured 1.1-1.4x slower than the serial one
+    (bench/bench_run.py), with 1 thread it was up to 5 % faster."""
+    import os
+
+    import torch
+
+    if str(device).startswith("cuda"):
+        return True
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return torch.get_num_threads() < cores
