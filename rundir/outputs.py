@@ -56,14 +56,6 @@ def _resolve(p: PathLike) -> Path:
     return Path(os.path.abspath(os.path.expanduser(os.fspath(p)))).resolve()
 
 
-def _within(inner: Path, outer: Path) -> bool:
-    try:
-        inner.relative_to(outer)
-        return True
-    except ValueError:
-        return False
-
-
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return os.path.samefile(a, b)
@@ -124,7 +116,7 @@ def check_output_file(path: PathLike, flag: str, inputs: Iterable = (),
     for d in input_dirs:
         if d is None:
             continue
-        if _within(rp, _resolve(d)):
+        if rp.is_relative_to(_resolve(d)):
             raise OutputPathError(f"{flag} {path} is inside the input folder {d}; write "
                                   f"somewhere else")
     run = enclosing_run(rp)
@@ -154,7 +146,7 @@ def check_output_dir(path: PathLike, flag: str, owned: Callable[[Path], bool], w
         if i is None:
             continue
         ri = _resolve(i)
-        if _within(ri, rp):
+        if ri.is_relative_to(rp):
             how = "is" if ri == rp else "contains"
             raise OutputPathError(f"{flag} {path} {how} the input {i}; choose another folder")
     if p.is_dir():

@@ -39,14 +39,6 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def _is_within(inner: Path, outer: Path) -> bool:
-    try:
-        inner.relative_to(outer)
-        return True
-    except ValueError:
-        return False
-
-
 def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
     """Refuse a run directory ``out`` that would destroy something the toolkit did not write.
 
@@ -61,7 +53,7 @@ def check_out_dir(out: Path, overwrite: bool, protect: tuple = ()) -> None:
         if p is None:
             continue
         p = Path(p).resolve()
-        if _is_within(p, out):
+        if p.is_relative_to(out):
             what = "is" if p == out else "contains"
             raise FileExistsError(f"--out {out} {what} the input data {p}; choose another "
                                   f"run directory")
