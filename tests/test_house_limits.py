@@ -1,0 +1,123 @@
+"""Two limits of the house, read from the source (AST and line counts):
+
+- no function over 8 parameters outside tests/ and the synthetic world generator (vo/synth/):
+  a wider call takes a dataclass of its settings or inputs instead;
+- no ``.py`` file over 600 lines outside vo/synth/ (tests included).
+
+A function's parameters are its positional-only, ordinary and keyword-only ones, ``self`` and
+``cls`` left out (the first one of a method or classmethod), plus one for ``*args`` and one for
+``**kwargs`` where present: a ``**options`` that forwards keywords hides a wide call, so it
+counts. Nested defs and lambdas' defs are counted like any other.
+
+ALLOWED_WIDE and ALLOWED_LONG name the offenders still waiting in files others are changing;
+an entry that no longer offends fails the test too, so each is removed once fixed.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+MAX_PARAMETERS = 8
+MAX_LINES = 600
+#: where code lives (tests/ counts for the file length only)
+CODE = ("vo", "eval", "viz", "rundir", "bench", "scripts")
+SYNTH = Path("vo") / "synth"
+
+#: ``path:function`` still over 8 parameters, in files other people own now; remove an entry
+#: when its function takes a dataclass
+ALLOWED_WIDE = {
+    "viz/recording.py:_log_cloud",  # viz/ (write_recording's helpers)
+    "viz/recording.py:_log_frames",
+    "viz/recording.py:write_recording",
+    "viz/recording.py:_record",
+    "viz/screenshot.py:_screenshot_with",
+    "vo/inference/geometric.py:_road_measure",
+    "vo/inference/geometric_objects.py:object_motion",
+    "vo/inference/road_scale.py:road_length",
+    "vo/method/model.py:reconstruct_middle",
+    "vo/training/distill.py:_train",
+    "bench/bench_precision.py:_score",  # bench/
+    "bench/bench_refine.py:_score_clip",
+}
+#: files still over 600 lines, owned by others now; remove an entry when the file is split
+ALLOWED_LONG = {
+    "viz/recording.py",
+    "vo/inference/geometric.py",
+    "vo/method/checkpoint.py",
+    "vo/method/model.py",
+    "tests/test_nothing_lost.py",
+    "tests/test_reliability.py",
+}
+
+
+def parameter_count(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    """Named parameters (``self``/``cls`` first left out) plus one each for ``*args`` and
+    ``**kwargs``."""
+    a = node.args
+    names = [x.arg for x in (*a.posonlyargs, *a.args, *a.kwonlyargs)]
+    if names and names[0] in ("self", "cls"):
+        names = names[1:]
+    return len(names) + (a.vararg is not None) + (a.kwarg is not None)
+
+
+def _python_files(root: Path, tops: tuple[str, ...]):
+    for top in tops:
+        for path in sorted((root / top).rglob("*.py")):
+            rel = path.relative_to(root)
+            if not rel.is_relative_to(SYNTH):
+                yield path, rel
+
+
+def wide_functions(root: Path, limit: int = MAX_PARAMETERS) -> dict[str, str]:
+    """``path:name`` -> ``path:line name (N parameters)`` of every def over ``limit``."""
+    found = {}
+    for path, rel in _python_files(root, CODE):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = parameter_count(node)
+                if n > limit:
+                    found[f"{rel.as_posix()}:{node.name}"] = (
+                        f"{rel.as_posix()}:{node.lineno} {node.name} ({n} parameters)")
+    return found
+
+
+def long_files(root: Path, limit: int = MAX_LINES) -> dict[str, int]:
+    """``path`` -> lines of every ``.py`` file over ``limit`` lines (tests included)."""
+    return {rel.as_posix(): n for path, rel in _python_files(root, (*CODE, "tests"))
+            if (n := len(path.read_text().splitlines())) > limit}
+
+
+def test_no_function_over_8_parameters_outside_tests():
+    found = wide_functions(REPO)
+    assert sorted(v for k, v in found.items() if k not in ALLOWED_WIDE) == []
+    assert sorted(ALLOWED_WIDE - set(found)) == []  # fixed: drop it from the list
+
+
+def test_no_file_over_600_lines_outside_synth():
+    found = long_files(REPO)
+    assert sorted(f"{k} ({n} lines)" for k, n in found.items() if k not in ALLOWED_LONG) == []
+    assert sorted(ALLOWED_LONG - set(found)) == []  # split: drop it from the list
+
+
+def test_the_counts_on_a_small_tree(tmp_path):
+    for top in (*CODE, "tests"):
+        (tmp_path / top).mkdir()
+    (tmp_path / "eval" / "m.py").write_text(
+        "def eight(a, b, c, d, e, f, g, h):\n    pass\n"
+        "def nine(a, b, c, d, e, f, g, *, h, i):\n    pass\n"
+        "def forwards(a, b, c, d, e, f, g, *args, **kwargs):\n    pass\n"
+        "class C:\n"
+        "    def method(self, a, b, c, d, e, f, g, h):\n        pass\n"
+        "    @classmethod\n"
+        "    def make(cls, a, b, c, d, e, f, g, h, i):\n        pass\n")
+    (tmp_path / "vo" / "synth").mkdir(parents=True)
+    (tmp_path / "vo" / "synth" / "world.py").write_text(
+        "def build(a, b, c, d, e, f, g, h, i, j):\n    pass\n" + "x = 1\n" * 700)
+    (tmp_path / "tests" / "test_m.py").write_text(
+        "def helper(a, b, c, d, e, f, g, h, i):\n    pass\n" + "x = 1\n" * 599)
+    assert sorted(wide_functions(tmp_path).values()) == [
+        "eval/m.py:11 make (9 parameters)", "eval/m.py:3 nine (9 parameters)",
+        "eval/m.py:5 forwards (9 parameters)"]
+    assert long_files(tmp_path) == {"tests/test_m.py": 601}
