@@ -1,6 +1,6 @@
 """Direct pose refinement on learned depth (issue 22, part 3): 5-frame ATE and ms per pair.
 
-    python bench/bench_pose_refine.py [--clips 04,raw0005,06,01] [--steps 5] [--frames 0:51]
+    python3 -m bench.bench_pose_refine [--clips 04,raw0005,06,01] [--steps 5] [--frames 0:51]
                                       [--rounds 1] [--online-frames 0:8] [--threads 1]
 
 For each clip, in one process and interleaved round by round (the machine is shared: its
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import REPO
+
 DATA = REPO.parent / "shared" / "data"
 RAW_DRIVE = "2011_09_26_drive_0005_sync_02"
 
@@ -62,7 +62,13 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
     of each round and the refinement's record and ms per pair."""
     from eval.summary import evaluate_run
     from vo.inference.engine import run_sequence
-    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        PoseOptions,
+        PoseRefineOptions,
+        RunOptions,
+    )
 
     seq = open_clip(clip)
     a, b = (int(v) for v in args.frames.split(":"))
@@ -73,7 +79,8 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
             run_sequence(seq, run_model, out,
                          RunOptions(inference=InferenceOptions(size=size, frames=(a, b), batch=4),
                                     pose=PoseOptions(source=pose, refine_steps=n,
-                                                     refine_options={"dof": dof} if dof else {}),
+                                                     refine_options=PoseRefineOptions(
+                                                         dof=dof or "se3")),
                                     output=OutputOptions(progress=False, data_root=DATA)))
             man = json.loads((out / "run.json").read_text())
             ev = evaluate_run(out)

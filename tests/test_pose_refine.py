@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vo.inference.pose_refine import pair_photometric_loss, refine_pair_pose
+from vo.inference.pose_refine import PoseRefineConfig, pair_photometric_loss, refine_pair_pose
 from vo.method.geometry import (
     GeometryShapeError,
     inverse_warp,
@@ -94,8 +94,8 @@ def test_recovers_the_true_pose_from_a_perturbed_one(method, steps, levels, tol_
     image_k, image_k1, depth, K, T_true = _pair()
     T0 = T_true @ se3_exp(torch.tensor([PERTURBATION], dtype=torch.float64))[0]
     t0, r0 = _errors(T0, T_true)
-    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, steps=steps, method=method,
-                               levels=levels, lr=3e-3)
+    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, PoseRefineConfig(
+        steps=steps, method=method, levels=levels, lr=3e-3))
     t1, r1 = _errors(T, T_true)
     assert info.improved and info.reason == "" and info.loss_final < info.loss_initial
     assert T.shape == (4, 4) and T.dtype == torch.float64
@@ -107,7 +107,7 @@ def test_rotation_only_keeps_the_translation():
     """dof="so3": the rotation is refined, camera k+1's position in camera k is kept exactly."""
     image_k, image_k1, depth, K, T_true = _pair()
     T0 = T_true @ se3_exp(torch.tensor([[0, 0, 0, 0.003, -0.004, 0.002]], dtype=torch.float64))[0]
-    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, steps=5, dof="so3")
+    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, PoseRefineConfig(steps=5, dof="so3"))
     assert info.improved
     torch.testing.assert_close(T[:3, 3], T0[:3, 3], rtol=0, atol=1e-12)
     assert _errors(T, T_true)[1] < 0.2 * _errors(T0, T_true)[1]
@@ -120,7 +120,7 @@ def test_never_returns_a_pose_of_higher_loss():
     g = torch.Generator().manual_seed(7)
     noise = torch.rand(1, 3, H, W, generator=g)
     for image_k1 in (noise, image_k):
-        T, info = refine_pair_pose(image_k, image_k1, depth, K, T_true, steps=5)
+        T, info = refine_pair_pose(image_k, image_k1, depth, K, T_true, PoseRefineConfig(steps=5))
         before = _loss(image_k, image_k1, depth, K, T_true)
         after = _loss(image_k, image_k1, depth, K, T)
         assert after <= before + 1e-7
@@ -133,17 +133,18 @@ def test_flat_images_keep_the_initial_pose():
     """No texture, no gradient: the normal equations are singular; the pose is kept."""
     img = torch.full((1, 3, H, W), 0.5)
     T0 = se3_exp(torch.tensor([TRUE], dtype=torch.float64))[0]
-    T, info = refine_pair_pose(img, img, torch.full((H, W), 5.0), _K().float(), T0, steps=3)
+    T, info = refine_pair_pose(img, img, torch.full((H, W), 5.0), _K().float(), T0,
+                               PoseRefineConfig(steps=3))
     assert not info.improved and torch.equal(T, T0)
 
 
 def test_steps_zero_and_too_little_overlap():
     image_k, image_k1, depth, K, T = _pair()
-    T_out, info = refine_pair_pose(image_k, image_k1, depth, K, T, steps=0)
+    T_out, info = refine_pair_pose(image_k, image_k1, depth, K, T, PoseRefineConfig(steps=0))
     assert torch.equal(T_out, T) and info.reason == "no steps"
     far = T.clone()
     far[0, 3] = 100.0  # every pixel lands outside frame k+1
-    T_out, info = refine_pair_pose(image_k, image_k1, depth, K, far, steps=3)
+    T_out, info = refine_pair_pose(image_k, image_k1, depth, K, far, PoseRefineConfig(steps=3))
     assert torch.equal(T_out, far) and info.reason == "too few valid pixels"
 
 
@@ -157,7 +158,7 @@ def test_mask_and_bad_depth_pixels_are_not_used():
     mask = torch.ones(H, W, dtype=torch.bool)
     mask[: H // 4] = False
     T0 = T_true @ se3_exp(torch.tensor([PERTURBATION], dtype=torch.float64))[0]
-    T, info = refine_pair_pose(image_k, image_k1, bad, K, T0, steps=10, mask=mask)
+    T, info = refine_pair_pose(image_k, image_k1, bad, K, T0, PoseRefineConfig(steps=10), mask=mask)
     t1, r1 = _errors(T, T_true)
     assert info.improved and t1 < 0.01 and r1 < 0.001
 
@@ -180,9 +181,9 @@ def test_shape_errors_are_named(arg, value, message):
     with pytest.raises(GeometryShapeError, match=r"image_k must have shape \(1, C, H, W\)"):
         refine_pair_pose(image_k[0], image_k1, depth, K, T)
     with pytest.raises(ValueError, match="method must be one of gn, adam"):
-        refine_pair_pose(image_k, image_k1, depth, K, T, method="lbfgs")
+        refine_pair_pose(image_k, image_k1, depth, K, T, PoseRefineConfig(method="lbfgs"))
     with pytest.raises(ValueError, match="dof must be one of se3, so3"):
-        refine_pair_pose(image_k, image_k1, depth, K, T, dof="xyz")
+        refine_pair_pose(image_k, image_k1, depth, K, T, PoseRefineConfig(dof="xyz"))
 
 
 def test_adam_gradients_reach_the_pose():
@@ -225,3 +226,31 @@ def test_vo_run_refuses_negative_steps(capsys):
 
     assert main(["04", "--pose-refine", "-1"]) == 2
     assert "--pose-refine" in capsys.readouterr().err
+
+
+def test_typed_refine_options_reach_the_solver(tmp_path):
+    """PoseOptions.refine_options (a PoseRefineOptions) is what each pair is solved with:
+    run.json records its method, levels, stride and dof."""
+    from test_run import GroundTruthModel, write_coded_sequence
+
+    from vo.data import open_sequence
+    from vo.inference.engine import run_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        OutputOptions,
+        PoseOptions,
+        PoseRefineOptions,
+        RunOptions,
+    )
+
+    gt = write_coded_sequence(tmp_path, "c", 6)
+    how = PoseRefineOptions(dof="so3", method="adam", levels=2, stride=3)
+    run = run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
+                       RunOptions(inference=InferenceOptions(size=(32, 16), frames=(1, 6)),
+                                  pose=PoseOptions(refine_steps=1, refine_options=how),
+                                  output=OutputOptions(progress=False)))
+    refine = json.loads((run / "run.json").read_text())["pose"]["refine"]
+    assert (refine["method"], refine["levels"], refine["pairs"]) == ("adam", 2, 4)
+    assert refine["options"] == {"stride": 3, "dof": "so3"}
+    assert PoseOptions().refine_options == PoseRefineOptions(dof="se3", method="gn", levels=1,
+                                                             stride=2)

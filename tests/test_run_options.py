@@ -17,6 +17,7 @@ from vo.inference.options import (
     ObjectOptions,
     OutputOptions,
     PoseOptions,
+    PoseRefineOptions,
     RunOptions,
     ScaleOptions,
 )
@@ -39,7 +40,7 @@ def test_every_flag_lands_in_its_group():
     assert o.scale == ScaleOptions(chain="ground", camera_height=1.65)
     assert o.pose == PoseOptions(source="geometric", pair_motion="forward",
                                  geometric=GeometricConfig(method="pnp"), refine_steps=2,
-                                 refine_options={"dof": "so3"})
+                                 refine_options=PoseRefineOptions(dof="so3"))
     assert o.objects == ObjectOptions(motion="geometric", id_alignment="ids")  # the checkpoint's
     assert o.output == OutputOptions(overwrite=True, progress=True, data_root=Path("/d"),
                                      checkpoint_info={"path": "c", "sha256": "0" * 64, "step": 3},
@@ -49,7 +50,7 @@ def test_every_flag_lands_in_its_group():
 def test_defaults_are_the_flags_defaults():
     o = _options()
     assert (o.inference.mode, o.inference.batch, o.inference.pipeline) == ("baseline", 4, "auto")
-    assert o.pose == PoseOptions(refine_options={"dof": "se3"})
+    assert o.pose == PoseOptions(refine_options=PoseRefineOptions(dof="se3"))
     assert o.scale == ScaleOptions() and o.objects.motion == "net"
     assert _options("--id-alignment", "iou").objects.id_alignment == "iou"
 

@@ -22,6 +22,7 @@ from vo.inference.options import (
     ObjectOptions,
     OutputOptions,
     PoseOptions,
+    PoseRefineOptions,
     RunOptions,
     ScaleOptions,
 )
@@ -501,7 +502,7 @@ def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dic
         scale=ScaleOptions(chain=args.scale_chain, camera_height=args.camera_height),
         pose=PoseOptions(source=args.pose, pair_motion=args.pair_motion,
                          geometric=_geometric_config(args), refine_steps=args.pose_refine,
-                         refine_options={"dof": args.pose_refine_dof}),
+                         refine_options=PoseRefineOptions(dof=args.pose_refine_dof)),
         objects=ObjectOptions(motion=args.object_motion, id_alignment=id_alignment),
         output=OutputOptions(overwrite=args.overwrite, progress=True, data_root=data_root,
                              checkpoint_info=checkpoint_info, config=config))

@@ -188,8 +188,7 @@ def _pair_stages(seq, o: RunOptions, s: RunSetup) -> None:
     if o.pose.refine_steps:
         from vo.inference.pose_refine import PairPoseRefiner
 
-        refine = PairPoseRefiner(s.source, s.K, o.pose.refine_steps,
-                                 **dict(o.pose.refine_options or {}))
+        refine = PairPoseRefiner(s.source, s.K, o.pose.refine_steps, o.pose.refine_options)
     if o.pose.source == "geometric":
         from vo.inference.geometric import GeometricPose
 

@@ -58,6 +58,22 @@ class ScaleOptions:
 
 
 @dataclass(frozen=True)
+class PoseRefineOptions:
+    """How ``--pose-refine`` solves each pair (:class:`vo.inference.pose_refine.PairPoseRefiner`):
+    ``--pose-refine-dof`` and the solver's settings."""
+
+    #: se3 (all six parameters) | so3 (the rotation only, the translation kept as given)
+    dof: str = "se3"
+    #: gn (Levenberg-Marquardt on Huber-weighted residuals) | adam
+    method: str = "gn"
+    #: pyramid levels, coarse to fine (1: the network's resolution only)
+    levels: int = 1
+    #: GN's normal equations from every stride-th pixel of every stride-th row: 2, on 04 and
+    #: raw 0005 the same 5-frame ATE as every pixel at 0.65x the time
+    stride: int = 2
+
+
+@dataclass(frozen=True)
 class PoseOptions:
     """Where each pair's ego-motion comes from: ``--pose``, ``--pose-method``, ``--pair-motion``,
     ``--pose-refine``, ``--pose-refine-dof``."""
@@ -70,8 +86,8 @@ class PoseOptions:
     geometric: GeometricConfig | None = None
     #: Gauss-Newton steps of direct photometric refinement of each pair (0: off)
     refine_steps: int = 0
-    #: further keywords of :class:`vo.inference.pose_refine.PairPoseRefiner` (dof, levels, ...)
-    refine_options: Mapping[str, Any] = field(default_factory=dict)
+    #: how the refinement solves (dof, method, levels, stride)
+    refine_options: PoseRefineOptions = field(default_factory=PoseRefineOptions)
 
 
 @dataclass(frozen=True)

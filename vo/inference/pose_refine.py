@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn.functional as F
 
+from vo.inference.options import PoseRefineOptions
 from vo.method.geometry import (
     GeometryShapeError,
     inverse_warp,
@@ -54,6 +55,7 @@ from vo.method.losses import box3, l1_error, ssim_error
 
 __all__ = [
     "METHODS",
+    "PoseRefineConfig",
     "PoseRefineInfo",
     "PoseRefineStats",
     "pair_photometric_loss",
@@ -296,20 +298,9 @@ def _check_inputs(image_k, image_k1, depth_k, K, T_k_k1_init, mask):
 # ----------------------------------------------------------------------------- the solver
 
 
-def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Tensor,
-                     K: torch.Tensor, T_k_k1_init: torch.Tensor, steps: int = 10,
-                     method: str = "gn", levels: int = 1, mask: torch.Tensor | None = None,
-                     l1_weight: float = 0.85, ssim_weight: float = 0.15, huber: float = 0.05,
-                     damping: float = 1e-3, lr: float = 1e-3, stride: int = 1,
-                     dof: str = "se3") -> tuple[torch.Tensor, PoseRefineInfo]:
-    """Refine ``T_k_k+1`` by direct photometric alignment of frame k+1 to frame k (see the
-    module docstring): returns ``(T_k_k1 (4, 4) float64, info)``.
-
-    image_k, image_k1 (1, C, H, W) in [0, 1] (the network's input resolution); depth_k (H, W)
-    or (1, 1, H, W), frame k's depth in the unit of ``T_k_k1_init``'s translation; K (3, 3) or
-    (1, 3, 3) at that resolution; T_k_k1_init (4, 4) or (1, 4, 4), maps points of camera k+1
-    into camera k. ``mask`` (H, W) bool: pixels of frame k that may be used (e.g. not on
-    possibly-moving objects); non-positive or non-finite depths are never used.
+@dataclass(frozen=True)
+class PoseRefineConfig:
+    """How :func:`refine_pair_pose` solves.
 
     ``steps``: iterations per pyramid level; ``levels``: pyramid levels, coarse to fine
     (1: the given resolution only); ``method``: ``"gn"`` (Levenberg-Marquardt on Huber-weighted
@@ -319,8 +310,38 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
     (the loss that accepts a step always uses every pixel). ``dof``: ``"se3"`` all six
     parameters, ``"so3"`` the rotation only (the translation kept as given).
     ``l1_weight``, ``ssim_weight``: the photometric mix of training (struct2depth's defaults).
+    """
+
+    steps: int = 10
+    method: str = "gn"
+    levels: int = 1
+    dof: str = "se3"
+    stride: int = 1
+    huber: float = 0.05
+    damping: float = 1e-3
+    lr: float = 1e-3
+    l1_weight: float = 0.85
+    ssim_weight: float = 0.15
+
+
+def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Tensor,
+                     K: torch.Tensor, T_k_k1_init: torch.Tensor,
+                     config: PoseRefineConfig | None = None,
+                     mask: torch.Tensor | None = None) -> tuple[torch.Tensor, PoseRefineInfo]:
+    """Refine ``T_k_k+1`` by direct photometric alignment of frame k+1 to frame k (see the
+    module docstring), as ``config`` says (:class:`PoseRefineConfig`; None: its defaults):
+    returns ``(T_k_k1 (4, 4) float64, info)``.
+
+    image_k, image_k1 (1, C, H, W) in [0, 1] (the network's input resolution); depth_k (H, W)
+    or (1, 1, H, W), frame k's depth in the unit of ``T_k_k1_init``'s translation; K (3, 3) or
+    (1, 3, 3) at that resolution; T_k_k1_init (4, 4) or (1, 4, 4), maps points of camera k+1
+    into camera k. ``mask`` (H, W) bool: pixels of frame k that may be used (e.g. not on
+    possibly-moving objects); non-positive or non-finite depths are never used.
     The pose returned never has a higher loss (at the given resolution) than the initial one.
     """
+    c = config if config is not None else PoseRefineConfig()
+    steps, method, levels, dof, stride = c.steps, c.method, c.levels, c.dof, c.stride
+    l1_weight, ssim_weight = c.l1_weight, c.ssim_weight
     _check_solver(method, dof, steps, levels, stride)
     depth, K, T_init = _check_inputs(image_k, image_k1, depth_k, K, T_k_k1_init, mask)
     image_k, image_k1, depth, usable, K = _usable(image_k, image_k1, depth, K, mask)
@@ -346,9 +367,9 @@ def refine_pair_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: tor
         if lv.index.numel() < 6:
             continue
         if method == "gn":
-            best, run, acc = _gauss_newton(lv, best, steps, huber, damping, dof)
+            best, run, acc = _gauss_newton(lv, best, steps, c.huber, c.damping, dof)
         else:
-            best, run, acc = _adam(lv, best, steps, lr, depth, usable, dof)
+            best, run, acc = _adam(lv, best, steps, c.lr, depth, usable, dof)
         info.steps += run
         info.accepted += acc
     return _keep_if_better(fine, best, e0, T_init, info)
@@ -470,16 +491,16 @@ class PairPoseRefiner:
     Pixels on instance masks (possibly-moving objects), where the run has them, are not used.
     """
 
-    def __init__(self, source, K: torch.Tensor, steps: int, method: str = "gn",
-                 levels: int = 1, stride: int = 2, **options) -> None:
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-        self.source, self.steps, self.method, self.levels = source, steps, method, levels
-        # further keywords of refine_pair_pose; GN's system from every other pixel and row:
-        # on 04 and raw 0005 the same 5-frame ATE as every pixel at 0.65x the time
-        self.options = {"stride": stride, **options}
+    def __init__(self, source, K: torch.Tensor, steps: int,
+                 options: PoseRefineOptions | None = None) -> None:
+        o = options if options is not None else PoseRefineOptions()
+        if o.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {o.method!r}")
+        self.source, self.steps, self.method, self.levels = source, steps, o.method, o.levels
+        self.config = PoseRefineConfig(steps=steps, method=o.method, levels=o.levels, dof=o.dof,
+                                       stride=o.stride)
         self.K = K.detach().float().cpu().reshape(3, 3)
-        self.stats = PoseRefineStats(steps=steps, method=method, levels=levels)
+        self.stats = PoseRefineStats(steps=steps, method=o.method, levels=o.levels)
 
     def pair(self, k: int, T_k_k1, depth_k):
         """``T_k_k+1`` (4, 4) numpy refined, or as given where the loss did not decrease."""
@@ -497,10 +518,10 @@ class PairPoseRefiner:
         t0 = time.perf_counter()
         T, info = refine_pair_pose(image_k[None].float().cpu(), image_k1[None].float().cpu(),
                                    depth, self.K, torch.as_tensor(np.asarray(T_k_k1)),
-                                   steps=self.steps, method=self.method, levels=self.levels,
-                                   mask=mask, **self.options)
+                                   self.config, mask=mask)
         self.stats.add(info, time.perf_counter() - t0)
         return T.numpy() if info.improved else np.asarray(T_k_k1)
 
     def summary(self) -> dict:
-        return {**self.stats.to_dict(), "options": dict(self.options)}
+        return {**self.stats.to_dict(),
+                "options": {"stride": self.config.stride, "dof": self.config.dof}}
