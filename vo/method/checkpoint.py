@@ -33,6 +33,10 @@ Tensor names: ``model/<state-dict key>`` (weights and buffers),
 ``int8`` files, ``qscale/<state-dict key>`` (float32 per-output-channel scales:
 weight = int8 value * scale).
 
+Every tensor read or written is finite (:func:`check_finite`): a checkpoint holding a NaN
+or an infinity (a diverged run, a weight beyond float16's range) is refused on load and never
+written, with the tensor and the file named.
+
 Writes go through rundir's one atomic write (:mod:`rundir.atomic`): a
 temporary file in the same directory, ``fsync``-ed and renamed over the
 target, then the directory ``fsync``-ed: a reader sees the old file or the
@@ -136,14 +140,39 @@ def content_hash(flat: dict[str, torch.Tensor], metadata: dict[str, str]) -> str
     return h.hexdigest()
 
 
+def check_finite(tensors: dict[str, torch.Tensor], path: str | os.PathLike,
+                 writing: bool = False) -> None:
+    """Raise :class:`CheckpointError` naming the first tensor (by name) of ``tensors`` that
+    holds a NaN or an infinity, and the file ``path`` it was read from (or would have been
+    written to, ``writing``): such weights give all-NaN depth and motion."""
+    for name in sorted(tensors):
+        t = tensors[name]
+        if not t.is_floating_point() or t.numel() == 0:
+            continue
+        finite = torch.isfinite(t.detach())
+        if bool(finite.all()):
+            continue
+        bad = int((~finite).sum())
+        if writing:
+            raise CheckpointError(
+                f"checkpoint {path}: tensor {name} holds {bad} non-finite value(s) (NaN or "
+                f"inf) of {t.numel()}; not written (the weights diverged, or exceed the "
+                f"storage type's range)")
+        raise CheckpointError(
+            f"checkpoint {path}: tensor {name} holds {bad} non-finite value(s) (NaN or inf) "
+            f"of {t.numel()}; its network would output NaN: refusing it")
+
+
 def _hashed(flat: dict[str, torch.Tensor], metadata: dict[str, str]) -> dict[str, str]:
     return {**metadata, HASH_KEY: content_hash(flat, metadata)}
 
 
-def _serialise(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+def _serialise(tensors: dict[str, torch.Tensor], metadata: dict[str, str],
+               path: str | os.PathLike) -> bytes:
     from safetensors.torch import save
 
     flat = _flat(tensors)
+    check_finite(flat, path, writing=True)
     return save(flat, metadata=_hashed(flat, metadata))
 
 
@@ -157,9 +186,10 @@ def atomic_save_tensors(
     from safetensors.torch import save_file
 
     path = Path(path)
+    flat = _flat(tensors)
+    check_finite(flat, path, writing=True)
     try:
         with atomic_path(path) as tmp:
-            flat = _flat(tensors)
             save_file(flat, str(tmp), metadata=_hashed(flat, metadata))
             size = tmp.stat().st_size
     except Exception as exc:  # OSError, or safetensors' own error for ENOSPC
@@ -222,6 +252,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
             f"checkpoint {path}: content hash mismatch: its weights or metadata (config) were "
             f"changed after it was written, so it may not be the network it says; refusing it"
         )
+    check_finite(tensors, path)
     meta["content_verified"] = stored is not None
     return tensors, meta
 
@@ -471,7 +502,7 @@ def _model_tensors(model: torch.nn.Module, kind: str) -> dict[str, torch.Tensor]
 
 
 def _encode_model_only(model: torch.nn.Module, cfg: dict[str, Any], kind: str,
-                       info: dict[str, Any] | None) -> bytes:
+                       info: dict[str, Any] | None, path: str | os.PathLike) -> bytes:
     """The bytes of a weights-only file of ``model`` stored as ``kind`` (float16, float32,
     int8), with its metadata (format, version, step, config, torch and parameter count)."""
     n_params = sum(p.numel() for p in model.parameters())
@@ -487,7 +518,7 @@ def _encode_model_only(model: torch.nn.Module, cfg: dict[str, Any], kind: str,
             sort_keys=True,
         ),
     }
-    return _serialise(_model_tensors(model, kind), metadata)
+    return _serialise(_model_tensors(model, kind), metadata, path)
 
 
 def save_model_only(
@@ -530,7 +561,7 @@ def save_model_only(
     model = _unwrap(model)
 
     def encode(kind: str) -> bytes:
-        return _encode_model_only(model, cfg, kind, info)
+        return _encode_model_only(model, cfg, kind, info, path)
 
     if kind == "auto":
         data = encode("float16")
