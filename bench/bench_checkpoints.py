@@ -1,7 +1,7 @@
 """Learning check of trained checkpoints: depth Abs Rel on held-out synthetic sequences,
 untrained vs trained, all pixels and moving-object pixels.
 
-    python bench/bench_checkpoints.py --data-root ROOT --sequences test1,test2 CKPT [CKPT ...]
+    python3 -m bench.bench_checkpoints --data-root ROOT --sequences test1,test2 CKPT [CKPT ...]
 
 The untrained network is rebuilt from each checkpoint's own configuration with the seed of its
 training run (vo-train seeds torch before building the model), i.e. the weights it started from.
@@ -12,14 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import depth_abs_rel
 
 
 def main() -> int:
@@ -29,8 +25,6 @@ def main() -> int:
     p.add_argument("--sequences", default="test1,test2")
     p.add_argument("--every", type=int, default=3)
     args = p.parse_args()
-
-    from bench_learning import evaluate
 
     from vo.data import open_sequence
     from vo.method.checkpoint import load_model
@@ -45,8 +39,8 @@ def main() -> int:
         torch.manual_seed(int(cfg["train"]["seed"]))
         untrained = Struct2Depth(ModelConfig.from_dict(cfg["model"])).eval()
         for name, seq in seqs.items():
-            before = evaluate(untrained, seq, size, every=args.every)
-            after = evaluate(model, seq, size, every=args.every)
+            before = depth_abs_rel(untrained, seq, size, every=args.every)
+            after = depth_abs_rel(model, seq, size, every=args.every)
             row = {"checkpoint": ck, "mode": cfg["model"]["mode"], "step": info.get("step"),
                    "sequence": name, "abs_rel_untrained": before["abs_rel"],
                    "abs_rel_trained": after["abs_rel"],

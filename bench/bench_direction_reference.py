@@ -1,7 +1,7 @@
 """Where the geometric back-end's constant direction offset comes from (issue 22): each
 estimate of the translation's direction against each reference, per clip.
 
-    python bench/bench_direction_reference.py [--shared ../shared/data] [--clips 04,06]
+    python3 -m bench.bench_direction_reference [--shared ../shared/data] [--clips 04,06]
         [--raw-drive 2011_09_26_drive_0005_sync] [--synth-root DIR | --synth-seeds 102,103]
         [--synth-frames 120] [--synth-lengths 0.6,inf] [--chord 10]
         [--skip synth,raw,clips] [--json OUT.json]
@@ -38,17 +38,13 @@ reference, no choice is made on it); the held-out 07 and raw drive 0009 are refu
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import SHARED_DATA, check_results_path, write_results
 
 HELD_OUT = ("07", "2011_09_26_drive_0009_sync")
 LK_STEREO = {"winSize": (21, 21), "maxLevel": 3}
@@ -437,8 +433,7 @@ def print_table(rows: list[dict]) -> None:
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--shared", type=Path, default=Path(os.environ.get(
-        "VO_SHARED_DATA", str(REPO.parent / "shared" / "data"))))
+    ap.add_argument("--shared", type=Path, default=SHARED_DATA)
     ap.add_argument("--clips", default="04,06", help="odometry clips (07 is refused)")
     ap.add_argument("--raw-drive", default="2011_09_26_drive_0005_sync")
     ap.add_argument("--synth-root", type=Path, default=None,
@@ -470,6 +465,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    check_results_path(args.json)
     import cv2
 
     cv2.setNumThreads(1)
@@ -488,8 +484,7 @@ def main(argv=None) -> int:
         print_table([r for r in rows if r["chord"] == args.chord and r["clip"] in (
             name, args.raw_drive)])
     print_table(rows)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    write_results(args.json, rows)
     return 0
 
 

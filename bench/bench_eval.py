@@ -6,14 +6,12 @@ shared data, from a synthetic 1,591-pose drive), then times reading, the
 5-frame ATE, the full-trajectory metrics under each alignment, the whole
 ``evaluate_run`` and a top-view plot. Prints figures; asserts nothing.
 
-    PYTHONPATH=. python bench/bench_eval.py
+    python3 -m bench.bench_eval
 """
 
 from __future__ import annotations
 
 import json
-import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,16 +19,13 @@ from pathlib import Path
 T0 = time.perf_counter()
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
+from bench.common import SHARED_DATA
 from eval.ate5 import ate_snippets
 from eval.io import read_poses, read_run, write_poses
 from eval.summary import evaluate_run
 from eval.trajectory import align_to_gt, trajectory_metrics
 
 T_IMPORT = time.perf_counter() - T0
-DATA = Path(os.environ.get("VO_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
 def synthetic(n: int = 1591) -> tuple[np.ndarray, np.ndarray]:
@@ -56,8 +51,8 @@ def timed(label: str, fn, repeat: int = 3):
 
 
 def main() -> None:
-    gt_file = DATA / "kitti-odometry-gt" / "poses" / "09.txt"
-    example = DATA / "reference" / "kitti-odom-eval-examples" / "example_1" / "09.txt"
+    gt_file = SHARED_DATA / "kitti-odometry-gt" / "poses" / "09.txt"
+    example = SHARED_DATA / "reference" / "kitti-odom-eval-examples" / "example_1" / "09.txt"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if gt_file.is_file() and example.is_file():

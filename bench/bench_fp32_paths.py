@@ -1,6 +1,6 @@
 """Depth-net inference paths on a CPU with and without native bf16 (issue 25).
 
-    python bench/bench_fp32_paths.py [--isa both|native|avx2] [--threads 1] [--rounds 15]
+    python3 -m bench.bench_fp32_paths [--isa both|native|avx2] [--threads 1] [--rounds 15]
                                      [--size 416x128] [--no-compile] [--frames 5]
 
 For the depth net of the shipped checkpoint at ``--size``, batch 1, ``--threads`` threads, each
@@ -36,7 +36,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from bench.common import KITTI_MINI, REPO, SHIPPED_CHECKPOINT, interleaved_times
+
 AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
             "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
 
@@ -50,8 +51,8 @@ def parse():
     p.add_argument("--frames", type=int, default=5, help="real frames of 04 for the accuracy")
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile")
     p.add_argument("--no-int8", action="store_true", help="skip the ONNX Runtime int8 paths")
-    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+    p.add_argument("--data-root", default=str(KITTI_MINI))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
     p.add_argument("--json", help="write the results here (used by --isa both)")
     return p.parse_args()
 
@@ -293,15 +294,7 @@ def _interleaved_times(paths: dict, ego: dict, frames, rounds: int) -> dict:
     the candidates interleaved, after one warm-up call each."""
     x = frames[:1].clone()
     cands = {k: (lambda fn=fn: fn(x)) for k, (fn, _) in paths.items()} | ego
-    times = {k: [] for k in cands}
-    for fn in cands.values():
-        fn()
-    for _ in range(rounds):
-        for k, fn in cands.items():
-            t = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t)
-    return times
+    return interleaved_times(cands, rounds)
 
 
 def _int8_fallback(src: Path, dst: Path, calibration) -> None:
@@ -355,14 +348,12 @@ def table(res: dict, label: str) -> None:
 
 def main() -> int:
     args = parse()
-    sys.path.insert(0, str(REPO))
     if args.isa == "both" or (args.isa == "avx2" and
                               os.environ.get("ONEDNN_MAX_CPU_ISA") != "AVX2"):
         todo = ["native", "avx2"] if args.isa == "both" else ["avx2"]
         for isa in todo:
             with tempfile.NamedTemporaryFile(suffix=".json") as f:
-                env = {**os.environ, "PYTHONPATH": str(REPO),
-                       "OMP_NUM_THREADS": str(args.threads)}
+                env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
                 for k in AVX2_ENV:
                     env.pop(k, None)
                 if isa == "avx2":
@@ -370,8 +361,9 @@ def main() -> int:
                 # inductor's cache across the two ISAs served code that segfaulted: one each
                 env["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix=f"inductor-{isa}-")
                 argv = [a for a in sys.argv[1:]]
-                cmd = [sys.executable, __file__, *argv, "--isa", isa, "--json", f.name]
-                subprocess.run(cmd, env=env, check=True)
+                cmd = [sys.executable, "-m", "bench.bench_fp32_paths", *argv, "--isa", isa,
+                       "--json", f.name]
+                subprocess.run(cmd, env=env, check=True, cwd=REPO)
         return 0
     res = child(args)
     label = ("CPU without native bf16 (emulated: ONEDNN_MAX_CPU_ISA=AVX2, ATEN_CPU_CAPABILITY="

@@ -1,6 +1,6 @@
 """Why the int8 depth net is off fp32, and which recipe is not (issue 25).
 
-    python bench/bench_int8.py [--checkpoint CKPT] [--size 416x128] [--synth-frames 30]
+    python3 -m bench.bench_int8 [--checkpoint CKPT] [--size 416x128] [--synth-frames 30]
                                [--calib-frames 8] [--groups calib,acts,ops,sens]
                                [--variants NAME,...] [--threads 2] [--json FILE]
 
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,11 +37,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import (
+    SHARED_DATA,
+    SHIPPED_CHECKPOINT,
+    SYNTH_SEEDS,
+    check_results_path,
+    frame_depth_errors,
+    render_gate_sequences,
+    write_results,
+)
 
-DATA = REPO.parent / "shared" / "data"
 SYNTH = Path("/work/synth")
 RAW_DRIVE = "2011_09_26_drive_0005_sync_02"
 
@@ -131,7 +135,7 @@ def variants() -> dict[str, dict]:
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
     p.add_argument("--size", default="416x128")
     p.add_argument("--synth-frames", type=int, default=30)
     p.add_argument("--calib-frames", type=int, default=8)
@@ -161,7 +165,7 @@ def calibration_set(size, count: int) -> torch.Tensor:
     from vo.data.formats import open_sequences
 
     seqs = [open_sequence(f"train{k}", SYNTH) for k in range(1, 13)]
-    seqs.append(open_sequences("kitti-raw", DATA / "kitti-raw-train", [RAW_DRIVE])[0])
+    seqs.append(open_sequences("kitti-raw", SHARED_DATA / "kitti-raw-train", [RAW_DRIVE])[0])
     out = []
     for j in range(count):
         seq = seqs[j % len(seqs)]
@@ -225,8 +229,6 @@ def _predict(sess, x: torch.Tensor) -> np.ndarray:
 
 
 def _abs_rel(seq, preds: np.ndarray) -> float:
-    from bench_learning import frame_depth_errors
-
     rels = [frame_depth_errors(seq, i, seq.read_depth(i), preds[i])[0] for i in range(len(seq))]
     return float(np.mean([r for r in rels if r is not None]))
 
@@ -253,19 +255,17 @@ def _score(sess, evalset: dict, ref: dict | None) -> dict:
 
 def build_evalset(tmp: Path, size, synth_frames: int) -> dict:
     """name -> (sequence with ground truth or None, frames)."""
-    from bench_precision import SYNTH_SEEDS, _render_gate_sequences
-
     from vo.data import open_sequence
     from vo.data.formats import open_sequences
 
-    _render_gate_sequences(tmp, synth_frames, size)
+    render_gate_sequences(tmp, synth_frames, size)
     ev = {}
     for name in SYNTH_SEEDS:
         seq = open_sequence(name, tmp)
         ev[name] = (seq, _frames(seq, size, range(len(seq))))
-    s04 = open_sequence("04", DATA / "kitti-odometry-mini")
+    s04 = open_sequence("04", SHARED_DATA / "kitti-odometry-mini")
     ev["kitti04"] = (None, _frames(s04, size, np.linspace(2, len(s04) - 3, 6).astype(int)))
-    raw = open_sequences("kitti-raw", DATA / "kitti-raw-train", [RAW_DRIVE])[0]
+    raw = open_sequences("kitti-raw", SHARED_DATA / "kitti-raw-train", [RAW_DRIVE])[0]
     ev["drive0005"] = (None, _frames(raw, size, np.linspace(len(raw) * 0.6, len(raw) - 1,
                                                              6).astype(int)))
     return ev
@@ -300,6 +300,7 @@ def _print(res: dict) -> None:
 
 def main() -> int:
     args = _parse_args()
+    check_results_path(args.json)
     torch.set_num_threads(args.threads)
     from vo.data.preprocess import parse_size
     from vo.inference.backends import export_model_onnx
@@ -332,8 +333,7 @@ def main() -> int:
             print(name, json.dumps(res["variants"][name]), flush=True)
     _print(res)
     print(json.dumps(res))
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+    write_results(args.json, res)
     return 0
 
 

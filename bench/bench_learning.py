@@ -15,7 +15,7 @@ held-out sequences, for the untrained and the trained networks:
 
 Printed, not asserted. Example (about 25 minutes on 2 cores)::
 
-    PYTHONPATH=. python bench/bench_learning.py --minutes 10 --threads 2
+    python3 -m bench.bench_learning --minutes 10 --threads 2
 
 A short smoke run: ``--minutes 0.5 --frames 24 --size 128x48``.
 """
@@ -30,81 +30,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-
-def moving_ids(seq, frame: int, tol_m: float = 0.01) -> set[int]:
-    """Ids of objects whose world pose moves by more than ``tol_m`` around ``frame``."""
-    objs = seq.objects() or []
-    by_id: dict[int, dict[int, np.ndarray]] = {}
-    for o in objs:
-        by_id.setdefault(o.id, {})[o.frame] = o.T_w_o
-    out = set()
-    for oid, poses in by_id.items():
-        here = poses.get(frame)
-        if here is None:
-            continue
-        for other in (frame - 1, frame + 1):
-            if other in poses and np.linalg.norm(poses[other][:3, 3] - here[:3, 3]) > tol_m:
-                out.add(oid)
-                break
-    return out
-
-
-def frame_depth_errors(seq, i: int, gt: np.ndarray, pred: np.ndarray, cap: float = 80.0):
-    """(Abs Rel over all GT pixels, (Abs Rel, pixels) over moving-object pixels or None).
-
-    Median scaling per image (the Eigen protocol of ``eval.depth``, no crop); the moving pixels
-    use the whole image's scale. (None, None) when the frame has no usable ground truth.
-    """
-    from eval.depth import compute_errors, evaluate_image, resize_to
-
-    res = evaluate_image(gt, pred, cap=cap, crop=None)
-    if res is None:
-        return None, None
-    metrics, ratio = res
-    ids = moving_ids(seq, i)
-    mask = seq.read_mask(i)
-    if ids and mask is not None:
-        sel = np.isin(mask, list(ids)) & (gt > 1e-3) & (gt < cap)
-        if sel.sum() >= 20:
-            p = np.clip(resize_to(pred, *gt.shape)[sel] * ratio, 1e-3, cap)
-            return metrics["abs_rel"], (compute_errors(gt[sel].astype(np.float64), p)["abs_rel"],
-                                        int(sel.sum()))
-    return metrics["abs_rel"], None
-
-
-@torch.no_grad()
-def evaluate(model, seq, size: tuple[int, int], cap: float = 80.0, every: int = 1) -> dict:
-    """Mean per-image Abs Rel over all GT pixels and over moving-object pixels."""
-    from vo.data import Resize
-
-    pre = Resize(size, seq.native_size)
-    model.eval()
-    all_rel, mov_rel, mov_px = [], [], 0
-    for i in range(0, len(seq), every):
-        gt = seq.read_depth(i)
-        img = torch.from_numpy(pre.image(seq.read_image(i))).permute(2, 0, 1)[None].float() / 255
-        depth = model.predict_depth(img)
-        depth = depth[0] if isinstance(depth, (list, tuple)) else depth
-        pred = depth[0, 0].cpu().numpy()
-        rel, mov = frame_depth_errors(seq, i, gt, pred, cap)
-        if rel is None:
-            continue
-        all_rel.append(rel)
-        if mov is not None:
-            mov_rel.append(mov[0])
-            mov_px += mov[1]
-    return {
-        "abs_rel": float(np.mean(all_rel)) if all_rel else float("nan"),
-        "moving_abs_rel": float(np.mean(mov_rel)) if mov_rel else float("nan"),
-        "images": len(all_rel), "moving_images": len(mov_rel), "moving_pixels": mov_px,
-    }
+from bench.common import REPO, check_results_path, depth_abs_rel, write_results
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -169,13 +97,13 @@ def _train_and_score(a: argparse.Namespace, mode: str, work: Path, root: Path,
     cfg, _ = T.resolve_config(build_parser().parse_args(argv_train))
     T.seed_everything(int(cfg["train"]["seed"]))
     untrained = T.build_model(cfg)  # the initial weights vo-train starts from
-    before = {k: evaluate(untrained, s, size) for k, s in held.items()}
+    before = {k: depth_abs_rel(untrained, s, size) for k, s in held.items()}
     resume = (out / "last.safetensors").is_file()
     t1 = time.monotonic()
     summary = T.train(cfg, resume=resume, stream=sys.stderr if sys.stderr.isatty() else io.StringIO())
     train_s = time.monotonic() - t1
     model, _, _ = load_model(out / "last.safetensors")  # evaluated on the CPU
-    after = {k: evaluate(model, s, size) for k, s in held.items()}
+    after = {k: depth_abs_rel(model, s, size) for k, s in held.items()}
     log = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     return {"steps": summary["step"], "train_s": train_s, "before": before, "after": after,
             "photometric_first": log[0].get("photometric") if log else None,
@@ -200,6 +128,7 @@ def _print_results(results: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     a = _parse_args(argv)
+    check_results_path(a.json)
     from vo.data import parse_size
 
     torch.set_num_threads(a.threads)
@@ -215,8 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     budget = f"{a.steps} steps" if a.steps else f"{a.minutes:g} min"
     print(f"(budget {budget} per mode, config {a.config}, batch {a.batch}, {a.threads} threads; "
           f"total {time.monotonic() - t0:.0f} s; runs in {work})")
-    if a.json:
-        Path(a.json).write_text(json.dumps(results, indent=2))
+    write_results(a.json, results, indent=2)
     return 0
 
 

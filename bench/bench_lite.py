@@ -1,7 +1,7 @@
 """The distilled depth net (issue 25): speed beside monodepth2 and the teacher, with and without
 native bf16, and its accuracy against the teacher's on the validation sets.
 
-    python bench/bench_lite.py [--student CKPT] [--teacher CKPT] [--rounds 7] [--e2e-rounds 2]
+    python3 -m bench.bench_lite [--student CKPT] [--teacher CKPT] [--rounds 7] [--e2e-rounds 2]
                                [--sequence 04] [--isa AVX2,native] [--skip speed,accuracy]
                                [--speed-threads N] [--held-out] [--json OUT]
 
@@ -14,13 +14,13 @@ rounds of monodepth2's networks (depth net on a frame plus its pose net on a pai
 ``--sequence`` (the loop of run.json's ``timings``: decode, resize, networks, scale chain,
 writes) with its defaults and no ``--checkpoint`` (what it chooses for that CPU, printed from
 run.json's ``config.inference``), and with the teacher given explicitly; then where the
-default run's frame goes, ms per frame by stage (``bench/stage_times.py``: PNG decode, resize,
+default run's frame goes, ms per frame by stage (``bench.stage_times``: PNG decode, resize,
 conversion, batching, each network, the scale chain, writes, the rest of the loop).
 
 Accuracy (in this process, torch fp32): validation sets only unless ``--held-out``: depth Abs
-Rel on the held-out synthetic test1 / test2 (every 3rd frame, ``bench_learning.evaluate``), the
+Rel on the held-out synthetic test1 / test2 (every 3rd frame, ``bench.common.depth_abs_rel``), the
 5-frame ATE of a baseline run on KITTI 04 (51 frames), drive 0005's velodyne Abs Rel (frames
-0-4, Eigen protocol, ``bench_model``); the gate: student within +1 % (Abs Rel) and +2 % (ATE)
+0-4, Eigen protocol, ``bench.common.drive_depth``); the gate: student within +1 % (Abs Rel) and +2 % (ATE)
 of the teacher's. ``--held-out`` adds 07's 5-frame ATE and drive 0009's Abs Rel: scored once,
 at the end, never tuned on.
 
@@ -38,22 +38,23 @@ import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import (
+    REPO,
+    SHARED_DATA,
+    check_results_path,
+    depth_abs_rel,
+    drive_depth,
+    interleaved,
+    vo_run,
+    write_results,
+)
 
 CKPTS = REPO / "vo" / "checkpoints"
 GATE = {"abs_rel": 0.01, "ate5": 0.02}  # relative tolerance of the student against the teacher
 
 
 def _vo_run(args_list: list[str], out: Path) -> dict:
-    cmd = [sys.executable, "-m", "vo.run", *args_list, "--no-eval", "--out", str(out),
-           "--overwrite"]
-    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})
-    if p.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
-    man = json.loads((out / "run.json").read_text())
+    man, _wall = vo_run(args_list, out)
     inf = man.get("config", {}).get("inference", {})
     return {"loop_s": man["timings"]["total_s"], "frames": man["frame_count"],
             "backend": inf.get("backend"), "precision": inf.get("precision"),
@@ -83,15 +84,13 @@ def child(args) -> dict:
             m = InferenceModel(model, backend, "fp32", size=(W, H))
             cands[f"{name} {backend} fp32|depth"] = lambda m=m: m.predict_depth(frame)
             cands[f"{name} {backend} fp32|ego"] = lambda m=m: m.predict_ego_motion(trip)
-    from monodepth2_standin import monodepth2_nets
+    from bench.monodepth2_standin import monodepth2_nets
 
     (enc, dec, penc, pdec), _ = monodepth2_nets()
     pair = torch.rand(1, 6, H, W)
     cands["monodepth2|depth"] = lambda: dec(enc(frame))
     cands["monodepth2|ego"] = lambda: pdec([penc(pair)])
-    from bench_run import interleaved  # candidates interleaved per round, min of each
-
-    best = interleaved(cands, args.rounds)
+    best = interleaved(cands, args.rounds)  # candidates interleaved per round, min of each
     res["networks_ms"] = {k: 1e3 * v for k, v in best.items()}
     seq = [args.sequence, "--data-root", args.data_root]
     if args.speed_threads:
@@ -116,7 +115,7 @@ def child(args) -> dict:
 def _default_stages(seq: list[str], out: Path) -> dict:
     """Where the default run's loop goes, ms per frame by stage (``stage_times``: one more run
     of vo-run's defaults in this process, timers around each stage's functions)."""
-    from stage_times import stage_times
+    from bench.stage_times import stage_times
 
     stages, manifest = stage_times([*seq, "--no-eval", "--out", str(out), "--overwrite"])
     return {k: 1e3 * v / manifest["frame_count"] for k, v in stages.items()}
@@ -128,13 +127,13 @@ def speed(args) -> list[dict]:
         env = {k: v for k, v in os.environ.items() if k != "ONEDNN_MAX_CPU_ISA"}
         if isa != "native":
             env["ONEDNN_MAX_CPU_ISA"] = isa
-        cmd = [sys.executable, __file__, "--child", "--student", args.student, "--teacher",
+        cmd = [sys.executable, "-m", "bench.bench_lite", "--child", "--student", args.student, "--teacher",
                args.teacher, "--rounds", str(args.rounds), "--e2e-rounds", str(args.e2e_rounds),
                "--sequence", args.sequence, "--data-root", args.data_root]
         if args.speed_threads:
             cmd += ["--speed-threads", str(args.speed_threads)]
         p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
-                           env={**env, "PYTHONPATH": str(REPO)})
+                           env=env)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("CHILD ")]
         if p.returncode != 0 or not lines:
             raise RuntimeError(f"speed child ({isa}) failed:\n{p.stderr[-3000:]}")
@@ -203,8 +202,6 @@ def _print_stages(results: list[dict], heads: list[str]) -> None:
 
 def accuracy(args) -> dict:
     import torch
-    from bench_learning import evaluate
-    from bench_model import _drive_depth
 
     from eval.summary import evaluate_run
     from vo.data import open_sequence
@@ -223,8 +220,8 @@ def accuracy(args) -> dict:
         for name in ("test1", "test2"):
             seq = open_sequence(name, args.synth)
             for label, model in models.items():
-                rows[label][f"synth {name} abs_rel"] = evaluate(model, seq, size,
-                                                                every=3)["abs_rel"]
+                rows[label][f"synth {name} abs_rel"] = depth_abs_rel(model, seq, size,
+                                                                     every=3)["abs_rel"]
         clips = [("04", 51)] + ([("07", None)] if args.held_out else [])
         for clip, n in clips:
             seq = open_sequence(clip, shared / "kitti-odometry-mini")
@@ -239,8 +236,8 @@ def accuracy(args) -> dict:
             drives.append(("0009", "kitti-raw-mini", "2011_09_26_drive_0009_sync",
                            range(0, 51, 5)))
         for label_d, folder, drive, frames in drives:
-            got = _drive_depth(models, shared / folder, drive, list(frames), [size],
-                               work / drive, label_d, False)
+            got = drive_depth(models, shared / folder, drive, list(frames), [size],
+                              work / drive, label_d)
             for r in got:
                 for label in models:
                     if r["what"].startswith(label + " "):
@@ -267,7 +264,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--student", default=str(CKPTS / "struct2depth_synth_lite.safetensors"))
     p.add_argument("--teacher", default=str(CKPTS / "struct2depth_synth.safetensors"))
-    p.add_argument("--shared", default=str(REPO.parent / "shared" / "data"))
+    p.add_argument("--shared", default=str(SHARED_DATA))
     p.add_argument("--data-root", default=None, help="KITTI root of --sequence (default: "
                    "SHARED/kitti-odometry-mini)")
     p.add_argument("--synth", default="/work/synth", help="root of synthetic test1 / test2")
@@ -288,6 +285,7 @@ def main() -> int:
     if args.child:
         print("CHILD " + json.dumps(child(args)), flush=True)
         return 0
+    check_results_path(args.json)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     skip = set(args.skip.split(",")) - {""}
     out = {}
@@ -297,8 +295,7 @@ def main() -> int:
         out["speed"] = speed(args)
     if "accuracy" not in skip:
         out["accuracy"] = accuracy(args)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    write_results(args.json, out)
     print(json.dumps(out))
     return 0
 

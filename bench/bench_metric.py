@@ -1,6 +1,6 @@
 """How metric ``vo-run --camera-height 1.65`` is (KITTI's camera is 1.65 m above the road).
 
-    python bench/bench_metric.py [CKPT] [--shared ../shared/data] [--height 1.65] [--threads N]
+    python3 -m bench.bench_metric [CKPT] [--shared ../shared/data] [--height 1.65] [--threads N]
         [--refine] [--synth /tmp/struct2depth-synth]
 
 1. Real KITTI odometry clips 06, 01 (scored, never trained on) and 04 (the training clip),
@@ -23,27 +23,21 @@ import argparse
 import itertools
 import json
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-
-def _path_length(poses: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+from bench.common import SHARED_DATA, SHIPPED_CHECKPOINT, markdown_table, path_length
+from rundir import read_manifest
 
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?",
-                   default=str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors"))
-    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
-                                                      str(REPO.parent / "shared" / "data")))
+                   default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--shared", default=str(SHARED_DATA))
     p.add_argument("--height", type=float, default=1.65)
     p.add_argument("--threads", type=int)
     p.add_argument("--refine", action="store_true", help="also continuous refinement")
@@ -85,12 +79,12 @@ def _clip_row(name: str, root: Path, variant: tuple, model, size, height: float,
                                                              frames=(0, min(51, len(seq)))),
                                   scale=ScaleOptions(camera_height=height),
                                   output=OutputOptions(progress=False)))
-    manifest = json.loads((run / "run.json").read_text())
+    manifest = read_manifest(run)
     gt = seq.poses[:manifest["frame_count"]]
     sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
     return {"clip": name, "variant": label, "metric": manifest["units"]["metric"],
-            "length_ratio": _path_length(read_kitti_poses(run / "poses.txt"))
-            / _path_length(gt),
+            "length_ratio": path_length(read_kitti_poses(run / "poses.txt"))
+            / path_length(gt),
             "sim3_scale": sim3["align_scale"], "ate_se3": se3["ate"],
             "ate_sim3": sim3["ate"],
             "height_median": manifest["scale_chain"]["ground_height_median"]}
@@ -125,13 +119,12 @@ def _raw_depth_row(shared: Path, model, size, height: float, work: Path) -> dict
 
 def _print_table(rows: list[dict], height: float) -> None:
     print(f"\n### vo-run --camera-height {height:g}, first 51 frames\n")
-    print("| clip | variant | metric | path length / GT | Sim(3) scale | ATE SE(3) m | "
-          "ATE Sim(3) m | height median m |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows[:-1]:
-        print(f"| {r['clip']} | {r['variant']} | {r['metric']} | {r['length_ratio']:.3f} | "
-              f"{r['sim3_scale']:.3f} | {r['ate_se3']:.3f} | {r['ate_sim3']:.3f} | "
-              f"{r['height_median']:.3f} |")
+    markdown_table(
+        ["clip", "variant", "metric", "path length / GT", "Sim(3) scale", "ATE SE(3) m",
+         "ATE Sim(3) m", "height median m"],
+        [[r["clip"], r["variant"], r["metric"], f"{r['length_ratio']:.3f}",
+          f"{r['sim3_scale']:.3f}", f"{r['ate_se3']:.3f}", f"{r['ate_sim3']:.3f}",
+          f"{r['height_median']:.3f}"] for r in rows[:-1]])
     r = rows[-1]
     print(f"\nraw drive 0009 depth Abs Rel: as written {r['abs_rel_as_written']:.3f}, "
           f"median-scaled {r['abs_rel_median_scaled']:.3f} (GT / prediction median ratio "

@@ -1,6 +1,6 @@
 """Every figure issue 11 asks of a checkpoint, with the baselines beside each.
 
-    python bench/bench_model.py [CKPT ...] [--shared ../shared/data] [--synth ROOT]
+    python3 -m bench.bench_model [CKPT ...] [--shared ../shared/data] [--synth ROOT]
         [--sizes 416x128,ckpt] [--refine continuous[,triplet]] [--json OUT.json]
 
 1. Real KITTI odometry clips 06 and 01 (first 51 frames, gray, never trained on): 5-frame ATE
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,9 +31,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import (
+    SHARED_DATA,
+    SHIPPED_CHECKPOINT,
+    check_results_path,
+    depth_abs_rel,
+    drive_depth,
+    write_results,
+)
 
 CLIPS = ("06", "01")
 
@@ -115,54 +119,9 @@ def raw_depth(models: dict, shared: Path, sizes, work: Path, refine: bool = Fals
     rows = []
     for drive_label, folder, drive, frames, refinable in RAW_DRIVES:
         if (shared / folder / "2011_09_26" / drive).is_dir():
-            rows += _drive_depth(models, shared / folder, drive, list(frames), sizes,
-                                 work / drive, drive_label, refine and refinable)
-    return rows
-
-
-def _drive_depth(models: dict, raw: Path, drive: str, frames: list[int], sizes, work: Path,
-                 drive_label: str, refine: bool) -> list[dict]:
-    from eval.depth import evaluate_image
-    from vo.data.velodyne import eigen_ground_truth
-
-    work.mkdir(parents=True, exist_ok=True)
-    split = work / "split.txt"
-    split.write_text("".join(f"2011_09_26/{drive} {f} l\n" for f in frames))
-    _names, gts = eigen_ground_truth(raw, split, vel_depth=True)
-    import cv2
-
-    images = []
-    for f in frames:
-        path = next(raw / "2011_09_26" / drive / "image_02" / "data" / f"{f:010d}{ext}"
-                    for ext in (".png", ".jpg")
-                    if (raw / "2011_09_26" / drive / "image_02" / "data" / f"{f:010d}{ext}"
-                        ).is_file())
-        images.append(cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1])
-    rows = []
-
-    def score(label, preds):
-        rels = []
-        for gt, pred in zip(gts, preds):
-            res = evaluate_image(gt, pred, cap=80.0, crop="garg", scaling="median")
-            if res is not None:
-                rels.append(res[0]["abs_rel"])
-        rows.append({"drive": drive_label, "what": label, "abs_rel": float(np.mean(rels)),
-                     "images": len(rels)})
-        print(json.dumps(rows[-1]), flush=True)
-
-    score("constant depth", [np.ones_like(g) for g in gts])
-    for label, model in models.items():
-        for size in sizes:
-            preds = []
-            for img in images:
-                x = cv2.resize(np.ascontiguousarray(img), size, interpolation=cv2.INTER_AREA)
-                t = torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0
-                with torch.no_grad():
-                    preds.append(model.predict_depth(t)[0, 0].numpy())
-            score(f"{label} {size[0]}x{size[1]}", preds)
-            if refine:
-                score(f"{label} {size[0]}x{size[1]} + online refinement",
-                      _refined_depths(model, raw, drive, frames, size, work / f"refine-{label}"))
+            rows += drive_depth(models, shared / folder, drive, list(frames), sizes,
+                                work / drive, drive_label,
+                                _refined_depths if refine and refinable else None)
     return rows
 
 
@@ -190,8 +149,6 @@ def _refined_depths(model, raw: Path, drive: str, frames: list[int], size, work:
 
 
 def synthetic(model, cfg, synth_root: Path, work: Path) -> list[dict]:
-    from bench_learning import evaluate
-
     from eval.objects import evaluate_objects
     from vo.data import open_sequence
     from vo.method.config import ModelConfig
@@ -203,8 +160,8 @@ def synthetic(model, cfg, synth_root: Path, work: Path) -> list[dict]:
     rows = []
     for name in ("test1", "test2"):
         seq = open_sequence(name, synth_root)
-        before = evaluate(untrained, seq, size, every=3)
-        after = evaluate(model, seq, size, every=3)
+        before = depth_abs_rel(untrained, seq, size, every=3)
+        after = depth_abs_rel(model, seq, size, every=3)
         row = {"sequence": name, "abs_rel_untrained": before["abs_rel"],
                "abs_rel": after["abs_rel"], "moving_untrained": before["moving_abs_rel"],
                "moving": after["moving_abs_rel"]}
@@ -228,9 +185,8 @@ def _size(text: str, cfg) -> tuple[int, int]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoints", nargs="*",
-                   default=[str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors")])
-    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
-                                                      str(REPO.parent / "shared" / "data")))
+                   default=[str(SHIPPED_CHECKPOINT)])
+    p.add_argument("--shared", default=str(SHARED_DATA))
     p.add_argument("--synth", default="/tmp/struct2depth-synth",
                    help="root holding the held-out synthetic test1/test2")
     p.add_argument("--sizes", default="416x128,ckpt")
@@ -239,6 +195,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", help="write every row to this file")
     args = p.parse_args()
+    check_results_path(args.json)
     if args.threads:
         torch.set_num_threads(args.threads)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
@@ -270,8 +227,7 @@ def main() -> int:
             out["depth"] = raw_depth(models, shared, sizes, work,
                                      refine="triplet" in args.refine.split(","))
     _print_tables(out)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    write_results(args.json, out)
     return 0
 
 

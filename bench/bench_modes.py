@@ -1,7 +1,7 @@
 """vo-run in every mode on held-out synthetic sequences and real KITTI clips: the tables of the
 closing notes of issues 4 and 5.
 
-    python bench/bench_modes.py --checkpoint vo/checkpoints/struct2depth_synth.safetensors \
+    python3 -m bench.bench_modes --checkpoint vo/checkpoints/struct2depth_synth.safetensors \
         --synth-root /tmp/struct2depth-synth --synth test1,test2 \
         --kitti-root ../shared/data/kitti-odometry-mini --kitti 06,01 \
         [--refine-frames 0:40] [--out /tmp/bench-modes] [--json FILE]
@@ -18,22 +18,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import (
+    SHIPPED_CHECKPOINT,
+    check_results_path,
+    frame_depth_errors,
+    write_results,
+)
+from rundir import read_manifest
 
 
 def depth_errors(run_dir: Path, seq, cap: float = 80.0) -> dict:
     """Median-scaled Abs Rel of a run's depth against the sequence's GT depth."""
-    from bench_learning import frame_depth_errors
-
-    manifest = json.loads((run_dir / "run.json").read_text())
+    manifest = read_manifest(run_dir)
     a, n = manifest["first_frame"], manifest["frame_count"]
     all_rel, mov_rel = [], []
     for i in range(a, a + n):
@@ -64,7 +65,7 @@ def run_mode(seq_name, root, mode, ckpt, out, frames, extra=()):
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
     p.add_argument("--synth-root")
     p.add_argument("--synth", default="")
     p.add_argument("--kitti-root")
@@ -95,7 +96,7 @@ def _score_mode(args, name: str, root: Path, seq, mode: str, synthetic: bool) ->
            "s_per_frame": secs / res["frame_count"],
            "ate5_mean": res["ate5_mean"], "ate5_std": res["ate5_std"],
            "ate5_count": res["ate5_count"], "ate_sim3": res["ate"]}
-    manifest = json.loads((run_dir / "run.json").read_text())
+    manifest = read_manifest(run_dir)
     if "refinement" in manifest:
         row["refinement"] = manifest["refinement"]
     if synthetic:
@@ -125,6 +126,7 @@ def _print_table(rows: list[dict]) -> None:
 
 def main() -> int:
     args = _parse_args()
+    check_results_path(args.json)
     from vo.data import open_sequence
 
     rows = []
@@ -138,8 +140,7 @@ def main() -> int:
             rows.append(_score_mode(args, name, root, seq, mode, synthetic))
             print(json.dumps(rows[-1]), flush=True)
     _print_table(rows)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+    write_results(args.json, rows)
     return 0
 
 

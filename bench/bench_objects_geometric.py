@@ -2,7 +2,7 @@
 the depth (``vo-run --mode motion --object-motion net|geometric``), beside the "every object
 static" baseline (M = I), on held-out synthetic sequences with the shipped checkpoint:
 
-    python bench/bench_objects_geometric.py --data-root /work/synth --seqs test1,test2 \
+    python3 -m bench.bench_objects_geometric --data-root /work/synth --seqs test1,test2 \
         [--checkpoint vo/checkpoints/struct2depth_synth.safetensors] [--pose geometric,net] \
         [--out /tmp/bench-objects-geometric] [--json FILE]
 
@@ -15,28 +15,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import check_results_path, markdown_table, vo_run, write_results
 
 
 def run_one(data_root: Path, seq: str, pose: str, objects: str, out: Path,
             checkpoint: str | None) -> dict:
-    cmd = [sys.executable, "-m", "vo.run", seq, "--data-root", str(data_root), "--mode",
-           "motion", "--pose", pose, "--object-motion", objects, "--out", str(out),
-           "--overwrite", "--no-eval"]
+    argv = [seq, "--data-root", str(data_root), "--mode", "motion", "--pose", pose,
+            "--object-motion", objects]
     if checkpoint:
-        cmd += ["--checkpoint", checkpoint]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
+        argv += ["--checkpoint", checkpoint]
+    manifest, _wall = vo_run(argv, out, capture=False)
     from eval.objects import evaluate_objects
 
     res = evaluate_objects(out, data_root / "sequences" / seq / "objects.txt")
-    manifest = json.loads((out / "run.json").read_text())
     om = manifest.get("object_motion", {})
     return {"seq": seq, "pose": pose, "objects": objects, "count": res["obj_count"],
             "trans": res["obj_trans_err"], "trans_median": res["stats"]["obj_trans_err"]["median"],
@@ -56,6 +49,7 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("/tmp/bench-objects-geometric"))
     p.add_argument("--json", type=Path)
     args = p.parse_args()
+    check_results_path(args.json)
     rows = []
     for seq in args.seqs.split(","):
         for pose in args.pose.split(","):
@@ -65,16 +59,14 @@ def main() -> int:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     print()
-    print("| seq | --pose | --object-motion | records | from geometry | trans err m (mean) | "
-          "trans median | rot deg | centroid m | static trans m | static centroid m |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        geo = "-" if r["geometric"] is None else f"{r['geometric']}"
-        print(f"| {r['seq']} | {r['pose']} | {r['objects']} | {r['count']} | {geo} | "
-              f"{r['trans']:.4f} | {r['trans_median']:.4f} | {r['rot']:.3f} | "
-              f"{r['centroid']:.4f} | {r['static_trans']:.4f} | {r['static_centroid']:.4f} |")
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    markdown_table(
+        ["seq", "--pose", "--object-motion", "records", "from geometry", "trans err m (mean)",
+         "trans median", "rot deg", "centroid m", "static trans m", "static centroid m"],
+        [[r["seq"], r["pose"], r["objects"], r["count"],
+          "-" if r["geometric"] is None else r["geometric"], f"{r['trans']:.4f}",
+          f"{r['trans_median']:.4f}", f"{r['rot']:.3f}", f"{r['centroid']:.4f}",
+          f"{r['static_trans']:.4f}", f"{r['static_centroid']:.4f}"] for r in rows])
+    write_results(args.json, rows)
     return 0
 
 

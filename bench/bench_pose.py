@@ -1,7 +1,7 @@
 """Pose back-ends side by side on real KITTI clips (issue 22): the paper's network against
 geometry on its depth, beside zero motion, mean odometry and a textbook feature tracker.
 
-    python bench/bench_pose.py [CKPT] [--shared ../shared/data] [--clips 04,06,01,07]
+    python3 -m bench.bench_pose [CKPT] [--shared ../shared/data] [--clips 04,06,01,07]
         [--height 1.65] [--skip refine,pose_refine] [--json OUT.json]
 
 For each clip (first 51 frames of 06, 01, 04; all 160 of the held-out 07, run last and never
@@ -33,16 +33,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import (
+    SHARED_DATA,
+    SHIPPED_CHECKPOINT,
+    check_results_path,
+    path_length,
+    write_results,
+)
+from rundir import read_manifest
 
 CLIPS = ("04", "06", "01", "07")  # 07 held out: last, untuned
 FIRST_FRAMES = {"04": 51, "06": 51, "01": 51, "07": 160}
@@ -124,8 +128,6 @@ def _baselines(run_dir: Path, shared: Path, name: str) -> dict:
 
 
 def bench_clip(model, size, shared: Path, name: str, height: float, variants, work: Path):
-    from bench_metric import _path_length
-
     from eval.summary import evaluate_run
     from vo.data import open_sequence, read_kitti_poses
     from vo.inference.engine import run_sequence
@@ -139,7 +141,7 @@ def bench_clip(model, size, shared: Path, name: str, height: float, variants, wo
 
     seq = open_sequence(name, shared / "kitti-odometry-mini")
     n = min(FIRST_FRAMES.get(name, 51), len(seq))
-    gt_len = _path_length(seq.poses[:n])
+    gt_len = path_length(seq.poses[:n])
     rows, first_run = [], None
     for label, kw in variants:
         opts = RunOptions(
@@ -147,11 +149,11 @@ def bench_clip(model, size, shared: Path, name: str, height: float, variants, wo
             scale=ScaleOptions(camera_height=height), pose=PoseOptions(**kw.get("pose", {})),
             output=OutputOptions(progress=False))
         run = run_sequence(seq, model, work / f"{name}-{label.replace(' ', '')}", opts)
-        manifest = json.loads((run / "run.json").read_text())
+        manifest = read_manifest(run)
         sim3, se3 = evaluate_run(run), evaluate_run(run, align="se3")
         rows.append({"clip": name, "variant": label, "ate5": sim3["ate5_mean"],
                      "ate_sim3": sim3["ate"], "ate_se3": se3["ate"],
-                     "length_ratio": _path_length(read_kitti_poses(run / "poses.txt")) / gt_len,
+                     "length_ratio": path_length(read_kitti_poses(run / "poses.txt")) / gt_len,
                      "ms_per_frame": manifest["timings"]["total_s"] / n * 1000,
                      "pose": manifest.get("pose")})
         print(json.dumps(rows[-1]), flush=True)
@@ -177,14 +179,14 @@ def _fmt(v, spec):
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?",
-                   default=str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors"))
-    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
-                                                      str(REPO.parent / "shared" / "data")))
+                   default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--shared", default=str(SHARED_DATA))
     p.add_argument("--clips", default=",".join(CLIPS))
     p.add_argument("--height", type=float, default=1.65)
     p.add_argument("--skip", default="", help="comma-separated: refine, pose_refine")
     p.add_argument("--json", help="also write the rows here")
     args = p.parse_args()
+    check_results_path(args.json)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     import cv2
     import torch
@@ -209,10 +211,7 @@ def main() -> int:
         print(f"| {r['clip']} | {r['variant']} | {_fmt(r['ate5'], '.4f')} | "
               f"{_fmt(r['ate_sim3'], '.3f')} | {_fmt(r['ate_se3'], '.3f')} | "
               f"{_fmt(r['length_ratio'], '.3f')} | {_fmt(r['ms_per_frame'], '.0f')} |")
-    if args.json:
-        from rundir.atomic import write_text_atomic
-
-        write_text_atomic(Path(args.json), json.dumps(rows, indent=1))
+    write_results(args.json, rows)
     return 0
 
 

@@ -1,7 +1,7 @@
 """Where the geometric back-end's 5-frame ATE comes from (issue 22): rotation, the translation's
 direction, or its length, measured pair by pair against the ground truth.
 
-    python bench/bench_pose_bias.py [CKPT] [--shared ../shared/data] [--clips 04,06,01]
+    python3 -m bench.bench_pose_bias [CKPT] [--shared ../shared/data] [--clips 04,06,01]
         [--frames 51] [--json OUT.json] [--reference-offset CLIP:AZ,EL ...]
 
 For each clip: one plain ``vo-run`` (the network's depth and motion, as ``--pose geometric``
@@ -32,14 +32,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import (
+    SHARED_DATA,
+    SHIPPED_CHECKPOINT,
+    check_results_path,
+    markdown_table,
+    write_results,
+)
+from rundir import read_manifest
 
 
 def _angles(t: np.ndarray) -> np.ndarray:
@@ -125,7 +130,7 @@ def _pairs(seq, run: Path, n: int, K: np.ndarray):
     net = read_kitti_poses(run / "poses.txt")
     be = _recording_backend(GeometricConfig())
     # the camera's height in the run's unit, as vo-run gives it (the road plane's length)
-    height = json.loads((run / "run.json").read_text())["scale_chain"].get("ground_height")
+    height = read_manifest(run)["scale_chain"].get("ground_height")
     images = [seq.read_image(j, keep_gray=True) for j in range(n)]
     out = []
     for j in range(n - 1):
@@ -194,9 +199,8 @@ def bench_clip(model, size, shared: Path, name: str, n: int, work: Path,
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", nargs="?",
-                    default=str(REPO / "vo" / "checkpoints" / "struct2depth_synth.safetensors"))
-    ap.add_argument("--shared", type=Path, default=Path(os.environ.get(
-        "VO_SHARED_DATA", str(REPO.parent / "shared" / "data"))))
+                    default=str(SHIPPED_CHECKPOINT))
+    ap.add_argument("--shared", type=Path, default=SHARED_DATA)
     ap.add_argument("--clips", default="04,06,01")
     ap.add_argument("--frames", type=int, default=51)
     ap.add_argument("--json", type=Path, default=None)
@@ -205,6 +209,7 @@ def main() -> int:
                          "reference measured on CLIP (bench/bench_direction_reference.py): "
                          "also score the estimate with it taken out; repeatable")
     args = ap.parse_args()
+    check_results_path(args.json)
     offsets = {}
     for item in args.reference_offset:
         clip, _, value = item.partition(":")
@@ -245,14 +250,13 @@ def main() -> int:
             o = ref["offset_deg"]
             print(f"| {r['clip']}: with the reference's offset {o[0]:+.2f} / {o[1]:+.2f} taken "
                   f"out | | | | | {ref['ate5_removed']:.4f} | | | |")
-    print("\n| clip | full-trajectory Sim(3) ATE (m) | with GT rotation | with GT direction "
-          "| with GT length |")
-    print("|---|---|---|---|---|")
-    for r in results:
-        print(f"| {r['clip']} | {r['sim3']:.3f} | {r['sim3_gt_rotation']:.3f} | "
-              f"{r['sim3_gt_direction']:.3f} | {r['sim3_gt_length']:.3f} |")
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+    print()
+    markdown_table(
+        ["clip", "full-trajectory Sim(3) ATE (m)", "with GT rotation", "with GT direction",
+         "with GT length"],
+        [[r["clip"], f"{r['sim3']:.3f}", f"{r['sim3_gt_rotation']:.3f}",
+          f"{r['sim3_gt_direction']:.3f}", f"{r['sim3_gt_length']:.3f}"] for r in results])
+    write_results(args.json, results)
     return 0
 
 

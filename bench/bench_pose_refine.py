@@ -21,15 +21,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import torch
 
-from bench.common import REPO
+from bench.common import SHARED_DATA
+from rundir import read_manifest
 
-DATA = REPO.parent / "shared" / "data"
 RAW_DRIVE = "2011_09_26_drive_0005_sync_02"
 
 
@@ -38,8 +37,8 @@ def open_clip(name: str):
     from vo.data.formats import open_sequences
 
     if name == "raw0005":
-        return open_sequences("kitti-raw", DATA / "kitti-raw-train", [RAW_DRIVE])[0]
-    return open_sequence(name, DATA / "kitti-odometry-mini")
+        return open_sequences("kitti-raw", SHARED_DATA / "kitti-raw-train", [RAW_DRIVE])[0]
+    return open_sequence(name, SHARED_DATA / "kitti-odometry-mini")
 
 
 def _parse_args() -> argparse.Namespace:
@@ -81,8 +80,8 @@ def _run_variants(clip: str, args, run_model, size, variants: list, tmp: str, ro
                                     pose=PoseOptions(source=pose, refine_steps=n,
                                                      refine_options=PoseRefineOptions(
                                                          dof=dof or "se3")),
-                                    output=OutputOptions(progress=False, data_root=DATA)))
-            man = json.loads((out / "run.json").read_text())
+                                    output=OutputOptions(progress=False, data_root=SHARED_DATA)))
+            man = read_manifest(out)
             ev = evaluate_run(out)
             ms = 1000 * man["timings"]["total_s"] / (b - a - 1)
             ref = man["pose"].get("refine") or {}
@@ -108,8 +107,8 @@ def _online_cost(clip: str, frames: str, model, size, tmp: str) -> float:
     run_sequence(seq, model, out,
                  RunOptions(inference=InferenceOptions(mode="refine", size=size, frames=(a, b),
                                                        refine=rc),
-                            output=OutputOptions(progress=False, data_root=DATA)))
-    man = json.loads((out / "run.json").read_text())
+                            output=OutputOptions(progress=False, data_root=SHARED_DATA)))
+    man = read_manifest(out)
     online = 1000 * man["timings"]["total_s"] / (b - a - 1)
     print(f"online refinement (--mode refine --refine-continuous) on {clip} "
           f"{a}:{b}: {online:.0f} ms/pair", flush=True)

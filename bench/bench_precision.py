@@ -1,6 +1,6 @@
 """Accuracy gates of vo-run's backends and precisions (issue 12), against the fp32 torch model.
 
-    python bench/bench_precision.py [--data-root ROOT] [--sequences 06,01] [--size 416x128]
+    python3 -m bench.bench_precision [--data-root ROOT] [--sequences 06,01] [--size 416x128]
                                     [--synth-frames 30] [--threads 1]
 
 For every configuration (torch fp32 with batch norm folded, torch bf16 (ego-motion net in fp32,
@@ -21,16 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import KITTI_MINI, SHIPPED_CHECKPOINT, SYNTH_SEEDS, render_gate_sequences
 
 CONFIGS = [  # (backend, precision, ego net in fp32)
     ("torch", "fp32", True),
@@ -39,7 +36,6 @@ CONFIGS = [  # (backend, precision, ego net in fp32)
     ("onnx", "fp32", True),
     ("onnx", "int8", True),
 ]
-SYNTH_SEEDS = {"gate_a": 9101, "gate_b": 9102}
 
 
 def label(backend, precision, ego_fp32):
@@ -48,25 +44,14 @@ def label(backend, precision, ego_fp32):
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
-    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--data-root", default=str(KITTI_MINI))
     p.add_argument("--sequences", default="06,01")
     p.add_argument("--size", default="416x128")
     p.add_argument("--synth-frames", type=int, default=30)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--configs", default="all", help="comma list of labels, or all")
     return p.parse_args()
-
-
-def _render_gate_sequences(tmp: Path, frames: int, size) -> None:
-    """The held-out synthetic gate sequences (``SYNTH_SEEDS``) rendered by vo-synth under ``tmp``."""
-    import subprocess
-
-    for name, seed in SYNTH_SEEDS.items():
-        subprocess.run([sys.executable, "-m", "vo.synth", name, "--data-root", str(tmp),
-                        "--frames", str(frames), "--seed", str(seed),
-                        "--size", f"{size[0]}x{size[1]}", "--quiet"], check=True,
-                       cwd=REPO)
 
 
 def _runner(model, spec, seq, size, tmp: Path):
@@ -84,15 +69,14 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
            data_root: str) -> dict:
     """One configuration: Abs Rel on the synthetic frames, ATE5 of a vo-run on each real clip
     and the median relative depth difference against the fp32 run's (whose runs go to ``ref``)."""
-    from bench_learning import evaluate
-
+    from bench.common import depth_abs_rel
     from eval.summary import evaluate_run
     from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
     row = {}
     for sname, seq in synth.items():
-        row[f"absrel_{sname}"] = evaluate(_runner(model, spec, seq, size, tmp), seq,
+        row[f"absrel_{sname}"] = depth_abs_rel(_runner(model, spec, seq, size, tmp), seq,
                                           size)["abs_rel"]
     for rname, seq in real.items():
         m = _runner(model, spec, seq, size, tmp)
@@ -160,7 +144,7 @@ def main() -> int:
     res: dict = {"size": list(size), "threads": args.threads, "configs": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        _render_gate_sequences(tmp, args.synth_frames, size)
+        render_gate_sequences(tmp, args.synth_frames, size)
         synth = {n: open_sequence(n, tmp) for n in SYNTH_SEEDS}
         real = {n: open_sequence(n, args.data_root) for n in args.sequences.split(",")}
         runners = {"fp32 (unfused model)": model}

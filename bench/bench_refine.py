@@ -1,6 +1,6 @@
 """Cheaper online refinement (issue 12): seconds per frame and 5-frame ATE of each option.
 
-    python bench/bench_refine.py [--data-root ROOT] [--sequences 06,01] [--size 208x64]
+    python3 -m bench.bench_refine [--data-root ROOT] [--sequences 06,01] [--size 208x64]
                                  [--frames 0:51] [--continuous | --per-triplet] [--threads 1]
 
 Runs ``vo-run --mode refine`` (in process, :func:`vo.inference.engine.run_sequence`) on the real clips with
@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import KITTI_MINI, SHIPPED_CHECKPOINT
+from rundir import read_manifest
 
 VARIANTS = {
     "default": {},
@@ -79,8 +78,8 @@ def interleaved_cost(model, seq, size, variants, steps, continuous, rounds) -> d
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
-    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--data-root", default=str(KITTI_MINI))
     p.add_argument("--sequences", default="06,01")
     p.add_argument("--size", default=None, help="WxH (default: the checkpoint's)")
     p.add_argument("--frames", default="0:51")
@@ -132,7 +131,7 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
                          RunOptions(inference=InferenceOptions(mode="refine", size=size,
                                                                frames=(a, b), refine=rc),
                                     output=OutputOptions(progress=False)))
-            man = json.loads((out / "run.json").read_text())
+            man = read_manifest(out)
             s_per_frame = man["timings"]["total_s"] / man["frame_count"]
             best = s_per_frame if best is None else min(best, s_per_frame)
         ate = evaluate_run(out)["ate5_mean"]

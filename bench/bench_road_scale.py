@@ -11,22 +11,18 @@ The streets (``vo-synth kNNN --size 1242x375 --scenario static|mixed``, 100 fram
 rendered into ``--data-root`` where they are missing (about 1.5 min each on one core); the
 knobs of :class:`vo.inference.road_scale.RoadScaleConfig` were chosen on them.
 
-    python bench/bench_road_scale.py [--data-root DIR] [--seeds 102,103,...] [--step 2]
+    python3 -m bench.bench_road_scale [--data-root DIR] [--seeds 102,103,...] [--step 2]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
+from bench.common import check_results_path, render_synth, write_results
 from vo.data import open_sequence, read_kitti_poses
 from vo.inference.road_scale import RoadScaleConfig, road_length
 
@@ -42,9 +38,7 @@ def ensure_street(root: Path, seed: int, frames: int) -> str:
     name = f"k{seed}"
     if not (root / "poses" / f"{name}.txt").exists():
         scenario = "mixed" if seed in MIXED else "static"
-        subprocess.run([sys.executable, "-m", "vo.synth", name, "--data-root", str(root),
-                        "--frames", str(frames), "--seed", str(seed), "--size", "1242x375",
-                        "--scenario", scenario, "--quiet"], check=True)
+        render_synth(root, name, seed, frames, (1242, 375), scenario)
     return name
 
 
@@ -98,6 +92,7 @@ def main() -> None:
     ap.add_argument("--configs", default=",".join(CONFIGS))
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    check_results_path(args.json)
     cv2.setNumThreads(1)
     names = [ensure_street(args.data_root, int(s), args.frames) for s in args.seeds.split(",")]
     rows = []
@@ -117,8 +112,7 @@ def main() -> None:
             print(f"| {tag} | {row['street']} | {row['measured']}/{row['pairs']} | "
                   f"{_fmt(row['geo_mean'])} | {_fmt(row['median'])} | {_fmt(row['rms_log'])} | "
                   f"{turns} |", flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    write_results(args.json, rows)
 
 
 if __name__ == "__main__":

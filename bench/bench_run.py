@@ -1,6 +1,6 @@
 """vo-run speed (issue 12): the real vo-run end to end, the networks alone, monodepth2 beside them.
 
-    python bench/bench_run.py [--data-root ROOT] [--sequence 06] [--size 416x128] [--threads 1]
+    python3 -m bench.bench_run [--data-root ROOT] [--sequence 06] [--size 416x128] [--threads 1]
                               [--rounds 5] [--configs torch/fp32,torch/bf16,onnx/fp32,onnx/int8]
                               [--no-monodepth2] [--memory] [--refine] [--quick]
 
@@ -36,9 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
+from bench.common import KITTI_MINI, REPO, SHIPPED_CHECKPOINT, interleaved, vo_run
 
 FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8",
          "avx_vnni")
@@ -77,33 +75,9 @@ def count_gflop(fn) -> float:
     return fc.get_total_flops() / 1e9
 
 
-def interleaved(cands: dict, rounds: int) -> dict:
-    """min seconds of each candidate over ``rounds`` rounds, candidates interleaved per round."""
-    import torch
-
-    best = {k: float("inf") for k in cands}
-    with torch.no_grad():
-        for fn in cands.values():
-            fn()
-        for _ in range(rounds):
-            for k, fn in cands.items():
-                t = time.perf_counter()
-                fn()
-                best[k] = min(best[k], time.perf_counter() - t)
-    return best
-
-
 def run_vo(seq_args: list[str], out: Path, extra: list[str], threads: int) -> tuple[float, float, int]:
     """One vo-run subprocess: (loop seconds from run.json, process wall seconds, frames)."""
-    cmd = [sys.executable, "-m", "vo.run", *seq_args, "--threads", str(threads), "--no-eval",
-           "--out", str(out), "--overwrite", *extra]
-    t = time.perf_counter()
-    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})
-    wall = time.perf_counter() - t
-    if p.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
-    man = json.loads((out / "run.json").read_text())
+    man, wall = vo_run([*seq_args, "--threads", str(threads), *extra], out)
     return man["timings"]["total_s"], wall, man["frame_count"]
 
 
@@ -133,8 +107,7 @@ def peak_rss_of_run(root: Path, name: str, ckpt: str, size: str) -> tuple[float,
         " time.perf_counter()-t)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         check=False,
-                         env={**os.environ, "PYTHONPATH": str(REPO)})
+                         check=False)
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT")]
     if not line:
         raise RuntimeError(out.stderr[-2000:])
@@ -166,8 +139,8 @@ def refine_cost(model, size, steps, continuous, triplets, **opts):
 
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
-    p.add_argument("--data-root", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--data-root", default=str(KITTI_MINI))
     p.add_argument("--sequence", default="06", help="real clip for the end-to-end runs (not 07)")
     p.add_argument("--size", default="416x128")
     p.add_argument("--threads", type=int, default=None, help="default: torch's")
@@ -235,7 +208,7 @@ def _add_monodepth2(args, frame, W: int, H: int, cands: dict, gflop: dict) -> st
     import torch
 
     try:
-        from monodepth2_standin import monodepth2_nets
+        from bench.monodepth2_standin import monodepth2_nets
 
         nets, standin = monodepth2_nets()
         nets = tuple(n.to(args.device) for n in nets)

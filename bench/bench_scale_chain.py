@@ -1,6 +1,6 @@
 """One unit per run (issue 11, item 1): how each --scale-chain does on full trajectories.
 
-    python bench/bench_scale_chain.py [CKPT] [--sequences 04:kitti,test1:synth,test2:synth]
+    python3 -m bench.bench_scale_chain [CKPT] [--sequences 04:kitti,test1:synth,test2:synth]
                                       [--frames 150] [--threads 2] [--anchor 0.2]
 
 Runs ``vo-run`` (in process, :func:`vo.inference.engine.run_sequence`, plain mode at the checkpoint's size)
@@ -23,15 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import KITTI_MINI, SHIPPED_CHECKPOINT, markdown_table
+from rundir import read_manifest
 
 CHAINS = ("none", "depth", "ground")
 
@@ -77,10 +76,10 @@ def chain_bias(run_dir: Path, seq, size) -> dict:
 def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?",
-                   default=str(REPO / "vo/checkpoints/struct2depth_synth.safetensors"))
+                   default=str(SHIPPED_CHECKPOINT))
     p.add_argument("--sequences", default="04:kitti,test1:synth,test2:synth",
                    help="NAME:kitti|synth, comma-separated (never 07)")
-    p.add_argument("--kitti", default=str(REPO.parent / "shared/data/kitti-odometry-mini"))
+    p.add_argument("--kitti", default=str(KITTI_MINI))
     p.add_argument("--synth", default="/tmp/struct2depth-synth",
                    help="vo-synth root holding test1/test2 (scripts/train_shipped.sh)")
     p.add_argument("--frames", type=int, default=150, help="at most this many frames each")
@@ -116,7 +115,7 @@ def _score_sequence(spec: str, args, model, size, tmp: str) -> list[dict]:
                                       scale=ScaleOptions(chain=chain),
                                       output=OutputOptions(progress=False)))
         res = evaluate_run(out)
-        man = json.loads((Path(out) / "run.json").read_text())
+        man = read_manifest(out)
         row = {"sequence": name, "frames": frames[1], "chain": chain,
                "ate_sim3": res["ate"], "rpe_trans": res["rpe_trans"],
                "ate5": res["ate5_mean"],
@@ -135,14 +134,13 @@ def _score_sequence(spec: str, args, model, size, tmp: str) -> list[dict]:
 
 
 def _print_table(rows: list[dict]) -> None:
-    print("\n| sequence | frames | --scale-chain | Sim(3) ATE (m) | RPE (m) | 5-frame ATE | unit "
-          "moved (max/min) | ground found |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        ur = "—" if r["unit_range"] is None else f"{r['unit_range']:.2f}x"
-        print(f"| {r['sequence']} | {r['frames']} | {r['chain']} | {r['ate_sim3']:.3f} | "
-              f"{r['rpe_trans']:.4f} | {r['ate5']:.4f} | {ur} | "
-              f"{r['ground_heights_found'] if r['chain'] == 'ground' else '—'} |")
+    print()
+    markdown_table(
+        ["sequence", "frames", "--scale-chain", "Sim(3) ATE (m)", "RPE (m)", "5-frame ATE",
+         "unit moved (max/min)", "ground found"],
+        [[r["sequence"], r["frames"], r["chain"], f"{r['ate_sim3']:.3f}", f"{r['rpe_trans']:.4f}",
+          f"{r['ate5']:.4f}", "—" if r["unit_range"] is None else f"{r['unit_range']:.2f}x",
+          r["ground_heights_found"] if r["chain"] == "ground" else "—"] for r in rows])
     for r in rows:
         if "bias_per_pair_pred_motion" in r:
             print(f"{r['sequence']}: ratio chain bias per pair {100 * r['bias_per_pair_pred_motion']:+.2f} % "

@@ -1,6 +1,6 @@
 """Seconds per training step (forward, backward, Adam) of Struct2Depth, baseline vs motion mode.
 
-    PYTHONPATH=. python bench/bench_step.py [--size 416x128] [--batch 4] [--instances 2]
+    python3 -m bench.bench_step [--size 416x128] [--batch 4] [--instances 2]
         [--steps 5] [--warmup 1] [--device cpu|cuda] [--modes baseline,motion]
 
 Inputs are synthetic (random frames, rectangular instances moving a few pixels per frame), which

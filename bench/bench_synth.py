@@ -1,6 +1,6 @@
 """Rendering speed of the synthetic street world: prints frames/s.
 
-Usage: PYTHONPATH=. python bench/bench_synth.py [--size 416x128] [--frames 40] [--scenario mixed]
+Usage: python3 -m bench.bench_synth [--size 416x128] [--frames 40] [--scenario mixed]
 Measures planning, rendering and writing all files of a sequence (generate()),
 and rendering alone, in a temporary data root. Prints wall-clock and CPU-time
 rates: on a shared machine the CPU-time rate is what one free core achieves.

@@ -7,8 +7,8 @@ settings and prints MB, seconds and frames/s for each. ``--frames`` measures
 a shorter run and extrapolates size linearly to ``--full`` frames (stated in
 the output). Prints figures; asserts nothing about time.
 
-    PYTHONPATH=. python bench/bench_viz.py                      # full 1591 frames
-    PYTHONPATH=. python bench/bench_viz.py --frames 300 --configs 1:0.25 1:0.1 2:0.25
+    python3 -m bench.bench_viz                      # full 1591 frames
+    python3 -m bench.bench_viz --frames 300 --configs 1:0.25 1:0.1 2:0.25
 """
 
 from __future__ import annotations
@@ -18,8 +18,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rerun.chunk import RrdReader
 

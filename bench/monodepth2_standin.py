@@ -21,23 +21,18 @@ import types
 import torch
 from torch import nn
 
+from vo.method.networks import BasicBlock
 
-class _BasicBlock(nn.Module):
+
+class _BasicBlock(BasicBlock):
+    """torchvision's ``BasicBlock(inplanes, planes, stride, downsample)``: the toolkit's block
+    (the same layers under the same names), which builds the 1x1 projection shortcut
+    torchvision's ``_make_layer`` would pass in."""
+
     expansion = 1
 
     def __init__(self, inplanes, planes, stride=1, downsample=None):
-        super().__init__()
-        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
-        self.relu = nn.ReLU(inplace=True)
-        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
-        self.downsample = downsample
-
-    def forward(self, x):
-        identity = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        return self.relu(self.bn2(self.conv2(out)) + identity)
+        super().__init__(inplanes, planes, stride)
 
 
 class _ResNet(nn.Module):
@@ -56,12 +51,7 @@ class _ResNet(nn.Module):
         self.fc = nn.Linear(512 * block.expansion, num_classes)
 
     def _make_layer(self, block, planes, blocks, stride=1):
-        downsample = None
-        if stride != 1 or self.inplanes != planes * block.expansion:
-            downsample = nn.Sequential(
-                nn.Conv2d(self.inplanes, planes * block.expansion, 1, stride, bias=False),
-                nn.BatchNorm2d(planes * block.expansion))
-        layers = [block(self.inplanes, planes, stride, downsample)]
+        layers = [block(self.inplanes, planes, stride)]  # it builds its own shortcut
         self.inplanes = planes * block.expansion
         layers += [block(self.inplanes, planes) for _ in range(1, blocks)]
         return nn.Sequential(*layers)

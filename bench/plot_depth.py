@@ -1,7 +1,7 @@
 """Picture of a checkpoint's depth: held-out synthetic frames (with exact ground truth) and real
 KITTI frames (raw drive 0009 with its velodyne points; odometry 06 without ground truth).
 
-    python bench/plot_depth.py CKPT OUT.png [--synth ROOT] [--shared ../shared/data]
+    python3 -m bench.plot_depth CKPT OUT.png [--synth ROOT] [--shared ../shared/data]
 
 Inverse depth is drawn (near = bright), each map median-scaled to its ground truth where there
 is one. Nothing is asserted.
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
 import cv2
@@ -22,8 +21,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import SHARED_DATA
 
 
 def _predict(model, image: np.ndarray, size) -> np.ndarray:
@@ -100,8 +98,7 @@ def main() -> int:
     p.add_argument("checkpoint")
     p.add_argument("out")
     p.add_argument("--synth", default="/tmp/struct2depth-synth")
-    p.add_argument("--shared", default=os.environ.get("VO_SHARED_DATA",
-                                                      str(REPO.parent / "shared" / "data")))
+    p.add_argument("--shared", default=str(SHARED_DATA))
     args = p.parse_args()
 
     from vo.method.checkpoint import load_model

@@ -1,7 +1,7 @@
 """Where a vo-run's frame goes: the loop's time split by stage (issue 25).
 
-    python bench/stage_times.py [--stages-json OUT] [VO-RUN FLAGS ...]
-    python bench/stage_times.py 04 --data-root ../shared/data/kitti-odometry-mini
+    python3 -m bench.stage_times [--stages-json OUT] [VO-RUN FLAGS ...]
+    python3 -m bench.stage_times 04 --data-root ../shared/data/kitti-odometry-mini
 
 runs ``vo-run`` in this process with timers around the functions each stage calls and prints
 milliseconds per frame: PNG decode, resize, the rest of a frame's read (conversion to the
@@ -17,15 +17,14 @@ timers add a few microseconds a call; the figures are as loaded as the machine t
 
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import check_results_path, write_results
+from rundir import read_manifest
 
 
 def _targets():
@@ -108,7 +107,7 @@ def stage_times(argv: list[str]) -> tuple[dict[str, float], dict]:
     if rc != 0:
         raise RuntimeError(f"vo-run {' '.join(argv)} exited {rc}")
     out = Path(argv[argv.index("--out") + 1])
-    manifest = json.loads((out / "run.json").read_text())
+    manifest = read_manifest(out)
     loop = manifest["timings"]["total_s"]
     stages = dict(timers.seconds)
     on_main = sum(v for k, v in stages.items() if "thread)" not in k)
@@ -133,7 +132,7 @@ def main() -> int:
     json_out = None
     if "--stages-json" in argv:
         i = argv.index("--stages-json")
-        json_out = argv[i + 1]
+        json_out = check_results_path(argv[i + 1], "--stages-json")
         del argv[i:i + 2]
     with tempfile.TemporaryDirectory() as tmp:
         if "--out" not in argv:
@@ -142,9 +141,8 @@ def main() -> int:
             argv.append("--no-eval")
         stages, manifest = stage_times(argv)
     inf = manifest["config"]["inference"]
-    if json_out:
-        Path(json_out).write_text(json.dumps({"frames": manifest["frame_count"],
-                                              "seconds": stages, "inference": inf}) + "\n")
+    write_results(json_out, {"frames": manifest["frame_count"], "seconds": stages,
+                             "inference": inf}, indent=None, flag="--stages-json")
     print_stages(stages, manifest["frame_count"],
                  f"vo-run {' '.join(argv)} [{inf['backend']} {inf['precision']}, "
                  f"{inf['threads']} threads, pipeline {inf['pipeline']}]")

@@ -1,6 +1,6 @@
 """Sweep bad output paths and numbers over every command (issue 24b).
 
-    PYTHONPATH=. OMP_NUM_THREADS=1 python bench/sweep_outputs.py [-k SUBSTRING] [-v]
+    OMP_NUM_THREADS=1 python3 -m bench.sweep_outputs [-k SUBSTRING] [-v]
 
 Each case runs in a fresh temporary folder holding a small synthetic sequence (vo-synth), a
 vo-run of it, an image folder, KITTI pose files and files of "the user" (thesis.tex,
@@ -33,9 +33,6 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 T = "@T"  # replaced by the case's folder in argv
 
@@ -458,25 +455,22 @@ def _prep_cases(add) -> None:
          "--sequence", "s", "--force"], "instances_2")
 
 
+def _synth_argv(name: str = "x", root: str = f"{T}/data", frames: str = "3",
+                size: str = "32x16") -> list[str]:
+    return [name, "--data-root", root, "--frames", frames, "--size", size, "--quiet"]
+
+
 def _synth_cases(add) -> None:
     """vo-synth: names, data roots and numbers."""
     add("synth name ../escape (outside the data root)", "vo-synth",
-        ["../escape", "--data-root", f"{T}/data", "--frames", "3", "--size", "32x16", "--quiet"],
-        "name")
-    add("synth --data-root a user file", "vo-synth",
-        ["x", "--data-root", f"{T}/user/thesis.tex", "--frames", "3", "--size", "32x16",
-         "--quiet"], "thesis.tex")
-    add("synth --size 0x0", "vo-synth",
-        ["x", "--data-root", f"{T}/data", "--frames", "3", "--size", "0x0", "--quiet"], "--size")
-    add("synth --size 100000x100000", "vo-synth",
-        ["x", "--data-root", f"{T}/data", "--frames", "3", "--size", "100000x100000", "--quiet"],
-        "--size")
-    add("synth --frames 1e9", "vo-synth",
-        ["x", "--data-root", f"{T}/data", "--frames", "1000000000", "--size", "32x16",
-         "--quiet"], "--frames")
-    add("synth --data-root read-only", "vo-synth",
-        ["x", "--data-root", f"{T}/ro", "--frames", "3", "--size", "32x16", "--quiet"],
-        f"{T}/ro", read_only=f"{T}/ro")
+        _synth_argv(name="../escape"), "name")
+    add("synth --data-root a user file", "vo-synth", _synth_argv(root=f"{T}/user/thesis.tex"),
+        "thesis.tex")
+    add("synth --size 0x0", "vo-synth", _synth_argv(size="0x0"), "--size")
+    add("synth --size 100000x100000", "vo-synth", _synth_argv(size="100000x100000"), "--size")
+    add("synth --frames 1e9", "vo-synth", _synth_argv(frames="1000000000"), "--frames")
+    add("synth --data-root read-only", "vo-synth", _synth_argv(root=f"{T}/ro"), f"{T}/ro",
+        read_only=f"{T}/ro")
 
 
 def _export_cases(add) -> None:
