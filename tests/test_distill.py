@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -151,8 +152,10 @@ def test_student_checkpoint_round_trip_reads_the_architecture(tmp_path):
 
 def _gate_for(path):
     from rundir.outputs import sha256_file
+    from vo.inference.gates import Gate
 
-    return {"passed": True, "sha256": sha256_file(path), "figures": {"04 ate5": 0.01}}
+    return Gate(figures={"04 ate5": 0.01}, thresholds={"04 ate5": 0.02},
+                sha256=sha256_file(path))
 
 
 def test_default_checkpoint_selection(tmp_path, monkeypatch):
@@ -176,8 +179,8 @@ def test_default_checkpoint_selection(tmp_path, monkeypatch):
                        ({"device": "cuda"}, "cuda"),
                        ({"size": (208, 64)}, "--size 208x64"),
                        ({"inference_flags": True}, "--backend"),
-                       ({"gate": {**gate, "passed": False}}, "did not pass"),
-                       ({"gate": {**gate, "sha256": "0" * 64}}, "SHA-256 differs"),
+                       ({"gate": replace(gate, figures={"04 ate5": 0.03})}, "did not pass"),
+                       ({"gate": replace(gate, sha256="0" * 64)}, "SHA-256 differs"),
                        ({"lite": tmp_path / "absent.safetensors"}, "no distilled student")):
         path, why = pick(**kw)
         assert path == SHIPPED_CHECKPOINT and reason in why, (kw, why)

@@ -10,6 +10,7 @@ quantising the decoder again fails it."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -135,8 +136,9 @@ def test_the_default_is_int8_only_where_its_gate_and_timing_hold(monkeypatch, sh
     if case == "other recipe":
         monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
     if case == "gate failed":
-        for key, gate in backends.INT8_GATES.items():
-            monkeypatch.setitem(backends.INT8_GATES, key, {**gate, "passed": False})
+        for key, gate in backends.INT8_GATES.items():  # a figure beyond its threshold
+            monkeypatch.setitem(backends.INT8_GATES, key, replace(
+                gate, figures={**gate.figures, "06 ATE5": 0.05}))
     model = _model() if case == "other weights" else shipped
     size = (208, 64) if case == "other size" else (416, 128)
     flags = ["--backend", "onnx", "--precision", "fp32"] if case == "flags" else []

@@ -359,7 +359,7 @@ def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, st
 
     refused = "no model given" if model is None else int8_default_refused(model, size)
     if refused is None:
-        figures = ", ".join(f"{k} {v:+.2%}" for k, v in int8_gate(model, size)["figures"].items())
+        figures = ", ".join(f"{k} {v:+.2%}" for k, v in int8_gate(model, size).figures.items())
         return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on a "
                                 "CPU without native bf16 and with VNNI (faster than fp32 there; "
                                 f"its accuracy gate against fp32: {figures}; --backend onnx "
@@ -410,7 +410,8 @@ def _load_checkpoint(args, device: str):
     ckpt, why = choose_checkpoint(
         args.checkpoint, mode=args.mode, device=device,
         size=parse_size(args.size) if args.size else None,
-        inference_flags=args.backend is not None or args.precision is not None)
+        inference_flags=args.backend is not None or args.precision is not None,
+        pose=args.pose)
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")
     try:

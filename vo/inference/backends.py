@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from rundir.atomic import atomic_path
+from vo.inference.gates import Gate
 
 BACKENDS = ("torch", "onnx")
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -336,19 +337,25 @@ INT8_RECIPE = {"method": "minmax", "percentile": None, "activation": "uint8",
 #: The int8 depth net's accuracy gates (``python bench/bench_precision.py --threads 1 --configs
 #: torch/fp32,onnx/fp32,onnx/int8 [--checkpoint FILE]``, 416x128, each run's int8 calibrated
 #: on 8 of its frames), by the weights and size each was measured on (:func:`_state_key`), with
-#: the recipe they were measured with (:func:`int8_recipe_key`) and the figures relative to
-#: fp32's (gates: depth Abs Rel on the held-out synthetic gate frames within +1 %, 5-frame ATE
-#: on 06 / 01 within +2 %).
+#: the recipe they were measured with (:func:`int8_recipe_key`), the figures relative to
+#: fp32's and their thresholds (:data:`INT8_THRESHOLDS`), and the SHA-256 of the file.
 INT8_GATE_RECIPE = "a54cf6e8"
-INT8_GATES: dict[str, dict] = {
-    "ff2c803b453d5198-416x128": {
-        "weights": "struct2depth_synth.safetensors", "passed": True,
-        "figures": {"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
-                    "01 ATE5": 0.0008}},
-    "4f46217b2df7acc4-416x128": {  # the same encoder, so the same int8 layers
-        "weights": "struct2depth_synth_lite.safetensors", "passed": True,
-        "figures": {"gate_a Abs Rel": 0.0003, "gate_b Abs Rel": -0.0002, "06 ATE5": 0.0005,
-                    "01 ATE5": 0.0004}},
+#: depth Abs Rel on the held-out synthetic gate frames within +1 %, 5-frame ATE on 06 / 01
+#: within +2 % of fp32's
+INT8_THRESHOLDS = {"gate_a Abs Rel": 0.01, "gate_b Abs Rel": 0.01, "06 ATE5": 0.02,
+                   "01 ATE5": 0.02}
+_INT8_BENCH = "bench/bench_precision.py --configs torch/fp32,onnx/fp32,onnx/int8"
+INT8_GATES: dict[str, Gate] = {
+    "ff2c803b453d5198-416x128": Gate(
+        weights="struct2depth_synth.safetensors",
+        sha256="73f1b67205dd460bd7139566a91608e00333b00a216b06ec964994873a8bb472",
+        figures={"gate_a Abs Rel": -0.0001, "gate_b Abs Rel": -0.0011, "06 ATE5": -0.0026,
+                 "01 ATE5": 0.0008}, thresholds=INT8_THRESHOLDS, measured_with=_INT8_BENCH),
+    "4f46217b2df7acc4-416x128": Gate(  # the same encoder, so the same int8 layers
+        weights="struct2depth_synth_lite.safetensors",
+        sha256="70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+        figures={"gate_a Abs Rel": 0.0003, "gate_b Abs Rel": -0.0002, "06 ATE5": 0.0005,
+                 "01 ATE5": 0.0004}, thresholds=INT8_THRESHOLDS, measured_with=_INT8_BENCH),
 }
 #: the CPU flags of the int8 dot products (ONNX Runtime's MLAS VNNI kernels) the int8 depth net
 #: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
@@ -356,7 +363,7 @@ INT8_GATES: dict[str, dict] = {
 INT8_FAST_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 
 
-def int8_gate(model, size) -> dict | None:
+def int8_gate(model, size) -> Gate | None:
     """The :data:`INT8_GATES` record of ``model``'s weights at ``size``, or None."""
     return INT8_GATES.get(_state_key(model, tuple(size)))
 
@@ -372,10 +379,11 @@ def int8_default_refused(model, size) -> str | None:
                 "fp32 only with it")
     gate = int8_gate(model, size)
     if gate is None:
-        names = " and ".join(sorted({g["weights"] for g in INT8_GATES.values()}))
+        names = " and ".join(sorted({g.weights for g in INT8_GATES.values()}))
         return f"its gate was measured with the weights of {names} at 416x128 only"
-    if not gate["passed"]:
-        return f"its accuracy gate with {gate['weights']} did not pass"
+    if not gate.passed:
+        return (f"its accuracy gate with {gate.weights} did not pass (failing "
+                f"{', '.join(gate.failing())})")
     return None
 
 

@@ -11,31 +11,61 @@ where all of these hold, each because the gate was measured so:
 no ``--checkpoint`` (a user's choice is kept), no ``--backend`` / ``--precision`` (the default
 inference path), ``--mode baseline``, the CPU (not CUDA) without native bf16 (with it, bf16 is
 the fast path and the defaults stay the teacher's), ``--size`` the checkpoints' 416x128, the
-file present and the very file that was gated (its SHA-256 in :data:`LITE_GATE`), and the gate
-passed (:data:`LITE_GATE` ``passed``: the figures of ``bench/bench_lite.py``). Otherwise the
-shipped model, and :func:`choose_checkpoint`'s reason says why; ``vo-run`` records it in
-run.json's ``config.inference.model``.
+file present, and a gate for the run's ``--pose`` back-end (:data:`LITE_GATES`: ``net``, the
+ego-motion network, and ``geometric``, tracked corners scaled by the depth) that passed (its
+``passed`` computed from its figures and thresholds, :class:`vo.inference.gates.Gate`) on the
+very file that is there (its SHA-256). Otherwise the shipped model, and
+:func:`choose_checkpoint`'s reason says why; ``vo-run`` records it in run.json's
+``config.inference.model``.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from vo.inference.gates import Gate
+
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 SHIPPED_CHECKPOINT = CHECKPOINTS / "struct2depth_synth.safetensors"
 LITE_CHECKPOINT = CHECKPOINTS / "struct2depth_synth_lite.safetensors"
 LITE_SIZE = (416, 128)
 
-#: the student's validation against the teacher (``python bench/bench_lite.py --skip speed``,
-#: torch fp32, 416x128): ``passed`` says whether every gated figure was within the tolerance
-#: (Abs Rel +1 %, 5-frame ATE +2 % of the teacher's); ``sha256`` the file it was measured on.
-LITE_GATE: dict = {
-    "passed": True,  # depth Abs Rel -2.9 / -1.4 / -5.7 %, 5-frame ATE +0.9 %: within the gate
-    "sha256": "70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
-    "figures": {"synthetic test1 Abs Rel": -0.029, "test2 Abs Rel": -0.014,
-                "drive 0005 Abs Rel": -0.057, "04 5-frame ATE": 0.009},
-}
+#: the student's validation against the teacher in baseline mode with ``--pose net``
+#: (``python bench/bench_lite.py --skip speed``, torch fp32, 416x128): figures relative to the
+#: teacher's; thresholds Abs Rel within +1 %, 5-frame ATE within +2 %; ``sha256`` the file it
+#: was measured on.
+LITE_GATE = Gate(
+    figures={"synthetic test1 Abs Rel": -0.029, "test2 Abs Rel": -0.014,
+             "drive 0005 Abs Rel": -0.057, "04 5-frame ATE": 0.009},
+    thresholds={"synthetic test1 Abs Rel": 0.01, "test2 Abs Rel": 0.01,
+                "drive 0005 Abs Rel": 0.01, "04 5-frame ATE": 0.02},
+    sha256="70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+    weights=LITE_CHECKPOINT.name, measured_with="bench/bench_lite.py --skip speed (torch fp32)")
 
+#: the thresholds of the student under ``--pose geometric`` (the first 51 frames of 04 / 06 /
+#: 01, ``--camera-height 1.65``): 5-frame ATE within +3 % of the teacher's, the estimated path
+#: length within +-1 %
+LITE_GEOMETRIC_THRESHOLDS = {f"{clip} {what}": bound for clip in ("04", "06", "01")
+                             for what, bound in (("5-frame ATE", 0.03),
+                                                 ("path length", (-0.01, 0.01)))}
+
+#: the student under ``--pose geometric`` against the teacher (``python
+#: bench/bench_lite_geometric.py``: vo-run on the first 51 frames of 04 / 06 / 01 with
+#: ``--camera-height 1.65``, on both paths a default run of the student takes, ONNX Runtime
+#: with the encoder in int8 and ONNX Runtime fp32; each figure the worse of the two). It fails:
+#: 04's 5-frame ATE with int8 is +4.3 % of the teacher's (fp32 -0.0 %; 06 -0.5 / -3.8 %, 01
+#: -3.4 / +1.5 %; path lengths -0.5 / -0.3 / +0.6 % at worst), so ``--pose geometric`` keeps
+#: the teacher.
+LITE_GEOMETRIC_GATE = Gate(
+    figures={"04 5-frame ATE": 0.0431, "04 path length": -0.0051, "06 5-frame ATE": -0.005,
+             "06 path length": 0.0064, "01 5-frame ATE": 0.0152, "01 path length": -0.0035},
+    thresholds=LITE_GEOMETRIC_THRESHOLDS,
+    sha256="70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+    weights=LITE_CHECKPOINT.name,
+    measured_with="bench/bench_lite_geometric.py (onnx/int8 and onnx/fp32, the worse of each)")
+
+#: the gate that decides the student for each ``--pose`` back-end
+LITE_GATES: dict[str, Gate] = {"net": LITE_GATE, "geometric": LITE_GEOMETRIC_GATE}
 
 def _sha256(path: Path) -> str:
     from rundir.outputs import sha256_file
@@ -45,15 +75,18 @@ def _sha256(path: Path) -> str:
 
 def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=None,
                       inference_flags: bool = False, native_bf16: bool | None = None,
-                      lite: Path | None = None, gate: dict | None = None
+                      lite: Path | None = None, gate: Gate | None = None, pose: str = "net"
                       ) -> tuple[Path, str]:
-    """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``native_bf16``
-    None: ask the CPU (:func:`vo.inference.backends.cpu_supports_bf16`); ``lite`` / ``gate``: the
-    student file and its gate record (tests pass their own)."""
+    """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``pose``: the run's
+    ``--pose`` back-end, whose gate decides (:data:`LITE_GATE` for ``net``,
+    :data:`LITE_GEOMETRIC_GATE` for ``geometric``); ``native_bf16`` None: ask the CPU
+    (:func:`vo.inference.backends.cpu_supports_bf16`); ``lite`` / ``gate``: the student file
+    and the gate record of ``pose`` (tests pass their own)."""
     if checkpoint:
         return Path(checkpoint), "--checkpoint"
     lite = LITE_CHECKPOINT if lite is None else Path(lite)
-    gate = LITE_GATE if gate is None else gate
+    if gate is None:
+        gate = LITE_GATES.get(pose)
     shipped = "default: the shipped model"
     if inference_flags:
         return SHIPPED_CHECKPOINT, shipped + " (--backend / --precision given)"
@@ -73,16 +106,19 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
                                               f"is gated at {LITE_SIZE[0]}x{LITE_SIZE[1]})")
     if not lite.is_file():
         return SHIPPED_CHECKPOINT, shipped + f" (no distilled student {lite.name})"
-    figures = ", ".join(f"{k} {v:+.1%}" for k, v in gate.get("figures", {}).items())
-    if not gate.get("passed"):
+    if gate is None:
+        return SHIPPED_CHECKPOINT, shipped + (f" (the distilled student {lite.name} has no "
+                                              f"gate for --pose {pose}; --checkpoint "
+                                              f"{lite.name} runs it)")
+    if not gate.passed:
         return SHIPPED_CHECKPOINT, shipped + (
-            f" (the distilled student {lite.name} did not pass its validation gate, Abs Rel "
-            f"within +1 % and 5-frame ATE within +2 % of the shipped model's: "
-            f"{figures or 'not measured'}; --checkpoint {lite.name} runs it)")
-    if gate.get("sha256") != _sha256(lite):
+            f" (the distilled student {lite.name} did not pass its --pose {pose} validation "
+            f"gate, {gate.thresholds_text()} of the shipped model's: failing "
+            f"{', '.join(gate.failing())}; --checkpoint {lite.name} runs it)")
+    if gate.sha256 != _sha256(lite):
         return SHIPPED_CHECKPOINT, shipped + (f" ({lite.name} is not the file that passed the "
-                                              "gate: its SHA-256 differs)")
+                                              f"--pose {pose} gate: its SHA-256 differs)")
     return lite, (f"default: the distilled student {lite.name} on a CPU without native bf16 "
                   f"(the shipped encoder, a decoder of half the channels: 71 % of the depth "
-                  f"net's arithmetic; validation against the shipped model: "
-                  f"{figures or 'passed'})")
+                  f"net's arithmetic; its --pose {pose} validation against the shipped model: "
+                  f"{gate.describe()})")

@@ -1,0 +1,131 @@
+"""The distilled student against the teacher under ``--pose geometric``: the gate figures of
+:data:`vo.inference.lite.LITE_GEOMETRIC_GATE`.
+
+    python bench/bench_lite_geometric.py [--student CKPT] [--teacher CKPT] [--clips 04,06,01]
+        [--configs onnx/int8,onnx/fp32] [--frames 51] [--height 1.65] [--threads N]
+        [--json OUT]
+
+Each run is one ``vo-run`` (a child process, the CLI's own calibration frames and choices) of
+the clip's first ``--frames`` frames with ``--pose geometric --camera-height 1.65`` and
+``--checkpoint`` the student or the teacher, on each ``--configs`` backend/precision (the
+paths a default run of the student can take on a CPU without native bf16: ONNX Runtime with
+the encoder in int8 where the CPU has VNNI, ONNX Runtime fp32 where it has not). Figures per
+clip and path: the 5-frame ATE (m, each snippet Sim(3)-aligned) and the estimated path length
+(m: the road plane gives the scale), the student's relative to the teacher's. The gate: every
+student 5-frame ATE within +3 % of the teacher's, every path length within +-1 %.
+
+Printed (and ``--json``): the rows, then the gate record's figures (the worst over the paths)
+in the form :data:`vo.inference.lite.LITE_GEOMETRIC_GATE` holds them, with the student file's
+SHA-256. Asserts nothing; 07 is never used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+CKPTS = REPO / "vo" / "checkpoints"
+
+
+def _run(ckpt: str, clip: str, config: str, args, out: Path) -> dict:
+    """One vo-run and its figures: 5-frame ATE (m) and path length (m)."""
+    from eval.kitti_odom import path_distances
+    from eval.summary import evaluate_run
+    from vo.data import read_kitti_poses
+
+    backend, precision = config.split("/")
+    cmd = [sys.executable, "-m", "vo.run", clip, "--data-root", args.data_root,
+           "--frames", f"0:{args.frames}", "--pose", "geometric", "--camera-height",
+           str(args.height), "--checkpoint", ckpt, "--backend", backend, "--precision",
+           precision, "--no-eval", "--out", str(out), "--overwrite"]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    res = evaluate_run(out)
+    length = float(path_distances(read_kitti_poses(out / "poses.txt"))[-1])
+    return {"ate5": float(res["ate5_mean"]), "path_m": length}
+
+
+def measure(args) -> dict:
+    models = {"teacher": args.teacher, "student": args.student}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for clip in args.clips.split(","):
+            if clip == "07":
+                raise SystemExit("07 is held out: not used for gates")
+            for config in args.configs.split(","):
+                got = {label: _run(ckpt, clip, config, args, Path(tmp) / f"{clip}-{label}")
+                       for label, ckpt in models.items()}
+                t, s = got["teacher"], got["student"]
+                row = {"clip": clip, "config": config, "teacher": t, "student": s,
+                       "ate5_rel": s["ate5"] / t["ate5"] - 1,
+                       "path_rel": s["path_m"] / t["path_m"] - 1}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    return {"rows": rows}
+
+
+def gate_figures(rows: list[dict]) -> dict:
+    """The gate record's figures: per clip, the worst over the measured paths (the largest
+    5-frame ATE ratio, the path length ratio farthest from 1)."""
+    figs: dict = {}
+    for r in rows:
+        a, p = f"{r['clip']} 5-frame ATE", f"{r['clip']} path length"
+        figs[a] = max(figs.get(a, -1.0), r["ate5_rel"])
+        figs[p] = max(figs.get(p, 0.0), r["path_rel"], key=abs)
+    return {k: round(v, 4) for k, v in figs.items()}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--student", default=str(CKPTS / "struct2depth_synth_lite.safetensors"))
+    p.add_argument("--teacher", default=str(CKPTS / "struct2depth_synth.safetensors"))
+    p.add_argument("--data-root", default=str(REPO.parent / "shared" / "data"
+                                              / "kitti-odometry-mini"))
+    p.add_argument("--clips", default="04,06,01")
+    p.add_argument("--configs", default="onnx/int8,onnx/fp32")
+    p.add_argument("--frames", type=int, default=51)
+    p.add_argument("--height", type=float, default=1.65)
+    p.add_argument("--threads", type=int)
+    p.add_argument("--json")
+    args = p.parse_args()
+    os.environ.setdefault("HOME", tempfile.mkdtemp())
+    from rundir.outputs import sha256_file
+    from vo.inference.gates import Gate
+    from vo.inference.lite import LITE_GEOMETRIC_THRESHOLDS
+
+    out = measure(args)
+    print("\n| clip | path | teacher ATE5 (m) | student ATE5 (m) | ratio | teacher path (m) | "
+          "student path (m) | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in out["rows"]:
+        t, s = r["teacher"], r["student"]
+        print(f"| {r['clip']} | {r['config']} | {t['ate5']:.4f} | {s['ate5']:.4f} | "
+              f"{r['ate5_rel']:+.2%} | {t['path_m']:.2f} | {s['path_m']:.2f} | "
+              f"{r['path_rel']:+.2%} |")
+    figs = gate_figures(out["rows"])
+    gate = Gate(figures=figs, thresholds=LITE_GEOMETRIC_THRESHOLDS,
+                sha256=sha256_file(Path(args.student)), measured_with=args.configs)
+    out["gate"] = {"figures": figs, "sha256": gate.sha256, "passed": gate.passed,
+                   "failing": gate.failing()}
+    print(f"\nfigures: {figs}\nsha256: {gate.sha256}\n"
+          f"gate (ATE5 within +3 %, path length within +-1 %): "
+          f"{'PASS' if gate.passed else 'FAIL: ' + ', '.join(gate.failing())}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""The accuracy gates behind vo-run's defaults: each record is tied to the shipped file it was
+measured on (its SHA-256, and for int8 the weights' state key), and ``passed`` is computed from
+the figures and thresholds, so a figure beyond its threshold turns the default back to the
+shipped model / ONNX Runtime fp32."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from rundir.outputs import sha256_file
+from vo.inference import backends, lite
+from vo.inference.gates import Gate
+from vo.inference.lite import LITE_GATES, SHIPPED_CHECKPOINT, choose_checkpoint
+
+CKPTS = lite.CHECKPOINTS
+ALL_GATES = [(f"lite {pose}", g) for pose, g in LITE_GATES.items()] + \
+    [(f"int8 {key}", g) for key, g in backends.INT8_GATES.items()]
+
+
+@pytest.mark.parametrize("name,gate", ALL_GATES, ids=[n for n, _ in ALL_GATES])
+def test_each_gate_names_a_shipped_file_with_its_sha256(name, gate):
+    """The file a gate was measured on is shipped, and is byte for byte that file: a re-export
+    of the checkpoint without a new measurement fails here."""
+    assert gate.weights, name
+    path = CKPTS / gate.weights
+    assert path.is_file(), f"{name}: {path} is not shipped"
+    assert gate.sha256 == sha256_file(path), f"{name}: {path.name} is not the file gated"
+    assert gate.matches(path)
+
+
+def test_every_gated_checkpoint_under_checkpoints_has_its_gate():
+    """Every shipped checkpoint is the one its gates name (the teacher: int8; the student: its
+    --pose gates and int8)."""
+    named = {g.weights for _, g in ALL_GATES}
+    shipped = {p.name for p in CKPTS.glob("*.safetensors")}
+    assert named <= shipped
+    assert {SHIPPED_CHECKPOINT.name, lite.LITE_CHECKPOINT.name} <= named
+
+
+@pytest.mark.parametrize("key", sorted(backends.INT8_GATES))
+def test_int8_gates_key_the_weights_they_name(key):
+    """An int8 gate is looked up by the state key of the weights and size; the file it names
+    loads to exactly those weights."""
+    from vo.method.checkpoint import load_model
+
+    gate = backends.INT8_GATES[key]
+    model = load_model(CKPTS / gate.weights)[0]
+    size = tuple(int(v) for v in key.rsplit("-", 1)[1].split("x"))
+    assert backends._state_key(model, size) == key
+    assert backends.int8_gate(model, size) is gate
+
+
+def test_a_changed_file_parts_from_its_gate(tmp_path):
+    """One byte changed in a copy of the student: the gate no longer matches it, and the
+    chooser keeps the shipped model for that file."""
+    copy = tmp_path / lite.LITE_CHECKPOINT.name
+    shutil.copyfile(lite.LITE_CHECKPOINT, copy)
+    gate = LITE_GATES["net"]
+    assert gate.matches(copy)
+    data = bytearray(copy.read_bytes())
+    data[-1] ^= 1
+    copy.write_bytes(bytes(data))
+    assert not gate.matches(copy)
+    path, why = choose_checkpoint(None, mode="baseline", device="cpu", native_bf16=False,
+                                  lite=copy, pose="net")
+    assert path == SHIPPED_CHECKPOINT and "SHA-256 differs" in why
+
+
+def test_passed_is_computed_from_figures_and_thresholds():
+    g = Gate(figures={"a": 0.009, "b": -0.004}, thresholds={"a": 0.01, "b": (-0.01, 0.01)})
+    assert g.passed and g.failing() == []
+    assert not replace(g, figures={"a": 0.011, "b": 0.0}).passed  # beyond an upper bound
+    assert not replace(g, figures={"a": 0.0, "b": -0.02}).passed  # below a two-sided one
+    assert not replace(g, figures={"a": 0.0, "b": 0.02}).passed  # above it
+    assert replace(g, figures={"a": 0.0}).failing() == ["b not measured"]
+    assert not replace(g, figures={"a": math.nan, "b": 0.0}).passed
+    assert not Gate(figures={"a": 0.0}, thresholds={}).passed  # gates nothing
+    assert "passed" not in {f for f in Gate.__dataclass_fields__}  # never typed by hand
+    assert replace(g, figures={"a": 0.02, "b": 0.0}).failing() == ["a +2.0%"]
+
+
+@pytest.mark.parametrize("name,gate", ALL_GATES, ids=[n for n, _ in ALL_GATES])
+def test_shipped_gates_hold_a_threshold_for_each_gated_figure(name, gate):
+    """Each record's ``passed`` comes from its own figures: every threshold has its figure."""
+    assert gate.thresholds, name
+    assert set(gate.thresholds) <= set(gate.figures), name
+    assert gate.passed == (not gate.failing())
+
+
+def _beyond(gate: Gate) -> Gate:
+    """``gate`` with its first gated figure pushed past its threshold."""
+    name, bound = next(iter(gate.thresholds.items()))
+    high = bound[1] if isinstance(bound, tuple) else bound
+    return replace(gate, figures={**gate.figures, name: high + 0.01})
+
+
+@pytest.mark.parametrize("pose", ["net", "geometric"])
+def test_a_figure_beyond_its_threshold_keeps_the_shipped_model(monkeypatch, pose):
+    """The student is the default for a --pose only while that pose's gate passes; a figure past
+    its threshold turns the default back to the shipped model, and the reason says so."""
+    passing = Gate(figures=dict.fromkeys(LITE_GATES[pose].thresholds, 0.0),
+                   thresholds=LITE_GATES[pose].thresholds,
+                   sha256=sha256_file(lite.LITE_CHECKPOINT), weights=lite.LITE_CHECKPOINT.name)
+    kw = {"mode": "baseline", "device": "cpu", "native_bf16": False, "pose": pose}
+    monkeypatch.setitem(LITE_GATES, pose, passing)
+    path, why = choose_checkpoint(None, **kw)
+    assert path == lite.LITE_CHECKPOINT and f"--pose {pose}" in why, why
+    monkeypatch.setitem(LITE_GATES, pose, _beyond(passing))
+    path, why = choose_checkpoint(None, **kw)
+    assert path == SHIPPED_CHECKPOINT, why
+    assert "did not pass" in why and f"--pose {pose}" in why and "failing" in why, why
+
+
+def test_each_pose_is_decided_by_its_own_gate(monkeypatch):
+    """A failing geometric gate does not touch --pose net's choice, and the other way round."""
+    kw = {"mode": "baseline", "device": "cpu", "native_bf16": False}
+    good = {p: Gate(figures=dict.fromkeys(g.thresholds, 0.0), thresholds=g.thresholds,
+                    sha256=sha256_file(lite.LITE_CHECKPOINT)) for p, g in LITE_GATES.items()}
+    monkeypatch.setitem(LITE_GATES, "net", good["net"])
+    monkeypatch.setitem(LITE_GATES, "geometric", _beyond(good["geometric"]))
+    assert choose_checkpoint(None, pose="net", **kw)[0] == lite.LITE_CHECKPOINT
+    assert choose_checkpoint(None, pose="geometric", **kw)[0] == SHIPPED_CHECKPOINT
+    monkeypatch.setitem(LITE_GATES, "net", _beyond(good["net"]))
+    monkeypatch.setitem(LITE_GATES, "geometric", good["geometric"])
+    assert choose_checkpoint(None, pose="net", **kw)[0] == SHIPPED_CHECKPOINT
+    assert choose_checkpoint(None, pose="geometric", **kw)[0] == lite.LITE_CHECKPOINT
+    monkeypatch.delitem(LITE_GATES, "geometric")
+    path, why = choose_checkpoint(None, pose="geometric", **kw)
+    assert path == SHIPPED_CHECKPOINT and "no gate for --pose geometric" in why
+
+
+def test_the_shipped_choice_follows_the_recorded_gates():
+    """With the records as shipped: the student for each --pose exactly where its gate
+    passed."""
+    kw = {"mode": "baseline", "device": "cpu", "native_bf16": False}
+    for pose, gate in LITE_GATES.items():
+        path, why = choose_checkpoint(None, pose=pose, **kw)
+        assert path == (lite.LITE_CHECKPOINT if gate.passed else SHIPPED_CHECKPOINT), why
+
+
+def test_int8_default_follows_its_computed_gate(monkeypatch):
+    """A figure beyond its threshold in the int8 gate of the weights refuses the int8 default,
+    naming the figure."""
+    from vo.method.checkpoint import load_model
+
+    model = load_model(SHIPPED_CHECKPOINT)[0]
+    monkeypatch.setattr(backends, "cpu_flags", lambda: {"avx2", "avx512_vnni"})
+    assert backends.int8_default_refused(model, (416, 128)) is None
+    key = backends._state_key(model, (416, 128))
+    monkeypatch.setitem(backends.INT8_GATES, key, _beyond(backends.INT8_GATES[key]))
+    refused = backends.int8_default_refused(model, (416, 128))
+    assert refused and "did not pass" in refused and "failing" in refused
+
+
+@pytest.mark.parametrize("pose", ["net", "geometric"])
+def test_vo_run_asks_for_the_gate_of_its_pose(monkeypatch, pose):
+    """vo-run's checkpoint choice passes its --pose: the recorded gate of that pose decides."""
+    from vo.cli.run import _load_checkpoint, build_parser
+
+    monkeypatch.setattr(backends, "cpu_supports_bf16", lambda: False)
+    args = build_parser().parse_args(["s", "--pose", pose])
+    ckpt, *_rest, why = _load_checkpoint(args, "cpu")
+    want = lite.LITE_CHECKPOINT if LITE_GATES[pose].passed else SHIPPED_CHECKPOINT
+    assert Path(ckpt) == want and f"--pose {pose}" in why, why
