@@ -1,8 +1,9 @@
 """The user documents read as documentation, not as a lab notebook.
 
-README.md stays short enough to read on one screenful of scrolling (at most 220 lines), and
-neither it nor any page under docs/ names issue numbers or development stages ("this stop",
-"stop 3"): what changed when is what git's history is for. Relative links between them resolve.
+README.md stays short enough to read in one go (at most 220 lines; the detail lives under
+docs/), and neither it nor any page under docs/ names issue numbers or development stages
+("this stop", "stop 3"): what changed when is what git's history is for. Relative links between
+them, and their #anchors, resolve.
 """
 
 from __future__ import annotations
