@@ -68,10 +68,10 @@ def test_real_clips(kitti_mini):
 
 
 def test_triplets_from_real_clip(kitti_mini):
-    from vo.data import TripletDataset
+    from vo.data.dataset import TripletDataset, TripletOptions
 
     seq = open_sequence("06", kitti_mini)
-    ds = TripletDataset([seq], size=(104, 32))
+    ds = TripletDataset([seq], TripletOptions(size=(104, 32)))
     assert len(ds) == 49
     item = ds[0]
     assert item["images"].shape == (3, 3, 32, 104)
@@ -104,9 +104,9 @@ def test_masks_and_classes(tmp_path):
     seq = open_sequence("m", tmp_path)
     assert seq.has_masks and seq.class_map == {7: "car"}
     assert seq.read_mask(0).dtype == np.uint16
-    from vo.data import TripletDataset
+    from vo.data.dataset import TripletDataset, TripletOptions
 
-    item = TripletDataset([seq], size=(40, 24))[0]
+    item = TripletDataset([seq], TripletOptions(size=(40, 24)))[0]
     assert set(np.unique(item["masks"].numpy())) == {0, 1}
     assert item["instance_classes"][0] == 0 and item["instance_classes"][1] == -1
 

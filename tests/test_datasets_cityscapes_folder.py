@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from test_datasets_trees import frame_image, write_cityscapes, write_rgb
 
-from vo.data import TripletDataset
 from vo.data.cityscapes import crop_box, open_cityscapes, read_camera_json
+from vo.data.dataset import TripletDataset, TripletOptions
 from vo.data.formats import build_training_dataset, open_sequences
 from vo.data.image_folder import open_image_folder, parse_K
+from vo.data.intrinsics import FootageOptions
 from vo.data.kitti import SequenceError
 
 
@@ -49,8 +50,8 @@ def test_cityscapes_trains_at_416x128_aspect_and_runs_split_into_sequences(tmp_p
     seqs = open_sequences("cityscapes", tmp_path, None, frame_step=1)
     assert [s.name for s in seqs] == ["aachen_000003_000000", "aachen_000003_000020",
                                       "bochum_000011"]
-    ds = build_training_dataset("cityscapes", tmp_path, ["bochum_000011"], size=(26, 8),
-                                augment=False)
+    ds = build_training_dataset("cityscapes", tmp_path, ["bochum_000011"],
+                                TripletOptions(size=(26, 8), augment=False))
     assert len(ds) == 1  # 5 frames at step 2 -> 3 frames -> one triplet
     item = ds[0]
     assert item["images"].shape == (3, 3, 8, 26)
@@ -81,7 +82,7 @@ def test_cityscapes_masks_at_file_size_are_cropped(tmp_path):
     (seq.mask_dir / "classes.json").write_text('{"4": "car"}')
     m = seq.read_mask(0)
     assert m.shape == (16, 52) and m[2, 14] == 4 and m[0, 0] == 0
-    item = TripletDataset([seq], size=(52, 16))[0]
+    item = TripletDataset([seq], TripletOptions(size=(52, 16)))[0]
     assert item["masks"].max() == 1 and item["instance_classes"][0] == 0
 
 
@@ -101,8 +102,9 @@ def test_folder_with_K_option_and_fps(tmp_path):
     np.testing.assert_allclose(seq.times, [0, 0.2, 0.4, 0.6])
     np.testing.assert_array_equal(seq.read_image(0), frame_image((20, 10), 0))
     assert seq.read_image(1).shape == (10, 20, 3)  # jpg frames mix with png
-    ds = build_training_dataset("folder", tmp_path / "walk", None, size=(10, 5), augment=False,
-                                K="30,31,9.5,4.5")
+    ds = build_training_dataset("folder", tmp_path / "walk", None,
+                                TripletOptions(size=(10, 5), augment=False),
+                                footage=FootageOptions(K="30,31,9.5,4.5"))
     assert len(ds) == 2
 
 
@@ -128,9 +130,9 @@ def test_folder_calibration_files(tmp_path):
 def test_folder_root_of_several_videos(tmp_path):
     _frames(tmp_path / "a")
     _frames(tmp_path / "b", n=3)
-    seqs = open_sequences("folder", tmp_path, None, K="30,30,9.5,4.5")
+    seqs = open_sequences("folder", tmp_path, None, footage=FootageOptions(K="30,30,9.5,4.5"))
     assert [s.name for s in seqs] == ["a", "b"] and [len(s) for s in seqs] == [4, 3]
-    (seq,) = open_sequences("folder", tmp_path, ["b"], K="30,30,9.5,4.5")
+    (seq,) = open_sequences("folder", tmp_path, ["b"], footage=FootageOptions(K="30,30,9.5,4.5"))
     assert len(seq) == 3
 
 

@@ -14,6 +14,7 @@ from test_datasets_trees import (
     write_raw_drive,
 )
 
+from vo.data.dataset import TripletOptions
 from vo.data.formats import build_training_dataset, open_sequences, open_training_sequences
 from vo.data.kitti import SequenceError
 from vo.data.kitti_raw import TestDriveError, open_raw_sequences, read_timestamps
@@ -46,7 +47,8 @@ def test_drive_gives_both_colour_cameras_with_rectified_intrinsics(tmp_path):
 
 def test_raw_drives_train_through_the_triplet_dataset(tmp_path):
     write_raw_drive(tmp_path, frames=4)
-    ds = build_training_dataset("kitti-raw", tmp_path, None, size=(32, 12), augment=False)
+    ds = build_training_dataset("kitti-raw", tmp_path, None,
+                                TripletOptions(size=(32, 12), augment=False))
     assert len(ds) == 2 * 2  # two cameras x two triplets
     item = ds[0]
     assert item["images"].shape == (3, 3, 12, 32)
@@ -74,7 +76,8 @@ def test_odometry_test_drives_are_refused_in_training_unless_overridden(tmp_path
     with pytest.raises(TestDriveError, match="odometry sequence 09"):
         open_training_sequences("kitti-raw", tmp_path, ["2011_09_30_drive_0033_sync"])
     with pytest.raises(TestDriveError, match="--allow-test-drives"):
-        build_training_dataset("kitti-raw", tmp_path, ["2011_09_30/2011_09_30_drive_0033_sync"])
+        build_training_dataset("kitti-raw", tmp_path, ["2011_09_30/2011_09_30_drive_0033_sync"],
+                               TripletOptions(augment=True))
     with pytest.warns(UserWarning, match="WARNING: .*0033"):
         seqs = open_training_sequences("kitti-raw", tmp_path, ["2011_09_30_drive_0033_sync_02"],
                                        allow_test_drives=True)

@@ -10,7 +10,8 @@ import pytest
 import torch
 from test_datasets_trees import moving_box_masks, write_kitti_odometry, write_rgb
 
-from vo.data import TripletDataset, open_sequence
+from vo.data import open_sequence
+from vo.data.dataset import TripletDataset, TripletOptions
 from vo.data.formats import build_training_dataset
 from vo.data.kitti import SequenceError
 from vo.data.struct2depth import (
@@ -53,7 +54,7 @@ def test_round_trip_gives_the_triplet_dataset_items(seq, tmp_path):
     fseg = cv2.imread(str(out / "04" / "0000000002-fseg.png"), cv2.IMREAD_UNCHANGED)
     assert fseg.dtype == np.uint16 and fseg.shape == (8, 72)
 
-    ref = TripletDataset([seq], size=(24, 8), augment=False)
+    ref = TripletDataset([seq], TripletOptions(size=(24, 8), augment=False))
     got = Struct2DepthStrips(out)
     assert len(got) == len(ref) == 4
     for i in range(4):
@@ -66,9 +67,9 @@ def test_round_trip_gives_the_triplet_dataset_items(seq, tmp_path):
 
 def test_augmented_items_match_too(seq, tmp_path):
     write_strips(seq, tmp_path / "s", size=(24, 8))
-    ref = TripletDataset([seq], size=(24, 8), augment=True, seed=5)
-    got = build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8),
-                                 augment=True, seed=5)
+    ref = TripletDataset([seq], TripletOptions(size=(24, 8), augment=True, seed=5))
+    got = build_training_dataset("struct2depth", tmp_path / "s", None,
+                                 TripletOptions(size=(24, 8), augment=True, seed=5))
     for epoch in (0, 1):
         ref.set_epoch(epoch)
         got.set_epoch(epoch)
@@ -81,7 +82,7 @@ def test_original_8bit_colour_fseg_reads_back_the_same_instances(seq, tmp_path):
     seg = cv2.imread(str(tmp_path / "a" / "04" / "0000000001-fseg.png"), cv2.IMREAD_UNCHANGED)
     assert seg.dtype == np.uint8 and seg.shape == (8, 72, 3)
     assert np.array_equal(seg[:, :, 0], seg[:, :, 2])
-    ref = TripletDataset([seq], size=(24, 8))
+    ref = TripletDataset([seq], TripletOptions(size=(24, 8)))
     got = Struct2DepthStrips(tmp_path / "a")
     for i in range(len(ref)):
         _same_items(ref[i], got[i])
@@ -108,7 +109,7 @@ def test_reads_a_strip_folder_as_the_original_wrote_it(tmp_path):
 def test_resizing_strips_scales_intrinsics(seq, tmp_path):
     write_strips(seq, tmp_path / "s", size=(24, 8))
     ds = Struct2DepthStrips(tmp_path / "s", size=(12, 4))
-    ref = TripletDataset([seq], size=(12, 4))
+    ref = TripletDataset([seq], TripletOptions(size=(12, 4)))
     np.testing.assert_allclose(ds[0]["K"].numpy(), ref[0]["K"].numpy(), atol=1e-5)
     assert ds[0]["images"].shape == (3, 3, 4, 12)
 
@@ -154,7 +155,7 @@ def test_round_trip_on_real_kitti_frames(kitti_mini, tmp_path):
     assert K[0, 0] == pytest.approx(707.0912 * 416 / 1226)
     got = Struct2DepthStrips(tmp_path / "s")
     item = got[3]
-    ref = TripletDataset([seq], size=(416, 128))
+    ref = TripletDataset([seq], TripletOptions(size=(416, 128)))
     # strip 3 is frames 15, 20, 25; TripletDataset item 19 is frames 19, 20, 21: compare the
     # middle frame and K, which are the same frame and camera.
     assert torch.equal(item["images"][1], ref[19]["images"][1])
@@ -175,7 +176,7 @@ def test_8bit_fseg_renumbers_large_ids_and_keeps_their_classes(tmp_path):
     assert seg.dtype == np.uint8 and set(np.unique(seg)) == {0, 1, 2}
     classes = json.loads((tmp_path / "s" / "05" / "0000000001_classes.json").read_text())
     assert sorted(classes.values()) == ["bicycle", "bus"]
-    ref = TripletDataset([seq], size=SIZE)
+    ref = TripletDataset([seq], TripletOptions(size=SIZE))
     got = Struct2DepthStrips(tmp_path / "s")
     for i in range(len(ref)):
         _same_items(ref[i], got[i])

@@ -380,13 +380,14 @@ def test_frames_img0_to_img11_are_read_in_numeric_order(tmp_path):
     import cv2
 
     from eval.io import read_snippet_dir
+    from vo.data.intrinsics import FootageOptions
     from vo.inference.footage import open_footage
 
     folder = tmp_path / "frames"
     folder.mkdir()
     for k in range(12):
         cv2.imwrite(str(folder / f"img{k}.png"), np.full((16, 32, 3), 20 * k, np.uint8))
-    seq = open_footage(folder, fov=60.0, prog="test")
+    seq = open_footage(folder, FootageOptions(fov=60.0), prog="test")
     assert list(seq.frame_names) == [f"img{k}" for k in range(12)]
     assert [int(seq.read_image(k).mean()) for k in (2, 10)] == [40, 200]
     snips = tmp_path / "snips"
@@ -580,6 +581,7 @@ def test_coco_unknown_category_is_refused_and_other_classes_are_counted(tmp_path
 @pytest.mark.parametrize("name, outcome", [("09", "refused"),
                                            ("2011_09_26_drive_0002_sync_02", "warned")])
 def test_training_on_strips_of_a_test_drive_is_refused_or_warned(tmp_path, name, outcome):
+    from vo.data.dataset import TripletOptions
     from vo.data.formats import build_training_dataset
     from vo.data.kitti_raw import TestDriveError
     from vo.data.struct2depth import write_strips
@@ -588,13 +590,16 @@ def test_training_on_strips_of_a_test_drive_is_refused_or_warned(tmp_path, name,
     write_strips(open_sequence(name, tmp_path / "data"), tmp_path / "s", size=(24, 8))
     if outcome == "refused":
         with pytest.raises(TestDriveError, match="09"):
-            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8))
+            build_training_dataset("struct2depth", tmp_path / "s", None,
+                                   TripletOptions(size=(24, 8), augment=True))
         with pytest.warns(UserWarning, match="pose test sequence"):
-            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8),
+            build_training_dataset("struct2depth", tmp_path / "s", None,
+                                   TripletOptions(size=(24, 8), augment=True),
                                    allow_test_drives=True)
     else:
         with pytest.warns(UserWarning, match="Eigen depth test split"):
-            build_training_dataset("struct2depth", tmp_path / "s", None, size=(24, 8))
+            build_training_dataset("struct2depth", tmp_path / "s", None,
+                                   TripletOptions(size=(24, 8), augment=True))
 
 
 def test_training_on_a_raw_eigen_test_drive_is_warned(shared_data):

@@ -201,12 +201,12 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
 
 
 def test_refinement_changes_weights_and_restores_them(tmp_path):
-    from vo.data import TripletDataset
+    from vo.data.dataset import TripletDataset, TripletOptions
     from vo.method.config import ModelConfig
     from vo.method.model import Struct2Depth
 
     write_coded_sequence(tmp_path, "r", 4, size=(64, 32))
-    ds = TripletDataset([open_sequence("r", tmp_path)], size=(64, 32))
+    ds = TripletDataset([open_sequence("r", tmp_path)], TripletOptions(size=(64, 32)))
     batch = {k: v[None] for k, v in ds[0].items()}
     torch.manual_seed(0)
     model = Struct2Depth(ModelConfig()).eval()

@@ -12,7 +12,7 @@ import pytest
 import torch
 from test_datasets_trees import RAW_C, RAW_F, RAW_SIZE, P_rect, write_raw_calib
 
-from vo.data.dataset import TripletDataset
+from vo.data.dataset import TripletDataset, TripletOptions
 from vo.data.kitti_raw import open_raw_sequences
 from vo.method.config import ConfigError, ModelConfig
 from vo.method.geometry import inverse_warp
@@ -78,8 +78,8 @@ def test_partner_and_baseline_from_the_rectified_projections(tmp_path):
 
 def test_the_known_baseline_warps_the_partner_onto_the_target_at_the_true_depth(tmp_path):
     write_stereo_drive(tmp_path)
-    ds = TripletDataset(open_raw_sequences(tmp_path, [f"{DRIVE}_02"]), size=RAW_SIZE,
-                        stereo=True)
+    ds = TripletDataset(open_raw_sequences(tmp_path, [f"{DRIVE}_02"]),
+                        TripletOptions(size=RAW_SIZE, stereo=True))
     item = ds[0]
     assert item["stereo_image"].shape == (3, RAW_SIZE[1], RAW_SIZE[0]) and item["stereo_valid"]
     target, partner = item["images"][1][None], item["stereo_image"][None]
@@ -101,7 +101,7 @@ def test_a_flip_mirrors_the_baseline(tmp_path):
     from vo.data.dataset import augment_triplet
 
     seqs = open_raw_sequences(tmp_path, [f"{DRIVE}_02"])
-    aug = TripletDataset(seqs, size=RAW_SIZE, stereo=True, augment=True)
+    aug = TripletDataset(seqs, TripletOptions(size=RAW_SIZE, stereo=True, augment=True))
     signs = set()
     for epoch in range(6):
         aug.set_epoch(epoch)
@@ -116,8 +116,8 @@ def test_a_flip_mirrors_the_baseline(tmp_path):
 
 def _batch(tmp_path, valid=True):
     write_stereo_drive(tmp_path)
-    ds = TripletDataset(open_raw_sequences(tmp_path, [f"{DRIVE}_02"]), size=RAW_SIZE,
-                        stereo=True)
+    ds = TripletDataset(open_raw_sequences(tmp_path, [f"{DRIVE}_02"]),
+                        TripletOptions(size=RAW_SIZE, stereo=True))
     batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
     # temporal sources that cannot explain the target: only the stereo view can
     gen = torch.Generator().manual_seed(0)

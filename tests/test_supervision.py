@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from vo.data import TripletDataset, open_sequence
-from vo.data.dataset import mirror_transform
+from vo.data import open_sequence
+from vo.data.dataset import TripletDataset, TripletOptions, mirror_transform
 from vo.method.config import ModelConfig
 from vo.method.model import Struct2Depth
 from vo.method.supervision import (
@@ -91,7 +91,7 @@ def synth_seq(tmp_path_factory):
 
 def test_dataset_ground_truth_matches_the_poses(synth_seq):
     seq = synth_seq
-    ds = TripletDataset([seq], size=(128, 64), with_gt=True, id_alignment="ids")
+    ds = TripletDataset([seq], TripletOptions(size=(128, 64), with_gt=True, id_alignment="ids"))
     item = ds[1]  # centre frame 2
     P = seq.poses
     expected = np.stack([np.linalg.inv(P[1]) @ P[2], np.linalg.inv(P[2]) @ P[3]])
@@ -124,8 +124,8 @@ def test_dataset_ground_truth_matches_the_poses(synth_seq):
 
 
 def test_dataset_flip_mirrors_the_motions(synth_seq):
-    ds = TripletDataset([synth_seq], size=(128, 64), with_gt=True, augment=True)
-    plain = TripletDataset([synth_seq], size=(128, 64), with_gt=True)
+    ds = TripletDataset([synth_seq], TripletOptions(size=(128, 64), with_gt=True, augment=True))
+    plain = TripletDataset([synth_seq], TripletOptions(size=(128, 64), with_gt=True))
     flipped_any = False
     for i in range(len(ds)):
         a, b = ds[i], plain[i]
@@ -147,7 +147,8 @@ def test_supervised_training_step_reduces_the_supervised_terms(synth_seq):
     from torch.utils.data import default_collate
 
     torch.manual_seed(0)
-    ds = TripletDataset([synth_seq], size=(64, 32), with_gt=True, id_alignment="ids")
+    ds = TripletDataset([synth_seq],
+                        TripletOptions(size=(64, 32), with_gt=True, id_alignment="ids"))
     batch = default_collate([ds[i] for i in range(len(ds))])
     model = Struct2Depth(ModelConfig(mode="motion", depth_normalisation="mean",
                                      initial_disparity=0.1, activation="elu",

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from vo.data.formats import SEQUENCE_FORMATS, open_sequences
+from vo.data.intrinsics import FootageOptions
 from vo.data.kitti import SequenceError
 from vo.data.preprocess import parse_size
 
@@ -42,8 +43,8 @@ def _add_source(p: argparse.ArgumentParser) -> None:
 
 
 def _open(args, names, size=None):
-    return open_sequences(args.format, args.data_root, names, K=args.K, calib=args.calib,
-                          fps=args.fps, size=size)
+    return open_sequences(args.format, args.data_root, names, size=size,
+                          footage=FootageOptions(K=args.K, calib=args.calib, fps=args.fps))
 
 
 def cmd_strips(args) -> int:

@@ -391,9 +391,13 @@ def _open_input(args):
         from vo.synth import ensure_demo
 
         ensure_demo(data_root)
-    from vo.inference.footage import open_run_input
+    from vo.data.intrinsics import FootageOptions
+    from vo.inference.footage import RunInput, open_run_input
 
-    seq, subsampled = open_run_input(args, data_root)
+    footage = FootageOptions(K=args.K, calib=args.calib, fov=args.fov, fps=args.fps,
+                             every=args.every, frames=args.frames)
+    seq, subsampled = open_run_input(
+        RunInput(args.sequence, args.format, args.camera, args.size, footage), data_root)
     for note in getattr(seq, "assumptions", None) or []:  # also recorded in run.json
         print(f"vo-run: warning: {note}", file=sys.stderr)
     frames = parse_frames(None if subsampled else args.frames, len(seq), seq.name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Sequence as Seq
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -123,6 +124,26 @@ def augment_triplet(images: torch.Tensor, masks: torch.Tensor, K: np.ndarray,
     return images, masks, K, depth, flipped
 
 
+@dataclass(frozen=True)
+class TripletOptions:
+    """What :class:`TripletDataset` makes of its sequences (every field as its docstring says)."""
+
+    #: network input (W, H)
+    size: tuple[int, int] = (416, 128)
+    augment: bool = False
+    max_instances: int = 8
+    seed: int = 8964
+    #: iou | ids (:func:`vo.data.instances.align_triplet`); None: iou (the format's default,
+    #: :func:`vo.data.formats.build_training_dataset`: ids for strips)
+    id_alignment: str | None = None
+    with_depth: bool = False
+    #: crop (x0, y0, x1, y1) of the native frames before resizing
+    box: tuple[int, int, int, int] | None = None
+    with_gt: bool = False
+    domain_randomisation: bool = False
+    stereo: bool = False
+
+
 class TripletDataset(Dataset):
     """Every triplet of consecutive frames of the given sequences, at the network size.
 
@@ -152,13 +173,16 @@ class TripletDataset(Dataset):
 
     ``id_alignment``: ``"iou"`` (struct2depth's greedy IoU matching, the default) or ``"ids"``
     (trust ids that are stable across the sequence, e.g. synthetic ground truth).
+
+    All of these are fields of ``options`` (:class:`TripletOptions`; None: its defaults).
     """
 
-    def __init__(self, sequences: Seq[Sequence], size: tuple[int, int] = (416, 128),
-                 augment: bool = False, max_instances: int = 8, seed: int = 8964,
-                 id_alignment: str = "iou", with_depth: bool = False,
-                 box: tuple[int, int, int, int] | None = None, with_gt: bool = False,
-                 domain_randomisation: bool = False, stereo: bool = False):
+    def __init__(self, sequences: Seq[Sequence], options: TripletOptions | None = None):
+        o = options if options is not None else TripletOptions()
+        size, augment, max_instances, seed = o.size, o.augment, o.max_instances, o.seed
+        id_alignment = o.id_alignment if o.id_alignment is not None else "iou"
+        with_depth, with_gt, box = o.with_depth, o.with_gt, o.box
+        domain_randomisation, stereo = o.domain_randomisation, o.stereo
         if not sequences:
             raise ValueError("TripletDataset needs at least one sequence")
         if id_alignment not in ID_ALIGNMENTS:

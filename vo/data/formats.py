@@ -25,13 +25,19 @@ standard pose test sequences. Training sets refuse them unless ``allow_test_driv
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vo.common.paths import resolve_data_root
+from vo.data.intrinsics import FootageOptions
 from vo.data.kitti import SequenceError, available_sequences, open_sequence
 from vo.data.kitti_raw import TestDriveError, open_raw_sequences
+
+if TYPE_CHECKING:  # vo.data.dataset imports torch; opening sequences does not need it
+    from vo.data.dataset import TripletOptions
 
 FORMATS = ("kitti", "kitti-raw", "cityscapes", "folder", "video", "struct2depth")
 SEQUENCE_FORMATS = FORMATS[:-1]
@@ -44,17 +50,17 @@ def _check_format(fmt: str, allowed=FORMATS) -> None:
 
 
 def open_sequences(fmt: str, data_root: str | os.PathLike | None,
-                   names: list[str] | None = None, *, K=None, calib=None,
-                   fps: float | None = None, size: tuple[int, int] | None = None,
-                   camera: int | None = None, frame_step: int | None = None,
-                   fov: float | None = None, every: int | None = None, frames=None) -> list:
+                   names: list[str] | None = None, *, footage: FootageOptions | None = None,
+                   size: tuple[int, int] | None = None, camera: int | None = None,
+                   frame_step: int | None = None) -> list:
     """Sequences of any format, without split checks (for inference and preparation).
 
     ``names=None`` opens every sequence of the root. ``size`` (W, H) sets the Cityscapes crop
-    aspect (default 416x128); ``K``/``calib``/``fov``/``fps``/``every``/``frames`` apply to
+    aspect (default 416x128); ``footage`` (K, calib, fov, fps, every, frames) applies to
     ``folder`` and ``video`` (:mod:`vo.data.video`); ``camera`` to ``kitti``; ``frame_step`` to
     ``cityscapes`` (default 2, as the original).
     """
+    f = footage if footage is not None else FootageOptions()
     _check_format(fmt, SEQUENCE_FORMATS)
     if fmt == "kitti":
         root = resolve_data_root(data_root)
@@ -76,14 +82,14 @@ def open_sequences(fmt: str, data_root: str | os.PathLike | None,
     if fmt == "video":
         from vo.data.video import open_videos
 
-        return open_videos(root, names, K=K, calib=calib, fov=fov, fps=fps, frames=frames,
-                           every=every)
+        return open_videos(root, names, K=f.K, calib=f.calib, fov=f.fov, fps=f.fps,
+                           frames=f.frames, every=f.every)
     from vo.data.image_folder import list_images, open_image_folder
     from vo.data.video import subsample
 
     def folder(p):
-        seq = open_image_folder(p, K=K, calib=calib, fps=fps, fov=fov)
-        return subsample(seq, frames, every)
+        seq = open_image_folder(p, K=f.K, calib=f.calib, fps=f.fps, fov=f.fov)
+        return subsample(seq, f.frames, f.every)
 
     if names is None:
         try:
@@ -165,22 +171,27 @@ def _warn_test_strips(data_root, allow_test_drives: bool) -> None:
 
 
 def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
-                           names: list[str] | None = None, size: tuple[int, int] = (416, 128),
-                           augment: bool = True, max_instances: int = 8, seed: int = 8964,
-                           *, allow_test_drives: bool = False, id_alignment: str | None = None,
-                           with_gt: bool = False, domain_randomisation: bool = False,
-                           stereo: bool = False, **kwargs):
+                           names: list[str] | None = None, options: TripletOptions | None = None,
+                           *, allow_test_drives: bool = False,
+                           footage: FootageOptions | None = None, camera: int | None = None,
+                           frame_step: int | None = None):
     """A torch Dataset of training triplets for any format (items as TripletDataset's).
 
     ``struct2depth``: :class:`vo.data.struct2depth.Struct2DepthStrips` over ``data_root``
     (``names`` are not used: ``train.txt`` lists the strips). Other formats:
-    :class:`vo.data.TripletDataset` over :func:`open_training_sequences`. Extra keyword
-    arguments go to the sequence openers (``K``, ``calib``, ``fps``, ``camera``, ``frame_step``).
-    ``id_alignment``: ``"iou"`` (greedy IoU per triplet, the default for sequences) or ``"ids"``
-    (trust stored ids; the default for strips, whose ids were aligned when written).
-    ``with_gt``, ``domain_randomisation`` and ``stereo`` go to :class:`vo.data.TripletDataset`
-    (sequence formats; strips have none of them).
+    :class:`vo.data.TripletDataset` over :func:`open_training_sequences`, which ``footage``
+    (folder, video), ``camera`` (kitti) and ``frame_step`` (cityscapes) go to.
+    ``options`` (:class:`vo.data.dataset.TripletOptions`; None: its defaults with ``augment``
+    on): ``id_alignment`` ``"iou"`` (greedy IoU per triplet, the default for sequences) or
+    ``"ids"`` (trust stored ids; the default for strips, whose ids were aligned when written);
+    ``with_gt``, ``domain_randomisation`` and ``stereo`` apply to sequence formats (strips have
+    none of them).
     """
+    from vo.data.dataset import TripletOptions
+
+    o = options if options is not None else TripletOptions(augment=True)
+    size, augment, max_instances, seed = o.size, o.augment, o.max_instances, o.seed
+    id_alignment, stereo = o.id_alignment, o.stereo
     _check_format(fmt)
     if fmt == "struct2depth":
         from vo.data.struct2depth import Struct2DepthStrips
@@ -199,13 +210,13 @@ def build_training_dataset(fmt: str, data_root: str | os.PathLike | None,
                                   id_alignment=id_alignment or "ids")
     from vo.data.dataset import TripletDataset
 
+    openers = {k: v for k, v in (("footage", footage), ("camera", camera),
+                                 ("frame_step", frame_step)) if v is not None}
     if fmt == "cityscapes":
-        kwargs.setdefault("size", size)
+        openers["size"] = size
     seqs = open_training_sequences(fmt, data_root, names, allow_test_drives=allow_test_drives,
-                                   **kwargs)
-    return TripletDataset(seqs, size=size, augment=augment, max_instances=max_instances,
-                          seed=seed, id_alignment=id_alignment or "iou", with_gt=with_gt,
-                          domain_randomisation=domain_randomisation, stereo=stereo)
+                                   **openers)
+    return TripletDataset(seqs, dataclasses.replace(o, id_alignment=id_alignment or "iou"))
 
 
 #: Formats a ``data.mix`` entry may name (sequence formats whose intrinsics come with the data).
@@ -294,24 +305,26 @@ def _mix_source(d: dict, j: int, entry: dict, seed: int, with_gt: bool, stereo: 
 
 def _source_dataset(d: dict, seed: int, with_gt: bool, stereo: bool = False):
     """The training dataset of one source (a ``data`` section without its ``mix``)."""
+    from vo.data.dataset import TripletOptions
+
     fmt = d["format"]
-    extra = {k: d[k] for k in ("K", "calib", "fps", "fov", "every", "frames")
-             if d.get(k) is not None and fmt in ("folder", "video")}
-    if fmt == "kitti":
-        extra["camera"] = d.get("camera")
+    footage = None
+    if fmt in ("folder", "video"):
+        footage = FootageOptions(**{k: d.get(k) for k in ("K", "calib", "fps", "fov", "every",
+                                                          "frames")})
     # Strips hold ids aligned when they were written (ours and the original's): trust them.
     id_alignment = "ids" if fmt == "struct2depth" else d.get("id_alignment")
-    if fmt != "struct2depth":
-        extra.update(with_gt=with_gt,
-                     domain_randomisation=bool(d.get("domain_randomisation", False)))
-    if stereo:
-        extra["stereo"] = True
-    return build_training_dataset(
-        fmt, d.get("data_root"), list(d.get("sequences") or []) or None,
+    sequences = fmt != "struct2depth"
+    options = TripletOptions(
         size=tuple(d.get("size", (416, 128))), augment=bool(d.get("augment", True)),
-        max_instances=int(d.get("max_instances", 8)), seed=seed,
-        allow_test_drives=bool(d.get("allow_test_drives", False)),
-        id_alignment=id_alignment, **extra)
+        max_instances=int(d.get("max_instances", 8)), seed=seed, id_alignment=id_alignment,
+        with_gt=with_gt and sequences,
+        domain_randomisation=sequences and bool(d.get("domain_randomisation", False)),
+        stereo=bool(stereo))
+    return build_training_dataset(
+        fmt, d.get("data_root"), list(d.get("sequences") or []) or None, options,
+        allow_test_drives=bool(d.get("allow_test_drives", False)), footage=footage,
+        camera=d.get("camera") if fmt == "kitti" else None)
 
 
 def _check_stereo(parts) -> None:

@@ -180,6 +180,26 @@ def resolve_intrinsics(width: int, height: int, K=None, calib=None, fov: float |
     return K_default, IntrinsicsSource("default", msg)
 
 
+@dataclass(frozen=True)
+class FootageOptions:
+    """How a user's own footage (an image folder or a video) is read: the values of the flags
+    :func:`add_footage_flags` adds, and ``--frames``. None everywhere: the footage as it is,
+    K from the files beside it or assumed (with a warning)."""
+
+    #: ``fx,fy,cx,cy``, 9 numbers or a 3x3 (:func:`resolve_intrinsics`)
+    K: np.ndarray | str | None = None
+    #: a calibration file (KITTI calib.txt, a 3x3 or ``fx fy cx cy``)
+    calib: str | Path | None = None
+    #: horizontal field of view in degrees when K is unknown
+    fov: float | None = None
+    #: folder: frame rate without times.txt; video: subsample to this rate
+    fps: float | None = None
+    #: keep every N-th frame
+    every: int | None = None
+    #: ``'A:B'`` or ``(A, B)``: source frame range (B exclusive)
+    frames: str | tuple[int, int] | None = None
+
+
 def add_footage_flags(parser) -> None:
     """The own-footage flags vo-run and vo-train share: ``--K``, ``--calib``, ``--fov``,
     ``--fps``, ``--every`` (``parser``: an argparse parser or argument group)."""

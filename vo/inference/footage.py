@@ -8,14 +8,28 @@ file or flag.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from vo.data.intrinsics import IntrinsicsError, IntrinsicsWarning
+from vo.data.intrinsics import FootageOptions, IntrinsicsError, IntrinsicsWarning
 from vo.data.kitti import SequenceError
 
 OWN_FORMATS = ("folder", "video")
+
+
+@dataclass(frozen=True)
+class RunInput:
+    """What ``vo-run`` reads: SEQUENCE, ``--format``, ``--camera``, ``--size`` (Cityscapes'
+    crop aspect) and, for ``--format folder|video``, how the footage is read."""
+
+    sequence: str
+    format: str = "kitti"
+    camera: int | None = None
+    size: str | None = None
+    footage: FootageOptions = field(default_factory=FootageOptions)
 
 
 def _report_assumed(caught, prog: str) -> None:
@@ -24,9 +38,9 @@ def _report_assumed(caught, prog: str) -> None:
             print(f"{prog}: warning: {w.message}", file=sys.stderr)
 
 
-def open_footage(path, K=None, calib=None, fov=None, fps=None, frames=None, every=None,
-                 name=None, prog: str = "vo"):
-    """A video file or an image folder as a sequence, ``frames``/``every``/``fps`` applied.
+def open_footage(path, options: FootageOptions | None = None, name=None, prog: str = "vo"):
+    """A video file or an image folder as a sequence, ``options`` applied (its frames, every
+    and fps select frames; K, calib and fov say what the camera is; None: the defaults).
 
     An assumed K (no ``K``/``calib``/``fov`` and no calibration file beside the frames) is
     reported as ``PROG: warning: ...`` on stderr.
@@ -34,6 +48,7 @@ def open_footage(path, K=None, calib=None, fov=None, fps=None, frames=None, ever
     from vo.data.image_folder import open_image_folder
     from vo.data.video import VideoSequence, is_video, subsample
 
+    o = options if options is not None else FootageOptions()
     p = Path(path).expanduser()
     if not p.exists():
         raise SequenceError(f"{p}: no such image folder or video file")
@@ -41,11 +56,11 @@ def open_footage(path, K=None, calib=None, fov=None, fps=None, frames=None, ever
         warnings.simplefilter("always", IntrinsicsWarning)
         try:
             if is_video(p):
-                seq = VideoSequence(p, K=K, calib=calib, fov=fov, fps=fps, frames=frames,
-                                    every=every, name=name)
+                seq = VideoSequence(p, K=o.K, calib=o.calib, fov=o.fov, fps=o.fps,
+                                    frames=o.frames, every=o.every, name=name)
             elif p.is_dir():
-                seq = subsample(open_image_folder(p, K=K, calib=calib, fps=fps, fov=fov,
-                                                  name=name), frames, every)
+                seq = subsample(open_image_folder(p, K=o.K, calib=o.calib, fps=o.fps, fov=o.fov,
+                                                  name=name), o.frames, o.every)
             else:
                 from vo.data.video import VIDEO_SUFFIXES
 
@@ -57,53 +72,51 @@ def open_footage(path, K=None, calib=None, fov=None, fps=None, frames=None, ever
     return seq
 
 
-def open_run_input(args, data_root: Path):
-    """The sequence ``vo-run`` runs on, and whether ``--frames`` was already applied to it.
-
-    ``args``: vo-run's namespace (``sequence``, ``format``, ``camera``, ``K``, ``calib``,
-    ``fov``, ``fps``, ``every``, ``frames``, ``size``).
-    """
+def open_run_input(request: RunInput, data_root: Path):
+    """The sequence ``vo-run`` runs on (``request``: what its flags name), and whether
+    ``--frames`` was already applied to it."""
     from vo.data.kitti import available_sequences, open_sequence
     from vo.data.preprocess import parse_size
     from vo.data.video import is_video
 
-    fmt = args.format
-    if fmt == "kitti" and is_video(args.sequence):
+    r, f = request, request.footage
+    fmt = r.format
+    if fmt == "kitti" and is_video(r.sequence):
         fmt = "video"
-    given = [f for f, v in (("--K", args.K), ("--calib", args.calib), ("--fov", args.fov),
-                            ("--every", args.every)) if v is not None]
+    given = [flag for flag, v in (("--K", f.K), ("--calib", f.calib), ("--fov", f.fov),
+                                  ("--every", f.every)) if v is not None]
     if given and fmt not in OWN_FORMATS:
         raise SequenceError(f"{', '.join(given)} apply to --format folder or video (your own "
                             f"footage); --format {fmt} reads the dataset's calibration")
     if fmt in OWN_FORMATS:
         root = Path(data_root)
-        cand = Path(args.sequence).expanduser()
-        path = root / args.sequence if (root / args.sequence).exists() else cand
+        cand = Path(r.sequence).expanduser()
+        path = root / r.sequence if (root / r.sequence).exists() else cand
         if fmt == "video" and not is_video(path):
             raise SequenceError(f"{path}: video file not found (--format video takes a .mp4, "
                                 f".avi, .mov, ... file as SEQUENCE)")
         if fmt == "folder" and not path.is_dir():
             raise SequenceError(f"{path}: image folder not found (--format folder takes a "
                                 f"folder of frames as SEQUENCE, under --data-root or a path)")
-        applied = fmt == "video" or args.every is not None
-        seq = open_footage(path, K=args.K, calib=args.calib, fov=args.fov, fps=args.fps,
-                           frames=args.frames if applied else None, every=args.every,
+        applied = fmt == "video" or f.every is not None
+        seq = open_footage(path, f if applied else dataclasses.replace(f, frames=None),
                            prog="vo-run")
         return _with_native_K(seq), applied
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the 10 Hz notice is repeated in the manifest
             if fmt == "kitti":
-                seq = open_sequence(args.sequence, data_root, camera=args.camera)
+                seq = open_sequence(r.sequence, data_root, camera=r.camera)
             else:
                 from vo.data.formats import open_sequences
 
-                seq = open_sequences(fmt, data_root, [args.sequence], fps=args.fps,
-                                     size=parse_size(args.size) if args.size else None)[0]
+                seq = open_sequences(fmt, data_root, [r.sequence],
+                                     footage=FootageOptions(fps=f.fps),
+                                     size=parse_size(r.size) if r.size else None)[0]
     except SequenceError:
-        if fmt == "kitti" and not (Path(data_root) / "sequences" / args.sequence).is_dir():
+        if fmt == "kitti" and not (Path(data_root) / "sequences" / r.sequence).is_dir():
             avail = available_sequences(data_root)
-            raise SequenceError(f"unknown sequence {args.sequence!r} under {data_root} "
+            raise SequenceError(f"unknown sequence {r.sequence!r} under {data_root} "
                                 f"(available: {', '.join(avail) or 'none'}; "
                                 f"'demo' generates the synthetic demo; a video file or "
                                 f"--format folder runs on your own footage)") from None
