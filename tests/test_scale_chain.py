@@ -180,7 +180,7 @@ def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
     run = tmp_path / "r"
     run.mkdir()
     for drift, warned in ((7.2, True), (1.3, False)):
-        (run / "run.json").write_text(json.dumps({"scale_chain": {
+        (run / "run.json").write_text(json.dumps({"format": "vo-run", "version": 1, "scale_chain": {
             "enabled": True, "pairs": 50, "final_scale": 1 / drift, "scale_range": drift}}))
         _warn_scale_drift(run)
         err = capsys.readouterr().err

@@ -242,9 +242,9 @@ def _warn_scale_drift(run_dir: Path) -> None:
     depth changes less between frames than its motion implies, and the ratio chain's
     trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it to the
     camera height, none keeps per-triplet units."""
-    import json
+    from rundir import read_manifest
 
-    chain = json.loads((Path(run_dir) / "run.json").read_text()).get("scale_chain") or {}
+    chain = read_manifest(run_dir).get("scale_chain") or {}
     drift = chain.get("scale_range")
     if chain.get("enabled") and drift is not None and drift > SCALE_DRIFT_WARN:
         print(f"vo-run: warning: the scale chain moved the run's unit by {drift:.1f}x over "
@@ -516,11 +516,11 @@ def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dic
 def _report(args, run_dir: Path, seq, data_root: Path) -> None:
     """After the run: its directory, the scale warnings, the ATE table where ground truth
     exists (unless ``--no-eval``), the Rerun recording with ``--rerun``."""
-    import json
+    from rundir import read_manifest
 
     print(f"run directory: {run_dir}")
     _warn_scale_drift(run_dir)
-    units = json.loads((Path(run_dir) / "run.json").read_text()).get("units") or {}
+    units = read_manifest(run_dir).get("units") or {}
     _warn_not_metric(units)
     if not args.no_eval and seq.poses is not None:
         from eval.table import build_table, to_markdown
