@@ -16,6 +16,7 @@ RMSE (which would be ``sqrt(sum / L)``); it is what the published tables use.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 from eval.errors import EvalInputError
 from eval.geometry import as_pose_stack, inverse, matrix_to_quaternion_xyzw
 from eval.io import PathLike, format_snippet, write_text_atomic
+from rundir.outputs import LEDGER, record_many, unproven_files, written_by_toolkit
 
 
 def snippet_starts(frames: np.ndarray | None, count: int, length: int) -> np.ndarray:
@@ -211,7 +213,10 @@ def write_snippets(poses: np.ndarray, times: np.ndarray, length: int, out_dir: P
         poses: ``(N, 4, 4)`` ``T_w_k``.
         times: ``(N,)`` seconds.
         length: L.
-        out_dir: created if missing; each file is written atomically.
+        out_dir: created if missing; each file is written atomically and recorded (its
+            SHA-256) in the folder's ledger ``.vo-written.json``. A folder holding a file the
+            ledger does not record with its present bytes is refused, so a rerun overwrites
+            and removes only the snippets an earlier cut wrote there, unchanged.
         frames: ``(N,)`` frame indices (default ``0..N-1``); only complete windows are written.
 
     Returns:
@@ -227,23 +232,30 @@ def write_snippets(poses: np.ndarray, times: np.ndarray, length: int, out_dir: P
     quats = matrix_to_quaternion_xyzw(rel.reshape(-1, 4, 4)).reshape(-1, length, 4)
     names = starts if frames is None else np.asarray(frames)[starts]
     out_dir = Path(out_dir)
-    if out_dir.is_dir() and any(e for e in out_dir.iterdir() if not e.name.startswith(".")) \
-            and not owned_snippet_folder(out_dir):
-        raise EvalInputError(f"{out_dir} holds files vo-eval snippets did not write (no "
-                             f"{SNIPPET_MARKER}); give a new or empty folder")
+    foreign = unproven_files(out_dir) if out_dir.is_dir() else []
+    if foreign:
+        raise EvalInputError(f"{out_dir} holds files vo-eval snippets did not write or that "
+                             f"changed since ({', '.join(foreign[:3])}"
+                             f"{', ...' if len(foreign) > 3 else ''}: its {LEDGER} does not "
+                             f"record them); give a new or empty folder")
     previous = set(_snippet_names(out_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    written, hashes = [], {}
     for m, k in enumerate(starts):
         text = format_snippet(times[k:k + length], rel[m, :, :3, 3], quats[m])
-        written.append(write_text_atomic(out_dir / f"{int(names[m]):06d}.txt", text))
+        path = out_dir / f"{int(names[m]):06d}.txt"
+        written.append(write_text_atomic(path, text))
+        hashes[path.name] = hashlib.sha256(text.encode("utf-8")).hexdigest()
     # the folder holds this cut only: the snippets of an earlier cut that this one did not
-    # rewrite are removed (only snippet files, which vo-eval wrote: owned_snippet_folder)
-    for stale in sorted(previous - {p.name for p in written}):
-        (out_dir / stale).unlink(missing_ok=True)
-    write_text_atomic(out_dir / SNIPPET_MARKER, json.dumps(
-        {"format": SNIPPET_FORMAT, "length": int(length),
-         "files": [p.name for p in written]}, indent=1) + "\n")
+    # rewrite are removed, each only while the ledger still proves it one of ours
+    stale = sorted(n for n in previous - set(hashes) if written_by_toolkit(out_dir / n))
+    for name in stale:
+        (out_dir / name).unlink(missing_ok=True)
+    marker = json.dumps({"format": SNIPPET_FORMAT, "length": int(length),
+                         "files": [p.name for p in written]}, indent=1) + "\n"
+    write_text_atomic(out_dir / SNIPPET_MARKER, marker)
+    hashes[SNIPPET_MARKER] = hashlib.sha256(marker.encode("utf-8")).hexdigest()
+    record_many(out_dir, hashes, SNIPPETS_BY, removed=stale)
     return written
 
 
@@ -253,34 +265,26 @@ SNIPPET_FORMAT = "vo-eval-snippets"
 _SNIPPET_NAME = re.compile(r"^\d{6}\.txt$")
 
 
+#: The ``by`` of the ledger entries of the files ``vo-eval snippets`` writes.
+SNIPPETS_BY = "vo-eval snippets"
+
+
 def _snippet_names(folder: Path) -> list[str]:
-    """The snippet files of an earlier cut: those its snippets.json lists, else (a folder
-    from before the marker) every ``NNNNNN.txt``."""
+    """The snippet files of an earlier cut: those the folder's ledger records as written by
+    ``vo-eval snippets`` (a name alone proves nothing)."""
     try:
-        marker = json.loads((folder / SNIPPET_MARKER).read_text(encoding="utf-8"))
-        listed = marker.get("files") if isinstance(marker, dict) else None
-        if isinstance(listed, list):
-            return [n for n in listed if isinstance(n, str) and _SNIPPET_NAME.match(n)]
+        data = json.loads((folder / LEDGER).read_text(encoding="utf-8"))
+        files = data.get("files") if isinstance(data, dict) else None
     except (OSError, ValueError):
-        pass
-    try:
-        return [e.name for e in folder.iterdir() if _SNIPPET_NAME.match(e.name) and e.is_file()]
-    except OSError:
         return []
+    if not isinstance(files, dict):
+        return []
+    return [n for n, e in files.items() if isinstance(n, str) and _SNIPPET_NAME.match(n)
+            and isinstance(e, dict) and e.get("by") == SNIPPETS_BY]
 
 
 def owned_snippet_folder(folder: Path) -> bool:
-    """A folder ``vo-eval snippets`` wrote: its ``snippets.json``, or (written before the
-    marker existed) nothing but ``NNNNNN.txt`` snippet files."""
-    folder = Path(folder)
-    try:
-        marker = json.loads((folder / SNIPPET_MARKER).read_text(encoding="utf-8"))
-        if isinstance(marker, dict) and marker.get("format") == SNIPPET_FORMAT:
-            return True
-    except (OSError, ValueError):
-        pass
-    try:
-        entries = [e for e in folder.iterdir() if not e.name.startswith(".")]
-    except OSError:
-        return False
-    return bool(entries) and all(_SNIPPET_NAME.match(e.name) and e.is_file() for e in entries)
+    """A folder ``vo-eval snippets`` may write into: every file in it (hidden ones aside) is
+    one the folder's ledger records with its present bytes. NNNNNN.txt files or a
+    ``snippets.json`` the ledger does not record are someone else's."""
+    return not unproven_files(folder)

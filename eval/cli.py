@@ -351,7 +351,8 @@ def _check_outputs(a) -> None:
         from eval.ate5 import owned_snippet_folder
 
         check_output_dir(a.out, "--out", owned_snippet_folder,
-                         "snippets.json, or only NNNNNN.txt snippets", inputs=reads)
+                         "ledger .vo-written.json recording each of them unchanged",
+                         inputs=reads)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,14 +11,16 @@ run directory or a folder of someone's files; each command that writes asks here
   --out``, ``vo-train --out``, ...): refused when it is a file, is or contains an input, or
   holds files without the marker that proves this command wrote the folder.
 - :func:`check_run_overwrite` for ``vo-run --overwrite``: only a directory that proves it is
-  a run (its manifest and its files) and holds nothing but what a run writes, or files the
-  ledger below proves the toolkit wrote, is replaced.
-- :func:`write_owned` / :func:`written_by_toolkit` / :func:`check_replaceable`: the ledger
-  ``.vo-written.json`` of a folder records the SHA-256 of each file a command wrote there
-  under a name it was given (vo-eval's tables, ``ape.zip`` and ``--plot`` PNGs, vo-viz's
-  ``--out`` / ``--ply``, the depth ``.npz``). A file is the toolkit's only while its bytes
-  are still the recorded ones: one the user edited or made is never overwritten (by
-  :func:`check_output_file`) or removed (by :func:`check_run_overwrite`).
+  a run (its manifest and its files) and holds nothing but files the ledger below proves the
+  toolkit wrote is replaced (:func:`run_removal_plan`; a run older than its ledger by the
+  type and content of each file), and then only those files go (:func:`remove_run_files`).
+- :func:`write_owned` / :func:`written_by_toolkit` / :func:`check_replaceable` /
+  :func:`record_many`: the ledger ``.vo-written.json`` of a folder records the SHA-256 of
+  each file a command wrote there (every file of a run, vo-eval's tables, ``ape.zip``,
+  ``--plot`` PNGs and snippets, vo-viz's ``--out`` / ``--ply``, the depth ``.npz``). A file
+  is the toolkit's only while its bytes are still the recorded ones: one the user edited or
+  made is never overwritten (by :func:`check_output_file`) or removed (by
+  :func:`check_run_overwrite`, ``vo-eval snippets``).
 
 Every refusal is an :class:`OutputPathError` (a :class:`rundir.errors.FormatError`, so a
 ValueError: the command lines print it as one line and exit 2) naming the flag and path.
@@ -31,17 +33,18 @@ import json
 import os
 import re
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rundir.errors import FormatError
 
 PathLike = str | os.PathLike
 
-#: What vo-run writes into a run directory (docs/run-directory.md), and ``recording.rrd``,
-#: vo-viz's default output there: the only entries ``vo-run --overwrite`` may remove.
+#: The names vo-run writes into a run directory (docs/run-directory.md): no other command
+#: writes there under them. What ``vo-run --overwrite`` may remove the ledger decides
+#: (:func:`run_removal_plan`), not these names.
 RUN_FILES = frozenset({"run.json", "poses.txt", "poses_tum.txt", "motions.txt", "times.txt",
                        "depth", "objects.jsonl", "object_tracks.json", "gt_poses.txt"})
-RUN_REMOVABLE = RUN_FILES | {"recording.rrd"}
 #: The ledger of the files the toolkit wrote into a folder (name -> sha256).
 LEDGER = ".vo-written.json"
 LEDGER_FORMAT = "vo-written"
@@ -199,7 +202,8 @@ def run_dir_proof(path: PathLike) -> str | None:
 
 
 def check_run_overwrite(out: PathLike) -> None:
-    """``vo-run --overwrite OUT``: OUT must prove it is a run and hold only run files."""
+    """``vo-run --overwrite OUT``: OUT must prove it is a run and hold only files the toolkit
+    can prove it wrote (:func:`run_removal_plan`)."""
     from rundir.format import RUN_FORMAT
 
     out = Path(out)
@@ -211,21 +215,190 @@ def check_run_overwrite(out: PathLike) -> None:
         raise OutputPathError(f"{out} exists and is not a run directory ({why}; a run has a "
                               f"run.json with \"format\": \"{RUN_FORMAT}\" and its files); "
                               f"--overwrite replaces only runs, so remove or rename it yourself")
-    ledger_ok = _read_ledger(out) is not None
-
-    def removable(e: Path) -> bool:
-        if e.name in RUN_REMOVABLE:
-            return True
-        if e.name == LEDGER:
-            return ledger_ok
-        return written_by_toolkit(e)  # vo-eval's tables, zips, plots with unchanged bytes
-
-    foreign = sorted(e.name for e in out.iterdir() if not removable(e))
+    foreign = run_removal_plan(out).foreign
     if foreign:
-        raise OutputPathError(f"{out} holds files a run does not write ({', '.join(foreign[:5])}"
+        raise OutputPathError(f"{out} holds files a run does not write or that changed since "
+                              f"the toolkit wrote them ({', '.join(foreign[:5])}"
                               f"{', ...' if len(foreign) > 5 else ''}); --overwrite would delete "
                               f"them: move them out first (files vo-eval wrote there go with "
                               f"the run while unchanged)")
+
+
+#: The ``by`` of the ledger entries vo-run records for the files of a run it wrote.
+RUN_LEDGER_BY = "vo-run"
+#: Columns of each numeric table a run writes (a run older than its ledger is checked by them).
+_RUN_TABLES = {"poses.txt": 12, "motions.txt": 12, "gt_poses.txt": 12, "poses_tum.txt": 8,
+               "times.txt": 1}
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+@dataclass
+class RemovalPlan:
+    """What replacing a run may remove (``files``, then the emptied ``folders``, deepest
+    first, the ledger last) and what it may not (``foreign``: paths relative to the run)."""
+
+    files: list[Path] = field(default_factory=list)
+    folders: list[Path] = field(default_factory=list)
+    foreign: list[str] = field(default_factory=list)
+
+
+def run_removal_plan(out: PathLike, was: PathLike | None = None) -> RemovalPlan:
+    """Sort every entry of the run directory ``out`` into what may go with the run and what
+    may not; the type and the bytes decide, never the name alone.
+
+    A file may go when a ledger records its present bytes: the run's own ``.vo-written.json``
+    (vo-run records each file it writes, ``depth/NNNNNN.npy`` included, and vo-eval / vo-viz
+    theirs: ``recording.rrd`` only so), or, in a subfolder, that folder's. A run written
+    before vo-run kept a ledger is checked by type and content instead: each table a regular
+    file of numbers in its columns, ``objects.jsonl`` JSON lines, ``depth/`` NNNNNN.npy
+    arrays, and ``gt_poses.txt`` only where its run.json names it as the run's copy. A
+    symlink, a device, a folder that holds anything not provable: never. ``was``: the path
+    the run was written to, where it has been renamed aside since (``out`` by default).
+    """
+    out = Path(out)
+    was = Path(was) if was is not None else out
+    top = _read_ledger(out)
+    by_run = top is not None and any(isinstance(e, dict) and e.get("by") == RUN_LEDGER_BY
+                                     for e in top.values())
+    manifest = None
+    if not by_run:
+        try:
+            manifest = json.loads((out / "run.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            manifest = None
+
+    def ours(p: Path, rel: str) -> bool:
+        entry = (top or {}).get(rel)
+        if isinstance(entry, dict):
+            try:
+                if entry.get("sha256") == sha256_file(p):
+                    return True
+            except OSError:
+                return False
+        if "/" in rel and written_by_toolkit(p):
+            return True
+        return not by_run and _old_run_file(p, rel, manifest, was)
+
+    plan = RemovalPlan()
+    _sort_entries(out, "", ours, plan)
+    if (out / LEDGER).is_file() and not (out / LEDGER).is_symlink() and top is not None:
+        plan.files.append(out / LEDGER)  # last: until then the files it records stay proven
+    return plan
+
+
+def _sort_entries(folder: Path, prefix: str, ours, plan: RemovalPlan) -> bool:
+    """Add ``folder``'s entries to ``plan``; True when every one of them may go."""
+    import stat
+
+    try:
+        entries = sorted(folder.iterdir())
+    except OSError:
+        plan.foreign.append(prefix.rstrip("/") or ".")
+        return False
+    clean = True
+    for e in entries:
+        rel = prefix + e.name
+        if rel == LEDGER:
+            continue  # the run's ledger: decided by the caller
+        try:
+            mode = os.lstat(e).st_mode
+        except OSError:
+            continue  # gone meanwhile: nothing to remove
+        if stat.S_ISDIR(mode):
+            if _sort_entries(e, rel + "/", ours, plan):
+                plan.folders.append(e)
+            else:
+                clean = False
+        elif stat.S_ISREG(mode) and (ours(e, rel) or (e.name == LEDGER and prefix
+                                                       and _read_ledger(folder) is not None)):
+            plan.files.append(e)
+        else:
+            plan.foreign.append(rel)
+            clean = False
+    return clean
+
+
+def _old_run_file(p: Path, rel: str, manifest, out: Path) -> bool:
+    """A file of a run written before vo-run kept a ledger, by its type and content."""
+    try:
+        if rel == "run.json":
+            return True  # run_dir_proof read it as a vo-run manifest
+        if rel.startswith("depth/"):
+            with open(p, "rb") as fh:
+                return bool(_DEPTH_NAME.match(p.name)) and rel.count("/") == 1 \
+                    and fh.read(len(_NPY_MAGIC)) == _NPY_MAGIC
+        if rel == "gt_poses.txt" and not _names_its_gt_copy(manifest, out):
+            return False  # the run never wrote one: the user's
+        if rel in _RUN_TABLES:
+            return _numeric_table(p, _RUN_TABLES[rel])
+        if rel == "objects.jsonl":
+            lines = p.read_text(encoding="utf-8").splitlines()
+            return all(isinstance(json.loads(line), dict) for line in lines if line.strip())
+        if rel == "object_tracks.json":
+            data = json.loads(p.read_text(encoding="utf-8"))
+            return isinstance(data, dict) and isinstance(data.get("tracks"), list)
+    except (OSError, ValueError):
+        return False
+    return False
+
+
+def _names_its_gt_copy(manifest, out: Path) -> bool:
+    """run.json's ``gt_poses`` is the run's own ``gt_poses.txt`` (also once the run moved)."""
+    gt = manifest.get("gt_poses") if isinstance(manifest, dict) else None
+    if not isinstance(gt, str) or Path(gt).name != "gt_poses.txt":
+        return False
+    parent = Path(gt).parent
+    return _same_file(parent, out) or parent.name == out.name
+
+
+def _numeric_table(p: Path, columns: int) -> bool:
+    for line in p.read_text(encoding="utf-8").splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != columns:
+            return False
+        for v in parts:
+            float(v)
+    return True
+
+
+def remove_run_files(out: PathLike, was: PathLike | None = None) -> list[str]:
+    """Remove what :func:`run_removal_plan` proves may go from ``out`` (never a whole tree at
+    once: file by file, then each folder only while empty) and ``out`` itself when nothing is
+    left (``was``: as :func:`run_removal_plan`). Returns the names of the entries of ``out``
+    that stay (sorted)."""
+    out = Path(out)
+    plan = run_removal_plan(out, was)
+    for f in plan.files:
+        try:
+            f.unlink()
+        except FileNotFoundError:
+            pass
+    for d in plan.folders:
+        try:
+            os.rmdir(d)
+        except OSError:
+            pass  # something appeared in it: it stays
+    try:
+        os.rmdir(out)
+        return []
+    except OSError:
+        try:
+            return sorted(e.name for e in out.iterdir())
+        except OSError:
+            return []
+
+
+def unproven_files(folder: PathLike) -> list[str]:
+    """The entries of ``folder`` (its hidden ones aside) that its ledger does not record with
+    their present bytes: what nothing may overwrite or remove there (sorted)."""
+    folder = Path(folder)
+    try:
+        entries = sorted(e for e in folder.iterdir() if not e.name.startswith("."))
+    except OSError:
+        return []
+    return [e.name for e in entries if not written_by_toolkit(e)]
 
 
 def sha256_file(path: Path) -> str:
@@ -298,13 +471,29 @@ def write_owned(path: PathLike, data: bytes, by: str) -> Path:
 
 def record_written(path: PathLike, by: str) -> None:
     """Add ``path`` (a file just written atomically) with its SHA-256 to the ledger."""
+    p = Path(path)
+    record_many(p.parent, {p.name: sha256_file(p)}, by)
+
+
+def record_many(folder: PathLike, written: dict[str, str], by: str,
+                removed: Iterable[str] = ()) -> None:
+    """One update of ``folder``'s ledger: ``written`` (a name, or a path relative to the folder
+    such as ``depth/000000.npy``, -> the SHA-256 of the bytes written there) recorded as
+    ``by``'s, the ``removed`` names dropped. A ``.vo-written.json`` that is not a ledger is
+    left as it is (the files are then not provably the toolkit's: refused later, never lost).
+    """
     from rundir.atomic import write_text_atomic
 
-    p = Path(path)
-    files = _read_ledger(p.parent)
+    folder = Path(folder)
+    files = _read_ledger(folder)
     if files is None:
         return
-    files = dict(files)
-    files[p.name] = {"sha256": sha256_file(p), "by": by}
-    write_text_atomic(p.parent / LEDGER, json.dumps(
-        {"format": LEDGER_FORMAT, "version": 1, "files": files}, indent=1, sort_keys=True) + "\n")
+    files = {k: v for k, v in files.items() if k not in set(removed)}
+    files.update({name: {"sha256": sha, "by": by} for name, sha in written.items()})
+    write_text_atomic(folder / LEDGER, ledger_text(files))
+
+
+def ledger_text(files: dict) -> str:
+    """The text of a ledger recording ``files`` (name -> {"sha256", "by"})."""
+    return json.dumps({"format": LEDGER_FORMAT, "version": 1, "files": files}, indent=1,
+                      sort_keys=True) + "\n"

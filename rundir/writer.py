@@ -1,13 +1,18 @@
 """Writing the run directory (format: docs/run-directory.md), complete or absent.
 
 :class:`RunWriter` streams a run into ``RUN_DIR.partial-<pid>`` and renames it into place as
-its last act; ``--overwrite`` replaces only a directory whose ``run.json`` says it is a run,
-never one that is or contains the input (:func:`check_out_dir`); ``.partial-PID`` folders of
-dead runs are removed (:func:`remove_stale_partials`). Torch-free: ``vo`` writes with it.
+its last act, with a ledger (``.vo-written.json``) of the SHA-256 of every file it wrote;
+``--overwrite`` replaces only a directory whose ``run.json`` says it is a run and whose files
+the ledger proves the toolkit's, never one that is or contains the input
+(:func:`check_out_dir`), and removes only those files (:func:`replace_run`); ``.partial-PID``
+folders of dead runs are removed (:func:`remove_stale_partials`). Torch-free: ``vo`` writes
+with it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import platform
@@ -21,7 +26,15 @@ import numpy as np
 from rundir.atomic import write_text_atomic
 from rundir.format import RUN_FORMAT, RUN_FORMAT_VERSION
 from rundir.kitti import format_times, pose_line
-from rundir.outputs import OutputPathError, check_run_overwrite
+from rundir.outputs import (
+    LEDGER,
+    RUN_LEDGER_BY,
+    OutputPathError,
+    check_run_overwrite,
+    ledger_text,
+    remove_run_files,
+    sha256_file,
+)
 
 
 def package_versions() -> dict[str, str]:
@@ -96,6 +109,65 @@ def remove_stale_partials(out: Path) -> list[Path]:
     return removed
 
 
+def _free_name(path: Path, tag: str) -> Path:
+    """``PATH.TAG-PID``, or with ``-N`` after it, whichever name is free."""
+    base = path.with_name(f"{path.name}.{tag}-{os.getpid()}")
+    candidate, n = base, 1
+    while candidate.exists() or candidate.is_symlink():
+        candidate, n = base.with_name(f"{base.name}-{n}"), n + 1
+    return candidate
+
+
+def _move_back(src: Path, dst: Path) -> bool:
+    """Move ``src`` to ``dst`` only if nothing is there (never over an entry of the new run)."""
+    if dst.exists() or dst.is_symlink():
+        return False
+    try:
+        if src.is_dir() and not src.is_symlink():
+            os.rename(src, dst)  # fails onto a folder that is not empty or a file
+        else:
+            os.link(src, dst, follow_symlinks=False)  # fails when dst appeared meanwhile
+            os.unlink(src)
+    except OSError:
+        return False
+    return True
+
+
+def replace_run(out: Path, new: Path) -> list[Path]:
+    """Put the finished run ``new`` in place of the old run ``out``, losing nothing.
+
+    The old run is renamed aside first (one atomic step: from then on nothing can be added to
+    it by its name), the new one renamed into place, and only then is the old one checked
+    against its ledger (:func:`rundir.outputs.remove_run_files`): its proven files are
+    removed one by one; anything else, a file that appeared after the last check or one
+    changed since the run wrote it, is moved back into the run where its name is free, else
+    kept in ``OUT.old-PID/``. Each is reported on stderr. Returns the paths kept.
+    """
+    old = _free_name(out, "old")
+    os.replace(out, old)
+    os.replace(new, out)
+    left = remove_run_files(old, was=out)
+    kept, back = [], []
+    for name in left:
+        if _move_back(old / name, out / name):
+            back.append(out / name)
+        else:
+            kept.append(old / name)
+    if not kept:
+        try:
+            os.rmdir(old)
+        except OSError:
+            kept.append(old)
+    if back:
+        print(f"vo-run: note: {', '.join(p.name for p in back)} appeared in {out} while the "
+              f"run was replaced; left in the new run (not deleted)", file=sys.stderr)
+    if kept:
+        print(f"vo-run: note: {old} keeps what the old run held that the toolkit cannot "
+              f"prove it wrote ({', '.join(p.name for p in kept)}: added or changed after "
+              f"the check); nothing of it was deleted", file=sys.stderr)
+    return back + kept
+
+
 class RunWriter:
     """Streams a run into ``RUN_DIR.partial-<pid>`` and renames it to ``RUN_DIR`` on success.
 
@@ -118,6 +190,8 @@ class RunWriter:
         self._poses = open(self.tmp / "poses.txt", "w")  # noqa: SIM115
         self._motions = open(self.tmp / "motions.txt", "w")  # noqa: SIM115
         self._objects = None
+        self._hashes: dict[str, str] = {}  # the ledger's entries known as they were written
+        self.kept: list[Path] = []  # what replacing an old run left in place (finish)
         self.frames_written = 0
         self.T_w_k = np.eye(4)
 
@@ -140,7 +214,13 @@ class RunWriter:
         depth = np.asarray(depth, dtype=np.float32).squeeze()
         if depth.ndim != 2:
             raise ValueError(f"depth must be (H, W), got {depth.shape}")
-        np.save(self.tmp / "depth" / f"{frame:06d}.npy", depth.astype(np.float16))
+        buf = io.BytesIO()
+        np.save(buf, depth.astype(np.float16))
+        data = buf.getvalue()
+        name = f"depth/{frame:06d}.npy"
+        with open(self.tmp / name, "wb") as fh:
+            fh.write(data)
+        self._hashes[name] = hashlib.sha256(data).hexdigest()
         self.frames_written += 1
 
     def add_object(self, record: dict) -> None:
@@ -168,8 +248,21 @@ class RunWriter:
             f"{qi[0]:.9f} {qi[1]:.9f} {qi[2]:.9f} {qi[3]:.9f}\n"
             for t, p, qi in zip(times[:len(poses)], poses, q)))
 
+    def _write_ledger(self, manifest_text: str) -> None:
+        """The ledger of every file of the run (those written beside this writer, such as
+        ``gt_poses.txt``, too: the partial folder is this writer's alone) and of ``run.json``,
+        whose text is given, before it is written."""
+        written = dict(self._hashes)
+        for p in sorted(self.tmp.rglob("*")):
+            rel = p.relative_to(self.tmp).as_posix()
+            if p.is_file() and not p.is_symlink() and rel not in written:
+                written[rel] = sha256_file(p)
+        written["run.json"] = hashlib.sha256(manifest_text.encode("utf-8")).hexdigest()
+        files = {rel: {"sha256": sha, "by": RUN_LEDGER_BY} for rel, sha in written.items()}
+        write_text_atomic(self.tmp / LEDGER, ledger_text(files))
+
     def finish(self, manifest: dict) -> Path:
-        """Close the files, write ``run.json`` last and move the run into place."""
+        """Close the files, write the ledger, ``run.json`` last, and move the run into place."""
         for f in (self._poses, self._motions, self._objects):
             if f is not None:
                 f.flush()
@@ -178,7 +271,9 @@ class RunWriter:
         self.write_tum_poses()
         manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
                     "versions": package_versions()}
-        self.write_json("run.json", manifest)
+        text = json.dumps(manifest, indent=1) + "\n"
+        self._write_ledger(text)
+        write_text_atomic(self.tmp / "run.json", text)
         try:
             # again at the end: a directory may have appeared at the run's name meanwhile
             check_out_dir(self.out, self.overwrite)
@@ -190,10 +285,7 @@ class RunWriter:
             os.rmdir(self.out)  # the empty folder --out named
             os.replace(self.tmp, self.out)
         elif self.out.exists():
-            old = self.out.with_name(f"{self.out.name}.old-{os.getpid()}")
-            os.replace(self.out, old)
-            os.replace(self.tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)  # check_run_overwrite: only run files
+            self.kept = replace_run(self.out, self.tmp)
         else:
             os.replace(self.tmp, self.out)
         return self.out

@@ -52,11 +52,13 @@ def test_overwrite_replaces_a_previous_run(tmp_path):
     run_sequence(seq, GroundTruthModel(gt), out,
                  RunOptions(inference=InferenceOptions(size=(32, 16)),
                             output=OutputOptions(progress=False)))
-    (out / "poses.txt").write_text("old run\n")  # a run file: replaced
-    run_sequence(seq, GroundTruthModel(gt), out,
+    # a shorter run of another sequence replaces it (a run file edited since is refused:
+    # tests/test_ledger_overwrite.py)
+    gt4 = write_coded_sequence(tmp_path, "d", 4)
+    run_sequence(open_sequence("d", tmp_path), GroundTruthModel(gt4), out,
                  RunOptions(inference=InferenceOptions(size=(32, 16)),
                             output=OutputOptions(overwrite=True, progress=False)))
-    assert (out / "poses.txt").read_text() != "old run\n" and (out / "run.json").is_file()
+    assert len((out / "poses.txt").read_text().splitlines()) == 4 and (out / "run.json").is_file()
 
 
 @pytest.mark.parametrize("where", ["sequence", "data_root", "above"])
