@@ -1,7 +1,7 @@
 """The distilled student against the teacher under ``--pose geometric``: the gate figures of
 :data:`vo.inference.lite.LITE_GEOMETRIC_GATE`.
 
-    python bench/bench_lite_geometric.py [--student CKPT] [--teacher CKPT] [--clips 04,06,01]
+    python3 -m bench.bench_lite_geometric [--student CKPT] [--teacher CKPT] [--clips 04,06,01]
         [--configs onnx/int8,onnx/fp32] [--frames 51] [--height 1.65] [--threads N]
         [--json OUT]
 
@@ -24,13 +24,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import (
+    KITTI_MINI,
+    REPO,
+    SHIPPED_CHECKPOINT,
+    check_results_path,
+    vo_run,
+    write_results,
+)
 
 CKPTS = REPO / "vo" / "checkpoints"
 
@@ -42,16 +46,15 @@ def _run(ckpt: str, clip: str, config: str, args, out: Path) -> dict:
     from vo.data import read_kitti_poses
 
     backend, precision = config.split("/")
-    cmd = [sys.executable, "-m", "vo.run", clip, "--data-root", args.data_root,
-           "--frames", f"0:{args.frames}", "--pose", "geometric", "--camera-height",
-           str(args.height), "--checkpoint", ckpt, "--backend", backend, "--precision",
-           precision, "--no-eval", "--out", str(out), "--overwrite"]
+    argv = [clip, "--data-root", args.data_root, "--frames", f"0:{args.frames}", "--pose",
+            "geometric", "--camera-height", str(args.height), "--checkpoint", ckpt,
+            "--backend", backend, "--precision", precision]
     if args.threads:
-        cmd += ["--threads", str(args.threads)]
-    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})
-    if p.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+        argv += ["--threads", str(args.threads)]
+    try:
+        vo_run(argv, out)
+    except RuntimeError as exc:
+        raise SystemExit(str(exc)) from None
     res = evaluate_run(out)
     length = float(path_distances(read_kitti_poses(out / "poses.txt"))[-1])
     return {"ate5": float(res["ate5_mean"]), "path_m": length}
@@ -90,9 +93,8 @@ def gate_figures(rows: list[dict]) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--student", default=str(CKPTS / "struct2depth_synth_lite.safetensors"))
-    p.add_argument("--teacher", default=str(CKPTS / "struct2depth_synth.safetensors"))
-    p.add_argument("--data-root", default=str(REPO.parent / "shared" / "data"
-                                              / "kitti-odometry-mini"))
+    p.add_argument("--teacher", default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--data-root", default=str(KITTI_MINI))
     p.add_argument("--clips", default="04,06,01")
     p.add_argument("--configs", default="onnx/int8,onnx/fp32")
     p.add_argument("--frames", type=int, default=51)
@@ -100,6 +102,7 @@ def main() -> int:
     p.add_argument("--threads", type=int)
     p.add_argument("--json")
     args = p.parse_args()
+    check_results_path(args.json)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     from rundir.outputs import sha256_file
     from vo.inference.gates import Gate
@@ -122,8 +125,7 @@ def main() -> int:
     print(f"\nfigures: {figs}\nsha256: {gate.sha256}\n"
           f"gate (ATE5 within +3 %, path length within +-1 %): "
           f"{'PASS' if gate.passed else 'FAIL: ' + ', '.join(gate.failing())}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    write_results(args.json, out)
     return 0
 
 
