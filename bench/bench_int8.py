@@ -12,7 +12,7 @@ frames scored), and each variant's depth is compared with ONNX Runtime fp32's on
 
 * the held-out synthetic gate sequences of ``bench_precision.py`` (seeds 9101 / 9102, rendered
   here): mean and 99th percentile of |log(d_int8 / d_fp32)| over every pixel, and the depth
-  Abs Rel against ground truth (median-scaled, ``bench_learning.evaluate``'s), relative to
+  Abs Rel against ground truth (median-scaled, ``bench.common.depth_abs_rel``'s), relative to
   fp32's (the gate: within +1 %);
 * frames of KITTI 04 (validation) and drive 0005: mean |log ratio| (no ground truth used).
 

@@ -6,7 +6,7 @@
 For every configuration (torch fp32 with batch norm folded, torch bf16 (ego-motion net in fp32,
 vo-run's choice), torch bf16 with the ego-motion net in bf16 too, onnx fp32, onnx int8):
 
-* depth Abs Rel (median-scaled, per image, as ``bench_learning.evaluate``) on held-out synthetic
+* depth Abs Rel (median-scaled, per image, as ``bench.common.depth_abs_rel``) on held-out synthetic
   frames (two sequences rendered here with seeds no training recipe uses), gate: within 1%
   (relative) of the fp32 model's Abs Rel;
 * 5-frame ATE of a full ``vo-run`` (:func:`vo.inference.engine.run_sequence`, baseline mode) on the real
