@@ -50,7 +50,11 @@ from bench.common import (
 )
 
 CKPTS = REPO / "vo" / "checkpoints"
-GATE = {"abs_rel": 0.01, "ate5": 0.02}  # relative tolerance of the student against the teacher
+#: this script's rows -> the figures of vo.inference.lite.LITE_GATE (the record holds the
+#: thresholds: the student's figure relative to the teacher's)
+GATE_NAMES = {"synth test1 abs_rel": "synthetic test1 Abs Rel", "synth test2 abs_rel":
+              "test2 Abs Rel", "raw 0005 abs_rel": "drive 0005 Abs Rel",
+              "kitti 04 ate5": "04 5-frame ATE"}
 
 
 def _vo_run(args_list: list[str], out: Path) -> dict:
@@ -242,22 +246,32 @@ def accuracy(args) -> dict:
                 for label in models:
                     if r["what"].startswith(label + " "):
                         rows[label][f"raw {label_d} abs_rel"] = r["abs_rel"]
-    held = ("kitti 07", "raw 0009")
-    print("\n### Accuracy, torch fp32 at 416x128 (student gate: Abs Rel within +1 %, 5-frame "
-          "ATE within +2 % of the teacher's; held-out rows are not gated)\n")
+    return student_gate(rows)
+
+
+def student_gate(rows: dict) -> dict:
+    """The gate's table and verdict of ``rows`` (``{"teacher": {row: value}, "student": ...}``)
+    against :data:`vo.inference.lite.LITE_GATE`'s thresholds; its figures in the record's
+    names, to be recorded there."""
+    from vo.inference.gates import Gate
+    from vo.inference.lite import LITE_GATE
+
+    figures = {GATE_NAMES[k]: round(rows["student"][k] / t - 1, 4)
+               for k, t in rows["teacher"].items() if k in GATE_NAMES}
+    gate = Gate(figures=figures, thresholds=LITE_GATE.thresholds)
+    print(f"\n### Accuracy, torch fp32 at 416x128 (student gate: {gate.thresholds_text()} of "
+          "the teacher's; held-out rows are not gated)\n")
     print("| | teacher | student | student / teacher | gate |")
     print("|---|---|---|---|---|")
-    passed = True
     for key, t in rows["teacher"].items():
         s = rows["student"][key]
-        tol = GATE["ate5"] if key.endswith("ate5") else GATE["abs_rel"]
-        ok = s <= t * (1 + tol)
-        gated = not key.startswith(held)
-        passed &= ok or not gated
-        print(f"| {key} | {t:.4f} | {s:.4f} | {s / t - 1:+.1%} | "
-              f"{('pass' if ok else 'FAIL') if gated else 'held out'} |")
-    print(f"\nstudent gate: {'PASS' if passed else 'FAIL'}")
-    return {"rows": rows, "passed": passed}
+        name = GATE_NAMES.get(key)
+        verdict = "held out" if name is None else (
+            "FAIL" if any(f.startswith(name + " ") for f in gate.failing()) else "pass")
+        print(f"| {key} | {t:.4f} | {s:.4f} | {s / t - 1:+.1%} | {verdict} |")
+    print(f"\nstudent gate: {'PASS' if gate.passed else 'FAIL: ' + ', '.join(gate.failing())}"
+          f"\nLITE_GATE figures: {figures}")
+    return {"rows": rows, "figures": figures, "passed": gate.passed}
 
 
 def main() -> int:

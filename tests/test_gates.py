@@ -167,3 +167,34 @@ def test_vo_run_asks_for_the_gate_of_its_pose(monkeypatch, pose):
     ckpt, *_rest, why = _load_checkpoint(args, "cpu")
     want = lite.LITE_CHECKPOINT if LITE_GATES[pose].passed else SHIPPED_CHECKPOINT
     assert Path(ckpt) == want and f"--pose {pose}" in why, why
+
+
+def test_bench_lite_names_the_records_figures_and_uses_its_thresholds(capsys):
+    """bench_lite's verdict is LITE_GATE's thresholds applied to its rows, under the names the
+    record holds."""
+    from bench.bench_lite import GATE_NAMES, student_gate
+
+    assert set(GATE_NAMES.values()) == set(LITE_GATES["net"].thresholds)
+    teacher = dict.fromkeys(GATE_NAMES, 0.1) | {"kitti 07 ate5": 0.1}
+    ok = student_gate({"teacher": teacher, "student": {**teacher, "kitti 04 ate5": 0.1015,
+                                                       "kitti 07 ate5": 0.5}})
+    assert ok["passed"] and ok["figures"]["04 5-frame ATE"] == pytest.approx(0.015)
+    bad = student_gate({"teacher": teacher, "student": {**teacher, "kitti 04 ate5": 0.1025}})
+    assert not bad["passed"] and "FAIL: 04 5-frame ATE" in capsys.readouterr().out
+
+
+def test_bench_lite_geometric_records_the_worst_path():
+    """Each geometric gate figure is the worse of the paths measured: the largest 5-frame ATE
+    ratio, the path-length ratio farthest from 1; named as the record's thresholds."""
+    from bench.bench_lite_geometric import gate_figures
+
+    rows = [{"clip": c, "config": cfg, "ate5_rel": a, "path_rel": p}
+            for c in ("04", "06", "01")
+            for cfg, a, p in (("onnx/int8", 0.01, -0.008), ("onnx/fp32", 0.02, 0.005))]
+    figs = gate_figures(rows)
+    assert set(figs) == set(lite.LITE_GEOMETRIC_THRESHOLDS)
+    assert figs["04 5-frame ATE"] == 0.02 and figs["06 path length"] == -0.008
+    gate = Gate(figures=figs, thresholds=lite.LITE_GEOMETRIC_THRESHOLDS)
+    assert gate.passed
+    rows[0]["path_rel"] = -0.011
+    assert not replace(gate, figures=gate_figures(rows)).passed
