@@ -35,6 +35,7 @@ ALLOWED_WIDE = {
     "viz/screenshot.py:_screenshot_with",
     "vo/inference/geometric.py:_road_measure",
     "vo/inference/geometric_objects.py:object_motion",
+    "vo/inference/lite.py:choose_checkpoint",
     "vo/inference/road_scale.py:road_length",
     "vo/method/model.py:reconstruct_middle",
     "vo/training/distill.py:_train",
@@ -47,6 +48,7 @@ ALLOWED_LONG = {
     "vo/inference/geometric.py",
     "vo/method/checkpoint.py",
     "vo/method/model.py",
+    "vo/training/distill.py",  # another helper's now
     "tests/test_nothing_lost.py",
     "tests/test_reliability.py",
 }

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from tests.test_own_footage import write_folder, write_video
-from vo.cli.depth_cli import colourise, main, read_ply_vertices
+from vo.cli.depth_cli import main
+from vo.inference.depth_run import colourise, read_ply_vertices
 
 
 def test_colour_map_uses_a_robust_range():
@@ -152,7 +153,7 @@ ROAD_K_NATIVE = "37.12,61.44,32,16"  # _road's K (0.58 W, 1.92 H, centre) at 64x
 
 
 def test_camera_height_puts_each_frame_in_metres_by_its_ground_plane(tmp_path, monkeypatch):
-    from vo.cli.depth_cli import DepthPredictor
+    from vo.inference.depth_run import DepthPredictor
 
     folder = write_folder(tmp_path / "frames", n=4)
     wall = np.full((128, 416), 5.0, np.float32)
@@ -181,7 +182,7 @@ def test_camera_height_puts_each_frame_in_metres_by_its_ground_plane(tmp_path, m
 
 
 def test_camera_height_without_any_ground_plane_writes_nothing(tmp_path, monkeypatch, capsys):
-    from vo.cli.depth_cli import DepthPredictor
+    from vo.inference.depth_run import DepthPredictor
 
     folder = write_folder(tmp_path / "frames", n=3)
     monkeypatch.setattr(DepthPredictor, "__call__",
@@ -194,3 +195,46 @@ def test_camera_height_without_any_ground_plane_writes_nothing(tmp_path, monkeyp
         assert main([str(folder), "--camera-height", bad, "--out", str(out)]) == 2
         assert "--camera-height must be" in capsys.readouterr().err
     assert not out.exists()
+
+
+class _FlatPredictor:
+    """Stands in for DepthPredictor: a constant depth at a fixed network size."""
+
+    size = (32, 16)
+
+    def __init__(self, checkpoint):
+        self.checkpoint = checkpoint
+
+    def __call__(self, images):
+        return np.full((len(images), 16, 32), 4.0, np.float32)
+
+
+def test_the_engine_takes_a_typed_request(tmp_path):
+    """vo.inference.depth_run runs without vo-depth's flags: a DepthRequest and a predictor."""
+    from vo.inference.depth_run import DepthOutputs, DepthRequest, run_inputs
+
+    folder = write_folder(tmp_path / "frames", n=3)
+    out = tmp_path / "out"
+    request = DepthRequest(inputs=[str(folder)], out=str(out), batch=2, scale=0.5,
+                           units="metres (--scale)", outputs=DepthOutputs(png=False))
+    assert run_inputs(request, _FlatPredictor(tmp_path / "ckpt")) == 3
+    assert sorted(p.name for p in out.iterdir()) == [
+        "000000.npy", "000001.npy", "000002.npy", "depth.json"]
+    np.testing.assert_array_equal(np.load(out / "000001.npy"), np.full((16, 32), 2.0))
+    info = json.loads((out / "depth.json").read_text())
+    assert info["scale"] == 0.5 and info["units"] == "metres (--scale)"
+    assert info["network_size"] == [32, 16] and info["full_res"] is False
+
+
+def test_each_input_without_ply_leaves_K_unused(tmp_path):
+    """Several INPUTs without --ply: none of them assumes a K, the second no more than the
+    first (depth.json says "unused" for each)."""
+    from vo.inference.depth_run import DepthRequest, run_inputs
+
+    a, b = write_folder(tmp_path / "a", n=3), write_folder(tmp_path / "b", n=3)
+    out = tmp_path / "out"
+    assert run_inputs(DepthRequest(inputs=[str(a), str(b)], out=str(out)),
+                      _FlatPredictor(tmp_path / "ckpt")) == 6
+    kinds = [json.loads((out / n / "depth.json").read_text())["intrinsics_source"]["kind"]
+             for n in ("a", "b")]
+    assert kinds == ["unused", "unused"]

@@ -32,7 +32,9 @@ class RunInput:
     footage: FootageOptions = field(default_factory=FootageOptions)
 
 
-def _report_assumed(caught, prog: str) -> None:
+def report_assumed(caught, prog: str) -> None:
+    """``PROG: warning: ...`` on stderr for each caught :class:`IntrinsicsWarning` (an assumed
+    K)."""
     for w in caught:
         if issubclass(w.category, IntrinsicsWarning):
             print(f"{prog}: warning: {w.message}", file=sys.stderr)
@@ -68,7 +70,7 @@ def open_footage(path, options: FootageOptions | None = None, name=None, prog: s
                                     f"({', '.join(VIDEO_SUFFIXES)})")
         except IntrinsicsError as exc:
             raise SequenceError(str(exc)) from None
-    _report_assumed(caught, prog)
+    report_assumed(caught, prog)
     return seq
 
 
