@@ -43,6 +43,7 @@ from bench.common import (
     SHARED_DATA,
     SHIPPED_CHECKPOINT,
     check_results_path,
+    markdown_table,
     path_length,
     write_results,
 )
@@ -204,13 +205,12 @@ def main() -> int:
                                Path(tmp))
     print(f"\n### pose back-ends, {args.checkpoint} at {size[0]}x{size[1]}, "
           f"--camera-height {args.height:g}, torch threads {torch.get_num_threads()}\n")
-    print("| clip | variant | 5-frame ATE (m) | Sim(3) ATE (m) | SE(3) ATE, metres (m) | "
-          "path / GT | ms / frame |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['clip']} | {r['variant']} | {_fmt(r['ate5'], '.4f')} | "
-              f"{_fmt(r['ate_sim3'], '.3f')} | {_fmt(r['ate_se3'], '.3f')} | "
-              f"{_fmt(r['length_ratio'], '.3f')} | {_fmt(r['ms_per_frame'], '.0f')} |")
+    markdown_table(
+        ["clip", "variant", "5-frame ATE (m)", "Sim(3) ATE (m)", "SE(3) ATE, metres (m)",
+         "path / GT", "ms / frame"],
+        [[r["clip"], r["variant"], _fmt(r["ate5"], ".4f"), _fmt(r["ate_sim3"], ".3f"),
+          _fmt(r["ate_se3"], ".3f"), _fmt(r["length_ratio"], ".3f"),
+          _fmt(r["ms_per_frame"], ".0f")] for r in rows])
     write_results(args.json, rows)
     return 0
 

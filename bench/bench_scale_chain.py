@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 from pathlib import Path
 
@@ -150,14 +151,15 @@ def _print_table(rows: list[dict]) -> None:
 
 def main() -> int:
     args = _parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
     if args.anchor is not None:
         if not 0 <= args.anchor <= 1:
-            raise SystemExit("--anchor must be in [0, 1]")
+            print(f"error: --anchor {args.anchor:g}: expected a value in [0, 1]", file=sys.stderr)
+            return 2
         import vo.inference.engine
 
         vo.inference.engine.GROUND_ANCHOR = args.anchor  # read by run_sequence at each run
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     from vo.method.checkpoint import load_model
 
