@@ -24,9 +24,7 @@ VOLATILE = ("timings", "pose.refine.ms_per_pair", "checkpoint.path")
 
 
 def _files(root: Path) -> set[str]:
-    # the ledger (.vo-written.json) holds each file's hash: the files themselves are compared
-    return {str(p.relative_to(root)) for p in root.rglob("*")
-            if p.is_file() and p.name != ".vo-written.json"}
+    return {str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()}
 
 
 def _drop(d: dict, dotted: str) -> bool:

@@ -248,7 +248,8 @@ def run_removal_plan(out: PathLike, was: PathLike | None = None) -> RemovalPlan:
 
     A file may go when a ledger records its present bytes: the run's own ``.vo-written.json``
     (vo-run records each file it writes, ``depth/NNNNNN.npy`` included, and vo-eval / vo-viz
-    theirs: ``recording.rrd`` only so), or, in a subfolder, that folder's. A run written
+    theirs: ``recording.rrd`` only so), or, in a subfolder, that folder's; ``run.json``, the
+    one file of a run the ledger leaves out, when it is a vo-run manifest. A run written
     before vo-run kept a ledger is checked by type and content instead: each table a regular
     file of numbers in its columns, ``objects.jsonl`` JSON lines, ``depth/`` NNNNNN.npy
     arrays, and ``gt_poses.txt`` only where its run.json names it as the run's copy. A
@@ -268,6 +269,8 @@ def run_removal_plan(out: PathLike, was: PathLike | None = None) -> RemovalPlan:
             manifest = None
 
     def ours(p: Path, rel: str) -> bool:
+        if rel == "run.json":
+            return _is_run_manifest(p)  # not in the ledger: it proves itself
         entry = (top or {}).get(rel)
         if isinstance(entry, dict):
             try:
@@ -321,8 +324,6 @@ def _sort_entries(folder: Path, prefix: str, ours, plan: RemovalPlan) -> bool:
 def _old_run_file(p: Path, rel: str, manifest, out: Path) -> bool:
     """A file of a run written before vo-run kept a ledger, by its type and content."""
     try:
-        if rel == "run.json":
-            return True  # run_dir_proof read it as a vo-run manifest
         if rel.startswith("depth/"):
             with open(p, "rb") as fh:
                 return bool(_DEPTH_NAME.match(p.name)) and rel.count("/") == 1 \
@@ -340,6 +341,16 @@ def _old_run_file(p: Path, rel: str, manifest, out: Path) -> bool:
     except (OSError, ValueError):
         return False
     return False
+
+
+def _is_run_manifest(p: Path) -> bool:
+    from rundir.format import RUN_FORMAT
+
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("format") == RUN_FORMAT
 
 
 def _names_its_gt_copy(manifest, out: Path) -> bool:

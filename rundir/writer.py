@@ -248,16 +248,16 @@ class RunWriter:
             f"{qi[0]:.9f} {qi[1]:.9f} {qi[2]:.9f} {qi[3]:.9f}\n"
             for t, p, qi in zip(times[:len(poses)], poses, q)))
 
-    def _write_ledger(self, manifest_text: str) -> None:
+    def _write_ledger(self) -> None:
         """The ledger of every file of the run (those written beside this writer, such as
-        ``gt_poses.txt``, too: the partial folder is this writer's alone) and of ``run.json``,
-        whose text is given, before it is written."""
+        ``gt_poses.txt``, too: the partial folder is this writer's alone) but ``run.json``,
+        which proves itself by its content (its timings would make the ledger differ between
+        two runs that are otherwise byte for byte the same)."""
         written = dict(self._hashes)
         for p in sorted(self.tmp.rglob("*")):
             rel = p.relative_to(self.tmp).as_posix()
             if p.is_file() and not p.is_symlink() and rel not in written:
                 written[rel] = sha256_file(p)
-        written["run.json"] = hashlib.sha256(manifest_text.encode("utf-8")).hexdigest()
         files = {rel: {"sha256": sha, "by": RUN_LEDGER_BY} for rel, sha in written.items()}
         write_text_atomic(self.tmp / LEDGER, ledger_text(files))
 
@@ -271,9 +271,8 @@ class RunWriter:
         self.write_tum_poses()
         manifest = {"format": RUN_FORMAT, "version": RUN_FORMAT_VERSION, **manifest,
                     "versions": package_versions()}
-        text = json.dumps(manifest, indent=1) + "\n"
-        self._write_ledger(text)
-        write_text_atomic(self.tmp / "run.json", text)
+        self._write_ledger()
+        self.write_json("run.json", manifest)
         try:
             # again at the end: a directory may have appeared at the run's name meanwhile
             check_out_dir(self.out, self.overwrite)

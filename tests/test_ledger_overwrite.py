@@ -127,7 +127,9 @@ def test_the_run_ledger_records_every_file_the_run_wrote(tmp_path):
     files = json.loads((out / LEDGER).read_text())["files"]
     on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()} - {LEDGER}
     assert "gt_poses.txt" in on_disk and "depth/000000.npy" in on_disk
-    assert set(files) == on_disk
+    # run.json proves itself (a vo-run manifest); its timings left out, two runs the same
+    # byte for byte have the same ledger
+    assert set(files) == on_disk - {"run.json"}
     for rel, entry in files.items():
         assert entry["by"] == "vo-run"
         assert entry["sha256"] == hashlib.sha256((out / rel).read_bytes()).hexdigest()
@@ -184,11 +186,12 @@ def test_overwrite_replaces_a_run_that_wrote_its_gt_poses(tmp_path, ledger):
     assert not list(tmp_path.glob("run.old-*"))
 
 
-def test_overwrite_keeps_a_run_file_changed_since_the_run_wrote_it(tmp_path):
+@pytest.mark.parametrize("name", ["poses.txt", "depth/000002.npy"])
+def test_overwrite_keeps_a_run_file_changed_since_the_run_wrote_it(tmp_path, name):
     seq, gt, out = _run(tmp_path)
-    (out / "poses.txt").write_text((out / "poses.txt").read_text() + "# my note\n")
+    (out / name).write_bytes((out / name).read_bytes() + b"# my note\n")
     before = _tree(out)
-    with pytest.raises(FileExistsError, match="poses.txt"):
+    with pytest.raises(FileExistsError, match=name):
         run_sequence(seq, GroundTruthModel(gt), out, _opts(overwrite=True))
     assert _tree(out) == before
 
