@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vo.data.image_folder import ImageListSequence, image_size
+from vo.data.image_folder import FrameExtras, ImageListSequence, image_size
 from vo.data.kitti import SequenceError
 
 SPLITS = ("train", "val", "test")
@@ -71,9 +71,9 @@ class CityscapesSequence(ImageListSequence):
         times = np.asarray(frame_numbers, dtype=np.float64) / FRAME_RATE_HZ
         self.split, self.city = split, city
         super().__init__(name, Path(root) / "leftImg8bit_sequence" / split / city, files,
-                         K_file, times, camera=0,
-                         mask_dir=Path(root) / "instances_sequence" / split / city / name,
-                         box=box)
+                         K_file, times, FrameExtras(
+                             camera=0, box=box,
+                             mask_dir=Path(root) / "instances_sequence" / split / city / name))
 
 
 def _index(root: Path, split: str) -> dict[str, dict[str, list[tuple[int, Path]]]]:

@@ -28,6 +28,7 @@ import os
 import re
 import struct
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -96,6 +97,20 @@ def read_class_map(path: Path) -> dict[int, str]:
                             f"names ({exc})") from None
 
 
+@dataclass(frozen=True)
+class FrameExtras:
+    """What an :class:`ImageListSequence` may know beyond its files, K and times."""
+
+    #: camera index (KITTI numbering where it applies)
+    camera: int = 0
+    #: (N, 4, 4) ``T_w_c`` or None
+    poses: np.ndarray | None = None
+    #: where instance masks live (``<frame name>.png`` + ``classes.json``); None: PATH/instances
+    mask_dir: Path | None = None
+    #: crop ``(x0, y0, x1, y1)`` in file pixels served instead of the full frame
+    box: tuple[int, int, int, int] | None = None
+
+
 class ImageListSequence:
     """A sequence given by its image files and one pinhole camera.
 
@@ -105,16 +120,14 @@ class ImageListSequence:
         image_files: the frames, in order.
         K_file: 3x3 intrinsics in pixels of the files (before ``box``).
         times: (N,) seconds.
-        camera: camera index (KITTI numbering where it applies).
-        poses: (N, 4, 4) ``T_w_c`` or None.
-        mask_dir: where instance masks live (``<frame name>.png`` + ``classes.json``).
-        box: crop ``(x0, y0, x1, y1)`` in file pixels served instead of the full frame.
+        extras: camera index, poses, mask folder and crop box (:class:`FrameExtras`; None:
+            camera 0, no poses, PATH/instances, the full frame).
     """
 
     def __init__(self, name: str, path: Path, image_files: list[Path], K_file: np.ndarray,
-                 times: np.ndarray, camera: int = 0, poses: np.ndarray | None = None,
-                 mask_dir: Path | None = None,
-                 box: tuple[int, int, int, int] | None = None):
+                 times: np.ndarray, extras: FrameExtras | None = None):
+        x = extras if extras is not None else FrameExtras()
+        camera, poses, mask_dir, box = x.camera, x.poses, x.mask_dir, x.box
         if not image_files:
             raise SequenceError(f"{path}: no images")
         self.name = str(name)
@@ -293,8 +306,8 @@ def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None
         if rate <= 0:
             raise ValueError(f"fps must be positive, got {fps}")
         times = np.arange(len(files), dtype=np.float64) / rate
-    seq = ImageListSequence(name or folder.name, folder, files, K_file, times, camera=0,
-                            mask_dir=folder / "instances")
+    seq = ImageListSequence(name or folder.name, folder, files, K_file, times,
+                            FrameExtras(camera=0, mask_dir=folder / "instances"))
     seq.K_source = K_source.to_dict()
     if not fps and not times_file.is_file():
         note = (f"{times_file} not found and no frame rate given (--fps): assuming {DEFAULT_FPS:g} Hz "

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vo.data.image_folder import ImageListSequence, list_images
+from vo.data.image_folder import FrameExtras, ImageListSequence, list_images
 from vo.data.kitti import STEREO_PARTNER, SequenceError, read_text_file, stereo_transform
 
 COLOUR_CAMERAS = (2, 3)
@@ -323,8 +323,8 @@ class RawSequence(ImageListSequence):
             T_c_imu = imu_to_rect_camera(date_dir, camera)
             poses = T_c_imu @ oxts_to_poses(oxts) @ np.linalg.inv(T_c_imu)
         super().__init__(f"{drive_dir.name}_0{camera}", drive_dir, files, self.P[:, :3].copy(),
-                         times, camera=camera, poses=poses,
-                         mask_dir=drive_dir / f"instances_0{camera}")
+                         times, FrameExtras(camera=camera, poses=poses,
+                                            mask_dir=drive_dir / f"instances_0{camera}"))
 
     def stereo_partner(self) -> tuple[RawSequence, np.ndarray] | None:
         """The other camera of the rectified pair (00/01 gray, 02/03 colour) and

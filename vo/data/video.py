@@ -252,17 +252,16 @@ def open_videos(root: str | os.PathLike, names: list[str] | None = None, **kwarg
 def subsample(seq, frames=None, every: int | None = None):
     """An image-folder sequence cut to ``frames`` ('A:B', source numbering) and every N-th frame;
     the same sequence when neither is given."""
-    from vo.data.image_folder import ImageListSequence
+    from vo.data.image_folder import FrameExtras, ImageListSequence
 
     if frames is None and every is None:
         return seq
     a, b = parse_frame_range(frames) if isinstance(frames, str) or frames is None else frames
     idx = select_frames(len(seq), 1.0, (a, b), every=every, what=str(seq.path))
     files = [seq.image_files[i] for i in idx]
-    out = ImageListSequence(seq.name, seq.path, files, seq.K_file, seq.times[idx],
-                            camera=seq.camera,
-                            poses=None if seq.poses is None else seq.poses[idx],
-                            mask_dir=seq.mask_dir, box=seq.box)
+    out = ImageListSequence(seq.name, seq.path, files, seq.K_file, seq.times[idx], FrameExtras(
+        camera=seq.camera, poses=None if seq.poses is None else seq.poses[idx],
+        mask_dir=seq.mask_dir, box=seq.box))
     out.K_source = getattr(seq, "K_source", None)
     out.assumptions = list(getattr(seq, "assumptions", None) or [])
     return out
