@@ -31,7 +31,7 @@ LITE_CHECKPOINT = CHECKPOINTS / "struct2depth_synth_lite.safetensors"
 LITE_SIZE = (416, 128)
 
 #: the student's validation against the teacher in baseline mode with ``--pose net``
-#: (``python bench/bench_lite.py --skip speed``, torch fp32, 416x128): figures relative to the
+#: (``python3 -m bench.bench_lite --skip speed``, torch fp32, 416x128): figures relative to the
 #: teacher's; thresholds Abs Rel within +1 %, 5-frame ATE within +2 %; ``sha256`` the file it
 #: was measured on.
 LITE_GATE = Gate(
