@@ -1,4 +1,4 @@
-"""vo-run in every mode on held-out synthetic sequences and real KITTI clips: the tables of the
+r"""vo-run in every mode on held-out synthetic sequences and real KITTI clips: the tables of the
 closing notes of issues 4 and 5.
 
     python3 -m bench.bench_modes --checkpoint vo/checkpoints/struct2depth_synth.safetensors \

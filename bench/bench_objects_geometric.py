@@ -1,4 +1,4 @@
-"""Object motion from the object-motion network vs from each object's own masked corners and
+r"""Object motion from the object-motion network vs from each object's own masked corners and
 the depth (``vo-run --mode motion --object-motion net|geometric``), beside the "every object
 static" baseline (M = I), on held-out synthetic sequences with the shipped checkpoint:
 
