@@ -36,7 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.common import KITTI_MINI, REPO, SHIPPED_CHECKPOINT, interleaved_times
+from bench.common import KITTI_MINI, SHIPPED_CHECKPOINT, interleaved_times
 
 AVX2_ENV = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2",
             "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
@@ -363,7 +363,7 @@ def main() -> int:
                 argv = [a for a in sys.argv[1:]]
                 cmd = [sys.executable, "-m", "bench.bench_fp32_paths", *argv, "--isa", isa,
                        "--json", f.name]
-                subprocess.run(cmd, env=env, check=True, cwd=REPO)
+                subprocess.run(cmd, env=env, check=True)  # the parent's folder and path
         return 0
     res = child(args)
     label = ("CPU without native bf16 (emulated: ONEDNN_MAX_CPU_ISA=AVX2, ATEN_CPU_CAPABILITY="
