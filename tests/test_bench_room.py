@@ -152,6 +152,30 @@ def test_the_index_gives_each_script_its_command():
     assert not without, f"bench/README.md gives no command for: {', '.join(without)}"
 
 
+def quoting_pages(repo: Path, name: str) -> set[str]:
+    """The user pages (README.md, docs/ but the architecture page, which names every module)
+    that name the script ``name`` (``bench/NAME.py``, ``bench.NAME`` or ``NAME.py``)."""
+    pattern = re.compile(rf"\bbench(?:/{name}\.py|\.{name})\b|(?<![\w/.]){name}\.py\b")
+    pages = [repo / "README.md", *sorted((repo / "docs").glob("*.md"))]
+    return {str(p.relative_to(repo)) for p in pages if p.is_file()
+            and p.name != "architecture.md" and pattern.search(p.read_text(encoding="utf-8"))}
+
+
+def test_the_index_names_the_pages_that_quote_each_script():
+    """The index's last column is the set of pages quoting the script: a page that starts (or
+    stops) quoting one updates its row."""
+    rows = re.findall(r"^\| `bench/([a-z0-9_]+)\.py` \|.*\| ([^|]*) \|$",
+                      (BENCH / "README.md").read_text(encoding="utf-8"), re.MULTILINE)
+    assert rows
+    wrong = {}
+    for name, quoted in rows:
+        listed = set(re.findall(r"README\.md|docs/[\w-]+\.md", quoted))
+        actual = quoting_pages(REPO, name)
+        if listed != actual:
+            wrong[name] = f"lists {sorted(listed)}, quoted in {sorted(actual)}"
+    assert not wrong, f"bench/README.md's 'quoted in' column: {wrong}"
+
+
 def test_no_file_under_bench_edits_the_import_path():
     found = {str(p.relative_to(REPO)): import_path_edits(p.read_text(encoding="utf-8"))
              for p in sorted(BENCH.rglob("*.py"))}
@@ -214,3 +238,13 @@ def test_a_missing_or_stale_index_entry_is_found(tmp_path):
     (tmp_path / "README.md").write_text("`python3 -m bench.bench_a` and bench/bench_gone.py; "
                                         "`python3 -m bench.NAME`\n")
     assert unindexed_scripts(tmp_path) == (["bench_b"], ["bench_gone"])
+
+
+def test_the_pages_quoting_a_script_are_found(tmp_path):
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "README.md").write_text("`python3 -m bench.bench_a --x`\n")
+    (tmp_path / "docs" / "a.md").write_text("as bench/bench_a.py measures; bench_ab.py\n")
+    (tmp_path / "docs" / "b.md").write_text("with `bench_a.py --y` (the same)\n")
+    (tmp_path / "docs" / "c.md").write_text("bench_a_b.py, vo/bench_a.py, bench.bench_ab\n")
+    (tmp_path / "docs" / "architecture.md").write_text("`bench/bench_a.py`\n")
+    assert quoting_pages(tmp_path, "bench_a") == {"README.md", "docs/a.md", "docs/b.md"}
