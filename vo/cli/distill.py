@@ -5,12 +5,13 @@ Bad flags and inputs: one line naming the flag, exit 2."""
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
 import torch
 
-from vo.training.distill import RAW_DRIVE, DistillError, distill
+from vo.training.distill import RAW_DRIVE, DistillError, describe_last, distill
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,7 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synth-root", help="root of the synthetic streets (sequences/train*)")
     p.add_argument("--raw-root", help="KITTI raw root holding 2011_09_26/" + RAW_DRIVE)
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--time-limit-s", type=float, default=0.0, help="stop (and export) after")
+    p.add_argument("--time-limit-s", type=float, default=0.0,
+                   help="stop (and export) after this many seconds of training (default 0: no "
+                        "limit)")
+    p.add_argument("--max-nonfinite", type=int, default=10,
+                   help="consecutive steps with a non-finite loss or gradient (each skipped) "
+                        "that stop the run, without an export (default 10)")
     p.add_argument("--stop-at", type=int, default=None,
                    help="stop (and export) at this step, the schedule still --steps long (the "
                         "shipped student is the 2,600-step schedule's step 1,500)")
@@ -47,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-steps", action="store_true", help="also keep step_N.safetensors")
     p.add_argument("--export", help="weights-only file to write at the end (default "
                                     "OUT/student.safetensors)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=int, help="torch CPU threads (>= 1)")
     p.add_argument("--init", help="start from this student checkpoint (a vo-distill export of "
                                   "the same --width) instead of pruning the teacher")
     p.add_argument("--freeze-bn", action="store_true",
@@ -56,33 +62,66 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: (flag, lowest, highest, lowest included, highest included) of each number flag (None: no
+#: upper bound)
+_RANGES = (("width", 0.0, 1.0, False, True), ("decoder_width", 0.0, 1.0, False, False),
+           ("lr", 0.0, 1.0, False, True), ("grad_weight", 0.0, None, True, None),
+           ("real_fraction", 0.0, 1.0, True, True), ("time_limit_s", 0.0, None, True, None),
+           ("steps", 1, None, True, None), ("batch", 1, None, True, None),
+           ("ckpt_every", 1, None, True, None), ("log_every", 1, None, True, None),
+           ("max_nonfinite", 1, None, True, None), ("threads", 1, None, True, None),
+           ("seed", 0, 2**32 - 1, True, True))
+
+
+def _interval(lo, hi, lo_in, hi_in) -> str:
+    if hi is None:
+        return f"{'>=' if lo_in else '>'} {lo}"
+    return f"in {'[' if lo_in else '('}{lo}, {hi}{']' if hi_in else ')'}"
+
+
+def check_args(args) -> None:
+    """Every number flag finite and in its range, before anything is read or written
+    (``--grad-weight nan`` trained a student of NaN weights; ``--lr 0`` one that never moved;
+    ``--threads -2`` was a traceback)."""
+    for name, lo, hi, lo_in, hi_in in _RANGES:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        ok = math.isfinite(value) and (value >= lo if lo_in else value > lo)
+        if hi is not None:
+            ok = ok and (value <= hi if hi_in else value < hi)
+        if not ok:
+            raise DistillError(f"--{name.replace('_', '-')} must be "
+                               f"{_interval(lo, hi, lo_in, hi_in)}, got {value}")
+    if args.decoder_width is None and args.width == 1.0:
+        raise DistillError("--width must be in (0, 1), got 1.0 (width 1 needs --decoder-width)")
+    if args.stop_at is not None and not 1 <= args.stop_at <= args.steps:
+        raise DistillError(f"--stop-at must be in [1, --steps], got {args.stop_at}")
+    if not Path(args.teacher).is_file():
+        raise DistillError(f"--teacher {args.teacher}: no such file")
+    if args.init and not Path(args.init).is_file():
+        raise DistillError(f"--init {args.init}: no such file")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.decoder_width is None and not 0.0 < args.width < 1.0:
-            raise DistillError(f"--width must be in (0, 1), got {args.width}")
-        if args.decoder_width is not None and not (0.0 < args.width <= 1.0
-                                                   and 0.0 < args.decoder_width < 1.0):
-            raise DistillError(f"--decoder-width must be in (0, 1) and --width in (0, 1], got "
-                               f"{args.decoder_width} / {args.width}")
-        if args.stop_at is not None and not 1 <= args.stop_at <= args.steps:
-            raise DistillError(f"--stop-at must be in [1, --steps], got {args.stop_at}")
-        for flag in ("steps", "batch", "ckpt_every", "log_every"):
-            if getattr(args, flag) < 1:
-                raise DistillError(f"--{flag.replace('_', '-')} must be >= 1, got "
-                                   f"{getattr(args, flag)}")
-        if not 0.0 <= args.real_fraction <= 1.0:
-            raise DistillError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
-        if not Path(args.teacher).is_file():
-            raise DistillError(f"--teacher {args.teacher}: no such file")
-        if args.init and not Path(args.init).is_file():
-            raise DistillError(f"--init {args.init}: no such file")
+        check_args(args)
         if args.threads:
             torch.set_num_threads(args.threads)
         distill(args)
-    except (DistillError, ValueError) as exc:
+    except (DistillError, ValueError) as exc:  # CheckpointError, OutputPathError included
         print(f"vo-distill: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only or full disk outside the atomic writes
+        from rundir.errors import os_error_text
+
+        print(f"vo-distill: error: {os_error_text(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vo-distill: interrupted; every file is whole (written atomically); the last "
+              f"checkpoint: {describe_last(args.out)}", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -86,6 +86,23 @@ def describe_checkpoint(path: str | os.PathLike) -> str:
     return f"{path} (step {step})"
 
 
+def checkpoint_header(path: str | os.PathLike) -> dict[str, str] | None:
+    """The string metadata of the checkpoint ``path`` (this module's format), read from the
+    header alone; None when it is not one (absent, a symlink, a folder, not safetensors,
+    another format). The output guards ask it whether a file is the toolkit's to replace."""
+    from safetensors import safe_open
+
+    p = Path(path)
+    if p.is_symlink() or not p.is_file():
+        return None
+    try:
+        with safe_open(str(p), framework="pt", device="cpu") as fh:
+            meta = fh.metadata() or {}
+    except Exception:  # noqa: BLE001 - safetensors' own error for a file that is not one
+        return None
+    return meta if meta.get("format") == FORMAT else None
+
+
 # --------------------------------------------------------------------- file I/O
 
 

@@ -22,13 +22,23 @@ other: the architecture is read from the file.
 
 Resumable: ``--out`` holds ``last.safetensors`` (weights, Adam state, step, RNG); running the
 same command again continues from it. ``scripts/distill.sh`` is the shipped student's recipe.
+
+Nothing of the user's is written over (:func:`check_outputs`, rundir.outputs' guard): ``--out``
+is a new or empty folder or one vo-distill wrote (its ``distill.json``); ``--export`` is never
+an input (the teacher, ``--init``, ``OUT/last.safetensors``, a training frame) and replaces only
+an earlier vo-distill export. A step whose loss or gradient is not finite is skipped (weights,
+Adam state and batch-norm statistics as before it); ``--max-nonfinite`` in a row stop the run
+without an export. Every write is atomic, so a Ctrl-C leaves each file whole.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import random
+import re
+import sys
 import time
 from pathlib import Path
 
@@ -44,8 +54,138 @@ RAW_VALIDATION_FRAMES = frozenset(range(5))
 RAW_CAMERAS = ("00", "01", "02", "03")
 
 
+#: the marker of a folder vo-distill wrote: only such a folder is written into again
+MARKER = "distill.json"
+MARKER_FORMAT = "vo-distill"
+#: what vo-distill writes into --out (and step_N.safetensors with --keep-steps)
+OUT_FILES = frozenset({MARKER, "last.safetensors", "log.jsonl", "export.json",
+                       "student.safetensors"})
+_STEP_FILE = re.compile(r"^step_\d+\.safetensors$")
+_TEMP_FILE = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]{6}$")
+
+
 class DistillError(ValueError):
     """A bad flag or input of vo-distill (one line, exit 2)."""
+
+
+# ------------------------------------------------------------------------ outputs
+
+
+def _abs(path) -> Path:
+    return Path(os.path.abspath(os.path.expanduser(os.fspath(path)))).resolve()
+
+
+def owned_distill_folder(folder: Path) -> bool:
+    """A folder vo-distill wrote: its ``distill.json`` marker, or (a folder from before the
+    marker) a ``last.safetensors`` that is a vo-distill training checkpoint."""
+    from rundir.outputs import json_marker
+    from vo.method.checkpoint import checkpoint_header
+
+    if json_marker(MARKER, lambda d: d.get("format") == MARKER_FORMAT)(Path(folder)):
+        return True
+    meta = checkpoint_header(Path(folder) / "last.safetensors")
+    if meta is None or meta.get("kind") != "training":
+        return False
+    try:
+        cfg = json.loads(meta.get("config", "{}"))
+    except ValueError:
+        return False
+    return isinstance(cfg, dict) and isinstance(cfg.get("distill"), dict)
+
+
+def is_distilled_export(path: Path) -> bool:
+    """A weights-only file vo-distill exported (its header: kind model, ``distilled_from``)."""
+    from vo.method.checkpoint import checkpoint_header
+
+    meta = checkpoint_header(path)
+    if meta is None or meta.get("kind") != "model":
+        return False
+    try:
+        info = json.loads(meta.get("info", "{}"))
+    except ValueError:
+        return False
+    return isinstance(info, dict) and "distilled_from" in info
+
+
+def check_outputs(args) -> tuple[Path, Path]:
+    """``(out, export)`` once both are safe to write, before anything is read (the guard of
+    rundir.outputs every writer asks): ``--out`` a new or empty folder or one vo-distill wrote,
+    never a file, a user's folder, one holding an input or inside a frame root; ``--export``
+    never a folder, an input (the teacher, ``--init``, ``OUT/last.safetensors``, a file under
+    ``--synth-root`` / ``--raw-root``), another file vo-distill keeps in ``--out``, or an
+    existing file that is not an earlier vo-distill export."""
+    from rundir.outputs import OutputPathError, check_output_dir, check_output_file
+
+    roots = [r for r in (args.synth_root, args.raw_root) if r]
+    out = check_output_dir(args.out, "--out", owned_distill_folder,
+                           f"{MARKER} of an earlier vo-distill",
+                           inputs=[i for i in (args.teacher, args.init, *roots) if i])
+    for flag, root in (("--synth-root", args.synth_root), ("--raw-root", args.raw_root)):
+        if root and _abs(out).is_relative_to(_abs(root)):
+            raise OutputPathError(f"--out {args.out} is inside the input folder {flag} {root}; "
+                                  f"write somewhere else")
+    export = Path(args.export) if args.export else out / "student.safetensors"
+    name = _abs(export).name
+    if (args.export and _abs(export).parent == _abs(out)
+            and (name in OUT_FILES - {"student.safetensors"} or _STEP_FILE.match(name))):
+        raise OutputPathError(f"--export {args.export}: {name} is a file vo-distill keeps in "
+                              f"--out {args.out}; choose another name")
+    check_output_file(export, "--export", inputs=(args.teacher, args.init,
+                                                  out / "last.safetensors"),
+                      input_dirs=roots, own=is_distilled_export)
+    return out, export
+
+
+def _open_out(out: Path, step: int) -> None:
+    """Create ``out`` with its marker; remove what a killed vo-distill left there (temporary
+    files of its own names, whose process is gone) and the log lines past ``step``, the one
+    ``last.safetensors`` holds (a run stopped between a log line and its checkpoint), so a
+    resumed log has each step once."""
+    from rundir.atomic import write_text_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / MARKER).is_file():
+        write_text_atomic(out / MARKER, json.dumps(
+            {"format": MARKER_FORMAT, "version": 1, "files": sorted(OUT_FILES)}, indent=1) + "\n")
+    for tmp in out.iterdir():
+        m = _TEMP_FILE.match(tmp.name)
+        if m and (m["name"] in OUT_FILES or _STEP_FILE.match(m["name"])) and tmp.is_file() \
+                and not _alive(int(m["pid"])):
+            tmp.unlink(missing_ok=True)
+    log = out / "log.jsonl"
+    if log.is_file() and not log.is_symlink():
+        lines = log.read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
+        kept = [x for x in lines if _log_step(x) is not None and _log_step(x) <= step]
+        if kept != lines:
+            write_text_atomic(log, "".join(kept))
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's: alive
+        return True
+    return True
+
+
+def _log_step(line: str) -> int | None:
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    step = rec.get("step") if isinstance(rec, dict) else None
+    return step if isinstance(step, int) and not isinstance(step, bool) else None
+
+
+def describe_last(out) -> str:
+    """``OUT/last.safetensors (step N)``, or why there is none (for a stopped run's line)."""
+    from vo.method.checkpoint import describe_checkpoint
+
+    return describe_checkpoint(Path(out) / "last.safetensors")
 
 
 # ----------------------------------------------------------------------------- pruning
@@ -292,12 +432,11 @@ def distill(args) -> Path:
     from rundir.atomic import write_text_atomic
     from vo.method.checkpoint import publish_as, save_model_only, save_training_checkpoint
 
-    out = Path(args.out)
+    out, export = check_outputs(args)
     teacher, student, opt, cfg, frames, rng, step = _setup(args, out / "last.safetensors")
-    export = args.export or out / "student.safetensors"
     if args.export_only:  # the weights of last.safetensors, written while a run goes on
         return _export(student, cfg, step, export, out, save_model_only, write_text_atomic)
-    out.mkdir(parents=True, exist_ok=True)
+    _open_out(out, step)
     step = _train(args, out, teacher, student, opt, cfg, frames, rng, step,
                   save_training_checkpoint)
     if args.keep_steps:
@@ -385,7 +524,8 @@ def _frozen_bn(net: nn.Module) -> nn.Module:
 def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
            save_training_checkpoint) -> int:
     """Steps until ``--steps`` or ``--time-limit-s``; saves ``last.safetensors`` every
-    ``--ckpt-every`` steps and at the end; returns the step reached."""
+    ``--ckpt-every`` steps and at the end; returns the step reached. ``--max-nonfinite``
+    consecutive skipped steps (:func:`_distill_step`) are a :class:`DistillError`."""
     last, log = out / "last.safetensors", out / "log.jsonl"
     tnet = teacher.depth_net.eval()  # batch norm on running statistics, no gradients
     for p in tnet.parameters():
@@ -396,28 +536,28 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
     if shared:
         net.encoder.eval()  # the teacher's, frozen: its running statistics, no gradients
     t0 = time.monotonic()
-    sums, count = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0
+    sums, count, bad = {"loss": 0.0, "log_l1": 0.0, "grad_l1": 0.0}, 0, 0
     stop = args.steps if args.stop_at is None else args.stop_at
-    while step < stop:
-        if args.time_limit_s and time.monotonic() - t0 > args.time_limit_s:
+    max_bad, start = getattr(args, "max_nonfinite", 10), step
+    while step < stop:  # the time limit after one step at least: never an untrained export
+        if args.time_limit_s and step > start and time.monotonic() - t0 > args.time_limit_s:
             print(f"vo-distill: time limit reached at step {step}", flush=True)
             break
-        x = frames.sample(rng, args.batch)
-        with torch.no_grad():
-            feats = tnet.encoder(tnet.normalise(x))
-            target = tnet.decode(feats, x.shape[-2:])
-        for g in opt.param_groups:
-            g["lr"] = _lr(step, args.steps, args.lr)
-        pred = net.decode(feats, x.shape[-2:]) if shared else net(x)
-        loss, terms = distillation_loss(pred, target, args.grad_weight)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        done = _distill_step(args, tnet, net, opt, frames.sample(rng, args.batch), step, shared)
         step += 1
-        for k, v in (("loss", float(loss.detach())), *terms.items()):
-            sums[k] += v
-        count += 1
-        if step % args.log_every == 0:
+        if done is None:
+            bad += 1
+            print(f"vo-distill: warning: step {step}: non-finite loss or gradient; step "
+                  f"skipped ({bad} in a row, stopping at {max_bad})", file=sys.stderr, flush=True)
+            if bad >= max_bad:
+                raise DistillError(f"{bad} consecutive steps (up to step {step}) had a "
+                                   f"non-finite loss or gradient; stopped without an export "
+                                   f"(lower --lr?); the last checkpoint: {describe_last(out)}")
+        else:
+            bad, count = 0, count + 1
+            for k, v in done.items():
+                sums[k] += v
+        if step % args.log_every == 0 and count:
             rec = {"step": step, **{k: v / count for k, v in sums.items()},
                    "lr": opt.param_groups[0]["lr"], "elapsed_s": time.monotonic() - t0}
             with open(log, "a") as fh:
@@ -429,6 +569,35 @@ def _train(args, out: Path, teacher, student, opt, cfg, frames, rng, step: int,
     if step % args.ckpt_every != 0 and step != stop:
         save_training_checkpoint(last, student, opt, step, cfg)
     return step
+
+
+def _distill_step(args, tnet, net, opt, x: torch.Tensor, step: int,
+                  shared: bool) -> dict[str, float] | None:
+    """One optimiser step of ``net`` towards the teacher ``tnet`` on the batch ``x``; its
+    loss terms, or None when the loss or a gradient is not finite: the step is then skipped,
+    the weights, Adam's state and the batch-norm statistics left as they were before it."""
+    with torch.no_grad():
+        feats = tnet.encoder(tnet.normalise(x))
+        target = tnet.decode(feats, x.shape[-2:])
+    for g in opt.param_groups:
+        g["lr"] = _lr(step, args.steps, args.lr)
+    buffers = [b.detach().clone() for b in net.buffers()]  # a NaN forward poisons them
+    pred = net.decode(feats, x.shape[-2:]) if shared else net(x)
+    loss, terms = distillation_loss(pred, target, args.grad_weight)
+    opt.zero_grad(set_to_none=True)
+    finite = bool(torch.isfinite(loss.detach()))
+    if finite:
+        loss.backward()
+        finite = all(bool(torch.isfinite(p.grad).all()) for g in opt.param_groups
+                     for p in g["params"] if p.grad is not None)
+    if not finite:
+        opt.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            for b, saved in zip(net.buffers(), buffers, strict=True):
+                b.copy_(saved)
+        return None
+    opt.step()
+    return {"loss": float(loss.detach()), **terms}
 
 
 def _export(student, cfg, step, export, out, save_model_only, write_text_atomic) -> Path:
@@ -452,5 +621,6 @@ def _sha256(path) -> str:
     return sha256_file(path)
 
 
-__all__ = ["DistillError", "TrainingFrames", "distill", "distillation_loss", "prune_depth_net",
+__all__ = ["DistillError", "TrainingFrames", "check_outputs", "describe_last", "distill",
+           "distillation_loss", "is_distilled_export", "owned_distill_folder", "prune_depth_net",
            "shares_encoder", "student_model"]
