@@ -81,7 +81,7 @@ def _train_and_score(a: argparse.Namespace, mode: str, work: Path, root: Path,
                      train_names: list[str], held: dict, size: tuple[int, int]) -> dict:
     """Train ``mode`` for the budget; held-out Abs Rel before and after, steps, seconds and the
     first and last photometric loss."""
-    from vo.cli.train import build_parser
+    from vo.cli.train import build_parser, config_from_flags
     from vo.method.checkpoint import load_model
     from vo.training import trainer as T
 
@@ -94,7 +94,7 @@ def _train_and_score(a: argparse.Namespace, mode: str, work: Path, root: Path,
                   "--device", a.device, "--out", str(out), *budget]
     if a.lr is not None:
         argv_train += ["--lr", str(a.lr)]
-    cfg, _ = T.resolve_config(build_parser().parse_args(argv_train))
+    cfg, _ = config_from_flags(build_parser().parse_args(argv_train))
     T.seed_everything(int(cfg["train"]["seed"]))
     untrained = T.build_model(cfg)  # the initial weights vo-train starts from
     before = {k: depth_abs_rel(untrained, s, size) for k, s in held.items()}

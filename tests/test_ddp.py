@@ -17,7 +17,7 @@ DRIVER = '''
 import os, sys
 import torch
 from safetensors.torch import save_file
-from vo.cli.train import build_parser
+from vo.cli.train import build_parser, config_from_flags
 from vo.training import trainer as T
 holder = {}
 
@@ -28,7 +28,7 @@ def factory(cfg):
     return holder["model"]
 
 dump = sys.argv[1]
-cfg, _ = T.resolve_config(build_parser().parse_args(sys.argv[2:]))
+cfg, _ = config_from_flags(build_parser().parse_args(sys.argv[2:]))
 summary = T.train(cfg, model_factory=factory)
 rank = int(os.environ["RANK"])
 state = {k: v.detach().contiguous().clone() for k, v in holder["model"].state_dict().items()}

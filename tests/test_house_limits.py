@@ -1,15 +1,17 @@
-"""Two limits of the house, read from the source (AST and line counts):
+"""Limits of the house, read from the source (AST and line counts):
 
 - no function over 8 parameters outside tests/ and the synthetic world generator (vo/synth/):
   a wider call takes a dataclass of its settings or inputs instead;
-- no ``.py`` file over 600 lines outside vo/synth/ (tests included).
+- no ``.py`` file over 600 lines outside vo/synth/ (tests included);
+- no argparse namespace below the command lines (vo/cli/, a ``cli.py``, a module with its own
+  ``ArgumentParser``): a function there takes typed values, not ``args`` read as a namespace.
 
 A function's parameters are its positional-only, ordinary and keyword-only ones, ``self`` and
 ``cls`` left out (the first one of a method or classmethod), plus one for ``*args`` and one for
 ``**kwargs`` where present: a ``**options`` that forwards keywords hides a wide call, so it
 counts. Nested defs and lambdas' defs are counted like any other.
 
-ALLOWED_WIDE and ALLOWED_LONG name the offenders still waiting in files others are changing;
+ALLOWED_WIDE, ALLOWED_LONG and ALLOWED_NAMESPACES name the offenders still waiting in files others are changing;
 an entry that no longer offends fails the test too, so each is removed once fixed.
 """
 
@@ -54,6 +56,19 @@ ALLOWED_LONG = {
 }
 
 
+#: ``path:function`` still taking an argparse namespace below the command lines (owned by others
+#: now); remove an entry when the function takes typed values
+ALLOWED_NAMESPACES = {
+    "vo/common/validate.py:check_args",  # vo-run's flag rules, read off its namespace
+    "vo/training/distill.py:check_outputs",  # vo-distill's engine (another helper's now)
+    "vo/training/distill.py:shares_encoder",
+    "vo/training/distill.py:distill",
+    "vo/training/distill.py:_setup",
+    "vo/training/distill.py:_train",
+    "vo/training/distill.py:_distill_step",
+}
+
+
 def parameter_count(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     """Named parameters (``self``/``cls`` first left out) plus one each for ``*args`` and
     ``**kwargs``."""
@@ -91,6 +106,52 @@ def long_files(root: Path, limit: int = MAX_LINES) -> dict[str, int]:
             if (n := len(path.read_text().splitlines())) > limit}
 
 
+def _is_command_line(rel: Path, tree: ast.AST) -> bool:
+    """vo/cli/, a ``cli.py``, or a module that builds its own ``argparse.ArgumentParser``."""
+    if rel.is_relative_to(Path("vo") / "cli") or rel.name == "cli.py":
+        return True
+    return any(isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+               and n.func.attr == "ArgumentParser" for n in ast.walk(tree))
+
+
+def _reads_a_namespace(func: ast.FunctionDef | ast.AsyncFunctionDef, name: str) -> bool:
+    """``name.X``, ``vars(name)``, ``getattr(name, ...)`` or ``hasattr(name, ...)`` in ``func``."""
+    for n in ast.walk(func):
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == name:
+            return True
+        if (isinstance(n, ast.Call) and isinstance(n.func, ast.Name)
+                and n.func.id in ("vars", "getattr", "hasattr") and n.args
+                and isinstance(n.args[0], ast.Name) and n.args[0].id == name):
+            return True
+    return False
+
+
+def namespace_takers(root: Path) -> dict[str, str]:
+    """``path:name`` -> ``path:line name`` of every function below the command lines that takes
+    a parameter ``args`` (or one annotated ``argparse.Namespace``) and reads it as a namespace."""
+    found = {}
+    for path, rel in _python_files(root, ("vo", "eval", "viz", "rundir")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        if _is_command_line(rel, tree):
+            continue
+        for node in ast.walk(tree):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            a = node.args
+            for arg in (*a.posonlyargs, *a.args, *a.kwonlyargs):
+                typed = arg.annotation is not None and "Namespace" in ast.unparse(arg.annotation)
+                if typed or (arg.arg == "args" and _reads_a_namespace(node, arg.arg)):
+                    found[f"{rel.as_posix()}:{node.name}"] = (
+                        f"{rel.as_posix()}:{node.lineno} {node.name}({arg.arg})")
+    return found
+
+
+def test_no_argparse_namespace_below_the_command_lines():
+    found = namespace_takers(REPO)
+    assert sorted(v for k, v in found.items() if k not in ALLOWED_NAMESPACES) == []
+    assert sorted(ALLOWED_NAMESPACES - set(found)) == []  # fixed: drop it from the list
+
+
 def test_no_function_over_8_parameters_outside_tests():
     found = wide_functions(REPO)
     assert sorted(v for k, v in found.items() if k not in ALLOWED_WIDE) == []
@@ -123,3 +184,15 @@ def test_the_counts_on_a_small_tree(tmp_path):
         "eval/m.py:11 make (9 parameters)", "eval/m.py:3 nine (9 parameters)",
         "eval/m.py:5 forwards (9 parameters)"]
     assert long_files(tmp_path) == {"tests/test_m.py": 601}
+    (tmp_path / "vo" / "engine.py").write_text(
+        "import argparse\n"
+        "def reads(args):\n    return args.size\n"
+        "def typed(flags: argparse.Namespace):\n    return 1\n"
+        "def passes(args):\n    return run(args)\n"  # torch-style positional args: fine
+        "def looks(args):\n    return getattr(args, 'fov', None)\n")
+    (tmp_path / "vo" / "cli").mkdir()
+    (tmp_path / "vo" / "cli" / "run.py").write_text("def main(args):\n    return args.size\n")
+    (tmp_path / "viz" / "tool.py").write_text(
+        "import argparse\ndef main(args):\n    argparse.ArgumentParser()\n    return args.x\n")
+    assert sorted(namespace_takers(tmp_path).values()) == [
+        "vo/engine.py:2 reads(args)", "vo/engine.py:4 typed(flags)", "vo/engine.py:8 looks(args)"]

@@ -204,8 +204,8 @@ def test_vo_run_bad_footage_flags_exit_2(tmp_path, capsys, argv, needle):
 
 def test_vo_train_reads_video_and_folder_configs(tmp_path):
     """vo-train's flags land in data.* and build a triplet dataset (K as a 4-list)."""
-    from vo.cli.train import build_parser
-    from vo.training.train_config import build_dataset, resolve_config
+    from vo.cli.train import build_parser, config_from_flags
+    from vo.training.train_config import build_dataset
 
     clip = write_video(tmp_path / "clip.mp4", n=9)
     write_folder(tmp_path / "frames" / "a", n=5)
@@ -214,7 +214,7 @@ def test_vo_train_reads_video_and_folder_configs(tmp_path):
         args = build_parser().parse_args(
             ["--format", fmt, "--data-root", str(root), "--K", "60,60,31.5,15.5",
              "--size", "64x32", "--out", str(tmp_path / f"t-{fmt}"), *extra])
-        cfg, _ = resolve_config(args)
+        cfg, _ = config_from_flags(args)
         assert cfg["data"]["K"] == [60.0, 60.0, 31.5, 15.5]
         ds = build_dataset(cfg)
         item = ds[0]

@@ -163,12 +163,12 @@ def test_stereo_is_refused_with_mean_normalised_depth_and_without_its_batch_keys
 
 
 def test_vo_train_steps_with_stereo(tmp_path):
-    from vo.cli.train import build_parser
-    from vo.training.trainer import resolve_config, train
+    from vo.cli.train import build_parser, config_from_flags
+    from vo.training.trainer import train
 
     write_stereo_drive(tmp_path / "raw")
     out = tmp_path / "run"
-    cfg, _ = resolve_config(build_parser().parse_args([
+    cfg, _ = config_from_flags(build_parser().parse_args([
         "--format", "kitti-raw", "--data-root", str(tmp_path / "raw"), "--size", "64x24",
         "--batch", "2", "--steps", "2", "--log-every", "1", "--device", "cpu",
         "--out", str(out), "--set", "model.stereo=true"]))

@@ -177,10 +177,9 @@ def test_supervised_training_step_reduces_the_supervised_terms(synth_seq):
 
 
 def _resolved(argv):
-    from vo.cli.train import build_parser
-    from vo.training.train_config import resolve_config
+    from vo.cli.train import build_parser, config_from_flags
 
-    return resolve_config(build_parser().parse_args(argv))[0]
+    return config_from_flags(build_parser().parse_args(argv))[0]
 
 
 def test_vo_train_supervised_stage_then_init_stage(synth_seq, tmp_path):

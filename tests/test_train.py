@@ -99,10 +99,9 @@ def tiny_args(root: Path, out: Path, *extra: str) -> list[str]:
 
 
 def resolved(argv: list[str]):
-    from vo.cli.train import build_parser
-    from vo.training.train_config import resolve_config
+    from vo.cli.train import build_parser, config_from_flags
 
-    return resolve_config(build_parser().parse_args(argv))
+    return config_from_flags(build_parser().parse_args(argv))
 
 
 def state_of(path: Path) -> dict[str, torch.Tensor]:

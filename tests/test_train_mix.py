@@ -79,8 +79,7 @@ def test_test_drives_are_refused_in_every_mix_source(tmp_path):
 
 
 def _mix_cfg(synth, raw, *extra):
-    from vo.cli.train import build_parser
-    from vo.training.train_config import resolve_config
+    from vo.cli.train import build_parser, config_from_flags
 
     argv = ["--data-root", str(synth), "--sequences", "s1", "--size", "64x32", "--batch", "4",
             "--device", "cpu", "--log-every", "1", "--mode", "motion",
@@ -88,7 +87,7 @@ def _mix_cfg(synth, raw, *extra):
             "--set", "data.mix=" + json.dumps([{"format": "kitti-raw", "repeat": 3, "sequences":
                                                 [f"{DRIVE}_0{c}" for c in range(4)]}]),
             "--mix-root", str(raw), *extra]
-    return resolve_config(build_parser().parse_args(argv))[0]
+    return config_from_flags(build_parser().parse_args(argv))[0]
 
 
 def test_mix_of_kitti_and_kitti_raw_builds_with_repeat_and_common_keys(mix_roots, tmp_path):
@@ -161,13 +160,12 @@ def test_mix_config_errors_name_the_key(mix_roots, tmp_path):
 def test_shipped_real_config_mixes_drive_0005s_four_cameras_at_about_a_quarter(tmp_path):
     from test_train import REPO
 
-    from vo.cli.train import build_parser
-    from vo.training.train_config import resolve_config
+    from vo.cli.train import build_parser, config_from_flags
 
     args = build_parser().parse_args([
         "--config", str(REPO / "configs" / "shipped_real.json"), "--data-root", str(tmp_path),
         "--mix-root", str(tmp_path / "raw"), "--out", str(tmp_path / "run")])
-    cfg, _ = resolve_config(args)
+    cfg, _ = config_from_flags(args)
     d = cfg["data"]
     assert d["size"] == [416, 128] and cfg["run"]["ckpt_every"] == 100
     assert d["sequences"] == [f"train{i}" for i in range(1, 13)]

@@ -9,9 +9,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+from typing import Any
 
 from vo.method import checkpoint as ckpt
-from vo.training.train_config import DATASET_BUILDERS, ConfigError, resolve_config
+from vo.training.train_config import (
+    DATASET_BUILDERS,
+    LOSS_FLAGS,
+    ConfigError,
+    default_config,
+    parse_set,
+    resolve_config,
+)
 from vo.training.trainer import TrainingError, train
 
 
@@ -103,11 +112,78 @@ def _add_run_control_flags(p: argparse.ArgumentParser) -> None:
                    help="print the resolved configuration and exit")
 
 
+def flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The configuration fragment of the flags the user typed (every default is SUPPRESSed):
+    ``data``, ``train``, ``model`` and ``run`` keys, ``--set`` merged last."""
+    from vo.data import parse_size
+
+    given = vars(args)
+    o: dict[str, dict[str, Any]] = {"data": {}, "train": {}, "model": {}, "run": {}}
+    if "data_root" in given:
+        o["data"]["data_root"] = str(Path(given["data_root"]).expanduser().resolve())
+    if "sequences" in given:
+        seqs = [s.strip() for s in given["sequences"].split(",") if s.strip()]
+        if not seqs:
+            raise ConfigError("--sequences: give at least one sequence name (A,B,...)")
+        o["data"]["sequences"] = seqs
+    if "format" in given:
+        o["data"]["format"] = given["format"]
+    if "size" in given:
+        o["data"]["size"] = list(parse_size(given["size"]))
+    if "camera" in given:
+        o["data"]["camera"] = given["camera"]
+    if given.get("allow_test_drives"):
+        o["data"]["allow_test_drives"] = True
+    if "K" in given:
+        try:
+            o["data"]["K"] = [float(v) for v in given["K"].split(",")]
+        except ValueError:
+            raise ConfigError(f"--K must be fx,fy,cx,cy, got {given['K']!r}") from None
+    for name in ("calib", "fps", "fov", "every", "frames"):
+        if name in given:
+            o["data"][name] = given[name]
+    if "augment" in given:
+        o["data"]["augment"] = given["augment"]
+    for name in ("batch", "lr", "seed", "max_nonfinite", "grad_clip"):
+        if name in given:
+            o["train"][name] = given[name]
+    if "init" in given:
+        o["train"]["init"] = str(Path(given["init"]).expanduser().resolve())
+    if "beta1" in given or "beta2" in given:
+        o["train"]["betas"] = [given.get("beta1", 0.9), given.get("beta2", 0.999)]
+    if "mode" in given:
+        o["model"]["mode"] = given["mode"]
+    for flag, field in LOSS_FLAGS.items():
+        if flag in given:
+            o["model"][field] = given[flag]
+    for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard",
+                 "time_limit_s", "keep_periodic"):
+        if name in given:
+            o["run"][name] = given[name]
+    if "out" in given:
+        o["run"]["out"] = str(Path(given["out"]).expanduser().resolve())
+    if given.get("set"):
+        for sec, vals in parse_set(given["set"]).items():
+            o.setdefault(sec, {}).update(vals)
+    return {k: v for k, v in o.items() if v}
+
+
+def config_from_flags(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """:func:`vo.training.train_config.resolve_config` of vo-train's flags: ``(config,
+    saved_config_or_None)``."""
+    given = vars(args)
+    resume_from = None
+    if given.get("resume"):
+        resume_from = given.get("out", default_config()["run"]["out"])
+    return resolve_config(flag_overrides(args), config_file=given.get("config"),
+                          resume_from=resume_from, mix_roots=given.get("mix_root"))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point of ``vo-train``; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
-        cfg, _ = resolve_config(args)
+        cfg, _ = config_from_flags(args)
         if vars(args).get("print_config"):
             print(json.dumps(cfg, indent=2, sort_keys=True))
             return 0

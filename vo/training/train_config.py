@@ -10,7 +10,6 @@ configuration takes the defaults' place, and any difference outside the run-cont
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import os
@@ -34,6 +33,7 @@ __all__ = [
     "flatten",
     "load_config_file",
     "normalise_mix",
+    "parse_set",
     "register_format",
     "resolve_config",
     "supervision_of",
@@ -198,7 +198,9 @@ def config_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[s
     return diffs
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set SECTION.KEY=VALUE`` items as a configuration fragment (VALUE read as JSON where
+    it is JSON, else kept as the string)."""
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
@@ -290,61 +292,6 @@ def _set_mix_roots(out: list[dict[str, Any]], mix_roots: list[str] | None) -> No
         if not isinstance(e["data_root"], str):
             raise ConfigError(f"data.mix[{j}].data_root must be a path, got {e['data_root']!r}")
         e["data_root"] = str(Path(e["data_root"]).expanduser().resolve())
-
-
-def _flag_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """Only the flags the user typed (argparse defaults are SUPPRESSed)."""
-    from vo.data import parse_size
-
-    given = vars(args)
-    o: dict[str, dict[str, Any]] = {"data": {}, "train": {}, "model": {}, "run": {}}
-    if "data_root" in given:
-        o["data"]["data_root"] = str(Path(given["data_root"]).expanduser().resolve())
-    if "sequences" in given:
-        seqs = [s.strip() for s in given["sequences"].split(",") if s.strip()]
-        if not seqs:
-            raise ConfigError("--sequences: give at least one sequence name (A,B,...)")
-        o["data"]["sequences"] = seqs
-    if "format" in given:
-        o["data"]["format"] = given["format"]
-    if "size" in given:
-        o["data"]["size"] = list(parse_size(given["size"]))
-    if "camera" in given:
-        o["data"]["camera"] = given["camera"]
-    if given.get("allow_test_drives"):
-        o["data"]["allow_test_drives"] = True
-    if "K" in given:
-        try:
-            o["data"]["K"] = [float(v) for v in given["K"].split(",")]
-        except ValueError:
-            raise ConfigError(f"--K must be fx,fy,cx,cy, got {given['K']!r}") from None
-    for name in ("calib", "fps", "fov", "every", "frames"):
-        if name in given:
-            o["data"][name] = given[name]
-    if "augment" in given:
-        o["data"]["augment"] = given["augment"]
-    for name in ("batch", "lr", "seed", "max_nonfinite", "grad_clip"):
-        if name in given:
-            o["train"][name] = given[name]
-    if "init" in given:
-        o["train"]["init"] = str(Path(given["init"]).expanduser().resolve())
-    if "beta1" in given or "beta2" in given:
-        o["train"]["betas"] = [given.get("beta1", 0.9), given.get("beta2", 0.999)]
-    if "mode" in given:
-        o["model"]["mode"] = given["mode"]
-    for flag, field in LOSS_FLAGS.items():
-        if flag in given:
-            o["model"][field] = given[flag]
-    for name in ("steps", "ckpt_every", "log_every", "workers", "device", "tensorboard",
-                 "time_limit_s", "keep_periodic"):
-        if name in given:
-            o["run"][name] = given[name]
-    if "out" in given:
-        o["run"]["out"] = str(Path(given["out"]).expanduser().resolve())
-    if given.get("set"):
-        for sec, vals in _parse_set(given["set"]).items():
-            o.setdefault(sec, {}).update(vals)
-    return {k: v for k, v in o.items() if v}
 
 
 def _check_numbers(t: dict[str, Any], d: dict[str, Any]) -> None:
@@ -448,16 +395,20 @@ def _check_model_and_sources(cfg: dict[str, Any], d: dict[str, Any], t: dict[str
                           f"{d['domain_randomisation']!r}")
 
 
-def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """Defaults (or the saved run's config with --resume) < --config < flags.
+def resolve_config(overrides: dict[str, Any] | None = None, *, config_file: str | None = None,
+                   resume_from: str | Path | None = None, mix_roots: list[str] | None = None
+                   ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Defaults (or, with ``resume_from``, the saved run's config) < ``config_file`` (--config)
+    < ``overrides`` (a configuration fragment: the flags, :func:`vo.cli.train.flag_overrides`).
 
-    Returns ``(config, saved_config_or_None)``.
+    ``resume_from``: the run folder whose ``last.safetensors`` is resumed (--resume --out);
+    ``mix_roots``: --mix-root, the data roots of ``data.mix`` entries without one
+    (:func:`normalise_mix`). Returns ``(config, saved_config_or_None)``.
     """
     base = default_config()
     saved = None
-    given = vars(args)
-    if given.get("resume"):
-        out = Path(given.get("out", base["run"]["out"])).expanduser().resolve()
+    if resume_from is not None:
+        out = Path(resume_from).expanduser().resolve()
         last = out / "last.safetensors"
         if not last.is_file():
             raise ConfigError(f"--resume: no checkpoint to resume from at {last}")
@@ -472,16 +423,16 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         base = deep_update(base, {k: v for k, v in saved.items() if k in base and
                                   k not in ("format", "version")}, f"{last} config")
     cfg = base
-    if given.get("config"):
-        cfg = deep_update(cfg, load_config_file(given["config"]), f"--config {given['config']}")
-    cfg = deep_update(cfg, _flag_overrides(args), "command line")
+    if config_file:
+        cfg = deep_update(cfg, load_config_file(config_file), f"--config {config_file}")
+    cfg = deep_update(cfg, overrides or {}, "command line")
     if cfg["run"]["out"]:
         cfg["run"]["out"] = str(Path(cfg["run"]["out"]).expanduser().resolve())
     if cfg["data"]["data_root"] is None:
         from vo.common.paths import resolve_data_root
 
         cfg["data"]["data_root"] = str(resolve_data_root(None).resolve())
-    cfg["data"]["mix"] = normalise_mix(cfg["data"].get("mix", []), given.get("mix_root"))
+    cfg["data"]["mix"] = normalise_mix(cfg["data"].get("mix", []), mix_roots)
     validate_config(cfg)
     if saved is not None:
         diffs = config_differences(saved, cfg)
