@@ -9,10 +9,11 @@
 A function's parameters are its positional-only, ordinary and keyword-only ones, ``self`` and
 ``cls`` left out (the first one of a method or classmethod), plus one for ``*args`` and one for
 ``**kwargs`` where present: a ``**options`` that forwards keywords hides a wide call, so it
-counts. Nested defs and lambdas' defs are counted like any other.
+counts. Nested defs count like any other (a lambda is not a def).
 
-ALLOWED_WIDE, ALLOWED_LONG and ALLOWED_NAMESPACES name the offenders still waiting in files others are changing;
-an entry that no longer offends fails the test too, so each is removed once fixed.
+ALLOWED_WIDE, ALLOWED_LONG and ALLOWED_NAMESPACES name the offenders still waiting in files
+others are changing; an entry that no longer offends fails the test too, so each is removed
+once fixed.
 """
 
 from __future__ import annotations

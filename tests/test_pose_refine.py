@@ -107,7 +107,8 @@ def test_rotation_only_keeps_the_translation():
     """dof="so3": the rotation is refined, camera k+1's position in camera k is kept exactly."""
     image_k, image_k1, depth, K, T_true = _pair()
     T0 = T_true @ se3_exp(torch.tensor([[0, 0, 0, 0.003, -0.004, 0.002]], dtype=torch.float64))[0]
-    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0, PoseRefineConfig(steps=5, dof="so3"))
+    T, info = refine_pair_pose(image_k, image_k1, depth, K, T0,
+                               PoseRefineConfig(steps=5, dof="so3"))
     assert info.improved
     torch.testing.assert_close(T[:3, 3], T0[:3, 3], rtol=0, atol=1e-12)
     assert _errors(T, T_true)[1] < 0.2 * _errors(T0, T_true)[1]
