@@ -126,6 +126,10 @@ def test_vo_export_refuses_a_nan_checkpoint(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert POISONED in err and str(bad) in err and len(err.splitlines()) == 1
     assert not dst.exists()
+    pytest.importorskip("onnx")
+    assert vo_export([str(bad), "--onnx", str(tmp_path / "onnx")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert POISONED in err and len(err.splitlines()) == 1 and not (tmp_path / "onnx").exists()
 
 
 def test_check_finite_skips_integer_tensors():

@@ -64,28 +64,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _is_training_checkpoint(path: Path) -> bool:
     """True when ``path`` is a resumable training checkpoint (its header says so)."""
-    try:
-        from safetensors import safe_open
+    from vo.method.checkpoint import checkpoint_header
 
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-    except Exception:  # noqa: BLE001 - not a checkpoint at all: the guard decides
-        return False
-    return meta.get("kind") == "training"
+    return (checkpoint_header(path) or {}).get("kind") == "training"
 
 
 def _is_weights_only(path: Path) -> bool:
     """True when ``path`` is a weights-only checkpoint the toolkit wrote (header kind)."""
-    try:
-        from safetensors import safe_open
+    from vo.method.checkpoint import checkpoint_header
 
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-    except Exception:  # noqa: BLE001 - not a checkpoint: not the toolkit's to replace
-        return False
-    from vo.method.checkpoint import FORMAT
-
-    return meta.get("format") == FORMAT and meta.get("kind") == "model"
+    return (checkpoint_header(path) or {}).get("kind") == "model"
 
 
 def _check_outputs(args) -> None:
