@@ -189,7 +189,8 @@ def test_vo_train_supervised_stage_then_init_stage(synth_seq, tmp_path):
     import json as _json
 
     from vo.method.checkpoint import model_state_from, read_checkpoint
-    from vo.training.trainer import ConfigError, train
+    from vo.method.config import ConfigError
+    from vo.training.trainer import train
 
     root = str(synth_seq.path.parent.parent)
     common = ["--data-root", root, "--sequences", "sup", "--size", "64x32", "--batch", "2",

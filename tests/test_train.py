@@ -156,7 +156,7 @@ def test_config_precedence_defaults_file_flags(tmp_path):
     cfg2, _ = resolved(["--data-root", str(tmp_path), "--sequences", "00", "--config",
                         str(cfg_file), "--w-smooth", "0.1", "--set", "train.lr=0.01"])
     assert cfg2["model"]["smooth_weight"] == 0.1 and cfg2["train"]["lr"] == 0.01
-    from vo.training.trainer import ConfigError
+    from vo.method.config import ConfigError
 
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"train": {"learning_rate": 1}}))
@@ -223,7 +223,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
 
 @needs_model
 def test_resume_refuses_a_different_config(tmp_path):
-    from vo.training.trainer import ConfigError
+    from vo.method.config import ConfigError
 
     write_sequence(tmp_path, "00", n=6)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--steps", "1"))
@@ -281,7 +281,8 @@ def test_nonfinite_steps_are_skipped_then_stop(tmp_path):
 
 @needs_model
 def test_motion_mode_needs_masks(tmp_path):
-    from vo.training.trainer import ConfigError, build_dataset
+    from vo.method.config import ConfigError
+    from vo.training.train_config import build_dataset
 
     write_sequence(tmp_path, "00", n=5)
     cfg, _ = resolved(tiny_args(tmp_path, tmp_path / "o", "--mode", "motion"))

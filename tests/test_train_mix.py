@@ -92,7 +92,7 @@ def _mix_cfg(synth, raw, *extra):
 
 def test_mix_of_kitti_and_kitti_raw_builds_with_repeat_and_common_keys(mix_roots, tmp_path):
     from vo.data.dataset import MixedDataset
-    from vo.training.trainer import build_dataset
+    from vo.training.train_config import build_dataset
 
     synth, raw = mix_roots
     cfg = _mix_cfg(synth, raw, "--out", str(tmp_path / "run"))

@@ -53,25 +53,9 @@ from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from vo.common.progress import Progress
 from vo.method import checkpoint as ckpt
+from vo.method.config import ConfigError
 from vo.training import distributed as vdist
-from vo.training.train_config import (  # noqa: F401  (re-exported: vo.training.trainer's configuration API)
-    CONFIG_FORMAT,
-    CONFIG_VERSION,
-    DATASET_BUILDERS,
-    LOSS_FLAGS,
-    RUN_CONTROL_SECTION,
-    ConfigError,
-    build_dataset,
-    config_differences,
-    deep_update,
-    default_config,
-    flatten,
-    load_config_file,
-    register_format,
-    resolve_config,
-    supervision_of,
-    validate_config,
-)
+from vo.training.train_config import build_dataset, supervision_of
 
 
 class TrainingError(RuntimeError):
@@ -203,7 +187,7 @@ def train(
     """Run (or continue) the training that ``cfg`` describes.
 
     Args:
-        cfg: a resolved config (:func:`resolve_config`).
+        cfg: a resolved config (:func:`vo.training.train_config.resolve_config`).
         resume: continue from ``run.out/last.safetensors``.
         model_factory: builds the model from ``cfg`` (default :func:`build_model`);
             it must return ``(loss, terms)`` from ``model(batch)``.
