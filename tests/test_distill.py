@@ -190,7 +190,10 @@ def test_default_checkpoint_selection(tmp_path, monkeypatch):
     import vo.inference.backends
 
     monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: True)
+    monkeypatch.setattr(vo.inference.backends, "cpu_flags", lambda: {"amx_bf16"})
     assert pick(native_bf16=None)[0] == SHIPPED_CHECKPOINT
+    monkeypatch.setattr(vo.inference.backends, "cpu_flags", lambda: {"avx512_bf16"})
+    assert pick(native_bf16=None)[0] == lite  # native bf16 without AMX: not its fast path
     monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: False)
     assert pick(native_bf16=None)[0] == lite
 
@@ -204,12 +207,14 @@ def test_vo_run_records_the_model_choice(tmp_path, monkeypatch):
     from vo.synth import generate
 
     monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: True)
+    monkeypatch.setattr(vo.inference.backends, "cpu_flags", lambda: {"amx_bf16"})
     generate("s", tmp_path, frames=4, size=(64, 32), seed=3)
     rc = vo_run(["s", "--data-root", str(tmp_path), "--size", "64x32", "--no-eval",
                  "--threads", "1", "--out", str(tmp_path / "run")])
     assert rc == 0
     inf = json.loads((tmp_path / "run" / "run.json").read_text())["config"]["inference"]
-    assert inf["model"] == "default: the shipped model (a CPU with native bf16)"
+    assert inf["model"] == "default: the shipped model (a CPU with AMX: native bf16 is its " \
+                           "fast path)"
     assert np.load(min((tmp_path / "run" / "depth").glob("*.npy"))).shape == (32, 64)
 
 

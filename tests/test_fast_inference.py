@@ -458,6 +458,8 @@ def test_default_backend_is_onnx_fp32_only_on_a_cpu_without_native_bf16(monkeypa
     from vo.cli.run import build_parser, resolve_inference
 
     monkeypatch.setattr(vo.inference.backends, "cpu_supports_bf16", lambda: native)
+    monkeypatch.setattr(vo.inference.backends, "cpu_flags",  # native: an AMX CPU
+                        lambda: {"avx2"} | ({"amx_bf16"} if native else set()))
     args = build_parser().parse_args(["s", "--mode", mode, *flags])
     backend, precision, why = resolve_inference(args, "cpu")
     assert (backend, precision) == want

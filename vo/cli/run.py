@@ -59,7 +59,7 @@ def _add_input_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", help="KITTI-layout data root (default: $VO_DATA_ROOT or the "
                    "repository's sequences/ folder)")
     p.add_argument("--checkpoint", help=f"model checkpoint (default: the shipped "
-                   f"{SHIPPED_CHECKPOINT.name}; in baseline mode on a CPU without native bf16 "
+                   f"{SHIPPED_CHECKPOINT.name}; in baseline mode on a CPU without AMX "
                    f"its distilled student {LITE_CHECKPOINT.name} where that passed its "
                    "validation gate: vo.inference.lite)")
     p.add_argument("--mode", default="baseline", choices=MODES,
@@ -331,7 +331,9 @@ def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, st
     """``(backend, precision, why)`` of the run's networks: the flags where either is given
     (the other then defaults to torch / fp32, as before), else the fastest path that passes
     the accuracy gates for this CPU (issue 25; ``bench/bench_fp32_paths.py``,
-    ``bench/bench_int8.py``): in baseline mode on a CPU without native bf16, ONNX Runtime with
+    ``bench/bench_int8.py``, ``bench/bench_cpu_class.py``): in baseline mode on a CPU without
+    AMX (:func:`vo.inference.backends.cpu_class`: native bf16 without AMX measured slower than
+    ONNX Runtime, so it runs what a CPU without native bf16 runs), ONNX Runtime with
     the depth net's encoder in int8 where :func:`vo.inference.backends.int8_default_refused`
     has nothing against it for ``model`` at ``size``, else ONNX Runtime fp32 (its NCHWc
     convolutions beat torch's oneDNN fp32 there, depth within ~1e-4 relative); torch fp32
@@ -345,26 +347,29 @@ def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, st
                                  "(--mode motion)")
     if device != "cpu":
         return "torch", "fp32", f"default: torch on {device}"
-    from vo.inference.backends import cpu_supports_bf16
+    from vo.inference.backends import cpu_class
 
-    if cpu_supports_bf16():
-        return "torch", "fp32", ("default: torch fp32 (a CPU with native bf16: --precision "
-                                 "bf16 is faster, approximate)")
+    cls = cpu_class()  # vo.inference.backends.CPU_CLASSES; run.json's inference.cpu_class
+    if cls == "amx":
+        return "torch", "fp32", ("default: torch fp32 (a CPU with AMX: --precision bf16 is "
+                                 "faster, approximate)")
+    cpu = ("a CPU without native bf16" if cls in ("vnni", "avx2") else "a CPU with native "
+           "bf16 but no AMX (ONNX Runtime measured faster there than torch fp32 or bf16)")
     from importlib.util import find_spec
 
     if find_spec("onnx") is None or find_spec("onnxruntime") is None:  # found, not imported
-        return "torch", "fp32", ("default: torch fp32 (a CPU without native bf16; ONNX Runtime "
-                                 "fp32 would be faster: pip install 'struct2depth-vo[onnx]')")
+        return "torch", "fp32", (f"default: torch fp32 ({cpu}; ONNX Runtime fp32 would be "
+                                 "faster: pip install 'struct2depth-vo[onnx]')")
     from vo.inference.backends import int8_default_refused, int8_gate
 
     refused = "no model given" if model is None else int8_default_refused(model, size)
     if refused is None:
         figures = ", ".join(f"{k} {v:+.2%}" for k, v in int8_gate(model, size).figures.items())
-        return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on a "
-                                "CPU without native bf16 and with VNNI (faster than fp32 there; "
+        return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on "
+                                f"{cpu} and with VNNI (faster than fp32 there; "
                                 f"its accuracy gate against fp32: {figures}; --backend onnx "
                                 "--precision fp32 for fp32)")
-    return "onnx", "fp32", ("default: ONNX Runtime fp32 on a CPU without native bf16 (faster "
+    return "onnx", "fp32", (f"default: ONNX Runtime fp32 on {cpu} (faster "
                             "than torch fp32 there, the same depth within ~1e-4 relative; "
                             f"--backend torch for torch; not int8: {refused})")
 

@@ -136,7 +136,7 @@ class InferenceModel:
         d = {"backend": self.backend, "precision": self.precision,
              "device": str(self.device), "threads": torch.get_num_threads(),
              "ego_fp32": self.ego_fp32 or self.precision != "bf16",
-             "cpu_bf16": cpu_supports_bf16()}
+             "cpu_bf16": cpu_supports_bf16(), "cpu_class": cpu_class()}
         if self.backend == "onnx":  # what the exported graphs do not cover runs on torch
             d["torch_parts"] = ["masked ego-motion", "object motion"]
             d["onnx_threads"] = self.onnx_threads
@@ -361,6 +361,31 @@ INT8_GATES: dict[str, Gate] = {
 #: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
 #: them (plain AVX2: u8s8 products through vpmaddubsw) it is unmeasured
 INT8_FAST_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+#: The CPU classes vo-run's default inference path is chosen by (:func:`cpu_class`), what
+#: tells each apart, and what the default runs there (``vo.cli.run.resolve_inference``; the
+#: student: :mod:`vo.inference.lite`), each as measured (``python3 -m bench.bench_cpu_class``)
+CPU_CLASSES = {
+    "amx": "AMX (amx_bf16): torch fp32, --precision bf16 offered (its gates passed; its speed "
+           "there is unmeasured by this toolkit)",
+    "avx512_bf16": "native bf16 (avx512_bf16) without AMX: ONNX Runtime measured faster than "
+                   "torch fp32 and bf16 (a 2-core AMD EPYC, vo-run 04 end to end), so the "
+                   "paths of a CPU without native bf16",
+    "vnni": "VNNI (avx512_vnni / avx_vnni) without native bf16: ONNX Runtime, the depth "
+            "net's encoder in int8",
+    "avx2": "neither: ONNX Runtime fp32",
+}
+
+
+def cpu_class() -> str:
+    """This CPU's key of :data:`CPU_CLASSES`: ``amx`` or ``avx512_bf16`` where it has native
+    bf16 (:func:`cpu_supports_bf16`), with or without AMX; else ``vnni`` where it has the int8
+    dot products (:data:`INT8_FAST_FLAGS`), else ``avx2``."""
+    flags = cpu_flags()
+    if cpu_supports_bf16():
+        return "amx" if "amx_bf16" in flags else "avx512_bf16"
+    return "vnni" if flags & INT8_FAST_FLAGS else "avx2"
 
 
 def int8_gate(model, size) -> Gate | None:

@@ -9,8 +9,9 @@ nets), distilled by
 ``vo-distill --width 1 --decoder-width 0.5`` (``scripts/distill.sh``). It is the default only
 where all of these hold, each because the gate was measured so:
 no ``--checkpoint`` (a user's choice is kept), no ``--backend`` / ``--precision`` (the default
-inference path), ``--mode baseline``, the CPU (not CUDA) without native bf16 (with it, bf16 is
-the fast path and the defaults stay the teacher's), ``--size`` the checkpoints' 416x128, the
+inference path), ``--mode baseline``, the CPU (not CUDA) without AMX (with it, bf16 is the fast
+path and the defaults stay the teacher's; native bf16 without AMX, ``avx512_bf16``, was
+measured slower than ONNX Runtime: ``bench/bench_cpu_class.py``), ``--size`` the checkpoints' 416x128, the
 file present, and a gate for the run's ``--pose`` back-end (:data:`LITE_GATES`: ``net``, the
 ego-motion network, and ``geometric``, tracked corners scaled by the depth) that passed (its
 ``passed`` computed from its figures and thresholds, :class:`vo.inference.gates.Gate`) on the
@@ -79,9 +80,11 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
                       ) -> tuple[Path, str]:
     """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``pose``: the run's
     ``--pose`` back-end, whose gate decides (:data:`LITE_GATE` for ``net``,
-    :data:`LITE_GEOMETRIC_GATE` for ``geometric``); ``native_bf16`` None: ask the CPU
-    (:func:`vo.inference.backends.cpu_supports_bf16`); ``lite`` / ``gate``: the student file
-    and the gate record of ``pose`` (tests pass their own)."""
+    :data:`LITE_GEOMETRIC_GATE` for ``geometric``); ``native_bf16``: whether bf16 is this CPU's
+    fast path, None: ask the CPU (:func:`vo.inference.backends.cpu_class` ``amx``: native bf16
+    without AMX was measured slower than the student on ONNX Runtime, so it counts as
+    without); ``lite`` / ``gate``: the student file and the gate record of ``pose`` (tests
+    pass their own)."""
     if checkpoint:
         return Path(checkpoint), "--checkpoint"
     lite = LITE_CHECKPOINT if lite is None else Path(lite)
@@ -96,11 +99,11 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
     if device != "cpu":
         return SHIPPED_CHECKPOINT, shipped + f" (on {device})"
     if native_bf16 is None:
-        from vo.inference.backends import cpu_supports_bf16
+        from vo.inference.backends import cpu_class
 
-        native_bf16 = cpu_supports_bf16()
+        native_bf16 = cpu_class() == "amx"
     if native_bf16:
-        return SHIPPED_CHECKPOINT, shipped + " (a CPU with native bf16)"
+        return SHIPPED_CHECKPOINT, shipped + " (a CPU with AMX: native bf16 is its fast path)"
     if size is not None and tuple(size) != LITE_SIZE:
         return SHIPPED_CHECKPOINT, shipped + (f" (--size {size[0]}x{size[1]}: the student "
                                               f"is gated at {LITE_SIZE[0]}x{LITE_SIZE[1]})")
@@ -118,7 +121,7 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
     if gate.sha256 != _sha256(lite):
         return SHIPPED_CHECKPOINT, shipped + (f" ({lite.name} is not the file that passed the "
                                               f"--pose {pose} gate: its SHA-256 differs)")
-    return lite, (f"default: the distilled student {lite.name} on a CPU without native bf16 "
+    return lite, (f"default: the distilled student {lite.name} on a CPU without AMX "
                   f"(the shipped encoder, a decoder of half the channels: 71 % of the depth "
                   f"net's arithmetic; its --pose {pose} validation against the shipped model: "
                   f"{gate.describe()})")
