@@ -17,6 +17,11 @@ from vo.data.preprocess import parse_size
 from vo.inference.checks import MODES, RunError, check_camera_height, parse_frames
 from vo.inference.engine import run_sequence
 from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
+
+#: --window's default: pair by pair (0). The window was measured on the tuning clips (04, raw
+#: drive 0005) at 3 keyframes: Sim(3) ATE 0.101 -> 0.064 m and 0.156 -> 0.144 m, but 04's
+#: 5-frame ATE 0.0069 -> 0.0079 (bench/bench_pose.py, docs/pose.md): not better everywhere
+DEFAULT_WINDOW = 0
 from vo.inference.options import (
     InferenceOptions,
     ObjectOptions,
@@ -87,12 +92,13 @@ def _add_pose_flags(p: argparse.ArgumentParser) -> None:
     """Where each pair's ego-motion and each object's motion come from."""
     p.add_argument("--pair-motion", default="mean", choices=("mean", "forward", "backward"),
                    help="which of the two overlapping 3-frame estimates of a pair to use")
-    p.add_argument("--pose", default="net", choices=("net", "geometric"),
-                   help="where each pair's ego-motion comes from: net, the paper's ego-motion "
-                        "network (default); geometric, tracked corners at the native resolution "
-                        "and the network's depth (essential matrix scaled by depth and tracks, "
-                        "PnP where parallax is small, moving objects' masks left out; the "
-                        "network's motion where geometry fails: vo.inference.geometric)")
+    p.add_argument("--pose", default="geometric", choices=("net", "geometric"),
+                   help="where each pair's ego-motion comes from: geometric (default), tracked "
+                        "corners at the native resolution and the network's depth (essential "
+                        "matrix scaled by depth and tracks, PnP where parallax is small, moving "
+                        "objects' masks left out; the network's motion where geometry fails: "
+                        "vo.inference.geometric); net, the paper's ego-motion network (the "
+                        "faithful reproduction of struct2depth)")
     p.add_argument("--pose-refine", type=int, default=0, metavar="STEPS",
                    help="refine each pair's motion (after --pose) by STEPS Gauss-Newton steps "
                         "of direct photometric alignment on the network's depth, the network "
@@ -104,6 +110,10 @@ def _add_pose_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pose-method", default="auto", choices=("auto", "essential", "pnp"),
                    help="--pose geometric's solver (default auto: essential matrix where the "
                         "parallax allows, else PnP)")
+    p.add_argument("--window", type=int, default=None, metavar="N",
+                   help="--pose geometric: bundle-adjust the poses and the tracked corners over a "
+                        "sliding window of N keyframes (0: pair by pair; default "
+                        f"{DEFAULT_WINDOW}; vo.inference.window, docs/pose.md)")
     p.add_argument("--object-motion", default="net", choices=("net", "geometric"),
                    help="motion modes: where each object's motion comes from: net, the "
                         "object-motion network (default); geometric, corners tracked inside "
@@ -194,6 +204,7 @@ RUN_FLAG_RULES = {
     "threads": {"minimum": 1, "integer": True},
     "refine_steps": {"minimum": 1, "integer": True},
     "pose_refine": {"minimum": 0, "integer": True},
+    "window": {"minimum": 0, "maximum": 50, "integer": True},
     "refine_lr": {"above": 0},
     "refine_continuous_steps": {"minimum": 1, "integer": True},
     "refine_min_translation": {"minimum": 0},
@@ -215,8 +226,12 @@ def validate_args(args) -> None:
         check_args(args, RUN_FLAG_RULES)
     except FlagError as exc:
         raise RunError(str(exc)) from None
+    if getattr(args, "window", None) == 1:
+        raise RunError("--window must be 0 (pair by pair) or at least 2 keyframes, got 1")
+    if getattr(args, "window", None) and getattr(args, "pose", "geometric") != "geometric":
+        raise RunError(f"--window {args.window} adjusts the geometric back-end's tracks: it "
+                       f"needs --pose geometric, got --pose {args.pose}")
     if getattr(args, "camera_height", None) is not None:
-
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):
         try:
@@ -292,6 +307,16 @@ def refine_cost_options(args, device: str) -> tuple[int | None, str]:
         raise RunError("--refine-precision bf16: this CPU has no native bfloat16 "
                        "(avx512_bf16 / amx_bf16); use fp32 (or auto)")
     return loss_scales, precision
+
+
+def _window_config(args):
+    """--window's configuration (None: pair by pair, and for --pose net)."""
+    size = DEFAULT_WINDOW if args.window is None else args.window
+    if args.pose != "geometric" or size == 0:
+        return None
+    from vo.inference.window import WindowConfig
+
+    return WindowConfig(size=size)
 
 
 def _geometric_config(args):
@@ -511,7 +536,8 @@ def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dic
                                    pipeline=args.pipeline, refine=refine),
         scale=ScaleOptions(chain=args.scale_chain, camera_height=args.camera_height),
         pose=PoseOptions(source=args.pose, pair_motion=args.pair_motion,
-                         geometric=_geometric_config(args), refine_steps=args.pose_refine,
+                         geometric=_geometric_config(args), window=_window_config(args),
+                         refine_steps=args.pose_refine,
                          refine_options=PoseRefineOptions(dof=args.pose_refine_dof)),
         objects=ObjectOptions(motion=args.object_motion, id_alignment=id_alignment),
         output=OutputOptions(overwrite=args.overwrite, progress=True, data_root=data_root,

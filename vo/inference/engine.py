@@ -34,7 +34,13 @@ from vo.inference.manifest import build_manifest, gt_poses
 from vo.inference.objects import GeometricObjects, ObjectLog
 from vo.inference.options import RunOptions
 from vo.inference.pairs import PairMotions
-from vo.inference.pose_stages import GeometricPairs, NetPairs, PairInput, PoseStage
+from vo.inference.pose_stages import (
+    GeometricPairs,
+    NetPairs,
+    PairInput,
+    PoseStage,
+    WindowedPairs,
+)
 
 __all__ = ["GROUND_ANCHOR", "FrameProgress", "RunSetup", "run_sequence"]
 
@@ -193,8 +199,13 @@ def _pair_stages(seq, o: RunOptions, s: RunSetup) -> None:
         from vo.inference.geometric import GeometricPose
 
         s.source.native = {}
-        s.pose = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native,
-                                s.chain, refine=refine)
+        window = o.pose.window
+        if window is not None and window.size > 0:
+            s.pose = WindowedPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native,
+                                   window, s.chain, refine=refine)
+        else:
+            s.pose = GeometricPairs(GeometricPose(o.pose.geometric), s.source, seq.K_native,
+                                    s.chain, refine=refine)
         s.chain.keep_planes = True  # the road's warp starts from the plane the anchor fitted
     else:
         s.pose = NetPairs(refine=refine)

@@ -82,6 +82,9 @@ class GeometricConfig:
     #                               comes out 2.6x (path 1.89 of the truth against 1.09)
     fb_max_px: float = 0.0        # forward-backward track disagreement kept (0: no check;
     #                               RANSAC rejects the bad tracks as well at half the cost)
+    redetect: str = "all"         # new corners over the whole frame ("all"), or only in the
+    #                               grid cells no carried track occupies ("empty": the
+    #                               windowed adjustment's track manager, long tracks first)
     ransac_px: float = 1.0        # RANSAC inlier threshold, native pixels
     min_inliers: int = 30         # fewer: the solver failed
     predict_tracks: bool = True   # Lucas-Kanade starts where the network's motion and depth
@@ -149,6 +152,8 @@ class GeometricConfig:
             raise ValueError(f"road_prior must be >= 0, got {self.road_prior!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.redetect not in ("all", "empty"):
+            raise ValueError(f"redetect must be all or empty, got {self.redetect!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -278,7 +283,6 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
             k = 2 * cfg.mask_dilate_px + 1
             bad = cv2.dilate(bad, np.ones((k, k), np.uint8))
         detect = np.where(bad > 0, 0, 255).astype(np.uint8)
-    corners = detect_corners(g0, cfg, detect)
     seed_pts = np.zeros((0, 2)) if seeds is None else np.asarray(seeds, float).reshape(-1, 2)
     seed_idx = np.arange(len(seed_pts))
     if len(seed_pts) and detect is not None:
@@ -286,12 +290,30 @@ def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfi
         iv = np.clip(np.rint(seed_pts[:, 1]).astype(int), 0, g0.shape[0] - 1)
         keep = detect[iv, iu] > 0
         seed_pts, seed_idx = seed_pts[keep], seed_idx[keep]
+    if cfg.redetect == "empty" and len(seed_pts):
+        detect = _free_cells(g0.shape, seed_pts, cfg.min_distance * 4, detect)
+    corners = detect_corners(g0, cfg, detect)
     empty = np.zeros((0, 2))
     if len(corners) + len(seed_pts) == 0:
         return empty, empty, np.zeros(0, int)
     p0 = np.concatenate([seed_pts, corners]).astype(np.float32).reshape(-1, 1, 2)
     index = np.concatenate([seed_idx, np.full(len(corners), -1)])
     return _lucas_kanade(g0, g1, p0, index, cfg, predict)
+
+
+def _free_cells(shape: tuple[int, int], pts: np.ndarray, cell: int,
+                allowed: np.ndarray | None) -> np.ndarray:
+    """``allowed`` (uint8, 0 = no; None: everywhere) without the ``cell``-pixel grid cells that
+    hold one of ``pts`` (N, 2): where a new corner may still be detected."""
+    h, w = shape
+    rows, cols = -(-h // cell), -(-w // cell)
+    occupied = np.zeros((rows, cols), bool)
+    cu = np.clip((pts[:, 0] // cell).astype(int), 0, cols - 1)
+    cv = np.clip((pts[:, 1] // cell).astype(int), 0, rows - 1)
+    occupied[cv, cu] = True
+    free = np.repeat(np.repeat(~occupied, cell, 0), cell, 1)[:h, :w]
+    out = np.where(free, 255, 0).astype(np.uint8)
+    return out if allowed is None else np.minimum(out, allowed)
 
 
 def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict, resized=None):
@@ -648,10 +670,17 @@ class GeometricPose:
         self._rate = 0.0  # the predicted change of log length from pair to pair
         self._frames = _FrameCache()
         self._roads = 0  # road lengths fused along the current unbroken chain of tracks
+        #: each carried track's id (a track keeps its id while it is tracked and an inlier)
+        self._carry_ids: np.ndarray | None = None
+        self._ids: np.ndarray | None = None  # the ids of the pair being solved
+        self._next_id = 0
+        #: the last pair's inlier tracks: (ids (N,), pixels in k (N, 2), in k+1 (N, 2), the
+        #: network's depth in k (N,)), what a windowed adjustment reads; None: no inliers
+        self.last_tracks: tuple | None = None
 
     def reset(self) -> None:
         """Forget the tracks carried into the next pair (a new, unrelated pair follows)."""
-        self._carry = self._length = None
+        self._carry = self._length = self._carry_ids = None
         self._roads = 0
 
     def estimate(self, image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
@@ -667,12 +696,14 @@ class GeometricPose:
         h)`` where the caller has it (the scale chain's), else fitted here."""
         cfg = self.cfg
         carry, self._carry = self._carry, None
+        carry_ids, self._carry_ids = self._carry_ids, None
         if carry is None:
             self._length = None
         seeds = carry[0] if carry is not None else None
         if seeds is not None and len(seeds) > cfg.max_carried:  # an even subset, in order
             keep = np.linspace(0, len(seeds) - 1, cfg.max_carried).round().astype(int)
             seeds, carry = seeds[keep], (seeds[keep], carry[1][keep])
+            carry_ids = carry_ids[keep] if carry_ids is not None else None
         native = (image_k.shape[1], image_k.shape[0])
         predict = None
         if cfg.predict_tracks:
@@ -689,6 +720,9 @@ class GeometricPose:
         z_prev = np.full(len(pts_k), np.nan)
         if carry is not None and len(seed_idx):
             z_prev[seed_idx >= 0] = carry[1][seed_idx[seed_idx >= 0]]
+        self._ids = self._new_ids(len(pts_k))
+        if carry_ids is not None and len(seed_idx):
+            self._ids[seed_idx >= 0] = carry_ids[seed_idx[seed_idx >= 0]]
         road = None
         if cfg.ground_scale_weight > 0 and camera_height is not None:
             road = _road_measure(frames, image_k, image_k1, np.asarray(depth_k), K,
@@ -709,6 +743,9 @@ class GeometricPose:
         if z_prev is None:
             z_prev = np.full(len(pts_k), np.nan)
         info = PoseInfo(source="network", tracked=len(pts_k))
+        if self._ids is None or len(self._ids) != len(pts_k):  # solve() called on its own
+            self._ids = self._new_ids(len(pts_k))
+        self.last_tracks = None
         T = None
         if len(pts_k) >= cfg.min_inliers:
             T = self._solve(pts_k, pts_k1, z_k, z_prev, K, T_net, info, road)
@@ -718,7 +755,17 @@ class GeometricPose:
             T, info.source = T_net.copy(), "network"
             info.reason = info.reason or "too few inliers"
         self.stats.add(info)
+        self._ids = None
         return T, info
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        return ids
+
+    def _keep_tracks(self, pts_k, pts_k1, z_net, inliers: np.ndarray) -> None:
+        self.last_tracks = (self._ids[inliers], pts_k[inliers], pts_k1[inliers],
+                            z_net[inliers])
 
     def _solve(self, pts_k, pts_k1, z_net, z_prev, K, T_net, info: PoseInfo, road=None):
         cfg = self.cfg
@@ -738,18 +785,24 @@ class GeometricPose:
                         info.source, info.inliers = "essential", int(good.sum())
                         self._length = scale
                         self._carry_forward(pts_k1[good], z_unit[good] * scale, R, t * scale,
-                                            K, pts_k[good])
+                                            K, pts_k[good], self._ids[good])
+                        self._keep_tracks(pts_k, pts_k1, z_net, good)
                         return _invert(_to_T(R, scale * t))
         if cfg.method == "essential" or pnp.value is None:
             return None
         info.source, info.inliers = "pnp", int(pnp.value[1].sum())
+        self._keep_tracks(pts_k, pts_k1, z_net, pnp.value[1])
         return pnp.value[0]
 
     def _pnp(self, pts_k, pts_k1, z_net, K, T_net):
         ok = np.isfinite(z_net) & (z_net > self.cfg.min_depth)
         T, inl = pose_pnp(backproject_points(pts_k[ok], z_net[ok], K), pts_k1[ok], K, T_net,
                           self.cfg)
-        return None if T is None else (T, inl)
+        if T is None:
+            return None
+        inliers = np.zeros(len(pts_k), bool)
+        inliers[np.flatnonzero(ok)[inl]] = True  # over every correspondence
+        return T, inliers
 
     def _implausible(self, R_k1_k: np.ndarray, T_net: np.ndarray, pnp: _Lazy) -> bool:
         """An essential matrix whose rotation is further than ``cfg.max_rotation_gap_deg``
@@ -786,9 +839,11 @@ class GeometricPose:
             scale = self._length * math.exp(predicted + cfg.speed_gain * (change - predicted))
         return scale
 
-    def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k) -> None:
-        """The inliers' depth in camera k+1 (``R X_k + t``), for the next pair's ``s_track``."""
+    def _carry_forward(self, pts_k1, z_k_scaled, R, t_scaled, K, pts_k, ids) -> None:
+        """The inliers' depth in camera k+1 (``R X_k + t``), for the next pair's ``s_track``,
+        and their track ids."""
         X_k = backproject_points(pts_k, z_k_scaled, K)
         z_k1 = (X_k @ R.T + t_scaled)[:, 2]
         ok = np.isfinite(z_k1) & (z_k1 > 0)
         self._carry = (pts_k1[ok], z_k1[ok])
+        self._carry_ids = ids[ok]

@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # the configurations' modules import torch or cv2; this one i
     from vo.inference.geometric import GeometricConfig
     from vo.inference.geometric_objects import ObjectMotionConfig
     from vo.inference.refine import RefineConfig
+    from vo.inference.window import WindowConfig
 
 
 @dataclass(frozen=True)
@@ -78,12 +79,16 @@ class PoseOptions:
     """Where each pair's ego-motion comes from: ``--pose``, ``--pose-method``, ``--pair-motion``,
     ``--pose-refine``, ``--pose-refine-dof``."""
 
-    #: net (the ego-motion network) | geometric (:mod:`vo.inference.geometric`)
+    #: net (the ego-motion network, the paper's mode) | geometric (:mod:`vo.inference.geometric`);
+    #: the engine's default is the paper's, vo-run's is geometric (vo.cli.run)
     source: str = "net"
     #: which of a pair's two overlapping network estimates (mean | forward | backward)
     pair_motion: str = "mean"
     #: ``source="geometric"``: a :class:`vo.inference.geometric.GeometricConfig`; None: defaults
     geometric: GeometricConfig | None = None
+    #: ``source="geometric"``: the sliding-window bundle adjustment, a
+    #: :class:`vo.inference.window.WindowConfig`; None (or size 0): pair by pair
+    window: WindowConfig | None = None
     #: Gauss-Newton steps of direct photometric refinement of each pair (0: off)
     refine_steps: int = 0
     #: how the refinement solves (dof, method, levels, stride)

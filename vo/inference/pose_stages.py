@@ -96,4 +96,31 @@ class GeometricPairs(PoseStage):
         out = {"backend": self.name, "config": self.backend.cfg.to_dict(),
                **self.backend.stats.to_dict()}
         out["refine"] = self.refine.summary() if self.refine is not None else None
+        out["window"] = None
+        return out
+
+
+class WindowedPairs(GeometricPairs):
+    """``--pose geometric --window N``: the geometric back-end's pairs, bundle-adjusted over a
+    sliding window of keyframes (:mod:`vo.inference.window`) with the corners it tracked; a
+    motion is released once its frame has left the window, the rest at the run's end."""
+
+    name = "geometric"
+
+    def __init__(self, backend, source, K_native: np.ndarray, window_cfg, chain=None,
+                 refine=None) -> None:
+        from vo.inference.window import SlidingWindow
+
+        super().__init__(backend, source, K_native, chain, refine)
+        self.window = SlidingWindow(window_cfg, self.K)
+
+    def release(self, pair: PairInput, T: np.ndarray) -> list[np.ndarray]:
+        return self.window.add(T, self.backend.last_tracks)
+
+    def finish(self) -> list[np.ndarray]:
+        return self.window.finish()
+
+    def summary(self) -> dict:
+        out = super().summary()
+        out["window"] = self.window.summary()
         return out
