@@ -47,6 +47,7 @@ ALLOWED_WIDE = {
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
+    "vo/cli/run.py",  # the lead's (602 lines at 18dcaa7, growing in the working tree)
     "viz/recording.py",
     "vo/inference/geometric.py",
     "vo/method/checkpoint.py",
