@@ -3,13 +3,15 @@
 
     python3 -m bench.bench_lite_geometric [--student CKPT] [--teacher CKPT] [--clips 04,06,01]
         [--configs onnx/int8,onnx/fp32] [--frames 51] [--height 1.65] [--threads N]
-        [--json OUT]
+        [--pose geometric] [--json OUT]
 
 Each run is one ``vo-run`` (a child process, the CLI's own calibration frames and choices) of
 the clip's first ``--frames`` frames with ``--pose geometric --camera-height 1.65`` and
 ``--checkpoint`` the student or the teacher, on each ``--configs`` backend/precision (the
-paths a default run of the student can take on a CPU without native bf16: ONNX Runtime with
-the encoder in int8 where the CPU has VNNI, ONNX Runtime fp32 where it has not). Figures per
+paths a default run of the student can take on a CPU without AMX: ONNX Runtime with the
+encoder in int8 where the CPU has VNNI, ONNX Runtime fp32 where it has not). ``--pose net``
+measures the same figures for the ego-motion network with ``--camera-height`` (metric runs,
+which :data:`vo.inference.lite.LITE_GATE` does not measure). Figures per
 clip and path: the 5-frame ATE (m, each snippet Sim(3)-aligned) and the estimated path length
 (m: the road plane gives the scale), the student's relative to the teacher's. The gate: every
 student 5-frame ATE within +3 % of the teacher's, every path length within +-1 %.
@@ -47,7 +49,7 @@ def _run(ckpt: str, clip: str, config: str, args, out: Path) -> dict:
 
     backend, precision = config.split("/")
     argv = [clip, "--data-root", args.data_root, "--frames", f"0:{args.frames}", "--pose",
-            "geometric", "--camera-height", str(args.height), "--checkpoint", ckpt,
+            args.pose, "--camera-height", str(args.height), "--checkpoint", ckpt,
             "--backend", backend, "--precision", precision]
     if args.threads:
         argv += ["--threads", str(args.threads)]
@@ -100,6 +102,7 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=51)
     p.add_argument("--height", type=float, default=1.65)
     p.add_argument("--threads", type=int)
+    p.add_argument("--pose", default="geometric", choices=("geometric", "net"))
     p.add_argument("--json")
     args = p.parse_args()
     check_results_path(args.json)

@@ -19,6 +19,7 @@ from vo.inference.lite import LITE_GATES, SHIPPED_CHECKPOINT, choose_checkpoint
 
 CKPTS = lite.CHECKPOINTS
 ALL_GATES = [(f"lite {pose}", g) for pose, g in LITE_GATES.items()] + \
+    [(f"lite {pose} metric", g) for pose, g in lite.LITE_METRIC_GATES.items()] + \
     [(f"int8 {key}", g) for key, g in backends.INT8_GATES.items()]
 
 
@@ -134,13 +135,37 @@ def test_each_pose_is_decided_by_its_own_gate(monkeypatch):
     assert path == SHIPPED_CHECKPOINT and "no gate for --pose geometric" in why
 
 
+def test_a_metric_run_adds_the_metric_gate_of_its_pose(monkeypatch):
+    """--camera-height with --pose net: the student only where the net gate and its metric
+    gate (the path length in metres) both passed; the reason names the one that did not."""
+    kw = {"mode": "baseline", "device": "cpu", "native_bf16": False, "pose": "net"}
+    sha = sha256_file(lite.LITE_CHECKPOINT)
+    good = {k: Gate(figures=dict.fromkeys(g.thresholds, 0.0), thresholds=g.thresholds,
+                    sha256=sha) for k, g in (("net", LITE_GATES["net"]),
+                                             ("metric", lite.LITE_METRIC_GATES["net"]))}
+    monkeypatch.setitem(LITE_GATES, "net", good["net"])
+    monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", good["metric"])
+    path, why = choose_checkpoint(None, metric=True, **kw)
+    assert path == lite.LITE_CHECKPOINT and "--pose net --camera-height" in why, why
+    monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", _beyond(good["metric"]))
+    path, why = choose_checkpoint(None, metric=True, **kw)
+    assert path == SHIPPED_CHECKPOINT and "--pose net --camera-height validation gate" in why
+    assert choose_checkpoint(None, metric=False, **kw)[0] == lite.LITE_CHECKPOINT
+    monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", replace(good["metric"], sha256="0" * 64))
+    path, why = choose_checkpoint(None, metric=True, **kw)
+    assert path == SHIPPED_CHECKPOINT and "--camera-height gate: its SHA-256 differs" in why
+
+
 def test_the_shipped_choice_follows_the_recorded_gates():
     """With the records as shipped: the student for each --pose exactly where its gate
     passed."""
     kw = {"mode": "baseline", "device": "cpu", "native_bf16": False}
     for pose, gate in LITE_GATES.items():
-        path, why = choose_checkpoint(None, pose=pose, **kw)
-        assert path == (lite.LITE_CHECKPOINT if gate.passed else SHIPPED_CHECKPOINT), why
+        for metric in (False, True):
+            extra = lite.LITE_METRIC_GATES.get(pose) if metric else None
+            student = gate.passed and (extra is None or extra.passed)
+            path, why = choose_checkpoint(None, pose=pose, metric=metric, **kw)
+            assert path == (lite.LITE_CHECKPOINT if student else SHIPPED_CHECKPOINT), why
 
 
 def test_int8_default_follows_its_computed_gate(monkeypatch):
@@ -158,15 +183,20 @@ def test_int8_default_follows_its_computed_gate(monkeypatch):
 
 
 @pytest.mark.parametrize("pose", ["net", "geometric"])
-def test_vo_run_asks_for_the_gate_of_its_pose(monkeypatch, pose):
-    """vo-run's checkpoint choice passes its --pose: the recorded gate of that pose decides."""
+@pytest.mark.parametrize("metric", [False, True])
+def test_vo_run_asks_for_the_gate_of_its_pose(monkeypatch, pose, metric):
+    """vo-run's checkpoint choice passes its --pose and whether it runs in metres: the
+    recorded gates of that pose decide."""
     from vo.cli.run import _load_checkpoint, build_parser
 
     monkeypatch.setattr(backends, "cpu_supports_bf16", lambda: False)
-    args = build_parser().parse_args(["s", "--pose", pose])
+    args = build_parser().parse_args(["s", "--pose", pose,
+                                      *(["--camera-height", "1.65"] if metric else [])])
     ckpt, *_rest, why = _load_checkpoint(args, "cpu")
-    want = lite.LITE_CHECKPOINT if LITE_GATES[pose].passed else SHIPPED_CHECKPOINT
-    assert Path(ckpt) == want and f"--pose {pose}" in why, why
+    extra = lite.LITE_METRIC_GATES.get(pose) if metric else None
+    student = LITE_GATES[pose].passed and (extra is None or extra.passed)
+    assert Path(ckpt) == (lite.LITE_CHECKPOINT if student else SHIPPED_CHECKPOINT), why
+    assert f"--pose {pose}" in why, why
 
 
 def test_bench_lite_names_the_records_figures_and_uses_its_thresholds(capsys):

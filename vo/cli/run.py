@@ -445,7 +445,7 @@ def _load_checkpoint(args, device: str):
         args.checkpoint, mode=args.mode, device=device,
         size=parse_size(args.size) if args.size else None,
         inference_flags=args.backend is not None or args.precision is not None,
-        pose=args.pose)
+        pose=args.pose, metric=args.camera_height is not None)
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")
     try:

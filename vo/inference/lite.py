@@ -1,6 +1,6 @@
 """Which checkpoint a default ``vo-run`` loads (issue 25): the shipped model, or on a CPU without
-native bf16 the depth net distilled from it (:mod:`vo.training.distill`), where that student passed its
-validation gate.
+AMX the depth net distilled from it (:mod:`vo.training.distill`), where that student passed
+the validation gates of the run's pose back-end.
 
 The student (:data:`LITE_CHECKPOINT`, beside the shipped file) is the shipped model with a
 slimmer depth net: the shipped encoder exactly, its decoder at half the channels (1.13 GFLOP
@@ -11,11 +11,13 @@ where all of these hold, each because the gate was measured so:
 no ``--checkpoint`` (a user's choice is kept), no ``--backend`` / ``--precision`` (the default
 inference path), ``--mode baseline``, the CPU (not CUDA) without AMX (with it, bf16 is the fast
 path and the defaults stay the teacher's; native bf16 without AMX, ``avx512_bf16``, was
-measured slower than ONNX Runtime: ``bench/bench_cpu_class.py``), ``--size`` the checkpoints' 416x128, the
-file present, and a gate for the run's ``--pose`` back-end (:data:`LITE_GATES`: ``net``, the
-ego-motion network, and ``geometric``, tracked corners scaled by the depth) that passed (its
-``passed`` computed from its figures and thresholds, :class:`vo.inference.gates.Gate`) on the
-very file that is there (its SHA-256). Otherwise the shipped model, and
+measured slower than ONNX Runtime: ``bench/bench_cpu_class.py``), ``--size`` the
+checkpoints' 416x128, the file present, and a gate for the run's ``--pose`` back-end
+(:data:`LITE_GATES`: ``net``, the ego-motion network, and ``geometric``, tracked corners scaled
+by the depth) that passed (its ``passed`` computed from its figures and thresholds,
+:class:`vo.inference.gates.Gate`) on the very file that is there (its SHA-256), and in a
+metric run (``--camera-height``) the metric gate of that back-end too where its own was not
+measured in metres (:data:`LITE_METRIC_GATES`). Otherwise the shipped model, and
 :func:`choose_checkpoint`'s reason says why; ``vo-run`` records it in run.json's
 ``config.inference.model``.
 """
@@ -65,8 +67,33 @@ LITE_GEOMETRIC_GATE = Gate(
     weights=LITE_CHECKPOINT.name,
     measured_with="bench/bench_lite_geometric.py (onnx/int8 and onnx/fp32, the worse of each)")
 
+#: the thresholds of the student's metric runs with ``--pose net`` (``--camera-height 1.65``,
+#: the first 51 frames of 04 / 06 / 01): 5-frame ATE within +2 % of the teacher's (as
+#: :data:`LITE_GATE`), the path length in metres within +-1 %
+LITE_METRIC_THRESHOLDS = {f"{clip} {what}": bound for clip in ("04", "06", "01")
+                          for what, bound in (("5-frame ATE", 0.02),
+                                              ("path length", (-0.01, 0.01)))}
+
+#: the student in metric runs with ``--pose net`` against the teacher (``python3 -m
+#: bench.bench_lite_geometric --pose net``, both ONNX Runtime paths, each figure the worse):
+#: its 5-frame ATE is within the gate (+0.9 / -0.5 / -0.2 %), but its path length in metres
+#: is 6.7 % shorter than the teacher's on 04 (-1.8 % on 06, -1.2 % on 01), so ``--pose net
+#: --camera-height`` keeps the teacher.
+LITE_NET_METRIC_GATE = Gate(
+    figures={"04 5-frame ATE": 0.0087, "04 path length": -0.0666, "06 5-frame ATE": -0.0052,
+             "06 path length": -0.0184, "01 5-frame ATE": -0.0023, "01 path length": -0.012},
+    thresholds=LITE_METRIC_THRESHOLDS,
+    sha256="70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+    weights=LITE_CHECKPOINT.name,
+    measured_with="bench.bench_lite_geometric --pose net (onnx/int8 and onnx/fp32, the worse "
+                  "of each)")
+
 #: the gate that decides the student for each ``--pose`` back-end
 LITE_GATES: dict[str, Gate] = {"net": LITE_GATE, "geometric": LITE_GEOMETRIC_GATE}
+#: the further gate of a metric run (``--camera-height``) for each ``--pose`` whose own gate
+#: was not measured in metres (the geometric one was)
+LITE_METRIC_GATES: dict[str, Gate] = {"net": LITE_NET_METRIC_GATE}
+
 
 def _sha256(path: Path) -> str:
     from rundir.outputs import sha256_file
@@ -76,20 +103,18 @@ def _sha256(path: Path) -> str:
 
 def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=None,
                       inference_flags: bool = False, native_bf16: bool | None = None,
-                      lite: Path | None = None, gate: Gate | None = None, pose: str = "net"
-                      ) -> tuple[Path, str]:
+                      lite: Path | None = None, gate: Gate | None = None, pose: str = "net",
+                      metric: bool = False) -> tuple[Path, str]:
     """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``pose``: the run's
-    ``--pose`` back-end, whose gate decides (:data:`LITE_GATE` for ``net``,
-    :data:`LITE_GEOMETRIC_GATE` for ``geometric``); ``native_bf16``: whether bf16 is this CPU's
-    fast path, None: ask the CPU (:func:`vo.inference.backends.cpu_class` ``amx``: native bf16
-    without AMX was measured slower than the student on ONNX Runtime, so it counts as
-    without); ``lite`` / ``gate``: the student file and the gate record of ``pose`` (tests
-    pass their own)."""
+    ``--pose`` back-end, whose gate decides (:data:`LITE_GATES`), and ``metric``: whether the
+    run is in metres (``--camera-height``), which adds :data:`LITE_METRIC_GATES`' gate of
+    ``pose``; ``native_bf16``: whether bf16 is this CPU's fast path, None: ask the CPU
+    (:func:`vo.inference.backends.cpu_class` ``amx``: native bf16 without AMX was measured
+    slower than the student on ONNX Runtime, so it counts as without); ``lite`` / ``gate``:
+    the student file and the one gate record to decide by (tests pass their own)."""
     if checkpoint:
         return Path(checkpoint), "--checkpoint"
     lite = LITE_CHECKPOINT if lite is None else Path(lite)
-    if gate is None:
-        gate = LITE_GATES.get(pose)
     shipped = "default: the shipped model"
     if inference_flags:
         return SHIPPED_CHECKPOINT, shipped + " (--backend / --precision given)"
@@ -109,19 +134,29 @@ def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=No
                                               f"is gated at {LITE_SIZE[0]}x{LITE_SIZE[1]})")
     if not lite.is_file():
         return SHIPPED_CHECKPOINT, shipped + f" (no distilled student {lite.name})"
-    if gate is None:
-        return SHIPPED_CHECKPOINT, shipped + (f" (the distilled student {lite.name} has no "
-                                              f"gate for --pose {pose}; --checkpoint "
-                                              f"{lite.name} runs it)")
-    if not gate.passed:
-        return SHIPPED_CHECKPOINT, shipped + (
-            f" (the distilled student {lite.name} did not pass its --pose {pose} validation "
-            f"gate, {gate.thresholds_text()} of the shipped model's: failing "
-            f"{', '.join(gate.failing())}; --checkpoint {lite.name} runs it)")
-    if gate.sha256 != _sha256(lite):
-        return SHIPPED_CHECKPOINT, shipped + (f" ({lite.name} is not the file that passed the "
-                                              f"--pose {pose} gate: its SHA-256 differs)")
+    gates = [(f"--pose {pose}", LITE_GATES.get(pose) if gate is None else gate)]
+    if metric and gate is None and pose in LITE_METRIC_GATES:
+        gates.append((f"--pose {pose} --camera-height", LITE_METRIC_GATES[pose]))
+    sha = None
+    for what, g in gates:
+        why = _refused(g, what, lite)
+        if why is None and g.sha256 != (sha := sha or _sha256(lite)):
+            why = f"{lite.name} is not the file that passed the {what} gate: its SHA-256 differs"
+        if why is not None:
+            return SHIPPED_CHECKPOINT, f"{shipped} ({why})"
     return lite, (f"default: the distilled student {lite.name} on a CPU without AMX "
                   f"(the shipped encoder, a decoder of half the channels: 71 % of the depth "
-                  f"net's arithmetic; its --pose {pose} validation against the shipped model: "
-                  f"{gate.describe()})")
+                  f"net's arithmetic; its {' and '.join(w for w, _ in gates)} validation "
+                  f"against the shipped model: {'; '.join(g.describe() for _, g in gates)})")
+
+
+def _refused(gate: Gate | None, what: str, lite: Path) -> str | None:
+    """Why ``gate`` (the gate of ``what``) keeps the shipped model, or None where it passed."""
+    if gate is None:
+        return (f"the distilled student {lite.name} has no gate for {what}; --checkpoint "
+                f"{lite.name} runs it")
+    if not gate.passed:
+        return (f"the distilled student {lite.name} did not pass its {what} validation gate, "
+                f"{gate.thresholds_text()} of the shipped model's: failing "
+                f"{', '.join(gate.failing())}; --checkpoint {lite.name} runs it")
+    return None
