@@ -175,14 +175,14 @@ def test_no_overlap_falls_back_to_one_and_is_counted():
 
 
 def test_vo_run_warns_when_the_chain_moves_the_unit_a_lot(tmp_path, capsys):
-    from vo.cli.run import _warn_scale_drift
+    from vo.cli.run_report import warn_scale_drift
 
     run = tmp_path / "r"
     run.mkdir()
     for drift, warned in ((7.2, True), (1.3, False)):
         (run / "run.json").write_text(json.dumps({"format": "vo-run", "version": 1, "scale_chain": {
             "enabled": True, "pairs": 50, "final_scale": 1 / drift, "scale_range": drift}}))
-        _warn_scale_drift(run)
+        warn_scale_drift(run)
         err = capsys.readouterr().err
         assert ("--scale-chain ground" in err and "none" in err) == warned, err
     chain = ScaleChain(np.eye(3))

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from rundir.outputs import sha256_file
+from vo.cli.run_report import report
 from vo.common.paths import resolve_data_root
 from vo.data.kitti import SequenceError
 from vo.data.preprocess import parse_size
@@ -31,14 +32,6 @@ from vo.inference.options import (
     RunOptions,
     ScaleOptions,
 )
-
-
-def baselines_available() -> bool:
-    """The mean-odometry baseline needs the KITTI ground truth of 00-08."""
-    from eval.summary import default_gt_dir
-
-    gt = default_gt_dir()
-    return gt is not None and (Path(gt) / "poses" / "00.txt").is_file()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -246,35 +239,6 @@ def validate_args(args) -> None:
         if not torch.cuda.is_available():
             raise RunError("--device cuda: no CUDA device is available to this torch "
                            f"({torch.__version__}); use --device cpu or auto")
-
-
-#: vo-run warns when the scale chain moved the run's unit by more than this factor
-SCALE_DRIFT_WARN = 2.0
-
-
-def _warn_scale_drift(run_dir: Path) -> None:
-    """Say so when the scale chain moved the unit a lot: on real video the shipped network's
-    depth changes less between frames than its motion implies, and the ratio chain's
-    trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it to the
-    camera height, none keeps per-triplet units."""
-    from rundir import read_manifest
-
-    chain = read_manifest(run_dir).get("scale_chain") or {}
-    drift = chain.get("scale_range")
-    if chain.get("enabled") and drift is not None and drift > SCALE_DRIFT_WARN:
-        print(f"vo-run: warning: the scale chain moved the run's unit by {drift:.1f}x over "
-              f"{chain.get('pairs')} pairs (final {chain.get('final_scale'):.3g}); the network's "
-              "depth is not consistent between frames here, so the full trajectory's scale "
-              "drifts; --scale-chain ground anchors it to the camera's height on road "
-              "footage, none keeps each triplet's own unit", file=sys.stderr)
-
-
-def _warn_not_metric(units: dict) -> None:
-    """--camera-height given, but no frame showed a ground plane: the run is not in metres."""
-    if units.get("camera_height") is not None and not units.get("metric"):
-        print("vo-run: warning: --camera-height: no frame showed a level ground plane in its "
-              "depth, so the run is in the first frame's unit, not metres (run.json units)",
-              file=sys.stderr)
 
 
 def _assume(seq, note: str) -> None:
@@ -544,33 +508,6 @@ def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dic
                              checkpoint_info=checkpoint_info, config=config))
 
 
-def _report(args, run_dir: Path, seq, data_root: Path) -> None:
-    """After the run: its directory, the scale warnings, the ATE table where ground truth
-    exists (unless ``--no-eval``), the Rerun recording with ``--rerun``."""
-    from rundir import read_manifest
-
-    print(f"run directory: {run_dir}")
-    _warn_scale_drift(run_dir)
-    units = read_manifest(run_dir).get("units") or {}
-    _warn_not_metric(units)
-    if not args.no_eval and seq.poses is not None:
-        from eval.table import build_table, to_markdown
-
-        try:
-            print(to_markdown(build_table([run_dir],
-                                          baselines=baselines_available() or "zero")))
-            if units.get("metric"):  # the metres as written
-                se3 = to_markdown(build_table([run_dir], align="se3"))
-                print(se3[se3.index("Full trajectory"):])
-        except ValueError as exc:  # the run is written; a degenerate GT only costs the table
-            print(f"vo-run: evaluation skipped: {exc}", file=sys.stderr)
-    if args.rerun:
-        from viz.recording import write_recording
-
-        rrd = write_recording(run_dir, data_root=data_root)
-        print(f"recording: {rrd}")
-
-
 def _main(args) -> int:
     """vo-run after its flags are checked, in steps: the input, the checkpoint, the output
     folder, the refinement, the networks' backend, the engine's options, the run, the report."""
@@ -594,7 +531,7 @@ def _main(args) -> int:
         config={**cfg, "inference": inference},  # the engine adds batch, pipeline and threads
         data_root=data_root)
     run_dir = run_sequence(seq, run_model, out, options)
-    _report(args, run_dir, seq, data_root)
+    report(args, run_dir, seq, data_root)
     return 0
 
 
