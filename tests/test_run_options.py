@@ -50,7 +50,15 @@ def test_every_flag_lands_in_its_group():
 def test_defaults_are_the_flags_defaults():
     o = _options()
     assert (o.inference.mode, o.inference.batch, o.inference.pipeline) == ("baseline", 4, "auto")
-    assert o.pose == PoseOptions(refine_options=PoseRefineOptions(dof="se3"))
+    # vo-run's default is the geometric back-end, pair by pair; the engine's own default
+    # (RunOptions() in code) stays the paper's network
+    from vo.inference.geometric import GeometricConfig
+
+    assert o.pose == PoseOptions(source="geometric", geometric=GeometricConfig(),
+                                 refine_options=PoseRefineOptions(dof="se3"))
+    assert RunOptions().pose.source == "net"
+    assert _options("--pose", "net").pose == PoseOptions(refine_options=PoseRefineOptions(dof="se3"))
+    assert _options("--window", "4").pose.window.size == 4
     assert o.scale == ScaleOptions() and o.objects.motion == "net"
     assert _options("--id-alignment", "iou").objects.id_alignment == "iou"
 
