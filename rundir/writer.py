@@ -153,7 +153,7 @@ def replace_run(out: Path, new: Path) -> list[Path]:
             back.append(out / name)
         else:
             kept.append(old / name)
-    if not kept:
+    if left and not kept:  # all of it put back: the emptied old run goes
         try:
             os.rmdir(old)
         except OSError:

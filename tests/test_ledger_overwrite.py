@@ -177,13 +177,15 @@ def test_overwrite_never_removes_a_users_file_under_a_run_files_name(tmp_path, n
 
 
 @pytest.mark.parametrize("ledger", ["ledger", "no ledger"])
-def test_overwrite_replaces_a_run_that_wrote_its_gt_poses(tmp_path, ledger):
+def test_overwrite_replaces_a_run_that_wrote_its_gt_poses(tmp_path, capsys, ledger):
     seq, gt, out = _run(tmp_path, copy_gt=True)
     if ledger == "no ledger":
         (out / LEDGER).unlink(missing_ok=True)
+    capsys.readouterr()
     run_sequence(seq, GroundTruthModel(gt), out, _opts(overwrite=True))
     assert (out / "gt_poses.txt").is_file() and (out / LEDGER).is_file()
     assert not list(tmp_path.glob("run.old-*"))
+    assert "note" not in capsys.readouterr().err  # nothing kept, nothing to report
 
 
 @pytest.mark.parametrize("name", ["poses.txt", "depth/000002.npy"])
