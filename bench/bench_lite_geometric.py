@@ -18,7 +18,8 @@ student 5-frame ATE within +3 % of the teacher's, every path length within +-1 %
 
 Printed (and ``--json``): the rows, then the gate record's figures (the worst over the paths)
 in the form :data:`vo.inference.lite.LITE_GEOMETRIC_GATE` holds them, with the student file's
-SHA-256. Asserts nothing; 07 is never used.
+SHA-256; and each model's int8 figures against its own fp32 run (those of
+:data:`vo.inference.backends.INT8_GEOMETRIC_GATES`). Asserts nothing; 07 is never used.
 """
 
 from __future__ import annotations
@@ -92,6 +93,22 @@ def gate_figures(rows: list[dict]) -> dict:
     return {k: round(v, 4) for k, v in figs.items()}
 
 
+def int8_figures(rows: list[dict]) -> dict:
+    """Where both ONNX Runtime paths were measured: each model's int8 figures relative to its
+    own fp32 run, per clip (the figures of ``INT8_GEOMETRIC_GATES``)."""
+    by = {(r["clip"], r["config"]): r for r in rows}
+    out: dict = {}
+    for (clip, config), r in by.items():
+        fp32 = by.get((clip, "onnx/fp32"))
+        if config != "onnx/int8" or fp32 is None:
+            continue
+        for who in ("teacher", "student"):
+            i, f = r[who], fp32[who]
+            out.setdefault(who, {})[f"{clip} 5-frame ATE"] = round(i["ate5"] / f["ate5"] - 1, 4)
+            out[who][f"{clip} path length"] = round(i["path_m"] / f["path_m"] - 1, 4)
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--student", default=str(CKPTS / "struct2depth_synth_lite.safetensors"))
@@ -108,8 +125,9 @@ def main() -> int:
     check_results_path(args.json)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     from rundir.outputs import sha256_file
+    from vo.inference.backends import INT8_GEOMETRIC_THRESHOLDS
     from vo.inference.gates import Gate
-    from vo.inference.lite import LITE_GEOMETRIC_THRESHOLDS
+    from vo.inference.lite import LITE_GEOMETRIC_THRESHOLDS, LITE_METRIC_THRESHOLDS
 
     out = measure(args)
     print("\n| clip | path | teacher ATE5 (m) | student ATE5 (m) | ratio | teacher path (m) | "
@@ -121,13 +139,21 @@ def main() -> int:
               f"{r['ate5_rel']:+.2%} | {t['path_m']:.2f} | {s['path_m']:.2f} | "
               f"{r['path_rel']:+.2%} |")
     figs = gate_figures(out["rows"])
-    gate = Gate(figures=figs, thresholds=LITE_GEOMETRIC_THRESHOLDS,
+    thresholds = LITE_GEOMETRIC_THRESHOLDS if args.pose == "geometric" else \
+        LITE_METRIC_THRESHOLDS
+    gate = Gate(figures=figs, thresholds=thresholds,
                 sha256=sha256_file(Path(args.student)), measured_with=args.configs)
     out["gate"] = {"figures": figs, "sha256": gate.sha256, "passed": gate.passed,
                    "failing": gate.failing()}
-    print(f"\nfigures: {figs}\nsha256: {gate.sha256}\n"
-          f"gate (ATE5 within +3 %, path length within +-1 %): "
+    print(f"\nthe student against the teacher: {figs}\nsha256: {gate.sha256}\n"
+          f"gate ({gate.thresholds_text()}): "
           f"{'PASS' if gate.passed else 'FAIL: ' + ', '.join(gate.failing())}")
+    out["int8"] = int8_figures(out["rows"])
+    for who, f in out["int8"].items():
+        g = Gate(figures=f, thresholds=INT8_GEOMETRIC_THRESHOLDS)
+        verdict = "PASS" if g.passed else "FAIL: " + ", ".join(g.failing())
+        print(f"int8 against fp32, the {who}: {f}" + (
+            f"; INT8_GEOMETRIC_THRESHOLDS: {verdict}" if args.pose == "geometric" else ""))
     write_results(args.json, out)
     return 0
 

@@ -20,7 +20,8 @@ from vo.inference.lite import LITE_GATES, SHIPPED_CHECKPOINT, choose_checkpoint
 CKPTS = lite.CHECKPOINTS
 ALL_GATES = [(f"lite {pose}", g) for pose, g in LITE_GATES.items()] + \
     [(f"lite {pose} metric", g) for pose, g in lite.LITE_METRIC_GATES.items()] + \
-    [(f"int8 {key}", g) for key, g in backends.INT8_GATES.items()]
+    [(f"int8 {pose} {key}", g) for pose, gates in backends.INT8_GATES_BY_POSE.items()
+     for key, g in gates.items()]
 
 
 @pytest.mark.parametrize("name,gate", ALL_GATES, ids=[n for n, _ in ALL_GATES])
@@ -43,17 +44,18 @@ def test_every_gated_checkpoint_under_checkpoints_has_its_gate():
     assert {SHIPPED_CHECKPOINT.name, lite.LITE_CHECKPOINT.name} <= named
 
 
-@pytest.mark.parametrize("key", sorted(backends.INT8_GATES))
-def test_int8_gates_key_the_weights_they_name(key):
+@pytest.mark.parametrize("pose,key", [(p, k) for p, g in backends.INT8_GATES_BY_POSE.items()
+                                      for k in sorted(g)])
+def test_int8_gates_key_the_weights_they_name(pose, key):
     """An int8 gate is looked up by the state key of the weights and size; the file it names
     loads to exactly those weights."""
     from vo.method.checkpoint import load_model
 
-    gate = backends.INT8_GATES[key]
+    gate = backends.INT8_GATES_BY_POSE[pose][key]
     model = load_model(CKPTS / gate.weights)[0]
     size = tuple(int(v) for v in key.rsplit("-", 1)[1].split("x"))
     assert backends._state_key(model, size) == key
-    assert backends.int8_gate(model, size) is gate
+    assert backends.int8_gate(model, size, pose) is gate
 
 
 def test_a_changed_file_parts_from_its_gate(tmp_path):
@@ -228,3 +230,47 @@ def test_bench_lite_geometric_records_the_worst_path():
     assert gate.passed
     rows[0]["path_rel"] = -0.011
     assert not replace(gate, figures=gate_figures(rows)).passed
+
+
+def test_int8_default_is_decided_by_the_gate_of_the_pose(monkeypatch):
+    """The int8 depth net is the default for a --pose only where that pose's int8 gate passed
+    (the teacher's did under --pose geometric, the student's did not); the reason says so."""
+    pytest.importorskip("onnxruntime")
+    from vo.cli.run import build_parser, resolve_inference
+    from vo.method.checkpoint import load_model
+
+    monkeypatch.setattr(backends, "cpu_flags", lambda: {"avx2", "avx512_vnni"})
+    monkeypatch.setattr(backends, "cpu_supports_bf16", lambda: False)
+    for ckpt in (SHIPPED_CHECKPOINT, lite.LITE_CHECKPOINT):
+        model = load_model(ckpt)[0]
+        for pose, gates in backends.INT8_GATES_BY_POSE.items():
+            gate = gates[backends._state_key(model, (416, 128))]
+            args = build_parser().parse_args(["s", "--pose", pose])
+            backend, precision, why = resolve_inference(args, "cpu", model, (416, 128))
+            assert (backend, precision) == ("onnx", "int8" if gate.passed else "fp32"), why
+            assert f"--pose {pose}" in why, why
+    model = load_model(SHIPPED_CHECKPOINT)[0]
+    key = backends._state_key(model, (416, 128))
+    monkeypatch.setitem(backends.INT8_GEOMETRIC_GATES, key,
+                        _beyond(backends.INT8_GEOMETRIC_GATES[key]))
+    args = build_parser().parse_args(["s", "--pose", "geometric"])
+    backend, precision, why = resolve_inference(args, "cpu", model, (416, 128))
+    assert (backend, precision) == ("onnx", "fp32") and "did not pass" in why, why
+    assert resolve_inference(build_parser().parse_args(["s", "--pose", "net"]), "cpu", model,
+                             (416, 128))[:2] == ("onnx", "int8")
+
+
+def test_bench_lite_geometric_int8_figures_are_each_model_against_its_fp32():
+    from bench.bench_lite_geometric import int8_figures
+
+    def run(ate5, path_m):
+        return {"ate5": ate5, "path_m": path_m}
+
+    rows = [{"clip": "04", "config": "onnx/int8", "teacher": run(0.0102, 99.0),
+             "student": run(0.0105, 100.0)},
+            {"clip": "04", "config": "onnx/fp32", "teacher": run(0.0100, 100.0),
+             "student": run(0.0100, 100.0)}]
+    figs = int8_figures(rows)
+    assert figs["teacher"] == {"04 5-frame ATE": 0.02, "04 path length": -0.01}
+    assert figs["student"] == {"04 5-frame ATE": 0.05, "04 path length": 0.0}
+    assert int8_figures(rows[:1]) == {}  # no fp32 run: nothing to compare against

@@ -136,9 +136,10 @@ def test_the_default_is_int8_only_where_its_gate_and_timing_hold(monkeypatch, sh
     if case == "other recipe":
         monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
     if case == "gate failed":
-        for key, gate in backends.INT8_GATES.items():  # a figure beyond its threshold
-            monkeypatch.setitem(backends.INT8_GATES, key, replace(
-                gate, figures={**gate.figures, "06 ATE5": 0.05}))
+        for gates in backends.INT8_GATES_BY_POSE.values():  # figures beyond their thresholds
+            for key, gate in gates.items():
+                monkeypatch.setitem(gates, key, replace(gate, figures=dict.fromkeys(
+                    gate.figures, 0.5)))
     model = _model() if case == "other weights" else shipped
     size = (208, 64) if case == "other size" else (416, 128)
     flags = ["--backend", "onnx", "--precision", "fp32"] if case == "flags" else []

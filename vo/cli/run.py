@@ -351,13 +351,15 @@ def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, st
                                  "faster: pip install 'struct2depth-vo[onnx]')")
     from vo.inference.backends import int8_default_refused, int8_gate
 
-    refused = "no model given" if model is None else int8_default_refused(model, size)
+    pose = getattr(args, "pose", "net")
+    refused = "no model given" if model is None else int8_default_refused(model, size, pose)
     if refused is None:
-        figures = ", ".join(f"{k} {v:+.2%}" for k, v in int8_gate(model, size).figures.items())
+        gate = int8_gate(model, size, pose)
+        figures = ", ".join(f"{k} {v:+.2%}" for k, v in gate.figures.items())
         return "onnx", "int8", ("default: ONNX Runtime, the depth net's encoder in int8, on "
                                 f"{cpu} and with VNNI (faster than fp32 there; "
-                                f"its accuracy gate against fp32: {figures}; --backend onnx "
-                                "--precision fp32 for fp32)")
+                                f"its --pose {pose} accuracy gate against fp32: {figures}; "
+                                "--backend onnx --precision fp32 for fp32)")
     return "onnx", "fp32", (f"default: ONNX Runtime fp32 on {cpu} (faster "
                             "than torch fp32 there, the same depth within ~1e-4 relative; "
                             f"--backend torch for torch; not int8: {refused})")

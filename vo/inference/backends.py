@@ -357,6 +357,32 @@ INT8_GATES: dict[str, Gate] = {
         figures={"gate_a Abs Rel": 0.0003, "gate_b Abs Rel": -0.0002, "06 ATE5": 0.0005,
                  "01 ATE5": 0.0004}, thresholds=INT8_THRESHOLDS, measured_with=_INT8_BENCH),
 }
+#: the int8 depth net under ``--pose geometric`` against each model's own ONNX Runtime fp32
+#: run (``python3 -m bench.bench_lite_geometric``: vo-run on the first 51 frames of 04 / 06 /
+#: 01 with ``--camera-height 1.65``, int8 calibrated on 8 of the run's frames): 5-frame ATE
+#: within +2 % of fp32's (as :data:`INT8_THRESHOLDS`), path length within +-1 %
+INT8_GEOMETRIC_THRESHOLDS = {f"{clip} {what}": bound for clip in ("04", "06", "01")
+                             for what, bound in (("5-frame ATE", 0.02),
+                                                 ("path length", (-0.01, 0.01)))}
+_INT8_GEOMETRIC_BENCH = "bench.bench_lite_geometric (onnx/int8 against onnx/fp32)"
+INT8_GEOMETRIC_GATES: dict[str, Gate] = {
+    "ff2c803b453d5198-416x128": Gate(
+        weights="struct2depth_synth.safetensors",
+        sha256="73f1b67205dd460bd7139566a91608e00333b00a216b06ec964994873a8bb472",
+        figures={"04 5-frame ATE": 0.0029, "04 path length": -0.0045,
+                 "06 5-frame ATE": -0.0146, "06 path length": 0.0088,
+                 "01 5-frame ATE": 0.0139, "01 path length": 0.0051},
+        thresholds=INT8_GEOMETRIC_THRESHOLDS, measured_with=_INT8_GEOMETRIC_BENCH),
+    "4f46217b2df7acc4-416x128": Gate(  # fails: 04's 5-frame ATE +4.6 %, 01's path +1.2 %
+        weights="struct2depth_synth_lite.safetensors",
+        sha256="70dbc9ba250065977466bd179afa555dde2d2462e43cfe954e89c5870e6f22b3",
+        figures={"04 5-frame ATE": 0.0461, "04 path length": -0.0064,
+                 "06 5-frame ATE": 0.0195, "06 path length": -0.0006,
+                 "01 5-frame ATE": -0.0351, "01 path length": 0.0119},
+        thresholds=INT8_GEOMETRIC_THRESHOLDS, measured_with=_INT8_GEOMETRIC_BENCH),
+}
+#: the int8 gates by ``--pose`` back-end (each measured with that back-end's trajectories)
+INT8_GATES_BY_POSE = {"net": INT8_GATES, "geometric": INT8_GEOMETRIC_GATES}
 #: the CPU flags of the int8 dot products (ONNX Runtime's MLAS VNNI kernels) the int8 depth net
 #: was timed faster than ONNX Runtime fp32 with (1.39x, bench/bench_int8.py --speed); without
 #: them (plain AVX2: u8s8 products through vpmaddubsw) it is unmeasured
@@ -388,26 +414,31 @@ def cpu_class() -> str:
     return "vnni" if flags & INT8_FAST_FLAGS else "avx2"
 
 
-def int8_gate(model, size) -> Gate | None:
-    """The :data:`INT8_GATES` record of ``model``'s weights at ``size``, or None."""
-    return INT8_GATES.get(_state_key(model, tuple(size)))
+def int8_gate(model, size, pose: str = "net") -> Gate | None:
+    """The int8 gate record of ``model``'s weights at ``size`` for ``--pose`` ``pose``
+    (:data:`INT8_GATES_BY_POSE`), or None."""
+    return INT8_GATES_BY_POSE.get(pose, {}).get(_state_key(model, tuple(size)))
 
 
-def int8_default_refused(model, size) -> str | None:
-    """Why the int8 depth net is not a default for ``model`` at ``size`` on this CPU, or None
-    where it is (its gate passed for these very weights, size and recipe, and the CPU has the
-    kernels it was timed with)."""
+def int8_default_refused(model, size, pose: str = "net") -> str | None:
+    """Why the int8 depth net is not a default for ``model`` at ``size`` with ``--pose``
+    ``pose`` on this CPU, or None where it is (its gate for that pose passed for these very
+    weights, size and recipe, and the CPU has the kernels it was timed with)."""
     if int8_recipe_key() != INT8_GATE_RECIPE:
         return "the int8 recipe is not the one its gates were measured with"
     if not cpu_flags() & INT8_FAST_FLAGS:
         return ("this CPU has no VNNI (avx512_vnni / avx_vnni): int8 was measured faster than "
                 "fp32 only with it")
-    gate = int8_gate(model, size)
+    gate = int8_gate(model, size, pose)
     if gate is None:
-        names = " and ".join(sorted({g.weights for g in INT8_GATES.values()}))
-        return f"its gate was measured with the weights of {names} at 416x128 only"
+        gates = INT8_GATES_BY_POSE.get(pose, {})
+        if not gates:
+            return f"it has no accuracy gate for --pose {pose}"
+        names = " and ".join(sorted({g.weights for g in gates.values()}))
+        return (f"its --pose {pose} gate was measured with the weights of {names} at 416x128 "
+                "only")
     if not gate.passed:
-        return (f"its accuracy gate with {gate.weights} did not pass (failing "
+        return (f"its --pose {pose} accuracy gate with {gate.weights} did not pass (failing "
                 f"{', '.join(gate.failing())})")
     return None
 
