@@ -8,8 +8,8 @@ estimate of the translation's direction against each reference, per clip.
 
 Estimates (each pair k -> k+1, no network involved: the direction needs none):
 
-- ``mono``: the back-end's own path, :func:`vo.inference.geometric.track_corners` (FAST, Lucas-
-  Kanade at 640 px width) and :func:`~vo.inference.geometric.essential_motion` (5-point
+- ``mono``: the back-end's own path, :func:`vo.inference.tracking.track_corners` (FAST, Lucas-
+  Kanade at 640 px width) and :func:`~vo.inference.two_view.essential_motion` (5-point
   MAGSAC++, Sampson polish); ``mono_native``: the same tracked at native size; ``mono_sift``:
   SIFT matches (ratio 0.7) into the same solver: a matcher that shares nothing with LK.
 - ``stereo_lk`` / ``stereo_sift``, where the clip has its rectified partner camera: metric
@@ -118,7 +118,8 @@ class Sift:
 
 def mono_matches(g0, g1, which: str, sift: Sift | None):
     """Correspondences of a pair: the back-end's tracker, the same at native size, or SIFT."""
-    from vo.inference.geometric import GeometricConfig, track_corners
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.tracking import track_corners
 
     if which == "sift":
         return sift.pair(g0, g1)
@@ -130,7 +131,8 @@ def mono_matches(g0, g1, which: str, sift: Sift | None):
 def mono_motion(pts_k, pts_k1, K, cfg=None) -> np.ndarray | None:
     """``T_k_k+1`` with a unit translation from the back-end's essential-matrix solver (its
     defaults, or ``cfg``)."""
-    from vo.inference.geometric import GeometricConfig, essential_motion
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.two_view import essential_motion
 
     est = essential_motion(np.asarray(pts_k, float), np.asarray(pts_k1, float), K,
                            cfg or GeometricConfig())
@@ -175,7 +177,8 @@ def pnp_motion(X_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
 def stereo_lk_motion(L0, R0, L1, K, baseline) -> np.ndarray | None:
     """Stereo PnP on Lucas-Kanade: FAST corners of the left frame k at native size, matched
     along the row into the right frame, tracked into the left frame k+1."""
-    from vo.inference.geometric import GeometricConfig, detect_corners
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.tracking import detect_corners
 
     pts = detect_corners(L0, replace(GeometricConfig(), max_corners=2000))
     q, ok_s = _lk(L0, R0, pts, pts - [20.0, 0.0])
@@ -356,7 +359,8 @@ def synthetic_errors(seq, lengths=(0.6, np.inf), noise_px: float = 0.3) -> dict:
     """Per straight pair, each estimate's direction minus the exact one (deg)."""
     import cv2
 
-    from vo.inference.geometric import GeometricConfig, detect_corners
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.tracking import detect_corners
 
     K = np.asarray(seq.K_native, float)
     rng, sift, errs = np.random.default_rng(0), Sift(), {}

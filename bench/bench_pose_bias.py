@@ -125,7 +125,8 @@ def _rotate_direction(T: np.ndarray, offset_deg: np.ndarray) -> np.ndarray:
 def _pairs(seq, run: Path, n: int, K: np.ndarray):
     """Each pair's geometric estimate, the network's motion, the inliers, from a plain run."""
     from vo.data import read_kitti_poses
-    from vo.inference.geometric import GeometricConfig, essential_motion
+    from vo.inference.geometric import GeometricConfig
+    from vo.inference.two_view import essential_motion
 
     net = read_kitti_poses(run / "poses.txt")
     be = _recording_backend(GeometricConfig())

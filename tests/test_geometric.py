@@ -12,15 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from vo.inference.geometric import (
-    GeometricConfig,
-    GeometricPose,
-    backproject_points,
-    essential_motion,
-    pose_pnp,
-    sample_depth,
-    track_corners,
-)
+from vo.inference.geometric import GeometricConfig, GeometricPose
+from vo.inference.tracking import backproject_points, sample_depth, track_corners
+from vo.inference.two_view import essential_motion, pose_pnp
 
 K = np.array([[300.0, 0.0, 200.0], [0.0, 300.0, 75.0], [0.0, 0.0, 1.0]])
 W, H = 400, 150

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vo.inference.geometric import GeometricConfig, GeometricPose, _invert
+from vo.inference.geometric import GeometricConfig, GeometricPose
 from vo.inference.geometric_objects import (
     ObjectInfo,
     ObjectMotionConfig,
@@ -18,6 +18,7 @@ from vo.inference.geometric_objects import (
     object_motion,
     object_point_motion,
 )
+from vo.inference.two_view import invert_T
 
 W, H = 320, 160
 K = np.array([[300.0, 0, W / 2 - 0.5], [0, 300.0, H / 2 - 0.5], [0, 0, 1]])
@@ -58,7 +59,7 @@ def render(T_w_c: np.ndarray, T_w_o: np.ndarray | None, size=(W, H), K_=K):
     image = _sample(TEX_BG, hit[..., 0] + 40, hit[..., 1] + 40, 8.0)
     depth, mask = lam.copy(), np.zeros((h, w), bool)
     if T_w_o is not None:
-        T_o_w = _invert(T_w_o)
+        T_o_w = invert_T(T_w_o)
         o_o, d_o = T_o_w[:3, :3] @ o_w + T_o_w[:3, 3], d_w @ T_o_w[:3, :3].T
         mu = -o_o[2] / d_o[..., 2]
         p = o_o + mu[..., None] * d_o
@@ -77,7 +78,7 @@ OBJ = [_rt(0.0, [1.5, 0.2, 10.0]), _rt(4.0, [1.9, 0.15, 10.9])]
 
 def _true_motion(k: int = 0) -> np.ndarray:
     """M_k in camera-k coordinates: inv(T_w_k) T_w_o(k+1) inv(T_w_o(k)) T_w_k."""
-    return _invert(CAM[k]) @ OBJ[k + 1] @ _invert(OBJ[k]) @ CAM[k]
+    return invert_T(CAM[k]) @ OBJ[k + 1] @ invert_T(OBJ[k]) @ CAM[k]
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +98,7 @@ def test_known_object_motion_is_recovered(frames):
     Lucas-Kanade window sees the background too), 1.5 cm and 0.1 deg with the mask shrunk by
     4 px (measured 1.2 cm, 0.07 deg; the defaults keep small objects, chosen on vo.synth)."""
     (im0, d0, m0), (im1, _, _) = frames
-    T = _invert(CAM[0]) @ CAM[1]
+    T = invert_T(CAM[0]) @ CAM[1]
     M_true = _true_motion()
     # the network's guess: the object static (M = I) and its ego-motion 5 % short
     T_net = T.copy()
@@ -110,7 +111,7 @@ def test_known_object_motion_is_recovered(frames):
         assert _errors(np.eye(4), M_true)[0] > 0.9  # the static guess is far off
     # the point transform alone: X_k+1 = P X_k
     P, _ = object_point_motion(im0, im1, d0, m0, K, None)
-    np.testing.assert_allclose(P, _invert(CAM[1]) @ OBJ[1] @ _invert(OBJ[0]) @ CAM[0], atol=0.05)
+    np.testing.assert_allclose(P, invert_T(CAM[1]) @ OBJ[1] @ invert_T(OBJ[0]) @ CAM[0], atol=0.05)
 
 
 def test_depth_at_the_network_size_is_mapped_to_native_pixels(frames):
@@ -118,7 +119,7 @@ def test_depth_at_the_network_size_is_mapped_to_native_pixels(frames):
     (im0, _, m0), (im1, _, _) = frames
     d_small = render(CAM[0], OBJ[0], size=(W // 2, H // 2),
                      K_=np.array([[150.0, 0, W / 4 - 0.5], [0, 150.0, H / 4 - 0.5], [0, 0, 1]]))[1]
-    T = _invert(CAM[0]) @ CAM[1]
+    T = invert_T(CAM[0]) @ CAM[1]
     M, info = object_motion(im0, im1, d_small, m0, K, T, np.eye(4))
     assert info.source == "geometric"
     assert _errors(M, _true_motion())[0] < 0.06
@@ -126,7 +127,7 @@ def test_depth_at_the_network_size_is_mapped_to_native_pixels(frames):
 
 def test_too_few_corners_falls_back_to_the_network_and_is_counted(frames):
     (im0, d0, m0), (im1, _, _) = frames
-    T = _invert(CAM[0]) @ CAM[1]
+    T = invert_T(CAM[0]) @ CAM[1]
     M_net = _rt(0.5, [0.1, 0.0, 0.2])
     tiny = np.zeros_like(m0)  # a far object: a few pixels
     v, u = np.argwhere(m0)[len(np.argwhere(m0)) // 2]
@@ -149,7 +150,7 @@ def test_a_network_motion_that_fits_the_corners_is_kept(frames):
     """Where the network's motion reprojects the tracked corners within ``agree_px`` it is kept
     (counted as a fallback with its reason); a wrong one is replaced."""
     (im0, d0, m0), (im1, _, _) = frames
-    T = _invert(CAM[0]) @ CAM[1]
+    T = invert_T(CAM[0]) @ CAM[1]
     M_true = _true_motion()
     M, info = object_motion(im0, im1, d0, m0, K, T, M_true)
     assert info.source == "network" and info.reason == "network's motion fits the corners"
@@ -165,7 +166,7 @@ def test_ego_motion_is_unaffected_by_the_moving_object(frames):
     PnP: the ray-cast background is one plane, degenerate for the essential matrix."""
     (im0, d0, m0), (im1, _, _) = frames
     assert m0.mean() > 0.15
-    T = _invert(CAM[0]) @ CAM[1]
+    T = invert_T(CAM[0]) @ CAM[1]
     T_net = T.copy()
     T_net[:3, 3] *= 0.9
     # native-size Shi-Tomasi tracking: what is tested is the mask, not the tracker's resolution

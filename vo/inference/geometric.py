@@ -33,14 +33,26 @@ docs/pose.md).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
-import cv2
 import numpy as np
 
-from vo.data.preprocess import resize_gray, scale_intrinsics
+from vo.data.preprocess import scale_intrinsics
 from vo.inference.road_scale import RoadScaleConfig, road_length
 from vo.inference.scale import ground_plane
+from vo.inference.tracking import (
+    FrameCache,
+    backproject_points,
+    sample_depth,
+    track_corners,
+)
+from vo.inference.two_view import (
+    derotated_parallax,
+    essential_motion,
+    invert_T,
+    pose_pnp,
+    to_T,
+)
 
 __all__ = [
     "GeometricConfig",
@@ -48,13 +60,6 @@ __all__ = [
     "PoseInfo",
     "PoseStats",
     "SolverCounts",
-    "backproject_points",
-    "detect_corners",
-    "essential_motion",
-    "pose_pnp",
-    "refine_essential",
-    "sample_depth",
-    "track_corners",
 ]
 
 METHODS = ("auto", "pnp", "essential")
@@ -217,325 +222,6 @@ class PoseStats(SolverCounts):
         self._count(info, info.source == "network")
 
 
-# ------------------------------------------------------------------------- correspondences
-
-
-def _gray(image: np.ndarray) -> np.ndarray:
-    """uint8 (H, W) from a gray or RGB uint8 image."""
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    raise ValueError(f"image must be (H, W) or (H, W, 3) uint8, got shape {image.shape}")
-
-
-def detect_corners(gray: np.ndarray, cfg: GeometricConfig,
-                   allowed: np.ndarray | None = None) -> np.ndarray:
-    """Corners (N, 2) of a gray uint8 image where ``allowed`` (uint8, 0 = no) permits:
-    Shi-Tomasi (``cfg.detector="gftt"``), or FAST corners bucketed over a grid of
-    ``cfg.min_distance * 4`` pixel cells, the strongest ``max_corners / cells`` of each, so
-    that the whole image contributes (``"fast"``: several times cheaper at native size)."""
-    if cfg.detector == "gftt":
-        c = cv2.goodFeaturesToTrack(gray, cfg.max_corners, cfg.quality, cfg.min_distance,
-                                    mask=allowed, blockSize=7)
-        return np.zeros((0, 2)) if c is None else c.reshape(-1, 2).astype(np.float64)
-    kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(gray, allowed)
-    if not kps:
-        return np.zeros((0, 2))
-    xy = np.array([k.pt for k in kps], dtype=np.float64)
-    response = np.array([k.response for k in kps])
-    cell = cfg.min_distance * 4
-    h, w = gray.shape
-    cols = -(-w // cell)
-    cell_id = (xy[:, 1] // cell).astype(int) * cols + (xy[:, 0] // cell).astype(int)
-    order = np.lexsort((-response, cell_id))  # by cell, strongest first
-    cid = cell_id[order]
-    first = np.r_[0, np.flatnonzero(np.diff(cid)) + 1]
-    rank = np.arange(len(cid)) - np.repeat(first, np.diff(np.r_[first, len(cid)]))
-    per_cell = max(1, cfg.max_corners // (cols * -(-h // cell)))
-    return xy[order[rank < per_cell]]
-
-
-def track_corners(image_k: np.ndarray, image_k1: np.ndarray, cfg: GeometricConfig,
-                  exclude: np.ndarray | None = None, seeds: np.ndarray | None = None,
-                  predict=None, resized=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Corners of ``image_k`` tracked into ``image_k1`` (both (H, W) or (H, W, 3) uint8, the
-    same size): ``(pts_k, pts_k1, seed_index)``, the points (N, 2) float64 pixel coordinates.
-    ``exclude`` (H, W) bool: where no corner may be detected and no seed is kept
-    (possibly-moving objects), grown by ``cfg.mask_dilate_px``. ``seeds`` (M, 2): points of
-    frame k tracked too (the previous pair's tracks), before the new corners; ``seed_index``
-    (N,) is each output's row in ``seeds``, -1 for a new corner. ``predict``: a function of
-    points of frame k (N, 2) -> where they should be in frame k+1 (N, 2), Lucas-Kanade's
-    starting guess (the network's motion and depth: fast motion stays in the pyramid's reach).
-    ``resized``: the gray pair already resized to ``cfg.track_width`` (:func:`resize_gray`),
-    where the frames are wider (a run resizes each frame once, not once a pair and stage)."""
-    g0, g1 = _gray(image_k), _gray(image_k1)
-    if g0.shape != g1.shape:
-        raise ValueError(f"frames k and k+1 differ in size: {g0.shape} vs {g1.shape}")
-    if 0 < cfg.track_width < g0.shape[1]:  # track a resized pair, answer in the frames' pixels
-        return _track_resized(g0, g1, cfg, exclude, seeds, predict, resized)
-    detect = None
-    if exclude is not None:
-        if exclude.shape != g0.shape:
-            raise ValueError(f"exclude mask must be {g0.shape}, got {exclude.shape}")
-        bad = exclude.astype(np.uint8)
-        if cfg.mask_dilate_px > 0 and bad.any():
-            k = 2 * cfg.mask_dilate_px + 1
-            bad = cv2.dilate(bad, np.ones((k, k), np.uint8))
-        detect = np.where(bad > 0, 0, 255).astype(np.uint8)
-    seed_pts = np.zeros((0, 2)) if seeds is None else np.asarray(seeds, float).reshape(-1, 2)
-    seed_idx = np.arange(len(seed_pts))
-    if len(seed_pts) and detect is not None:
-        iu = np.clip(np.rint(seed_pts[:, 0]).astype(int), 0, g0.shape[1] - 1)
-        iv = np.clip(np.rint(seed_pts[:, 1]).astype(int), 0, g0.shape[0] - 1)
-        keep = detect[iv, iu] > 0
-        seed_pts, seed_idx = seed_pts[keep], seed_idx[keep]
-    if cfg.redetect == "empty" and len(seed_pts):
-        detect = _free_cells(g0.shape, seed_pts, cfg.min_distance * 4, detect)
-    corners = detect_corners(g0, cfg, detect)
-    empty = np.zeros((0, 2))
-    if len(corners) + len(seed_pts) == 0:
-        return empty, empty, np.zeros(0, int)
-    p0 = np.concatenate([seed_pts, corners]).astype(np.float32).reshape(-1, 1, 2)
-    index = np.concatenate([seed_idx, np.full(len(corners), -1)])
-    return _lucas_kanade(g0, g1, p0, index, cfg, predict)
-
-
-def _free_cells(shape: tuple[int, int], pts: np.ndarray, cell: int,
-                allowed: np.ndarray | None) -> np.ndarray:
-    """``allowed`` (uint8, 0 = no; None: everywhere) without the ``cell``-pixel grid cells that
-    hold one of ``pts`` (N, 2): where a new corner may still be detected."""
-    h, w = shape
-    rows, cols = -(-h // cell), -(-w // cell)
-    occupied = np.zeros((rows, cols), bool)
-    cu = np.clip((pts[:, 0] // cell).astype(int), 0, cols - 1)
-    cv = np.clip((pts[:, 1] // cell).astype(int), 0, rows - 1)
-    occupied[cv, cu] = True
-    free = np.repeat(np.repeat(~occupied, cell, 0), cell, 1)[:h, :w]
-    out = np.where(free, 255, 0).astype(np.uint8)
-    return out if allowed is None else np.minimum(out, allowed)
-
-
-def _track_resized(g0, g1, cfg: GeometricConfig, exclude, seeds, predict, resized=None):
-    """:func:`track_corners` on the pair resized to ``cfg.track_width``, in the frames' pixels."""
-    small = resized or [resize_gray(g, cfg.track_width) for g in (g0, g1)]
-    size = (small[0].shape[1], small[0].shape[0])
-    sx, sy = size[0] / g0.shape[1], size[1] / g0.shape[0]
-    ex = None if exclude is None else cv2.resize(exclude.astype(np.uint8), size,
-                                                 interpolation=cv2.INTER_NEAREST) > 0
-    sd = None if seeds is None else (np.asarray(seeds, float).reshape(-1, 2) + 0.5) * [
-        sx, sy] - 0.5
-    back, fwd = np.array([1 / sx, 1 / sy]), np.array([sx, sy])
-    small_predict = None if predict is None else (
-        lambda p: (predict((p + 0.5) * back - 0.5) + 0.5) * fwd - 0.5)
-    p0, p1, idx = track_corners(small[0], small[1], replace(cfg, track_width=0), ex, sd,
-                                small_predict)
-    return (p0 + 0.5) * back - 0.5, (p1 + 0.5) * back - 0.5, idx
-
-
-def _lucas_kanade(g0, g1, p0, index, cfg: GeometricConfig, predict):
-    """Points ``p0`` (N, 1, 2) float32 of ``g0`` tracked into ``g1`` (from ``predict``'s guess
-    where given), kept where tracked inside the frame (and back home with ``fb_max_px``)."""
-    lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
-          "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
-    h, w = g0.shape
-    guess = None
-    if predict is not None:
-        guess = np.asarray(predict(p0.reshape(-1, 2).astype(np.float64)), dtype=np.float64)
-        bad = ~np.all(np.isfinite(guess), axis=1)
-        guess[bad] = p0.reshape(-1, 2)[bad]  # no prediction: start where it was
-        guess = np.clip(guess, 0, [w - 1, h - 1]).astype(np.float32).reshape(-1, 1, 2)
-    if guess is not None:
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, guess.copy(),
-                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-    else:
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
-    q = p1.reshape(-1, 2)
-    ok = ((st1.ravel() == 1) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0)
-          & (q[:, 1] <= h - 1))
-    if cfg.fb_max_px > 0:  # the backward track must come home
-        p0b, st0, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
-        ok &= (st0.ravel() == 1) & (np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
-                                    < cfg.fb_max_px)
-    return p0.reshape(-1, 2)[ok].astype(np.float64), q[ok].astype(np.float64), index[ok]
-
-
-def sample_depth(depth: np.ndarray, pts: np.ndarray, native_size: tuple[int, int]) -> np.ndarray:
-    """The depth map (h, w) of the network image at native pixels ``pts`` (N, 2) of an image
-    of ``native_size`` (W, H) squeezed to (w, h) (vo.data.preprocess's resize; pixel centres on
-    integers, so ``u_net = (u + 0.5) w / W - 0.5``), bilinear; (N,) float64."""
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be (h, w), got shape {depth.shape}")
-    h, w = depth.shape
-    W, H = native_size
-    u = (pts[:, 0] + 0.5) * (w / W) - 0.5
-    v = (pts[:, 1] + 0.5) * (h / H) - 0.5
-    u = np.clip(u, 0, w - 1)
-    v = np.clip(v, 0, h - 1)
-    u0 = np.minimum(np.floor(u).astype(int), w - 2)
-    v0 = np.minimum(np.floor(v).astype(int), h - 2)
-    a, b = u - u0, v - v0
-    d = depth.astype(np.float64)
-    return ((1 - a) * (1 - b) * d[v0, u0] + a * (1 - b) * d[v0, u0 + 1]
-            + (1 - a) * b * d[v0 + 1, u0] + a * b * d[v0 + 1, u0 + 1])
-
-
-def backproject_points(pts: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) at depths (N,) -> camera points (N, 3) (``K`` the pixels' 3x3)."""
-    x = (pts[:, 0] - K[0, 2]) / K[0, 0]
-    y = (pts[:, 1] - K[1, 2]) / K[1, 1]
-    return np.stack([x * z, y * z, z], axis=1)
-
-
-# ---------------------------------------------------------------------------------- solvers
-
-
-def _to_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = np.ravel(t)
-    return T
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    return _to_T(R.T, -R.T @ t)
-
-
-def pose_pnp(points_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
-             T_init_k_k1: np.ndarray | None, cfg: GeometricConfig
-             ) -> tuple[np.ndarray | None, np.ndarray]:
-    """``T_k_k+1`` from 3D points of camera k (N, 3) and their pixels in k+1 (N, 2): PnP +
-    RANSAC (reprojection threshold ``cfg.ransac_px``), started from ``T_init_k_k1`` where given,
-    then Levenberg-Marquardt on the inliers. Returns ``(T or None, inlier mask (N,))``."""
-    n = len(points_k)
-    none = np.zeros(n, bool)
-    if n < max(cfg.min_inliers, 6):
-        return None, none
-    obj = np.ascontiguousarray(points_k, dtype=np.float64)
-    img = np.ascontiguousarray(pts_k1, dtype=np.float64)
-    guess = T_init_k_k1 is not None
-    rvec = tvec = None
-    if guess:
-        T_k1_k = _invert(np.asarray(T_init_k_k1, dtype=np.float64))
-        rvec = cv2.Rodrigues(T_k1_k[:3, :3])[0]
-        tvec = T_k1_k[:3, 3].reshape(3, 1).copy()
-    cv2.setRNGSeed(cfg.seed)
-    ok, rvec, tvec, idx = cv2.solvePnPRansac(
-        obj, img, K, None, rvec=rvec, tvec=tvec, useExtrinsicGuess=guess,
-        iterationsCount=200, reprojectionError=cfg.ransac_px, confidence=0.999,
-        flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok or idx is None or len(idx) < cfg.min_inliers:
-        return None, none
-    inl = np.zeros(n, bool)
-    inl[idx.ravel()] = True
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-    T_k1_k = _to_T(cv2.Rodrigues(rvec)[0], tvec)
-    if not np.all(np.isfinite(T_k1_k)):
-        return None, none
-    return _invert(T_k1_k), inl
-
-
-def derotated_parallax(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
-                       R_k1_k: np.ndarray) -> float:
-    """Median pixel displacement of the correspondences once the rotation ``R_k1_k`` is taken
-    out (the parallax that carries the translation's direction)."""
-    rays = np.linalg.solve(K, np.c_[pts_k, np.ones(len(pts_k))].T)
-    rot = K @ (R_k1_k @ rays)
-    uv = (rot[:2] / rot[2:]).T
-    return float(np.median(np.linalg.norm(uv - pts_k1, axis=1))) if len(uv) else 0.0
-
-
-def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
-                     cfg: GeometricConfig):
-    """Rotation and translation direction of ``T_k+1_k`` from correspondences (N, 2) each: the
-    5-point essential matrix (Nister 2004) in a robust estimator (``cfg.robust``: OpenCV's
-    RANSAC, or MAGSAC++ with local optimisation, Barath et al. 2020), decomposed with the
-    cheirality check. Returns ``(R_k1_k, t_unit, inliers (N,) bool, z_unit (N,))`` with
-    ``z_unit`` each inlier's depth in camera k triangulated at unit baseline (NaN elsewhere),
-    or None where the estimate fails."""
-    n = len(pts_k)
-    if n < max(cfg.min_inliers, 8):
-        return None
-    robust = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}[cfg.robust]
-    cv2.setRNGSeed(cfg.seed)  # RANSAC's samples: the same pair gives the same pose, always
-    E, emask = cv2.findEssentialMat(pts_k, pts_k1, K, method=robust, prob=0.999,
-                                    threshold=cfg.ransac_px)
-    if E is None or E.shape != (3, 3) or emask is None:
-        return None
-    inl = emask.ravel().astype(bool)
-    if inl.sum() < cfg.min_inliers:
-        return None
-    _, R, t, pmask = cv2.recoverPose(E, pts_k[inl], pts_k1[inl], K)
-    good = np.zeros(n, bool)
-    good[np.flatnonzero(inl)[pmask.ravel() > 0]] = True
-    if good.sum() < cfg.min_inliers:
-        return None
-    if cfg.refine_essential:
-        R, t = refine_essential(R, t.ravel(), pts_k[good], pts_k1[good], K)
-    z_unit = np.full(n, np.nan)
-    X = cv2.triangulatePoints(K @ np.c_[np.eye(3), np.zeros(3)], K @ np.c_[R, t],
-                              pts_k[good].T, pts_k1[good].T)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = X[2] / X[3]
-    z_unit[good] = np.where(np.isfinite(z) & (z > 0), z, np.nan)
-    if cfg.min_triangulation_deg > 0:  # near the epipole depth is ill conditioned: no scale
-        rays_k = np.linalg.solve(K, np.c_[pts_k[good], np.ones(good.sum())].T)
-        rays_k1 = R.T @ np.linalg.solve(K, np.c_[pts_k1[good], np.ones(good.sum())].T)
-        cos = (rays_k * rays_k1).sum(0) / np.linalg.norm(rays_k, axis=0) / np.linalg.norm(
-            rays_k1, axis=0)
-        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        z_good = z_unit[good]
-        z_good[angle < cfg.min_triangulation_deg] = np.nan
-        z_unit[good] = z_good
-    return R, t.ravel(), good, z_unit
-
-
-def _sampson(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarray) -> np.ndarray:
-    """Sampson distances (N,) of normalised correspondences (N, 3) under ``E = [t]x R``."""
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    E = tx @ R
-    Ex = x_k @ E.T       # E x_k
-    Etx = x_k1 @ E       # E^T x_k1
-    num = (x_k1 * Ex).sum(1)
-    den = Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2
-    return num / np.sqrt(np.maximum(den, 1e-300))
-
-
-def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np.ndarray,
-                     K: np.ndarray, max_nfev: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """``(R, t)`` polished on the inliers: least squares of their Sampson distances (Hartley &
-    Zisserman eq. 11.9) over the rotation and the unit translation's direction (5 dof), with a
-    Huber loss at about one pixel; the robust estimator's model is fitted to a minimal sample
-    and only locally optimised."""
-    from scipy.optimize import least_squares
-
-    Kinv = np.linalg.inv(K)
-    x_k = np.c_[pts_k, np.ones(len(pts_k))] @ Kinv.T
-    x_k1 = np.c_[pts_k1, np.ones(len(pts_k1))] @ Kinv.T
-    t = t / np.linalg.norm(t)
-    # the direction as a rotation of t by a 2-vector in the plane orthogonal to it
-    a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(t, a)
-    r0 = cv2.Rodrigues(R)[0].ravel()
-
-    def unpack(p):
-        d = t + p[3] * a + p[4] * b
-        return cv2.Rodrigues(r0 + p[:3])[0], d / np.linalg.norm(d)
-
-    def residuals(p):
-        Rp, tp = unpack(p)
-        return _sampson(Rp, tp, x_k, x_k1)
-
-    f_scale = 1.0 / K[0, 0]  # about a pixel, in normalised coordinates
-    res = least_squares(residuals, np.zeros(5), loss="huber", f_scale=f_scale, x_scale=1e-3,
-                        max_nfev=max_nfev)
-    if not res.success and res.status < 0:
-        return R, t
-    return unpack(res.x)
-
-
 def _median_ratio(num: np.ndarray, den: np.ndarray, min_count: int) -> float | None:
     """Median of ``num / den`` over the entries where both are finite and positive."""
     ok = np.isfinite(num) & np.isfinite(den) & (num > 0) & (den > 0)
@@ -558,7 +244,7 @@ def _fuse(a: float | None, b: float | None, weight: float) -> float | None:
 def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarray,
                        T_k_k1: np.ndarray):
     """Where points of frame k land in k+1 under the motion ``T_k_k1`` and frame k's depth."""
-    T_k1_k = _invert(T_k_k1)
+    T_k1_k = invert_T(T_k_k1)
 
     def predict(pts: np.ndarray) -> np.ndarray:
         X = backproject_points(pts, sample_depth(depth_k, pts, native), K)
@@ -571,7 +257,7 @@ def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarr
     return predict
 
 
-def _road_measure(frames: _FrameCache, image_k, image_k1, depth_k: np.ndarray, K: np.ndarray,
+def _road_measure(frames: FrameCache, image_k, image_k1, depth_k: np.ndarray, K: np.ndarray,
                   camera_height: float, cfg: RoadScaleConfig, exclude_k=None, plane=None):
     """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
     network's depth shows no road plane to start the warp from); ``frames`` gives their gray
@@ -594,32 +280,6 @@ def _road_measure(frames: _FrameCache, image_k, image_k1, depth_k: np.ndarray, K
         return road_length(g0, g1, K, R, t_unit, length_guess, plane, camera_height, cfg,
                            exclude_k, resized)
     return measure
-
-
-class _FrameCache:
-    """Each frame's gray and resized versions, computed once: frame k+1 of one pair is frame k
-    of the next, and the tracker and the road plane both read them. Holds the last two frames
-    (by identity; the entry keeps the frame alive, so its id cannot be reused meanwhile)."""
-
-    def __init__(self) -> None:
-        self._items: list[tuple[np.ndarray, np.ndarray, dict]] = []
-
-    def _entry(self, image: np.ndarray):
-        for entry in self._items:
-            if entry[0] is image:
-                return entry
-        entry = (image, _gray(image), {})
-        self._items = [*self._items, entry][-2:]
-        return entry
-
-    def gray(self, image: np.ndarray) -> np.ndarray:
-        return self._entry(image)[1]
-
-    def resized(self, image: np.ndarray, width: int) -> np.ndarray:
-        _, gray, by_width = self._entry(image)
-        if width not in by_width:
-            by_width[width] = resize_gray(gray, width)
-        return by_width[width]
 
 
 class _Lazy:
@@ -668,7 +328,7 @@ class GeometricPose:
         self._carry: tuple[np.ndarray, np.ndarray] | None = None  # (pts (M, 2), z (M,)) in k
         self._length: float | None = None  # the previous pair's translation length
         self._rate = 0.0  # the predicted change of log length from pair to pair
-        self._frames = _FrameCache()
+        self._frames = FrameCache()
         self._roads = 0  # road lengths fused along the current unbroken chain of tracks
         #: each carried track's id (a track keeps its id while it is tracked and an inlier)
         self._carry_ids: np.ndarray | None = None
@@ -787,7 +447,7 @@ class GeometricPose:
                         self._carry_forward(pts_k1[good], z_unit[good] * scale, R, t * scale,
                                             K, pts_k[good], self._ids[good])
                         self._keep_tracks(pts_k, pts_k1, z_net, good)
-                        return _invert(_to_T(R, scale * t))
+                        return invert_T(to_T(R, scale * t))
         if cfg.method == "essential" or pnp.value is None:
             return None
         info.source, info.inliers = "pnp", int(pnp.value[1].sum())

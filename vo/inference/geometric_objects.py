@@ -4,11 +4,11 @@ gets the ego-motion:
 
 1. corners inside the object's instance mask of frame k (native resolution; the mask shrunk by
    ``cfg.erode_px`` so that corners on the silhouette, half background, are not taken), tracked
-   into frame k+1 by :func:`vo.inference.geometric.track_corners` (pyramidal Lucas-Kanade with the
+   into frame k+1 by :func:`vo.inference.tracking.track_corners` (pyramidal Lucas-Kanade with the
    forward-backward check);
-2. back-projected with frame k's depth (:func:`vo.inference.geometric.sample_depth`,
-   :func:`vo.inference.geometric.backproject_points`): points ``X_k`` of the object in camera k;
-3. PnP + RANSAC (:func:`vo.inference.geometric.pose_pnp`) on their pixels in k+1: the rigid transform
+2. back-projected with frame k's depth (:func:`vo.inference.tracking.sample_depth`,
+   :func:`vo.inference.tracking.backproject_points`): points ``X_k`` of the object in camera k;
+3. PnP + RANSAC (:func:`vo.inference.two_view.pose_pnp`) on their pixels in k+1: the rigid transform
    ``P`` that takes the object's points at time k, in camera k, to the same points at time
    k+1 in camera k+1 (``X_k+1 = P X_k``; for a static object ``P = T_k+1_k``);
 4. with the run's ego-motion ``T_k_k+1`` (camera k+1 -> camera k), the object's motion in
@@ -32,15 +32,9 @@ from dataclasses import asdict, dataclass, replace
 import cv2
 import numpy as np
 
-from vo.inference.geometric import (
-    GeometricConfig,
-    SolverCounts,
-    _invert,
-    backproject_points,
-    pose_pnp,
-    sample_depth,
-    track_corners,
-)
+from vo.inference.geometric import GeometricConfig, SolverCounts
+from vo.inference.tracking import backproject_points, sample_depth, track_corners
+from vo.inference.two_view import invert_T, pose_pnp
 
 __all__ = [
     "ObjectInfo",
@@ -143,7 +137,7 @@ def object_point_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.n
     if info.tracked < cfg.min_inliers:
         info.reason = "too few tracked corners"
         return None, info
-    guess = None if P_init is None else _invert(np.asarray(P_init, dtype=np.float64))
+    guess = None if P_init is None else invert_T(np.asarray(P_init, dtype=np.float64))
     # pose_pnp solves for the transform of camera-k points into k+1 and returns its inverse
     T, inl = pose_pnp(backproject_points(pts_k[ok], z[ok], K), pts_k1[ok], K, guess, g)
     info.inliers = int(inl.sum())
@@ -153,7 +147,7 @@ def object_point_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.n
     if info.inliers < cfg.min_inlier_ratio * info.tracked:
         info.reason = "inlier ratio too low"
         return None, info
-    P = _invert(T)
+    P = invert_T(T)
     if P_init is not None and cfg.agree_px > 0:
         X = backproject_points(pts_k[ok][inl], z[ok][inl], K)
         info.init_px = _median_reprojection(np.asarray(P_init, dtype=np.float64), X,
@@ -186,7 +180,7 @@ def object_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray
     Shapes and the other arguments as :func:`object_point_motion`."""
     T_k_k1 = np.asarray(T_k_k1, dtype=np.float64)
     T_net = T_k_k1 if T_net_k_k1 is None else np.asarray(T_net_k_k1, dtype=np.float64)
-    P_init = _invert(T_net) @ np.asarray(M_net, dtype=np.float64)
+    P_init = invert_T(T_net) @ np.asarray(M_net, dtype=np.float64)
     P, info = object_point_motion(image_k, image_k1, depth_k, mask_k, K, P_init, cfg)
     if P is None:
         return np.asarray(M_net, dtype=np.float64).copy(), info

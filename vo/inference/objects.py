@@ -40,8 +40,8 @@ class GeometricObjects:
     def point_motion(self, frame: int, oid: int, mask_net: np.ndarray, depth: np.ndarray,
                      T_net: np.ndarray, M_net: np.ndarray):
         """``P`` (4, 4) of object ``oid`` over (frame, frame+1), or None (the fallback)."""
-        from vo.inference.geometric import _invert
         from vo.inference.geometric_objects import native_mask, object_point_motion
+        from vo.inference.two_view import invert_T
 
         image_k, ids_k = self.source.native[frame]
         image_k1 = self.source.native[frame + 1][0]
@@ -49,7 +49,7 @@ class GeometricObjects:
         mask = ids_k == oid if (self.exact_ids and ids_k is not None) else native_mask(
             mask_net, size)
         P, info = object_point_motion(image_k, image_k1, depth, mask, self.K,
-                                      _invert(T_net) @ M_net, self.cfg)
+                                      invert_T(T_net) @ M_net, self.cfg)
         self.stats.add(info)
         return P
 
