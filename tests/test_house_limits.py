@@ -36,7 +36,6 @@ ALLOWED_WIDE = {
     "viz/recording.py:write_recording",
     "viz/recording.py:_record",
     "viz/screenshot.py:_screenshot_with",
-    "vo/inference/geometric.py:_road_measure",
     "vo/inference/geometric_objects.py:object_motion",
     "vo/inference/lite.py:choose_checkpoint",
     "vo/inference/road_scale.py:road_length",
@@ -47,9 +46,7 @@ ALLOWED_WIDE = {
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
-    "vo/cli/run.py",  # the lead's (602 lines at 18dcaa7, growing in the working tree)
     "viz/recording.py",
-    "vo/inference/geometric.py",
     "vo/method/checkpoint.py",
     "vo/method/model.py",
     "vo/training/distill.py",  # another helper's now

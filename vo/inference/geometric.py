@@ -257,11 +257,13 @@ def _motion_prediction(depth_k: np.ndarray, native: tuple[int, int], K: np.ndarr
     return predict
 
 
-def _road_measure(frames: FrameCache, image_k, image_k1, depth_k: np.ndarray, K: np.ndarray,
+def _road_measure(frames: FrameCache, images: tuple, depth_k: np.ndarray, K: np.ndarray,
                   camera_height: float, cfg: RoadScaleConfig, exclude_k=None, plane=None):
-    """The ``road`` function of :meth:`GeometricPose.solve` for frames k, k+1 (None where the
-    network's depth shows no road plane to start the warp from); ``frames`` gives their gray
-    and resized versions; ``plane``: the depth's ground plane where the caller has it."""
+    """The ``road`` function of :meth:`GeometricPose.solve` for ``images``, frames (k, k+1)
+    (None where the network's depth shows no road plane to start the warp from); ``frames``
+    gives their gray and resized versions; ``plane``: the depth's ground plane where the caller
+    has it."""
+    image_k, image_k1 = images
     h, w = depth_k.shape
     W, H = image_k.shape[1], image_k.shape[0]
     K = np.asarray(K, dtype=np.float64)
@@ -385,7 +387,7 @@ class GeometricPose:
             self._ids[seed_idx >= 0] = carry_ids[seed_idx[seed_idx >= 0]]
         road = None
         if cfg.ground_scale_weight > 0 and camera_height is not None:
-            road = _road_measure(frames, image_k, image_k1, np.asarray(depth_k), K,
+            road = _road_measure(frames, (image_k, image_k1), np.asarray(depth_k), K,
                                  camera_height, cfg.road, exclude_k, ground)
         return self.solve(pts_k, pts_k1, z_net, K, T_net_k_k1, z_prev, road)
 
