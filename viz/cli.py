@@ -16,6 +16,7 @@ from .defaults import (
     DEFAULT_JPEG_QUALITY,
     DEFAULT_MAX_DEPTH,
     DEFAULT_VOXEL,
+    MIN_VOXEL,
     heavy_import_error,
 )
 from .runreader import RunDirError, RunDirNotFoundError
@@ -80,7 +81,8 @@ def check_args(args) -> str | None:
 
     for flag, value, ok, expected in (
             ("--every", args.every, lambda v: v >= 1, ">= 1"),
-            ("--voxel", args.voxel, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+            ("--voxel", args.voxel, lambda v: v == 0 or math.isfinite(v) and v >= MIN_VOXEL,
+             f"0 (off) or a finite number >= {MIN_VOXEL}"),
             ("--max-depth", args.max_depth, lambda v: math.isfinite(v) and v > 0,
              "a finite number > 0"),
             ("--jpeg-quality", args.jpeg_quality, lambda v: 1 <= v <= 100, "1..100"),
@@ -119,8 +121,13 @@ def main(argv: list[str] | None = None) -> int:
                               jpeg_quality=args.jpeg_quality,
                               web_port=args.web_port, grpc_port=args.grpc_port,
                               progress=not args.quiet)
-    except (RunDirError, RunDirNotFoundError, ValueError, OSError) as exc:
+    except (RunDirError, RunDirNotFoundError, ValueError) as exc:
         print(f"vo-viz: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk: FILE: reason
+        from rundir.errors import os_error_text
+
+        print(f"vo-viz: error: {os_error_text(exc)}", file=sys.stderr)
         return 2
     if out is not None and not args.quiet:
         print(f"vo-viz: wrote {out}" + (f" and {args.ply}" if args.ply else ""), file=sys.stderr)

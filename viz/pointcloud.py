@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -152,8 +155,22 @@ def backproject(depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, rgb: np.nda
         depth_scale=1.0, depth_trunc=float(max_depth), convert_rgb_to_intensity=False)
     pcd = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intr, extrinsic=np.linalg.inv(T_w_c))
     if voxel > 0 and len(pcd.points):
-        pcd = pcd.voxel_down_sample(voxel)
+        try:
+            pcd = pcd.voxel_down_sample(voxel)
+        except RuntimeError as exc:  # open3d: "voxel_size is too small" for the cloud's extent
+            raise ValueError(f"voxel {voxel:g} (vo-viz --voxel) is too fine for a cloud "
+                             f"spanning {_extent(pcd):.3g}: {_first_line(exc)}") from None
     return pcd
+
+
+def _extent(pcd: o3d.geometry.PointCloud) -> float:
+    return float(np.max(pcd.get_max_bound() - pcd.get_min_bound()))
+
+
+def _first_line(exc: BaseException) -> str:
+    """open3d's message without its colour codes and source location."""
+    text = str(exc).replace("\x1b[1;31m", "").replace("\x1b[0;m", "").strip()
+    return text.rsplit(": ", 1)[-1] if text else type(exc).__name__
 
 
 _KEY_BITS = 21  # per axis: +-2^20 voxels (+-262 km at 0.25 m)
@@ -200,8 +217,15 @@ class MapAccumulator:
         self._blocks: list[_Block] = []
 
     def _keys(self, pts: np.ndarray) -> np.ndarray:
-        ijk = np.floor(pts / self.voxel).astype(np.int64) + _KEY_OFF
-        np.clip(ijk, 0, (1 << _KEY_BITS) - 1, out=ijk)
+        with np.errstate(over="ignore", invalid="ignore"):
+            cell = np.floor(pts / self.voxel)
+        if not (np.abs(cell) < _KEY_OFF).all():  # clipped keys would merge far points silently
+            span = float(np.max(np.abs(pts))) if len(pts) else 0.0
+            raise ValueError(f"voxel {self.voxel:g} (vo-viz --voxel) is too fine for the fused "
+                             f"map: points {span:.3g} from the origin need more than 2^"
+                             f"{_KEY_BITS - 1} voxels; use a voxel >= "
+                             f"{span / (_KEY_OFF - 1):.2g}")
+        ijk = cell.astype(np.int64) + _KEY_OFF
         return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
 
     def add(self, pcd: o3d.geometry.PointCloud) -> None:
@@ -240,10 +264,61 @@ class MapAccumulator:
         return pcd
 
 
-def write_ply(pcd: o3d.geometry.PointCloud, path: str | Path) -> Path:
-    """Write a cloud as binary .ply atomically (temp file in the same folder, then rename)."""
+#: Bytes of one value of each PLY scalar type (the PLY 1.0 names and their aliases).
+PLY_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+                  "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+                  "float": 4, "float32": 4, "double": 8, "float64": 8}
+PLY_HEADER_MAX = 1 << 16  # an open3d header is a few hundred bytes
+
+
+def ply_complete(path: str | Path) -> bool:
+    """Whether a binary .ply holds every byte its header promises (element counts times the
+    bytes of their scalar properties). open3d reports success on a short write (a full disk),
+    so its word is not enough. False for a header it cannot size (ASCII, list properties)."""
     path = Path(path)
+    with open(path, "rb") as fh:
+        head = fh.read(PLY_HEADER_MAX)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return False
+    size, count = end + len(b"end_header\n"), 0
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["format"] and words[1:2] == ["ascii"]:
+            return False
+        if words[:1] == ["element"] and len(words) == 3:
+            count = int(words[2])
+        elif words[:1] == ["property"] and len(words) == 3 and words[1] in PLY_TYPE_BYTES:
+            size += count * PLY_TYPE_BYTES[words[1]]
+        elif words[:1] == ["property"]:
+            return False
+    return path.stat().st_size == size
+
+
+def _ply_error(path: Path, folder: Path, what: str, need: int = 1 << 20) -> OSError:
+    """ENOSPC naming ``path`` where ``folder``'s disk has less than ``need`` bytes free, else
+    an EIO saying ``what``."""
+    while not folder.exists() and folder != folder.parent:  # the folder atomic_path would make
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        return OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} (the map needs about {need} "
+                       f"bytes, {free} free; nothing written)", str(path))
+    return OSError(errno.EIO, f"{what} (nothing written)", str(path))
+
+
+def write_ply(pcd: o3d.geometry.PointCloud, path: str | Path) -> Path:
+    """Write a cloud as binary .ply atomically (temp file in the same folder, then rename);
+    OSError naming ``path`` where it does not fit on its disk or comes out short."""
+    path = Path(path)
+    # x y z as double, r g b as uchar (and normals as double where the cloud has them)
+    need = len(pcd.points) * (3 * 8 + 3 + (24 if pcd.has_normals() else 0)) + 1024
+    err = _ply_error(path, path.parent, "", need)
+    if err.errno == errno.ENOSPC:  # does not fit: say so before open3d fills the disk
+        raise err
     with atomic_path(path, suffix=".ply") as tmp:
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
             raise OSError(f"{path}: open3d could not write the point cloud")
+        if not ply_complete(tmp):
+            raise _ply_error(path, tmp.parent, "the file came out short", need)
     return path

@@ -76,6 +76,7 @@ from .pointcloud import (
     to_network_rgb,
     write_ply,
 )
+from .rrdsink import FileSink
 from .runreader import Run, load_depth, read_run
 
 log = logging.getLogger(__name__)
@@ -552,16 +553,23 @@ def _log_cloud(rec: rr.RecordingStream, sc: _Scene, k: int, frame: int, depth: n
     return pcd, warned
 
 
-def _log_map(rec: rr.RecordingStream, accumulator: MapAccumulator, want_map: bool, ply) -> None:
+def _log_map(rec: rr.RecordingStream, accumulator: MapAccumulator, want_map: bool):
+    """Log the fused map at world/map (when ``want_map``); return it for the .ply."""
     fused = accumulator.result()
     if want_map:
         rec.log("world/map", rr.Points3D(np.asarray(fused.points, dtype=np.float32),
                                          colors=(np.asarray(fused.colors) * 255).astype(np.uint8),
                                          radii=[-1.0]), static=True)
-    if ply is not None and len(fused.points):
+    return fused
+
+
+def _write_map(fused, ply) -> bool:
+    """Write the fused map as ``ply``; False (with a warning) when it has no points."""
+    if fused is not None and len(fused.points):
         write_ply(fused, ply)
-    elif ply is not None:
-        log.warning("%s not written: the fused map has no points", ply)
+        return True
+    log.warning("%s not written: the fused map has no points", ply)
+    return False
 
 
 def _log_gt_tracks(rec: rr.RecordingStream, gt_tracks: list) -> None:
@@ -574,9 +582,13 @@ def _log_gt_tracks(rec: rr.RecordingStream, gt_tracks: list) -> None:
 
 def _log_frames(rec: rr.RecordingStream, sc: _Scene, *, every: int, voxel: float,
                 max_depth: float, keep_sky: bool, jpeg_quality: int,
-                accumulator: MapAccumulator | None, progress: bool) -> None:
+                accumulator: MapAccumulator | None, progress: bool, probe=None) -> None:
+    """Log every frame's pose and objects, and every ``every``-th frame's images and cloud;
+    ``probe(k)`` before each frame (the sink's check that it still writes)."""
     t_start, warned, n = time.perf_counter(), False, len(sc.run.frames)
     for k, frame in enumerate(int(f) for f in sc.run.frames):
+        if probe is not None:
+            probe(k)
         rec.set_time("frame", sequence=frame)
         if sc.run.times is not None:
             rec.set_time("time", duration=float(sc.run.times[k]))
@@ -628,7 +640,8 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     ``spawn``: open the native viewer on the written file; ``serve``: host the
     web viewer on 127.0.0.1 only (blocks until interrupted). Default output
     ``RUN_DIR/recording.rrd``; written atomically. Raises RunDirError /
-    RunDirNotFoundError naming the offending file.
+    RunDirNotFoundError naming the offending file, OSError naming the output a full disk
+    stopped (:mod:`viz.rrdsink`; nothing is left behind).
     """
     run = _read_checked(run_dir, data_root, every, voxel, max_depth)
     al = align_run(run, resolve_align(run, align))
@@ -637,9 +650,10 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     out.parent.mkdir(parents=True, exist_ok=True)
     want_map = (ply is not None) if log_map is None else log_map
     sc = _prepare(run, al, max_depth)
-    _record(out, run, al, sc, want_map=want_map, every=every, voxel=voxel, ply=ply,
-            max_depth=max_depth, keep_sky=keep_sky, jpeg_quality=jpeg_quality, progress=progress)
-    _record_ledger(out, ply)
+    ply_written = _record(out, run, al, sc, want_map=want_map, every=every, voxel=voxel,
+                          ply=ply, max_depth=max_depth, keep_sky=keep_sky,
+                          jpeg_quality=jpeg_quality, progress=progress)
+    _record_ledger(out, ply if ply_written else None)
     if serve:
         serve_web(out, web_port=web_port, grpc_port=grpc_port)
     elif spawn:
@@ -668,8 +682,9 @@ def _check_outputs(run: Run, out: Path, ply) -> None:
 
 def _record(out: Path, run: Run, al: Alignment, sc: _Scene, *, want_map: bool, every: int,
             voxel: float, ply, max_depth: float, keep_sky: bool, jpeg_quality: int,
-            progress: bool) -> None:
-    """Log the static entities, every frame and (optionally) the fused map into ``out``.
+            progress: bool) -> bool:
+    """Log the static entities, every frame and (optionally) the fused map into ``out``;
+    return whether ``ply`` was written.
 
     The recording appears complete or not at all (rundir.atomic); a fresh recording id
     each time, so re-recordings do not merge. ``ply`` is written beside it when given.
@@ -678,33 +693,48 @@ def _record(out: Path, run: Run, al: Alignment, sc: _Scene, *, want_map: bool, e
     summary = _summary_markdown(run, al, sc.units, *_notes(sc, max_depth, keep_sky))
     rec = rr.RecordingStream(APP_ID)
     with atomic_path(out, suffix=".rrd") as tmp:
-        rec.save(tmp, default_blueprint=_blueprint(sc, has_masks))
+        sink = FileSink(rec, out, tmp, _blueprint(sc, has_masks))
         # The map needs a grid even when the per-frame clouds are not down-sampled.
         accumulator = MapAccumulator(voxel if voxel > 0 else DEFAULT_VOXEL) \
             if (want_map or ply is not None) else None
+        fused = None
         try:
             _log_static(rec, run, al, has_masks,
                         image_plane=float(np.clip(0.15 * sc.scene, 0.5, 5.0)), summary=summary)
             _log_depth_legend(rec, sc.depth_max, sc.units)
             _log_gt_tracks(rec, sc.gt_tracks)
             _log_frames(rec, sc, every=every, voxel=voxel, max_depth=max_depth, keep_sky=keep_sky,
-                        jpeg_quality=jpeg_quality, accumulator=accumulator, progress=progress)
+                        jpeg_quality=jpeg_quality, accumulator=accumulator, progress=progress,
+                        probe=sink.probe)
             if accumulator is not None:
-                _log_map(rec, accumulator, want_map, ply)
-            rec.flush()
-            rec.disconnect()
+                fused = _log_map(rec, accumulator, want_map)
+        except BaseException:
+            sink.abandon()
+            raise
         finally:
             if sc.video is not None:
                 sc.video.close()
+        sink.close()  # OSError naming ``out`` where the disk filled: the temp file goes
+        # once the recording is whole, so a failed .ply takes it along
+        return ply is not None and _write_map(fused, ply)
 
 
 def _record_ledger(out: Path, ply) -> None:
-    """Note the recording (and the .ply, when one was written) in vo-viz's ledger of outputs."""
+    """Note the recording (and ``ply``, None when none was written) in vo-viz's ledger.
+    Where the ledger cannot be written (a full disk), the files just written go too: a file
+    the ledger does not name would be refused later as a user's."""
     from rundir.outputs import record_written
 
-    record_written(out, "vo-viz --out")
-    if ply is not None and Path(ply).is_file():
-        record_written(ply, "vo-viz --ply")
+    written = [(Path(out), "vo-viz --out")]
+    if ply is not None:
+        written.append((Path(ply), "vo-viz --ply"))
+    try:
+        for path, by in written:
+            record_written(path, by)
+    except OSError:
+        for path, _ in written:
+            path.unlink(missing_ok=True)
+        raise
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
