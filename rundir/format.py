@@ -20,7 +20,7 @@ def is_run_dir(path: str | os.PathLike) -> bool:
     """True when ``path/run.json`` says it is a run directory this toolkit wrote."""
     try:
         manifest = json.loads((Path(path) / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return False
     return isinstance(manifest, dict) and manifest.get("format") == RUN_FORMAT
 
@@ -39,6 +39,8 @@ def read_manifest(run_dir: str | os.PathLike) -> dict:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise RunDirError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:  # arrays or objects nested thousands deep
+        raise RunDirError(f"{path}: not a run manifest (JSON nested too deeply)") from None
     if not isinstance(manifest, dict) or manifest.get("format") != RUN_FORMAT:
         raise RunDirError(f"{path}: expected a JSON object with \"format\": \"{RUN_FORMAT}\"")
     if manifest.get("version") != RUN_FORMAT_VERSION:

@@ -197,6 +197,10 @@ def find_gt_poses(manifest: dict, data_root: PathLike | None = None,
                          gt_dir) if r]
     if manifest.get("gt_poses"):
         gt = Path(str(manifest["gt_poses"]))
+        if gt.exists() and not gt.is_file():  # a device, FIFO or folder: refused, not replaced
+            where = Path(run_dir) / "run.json" if run_dir is not None else "run.json"
+            raise RunDirError(f"{where}: gt_poses {gt} is not a regular file (a device, FIFO "
+                              "or folder); name the pose file, or no gt_poses")
         cands.append(gt)
     if seq is not None:
         for root in roots:

@@ -5,6 +5,7 @@
 
 DEFAULT_EVERY = 1
 DEFAULT_VOXEL = 0.25  # metres with GT, network units otherwise
+MIN_VOXEL = 1e-3  # finer grids exceed the map's key range (2^21 a side) on a street's scale
 DEFAULT_MAX_DEPTH = 50.0  # clouds only; farther monocular depth is mostly clutter
 DEFAULT_JPEG_QUALITY = 85
 DEFAULT_ALIGN = "auto"  # se3 for a run written in metres (vo-run --camera-height), else sim3
