@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -27,7 +27,6 @@ class Gate:
     sha256: str | None = None
     weights: str | None = None
     measured_with: str = ""
-    notes: Mapping[str, str] = field(default_factory=dict)
 
     def failing(self) -> list[str]:
         """The gated figures outside their thresholds (or not measured), as ``name figure``."""
