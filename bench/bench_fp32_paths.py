@@ -360,7 +360,7 @@ def main() -> int:
                     env.update(AVX2_ENV)
                 # inductor's cache across the two ISAs served code that segfaulted: one each
                 env["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix=f"inductor-{isa}-")
-                argv = [a for a in sys.argv[1:]]
+                argv = list(sys.argv[1:])
                 cmd = [sys.executable, "-m", "bench.bench_fp32_paths", *argv, "--isa", isa,
                        "--json", f.name]
                 subprocess.run(cmd, env=env, check=True)  # the parent's folder and path

@@ -255,7 +255,7 @@ def _end_to_end(args, cands: dict, W: int, H: int, threads: int) -> tuple[dict, 
     runs = [(c, ["--backend", c.split("/")[0], "--precision", c.split("/")[1]])
             for c in args.configs.split(",") if f"ours {c}: depth" in cands]
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.e2e_rounds):
+        for _r in range(args.e2e_rounds):
             for c, extra in runs:
                 loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
                 old = e2e.get(c, (float("inf"), float("inf"), n))
@@ -265,7 +265,7 @@ def _end_to_end(args, cands: dict, W: int, H: int, threads: int) -> tuple[dict, 
         for flags in (["--batch", "1"], ["--pipeline"], ["--no-pipeline"]):
             extra = dict(runs)[best_c] + flags
             name = f"{best_c} {' '.join(flags)}"
-            for r in range(args.e2e_rounds):
+            for _r in range(args.e2e_rounds):
                 loop, wall, n = run_vo(seq_args, Path(tmp) / "run", extra, threads)
                 old = e2e.get(name, (float("inf"), float("inf"), n))
                 e2e[name] = (min(old[0], loop), min(old[1], wall), n)

@@ -29,6 +29,7 @@ Torch-free.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -382,15 +383,11 @@ def remove_run_files(out: PathLike, was: PathLike | None = None) -> list[str]:
     out = Path(out)
     plan = run_removal_plan(out, was)
     for f in plan.files:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             f.unlink()
-        except FileNotFoundError:
-            pass
     for d in plan.folders:
-        try:
+        with contextlib.suppress(OSError):  # something appeared in it: it stays
             os.rmdir(d)
-        except OSError:
-            pass  # something appeared in it: it stays
     try:
         os.rmdir(out)
         return []

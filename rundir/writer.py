@@ -11,6 +11,7 @@ with it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -295,9 +296,7 @@ class RunWriter:
         try:
             for f in (self._poses, self._motions, self._objects):
                 if f is not None and not f.closed:
-                    try:
+                    with contextlib.suppress(OSError):
                         f.close()
-                    except OSError:
-                        pass
         finally:
             shutil.rmtree(self.tmp, ignore_errors=True)

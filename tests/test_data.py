@@ -75,7 +75,7 @@ def test_triplets_from_real_clip(kitti_mini):
     assert len(ds) == 49
     item = ds[0]
     assert item["images"].shape == (3, 3, 32, 104)
-    assert 0.0 <= float(item["images"].min()) and float(item["images"].max()) <= 1.0
+    assert float(item["images"].min()) >= 0.0 and float(item["images"].max()) <= 1.0
     K = item["K"].numpy()
     assert K[0, 0] == pytest.approx(707.0912 * 104 / 1226, rel=1e-5)
     # frame k of triplet 0 is frame 1 of the sequence

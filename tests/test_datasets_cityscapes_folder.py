@@ -75,7 +75,7 @@ def test_cityscapes_masks_at_file_size_are_cropped(tmp_path):
     write_cityscapes(tmp_path, frames=6)
     (seq,) = open_cityscapes(tmp_path)
     seq.mask_dir.mkdir(parents=True)
-    for k, name in enumerate(seq.frame_names):
+    for _k, name in enumerate(seq.frame_names):
         m = np.zeros((32, 64), np.uint16)
         m[10:14, 20:30] = 4
         assert cv2.imwrite(str(seq.mask_dir / f"{name}.png"), m)

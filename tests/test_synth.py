@@ -263,7 +263,7 @@ def test_force_overwrites_atomically(tmp_path):
     assert leftovers == []
     # the static scenario has only parked (still) objects
     objs = read_objects(seq / "objects.txt")
-    for (f, i), (_, T) in objs.items():
+    for (_f, i), (_, T) in objs.items():
         assert np.allclose(T, objs[(0, i)][1], atol=1e-6)
 
 

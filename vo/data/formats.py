@@ -293,7 +293,7 @@ def _mix_source(d: dict, j: int, entry: dict, seed: int, with_gt: bool, stereo: 
                          f"with vo-train --mix-root)")
     sub = {**d, "format": entry["format"], "data_root": entry["data_root"],
            "sequences": list(entry.get("sequences") or []), "camera": entry.get("camera"),
-           "mix": [], **{k: None for k in ("K", "calib", "fps", "fov", "every", "frames")}}
+           "mix": [], **dict.fromkeys(("K", "calib", "fps", "fov", "every", "frames"))}
     part = _source_dataset(sub, seed + MIX_SEED_STRIDE * (j + 1), with_gt, stereo)
     repeat = int(entry.get("repeat", 1))
     n = len(part)

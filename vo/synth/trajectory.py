@@ -233,7 +233,7 @@ def simulate_drive(
     hold = 0
     s_out, v_out, a_out = [], [], []
     stop_idx = 0
-    for f in range(frames):
+    for _ in range(frames):
         s_out.append(s)
         v_out.append(v)
         v_before = v
@@ -249,10 +249,7 @@ def simulate_drive(
             if stop_idx < len(stops):
                 s_stop = stops[stop_idx][0]
                 target = min(target, np.sqrt(2 * brake * max(0.0, s_stop - s)))
-            if target < v:
-                v = max(target, v - 1.3 * brake * dt)
-            else:
-                v = min(target, v + accel * dt)
+            v = max(target, v - 1.3 * brake * dt) if target < v else min(target, v + accel * dt)
             s += v * dt
             if stop_idx < len(stops) and stops[stop_idx][0] - s < 0.05 and v < 0.3:
                 v = 0.0
