@@ -14,7 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_fast_inference import H, W, _frames, _model, _write_sequence
+from tests.test_fast_inference import (
+    H,
+    W,
+    _frames,
+    _model,
+    _write_sequence,
+    assert_ego_motion_close,
+)
 from vo.inference.backends import InferenceModel, _state_key
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,7 +62,7 @@ def test_a_missing_ego_file_is_exported_again(tmp_path):
     with torch.no_grad():
         want = model.predict_ego_motion(frames)
     m = InferenceModel(model, "onnx", "fp32", onnx_dir=tmp_path, size=(W, H))
-    torch.testing.assert_close(m.predict_ego_motion(frames), want, rtol=1e-3, atol=1e-5)
+    assert_ego_motion_close(m.predict_ego_motion(frames), want)
 
 
 _DEFAULT_RUN = """

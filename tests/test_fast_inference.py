@@ -43,6 +43,50 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(((a - b).abs() / b.abs()).mean())
 
 
+#: ONNX Runtime fp32 ego-motion against torch (the fixture's model, 64x32): the translations
+#: are 0.9e-4..1.6e-4 long and differ by at most 3.8e-7 of their length; the rotations
+#: (0.8e-3..1.4e-3 rad) by at most 6e-8 per matrix entry. The tolerances are about ten times
+#: those (a 20 % error in a translation, which atol=1e-5 let pass, fails).
+EGO_T_RTOL = 5e-6
+EGO_R_ATOL = 6e-7
+#: int8 depth (encoder in int8, 4 calibration frames) against torch: mean relative difference
+#: 3.5e-5 measured; ten times that.
+INT8_DEPTH_REL = 4e-4
+
+
+def assert_ego_motion_close(got: torch.Tensor, want: torch.Tensor,
+                            t_rtol: float = EGO_T_RTOL, r_atol: float = EGO_R_ATOL) -> None:
+    """``got`` and ``want`` (..., 4, 4): each translation within ``t_rtol`` of its length,
+    each rotation matrix entry within ``r_atol`` (radians, for these small rotations)."""
+    t_got, t_want = got[..., :3, 3], want[..., :3, 3]
+    err = (t_got - t_want).norm(dim=-1) / t_want.norm(dim=-1)
+    assert float(err.max()) < t_rtol, f"translation off by {float(err.max()):.2e} of its length"
+    r_err = float((got[..., :3, :3] - want[..., :3, :3]).abs().max())
+    assert r_err < r_atol, f"rotation off by {r_err:.2e}"
+    torch.testing.assert_close(got[..., 3, :], want[..., 3, :], rtol=0, atol=0)
+
+
+def test_the_ego_motion_tolerance_sees_a_small_translation_error():
+    """The absolute atol=1e-5 it replaces let a 6 % error through on these translations (1e-4
+    long; 20 % on an entry of 5e-5); this one fails on 0.01 % and on a rotation entry moved by
+    1e-6, and passes what it measured."""
+    with torch.no_grad():
+        want = _model().predict_ego_motion(torch.stack([_frames(3, s) for s in (1, 2)]))
+    off = want.clone()
+    off[..., :3, 3] *= 1.06
+    torch.testing.assert_close(off, want, rtol=1e-3, atol=1e-5)  # what the old bound passed
+    for scale, entry in ((1.0001, None), (1.0, 1e-6)):
+        off = want.clone()
+        off[..., :3, 3] *= scale
+        if entry:
+            off[..., 0, 1] += entry
+        with pytest.raises(AssertionError):
+            assert_ego_motion_close(off, want)
+    near = want.clone()
+    near[..., :3, 3] *= 1 + 4e-7
+    assert_ego_motion_close(near, want)
+
+
 def test_folded_batchnorm_is_exact():
     model = _model()
     x = _frames()
@@ -95,11 +139,11 @@ def test_onnx_fp32_and_int8_agree_with_torch(tmp_path):
         d32, e32 = model.predict_depth(x), model.predict_ego_motion(frames)
     onnx32 = InferenceModel(model, "onnx", "fp32", onnx_dir=tmp_path, size=(W, H))
     torch.testing.assert_close(onnx32.predict_depth(x), d32, rtol=1e-3, atol=1e-4)
-    torch.testing.assert_close(onnx32.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+    assert_ego_motion_close(onnx32.predict_ego_motion(frames), e32)
     int8 = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H),
                           calibration=_frames(4, 9))
-    assert _rel(int8.predict_depth(x), d32) < 0.05
-    torch.testing.assert_close(int8.predict_ego_motion(frames), e32, rtol=1e-3, atol=1e-5)
+    assert _rel(int8.predict_depth(x), d32) < INT8_DEPTH_REL
+    assert_ego_motion_close(int8.predict_ego_motion(frames), e32)  # int8 is the depth's only
     assert int8.assumptions == [] and int8.describe()["int8_calibration"] == "4 frames"
     assert onnx32.describe()["torch_parts"] == ["masked ego-motion", "object motion"]
     # no calibration frames: random tensors, and it says so
@@ -471,7 +515,8 @@ def test_default_backend_is_onnx_fp32_only_on_a_cpu_without_native_bf16(monkeypa
 def test_vo_run_default_without_native_bf16_records_onnx_and_matches_fp32(tmp_path, monkeypatch):
     """The default on a CPU without native bf16 is recorded in run.json (config.inference:
     backend, precision, chosen) and its depth and poses match an explicit torch fp32 run:
-    depth within 1e-3 relative, poses within 1e-4 (shipped checkpoint, 64x32, 5 frames)."""
+    depth within 1e-3 relative, positions within 6e-5 of the largest step along each axis
+    (shipped checkpoint, 64x32, 5 frames)."""
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
     import json
@@ -497,4 +542,10 @@ def test_vo_run_default_without_native_bf16_records_onnx_and_matches_fp32(tmp_pa
         a, b = np.load(tmp_path / "auto" / "depth" / f.name), np.load(f)
         assert np.abs(a.astype(np.float64) / b - 1).max() < 1e-3, f.name
     pa, pb = (np.loadtxt(tmp_path / k / "poses.txt") for k in ("auto", "torch"))
-    np.testing.assert_allclose(pa, pb, atol=1e-4)
+    # Scaled to the motion: the largest step along x / y / z is 4.3e-5 / 7.6e-5 / 3.1e-3 and
+    # the runs differ by at most 5.6e-11 / 2.2e-10 / 1.8e-8 there (6e-6 of the step at most),
+    # the rotation entries by 6e-8; the bounds are about ten times those.
+    xyz, rot = [3, 7, 11], [0, 1, 2, 4, 5, 6, 8, 9, 10]
+    steps = np.abs(np.diff(pb[:, xyz], axis=0)).max(axis=0)
+    np.testing.assert_array_less(np.abs(pa - pb)[:, xyz], np.broadcast_to(6e-5 * steps, (len(pb), 3)))
+    np.testing.assert_allclose(pa[:, rot], pb[:, rot], rtol=0, atol=6e-7)
