@@ -445,15 +445,32 @@ def test_chase_frame_follows_the_camera_level(recording):
     e = ents["/world/chase"]
     assert sorted(e["frames"]) == FRAMES
     cam = ents["/world/camera"]
+    headings = []
     for f in FRAMES:
         t = np.asarray(rows_at(e, "Transform3D:translation", f)[0]).reshape(3)
         np.testing.assert_allclose(t, np.asarray(rows_at(cam, "Transform3D:translation", f)[0])
                                    .reshape(3), atol=1e-5)
-        R = np.asarray(rows_at(e, "Transform3D:mat3x3", f)[0]).reshape(3, 3)
-        np.testing.assert_allclose(np.abs(R[1]), [0, 1, 0], atol=1e-6)  # y stays world y (up)
+        R = np.asarray(rows_at(e, "Transform3D:mat3x3", f)[0]).reshape(3, 3).T  # column-major
+        np.testing.assert_allclose(R[:, 1], [0, 1, 0], atol=1e-6)  # y stays world y (up)
+        # the heading: the camera's forward, its pitch taken out, is the chase frame's forward
+        fwd = run_pose_aligned(ents, f)[:3, 2]
+        level = np.array([fwd[0], 0.0, fwd[2]]) / np.hypot(fwd[0], fwd[2])
+        np.testing.assert_allclose(R[:, 2], level, atol=1e-6)
+        headings.append(np.arctan2(R[0, 2], R[2, 2]))
+    assert np.ptp(headings) > 1e-3  # the street curves: a fixed chase frame would fail above
+
+    def rot(axis: int, a: float) -> np.ndarray:
+        i, j = [k for k in range(3) if k != axis]
+        M = np.eye(3)
+        M[i, i] = M[j, j] = np.cos(a)
+        M[i, j], M[j, i] = (-np.sin(a), np.sin(a)) if axis != 1 else (np.sin(a), -np.sin(a))
+        return M
+
     T = np.eye(4)
-    T[:3, :3] = [[1, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]]  # pitch
-    np.testing.assert_allclose(levelled(T)[:3, :3], np.eye(3), atol=1e-12)
+    T[:3, :3] = rot(1, 0.5) @ rot(0, 0.2) @ rot(2, 0.1)  # yaw 0.5 rad, then pitch and roll
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    np.testing.assert_allclose(levelled(T)[:3, :3], rot(1, 0.5), atol=1e-12)
+    np.testing.assert_allclose(levelled(T)[:3, 3], [1.0, 2.0, 3.0])
 
 
 def test_object_arrows_drawn_on_the_image(run_dir, recording):
