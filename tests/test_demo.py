@@ -33,19 +33,24 @@ def test_vo_run_demo_on_a_fresh_root(tmp_path, monkeypatch, capsys):
 
 
 def test_shipped_checkpoint_beats_zero_motion_on_a_real_clip(kitti_mini, tmp_path):
-    """The shipped model on real KITTI 06 (gray, never trained on), 21 frames: its 5-frame ATE
-    is a small fraction of the zero-motion baseline's (the full 51-frame figures, with mean
-    odometry beside them, are bench/bench_model.py's)."""
+    """The shipped checkpoint itself (named, not whichever model the CPU's default picks: on a
+    CPU without AMX that could be the distilled student) and its own ego-motion network
+    (``--pose net``, the paper's), on real KITTI 06 (gray, never trained on), 21 frames: its
+    5-frame ATE is under 0.08 of the zero-motion baseline's (0.047 measured: 0.053 m against
+    1.135 m; the full 51-frame figures, with mean odometry beside them, are
+    bench/bench_model.py's)."""
     from eval.summary import evaluate_run
     from eval.table import build_table
 
     out = tmp_path / "06"
     assert main(["06", "--data-root", str(kitti_mini), "--frames", "0:21", "--out", str(out),
-                 "--no-eval"]) == 0
+                 "--checkpoint", str(SHIPPED_CHECKPOINT), "--pose", "net", "--no-eval"]) == 0
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["checkpoint"]["path"] == str(SHIPPED_CHECKPOINT.resolve())
+    assert manifest["pose"]["backend"] == "net"
     res = evaluate_run(out)
     zero = next(r for r in build_table([out], baselines="zero")["rows"] if r.get("baseline"))
-    assert res["ate5_mean"] < 0.15 * zero["ate5_mean"], (res["ate5_mean"], zero["ate5_mean"])
-    manifest = json.loads((out / "run.json").read_text())
+    assert res["ate5_mean"] < 0.08 * zero["ate5_mean"], (res["ate5_mean"], zero["ate5_mean"])
     assert manifest["units"]["scale_chain"] == "ground"
 
 
