@@ -166,7 +166,7 @@ def test_backend_recovers_the_motion_with_ground_truth_depth(street):
     np.testing.assert_allclose(T[:3, 3], street["T_0_1"][:3, 3], atol=0.04)
 
 
-def test_moving_car_pixels_are_left_out(street):
+def test_moving_car_pixels_are_left_out(street, monkeypatch):
     img0, img1 = street["img"]
     mask = street["mask"][0]
     assert mask.mean() > 0.1  # the car is a large part of the frame
@@ -177,8 +177,33 @@ def test_moving_car_pixels_are_left_out(street):
     pts_all, _pts1_all, _ = track_corners(img0, img1, GeometricConfig())
     on_car = mask[pts_all[:, 1].round().astype(int), pts_all[:, 0].round().astype(int)]
     assert on_car.sum() >= 15  # without the mask the car would be tracked
-    be = GeometricPose(GeometricConfig(method="pnp"))
-    T_masked, _ = be.estimate(img0, img1, street["depth"][0], K, np.eye(4), mask)
+    # What PnP is given: RANSAC rejects this car's few corners either way (unmasked the pose
+    # is 0.006 m off, masked 0.010 m), so the pose cannot tell the two apart; its input can.
+    from vo.inference import geometric
+
+    seen: list[np.ndarray] = []
+
+    def recording_pnp(points_k, pts_k1, K_, T_init, cfg):
+        seen.append(points_k.copy())
+        return real_pnp(points_k, pts_k1, K_, T_init, cfg)
+
+    real_pnp = geometric.pose_pnp
+    monkeypatch.setattr(geometric, "pose_pnp", recording_pnp)
+
+    def car_points_given(exclude) -> int:
+        seen.clear()
+        GeometricPose(GeometricConfig(method="pnp")).estimate(
+            img0, img1, street["depth"][0], K, np.eye(4), exclude)
+        assert len(seen) == 1
+        uv = _project(seen[0]).round().astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        return int(mask[uv[inside, 1], uv[inside, 0]].sum())
+
+    assert car_points_given(mask) == 0
+    assert car_points_given(None) >= 15
+    T_masked, info = GeometricPose(GeometricConfig(method="pnp")).estimate(
+        img0, img1, street["depth"][0], K, np.eye(4), mask)
+    assert info.source == "pnp"
     assert np.linalg.norm(T_masked[:3, 3] - street["T_0_1"][:3, 3]) < 0.05
 
 
