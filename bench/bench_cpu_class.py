@@ -3,12 +3,12 @@ the figures behind :func:`vo.inference.backends.cpu_class`'s table.
 
     python3 -m bench.bench_cpu_class [--sequence 04] [--frames 51] [--rounds 2]
         [--configs torch/fp32,torch/bf16,onnx/fp32,onnx/int8] [--pose geometric,net]
-        [--checkpoint CKPT] [--json OUT]
+        [--checkpoint CKPT] [--height 1.65|none] [--json OUT]
 
 Prints the CPU's class (its flags: AMX, AVX-512 bf16 without AMX, VNNI, AVX2) and, for each
 ``--pose`` and each ``--configs`` path the CPU can run (bf16 only with native bf16, int8 with
 ONNX Runtime), ``vo-run`` on the first ``--frames`` frames of ``--sequence`` with
-``--checkpoint`` (default: the shipped model) and ``--camera-height 1.65``: the loop's
+``--checkpoint`` (default: the shipped model) and ``--camera-height`` ``--height``: the loop's
 milliseconds a frame (run.json's ``timings``: decode, networks, geometry, writes), the minimum
 over ``--rounds`` interleaved rounds; then a ``vo-run`` with no inference flags and what its
 run.json says it chose (model, backend, precision, why). The machine may be shared: the load
@@ -33,8 +33,9 @@ from bench.common import (
 
 
 def _argv(args, pose: str, extra: list[str]) -> list[str]:
+    height = [] if args.height == "none" else ["--camera-height", args.height]
     return [args.sequence, "--data-root", args.data_root, "--frames", f"0:{args.frames}",
-            "--pose", pose, "--camera-height", "1.65", *extra]
+            "--pose", pose, *height, *extra]
 
 
 def _runnable(configs: list[str]) -> list[str]:
@@ -89,6 +90,8 @@ def main() -> int:
     p.add_argument("--configs", default="torch/fp32,torch/bf16,onnx/fp32,onnx/int8")
     p.add_argument("--pose", default="geometric,net")
     p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
+    p.add_argument("--height", default="1.65", help="every run's --camera-height ('none': "
+                   "runs without, not in metres)")
     p.add_argument("--json")
     args = p.parse_args()
     if args.sequence == "07":
