@@ -255,3 +255,93 @@ def test_typed_refine_options_reach_the_solver(tmp_path):
     assert refine["options"] == {"stride": 3, "dof": "so3"}
     assert PoseOptions().refine_options == PoseRefineOptions(dof="se3", method="gn", levels=1,
                                                              stride=2)
+
+
+class _WallModel(torch.nn.Module):
+    """Stands in for the networks on :func:`_write_wall_sequence`'s frames: the wall's exact
+    depth, and each pair's true motion with its sideways step ``stretch`` times too long."""
+
+    def __init__(self, frames: list[np.ndarray], poses: np.ndarray, depth: float,
+                 stretch: float):
+        super().__init__()
+        self.frames = torch.stack([torch.from_numpy(f).permute(2, 0, 1) for f in frames])
+        self.poses, self.depth, self.stretch = torch.tensor(poses), depth, stretch
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+
+    def _index(self, image: torch.Tensor) -> int:
+        return int((self.frames - image[None]).abs().mean((1, 2, 3)).argmin())
+
+    def predict_depth(self, images):
+        return torch.full_like(images[:, :1], self.depth) + self.dummy
+
+    def _motion(self, a: int, b: int) -> torch.Tensor:
+        T = torch.linalg.inv(self.poses[a]) @ self.poses[b]
+        T[0, 3] *= self.stretch
+        return T
+
+    def predict_ego_motion(self, images, masks=None):
+        out = []
+        for trip in images:
+            k = self._index(trip[1])
+            out.append(torch.stack([self._motion(k - 1, k), self._motion(k, k + 1)]))
+        return torch.stack(out).float()
+
+
+def _write_wall_sequence(root, name: str, n: int, size=(96, 48), depth=5.0, step=0.25):
+    """A textured wall ``depth`` ahead, the camera stepping ``step`` to the right a frame: frame
+    i is the texture moved by ``f * x_i / depth`` pixels (exact for a fronto-parallel plane)."""
+    import cv2
+
+    W_, H_ = size
+    f = 0.9 * W_
+    g = np.random.default_rng(3)
+    pad = int(f * step * n / depth) + 8
+    tex = sum(cv2.resize(g.random((H_ // s, (W_ + pad) // s)), (W_ + pad, H_),
+                         interpolation=cv2.INTER_CUBIC) * w for s, w in ((6, 0.6), (3, 0.4)))
+    tex = np.clip(tex, 0, 1).astype(np.float32)
+    seq = root / "sequences" / name
+    (seq / "image_2").mkdir(parents=True)
+    frames, poses = [], []
+    u, v = np.meshgrid(np.arange(W_, dtype=np.float32), np.arange(H_, dtype=np.float32))
+    for i in range(n):
+        shifted = cv2.remap(tex, u + np.float32(f * step * i / depth), v, cv2.INTER_LINEAR)
+        img = (np.repeat(shifted[..., None], 3, 2) * 255).round().astype(np.uint8)
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), img)
+        frames.append(img[..., ::-1].astype(np.float32) / 255)
+        T = np.eye(4)
+        T[0, 3] = step * i
+        poses.append(T)
+    P = f"{f} 0 {W_ / 2 - 0.5} 0 0 {f} {H_ / 2 - 0.5} 0 0 0 1 0"
+    (seq / "calib.txt").write_text(f"P0: {P}\nP2: {P}\n")
+    (seq / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(n)))
+    (root / "poses").mkdir(exist_ok=True)
+    (root / "poses" / f"{name}.txt").write_text(
+        "".join(" ".join(f"{x:.12e}" for x in p[:3].reshape(-1)) + "\n" for p in poses))
+    return frames, np.array(poses)
+
+
+def test_vo_run_hook_changes_a_pair_the_network_got_wrong(tmp_path):
+    """--pose-refine in the engine on textured frames whose network motion is off (each
+    sideways step 40 % too long): the refinement must change those pairs, and the refined
+    trajectory lands near the ground truth the network's misses."""
+    from vo.data import open_sequence, read_kitti_poses
+    from vo.inference.engine import run_sequence
+    from vo.inference.options import InferenceOptions, OutputOptions, PoseOptions, RunOptions
+
+    frames, gt = _write_wall_sequence(tmp_path, "w", 6)
+    model = _WallModel(frames, gt, depth=5.0, stretch=1.4)
+
+    def run(steps: int, out: str):
+        return run_sequence(open_sequence("w", tmp_path), model, tmp_path / out,
+                            RunOptions(inference=InferenceOptions(size=(96, 48), frames=(1, 5)),
+                                       pose=PoseOptions(source="net", refine_steps=steps),
+                                       output=OutputOptions(progress=False)))
+
+    plain, refined = run(0, "plain"), run(10, "refined")
+    summary = json.loads((refined / "run.json").read_text())["pose"]["refine"]
+    assert summary["pairs"] == 3 and summary["improved"] == 3 and summary["kept"] == 0
+    want = (np.linalg.inv(gt[1]) @ gt[1:5])[:, :3, 3]
+    err = {k: np.abs(read_kitti_poses(r / "poses.txt")[:, :3, 3] - want).max()
+           for k, r in (("plain", plain), ("refined", refined))}
+    assert err["plain"] > 0.25  # three steps of 0.25 m, each 0.1 m too long: 0.3 m
+    assert err["refined"] < 0.1 * err["plain"], err  # measured: 0.007 m against 0.300 m
