@@ -29,7 +29,8 @@ class Gate:
     measured_with: str = ""
 
     def failing(self) -> list[str]:
-        """The gated figures outside their thresholds (or not measured), as ``name figure``."""
+        """The gated figures outside their thresholds (or not measured), as
+        ``name figure (gate bound)``."""
         out = []
         for name, bound in self.thresholds.items():
             value = self.figures.get(name)
@@ -38,7 +39,7 @@ class Gate:
                 continue
             low, high = bound if isinstance(bound, tuple) else (-math.inf, bound)
             if not low <= value <= high:
-                out.append(f"{name} {value:+.1%}")
+                out.append(f"{name} {value:+.1%} (gate {_bound_text(bound)})")
         return out
 
     @property
@@ -52,16 +53,9 @@ class Gate:
         return ", ".join(f"{k} {v:+.1%}" for k, v in self.figures.items()) or "not measured"
 
     def thresholds_text(self) -> str:
-        """The thresholds, as ``name within +x %`` / ``within +-x %`` joined by commas."""
-        parts = []
-        for name, bound in self.thresholds.items():
-            if isinstance(bound, tuple):
-                lo, hi = bound
-                span = (f"+-{hi:.0%}" if math.isclose(-lo, hi) else f"{lo:+.0%}..{hi:+.0%}")
-                parts.append(f"{name} within {span}")
-            else:
-                parts.append(f"{name} within {bound:+.0%}")
-        return ", ".join(parts)
+        """The thresholds, as ``name within +x%`` / ``within +-x%`` joined by commas."""
+        return ", ".join(f"{name} within {_bound_text(bound)}"
+                         for name, bound in self.thresholds.items())
 
     def matches(self, path: Path) -> bool:
         """Whether ``path`` is the very file the gate was measured on (its SHA-256)."""
@@ -69,3 +63,11 @@ class Gate:
 
         return self.sha256 is not None and Path(path).is_file() and \
             sha256_file(path) == self.sha256
+
+
+def _bound_text(bound: float | tuple[float, float]) -> str:
+    """``+3%`` for an upper bound, ``+-1%`` for a symmetric pair, ``-1%..+2%`` otherwise."""
+    if not isinstance(bound, tuple):
+        return f"{bound:+.0%}"
+    lo, hi = bound
+    return f"+-{hi:.0%}" if math.isclose(-lo, hi) else f"{lo:+.0%}..{hi:+.0%}"

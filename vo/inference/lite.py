@@ -156,7 +156,7 @@ def _refused(gate: Gate | None, what: str, lite: Path) -> str | None:
         return (f"the distilled student {lite.name} has no gate for {what}; --checkpoint "
                 f"{lite.name} runs it")
     if not gate.passed:
-        return (f"the distilled student {lite.name} did not pass its {what} validation gate, "
-                f"{gate.thresholds_text()} of the shipped model's: failing "
-                f"{', '.join(gate.failing())}; --checkpoint {lite.name} runs it")
+        return (f"the distilled student {lite.name} did not pass its {what} validation gate "
+                f"against the shipped model, failing {', '.join(gate.failing())}; --checkpoint "
+                f"{lite.name} runs it")
     return None
