@@ -124,15 +124,31 @@ def essential_motion(pts_k: np.ndarray, pts_k1: np.ndarray, K: np.ndarray,
     return R, t.ravel(), good, z_unit
 
 
-def _sampson(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarray) -> np.ndarray:
-    """Sampson distances (N,) of normalised correspondences (N, 3) under ``E = [t]x R``."""
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+def _sampson_batch(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarray
+                   ) -> np.ndarray:
+    """Sampson distances (B, N) of normalised correspondences (N, 3) each under one of the
+    models ``E = [t]x R``, ``R`` (B, 3, 3), ``t`` (B, 3)."""
+    z = np.zeros(len(t))
+    tx = np.stack([np.stack([z, -t[:, 2], t[:, 1]], -1), np.stack([t[:, 2], z, -t[:, 0]], -1),
+                   np.stack([-t[:, 1], t[:, 0], z], -1)], 1)
     E = tx @ R
-    Ex = x_k @ E.T       # E x_k
-    Etx = x_k1 @ E       # E^T x_k1
-    num = (x_k1 * Ex).sum(1)
-    den = Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2
+    Ex = x_k @ np.transpose(E, (0, 2, 1))  # E x_k, (B, N, 3)
+    Etx = x_k1 @ E                          # E^T x_k1
+    num = (x_k1[None] * Ex).sum(2)
+    den = Ex[..., 0] ** 2 + Ex[..., 1] ** 2 + Etx[..., 0] ** 2 + Etx[..., 1] ** 2
     return num / np.sqrt(np.maximum(den, 1e-300))
+
+
+def _rodrigues_batch(w: np.ndarray) -> np.ndarray:
+    """(B, 3) rotation vectors -> (B, 3, 3) rotations."""
+    theta = np.linalg.norm(w, axis=1)
+    safe = np.where(theta < 1e-12, 1.0, theta)
+    k = w / safe[:, None]
+    z = np.zeros(len(w))
+    Kx = np.stack([np.stack([z, -k[:, 2], k[:, 1]], -1), np.stack([k[:, 2], z, -k[:, 0]], -1),
+                   np.stack([-k[:, 1], k[:, 0], z], -1)], 1)
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
 
 
 def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np.ndarray,
@@ -140,9 +156,10 @@ def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np
     """``(R, t)`` polished on the inliers: least squares of their Sampson distances (Hartley &
     Zisserman eq. 11.9) over the rotation and the unit translation's direction (5 dof), with a
     Huber loss at about one pixel; the robust estimator's model is fitted to a minimal sample
-    and only locally optimised."""
-    from scipy.optimize import least_squares
-
+    and only locally optimised. Gauss-Newton with Huber's weights (iteratively reweighted,
+    a step kept only where the robust cost falls, halved otherwise), the Jacobian by central
+    differences of all five parameters in one batched evaluation: SciPy's trust-region
+    least squares gave the same polish at 5-10x the cost a pair."""
     Kinv = np.linalg.inv(K)
     x_k = np.c_[pts_k, np.ones(len(pts_k))] @ Kinv.T
     x_k1 = np.c_[pts_k1, np.ones(len(pts_k1))] @ Kinv.T
@@ -151,19 +168,44 @@ def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np
     a = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)
     b = np.cross(t, a)
-    r0 = cv2.Rodrigues(R)[0].ravel()
+    R0 = np.asarray(R, dtype=np.float64)
 
-    def unpack(p):
-        d = t + p[3] * a + p[4] * b
-        return cv2.Rodrigues(r0 + p[:3])[0], d / np.linalg.norm(d)
-
-    def residuals(p):
-        Rp, tp = unpack(p)
-        return _sampson(Rp, tp, x_k, x_k1)
+    def models(P):  # (B, 5) -> (B, 3, 3), (B, 3): rotation about R's frame, t turned
+        d = t + P[:, 3:4] * a + P[:, 4:5] * b
+        return _rodrigues_batch(P[:, :3]) @ R0, d / np.linalg.norm(d, axis=1, keepdims=True)
 
     f_scale = 1.0 / K[0, 0]  # about a pixel, in normalised coordinates
-    res = least_squares(residuals, np.zeros(5), loss="huber", f_scale=f_scale, x_scale=1e-3,
-                        max_nfev=max_nfev)
-    if not res.success and res.status < 0:
-        return R, t
-    return unpack(res.x)
+
+    def cost(r):
+        q = np.abs(r) / f_scale
+        return float(np.where(q <= 1.0, q ** 2, 2.0 * q - 1.0).sum())
+
+    p = np.zeros(5)
+    r = _sampson_batch(*models(p[None]), x_k, x_k1)[0]
+    c0 = cost(r)
+    h = 1e-6
+    for _ in range(max_nfev):
+        steps = np.r_[np.eye(5) * h, -np.eye(5) * h] + p
+        rs = _sampson_batch(*models(steps), x_k, x_k1)
+        J = ((rs[:5] - rs[5:]) / (2 * h)).T  # (N, 5)
+        q = np.abs(r) / f_scale
+        w = np.where(q <= 1.0, 1.0, 1.0 / np.maximum(q, 1e-12))
+        H = J.T @ (J * w[:, None])
+        try:
+            dp = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(5), J.T @ (w * r))
+        except np.linalg.LinAlgError:
+            break
+        for _halve in range(5):
+            r_new = _sampson_batch(*models((p + dp)[None]), x_k, x_k1)[0]
+            c_new = cost(r_new)
+            if c_new < c0:
+                break
+            dp = dp / 2
+        else:
+            break
+        done = c0 - c_new < 1e-5 * c0
+        p, r, c0 = p + dp, r_new, c_new
+        if done:
+            break
+    R1, t1 = models(p[None])
+    return R1[0], t1[0]
