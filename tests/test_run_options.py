@@ -88,3 +88,35 @@ def test_a_bad_option_is_refused_naming_its_flag(tmp_path, options, flag):
         run_sequence(open_sequence("c", tmp_path), GroundTruthModel(gt), tmp_path / "run",
                      options)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--pose", "net", "--window", "3"], "--window 3 adjusts the geometric back-end's tracks"),
+    (["--window", "1"], "at least 2 keyframes"),
+    (["--window", "-1"], "--window"),
+    (["--pose", "net", "--pose-method", "pnp"], "--pose-method pnp picks the geometric"),
+    (["--pose-refine", "100000"], "--pose-refine must be <= 50"),
+    (["--camera-height", "1e-9"], "0.05 <= H <= 100"),
+])
+def test_vo_run_refuses_flags_that_would_do_nothing_or_have_no_bound(flags, message, capsys):
+    from vo.cli.run import main
+
+    assert main(["04", "--data-root", "/nonexistent", *flags]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_the_report_says_which_pose_back_end_made_the_run():
+    from vo.cli.run_report import pose_summary
+
+    assert "--pose net" in pose_summary({"backend": "net"})
+    line = pose_summary({"backend": "geometric", "pairs": 10, "fallbacks": 1,
+                         "sources": {"essential": 9, "network": 1}, "window": None})
+    assert "pair by pair" in line and "essential 9" in line and "note" not in line
+    windowed = pose_summary({"backend": "geometric", "pairs": 10, "fallbacks": 0,
+                             "sources": {"essential": 10}, "window": {"config": {"size": 3}}})
+    assert "over 3 keyframes" in windowed
+    failing = pose_summary({"backend": "geometric", "pairs": 10, "fallbacks": 6,
+                            "fallback_reasons": {"too few tracked corners": 6},
+                            "sources": {"essential": 4, "network": 6}})
+    assert "geometry failed on 6 of 10 pairs (too few tracked corners: 6)" in failing

@@ -196,7 +196,7 @@ RUN_FLAG_RULES = {
     "batch": {"minimum": 1, "integer": True},
     "threads": {"minimum": 1, "integer": True},
     "refine_steps": {"minimum": 1, "integer": True},
-    "pose_refine": {"minimum": 0, "integer": True},
+    "pose_refine": {"minimum": 0, "maximum": 50, "integer": True},
     "window": {"minimum": 0, "maximum": 50, "integer": True},
     "refine_lr": {"above": 0},
     "refine_continuous_steps": {"minimum": 1, "integer": True},
@@ -224,6 +224,10 @@ def validate_args(args) -> None:
     if getattr(args, "window", None) and getattr(args, "pose", "geometric") != "geometric":
         raise RunError(f"--window {args.window} adjusts the geometric back-end's tracks: it "
                        f"needs --pose geometric, got --pose {args.pose}")
+    if getattr(args, "pose_method", "auto") != "auto" and getattr(args, "pose",
+                                                                   "geometric") != "geometric":
+        raise RunError(f"--pose-method {args.pose_method} picks the geometric back-end's solver: "
+                       f"it needs --pose geometric, got --pose {args.pose}")
     if getattr(args, "camera_height", None) is not None:
         check_camera_height(args.camera_height, getattr(args, "scale_chain", "auto"))
     if getattr(args, "size", None):

@@ -46,9 +46,9 @@ def check_camera_height(camera_height: float, scale_chain: str) -> None:
     """Refuse a camera height that is no height in metres, or a scale chain that cannot take
     one (RunError names ``--camera-height``)."""
     if not (isinstance(camera_height, (int, float)) and math.isfinite(camera_height)
-            and 0 < camera_height <= 100):
+            and 0.05 <= camera_height <= 100):
         raise RunError(f"--camera-height must be the camera's height above the road in "
-                       f"metres (0 < H <= 100, e.g. 1.65 for KITTI), got {camera_height!r}")
+                       f"metres (0.05 <= H <= 100, e.g. 1.65 for KITTI), got {camera_height!r}")
     if scale_chain not in ("auto", "ground"):
         raise RunError(f"--camera-height needs --scale-chain ground (or auto), got "
                        f"--scale-chain {scale_chain}: the metre comes from the ground plane")
