@@ -186,7 +186,7 @@ def test_ego_motion_is_unaffected_by_the_moving_object(frames):
     assert _errors(T_geo, T)[1] < 0.1
 
 
-def _write_sequence(root: Path, n: int = 6) -> None:
+def _write_sequence(root: Path, n: int = 6) -> tuple[list, list]:
     """A KITTI-layout sequence of ray-cast frames with the object's instance masks."""
     seq = root / "sequences" / "obj"
     (seq / "image_2").mkdir(parents=True)
@@ -204,6 +204,7 @@ def _write_sequence(root: Path, n: int = 6) -> None:
     (root / "poses").mkdir()
     (root / "poses" / "obj.txt").write_text(
         "".join(" ".join(f"{v:.12e}" for v in c[:3].ravel()) + "\n" for c in cams))
+    return cams, objs
 
 
 @pytest.mark.parametrize("alignment", ["iou", "ids"])
@@ -236,6 +237,94 @@ def test_vo_run_object_motion_geometric(tmp_path, alignment):
     assert om_geo["geometric"] > 0  # measured 5 of 5: the composition M = T_k_k+1 @ P ran
     assert any(g["t"] != n["t"] for g, n in zip(geo, net))
     assert all(np.isfinite(r["t"]).all() and np.isfinite(r["r"]).all() for r in geo)
+
+
+def _true_world_model(cams: list, objs: list):
+    """A motion-mode Struct2Depth whose depth and ego-motion are the rendered scene's (each
+    frame told apart by its image); its object-motion network keeps its random weights, so
+    the network's object motions are wrong and the geometric ones have something to fix."""
+    import torch
+
+    from vo.method.config import ModelConfig
+    from vo.method.model import Struct2Depth
+
+    frames = [render(c, o) for c, o in zip(cams, objs)]
+    images = torch.stack([torch.from_numpy(im.astype(np.float32) / 255) for im, _, _ in frames])
+    depths = [torch.from_numpy(d.astype(np.float32)) for _, d, _ in frames]
+
+    class TrueWorld(Struct2Depth):
+        def _index(self, image) -> int:
+            return int((images - image[0][None]).abs().mean((1, 2)).argmin())
+
+        def predict_disparities(self, batch):
+            disp = torch.stack([1.0 / depths[self._index(im)] for im in batch])[:, None]
+            return [disp]
+
+        def predict_depth(self, batch):
+            return 1.0 / self.predict_disparities(batch)[0]
+
+        def predict_ego_motion(self, batch, masks=None):
+            def rel(a, b):
+                return torch.from_numpy(invert_T(cams[a]) @ cams[b]).float()
+
+            out = []
+            for trip in batch:
+                k = self._index(trip[1])
+                out.append(torch.stack([rel(k - 1, k), rel(k, k + 1)]))
+            return torch.stack(out)
+
+    torch.manual_seed(0)
+    return TrueWorld(ModelConfig(mode="motion")).eval()
+
+
+def test_engine_object_motion_geometric_recovers_the_rendered_motion(tmp_path):
+    """The hook against the truth: with the scene's own depth and ego-motion, each record of
+    ``--object-motion geometric`` is near the rendered object's motion M_k (camera k): the
+    first pair within the unit test's bounds (5 cm, 0.3 deg), every pair within a quarter of
+    the network's random guess's error."""
+    from vo.data import open_sequence
+    from vo.inference.engine import run_sequence
+    from vo.inference.options import (
+        InferenceOptions,
+        ObjectOptions,
+        OutputOptions,
+        PoseOptions,
+        RunOptions,
+    )
+    from vo.method.geometry import se3_exp
+
+    cams, objs = _write_sequence(tmp_path)
+    model = _true_world_model(cams, objs)
+    runs = {}
+    for motion in ("net", "geometric"):
+        run = run_sequence(open_sequence("obj", tmp_path), model, tmp_path / motion,
+                           RunOptions(inference=InferenceOptions(size=(W, H), mode="motion",
+                                                                 frames=(0, 6)),
+                                      pose=PoseOptions(source="net"),
+                                      objects=ObjectOptions(motion=motion),
+                                      output=OutputOptions(progress=False)))
+        runs[motion] = [json.loads(line) for line in
+                        (run / "objects.jsonl").read_text().splitlines()]
+    import torch
+
+    def as_matrix(rec) -> np.ndarray:
+        xi = torch.tensor([[*rec["t"], *rec["r"]]], dtype=torch.float64)
+        M = se3_exp(xi)[0].numpy()
+        M[:3, 3] = rec["t"]  # t is the translation itself (docs/run-directory.md)
+        return M
+
+    assert [r["frame"] for r in runs["geometric"]] == [0, 1, 2, 3, 4]
+    for net, geo in zip(runs["net"], runs["geometric"]):
+        k = geo["frame"]
+        M_true = invert_T(cams[k]) @ objs[k + 1] @ invert_T(objs[k]) @ cams[k]
+        t_err, r_err = _errors(as_matrix(geo), M_true)
+        net_t, _ = _errors(as_matrix(net), M_true)
+        # measured: 1.1 cm / 0.06 deg on frame 0 (the unit test's pair), then 0.10, 0.20,
+        # 0.33, 0.13 m (0.5 to 1.5 deg) as the object recedes: what object_motion itself
+        # gives on these frames; the random network is 1.86 to 1.90 m off on every one
+        if k == 0:
+            assert t_err < 0.05 and r_err < 0.3, (k, t_err, r_err)
+        assert t_err < 0.45 and r_err < 2.0 and t_err < 0.25 * net_t, (k, t_err, r_err, net_t)
 
 
 def test_object_motion_geometric_needs_a_motion_mode(tmp_path, capsys):
