@@ -81,8 +81,8 @@ def small_disk(tmp_path):
 
 def _assert_one_line_error(done: subprocess.CompletedProcess, names: Path) -> None:
     assert done.returncode == 2, (done.returncode, done.stderr)
-    ours = [ln for ln in done.stderr.splitlines() if ln.startswith("vo-viz:")]
-    assert len(ours) == 1 and ours[0].startswith(f"vo-viz: error: {names}"), done.stderr
+    ours = done.stderr.strip().splitlines()  # rerun's own log lines too would be more
+    assert len(ours) == 1 and ours[0].startswith(f"vo-viz: error: {names}: "), done.stderr
     assert "No space left on device" in ours[0], ours[0]
     assert "Traceback" not in done.stderr, done.stderr
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from eval.align import ALIASES as ALIGN_ALIASES
@@ -108,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         print(f"vo-viz: error: {problem}", file=sys.stderr)
         return 2
+    # rerun's own log lines (a full disk's "Failed to write", "File-writer thread shut down")
+    # repeat what vo-viz reports in its one line (viz.rrdsink); RUST_LOG=warn brings them back
+    os.environ.setdefault("RUST_LOG", "off")
     try:
         from .recording import write_recording
     except (ImportError, OSError) as exc:  # e.g. open3d without libusb-1.0
