@@ -99,6 +99,14 @@ def test_full_disk_under_the_recording(run_dir, sizes, small_disk, room):
     assert sorted(p.name for p in disk.iterdir()) == []
 
 
+def test_folders_made_for_the_recording_go_with_it(run_dir, sizes, small_disk):
+    disk = small_disk(int(0.3 * sizes["rrd"]) // PAGE * PAGE)
+    out = disk / "new" / "deeper" / "r.rrd"
+    done = _vo_viz(run_dir, "--out", out)
+    _assert_one_line_error(done, out)
+    assert sorted(p.name for p in disk.iterdir()) == []
+
+
 def test_full_disk_under_the_ply(run_dir, sizes, small_disk, tmp_path):
     """--ply onto a full disk: neither the .ply nor the recording (on a roomy disk) is left."""
     disk = small_disk((sizes["ply"] // PAGE // 2) * PAGE)

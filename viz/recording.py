@@ -647,18 +647,36 @@ def write_recording(run_dir: str | os.PathLike, out: str | os.PathLike | None = 
     al = align_run(run, resolve_align(run, align))
     out = Path(out) if out is not None else run.path / "recording.rrd"
     _check_outputs(run, out, ply)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    made = _make_folders(out.parent)
     want_map = (ply is not None) if log_map is None else log_map
     sc = _prepare(run, al, max_depth)
-    ply_written = _record(out, run, al, sc, want_map=want_map, every=every, voxel=voxel,
-                          ply=ply, max_depth=max_depth, keep_sky=keep_sky,
-                          jpeg_quality=jpeg_quality, progress=progress)
-    _record_ledger(out, ply if ply_written else None)
+    try:
+        ply_written = _record(out, run, al, sc, want_map=want_map, every=every, voxel=voxel,
+                              ply=ply, max_depth=max_depth, keep_sky=keep_sky,
+                              jpeg_quality=jpeg_quality, progress=progress)
+        _record_ledger(out, ply if ply_written else None)
+    except BaseException:
+        for folder in reversed(made):  # the folders made for --out, if still empty
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
     if serve:
         serve_web(out, web_port=web_port, grpc_port=grpc_port)
     elif spawn:
         open_native_viewer(out)
     return out
+
+
+def _make_folders(folder: Path) -> list[Path]:
+    """``mkdir -p folder``; return the folders it made, outermost first."""
+    made = []
+    for parent in [*reversed(folder.parents), folder]:
+        if not parent.exists():
+            parent.mkdir()
+            made.append(parent)
+    return made
 
 
 def _check_outputs(run: Run, out: Path, ply) -> None:
