@@ -226,7 +226,7 @@ def _add_onnx_paths(args, model, size, calib, paths: dict):
 
 def _add_int8_paths(tmp: Path, calib, ort_path, paths: dict) -> None:
     """vo-run's static QDQ int8, the same with its ends fp32, and dynamic int8."""
-    from vo.inference.backends import quantize_depth_int8
+    from vo.inference.int8 import quantize_depth_int8
 
     t = time.perf_counter()
     quantize_depth_int8(tmp / "depth.onnx", tmp / "int8.onnx", calib)

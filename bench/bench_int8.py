@@ -5,7 +5,7 @@
                                [--variants NAME,...] [--threads 2] [--json FILE]
 
 The depth graph of ``--checkpoint`` (``depth.onnx`` as vo-run exports it) is quantised by
-:func:`vo.inference.backends.quantize_depth_int8` with one recipe per variant, its ranges
+:func:`vo.inference.int8.quantize_depth_int8` with one recipe per variant, its ranges
 calibrated on training-type frames only (``--calib-frames`` spread over the synthetic
 training streets train1..train12 and drive 0005's left camera; never 07 / 0009, never the
 frames scored), and each variant's depth is compared with ONNX Runtime fp32's on
@@ -73,7 +73,7 @@ OLD_RECIPE = {"only": None, "input_range": False}
 
 def variants() -> dict[str, dict]:
     """name -> (group, recipe: overrides of OLD_RECIPE, calibration frames' multiple)."""
-    from vo.inference.backends import INT8_RECIPE
+    from vo.inference.int8 import INT8_RECIPE
 
     v = {"old (all int8, minmax uint8)": ("base", {}, None),
          "vo-run's recipe (INT8_RECIPE)": ("base", dict(INT8_RECIPE), None)}
@@ -192,7 +192,8 @@ def speed(model, names: list[str], tmp: Path, calib, args) -> dict:
     import os
     import statistics
 
-    from vo.inference.backends import fold_batchnorm, quantize_depth_int8
+    from vo.inference.backends import fold_batchnorm
+    from vo.inference.int8 import quantize_depth_int8
 
     table = variants()
     for k, name in enumerate(names):
@@ -272,7 +273,7 @@ def build_evalset(tmp: Path, size, synth_frames: int) -> dict:
 
 
 def run_variant(name, spec, pre: Path, tmp: Path, calib, args, evalset, ref) -> dict:
-    from vo.inference.backends import quantize_depth_int8
+    from vo.inference.int8 import quantize_depth_int8
 
     _, recipe, mult = spec
     cal = calib if mult is None else calibration_set(ref["size"], args.calib_frames * mult)

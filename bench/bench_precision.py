@@ -57,7 +57,8 @@ def _parse_args() -> argparse.Namespace:
 def _runner(model, spec, seq, size, tmp: Path):
     """``spec`` itself (the fp32 model) or the model wrapped as (backend, precision, ego
     fp32), int8 calibrated on ``seq``."""
-    from vo.inference.backends import InferenceModel, calibration_frames
+    from vo.inference.backends import InferenceModel
+    from vo.inference.int8 import calibration_frames
 
     return spec if not isinstance(spec, tuple) else InferenceModel(
         model, spec[0], spec[1], ego_fp32=spec[2], size=size,

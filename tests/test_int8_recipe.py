@@ -1,4 +1,4 @@
-"""Issue 25: the int8 depth recipe (vo.inference.backends.INT8_RECIPE) — the encoder in int8, the
+"""Issue 25: the int8 depth recipe (vo.inference.int8.INT8_RECIPE) — the encoder in int8, the
 decoder in float32, the image's full range at the first convolution — stays within tolerance of
 fp32 where the old one (everything int8) was not, and its cache files never mix with the old's.
 
@@ -22,13 +22,9 @@ from tests.test_fast_inference import H, W, _frames, _model
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
-from vo.inference import backends
-from vo.inference.backends import (
-    InferenceModel,
-    export_model_onnx,
-    import_onnxruntime,
-    quantize_depth_int8,
-)
+from vo.inference import backends, int8
+from vo.inference.backends import InferenceModel, export_model_onnx, import_onnxruntime
+from vo.inference.int8 import quantize_depth_int8
 
 TOL = 5e-4
 OLD = {"only": None, "input_range": False}  # the recipe before issue 25
@@ -96,7 +92,7 @@ def test_only_the_encoder_is_quantised(exported):
 def test_the_recipe_is_part_of_the_cache_key(tmp_path, monkeypatch):
     model, cal = _model(), _frames(4, 9)
     a = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H), calibration=cal)
-    monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
+    monkeypatch.setattr(int8, "INT8_RECIPE", {**int8.INT8_RECIPE, **OLD})
     b = InferenceModel(model, "onnx", "int8", onnx_dir=tmp_path, size=(W, H), calibration=cal)
     fa, fb = Path(a.onnx_files["depth"]), Path(b.onnx_files["depth"])
     assert fa != fb and fa.is_file() and fb.is_file()  # the old recipe's file is its own
@@ -134,7 +130,7 @@ def test_the_default_is_int8_only_where_its_gate_and_timing_hold(monkeypatch, sh
     monkeypatch.setattr(backends, "cpu_flags",
                         lambda: {"avx2", "fma"} | ({"avx512_vnni"} if vnni else set()))
     if case == "other recipe":
-        monkeypatch.setattr(backends, "INT8_RECIPE", {**backends.INT8_RECIPE, **OLD})
+        monkeypatch.setattr(int8, "INT8_RECIPE", {**int8.INT8_RECIPE, **OLD})
     if case == "gate failed":
         for gates in backends.INT8_GATES_BY_POSE.values():  # figures beyond their thresholds
             for key, gate in gates.items():
@@ -156,7 +152,7 @@ def test_the_thin_input_split_is_exact_in_fp32(exported, tmp_path):
     import onnx
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from vo.inference.backends import split_thin_concat_inputs
+    from vo.inference.int8 import split_thin_concat_inputs
 
     quant_pre_process(str(exported / "depth.onnx"), str(tmp_path / "pre.onnx"))
     model = onnx.load(str(tmp_path / "pre.onnx"))

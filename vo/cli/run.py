@@ -470,7 +470,8 @@ def _run_model(args, seq, model, device: str, size, frames):
                            "torch --precision fp32 only (see the --refine-* options)")
         return model, {"backend": "torch", "precision": "fp32", "wrapped": False,
                        "chosen": chosen}
-    from vo.inference.backends import BackendError, calibration_frames, inference_model
+    from vo.inference.backends import BackendError, inference_model
+    from vo.inference.int8 import calibration_frames
 
     calib = None
     if backend == "onnx" and precision == "int8":
