@@ -428,6 +428,24 @@ def test_the_summary_says_when_a_run_is_in_metres(tmp_path):
     assert "SE(3)" not in plain and "Sim(3) ATE" not in plain  # not metric: vo-eval's sim3
 
 
+def test_the_summary_says_which_pose_back_end_made_the_run(tmp_path):
+    run = make_run_dir(tmp_path, n_frames=N_FRAMES)
+    manifest = json.loads((run / "run.json").read_text())
+    manifest["pose"] = {"backend": "net"}
+    (run / "run.json").write_text(json.dumps(manifest))
+    assert "`--pose net`, the paper's mode" in _summary_text(
+        write_recording(run, out=tmp_path / "net.rrd"))
+    manifest["pose"] = {"backend": "geometric", "sources": {"essential": 7, "pnp": 1},
+                        "window": None}
+    (run / "run.json").write_text(json.dumps(manifest))
+    text = _summary_text(write_recording(run, out=tmp_path / "geo.rrd"))
+    assert "geometric on the network's depth, pair by pair (essential 7, pnp 1)" in text
+    manifest["pose"]["window"] = {"config": {"size": 4}}
+    (run / "run.json").write_text(json.dumps(manifest))
+    assert "bundle-adjusted over 4 keyframes" in _summary_text(
+        write_recording(run, out=tmp_path / "win.rrd"))
+
+
 def test_metric_runs_align_se3_by_default(tmp_path):
     from viz.recording import resolve_align
 
