@@ -83,7 +83,7 @@ def test_passed_is_computed_from_figures_and_thresholds():
     assert replace(g, figures={"a": 0.0}).failing() == ["b not measured"]
     assert not replace(g, figures={"a": math.nan, "b": 0.0}).passed
     assert not Gate(figures={"a": 0.0}, thresholds={}).passed  # gates nothing
-    assert "passed" not in {f for f in Gate.__dataclass_fields__}  # never typed by hand
+    assert "passed" not in set(Gate.__dataclass_fields__)  # never typed by hand
     assert replace(g, figures={"a": 0.02, "b": 0.0}).failing() == ["a +2.0% (gate +1%)"]
     assert replace(g, figures={"a": 0.0, "b": -0.02}).failing() == ["b -2.0% (gate +-1%)"]
     assert g.thresholds_text() == "a within +1%, b within +-1%"

@@ -195,3 +195,13 @@ def test_the_counts_on_a_small_tree(tmp_path):
         "import argparse\ndef main(args):\n    argparse.ArgumentParser()\n    return args.x\n")
     assert sorted(namespace_takers(tmp_path).values()) == [
         "vo/engine.py:2 reads(args)", "vo/engine.py:4 typed(flags)", "vo/engine.py:8 looks(args)"]
+
+
+def test_ruff_runs_the_wider_rule_set():
+    """CI's `ruff check .` runs bugbear, pyupgrade, simplify, comprehensions, pie and import
+    order beside ruff's defaults (pyproject.toml)."""
+    import tomllib
+
+    lint = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["ruff"]["lint"]
+    assert {"B", "UP", "SIM", "C4", "PIE", "I"} <= set(lint["extend-select"])
+    assert set(lint.get("ignore", [])) <= {"B905"}

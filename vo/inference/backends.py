@@ -26,6 +26,7 @@ and the mean normalisation, so the scale chain and the files see float32 as befo
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import os
@@ -64,10 +65,8 @@ def cpu_supports_bf16() -> bool:
     """Native bfloat16 arithmetic (AVX512-BF16 or AMX-BF16), as oneDNN needs for speed."""
     flags = cpu_flags()
     native = bool(flags & {"avx512_bf16", "amx_bf16"})
-    try:
+    with contextlib.suppress(AttributeError, RuntimeError):  # an older torch: the flags decide
         native = native and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        pass
     return native and torch.backends.mkldnn.is_available()
 
 
