@@ -32,7 +32,7 @@ from bench.common import (
     SHARED_DATA,
     check_results_path,
     markdown_table,
-    path_length,
+    score_trajectory,
     vo_run,
     write_results,
 )
@@ -102,18 +102,6 @@ def offline(run_dir: Path, cfg) -> np.ndarray:
     return np.stack(poses)
 
 
-def score(poses: np.ndarray, gt: np.ndarray, work: Path) -> dict:
-    from eval.summary import evaluate_run
-    from vo.data.kitti import write_kitti_poses
-
-    write_kitti_poses(work / "pred.txt", poses)
-    write_kitti_poses(work / "gt.txt", gt)
-    sim3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt")
-    se3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt", align="se3")
-    return {"ate5": sim3["ate5_mean"], "ate_sim3": sim3["ate"], "ate_se3": se3["ate"],
-            "path": path_length(poses) / path_length(gt)}
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--clips", default="04,raw0005")
@@ -134,7 +122,8 @@ def main() -> int:
         run_dir = plain_run(name, args.frames, work)
         gt = read_run(run_dir).gt_poses
         for label, cfg in configs:
-            rows.append({"clip": name, "config": label, **score(offline(run_dir, cfg), gt, work)})
+            poses = offline(run_dir, cfg)
+            rows.append({"clip": name, "config": label, **score_trajectory(poses, gt, work)})
             print(rows[-1], flush=True)
     markdown_table(["clip", "configuration", "5-frame ATE", "Sim(3) ATE (m)", "SE(3) ATE (m)",
                     "path / GT"],

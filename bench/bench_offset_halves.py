@@ -47,7 +47,8 @@ def take_out(motions: np.ndarray, off: tuple[float, float]) -> np.ndarray:
     """``motions`` with each translation turned back by the offset (azimuth about y, then
     elevation about x)."""
     az, el = math.radians(off[0]), math.radians(off[1])
-    Ry = np.array([[math.cos(-az), 0, math.sin(-az)], [0, 1, 0], [-math.sin(-az), 0, math.cos(-az)]])
+    ca, sa = math.cos(-az), math.sin(-az)
+    Ry = np.array([[ca, 0, sa], [0, 1, 0], [-sa, 0, ca]])
     Rx = np.array([[1, 0, 0], [0, math.cos(el), -math.sin(el)], [0, math.sin(el), math.cos(el)]])
     out = motions.copy()
     out[:, :3, 3] = motions[:, :3, 3] @ (Rx @ Ry).T

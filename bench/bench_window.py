@@ -23,7 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import SHARED_DATA, check_results_path, markdown_table, path_length, write_results
+from bench.common import (
+    SHARED_DATA,
+    check_results_path,
+    markdown_table,
+    score_trajectory,
+    write_results,
+)
 
 RAW_DRIVE = "2011_09_26_drive_0005_sync_02"
 HELD_OUT = "07"
@@ -91,18 +97,6 @@ def replay(pairs, K, cfg, window_class=None) -> tuple[np.ndarray, float]:
     for T in out:
         poses.append(poses[-1] @ T)
     return np.stack(poses), ms
-
-
-def score(poses: np.ndarray, gt: np.ndarray, work: Path) -> dict:
-    from eval.summary import evaluate_run
-    from vo.data.kitti import write_kitti_poses
-
-    write_kitti_poses(work / "pred.txt", poses)
-    write_kitti_poses(work / "gt.txt", gt)
-    sim3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt")
-    se3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt", align="se3")
-    return {"ate5": sim3["ate5_mean"], "ate_sim3": sim3["ate"], "ate_se3": se3["ate"],
-            "path": path_length(poses) / path_length(gt)}
 
 
 def parse_set(text: str) -> dict:
@@ -177,7 +171,8 @@ def main() -> int:
                 poses, ms = replay(pairs, K, c, scipy_window(c))
             else:
                 poses, ms = replay(pairs, K, c)
-            rows.append({"clip": name, "variant": label, **score(poses, seq.poses[:n], work),
+            rows.append({"clip": name, "variant": label,
+                         **score_trajectory(poses, seq.poses[:n], work),
                          "window_ms_per_frame": ms})
             print(rows[-1], flush=True)
     markdown_table(["clip", "variant", "5-frame ATE", "Sim(3) ATE (m)", "SE(3) ATE (m)",

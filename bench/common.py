@@ -193,6 +193,21 @@ def path_length(poses: np.ndarray) -> float:
 # ------------------------------------------------------------------------------------- timing
 
 
+def score_trajectory(poses: np.ndarray, gt: np.ndarray, work: Path) -> dict:
+    """5-frame ATE, full-trajectory Sim(3) and SE(3) ATE (m) and path length over the ground
+    truth's of ``poses`` (N, 4, 4) against ``gt`` (N, 4, 4), through vo-eval's own scoring (the
+    two written as KITTI pose files under ``work``)."""
+    from eval.summary import evaluate_run
+    from vo.data.kitti import write_kitti_poses
+
+    write_kitti_poses(work / "pred.txt", poses)
+    write_kitti_poses(work / "gt.txt", gt)
+    sim3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt")
+    se3 = evaluate_run(work / "pred.txt", gt_path=work / "gt.txt", align="se3")
+    return {"ate5": sim3["ate5_mean"], "ate_sim3": sim3["ate"], "ate_se3": se3["ate"],
+            "path": path_length(poses) / path_length(gt)}
+
+
 def interleaved_times(cands: dict[str, Callable], rounds: int) -> dict[str, list[float]]:
     """Seconds of each candidate in each of ``rounds`` rounds, the candidates interleaved per
     round (a load that comes and goes hits them alike), after one warm-up call each."""

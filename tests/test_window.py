@@ -137,7 +137,8 @@ def test_poses_are_exact_on_exact_tracks():
 
 def test_noise_and_outliers_stay_within_tolerance():
     """0.5 px noise on every track and 20 % of the tracks 25 px off: every position within
-    2 cm over the 11 m drive (the pair-by-pair chain drifts 4 cm), every rotation within 0.05 deg."""
+    2 cm over the 11 m drive (the pair-by-pair chain drifts 4 cm), every rotation within
+    0.05 deg."""
     poses, X = _drive(12), _world(3000)
     traj, chain, _ = _run(WindowConfig(size=5), poses, X, noise_px=0.5, outliers=0.2)
     err = _errors(traj, poses)

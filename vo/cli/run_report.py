@@ -22,8 +22,8 @@ SCALE_DRIFT_WARN = 2.0
 def warn_scale_drift(run_dir: Path) -> None:
     """Say so when the scale chain moved the unit a lot: on real video the shipped network's
     depth changes less between frames than its motion implies, and the ratio chain's
-    trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it to the
-    camera height, none keeps per-triplet units."""
+    trajectory shrinks (vo.inference.scale, docs/training.md); --scale-chain ground anchors it
+    to the camera height, none keeps per-triplet units."""
     from rundir import read_manifest
 
     chain = read_manifest(run_dir).get("scale_chain") or {}
