@@ -47,7 +47,6 @@ from bench.common import (
     write_results,
 )
 
-SYNTH = Path("/work/synth")
 RAW_DRIVE = "2011_09_26_drive_0005_sync_02"
 
 # blocks of the exported depth graph, as regular expressions of node names
@@ -137,6 +136,8 @@ def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
     p.add_argument("--size", default="416x128")
+    p.add_argument("--synth", type=Path, required=True,
+                   help="root of the synthetic train1..train12 the calibration frames come from")
     p.add_argument("--synth-frames", type=int, default=30)
     p.add_argument("--calib-frames", type=int, default=8)
     p.add_argument("--groups", default="base,calib,acts,ops,sens,fix")
@@ -159,12 +160,12 @@ def _frames(seq, size, idx) -> torch.Tensor:
                         / 255.0 for j in idx])
 
 
-def calibration_set(size, count: int) -> torch.Tensor:
-    """``count`` training-type frames: spread over train1..train12 and drive 0005."""
+def calibration_set(size, count: int, synth: Path) -> torch.Tensor:
+    """``count`` training-type frames: spread over ``synth``'s train1..train12 and drive 0005."""
     from vo.data import open_sequence
     from vo.data.formats import open_sequences
 
-    seqs = [open_sequence(f"train{k}", SYNTH) for k in range(1, 13)]
+    seqs = [open_sequence(f"train{k}", synth) for k in range(1, 13)]
     seqs.append(open_sequences("kitti-raw", SHARED_DATA / "kitti-raw-train", [RAW_DRIVE])[0])
     out = []
     for j in range(count):
@@ -276,7 +277,8 @@ def run_variant(name, spec, pre: Path, tmp: Path, calib, args, evalset, ref) -> 
     from vo.inference.int8 import quantize_depth_int8
 
     _, recipe, mult = spec
-    cal = calib if mult is None else calibration_set(ref["size"], args.calib_frames * mult)
+    cal = calib if mult is None else calibration_set(ref["size"], args.calib_frames * mult,
+                                                     args.synth)
     dst = tmp / "v.onnx"
     t = time.perf_counter()
     quantize_depth_int8(pre, dst, cal, {**OLD_RECIPE, **recipe})
@@ -319,11 +321,11 @@ def main() -> int:
         export_model_onnx(model, tmp, size)
         if args.speed:
             res["speed"] = speed(model, args.speed.split("|"), tmp,
-                                 calibration_set(size, args.calib_frames), args)
+                                 calibration_set(size, args.calib_frames, args.synth), args)
             print(json.dumps(res))
             return 0
         evalset = build_evalset(tmp, size, args.synth_frames)
-        calib = calibration_set(size, args.calib_frames)
+        calib = calibration_set(size, args.calib_frames, args.synth)
         ref = _score(_session(tmp / "depth.onnx", args.threads), evalset, None)
         ref["size"] = size
         res["fp32"] = ref["row"]

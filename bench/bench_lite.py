@@ -281,7 +281,9 @@ def main() -> int:
     p.add_argument("--shared", default=str(SHARED_DATA))
     p.add_argument("--data-root", default=None, help="KITTI root of --sequence (default: "
                    "SHARED/kitti-odometry-mini)")
-    p.add_argument("--synth", default="/work/synth", help="root of synthetic test1 / test2")
+    p.add_argument("--synth", default=None,
+                   help="root of the synthetic test1 / test2 the accuracy part scores (vo-synth "
+                        "test1 --data-root ROOT ...)")
     p.add_argument("--sequence", default="04", help="clip of the end-to-end runs (never 07)")
     p.add_argument("--rounds", type=int, default=7)
     p.add_argument("--e2e-rounds", type=int, default=2)
@@ -302,6 +304,9 @@ def main() -> int:
     check_results_path(args.json)
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     skip = set(args.skip.split(",")) - {""}
+    if "accuracy" not in skip and args.synth is None:
+        raise SystemExit("bench_lite: the accuracy part scores synthetic test1 / test2: give "
+                         "--synth ROOT, or --skip accuracy")
     out = {}
     print(f"load average {' '.join(f'{v:.1f}' for v in os.getloadavg())} on "
           f"{os.cpu_count()} cores", flush=True)

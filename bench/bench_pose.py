@@ -20,7 +20,8 @@ tuned on), every variant is one ``vo-run`` of the checkpoint at its size with
 - ``zero motion`` and ``mean odometry`` (the mean 5-frame snippet of odometry 00-08 without the
   clip), from vo-eval's table.
 
-Columns: 5-frame ATE (m, each snippet Sim(3)-aligned: the standard protocol), full-trajectory
+Columns: 5-frame ATE (m, each snippet's first position matched and its scale fitted, no
+rotation: the published protocol, so a constant direction offset costs), full-trajectory
 ATE after Sim(3) alignment (m), full-trajectory ATE after SE(3) alignment of the run as written
 in metres (m) and its path length over the ground truth's, and the run's wall milliseconds per
 frame (``run.json`` timings: reading, networks, geometry, writing; the same machine and process
