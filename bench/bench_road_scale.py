@@ -24,7 +24,7 @@ import numpy as np
 
 from bench.common import check_results_path, render_synth, write_results
 from vo.data import open_sequence, read_kitti_poses
-from vo.inference.road_scale import RoadScaleConfig, road_length
+from vo.inference.road_scale import RoadInput, RoadScaleConfig, road_length
 
 CONFIGS = {
     "default": {},
@@ -58,7 +58,8 @@ def measure(root: Path, name: str, cfg: RoadScaleConfig, step: int) -> np.ndarra
             continue
         turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
         g0, g1 = (cv2.cvtColor(seq.read_image(j), cv2.COLOR_RGB2GRAY) for j in (k, k + 1))
-        got, _ = road_length(g0, g1, K, R, t / length, 1.15 * length, plane, 1.65, cfg)
+        got, _ = road_length(RoadInput(g0, g1, 1.15 * length, plane), K, R, t / length, 1.65,
+                             cfg)
         rows.append((turn, np.nan if got is None else got / length))
     return np.array(rows, dtype=np.float64).reshape(-1, 2)
 

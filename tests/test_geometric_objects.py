@@ -12,6 +12,7 @@ import pytest
 
 from vo.inference.geometric import GeometricConfig, GeometricPose
 from vo.inference.geometric_objects import (
+    ObjectFrames,
     ObjectInfo,
     ObjectMotionConfig,
     ObjectStats,
@@ -104,7 +105,8 @@ def test_known_object_motion_is_recovered(frames):
     T_net = T.copy()
     T_net[:3, 3] *= 0.95
     for cfg, tol_t, tol_r in ((None, 0.05, 0.3), (ObjectMotionConfig(erode_px=4), 0.015, 0.1)):
-        M, info = object_motion(im0, im1, d0, m0, K, T, np.eye(4), T_net_k_k1=T_net, cfg=cfg)
+        M, info = object_motion(ObjectFrames(im0, im1, d0, m0), K, T, np.eye(4), T_net_k_k1=T_net,
+                                cfg=cfg)
         assert info.source == "geometric" and info.inliers >= 50, info
         t_err, r_err = _errors(M, M_true)
         assert t_err < tol_t and r_err < tol_r, (cfg, t_err, r_err)
@@ -120,7 +122,7 @@ def test_depth_at_the_network_size_is_mapped_to_native_pixels(frames):
     d_small = render(CAM[0], OBJ[0], size=(W // 2, H // 2),
                      K_=np.array([[150.0, 0, W / 4 - 0.5], [0, 150.0, H / 4 - 0.5], [0, 0, 1]]))[1]
     T = invert_T(CAM[0]) @ CAM[1]
-    M, info = object_motion(im0, im1, d_small, m0, K, T, np.eye(4))
+    M, info = object_motion(ObjectFrames(im0, im1, d_small, m0), K, T, np.eye(4))
     assert info.source == "geometric"
     assert _errors(M, _true_motion())[0] < 0.06
 
@@ -136,7 +138,7 @@ def test_too_few_corners_falls_back_to_the_network_and_is_counted(frames):
     flat[m0] = 128  # an untextured object
     stats = ObjectStats()
     for image, mask in ((im0, tiny), (flat, m0), (im0, np.zeros_like(m0))):
-        M, info = object_motion(image, im1, d0, mask, K, T, M_net)
+        M, info = object_motion(ObjectFrames(image, im1, d0, mask), K, T, M_net)
         assert info.source == "network" and info.reason
         np.testing.assert_array_equal(M, M_net)
         stats.add(info)
@@ -152,11 +154,11 @@ def test_a_network_motion_that_fits_the_corners_is_kept(frames):
     (im0, d0, m0), (im1, _, _) = frames
     T = invert_T(CAM[0]) @ CAM[1]
     M_true = _true_motion()
-    M, info = object_motion(im0, im1, d0, m0, K, T, M_true)
+    M, info = object_motion(ObjectFrames(im0, im1, d0, m0), K, T, M_true)
     assert info.source == "network" and info.reason == "network's motion fits the corners"
     assert info.init_px < 0.5
     np.testing.assert_array_equal(M, M_true)
-    M, info = object_motion(im0, im1, d0, m0, K, T, np.eye(4))
+    M, info = object_motion(ObjectFrames(im0, im1, d0, m0), K, T, np.eye(4))
     assert info.source == "geometric" and info.init_px > 5
 
 

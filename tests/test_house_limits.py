@@ -36,9 +36,7 @@ ALLOWED_WIDE = {
     "viz/recording.py:write_recording",
     "viz/recording.py:_record",
     "viz/screenshot.py:_screenshot_with",
-    "vo/inference/geometric_objects.py:object_motion",
     "vo/inference/lite.py:choose_checkpoint",
-    "vo/inference/road_scale.py:road_length",
     "vo/method/model.py:reconstruct_middle",
     "vo/training/distill.py:_train",
     "bench/bench_precision.py:_score",  # bench/

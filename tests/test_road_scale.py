@@ -11,6 +11,7 @@ import pytest
 
 from vo.inference.geometric import GeometricConfig, GeometricPose
 from vo.inference.road_scale import (
+    RoadInput,
     RoadScaleConfig,
     corridor_mask,
     fit_road_plane,
@@ -99,8 +100,8 @@ def test_road_length_is_the_true_length_on_a_rendered_road(length):
     img_k, img_k1, R, t = _pair(length)
     pitch = math.radians(2.0)
     guess_plane = (np.array([0.0, math.cos(pitch), math.sin(pitch)]), 1.5)
-    got, n = road_length(img_k, img_k1, K, R, t / np.linalg.norm(t), 1.15 * length,
-                         guess_plane, 1.65)
+    got, n = road_length(RoadInput(img_k, img_k1, 1.15 * length, guess_plane), K, R,
+                         t / np.linalg.norm(t), 1.65)
     assert n >= 50
     assert got == pytest.approx(length, rel=0.01)
 
@@ -114,10 +115,10 @@ def test_a_sidewalk_beside_the_road_does_not_shorten_the_length(length):
     img_k, img_k1, R, t = _pair(length, kerb_x=4.0)
     plane = (np.array([0.0, 1.0, 0.0]), 1.65)
     t_unit = t / np.linalg.norm(t)
-    got, n = road_length(img_k, img_k1, K, R, t_unit, 1.15 * length, plane, 1.65)
+    got, n = road_length(RoadInput(img_k, img_k1, 1.15 * length, plane), K, R, t_unit, 1.65)
     assert n >= 50
     assert got == pytest.approx(length, rel=0.01)
-    wide, _ = road_length(img_k, img_k1, K, R, t_unit, 1.15 * length, plane, 1.65,
+    wide, _ = road_length(RoadInput(img_k, img_k1, 1.15 * length, plane), K, R, t_unit, 1.65,
                           RoadScaleConfig(corridor=0))
     assert wide < 0.985 * length
 
@@ -158,11 +159,11 @@ def test_road_length_scales_with_the_camera_height_and_needs_the_road():
     without texture in its bottom (no road corners) gives None."""
     img_k, img_k1, R, t = _pair(1.0)
     plane = (np.array([0.0, 1.0, 0.0]), 1.65)
-    a, _ = road_length(img_k, img_k1, K, R, t, 1.0, plane, 1.65)
-    b, _ = road_length(img_k, img_k1, K, R, t, 1.0, plane, 3.3)
+    a, _ = road_length(RoadInput(img_k, img_k1, 1.0, plane), K, R, t, 1.65)
+    b, _ = road_length(RoadInput(img_k, img_k1, 1.0, plane), K, R, t, 3.3)
     assert b == pytest.approx(2 * a, rel=1e-9)
     flat = np.full_like(img_k, 128)
-    assert road_length(flat, flat, K, R, t, 1.0, plane, 1.65)[0] is None
+    assert road_length(RoadInput(flat, flat, 1.0, plane), K, R, t, 1.65)[0] is None
 
 
 def test_predicted_homography_maps_a_road_point():

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from vo.data.preprocess import scale_intrinsics
-from vo.inference.road_scale import RoadScaleConfig, road_length
+from vo.inference.road_scale import RoadInput, RoadScaleConfig, road_length
 from vo.inference.scale import ground_plane
 from vo.inference.tracking import (
     FrameCache,
@@ -279,8 +279,8 @@ def _road_measure(frames: FrameCache, images: tuple, depth_k: np.ndarray, K: np.
                    frames.resized(image_k1, cfg.track_width))
 
     def measure(R, t_unit, length_guess):
-        return road_length(g0, g1, K, R, t_unit, length_guess, plane, camera_height, cfg,
-                           exclude_k, resized)
+        return road_length(RoadInput(g0, g1, length_guess, plane), K, R, t_unit, camera_height,
+                           cfg, exclude_k, resized)
     return measure
 
 

@@ -37,6 +37,7 @@ from vo.inference.tracking import backproject_points, sample_depth, track_corner
 from vo.inference.two_view import invert_T, pose_pnp
 
 __all__ = [
+    "ObjectFrames",
     "ObjectInfo",
     "ObjectMotionConfig",
     "ObjectStats",
@@ -169,19 +170,30 @@ def _median_reprojection(P: np.ndarray, X: np.ndarray, pts: np.ndarray, K: np.nd
     return float(np.median(d))
 
 
-def object_motion(image_k: np.ndarray, image_k1: np.ndarray, depth_k: np.ndarray,
-                  mask_k: np.ndarray, K: np.ndarray, T_k_k1: np.ndarray, M_net: np.ndarray,
+@dataclass(frozen=True)
+class ObjectFrames:
+    """One object's pair: the images of frames k and k+1, frame k's depth and the object's
+    instance mask in frame k (shapes as :func:`object_point_motion`)."""
+
+    image_k: np.ndarray
+    image_k1: np.ndarray
+    depth_k: np.ndarray
+    mask_k: np.ndarray
+
+
+def object_motion(frames: ObjectFrames, K: np.ndarray, T_k_k1: np.ndarray, M_net: np.ndarray,
                   T_net_k_k1: np.ndarray | None = None, cfg: ObjectMotionConfig | None = None
                   ) -> tuple[np.ndarray, ObjectInfo]:
     """The object's motion ``M_k`` (4, 4) in camera-k coordinates, ``T_k_k1 @ P`` with ``P`` of
     :func:`object_point_motion`, or ``M_net`` (the network's, same convention) where geometry
     fails. ``T_k_k1``: the run's ego-motion (camera k+1 -> camera k); ``T_net_k_k1``: the
     network's ego-motion, which with ``M_net`` gives the initial guess (default ``T_k_k1``).
-    Shapes and the other arguments as :func:`object_point_motion`."""
+    ``frames`` and the other arguments as :func:`object_point_motion`."""
     T_k_k1 = np.asarray(T_k_k1, dtype=np.float64)
     T_net = T_k_k1 if T_net_k_k1 is None else np.asarray(T_net_k_k1, dtype=np.float64)
     P_init = invert_T(T_net) @ np.asarray(M_net, dtype=np.float64)
-    P, info = object_point_motion(image_k, image_k1, depth_k, mask_k, K, P_init, cfg)
+    P, info = object_point_motion(frames.image_k, frames.image_k1, frames.depth_k, frames.mask_k,
+                                  K, P_init, cfg)
     if P is None:
         return np.asarray(M_net, dtype=np.float64).copy(), info
     return T_k_k1 @ P, info

@@ -42,6 +42,7 @@ import numpy as np
 from vo.data.preprocess import resize_gray, scale_intrinsics
 
 __all__ = [
+    "RoadInput",
     "RoadScaleConfig",
     "corridor_mask",
     "fit_road_plane",
@@ -296,16 +297,28 @@ def _resized(gray_k, gray_k1, K, exclude, width: int, resized=None):
     return small[0], small[1], Ks, exclude
 
 
-def road_length(gray_k: np.ndarray, gray_k1: np.ndarray, K: np.ndarray, R: np.ndarray,
-                t_unit: np.ndarray, length_guess: float, plane: tuple[np.ndarray, float],
+@dataclass(frozen=True)
+class RoadInput:
+    """The pair :func:`road_length` measures: ``gray_k``, ``gray_k1`` native uint8 (H, W), and
+    the warp's starting point, ``length_guess`` and ``plane`` (the road's normal and distance in
+    the same unit as the camera height, e.g. the network depth's)."""
+
+    gray_k: np.ndarray
+    gray_k1: np.ndarray
+    length_guess: float
+    plane: tuple[np.ndarray, float]
+
+
+def road_length(road: RoadInput, K: np.ndarray, R: np.ndarray, t_unit: np.ndarray,
                 camera_height: float, cfg: RoadScaleConfig | None = None,
                 exclude: np.ndarray | None = None, resized=None) -> tuple[float | None, int]:
     """``(length, road corners)``: the translation length of the pair (``X_k+1 = R X_k + t``,
     ``t = length * t_unit``) that puts the road ``camera_height`` below camera k, or ``(None,
-    n)`` where the road's plane is not found. ``gray_k``, ``gray_k1``: native uint8 (H, W);
-    ``K`` native; ``length_guess`` and ``plane`` (the road's normal and distance in the same
-    unit as ``camera_height``, e.g. the network depth's): only the warp's starting point;
-    ``resized``: the gray pair already at ``cfg.track_width``, where the caller has it."""
+    n)`` where the road's plane is not found. ``road``: the gray pair and the warp's starting
+    point (:class:`RoadInput`); ``K`` native; ``resized``: the gray pair already at
+    ``cfg.track_width``, where the caller has it."""
+    gray_k, gray_k1 = road.gray_k, road.gray_k1
+    length_guess, plane = road.length_guess, road.plane
     cfg = cfg or RoadScaleConfig()
     K = np.asarray(K, dtype=np.float64)
     if 0 < cfg.track_width < gray_k.shape[1]:
