@@ -424,6 +424,18 @@ def _sample_displaced(source: torch.Tensor, pix: torch.Tensor, d: torch.Tensor,
     return warped, inside.view(B, 1, H, W).to(source.dtype)
 
 
+def _displaced_grid(depth_target: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor,
+                    dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every target pixel of depth_target (B, 1, H, W) and its displacement under T_src_tgt
+    (B, 4, 4) and K (B, 3, 3): ``(pix (1, 3, H*W), depth (B, 1, H*W), delta (B, 3, H*W))`` in
+    ``dtype`` (see :func:`_motion_in_pixels`)."""
+    B, _, H, W = depth_target.shape
+    M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
+    pix = pixel_grid(H, W, dtype, depth_target.device).view(1, 3, H * W)
+    d = depth_target.reshape(B, 1, H * W).to(dtype)
+    return pix, d, M @ (pix * d) + Kt
+
+
 def inverse_warp(
     source: torch.Tensor,
     depth_target: torch.Tensor,
@@ -451,13 +463,9 @@ def inverse_warp(
     _check(depth_target, "depth_target", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
     _check_K(K, batch=B)
-    dtype = source.dtype
     # The projection written as the target pixel plus a displacement: identity motion is an
     # exact no-op (see _motion_in_pixels).
-    M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
-    pix = pixel_grid(H, W, dtype, source.device).view(1, 3, H * W)
-    d = depth_target.reshape(B, 1, H * W).to(dtype)
-    delta = M @ (pix * d) + Kt
+    pix, d, delta = _displaced_grid(depth_target, T_src_tgt, K, source.dtype)
     return _sample_displaced(source, pix, d, delta, padding, compute_valid)
 
 
@@ -530,11 +538,7 @@ def warp_depth(
     _check(depth_source, "depth_source", (B, 1, H, W), f"({B}, 1, {H}, {W})")
     _check(T_src_tgt, "T_src_tgt", (B, 4, 4), f"({B}, 4, 4)")
     _check_K(K, batch=B)
-    dtype = depth_target.dtype
-    M, Kt = _motion_in_pixels(K, T_src_tgt, dtype)
-    pix = pixel_grid(H, W, dtype, depth_target.device).view(1, 3, H * W)
-    d = depth_target.reshape(B, 1, H * W)
-    delta = M @ (pix * d) + Kt
+    pix, d, delta = _displaced_grid(depth_target, T_src_tgt, K, depth_target.dtype)
     sampled, valid = _sample_displaced(depth_source, pix, d, delta, "zeros", True)
     _uv, z = _displaced_uv(pix[:, :2], d, delta)
     return z.view(B, 1, H, W), sampled, valid
