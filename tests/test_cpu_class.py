@@ -10,7 +10,13 @@ import json
 import pytest
 
 from vo.inference import backends
-from vo.inference.lite import LITE_CHECKPOINT, LITE_GATES, SHIPPED_CHECKPOINT, choose_checkpoint
+from vo.inference.lite import (
+    LITE_CHECKPOINT,
+    LITE_GATES,
+    SHIPPED_CHECKPOINT,
+    CheckpointRequest,
+    choose_checkpoint,
+)
 
 CLASSES = {  # flags, native bf16 -> class
     "amx": ({"avx512f", "avx512_bf16", "amx_bf16", "amx_int8", "avx512_vnni"}, True),
@@ -60,7 +66,8 @@ def test_the_student_by_cpu_class_and_pose(monkeypatch, cls):
     shipped model."""
     _cpu(monkeypatch, cls)
     for pose, gate in LITE_GATES.items():
-        path, why = choose_checkpoint(None, mode="baseline", device="cpu", pose=pose)
+        path, why = choose_checkpoint(None, CheckpointRequest(mode="baseline", device="cpu",
+                                                              pose=pose))
         student = cls != "amx" and gate.passed
         assert path == (LITE_CHECKPOINT if student else SHIPPED_CHECKPOINT), (pose, why)
         if cls == "amx":

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from vo.cli.distill import main
-from vo.inference.lite import LITE_SIZE, SHIPPED_CHECKPOINT, choose_checkpoint
+from vo.inference.lite import LITE_SIZE, SHIPPED_CHECKPOINT, CheckpointRequest, choose_checkpoint
 from vo.method.config import ConfigError, ModelConfig
 from vo.method.model import Struct2Depth
 from vo.method.networks import DepthNet
@@ -169,7 +169,10 @@ def test_default_checkpoint_selection(tmp_path, monkeypatch):
             "native_bf16": False, "lite": lite, "gate": gate}
 
     def pick(**kw):
-        return choose_checkpoint(kw.pop("checkpoint", None), **{**base, **kw})
+        kw = {**base, **kw}
+        return choose_checkpoint(kw.pop("checkpoint", None), CheckpointRequest(
+            **{k: v for k, v in kw.items() if k not in ("lite", "gate")}),
+            lite=kw["lite"], gate=kw["gate"])
 
     path, why = pick()
     assert path == lite and why.startswith("default: the distilled student")

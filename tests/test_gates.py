@@ -15,7 +15,12 @@ import pytest
 from rundir.outputs import sha256_file
 from vo.inference import backends, lite
 from vo.inference.gates import Gate
-from vo.inference.lite import LITE_GATES, SHIPPED_CHECKPOINT, choose_checkpoint
+from vo.inference.lite import (
+    LITE_GATES,
+    SHIPPED_CHECKPOINT,
+    CheckpointRequest,
+    choose_checkpoint,
+)
 
 CKPTS = lite.CHECKPOINTS
 ALL_GATES = [(f"lite {pose}", g) for pose, g in LITE_GATES.items()] + \
@@ -69,8 +74,9 @@ def test_a_changed_file_parts_from_its_gate(tmp_path):
     data[-1] ^= 1
     copy.write_bytes(bytes(data))
     assert not gate.matches(copy)
-    path, why = choose_checkpoint(None, mode="baseline", device="cpu", native_bf16=False,
-                                  lite=copy, pose="net")
+    path, why = choose_checkpoint(None, CheckpointRequest(mode="baseline", device="cpu",
+                                                          native_bf16=False, pose="net"),
+                                  lite=copy)
     assert path == SHIPPED_CHECKPOINT and "SHA-256 differs" in why
 
 
@@ -97,6 +103,11 @@ def test_shipped_gates_hold_a_threshold_for_each_gated_figure(name, gate):
     assert gate.passed == (not gate.failing())
 
 
+def _choose(**kw):
+    """:func:`choose_checkpoint` without ``--checkpoint``, the request's fields as keywords."""
+    return choose_checkpoint(None, CheckpointRequest(**kw))
+
+
 def _beyond(gate: Gate) -> Gate:
     """``gate`` with its first gated figure pushed past its threshold."""
     name, bound = next(iter(gate.thresholds.items()))
@@ -113,10 +124,10 @@ def test_a_figure_beyond_its_threshold_keeps_the_shipped_model(monkeypatch, pose
                    sha256=sha256_file(lite.LITE_CHECKPOINT), weights=lite.LITE_CHECKPOINT.name)
     kw = {"mode": "baseline", "device": "cpu", "native_bf16": False, "pose": pose}
     monkeypatch.setitem(LITE_GATES, pose, passing)
-    path, why = choose_checkpoint(None, **kw)
+    path, why = _choose(**kw)
     assert path == lite.LITE_CHECKPOINT and f"--pose {pose}" in why, why
     monkeypatch.setitem(LITE_GATES, pose, _beyond(passing))
-    path, why = choose_checkpoint(None, **kw)
+    path, why = _choose(**kw)
     assert path == SHIPPED_CHECKPOINT, why
     assert "did not pass" in why and f"--pose {pose}" in why and "failing" in why, why
 
@@ -128,14 +139,14 @@ def test_each_pose_is_decided_by_its_own_gate(monkeypatch):
                     sha256=sha256_file(lite.LITE_CHECKPOINT)) for p, g in LITE_GATES.items()}
     monkeypatch.setitem(LITE_GATES, "net", good["net"])
     monkeypatch.setitem(LITE_GATES, "geometric", _beyond(good["geometric"]))
-    assert choose_checkpoint(None, pose="net", **kw)[0] == lite.LITE_CHECKPOINT
-    assert choose_checkpoint(None, pose="geometric", **kw)[0] == SHIPPED_CHECKPOINT
+    assert _choose(pose="net", **kw)[0] == lite.LITE_CHECKPOINT
+    assert _choose(pose="geometric", **kw)[0] == SHIPPED_CHECKPOINT
     monkeypatch.setitem(LITE_GATES, "net", _beyond(good["net"]))
     monkeypatch.setitem(LITE_GATES, "geometric", good["geometric"])
-    assert choose_checkpoint(None, pose="net", **kw)[0] == SHIPPED_CHECKPOINT
-    assert choose_checkpoint(None, pose="geometric", **kw)[0] == lite.LITE_CHECKPOINT
+    assert _choose(pose="net", **kw)[0] == SHIPPED_CHECKPOINT
+    assert _choose(pose="geometric", **kw)[0] == lite.LITE_CHECKPOINT
     monkeypatch.delitem(LITE_GATES, "geometric")
-    path, why = choose_checkpoint(None, pose="geometric", **kw)
+    path, why = _choose(pose="geometric", **kw)
     assert path == SHIPPED_CHECKPOINT and "no gate for --pose geometric" in why
 
 
@@ -149,14 +160,14 @@ def test_a_metric_run_adds_the_metric_gate_of_its_pose(monkeypatch):
                                              ("metric", lite.LITE_METRIC_GATES["net"]))}
     monkeypatch.setitem(LITE_GATES, "net", good["net"])
     monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", good["metric"])
-    path, why = choose_checkpoint(None, metric=True, **kw)
+    path, why = _choose(metric=True, **kw)
     assert path == lite.LITE_CHECKPOINT and "--pose net --camera-height" in why, why
     monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", _beyond(good["metric"]))
-    path, why = choose_checkpoint(None, metric=True, **kw)
+    path, why = _choose(metric=True, **kw)
     assert path == SHIPPED_CHECKPOINT and "--pose net --camera-height validation gate" in why
-    assert choose_checkpoint(None, metric=False, **kw)[0] == lite.LITE_CHECKPOINT
+    assert _choose(metric=False, **kw)[0] == lite.LITE_CHECKPOINT
     monkeypatch.setitem(lite.LITE_METRIC_GATES, "net", replace(good["metric"], sha256="0" * 64))
-    path, why = choose_checkpoint(None, metric=True, **kw)
+    path, why = _choose(metric=True, **kw)
     assert path == SHIPPED_CHECKPOINT and "--camera-height gate: its SHA-256 differs" in why
 
 
@@ -168,7 +179,7 @@ def test_the_shipped_choice_follows_the_recorded_gates():
         for metric in (False, True):
             extra = lite.LITE_METRIC_GATES.get(pose) if metric else None
             student = gate.passed and (extra is None or extra.passed)
-            path, why = choose_checkpoint(None, pose=pose, metric=metric, **kw)
+            path, why = _choose(pose=pose, metric=metric, **kw)
             assert path == (lite.LITE_CHECKPOINT if student else SHIPPED_CHECKPOINT), why
 
 

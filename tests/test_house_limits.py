@@ -36,7 +36,6 @@ ALLOWED_WIDE = {
     "viz/recording.py:write_recording",
     "viz/recording.py:_record",
     "viz/screenshot.py:_screenshot_with",
-    "vo/inference/lite.py:choose_checkpoint",
     "vo/method/model.py:reconstruct_middle",
     "vo/training/distill.py:_train",
     "bench/bench_precision.py:_score",  # bench/

@@ -408,14 +408,13 @@ def _load_checkpoint(args, device: str):
     """``(path, model, config, info, size, why)`` of ``--checkpoint`` (default: the shipped one,
     or its distilled student where :mod:`vo.inference.lite` picks it; ``why`` says which);
     ``--size`` or the size it was trained at; motion modes need a motion-mode checkpoint."""
-    from vo.inference.lite import choose_checkpoint
+    from vo.inference.lite import CheckpointRequest, choose_checkpoint
     from vo.method.checkpoint import CheckpointError, load_model
 
-    ckpt, why = choose_checkpoint(
-        args.checkpoint, mode=args.mode, device=device,
-        size=parse_size(args.size) if args.size else None,
+    ckpt, why = choose_checkpoint(args.checkpoint, CheckpointRequest(
+        mode=args.mode, device=device, size=parse_size(args.size) if args.size else None,
         inference_flags=args.backend is not None or args.precision is not None,
-        pose=args.pose, metric=args.camera_height is not None)
+        pose=args.pose, metric=args.camera_height is not None))
     if not ckpt.is_file():
         raise RunError(f"checkpoint {ckpt} not found")
     try:

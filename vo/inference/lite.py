@@ -24,6 +24,7 @@ measured in metres (:data:`LITE_METRIC_GATES`). Otherwise the shipped model, and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from vo.inference.gates import Gate
@@ -101,17 +102,35 @@ def _sha256(path: Path) -> str:
     return sha256_file(path)
 
 
-def choose_checkpoint(checkpoint: str | None, *, mode: str, device: str, size=None,
-                      inference_flags: bool = False, native_bf16: bool | None = None,
-                      lite: Path | None = None, gate: Gate | None = None, pose: str = "net",
-                      metric: bool = False) -> tuple[Path, str]:
-    """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``pose``: the run's
-    ``--pose`` back-end, whose gate decides (:data:`LITE_GATES`), and ``metric``: whether the
-    run is in metres (``--camera-height``), which adds :data:`LITE_METRIC_GATES`' gate of
-    ``pose``; ``native_bf16``: whether bf16 is this CPU's fast path, None: ask the CPU
-    (:func:`vo.inference.backends.cpu_class` ``amx``: native bf16 without AMX was measured
-    slower than the student on ONNX Runtime, so it counts as without); ``lite`` / ``gate``:
-    the student file and the one gate record to decide by (tests pass their own)."""
+@dataclass(frozen=True)
+class CheckpointRequest:
+    """What a vo-run asks of :func:`choose_checkpoint`: its ``--mode``, its device, ``--size``
+    (None: not given), whether ``--backend`` / ``--precision`` were given (``inference_flags``),
+    ``native_bf16`` (whether bf16 is this CPU's fast path, None: ask the CPU), ``pose``: the
+    run's ``--pose`` back-end, and ``metric``: whether the run is in metres
+    (``--camera-height``)."""
+
+    mode: str
+    device: str
+    size: tuple[int, int] | None = None
+    inference_flags: bool = False
+    native_bf16: bool | None = None
+    pose: str = "net"
+    metric: bool = False
+
+
+def choose_checkpoint(checkpoint: str | None, request: CheckpointRequest, *,
+                      lite: Path | None = None, gate: Gate | None = None) -> tuple[Path, str]:
+    """``(checkpoint path, why)`` of a vo-run (see the module docstring). ``request.pose``: the
+    run's ``--pose`` back-end, whose gate decides (:data:`LITE_GATES`), and ``request.metric``:
+    whether the run is in metres (``--camera-height``), which adds :data:`LITE_METRIC_GATES`'
+    gate of ``pose``; ``request.native_bf16``: whether bf16 is this CPU's fast path, None: ask
+    the CPU (:func:`vo.inference.backends.cpu_class` ``amx``: native bf16 without AMX was
+    measured slower than the student on ONNX Runtime, so it counts as without); ``lite`` /
+    ``gate``: the student file and the one gate record to decide by (tests pass their own)."""
+    mode, device, size = request.mode, request.device, request.size
+    inference_flags, native_bf16 = request.inference_flags, request.native_bf16
+    pose, metric = request.pose, request.metric
     if checkpoint:
         return Path(checkpoint), "--checkpoint"
     lite = LITE_CHECKPOINT if lite is None else Path(lite)
