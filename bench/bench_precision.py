@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -66,8 +67,19 @@ def _runner(model, spec, seq, size, tmp: Path):
         if spec[1] == "int8" else None)
 
 
-def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref: dict,
-           data_root: str) -> dict:
+@dataclass(frozen=True)
+class _Clips:
+    """What each configuration is scored on: the synthetic and the real sequences by name, the
+    network size, the folder the runs go to and the real clips' data root."""
+
+    synth: dict
+    real: dict
+    size: tuple
+    tmp: Path
+    data_root: str
+
+
+def _score(lab: str, spec, model, clips: _Clips, ref: dict) -> dict:
     """One configuration: Abs Rel on the synthetic frames, ATE5 of a vo-run on each real clip
     and the median relative depth difference against the fp32 run's (whose runs go to ``ref``)."""
     from bench.common import depth_abs_rel
@@ -75,6 +87,8 @@ def _score(lab: str, spec, model, synth: dict, real: dict, size, tmp: Path, ref:
     from vo.inference.engine import run_sequence
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
 
+    synth, real, size, tmp, data_root = (clips.synth, clips.real, clips.size, clips.tmp,
+                                         clips.data_root)
     row = {}
     for sname, seq in synth.items():
         row[f"absrel_{sname}"] = depth_abs_rel(_runner(model, spec, seq, size, tmp), seq,
@@ -152,9 +166,9 @@ def main() -> int:
         for backend, precision, ego32 in configs:
             runners[label(backend, precision, ego32)] = (backend, precision, ego32)
         ref = {}
+        clips = _Clips(synth, real, size, tmp, args.data_root)
         for lab, spec in runners.items():
-            res["configs"][lab] = _score(lab, spec, model, synth, real, size, tmp, ref,
-                                         args.data_root)
+            res["configs"][lab] = _score(lab, spec, model, clips, ref)
             print(lab, json.dumps(res["configs"][lab]), flush=True)
     _print_gates(res, size)
     print(json.dumps(res))

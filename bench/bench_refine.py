@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -103,8 +104,18 @@ def _chosen_variants(names: str) -> dict:
     return variants
 
 
-def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants: dict,
-                steps: int, continuous: bool, tmp: str, res: dict) -> None:
+@dataclass(frozen=True)
+class _Refinement:
+    """The refinement each clip is run with: the variants by name (their
+    :class:`vo.inference.refine.RefineConfig` overrides), the steps and whether continuous."""
+
+    variants: dict
+    steps: int
+    continuous: bool
+
+
+def _score_clip(name: str, args, model, size, frames: tuple[int, int], refinement: _Refinement,
+                tmp: str, res: dict) -> None:
     """Into ``res``: the clip's unrefined ATE5 and, per variant, the best seconds per frame
     over ``args.rounds`` runs, the ATE5 (m) and the run's refinement record."""
     from eval.summary import evaluate_run
@@ -113,6 +124,7 @@ def _score_clip(name: str, args, model, size, frames: tuple[int, int], variants:
     from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
     from vo.inference.refine import RefineConfig
 
+    variants, steps, continuous = refinement.variants, refinement.steps, refinement.continuous
     a, b = frames
     seq = open_sequence(name, args.data_root)
     out = Path(tmp) / f"{name}-plain"
@@ -184,7 +196,8 @@ def main() -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.sequences.split(","):
-            _score_clip(name, args, model, size, (a, b), variants, steps, continuous, tmp, res)
+            _score_clip(name, args, model, size, (a, b), _Refinement(variants, steps, continuous),
+                        tmp, res)
     _print_table(res, cost)
     res["interleaved_cost_s"] = cost
     print(json.dumps(res))

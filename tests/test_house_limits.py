@@ -38,8 +38,6 @@ ALLOWED_WIDE = {
     "viz/screenshot.py:_screenshot_with",
     "vo/method/model.py:reconstruct_middle",
     "vo/training/distill.py:_train",
-    "bench/bench_precision.py:_score",  # bench/
-    "bench/bench_refine.py:_score_clip",
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
