@@ -36,14 +36,12 @@ ALLOWED_WIDE = {
     "viz/recording.py:write_recording",
     "viz/recording.py:_record",
     "viz/screenshot.py:_screenshot_with",
-    "vo/method/model.py:reconstruct_middle",
     "vo/training/distill.py:_train",
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
     "viz/recording.py",
     "vo/method/checkpoint.py",
-    "vo/method/model.py",
     "vo/training/distill.py",  # another helper's now
     "tests/test_nothing_lost.py",
     "tests/test_reliability.py",

@@ -6,7 +6,12 @@ import torch.nn.functional as F
 
 from vo.method import geometry as g
 from vo.method.config import ConfigError, ModelConfig
-from vo.method.model import Struct2Depth, object_motions_in_camera_frames, reconstruct_middle
+from vo.method.model import Struct2Depth
+from vo.method.reconstruction import (
+    ObjectPixels,
+    object_motions_in_camera_frames,
+    reconstruct_middle,
+)
 
 H, W = 32, 64
 
@@ -166,8 +171,8 @@ def test_object_warp_composition_reconstructs_moving_box(object_warp):
     obj_mid = masks[:, 1]
 
     def recon_with(O):
-        return reconstruct_middle(sources, ego_warped, background, depth, T_src_tgt, K, O,
-                                  obj_mid, torch.tensor([0]), object_warp)[0]
+        return reconstruct_middle(sources, ego_warped, background, depth, T_src_tgt, K,
+                                  ObjectPixels(O, obj_mid, torch.tensor([0])), object_warp)[0]
 
     recon = recon_with(O_gt)
     still = recon_with(torch.eye(4, dtype=torch.float64).expand(1, 2, 4, 4))

@@ -62,7 +62,7 @@ class TripletPredictor:
         ego = self.motion(model, batch)
         out["ego"] = ego
         if masks is not None:
-            from vo.method.model import object_motions_in_camera_frames
+            from vo.method.reconstruction import object_motions_in_camera_frames
 
             ids = torch.arange(1, batch["instance_classes"].shape[1] + 1, device=images.device)
             om = model.predict_object_motions(images, depth_mid, ego, batch["K"], masks,

@@ -11,14 +11,8 @@ Frame names (DESIGN.md): the ego-motion net gives ``T_k-1_k`` and ``T_k_k+1``; i
 source ``s`` into the middle frame ``k`` needs ``T_s_k``: ``T_k-1_k`` itself, and
 ``T_k+1_k = inv(T_k_k+1)``.
 
-Object motions (semantics used throughout this module): for instance ``j`` and source ``s``,
-``O_s`` (4x4) maps a point of the object at time ``k``, in camera-``k`` coordinates, to where
-that point is at time ``s``, still in camera-``k`` coordinates (the motion of the object from
-``k`` to ``s`` as seen from a camera fixed at pose ``k``). The source camera then sees the point
-at ``T_s_k @ O_s @ X``, so ``T_s_k @ O_s`` is the transform that reconstructs the object's
-pixels. The object net's two 6-vectors are read like the ego net's (as the motion of a camera
-relative to the object): vector 0 gives ``O_k-1`` and vector 1 gives ``inv(O_k+1)``.
-:func:`object_motions_in_camera_frames` converts ``O`` into the run directory's ``M_k``.
+Object motions ``O`` (their semantics, and the middle frame's reconstruction from them):
+:mod:`vo.method.reconstruction`.
 """
 
 from __future__ import annotations
@@ -32,14 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vo.method.config import ModelConfig
-from vo.method.geometry import (
-    compose,
-    inverse_warp,
-    inverse_warp_pixels,
-    invert,
-    pyramid_intrinsics,
-    warp_depth,
-)
+from vo.method.geometry import inverse_warp, invert, pyramid_intrinsics, warp_depth
 from vo.method.losses import (
     auto_mask,
     depth_consistency_loss,
@@ -51,27 +38,10 @@ from vo.method.losses import (
     ssim_error,
 )
 from vo.method.networks import DepthNet, MotionNet
-from vo.method.supervision import Supervision, pose_loss, scale_invariant_depth_loss
+from vo.method.reconstruction import ObjectMotions, ObjectPixels, reconstruct_middle
+from vo.method.supervision import Supervision, supervised_terms
 
-__all__ = [
-    "ObjectMotions",
-    "Struct2Depth",
-    "object_motions_in_camera_frames",
-    "reconstruct_middle",
-]
-
-
-class ObjectMotions(NamedTuple):
-    """Per-instance object motions of a batch of triplets.
-
-    transforms (B, M, 2, 4, 4): ``[O_k-1, O_k+1]`` per instance (module docstring), identity
-    where the instance is absent; ids (M,) the instance ids, column ``j`` is id ``ids[j]``;
-    present (B, M) bool: the instance is in the middle frame of that sample.
-    """
-
-    transforms: torch.Tensor
-    ids: torch.Tensor
-    present: torch.Tensor
+__all__ = ["Struct2Depth"]
 
 
 class _MotionInputs(NamedTuple):
@@ -104,86 +74,6 @@ class _Objects(NamedTuple):
     idx_b: torch.Tensor
     idx_j: torch.Tensor
     vectors: torch.Tensor
-
-
-def object_motions_in_camera_frames(object_transforms: torch.Tensor,
-                                    ego: torch.Tensor) -> torch.Tensor:
-    """Convert ``[O_k-1, O_k+1]`` into the run directory's per-pair object motions.
-
-    object_transforms (..., 2, 4, 4) as returned in :class:`ObjectMotions`; ego (..., 2, 4, 4)
-    ``[T_k-1_k, T_k_k+1]`` (same leading dims, or one fewer: broadcast over instances).
-    Returns (..., 2, 4, 4) ``[M_k-1, M_k]`` where ``M_i`` moves a point of the object at time
-    ``i`` to its position at time ``i+1``, both in camera-``i`` coordinates
-    (docs/run-directory.md):
-    ``M_k = O_k+1`` and ``M_k-1 = T_k-1_k @ inv(O_k-1) @ T_k_k-1``.
-    """
-    if object_transforms.shape[-3:] != (2, 4, 4) or ego.shape[-3:] != (2, 4, 4):
-        raise ValueError(f"expected (..., 2, 4, 4) tensors, got {tuple(object_transforms.shape)}"
-                         f" and {tuple(ego.shape)}")
-    if ego.dim() == object_transforms.dim() - 1:
-        ego = ego.unsqueeze(-4)
-    ego = ego.expand_as(object_transforms)
-    lead = object_transforms.shape[:-3]
-    O = object_transforms.reshape(-1, 2, 4, 4)
-    E = ego.reshape(-1, 2, 4, 4)
-    T_km1_k = E[:, 0]
-    m_prev = compose(compose(T_km1_k, invert(O[:, 0])), invert(T_km1_k))
-    return torch.stack([m_prev, O[:, 1]], dim=1).view(*lead, 2, 4, 4)
-
-
-def reconstruct_middle(
-    sources: torch.Tensor,
-    ego_warped: torch.Tensor,
-    background: torch.Tensor,
-    depth: torch.Tensor,
-    T_src_tgt: torch.Tensor,
-    K: torch.Tensor,
-    object_transforms: torch.Tensor,
-    object_masks: torch.Tensor,
-    object_batch_index: torch.Tensor,
-    object_warp: str = "double",
-) -> torch.Tensor:
-    """Compose the reconstruction of the middle frame from each source (struct2depth Sec. 3.1).
-
-    Background pixels come from the ego-warped source; the pixels of object ``n`` (its mask in
-    the middle frame) from warping with the object's motion: ``object_warp="double"`` (the
-    paper) warps the *ego-warped* image again with ``O_s`` using the middle depth;
-    ``"composed"`` warps the source once with ``T_s_k @ O_s`` (exact for rigid objects, where
-    the double warp reads the intermediate image at the depth of whatever is there).
-
-    sources, ego_warped (B, 2, 3, H, W) for sources (k-1, k+1); background (B, 2, 1, H, W) 0/1;
-    depth (B, 1, H, W) middle depth; T_src_tgt (B, 2, 4, 4) ``[T_k-1_k, T_k+1_k]``; K (B, 3, 3);
-    object_transforms (N, 2, 4, 4) ``[O_k-1, O_k+1]``; object_masks (N, H, W) middle-frame
-    masks; object_batch_index (N,) sample of each object. Returns (B, 2, 3, H, W).
-    """
-    B, S, C, H, W = sources.shape
-    if object_warp not in ("double", "composed"):
-        raise ValueError(f"object_warp must be 'double' or 'composed', got {object_warp!r}")
-    N = object_transforms.shape[0]
-    if N == 0:
-        return ego_warped * background
-    idx = object_batch_index
-    # Instance masks of one middle frame are disjoint: every object pixel has one motion.
-    # Warping only those pixels costs in proportion to the objects' area, not N full images.
-    numbers = torch.arange(1, N + 1, device=idx.device, dtype=torch.long)
-    labels = torch.zeros(B, H * W, dtype=torch.long, device=idx.device).index_add(
-        0, idx, object_masks.reshape(N, H * W).long() * numbers[:, None])
-    b_pix, q_pix = (labels > 0).nonzero(as_tuple=True)
-    n_pix = labels[b_pix, q_pix] - 1
-    image = ego_warped if object_warp == "double" else sources
-    batch_index, transforms = [], []
-    for s in range(S):
-        batch_index.append(b_pix * S + s)
-        T = object_transforms[n_pix, s]
-        transforms.append(T if object_warp == "double" else T_src_tgt[b_pix, s] @ T)
-    batch_index = torch.cat(batch_index)
-    pixel_index = q_pix.repeat(S)
-    values = inverse_warp_pixels(
-        image.reshape(B * S, C, H, W), depth.repeat_interleave(S, 0), batch_index, pixel_index,
-        torch.cat(transforms), K.repeat_interleave(S, 0))  # S*P, C
-    recon = (ego_warped * background).reshape(B * S, C, H * W).transpose(1, 2)
-    recon = recon.index_put((batch_index, pixel_index), values)
-    return recon.transpose(1, 2).reshape(B, S, C, H, W)
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -252,8 +142,8 @@ class Struct2Depth(nn.Module):
         images (B, 3, 3, H, W); depth_mid (B, 1, H, W) middle-frame depth; ego (B, 2, 4, 4)
         ``[T_k-1_k, T_k_k+1]``; K (B, 3, 3); masks (B, 3, H, W) aligned instance ids;
         instance_ids (M,) ids to evaluate (default: every positive id of the middle frames).
-        Returns :class:`ObjectMotions` (``O`` semantics in the module docstring; convert with
-        :func:`object_motions_in_camera_frames`).
+        Returns :class:`ObjectMotions` (``O`` semantics: :mod:`vo.method.reconstruction`;
+        convert with :func:`object_motions_in_camera_frames`).
         """
         if instance_ids is None:
             instance_ids = torch.unique(masks[:, 1])
@@ -439,7 +329,7 @@ class Struct2Depth(nn.Module):
     def _add_supervised(self, batch, supervision, depth_full, ego, objects, total, terms):
         """``total`` plus the supervised terms, each recorded in ``terms`` (and the new total)."""
         O, idx_b, idx_j = objects[:3] if objects is not None else (None, None, None)
-        sup = self._supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
+        sup = supervised_terms(batch, supervision, depth_full, ego, O, idx_b, idx_j)
         for name, value in sup.items():
             total = total + value
             terms[name] = value
@@ -531,8 +421,8 @@ class Struct2Depth(nn.Module):
         target_bg = (scale.masks[:, 1:2] == 0).to(scale.images.dtype)[:, None]  # B,1,1,h,w
         background = target_bg * (1.0 - w_any)
         recon = reconstruct_middle(
-            scale.images[:, [0, 2]], w_img, background, scale.depth, T_src_tgt, scale.K, O,
-            scale.inst[idx_b, 1, idx_j], idx_b, self.config.object_warp)
+            scale.images[:, [0, 2]], w_img, background, scale.depth, T_src_tgt, scale.K,
+            ObjectPixels(O, scale.inst[idx_b, 1, idx_j], idx_b), self.config.object_warp)
         return recon, objects
 
     def _stereo_inputs(self, batch: dict, images: torch.Tensor
@@ -675,30 +565,3 @@ class Struct2Depth(nn.Module):
                 identity[key] = self._drop_invalid_stereo(combined(id_l1, id_ssim),
                                                           stereo_valid)
         return auto_mask(combined(l1_maps, ssim_maps), identity[key])
-
-    @staticmethod
-    def _supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:
-        """Weighted supervised terms (:mod:`vo.method.supervision`) of one batch; the ground-truth
-        translations are put into the prediction's unit by the depth's scale."""
-        for key in ("depth_gt", "ego_gt", "gt_valid"):
-            if key not in batch:
-                raise ValueError(f"supervision needs batch[{key!r}] (a dataset built with "
-                                 f"with_gt=True); the batch has {sorted(batch)}")
-        valid = batch["gt_valid"].to(torch.bool)
-        depth_loss, scale, used = scale_invariant_depth_loss(
-            depth, batch["depth_gt"].to(depth.dtype), valid, lam=sup.depth_lambda)
-        terms = {}
-        if sup.depth > 0:
-            terms["sup_depth"] = sup.depth * depth_loss
-        if sup.ego > 0:
-            terms["sup_ego"] = sup.ego * pose_loss(ego, batch["ego_gt"], scale, used,
-                                                   sup.rotation_weight)
-        if sup.objects > 0:
-            zero = depth.new_zeros(())
-            if O is None or idx_b is None or idx_b.numel() == 0 or "objects_gt" not in batch:
-                terms["sup_objects"] = zero
-            else:
-                ok = batch["objects_gt_valid"][idx_b, idx_j].to(torch.bool) & used[idx_b]
-                terms["sup_objects"] = sup.objects * pose_loss(
-                    O, batch["objects_gt"][idx_b, idx_j], scale[idx_b], ok, sup.rotation_weight)
-        return terms

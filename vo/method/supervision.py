@@ -15,8 +15,8 @@ agrees with the self-supervised model's units: the networks' depth is up to scal
 Ground truth in a batch (see :class:`vo.data.TripletDataset` with ``with_gt=True``):
 ``depth_gt`` (B, 1, H, W) metres of the middle frame (0 = none), ``ego_gt`` (B, 2, 4, 4)
 ``[T_k-1_k, T_k_k+1]``, ``gt_valid`` (B,) bool (depth and poses known), ``objects_gt``
-(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of :mod:`vo.method.model`) and
-``objects_gt_valid`` (B, M) bool.
+(B, M, 2, 4, 4) ``[O_k-1, O_k+1]`` per instance (the semantics of
+:mod:`vo.method.reconstruction`) and ``objects_gt_valid`` (B, M) bool.
 """
 
 from __future__ import annotations
@@ -120,3 +120,31 @@ def pose_loss(T_pred: torch.Tensor, T_gt: torch.Tensor, scale: torch.Tensor,
     t_err = (Tp[..., :3, 3] - s[:, None, None] * Tg[..., :3, 3]).abs().sum(-1)
     r_err = (Tp[..., :3, :3] - Tg[..., :3, :3]).abs().sum((-2, -1))
     return (t_err + rotation_weight * r_err).mean()
+
+
+def supervised_terms(batch, sup: Supervision, depth, ego, O, idx_b, idx_j) -> dict:
+    """Weighted supervised terms of one batch (``sup`` as
+    :meth:`vo.method.model.Struct2Depth.forward` takes it); the ground-truth translations are
+    put into the prediction's unit by the depth's scale."""
+    for key in ("depth_gt", "ego_gt", "gt_valid"):
+        if key not in batch:
+            raise ValueError(f"supervision needs batch[{key!r}] (a dataset built with "
+                             f"with_gt=True); the batch has {sorted(batch)}")
+    valid = batch["gt_valid"].to(torch.bool)
+    depth_loss, scale, used = scale_invariant_depth_loss(
+        depth, batch["depth_gt"].to(depth.dtype), valid, lam=sup.depth_lambda)
+    terms = {}
+    if sup.depth > 0:
+        terms["sup_depth"] = sup.depth * depth_loss
+    if sup.ego > 0:
+        terms["sup_ego"] = sup.ego * pose_loss(ego, batch["ego_gt"], scale, used,
+                                               sup.rotation_weight)
+    if sup.objects > 0:
+        zero = depth.new_zeros(())
+        if O is None or idx_b is None or idx_b.numel() == 0 or "objects_gt" not in batch:
+            terms["sup_objects"] = zero
+        else:
+            ok = batch["objects_gt_valid"][idx_b, idx_j].to(torch.bool) & used[idx_b]
+            terms["sup_objects"] = sup.objects * pose_loss(
+                O, batch["objects_gt"][idx_b, idx_j], scale[idx_b], ok, sup.rotation_weight)
+    return terms
