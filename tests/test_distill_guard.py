@@ -6,7 +6,6 @@ whole. Each refusal is one line naming the flag, exit 2, before anything is read
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -20,6 +19,7 @@ from vo.cli.distill import build_parser, main
 from vo.inference.lite import SHIPPED_CHECKPOINT
 from vo.method import checkpoint as ckpt
 from vo.method.networks import DepthNet
+from vo.training.distill_options import DistillInputs, DistillOutputs, DistillSchedule
 
 LITE = SHIPPED_CHECKPOINT.with_name("struct2depth_synth_lite.safetensors")
 
@@ -116,10 +116,8 @@ def test_export_a_folder_and_out_a_file_are_one_line(tmp_path, synth, capsys):
     assert afile.read_text() == "mine"
 
 
-def _ns(**kw) -> argparse.Namespace:
-    base = {"teacher": str(SHIPPED_CHECKPOINT), "init": None, "synth_root": None,
-            "raw_root": None, "export": None}
-    return argparse.Namespace(**{**base, **kw})
+def _groups(out: str, export: str | None = None) -> tuple[DistillInputs, DistillOutputs]:
+    return DistillInputs(teacher=str(SHIPPED_CHECKPOINT)), DistillOutputs(out=out, export=export)
 
 
 def test_export_replaces_only_an_earlier_vo_distill_export(tmp_path):
@@ -127,12 +125,12 @@ def test_export_replaces_only_an_earlier_vo_distill_export(tmp_path):
 
     student = tmp_path / "student.safetensors"
     shutil.copyfile(LITE, student)  # vo-distill's export (info.distilled_from)
-    out, export = distill_mod.check_outputs(_ns(out=str(tmp_path / "o"), export=str(student)))
+    out, export = distill_mod.check_outputs(*_groups(str(tmp_path / "o"), str(student)))
     assert export == student and out == tmp_path / "o"
     full = tmp_path / "model.safetensors"
     shutil.copyfile(SHIPPED_CHECKPOINT, full)  # a weights-only file vo-distill did not write
     with pytest.raises(OutputPathError, match="did not write"):
-        distill_mod.check_outputs(_ns(out=str(tmp_path / "o"), export=str(full)))
+        distill_mod.check_outputs(*_groups(str(tmp_path / "o"), str(full)))
 
 
 # -------------------------------------------------------------------------------- --out
@@ -189,7 +187,7 @@ def test_a_disk_error_while_writing_is_one_line(tmp_path, synth, capsys, monkeyp
     def refuse(self, *a, **k):
         raise PermissionError(13, "Permission denied", str(self))
 
-    monkeypatch.setattr(distill_mod, "_setup", lambda args, last: (None,) * 6 + (0,))
+    monkeypatch.setattr(distill_mod, "_setup", lambda opts, last: (None,) * 6 + (0,))
     monkeypatch.setattr(Path, "mkdir", refuse)
     _one_line_exit_2(_common(synth, tmp_path / "o"), capsys, "Permission denied",
                      str(tmp_path / "o"))
@@ -228,7 +226,7 @@ def _tiny_step_setup():
     teacher = DepthNet(scales=4, activation="elu").eval()
     student = DepthNet(scales=4, activation="elu", width=0.25).train()
     opt = torch.optim.Adam(student.parameters(), lr=1e-3)
-    args = argparse.Namespace(steps=10, lr=1e-3, grad_weight=1.0)
+    args = DistillSchedule(steps=10, lr=1e-3, grad_weight=1.0)
     return teacher, student, opt, args
 
 

@@ -113,18 +113,18 @@ def main(argv: list[str] | None = None) -> int:
     # repeat what vo-viz reports in its one line (viz.rrdsink); RUST_LOG=warn brings them back
     os.environ.setdefault("RUST_LOG", "off")
     try:
-        from .recording import write_recording
+        from .recording import RecordingOptions, write_recording
     except (ImportError, OSError) as exc:  # e.g. open3d without libusb-1.0
         print(f"vo-viz: error: {heavy_import_error(exc)}", file=sys.stderr)
         return 2
     try:
+        options = RecordingOptions(every=args.every, voxel=args.voxel, ply=args.ply,
+                                   spawn=args.spawn, serve=args.serve, max_depth=args.max_depth,
+                                   align=args.align, keep_sky=args.keep_sky,
+                                   jpeg_quality=args.jpeg_quality, web_port=args.web_port,
+                                   grpc_port=args.grpc_port, progress=not args.quiet)
         out = write_recording(args.run_dir, out=args.out, data_root=args.data_root,
-                              every=args.every, voxel=args.voxel, ply=args.ply,
-                              spawn=args.spawn, serve=args.serve, max_depth=args.max_depth,
-                              align=args.align, keep_sky=args.keep_sky,
-                              jpeg_quality=args.jpeg_quality,
-                              web_port=args.web_port, grpc_port=args.grpc_port,
-                              progress=not args.quiet)
+                              options=options)
     except (RunDirError, RunDirNotFoundError, ValueError) as exc:
         print(f"vo-viz: error: {exc}", file=sys.stderr)
         return 2

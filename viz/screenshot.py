@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -60,12 +61,26 @@ def screenshot(rrd: str | os.PathLike, png: str | os.PathLike, *, frame: int | N
     if not env.get("XDG_RUNTIME_DIR"):
         env["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="vo-viz-xdg-")
     with tempfile.TemporaryFile() as log:
-        return _screenshot_with(log, rrd, png, frame, size, settle_s, tries, port, env)
+        return _screenshot_with(log, _Shot(rrd, png, frame, size, settle_s, tries), port, env)
 
 
-def _screenshot_with(log, rrd: Path, png: Path, frame: int | None, size: tuple[int, int],
-                     settle_s: float, tries: int, port: int, env: dict) -> Path:
+@dataclass(frozen=True)
+class _Shot:
+    """What :func:`screenshot` was asked for: the file, the picture, when and how big."""
+
+    rrd: Path
+    png: Path
+    frame: int | None
+    size: tuple[int, int]
+    settle_s: float
+    tries: int
+
+
+def _screenshot_with(log, shot: _Shot, port: int, env: dict) -> Path:
     from rerun.experimental import ViewerClient
+
+    rrd, png, frame, size = shot.rrd, shot.png, shot.frame, shot.size
+    settle_s, tries = shot.settle_s, shot.tries
 
     proc = subprocess.Popen([_rerun_cli(), "--headless", "--hide-welcome-screen",
                              "--window-size", f"{size[0]}x{size[1]}", "--port", str(port)],

@@ -12,6 +12,13 @@ from pathlib import Path
 import torch
 
 from vo.training.distill import RAW_DRIVE, DistillError, describe_last, distill
+from vo.training.distill_options import (
+    DistillInputs,
+    DistillOptions,
+    DistillOutputs,
+    DistillSchedule,
+    StudentShape,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,20 +110,40 @@ def check_args(args) -> None:
         raise DistillError(f"--init {args.init}: no such file")
 
 
+def options(args) -> DistillOptions:
+    """The flags in their typed groups (what :func:`vo.training.distill.distill` takes)."""
+    return DistillOptions(
+        inputs=DistillInputs(teacher=args.teacher, init=args.init, synth_root=args.synth_root,
+                             raw_root=args.raw_root, real_fraction=args.real_fraction),
+        outputs=DistillOutputs(out=args.out, export=args.export, export_only=args.export_only),
+        shape=StudentShape(width=args.width, decoder_width=args.decoder_width,
+                           freeze_bn=args.freeze_bn),
+        schedule=DistillSchedule(steps=args.steps, stop_at=args.stop_at, batch=args.batch,
+                                 lr=args.lr, grad_weight=args.grad_weight, seed=args.seed,
+                                 log_every=args.log_every, ckpt_every=args.ckpt_every,
+                                 time_limit_s=args.time_limit_s, keep_steps=args.keep_steps,
+                                 max_nonfinite=args.max_nonfinite))
+
+
+def _error_line(exc: Exception) -> str:
+    """The one line of a bad input (DistillError, CheckpointError, OutputPathError: their
+    text) or of a read-only or full disk outside the atomic writes (rundir's wording)."""
+    if isinstance(exc, ValueError):
+        return f"vo-distill: error: {exc}"
+    from rundir.errors import os_error_text
+
+    return f"vo-distill: error: {os_error_text(exc)}"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         check_args(args)
         if args.threads:
             torch.set_num_threads(args.threads)
-        distill(args)
-    except (DistillError, ValueError) as exc:  # CheckpointError, OutputPathError included
-        print(f"vo-distill: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a read-only or full disk outside the atomic writes
-        from rundir.errors import os_error_text
-
-        print(f"vo-distill: error: {os_error_text(exc)}", file=sys.stderr)
+        distill(options(args))
+    except (ValueError, OSError) as exc:
+        print(_error_line(exc), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"vo-distill: interrupted; every file is whole (written atomically); the last "

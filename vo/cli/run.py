@@ -216,7 +216,7 @@ def validate_args(args) -> None:
     from vo.data.preprocess import parse_size
 
     try:
-        check_args(args, RUN_FLAG_RULES)
+        check_args(vars(args), RUN_FLAG_RULES)
     except FlagError as exc:
         raise RunError(str(exc)) from None
     if getattr(args, "window", None) == 1:

@@ -7,6 +7,7 @@ negative ``--grad-clip`` would reverse the gradient, ``--batch 0`` would silentl
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from numbers import Real
 
 
@@ -40,13 +41,14 @@ def check_number(name: str, value, *, minimum: float | None = None, maximum: flo
     return int(value) if integer else value
 
 
-def check_args(args, rules: dict[str, dict]) -> None:
-    """Apply :func:`check_number` to each ``args.<dest>`` named in ``rules``
+def check_args(values: Mapping[str, object], rules: dict[str, dict]) -> None:
+    """Apply :func:`check_number` to each ``values[dest]`` named in ``rules``
     (``{dest: {"minimum": 1, "integer": True}, ...}``); the flag is ``--dest-with-dashes``.
-    Attributes the namespace does not have (suppressed defaults) are skipped."""
+    ``values``: the flags' values by dest (``vars(args)``); dests it does not hold (suppressed
+    defaults) are skipped."""
     for dest, rule in rules.items():
-        if hasattr(args, dest):
-            check_number("--" + dest.replace("_", "-"), getattr(args, dest), **rule)
+        if dest in values:
+            check_number("--" + dest.replace("_", "-"), values[dest], **rule)
 
 
 def glue_dash_values(argv: list[str] | None, flags: tuple[str, ...]) -> list[str]:
