@@ -36,15 +36,11 @@ ALLOWED_WIDE = {
     "viz/recording.py:write_recording",
     "viz/recording.py:_record",
     "viz/screenshot.py:_screenshot_with",
-    "vo/method/model.py:reconstruct_middle",
-    "vo/training/distill.py:_train",
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
     "viz/recording.py",
     "vo/method/checkpoint.py",
-    "vo/method/model.py",
-    "vo/training/distill.py",  # another helper's now
     "tests/test_nothing_lost.py",
     "tests/test_reliability.py",
 }
@@ -53,12 +49,7 @@ ALLOWED_LONG = {
 #: ``path:function`` still taking an argparse namespace below the command lines (owned by others
 #: now); remove an entry when the function takes typed values
 ALLOWED_NAMESPACES = {
-    "vo/training/distill.py:check_outputs",  # vo-distill's engine (another helper's now)
-    "vo/training/distill.py:shares_encoder",
-    "vo/training/distill.py:distill",
-    "vo/training/distill.py:_setup",
-    "vo/training/distill.py:_train",
-    "vo/training/distill.py:_distill_step",
+    "vo/common/validate.py:check_args",  # vo-run's flag rules, read off its namespace
 }
 
 
