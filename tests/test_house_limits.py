@@ -41,8 +41,6 @@ ALLOWED_WIDE = {
 ALLOWED_LONG = {
     "viz/recording.py",
     "vo/method/checkpoint.py",
-    "tests/test_nothing_lost.py",
-    "tests/test_reliability.py",
 }
 
 

@@ -9,28 +9,14 @@ import json
 from pathlib import Path
 
 import pytest
+from fault_helpers import ok_error as _one_line
+from fault_helpers import tree as _tree
 from test_run import GroundTruthModel, write_coded_sequence
 
 from rundir.outputs import LEDGER
 from vo.data import open_sequence
 from vo.inference.engine import run_sequence
 from vo.inference.options import InferenceOptions, OutputOptions, RunOptions
-
-
-def _tree(root: Path) -> dict:
-    """Every file under ``root`` with its SHA-256: what must not change."""
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and not p.is_symlink()}
-
-
-def _one_line(capsys, rc: int, *needles: str) -> str:
-    err = capsys.readouterr().err
-    assert rc == 2, err
-    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-    for n in needles:
-        assert n in err, err
-    return err
-
 
 # ---------------------------------------------------------------- vo-eval snippets --out
 
