@@ -31,15 +31,9 @@ SYNTH = Path("vo") / "synth"
 #: ``path:function`` still over 8 parameters, in files other people own now; remove an entry
 #: when its function takes a dataclass
 ALLOWED_WIDE = {
-    "viz/recording.py:_log_cloud",  # viz/ (write_recording's helpers)
-    "viz/recording.py:_log_frames",
-    "viz/recording.py:write_recording",
-    "viz/recording.py:_record",
-    "viz/screenshot.py:_screenshot_with",
 }
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
-    "viz/recording.py",
     "vo/method/checkpoint.py",
 }
 
