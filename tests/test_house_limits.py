@@ -41,7 +41,6 @@ ALLOWED_LONG = {
 #: ``path:function`` still taking an argparse namespace below the command lines (owned by others
 #: now); remove an entry when the function takes typed values
 ALLOWED_NAMESPACES = {
-    "vo/common/validate.py:check_args",  # vo-run's flag rules, read off its namespace
 }
 
 
