@@ -30,8 +30,7 @@ SYNTH = Path("vo") / "synth"
 
 #: ``path:function`` still over 8 parameters, in files other people own now; remove an entry
 #: when its function takes a dataclass
-ALLOWED_WIDE = {
-}
+ALLOWED_WIDE: set[str] = set()
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
     "vo/method/checkpoint.py",
