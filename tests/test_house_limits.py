@@ -39,8 +39,7 @@ ALLOWED_LONG = {
 
 #: ``path:function`` still taking an argparse namespace below the command lines (owned by others
 #: now); remove an entry when the function takes typed values
-ALLOWED_NAMESPACES = {
-}
+ALLOWED_NAMESPACES: set[str] = set()
 
 
 def parameter_count(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
