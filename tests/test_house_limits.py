@@ -33,7 +33,6 @@ SYNTH = Path("vo") / "synth"
 ALLOWED_WIDE: set[str] = set()
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
 ALLOWED_LONG = {
-    "vo/method/checkpoint.py",
 }
 
 
