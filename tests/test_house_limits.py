@@ -32,8 +32,7 @@ SYNTH = Path("vo") / "synth"
 #: when its function takes a dataclass
 ALLOWED_WIDE: set[str] = set()
 #: files still over 600 lines, owned by others now; remove an entry when the file is split
-ALLOWED_LONG = {
-}
+ALLOWED_LONG: set[str] = set()
 
 
 #: ``path:function`` still taking an argparse namespace below the command lines (owned by others
