@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -312,6 +313,19 @@ class _RenderedModel:
         return T
 
 
+def write_kitti_meta(root: Path, name: str, K: np.ndarray, poses: list[np.ndarray],
+                     cameras: tuple[str, ...] = ("P0",), fmt: str = "g") -> None:
+    """A KITTI-layout sequence's calib.txt (``cameras``, ``K`` with ``fmt``), times.txt at
+    10 Hz and its ground-truth poses/NAME.txt, beside the frames already written."""
+    P = " ".join(f"{v:{fmt}}" for v in np.c_[K, np.zeros(3)].ravel())
+    seq_dir = root / "sequences" / name
+    (seq_dir / "calib.txt").write_text("".join(f"{c}: {P}\n" for c in cameras))
+    (seq_dir / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(len(poses))))
+    (root / "poses").mkdir()
+    (root / "poses" / f"{name}.txt").write_text(
+        "".join(" ".join(f"{v:.12e}" for v in p[:3].ravel()) + "\n" for p in poses))
+
+
 def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_path):
     from vo.data import open_sequence, read_kitti_poses
     from vo.inference.engine import run_sequence
@@ -330,12 +344,7 @@ def test_vo_run_pose_geometric_recovers_the_drive_and_counts_its_sources(tmp_pat
         cv2.imwrite(str(seq_dir / "image_0" / f"{i:06d}.png"), img)
         images.append(cv2.resize(img, (W // 2, H // 2), interpolation=cv2.INTER_AREA))
         depths.append(cv2.resize(depth, (W // 2, H // 2), interpolation=cv2.INTER_AREA))
-    P = " ".join(f"{v:g}" for v in np.c_[K, np.zeros(3)].ravel())
-    (seq_dir / "calib.txt").write_text(f"P0: {P}\n")
-    (seq_dir / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(n)))
-    (tmp_path / "poses").mkdir()
-    (tmp_path / "poses" / "r.txt").write_text(
-        "".join(" ".join(f"{v:.12e}" for v in p[:3].ravel()) + "\n" for p in poses))
+    write_kitti_meta(tmp_path, "r", K, poses)
     seq = open_sequence("r", tmp_path)
     model = _RenderedModel([np.repeat(i[:, :, None], 3, 2) for i in images], depths)
     runs = {pose: run_sequence(seq, model, tmp_path / pose,

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_geometric import write_kitti_meta
 
 from vo.inference.geometric import GeometricConfig, GeometricPose
 from vo.inference.geometric_objects import (
@@ -200,12 +201,7 @@ def _write_sequence(root: Path, n: int = 6) -> tuple[list, list]:
         cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.repeat(image[..., None], 3, 2))
         cv2.imwrite(str(seq / "instances_2" / f"{i:06d}.png"), (mask * 3).astype(np.uint16))
     (seq / "instances_2" / "classes.json").write_text(json.dumps({"3": "car"}))
-    P = " ".join(f"{v:.6f}" for v in np.c_[K, np.zeros(3)].ravel())
-    (seq / "calib.txt").write_text(f"P0: {P}\nP2: {P}\n")
-    (seq / "times.txt").write_text("".join(f"{0.1 * i:e}\n" for i in range(n)))
-    (root / "poses").mkdir()
-    (root / "poses" / "obj.txt").write_text(
-        "".join(" ".join(f"{v:.12e}" for v in c[:3].ravel()) + "\n" for c in cams))
+    write_kitti_meta(root, "obj", K, cams, cameras=("P0", "P2"), fmt=".6f")
     return cams, objs
 
 

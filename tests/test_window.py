@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import pytest
+from test_geometric import _T
 
 from vo.inference.window import (
     SlidingWindow,
@@ -22,13 +22,6 @@ from vo.inference.window import (
 
 K = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
 W, H = 1200, 360
-
-
-def _T(rotvec, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rotvec, float))[0]
-    T[:3, 3] = t
-    return T
 
 
 def _drive(n: int, step=None) -> list[np.ndarray]:
