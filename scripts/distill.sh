@@ -9,6 +9,7 @@
 # stays free; the shipped student's run: see docs/training.md (distilled student).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source scripts/recipe_common.sh
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/distill-dec050}
 RAW=${3:-../shared/data/kitti-raw-train}
@@ -16,8 +17,7 @@ STEPS=${4:-2600}
 LIMIT=${5:-0}
 EXPORT=${6:-$OUT/student.safetensors}
 STOP_AT=${7:-1500}  # the shipped file: the 2,600-step schedule stopped at step 1,500
-bash scripts/synth_streets.sh "$ROOT"
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+prepare_streets "$ROOT"
 python -m vo.cli.distill --teacher vo/checkpoints/struct2depth_synth.safetensors --out "$OUT" \
   --synth-root "$ROOT" --raw-root "$RAW" --width 1 --decoder-width 0.5 --steps "$STEPS" --batch 4 --lr 5e-4 \
   --grad-weight 1 --real-fraction 0.4 --seed 0 --time-limit-s "$LIMIT" --stop-at "$STOP_AT" --threads 1 \

@@ -19,19 +19,16 @@
 # stage 1 in one go, so it reproduces the recipe, not the bytes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source scripts/recipe_common.sh
 ROOT=${1:-/tmp/struct2depth-synth}
 OUT=${2:-runs/train-real}
 RAW=${3:-../shared/data/kitti-raw-train}
 STEPS1=${4:-2000}
 STEPS2=${5:-3000}
 CKPT=${6:-$OUT/struct2depth_real.safetensors}
-bash scripts/synth_streets.sh "$ROOT"
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+prepare_streets "$ROOT"
 # stage 1: supervised + self-supervised on synthetic streets
-RESUME=""; [ -f "$OUT/stage1/last.safetensors" ] && RESUME="--resume"
-vo-train --config configs/shipped.json --data-root "$ROOT" \
-  --sequences train1,train2,train3,train4,train5,train6,train7,train8,train9,train10,train11,train12 --out "$OUT/stage1" \
-  --steps "$STEPS1" $RESUME
+train_stage1 "$ROOT" "$OUT" "$STEPS1"
 # stage 2: synthetic train1-12 (--data-root; the names are in the config) + drive 0005's four
 # cameras (data.mix, --mix-root), 416x128, from stage 1's weights
 RESUME="--init $OUT/stage1/last.safetensors"; [ -f "$OUT/stage2/last.safetensors" ] && RESUME="--resume"
