@@ -361,19 +361,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "length", 5) is not None and getattr(args, "length", 5) < 2:
         parser.error("--length must be at least 2")
-    try:
+    from rundir.command import run_command
+
+    def body() -> int:
         _check_numbers(args)
         _check_outputs(args)
         _COMMANDS[args.command](args)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"vo-eval: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a full or read-only disk: the file being written is not left
-        from rundir.errors import os_error_text
+        return 0
 
-        print(f"vo-eval: error: {os_error_text(exc)}", file=sys.stderr)
-        return 2
-    return 0
+    # a full or read-only disk (OSError): the file being written is not left
+    return run_command("vo-eval", body, (ValueError, FileNotFoundError))
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ with ``--raw ROOT`` writes one ``.npz`` whose names match ``vo-prep eigen-gt``'s
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,7 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(glue_dash_values(argv, ("--frames",)))
     if bool(args.split) == bool(args.inputs):
         parser.error("give INPUT (image, folder or video) or --split FILE --raw ROOT")
-    try:
+    from rundir.command import run_command
+
+    def body() -> int:
         size = _check_flags(args)
         scale, units = _unit(args)
         predictor = DepthPredictor(Path(args.checkpoint), size=size, device=args.device)
@@ -163,15 +164,11 @@ def main(argv: list[str] | None = None) -> int:
             outputs = DepthOutputs(cmap=args.cmap, percentiles=_parse_range(args.range),
                                    png=not args.no_png, ply=args.ply, full_res=args.full_res)
             run_inputs(_request(args, scale, units, outputs), predictor)
-    except (DepthError, SequenceError, FileNotFoundError, ValueError) as exc:
-        print(f"vo-depth: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a full or read-only disk: the file being written is not left
-        from rundir.errors import os_error_text
+        return 0
 
-        print(f"vo-depth: error: {os_error_text(exc)}", file=sys.stderr)
-        return 2
-    return 0
+    # a full or read-only disk (OSError): the file being written is not left
+    return run_command("vo-depth", body, (DepthError, SequenceError, FileNotFoundError,
+                                          ValueError))
 
 
 def _check_flags(args) -> tuple[int, int] | None:

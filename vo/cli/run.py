@@ -300,24 +300,17 @@ def main(argv: list[str] | None = None) -> int:
     from vo.common.validate import glue_dash_values
 
     args = build_parser().parse_args(glue_dash_values(argv, ("--frames",)))
-    try:
+    from rundir.command import run_command
+
+    def body() -> int:
         validate_args(args)
         return _main(args)
-    except (RunError, SequenceError, FileExistsError) as exc:
-        print(f"vo-run: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # bad values met past the checks (--K abc, a checkpoint, ...)
-        print(f"vo-run: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a full or read-only disk: the partial run directory is removed
-        from rundir.errors import os_error_text
 
-        print(f"vo-run: error: {os_error_text(exc)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("vo-run: interrupted; no run directory was written (the partial one is removed)",
-              file=sys.stderr)
-        return 130
+    # ValueError: bad values met past the checks (--K abc, a checkpoint, ...); a full or
+    # read-only disk (OSError): the partial run directory is removed
+    return run_command("vo-run", body, (RunError, SequenceError, FileExistsError, ValueError),
+                       interrupted="interrupted; no run directory was written (the partial "
+                                   "one is removed)")
 
 
 def resolve_inference(args, device: str, model=None, size=None) -> tuple[str, str, str]:
