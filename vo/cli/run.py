@@ -15,6 +15,7 @@ from vo.cli.run_report import report
 from vo.common.paths import resolve_data_root
 from vo.data.kitti import SequenceError
 from vo.data.preprocess import parse_size
+from vo.inference import options as opts
 from vo.inference.checks import MODES, RunError, check_camera_height, parse_frames
 from vo.inference.engine import run_sequence
 from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
@@ -23,15 +24,6 @@ from vo.inference.lite import LITE_CHECKPOINT, SHIPPED_CHECKPOINT
 #: drive 0005) at 3 keyframes: Sim(3) ATE 0.101 -> 0.064 m and 0.156 -> 0.144 m, but 04's
 #: 5-frame ATE 0.0069 -> 0.0079 (bench/bench_pose.py, docs/pose.md): not better everywhere
 DEFAULT_WINDOW = 0
-from vo.inference.options import (
-    InferenceOptions,
-    ObjectOptions,
-    OutputOptions,
-    PoseOptions,
-    PoseRefineOptions,
-    RunOptions,
-    ScaleOptions,
-)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -486,25 +478,25 @@ def _run_model(args, seq, model, device: str, size, frames):
 
 
 def run_options(args, *, size, frames, device: str, refine, checkpoint_info: dict,
-                config: dict, data_root: Path) -> RunOptions:
+                config: dict, data_root: Path) -> opts.RunOptions:
     """The engine's :class:`~vo.inference.options.RunOptions` from vo-run's flags and what
     :func:`_main` resolved (size, frames, device, the refinement, the checkpoint, run.json's
     config with ``inference``)."""
     id_alignment = args.id_alignment
     if id_alignment == "auto":  # what training saw (vo.training.train_config's default is iou)
         id_alignment = config.get("data", {}).get("id_alignment") or "iou"
-    return RunOptions(
-        inference=InferenceOptions(mode=args.mode, size=size, frames=frames,
-                                   batch=max(1, args.batch), device=device,
-                                   pipeline=args.pipeline, refine=refine),
-        scale=ScaleOptions(chain=args.scale_chain, camera_height=args.camera_height),
-        pose=PoseOptions(source=args.pose, pair_motion=args.pair_motion,
-                         geometric=_geometric_config(args), window=_window_config(args),
-                         refine_steps=args.pose_refine,
-                         refine_options=PoseRefineOptions(dof=args.pose_refine_dof)),
-        objects=ObjectOptions(motion=args.object_motion, id_alignment=id_alignment),
-        output=OutputOptions(overwrite=args.overwrite, progress=True, data_root=data_root,
-                             checkpoint_info=checkpoint_info, config=config))
+    return opts.RunOptions(
+        inference=opts.InferenceOptions(mode=args.mode, size=size, frames=frames,
+                                        batch=max(1, args.batch), device=device,
+                                        pipeline=args.pipeline, refine=refine),
+        scale=opts.ScaleOptions(chain=args.scale_chain, camera_height=args.camera_height),
+        pose=opts.PoseOptions(source=args.pose, pair_motion=args.pair_motion,
+                              geometric=_geometric_config(args), window=_window_config(args),
+                              refine_steps=args.pose_refine,
+                              refine_options=opts.PoseRefineOptions(dof=args.pose_refine_dof)),
+        objects=opts.ObjectOptions(motion=args.object_motion, id_alignment=id_alignment),
+        output=opts.OutputOptions(overwrite=args.overwrite, progress=True, data_root=data_root,
+                                  checkpoint_info=checkpoint_info, config=config))
 
 
 def _main(args) -> int:
