@@ -112,16 +112,25 @@ def test_default_output_and_verify(recording, run_dir):
 
 def test_entities_archetypes_and_rows_per_frame(recording):
     _, _, ents = recording
-    per_frame = {
-        "world/camera": "rerun.archetypes.Transform3D",
-        "world/camera/image": "rerun.archetypes.EncodedImage",
-        "world/camera/depth": "rerun.archetypes.DepthImage",
-        "world/camera/segmentation": "rerun.archetypes.SegmentationImage",
-        "world/points": "rerun.archetypes.Points3D",
-        "errors/position_m": "rerun.archetypes.Scalars",
-        "errors/relative_translation_m": "rerun.archetypes.Scalars",
-        "errors/relative_rotation_deg": "rerun.archetypes.Scalars",
+    kinds = {  # entity -> (archetype, logged per frame or once, static)
+        "world/camera": ("Transform3D", "frame"),
+        "world/camera/image": ("EncodedImage", "frame"),
+        "world/camera/depth": ("DepthImage", "frame"),
+        "world/camera/segmentation": ("SegmentationImage", "frame"),
+        "world/points": ("Points3D", "frame"),
+        "errors/position_m": ("Scalars", "frame"),
+        "errors/relative_translation_m": ("Scalars", "frame"),
+        "errors/relative_rotation_deg": ("Scalars", "frame"),
+        "world": ("ViewCoordinates", "static"),
+        "world/map": ("Points3D", "static"),
+        "world/trajectory/pred": ("LineStrips3D", "static"),
+        "world/trajectory/gt": ("LineStrips3D", "static"),
+        "world/objects/tracks": ("LineStrips3D", "static"),
+        "world/objects/gt_tracks": ("LineStrips3D", "static"),
+        "run": ("TextDocument", "static"),
     }
+    per_frame = {p: f"rerun.archetypes.{a}" for p, (a, k) in kinds.items() if k == "frame"}
+    static = {p: f"rerun.archetypes.{a}" for p, (a, k) in kinds.items() if k == "static"}
     for path, arch in per_frame.items():
         e = ents["/" + path]
         assert arch in e["archetypes"], (path, e["archetypes"])
@@ -134,15 +143,6 @@ def test_entities_archetypes_and_rows_per_frame(recording):
         assert sorted(e["frames"]) == FRAMES, path
         assert all(len(rows_at(e, "Arrows3D:vectors", f)) == 1 for f in FRAMES[:-1])
         assert rows_at(e, "Arrows3D:vectors", FRAMES[-1]) == []
-    static = {
-        "world": "rerun.archetypes.ViewCoordinates",
-        "world/map": "rerun.archetypes.Points3D",
-        "world/trajectory/pred": "rerun.archetypes.LineStrips3D",
-        "world/trajectory/gt": "rerun.archetypes.LineStrips3D",
-        "world/objects/tracks": "rerun.archetypes.LineStrips3D",
-        "world/objects/gt_tracks": "rerun.archetypes.LineStrips3D",
-        "run": "rerun.archetypes.TextDocument",
-    }
     for path, arch in static.items():
         e = ents["/" + path]
         assert arch in e["archetypes"] and e["static"] >= 1 and not e["frames"], path

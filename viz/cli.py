@@ -22,14 +22,15 @@ from .defaults import (
 )
 from .runreader import RunDirError, RunDirNotFoundError
 
+#: vo-viz's description in --help
+DESCRIPTION = ("Write a Rerun recording of a vo-run run directory: camera poses, images, depth, "
+               "instance masks, back-projected point clouds, trajectories (with ground truth "
+               "aligned as vo-eval aligns it), trajectory error, per-object 3D motion arrows and "
+               "tracks.")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="vo-viz",
-        description="Write a Rerun recording of a vo-run run directory: camera poses, images, "
-                    "depth, instance masks, back-projected point clouds, trajectories (with "
-                    "ground truth aligned as vo-eval aligns it), trajectory error, per-object "
-                    "3D motion arrows and tracks.")
+    p = argparse.ArgumentParser(prog="vo-viz", description=DESCRIPTION)
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory written by vo-run")
     p.add_argument("--data-root", metavar="ROOT",
                    help="data root (KITTI layout) to find images/GT if run.json's paths moved")

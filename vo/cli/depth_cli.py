@@ -87,15 +87,16 @@ def _parse_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+#: vo-depth's description in --help
+DESCRIPTION = ("Depth of an image, an image folder, a video, or the frames of a split list "
+               "(KITTI raw): .npy float32, a colour-mapped .png, optionally a .ply cloud; "
+               "network units (up to scale) unless --scale, --gt-scale or --camera-height.")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from vo.cli.run import SHIPPED_CHECKPOINT
 
-    p = argparse.ArgumentParser(
-        prog="vo-depth",
-        description="Depth of an image, an image folder, a video, or the frames of a split "
-                    "list (KITTI raw): .npy float32, a colour-mapped .png, optionally a .ply "
-                    "cloud; network units (up to scale) unless --scale, --gt-scale or "
-                    "--camera-height.")
+    p = argparse.ArgumentParser(prog="vo-depth", description=DESCRIPTION)
     p.add_argument("inputs", nargs="*", metavar="INPUT",
                    help="image file, folder of frames or video file (.mp4/.avi/.mov)")
     p.add_argument("--out", metavar="PATH", help="output folder (default ./depth; one "
