@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vo.common import camera
 from vo.data.intrinsics import FootageOptions
 from vo.data.kitti import SequenceError
 
@@ -62,10 +63,7 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W) depth -> (H, W, 3) camera points ``z * K^-1 [u v 1]`` (x right, y down, z fwd)."""
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    z = depth.astype(np.float64)
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=-1)
+    return camera.backproject(u, v, depth.astype(np.float64), K)
 
 
 def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:

@@ -5,16 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from vo.common.camera import backproject
 from vo.inference.frames import FrameSource
 
 
 def mask_centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray):
     """Pixel centroid and mean back-projected 3D point of a boolean mask (camera coords)."""
     v, u = np.nonzero(mask)
-    z = depth[v, u].astype(np.float64)
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    return [float(u.mean()), float(v.mean())], [float(x.mean()), float(y.mean()), float(z.mean())]
+    X = backproject(u, v, depth[v, u].astype(np.float64), K)
+    means = [float(np.ascontiguousarray(X[:, i]).mean()) for i in range(3)]  # as 1-D sums
+    return [float(u.mean()), float(v.mean())], means
 
 
 #: where each object's motion comes from: the object-motion network, or geometry on its mask

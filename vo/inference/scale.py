@@ -34,6 +34,8 @@ import math
 
 import numpy as np
 
+from vo.common.camera import backproject
+
 #: fewer valid warped pixels than this fraction of the image: no ratio (fall back to 1)
 MIN_VALID_FRACTION = 0.02
 
@@ -149,7 +151,7 @@ def ground_plane(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, float] |
     if ok.sum() < 30:
         return None
     z, u, v = z[ok], u[ok], v[ok]
-    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    X = backproject(u, v, z, K)
     rng = np.random.default_rng(0)
     picks = rng.integers(0, len(X), size=(GROUND_ITERATIONS, 3))
     P0, P1, P2 = X[picks[:, 0]], X[picks[:, 1]], X[picks[:, 2]]

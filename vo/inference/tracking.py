@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from vo.common.camera import backproject
 from vo.data.preprocess import resize_gray
 
 if TYPE_CHECKING:
@@ -191,9 +192,7 @@ def sample_depth(depth: np.ndarray, pts: np.ndarray, native_size: tuple[int, int
 
 def backproject_points(pts: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) at depths (N,) -> camera points (N, 3) (``K`` the pixels' 3x3)."""
-    x = (pts[:, 0] - K[0, 2]) / K[0, 0]
-    y = (pts[:, 1] - K[1, 2]) / K[1, 1]
-    return np.stack([x * z, y * z, z], axis=1)
+    return backproject(pts[:, 0], pts[:, 1], z, K)
 
 
 class FrameCache:
