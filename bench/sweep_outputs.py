@@ -34,6 +34,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rundir.outputs import LEDGER
+
 T = "@T"  # replaced by the case's folder in argv
 
 
@@ -219,7 +221,10 @@ def run_case(case: Case, template: Path, limit_s: int = 20) -> tuple[str, str]:
             signal.signal(signal.SIGALRM, old)
             os.chdir(cwd)
         after = tree(t)
-        changed = sorted(k for k in before if after.get(k) != before[k])
+        # a ledger (rundir.outputs.LEDGER) is the toolkit's record of what it wrote: a command
+        # that writes into a run or a folder of its own records its files there
+        changed = sorted(k for k in before if after.get(k) != before[k]
+                         and Path(k).name != LEDGER)
         if changed:
             return "lost", f"changed or removed: {', '.join(changed[:4])} (rc {rc})"
         if exc_text:

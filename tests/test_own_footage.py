@@ -261,3 +261,12 @@ def test_vo_viz_shows_the_frames_of_a_video_run(tmp_path):
         decoded.append(cv2.resize(f, size, interpolation=cv2.INTER_AREA).astype(float))
     errors = [np.abs(shown.astype(float) - d).mean() for d in decoded]
     assert int(np.argmin(errors)) == 6  # run frame 3 is source frame 6
+
+
+def test_calib_that_is_a_folder_or_missing_names_the_flag(tmp_path):
+    from vo.data.intrinsics import IntrinsicsError, resolve_intrinsics
+
+    with pytest.raises(IntrinsicsError, match=r"^--calib .*: a folder; expected a calibration"):
+        resolve_intrinsics(416, 128, calib=str(tmp_path))
+    with pytest.raises(IntrinsicsError, match=r"^--calib .*: not found; expected a calibration"):
+        resolve_intrinsics(416, 128, calib=str(tmp_path / "calib.txt"))

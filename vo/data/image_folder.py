@@ -37,7 +37,6 @@ import numpy as np
 from vo.data.kitti import (
     IMAGE_SUFFIXES,
     SequenceError,
-    parse_calib,
     read_image_file,
 )
 
@@ -254,26 +253,6 @@ def parse_K(text: str) -> np.ndarray:
     if len(v) == 9:
         return np.array(v, dtype=np.float64).reshape(3, 3)
     raise ValueError(f"intrinsics need 4 numbers (fx,fy,cx,cy) or 9 (3x3), got {len(v)}: {text!r}")
-
-
-def read_K_file(path: Path) -> np.ndarray:
-    """Intrinsics from a file: KITTI ``calib.txt`` (``P2`` if present, else the first ``P``),
-    a 3x3 matrix in text, or ``fx fy cx cy``."""
-    path = Path(path)
-    if not path.is_file():
-        raise SequenceError(f"{path}: calibration file not found")
-    from rundir.kitti import read_text_file
-
-    text = read_text_file(path, "calibration file")  # named on binary bytes; BOM dropped
-    if ":" in text:
-        calib = parse_calib(path)
-        keys = sorted(k for k in calib if k.startswith("P"))
-        key = "P2" if "P2" in calib else keys[0]
-        return calib[key][:, :3].copy()
-    try:
-        return parse_K(text)
-    except ValueError as exc:
-        raise SequenceError(f"{path}: {exc}") from None
 
 
 def open_image_folder(path: str | os.PathLike, K: np.ndarray | str | None = None,

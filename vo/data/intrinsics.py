@@ -162,6 +162,10 @@ def resolve_intrinsics(width: int, height: int, K=None, calib=None, fov: float |
                                                          ",".join(f"{float(v):g}" for v in
                                                                   np.ravel(K))))
     if calib is not None:
+        if not Path(calib).is_file():
+            what = "a folder" if Path(calib).is_dir() else "not found"
+            raise IntrinsicsError(f"--calib {calib}: {what}; expected a calibration file (KITTI "
+                                  "calib.txt, a 3x3 matrix, or fx fy cx cy)")
         K_file = read_K_file(Path(calib))
         check_K_fits(K_file, width, height, f"--calib {calib}")
         return K_file, IntrinsicsSource("calib", str(Path(calib).resolve()))
