@@ -18,7 +18,9 @@ Prints (asserts nothing; the machine may be shared, so every figure is the minim
   chain, writes): frames/s of the run's loop (run.json ``timings``, i.e. after imports and
   model load) and of the whole process (start-up included), per configuration, and for the
   best one without the reader/writer threads (``--no-pipeline``);
-* the targets: end to end >= 2x monodepth2's networks per frame, and >= 30 frames/s;
+* the targets: end to end with ``--pose net`` (the default here, the paper's mode) >= 3x
+  monodepth2's networks per frame and >= 30 frames/s; with ``--pose geometric`` (vo-run's
+  default back-end) >= 2x and >= 20 frames/s;
 * ``--memory``: peak RSS of vo-run over 100 and 1,000 frames (flat), ``--refine``: seconds per
   frame of refinement (see bench_refine.py for its accuracy).
 """
@@ -152,6 +154,9 @@ def _parse_args() -> argparse.Namespace:
     p.add_argument("--memory", action="store_true", help="peak RSS over 100 / 1,000 frames")
     p.add_argument("--refine", action="store_true", help="seconds per frame of refinement")
     p.add_argument("--quick", action="store_true", help="fewer rounds")
+    p.add_argument("--pose", default="net", choices=("net", "geometric"),
+                   help="the end-to-end runs' pose back-end (default net, as the speed tables "
+                        "quote; geometric is vo-run's default)")
     return p.parse_args()
 
 
@@ -250,7 +255,7 @@ def _end_to_end(args, cands: dict, W: int, H: int, threads: int) -> tuple[dict, 
     """vo-run subprocesses per configuration, then the best one with other batch/pipeline
     flags: (loop s, process s, frames) by name (min over rounds), and the best configuration."""
     seq_args = [args.sequence, "--data-root", args.data_root, "--size", f"{W}x{H}",
-                "--checkpoint", args.checkpoint, "--device", args.device]
+                "--checkpoint", args.checkpoint, "--device", args.device, "--pose", args.pose]
     e2e = {}
     runs = [(c, ["--backend", c.split("/")[0], "--precision", c.split("/")[1]])
             for c in args.configs.split(",") if f"ours {c}: depth" in cands]
@@ -285,20 +290,26 @@ def _print_end_to_end(args, e2e: dict, best_c: str, W: int, H: int, threads: int
               f"({wall:.1f} s)")
 
 
-def _print_targets(res: dict, e2e: dict, best_c: str, nets_ms: dict, md2: str | None) -> None:
-    """Into ``res`` and printed: end to end against 2x monodepth2's networks and 30 frames/s."""
+#: end-to-end targets by pose back-end: (x monodepth2's networks, frames/s)
+TARGETS = {"net": (3.0, 30.0), "geometric": (2.0, 20.0)}
+
+
+def _print_targets(res: dict, e2e: dict, best_c: str, nets_ms: dict, md2: str | None,
+                   pose: str = "net") -> None:
+    """Into ``res`` and printed: end to end against :data:`TARGETS` for ``pose``."""
+    x_md2, min_fps = TARGETS[pose]
     ms_best = 1e3 * e2e[best_c][0] / e2e[best_c][2]
     print("\ntargets:")
     if "monodepth2" in nets_ms:
         ratio = nets_ms["monodepth2"] / ms_best
         res["target_vs_monodepth2"] = ratio
         print(f"  end to end ({best_c}) {ms_best:.1f} ms/frame vs monodepth2's networks "
-              f"{nets_ms['monodepth2']:.1f} ms/frame ({md2}): {ratio:.2f}x (target >= 2x: "
-              f"{'met' if ratio >= 2 else 'SHORT by ' + format(2 / ratio, '.2f') + 'x'})")
+              f"{nets_ms['monodepth2']:.1f} ms/frame ({md2}): {ratio:.2f}x (target >= {x_md2:g}x: "
+              f"{'met' if ratio >= x_md2 else 'SHORT by ' + format(x_md2 / ratio, '.2f') + 'x'})")
     fps = 1e3 / ms_best
     res["target_fps"] = fps
-    print(f"  end to end {fps:.1f} frames/s (target >= 30: "
-          f"{'met' if fps >= 30 else 'SHORT by ' + format(30 / fps, '.2f') + 'x'})")
+    print(f"  end to end {fps:.1f} frames/s, --pose {pose} (target >= {min_fps:g}: "
+          f"{'met' if fps >= min_fps else 'SHORT by ' + format(min_fps / fps, '.2f') + 'x'})")
 
 
 def _memory(args, res: dict) -> None:
@@ -365,7 +376,7 @@ def main() -> None:
     _print_end_to_end(args, e2e, best_c, W, H, threads, g_ours, peak)
     res["e2e"] = {c: {"loop_fps": v[2] / v[0], "process_fps": v[2] / v[1], "frames": v[2]}
                   for c, v in e2e.items()}
-    _print_targets(res, e2e, best_c, nets_ms, md2)
+    _print_targets(res, e2e, best_c, nets_ms, md2, args.pose)
     if args.memory and args.device == "cpu":
         _memory(args, res)
     if args.refine and args.device == "cpu":
