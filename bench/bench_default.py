@@ -31,6 +31,7 @@ from bench.common import (
     vo_run,
     write_results,
 )
+from rundir import read_manifest
 
 FRAMES = {"04": 51, "06": 51, "01": 51, "07": 160}
 VARIANTS = {"default (geometric)": [], "--pose net": ["--pose", "net"]}
@@ -83,7 +84,7 @@ def main() -> int:
                 ms[label].append(manifest["timings"]["total_s"] / n * 1000)
         for label, extra in VARIANTS.items():
             run = work / f"{name}-{len(extra)}"
-            manifest = _read(run)
+            manifest = read_manifest(run)
             rows.append({"clip": name, "variant": label, **_scores(run),
                          "ms_per_frame": statistics.median(ms[label]),
                          "model": manifest["config"]["inference"].get("model"),
@@ -109,12 +110,6 @@ def main() -> int:
 
 def fmt(v, spec: str) -> str:
     return "" if v is None else format(v, spec)
-
-
-def _read(run: Path) -> dict:
-    from rundir import read_manifest
-
-    return read_manifest(run)
 
 
 if __name__ == "__main__":

@@ -58,3 +58,17 @@ def natural_key(path: str | os.PathLike) -> tuple:
     name = os.path.basename(os.fspath(path))
     return tuple((0, int(part), part) if part.isdigit() else (1, 0, part.lower() + part)
                  for part in re.split(r"(\d+)", name) if part != "")
+
+
+def describe_pose(pose, quote: str = "") -> str:
+    """Which pose back-end made a run, from run.json's ``pose`` section, in words (what vo-run
+    prints after a run and the recording's summary shows); ``quote`` wraps the flag (Markdown's
+    backtick)."""
+    if not isinstance(pose, dict) or pose.get("backend", "net") == "net":
+        return f"the ego-motion network ({quote}--pose net{quote}, the paper's mode)"
+    window = pose.get("window")
+    how = (f"bundle-adjusted over {window.get('config', {}).get('size', '?')} keyframes"
+           if isinstance(window, dict) else "pair by pair")
+    sources = pose.get("sources") if isinstance(pose.get("sources"), dict) else {}
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(sources.items()))
+    return f"geometric on the network's depth, {how}" + (f" ({counts})" if counts else "")

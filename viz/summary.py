@@ -12,6 +12,7 @@ import numpy as np
 from eval.align import AlignmentChoice, choose_alignment, fit_alignment, rebase
 from eval.errors import DegenerateAlignmentError
 from eval.kitti_odom import ate_rmse
+from rundir.format import describe_pose
 
 from .geometry import Similarity
 from .runreader import Run
@@ -79,7 +80,7 @@ def _summary_markdown(run: Run, al: Alignment, units: str, arrow_note: str,
     metric = bool(run_units.get("metric"))
     lines = [f"## {m.get('sequence', '?')} · {m.get('mode', '?')}", "",
              f"- **checkpoint** {ck_text}",
-             f"- **pose** {_pose_text(m.get('pose'))}",
+             f"- **pose** {describe_pose(m.get('pose'), quote='`')}",
              f"- **frames** {int(frames[0])}..{int(frames[-1])} ({len(frames)})"]
     if metric:
         shown_as_written = al.choice is not None and al.choice.requested == "se3"
@@ -111,18 +112,6 @@ def _fitted_ate(run: Run, gt: np.ndarray, method: str) -> float | None:
     except DegenerateAlignmentError:
         return None
     return float(ate_rmse(gt, Similarity(s, R, t).poses(rebase(run.poses)))[0])
-
-
-def _pose_text(pose) -> str:
-    """Which pose back-end made the run (run.json's ``pose``), as the summary says it."""
-    if not isinstance(pose, dict) or pose.get("backend", "net") == "net":
-        return "the ego-motion network (`--pose net`, the paper's mode)"
-    window = pose.get("window")
-    how = (f"bundle-adjusted over {window.get('config', {}).get('size', '?')} keyframes"
-           if isinstance(window, dict) else "pair by pair")
-    sources = pose.get("sources") if isinstance(pose.get("sources"), dict) else {}
-    counts = ", ".join(f"{k} {v}" for k, v in sorted(sources.items()))
-    return f"geometric on the network's depth, {how}" + (f" ({counts})" if counts else "")
 
 
 def _other_ates(run: Run, al: Alignment, metric: bool) -> list[str]:

@@ -52,15 +52,12 @@ def pose_summary(pose: dict) -> str:
     """One line on which pose back-end made the run (run.json's ``pose``) and, for the
     geometric one, how its pairs were solved; a note where geometry failed on many pairs and
     the network's motion stands in (the run is still written, every pair counted)."""
-    backend = pose.get("backend", "net")
-    if backend != "geometric":
-        return "pose: the ego-motion network (--pose net, the paper's mode)"
+    from rundir.format import describe_pose
+
+    line = f"pose: {describe_pose(pose)}"
+    if pose.get("backend") != "geometric":
+        return line
     pairs, fallbacks = pose.get("pairs") or 0, pose.get("fallbacks") or 0
-    sources = ", ".join(f"{k} {v}" for k, v in sorted((pose.get("sources") or {}).items()))
-    window = pose.get("window")
-    how = (f"bundle-adjusted over {window['config']['size']} keyframes" if window
-           else "pair by pair")
-    line = f"pose: geometric on the network's depth, {how} ({sources or 'no pairs'})"
     if pairs and fallbacks / pairs > FALLBACK_NOTE_SHARE:
         reasons = "; ".join(f"{k}: {v}" for k, v in (pose.get("fallback_reasons") or {}).items())
         line += (f"\nvo-run: note: geometry failed on {fallbacks} of {pairs} pairs ({reasons}); "

@@ -95,7 +95,7 @@ class GeometricPairs(PoseStage):
     def summary(self) -> dict:
         out = {"backend": self.name, "config": self.backend.cfg.to_dict(),
                **self.backend.stats.to_dict()}
-        out["refine"] = self.refine.summary() if self.refine is not None else None
+        out.update(super().summary())  # run.json's pose keys in their order: refine last
         out["window"] = None
         return out
 
@@ -104,8 +104,6 @@ class WindowedPairs(GeometricPairs):
     """``--pose geometric --window N``: the geometric back-end's pairs, bundle-adjusted over a
     sliding window of keyframes (:mod:`vo.inference.window`) with the corners it tracked; a
     motion is released once its frame has left the window, the rest at the run's end."""
-
-    name = "geometric"
 
     def __init__(self, backend, source, K_native: np.ndarray, window_cfg, chain=None,
                  refine=None) -> None:

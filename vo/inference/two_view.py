@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from vo.common.so3 import exp_so3, hat
+
 if TYPE_CHECKING:
     from vo.inference.geometric import GeometricConfig
 
@@ -128,27 +130,12 @@ def _sampson_batch(R: np.ndarray, t: np.ndarray, x_k: np.ndarray, x_k1: np.ndarr
                    ) -> np.ndarray:
     """Sampson distances (B, N) of normalised correspondences (N, 3) each under one of the
     models ``E = [t]x R``, ``R`` (B, 3, 3), ``t`` (B, 3)."""
-    z = np.zeros(len(t))
-    tx = np.stack([np.stack([z, -t[:, 2], t[:, 1]], -1), np.stack([t[:, 2], z, -t[:, 0]], -1),
-                   np.stack([-t[:, 1], t[:, 0], z], -1)], 1)
-    E = tx @ R
+    E = hat(t) @ R
     Ex = x_k @ np.transpose(E, (0, 2, 1))  # E x_k, (B, N, 3)
     Etx = x_k1 @ E                          # E^T x_k1
     num = (x_k1[None] * Ex).sum(2)
     den = Ex[..., 0] ** 2 + Ex[..., 1] ** 2 + Etx[..., 0] ** 2 + Etx[..., 1] ** 2
     return num / np.sqrt(np.maximum(den, 1e-300))
-
-
-def _rodrigues_batch(w: np.ndarray) -> np.ndarray:
-    """(B, 3) rotation vectors -> (B, 3, 3) rotations."""
-    theta = np.linalg.norm(w, axis=1)
-    safe = np.where(theta < 1e-12, 1.0, theta)
-    k = w / safe[:, None]
-    z = np.zeros(len(w))
-    Kx = np.stack([np.stack([z, -k[:, 2], k[:, 1]], -1), np.stack([k[:, 2], z, -k[:, 0]], -1),
-                   np.stack([-k[:, 1], k[:, 0], z], -1)], 1)
-    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
 
 
 def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np.ndarray,
@@ -172,7 +159,7 @@ def refine_essential(R: np.ndarray, t: np.ndarray, pts_k: np.ndarray, pts_k1: np
 
     def models(P):  # (B, 5) -> (B, 3, 3), (B, 3): rotation about R's frame, t turned
         d = t + P[:, 3:4] * a + P[:, 4:5] * b
-        return _rodrigues_batch(P[:, :3]) @ R0, d / np.linalg.norm(d, axis=1, keepdims=True)
+        return exp_so3(P[:, :3]) @ R0, d / np.linalg.norm(d, axis=1, keepdims=True)
 
     f_scale = 1.0 / K[0, 0]  # about a pixel, in normalised coordinates
 

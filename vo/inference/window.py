@@ -34,6 +34,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from vo.common.so3 import exp_so3, hat, right_jacobian
+
 __all__ = ["SlidingWindow", "WindowConfig", "WindowStats", "adjust_window", "is_keyframe"]
 
 
@@ -86,37 +88,6 @@ class WindowStats:
         return asdict(self)
 
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) skew matrices."""
-    z = np.zeros(len(v))
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1),
-                     np.stack([v[:, 2], z, -v[:, 0]], -1),
-                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """(N, 3) rotation vectors -> (N, 3, 3) rotations (Rodrigues)."""
-    theta = np.linalg.norm(w, axis=1)
-    small = theta < 1e-9
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(theta) / safe)
-    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(theta)) / safe ** 2)
-    W = _hat(w)
-    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
-
-
-def _right_jacobian(w: np.ndarray) -> np.ndarray:
-    """(N, 3) rotation vectors -> (N, 3, 3) right Jacobians of SO(3): ``exp(w + e) ~ exp(w)
-    exp(Jr(w) e)``."""
-    theta = np.linalg.norm(w, axis=1)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(theta)) / safe ** 2)
-    b = np.where(small, 1.0 / 6.0 - theta ** 2 / 120.0, (theta - np.sin(theta)) / safe ** 3)
-    W = _hat(w)
-    return np.eye(3) - a[:, None, None] * W + b[:, None, None] * (W @ W)
-
-
 @dataclass
 class WindowProblem:
     """One window's problem: ``poses`` (n, 4, 4) world-from-camera of the keyframes (the first
@@ -153,7 +124,7 @@ class _Residuals:
         n, pb = self.n, self.pb
         d = np.zeros((n, 6))
         d[1:] = x[:6 * (n - 1)].reshape(n - 1, 6)
-        R = pb.poses[:, :3, :3] @ _exp_so3(d[:, :3])
+        R = pb.poses[:, :3, :3] @ exp_so3(d[:, :3])
         t = pb.poses[:, :3, 3] + d[:, 3:]
         return R, t, x[6 * (n - 1):]
 
@@ -218,7 +189,7 @@ class _Residuals:
         w = self.weights(r, truncate)
         d = np.zeros((n, 3))
         d[1:] = x[:6 * (n - 1)].reshape(n - 1, 6)[:, :3]
-        Jr = _right_jacobian(d)
+        Jr = right_jacobian(d)
         J, J_z = self._projection_jacobian(R, X_a, Xj, Jr)
         H, Hcp, hpp, g = self._accumulate(J, J_z, w, r)
         # the depth prior: one residual per prior point, d/dlogz = 1/sigma
@@ -247,8 +218,8 @@ class _Residuals:
         dpi /= self.cfg.huber_px
         Ra, RjT = R[self.oa], np.transpose(R[self.of], (0, 2, 1))
         Xa_obs = X_a[self.op]
-        J_a = np.concatenate([dpi @ (-RjT @ Ra @ _hat(Xa_obs) @ Jr[self.oa]), dpi @ RjT], 2)
-        J_j = np.concatenate([dpi @ (_hat(Xj) @ Jr[self.of]), dpi @ -RjT], 2)
+        J_a = np.concatenate([dpi @ (-RjT @ Ra @ hat(Xa_obs) @ Jr[self.oa]), dpi @ RjT], 2)
+        J_j = np.concatenate([dpi @ (hat(Xj) @ Jr[self.of]), dpi @ -RjT], 2)
         J_z = (dpi @ (RjT @ Ra @ Xa_obs[:, :, None]))[:, :, 0]
         return np.concatenate([J_a, J_j], 2), J_z
 
@@ -289,7 +260,7 @@ class _Residuals:
         for i, (ai, bi) in enumerate(zip(a, b)):
             row = np.zeros(6 * n)
             RaT = R[ai].T
-            row[6 * ai:6 * ai + 3] = gl[i] @ _hat(t_ab[i:i + 1])[0] @ Jr[ai]
+            row[6 * ai:6 * ai + 3] = gl[i] @ hat(t_ab[i:i + 1])[0] @ Jr[ai]
             row[6 * ai + 3:6 * ai + 6] = -(gl[i] @ RaT)
             row[6 * bi + 3:6 * bi + 6] = gl[i] @ RaT
             rows.append(row)
